@@ -1,0 +1,108 @@
+"""The `lkfmu` command line: thin subcommands over the library and the harness."""
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from lkfmu.errors import LkfmuError
+
+DEFAULT_ROOT = Path("runs")
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C so that the run's files are completed."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
+def _scenario_text(scenario) -> str:
+    path = Path(scenario.source)
+    return path.read_text() if path.is_file() else ""
+
+
+def _progress(enabled: bool):
+    """A progress bar that appears only on runs longer than a second or so."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=1000, delay=1.0, leave=False, file=sys.stderr, disable=not sys.stderr.isatty(),
+               bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+
+    def update(fraction):
+        bar.update(round(fraction * 1000) - bar.n)
+
+    return update, bar.close
+
+
+def cmd_scenarios(args) -> int:
+    from lkfmu.scenario import load_scenario, shipped_scenarios
+
+    for name, path in shipped_scenarios().items():
+        scenario = load_scenario(path)
+        first_line = scenario.description.strip().splitlines()[0] if scenario.description else ""
+        print(f"{name:16s} {first_line}")
+    return 0
+
+
+def _finish(result, directory: Path, files, quiet: bool) -> int:
+    from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
+    from lkfmu.simulation import COMPLETED, INTERRUPTED
+
+    files.close()
+    evaluation = evaluate(result)
+    write_evaluation(evaluation, directory / "evaluation.json")
+    if not quiet:
+        print(format_evaluation(evaluation))
+    print(f"run directory: {directory}")
+    if result.status == INTERRUPTED:
+        return 130
+    return 0 if result.status == COMPLETED else 1
+
+
+def cmd_simulate(args) -> int:
+    from harness.rundir import RunFiles, new_run_directory
+    from lkfmu.scenario import resolve_scenario
+    from lkfmu.simulation import run_closed_loop
+
+    scenario = resolve_scenario(args.scenario)
+    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+    files = RunFiles(directory, _scenario_text(scenario))
+    progress, close_progress = _progress(not args.quiet)
+    try:
+        result = run_closed_loop(scenario, sinks=[files], progress=progress)
+    finally:
+        close_progress()
+    return _finish(result, directory, files, args.quiet)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lkfmu", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    sub = commands.add_parser("scenarios", help="list the shipped scenarios")
+    sub.set_defaults(func=cmd_scenarios)
+
+    sub = commands.add_parser("simulate", help="run a scenario in-process (no FMUs, no bus)")
+    sub.add_argument("scenario", help="a shipped scenario's name or a scenario .toml file")
+    sub.add_argument("--out", help="run directory (default: a new folder under runs/)")
+    sub.add_argument("--quiet", action="store_true", help="print only the run directory")
+    sub.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return args.func(args)
+    except LkfmuError as error:
+        print(f"lkfmu: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""A run directory: the files every run leaves, written as the run goes.
+
+- `scenario.toml`: the scenario file the run used;
+- `timeseries.csv`: one row per plant step (state, command, slip, deviation, risk);
+- `samples.csv`: one row per controller sample (command, dt, cost components, solver figures);
+- `events.log`: start, end, violations and faults, one line each;
+- `evaluation.json`: the evaluation, written at the end (also after an interruption).
+
+Rows are flushed after every controller sample, so a run cut short leaves readable files.
+"""
+
+import csv
+import math
+from datetime import datetime
+from pathlib import Path
+
+from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
+
+
+def new_run_directory(root: Path, name: str) -> Path:
+    """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    for k in range(1000):
+        path = root / (f"{name}-{stamp}" + (f"-{k}" if k else ""))
+        try:
+            path.mkdir(parents=True)
+            return path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"cannot create a new run directory under {root}")
+
+
+def _cell(value):
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    if isinstance(value, bool):
+        return int(value)
+    return value
+
+
+class RunFiles:
+    """A trace sink that streams the run's rows into its directory."""
+
+    def __init__(self, directory: Path, scenario_text: str):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        (self.directory / "scenario.toml").write_text(scenario_text)
+        self._files = []
+        self._steps = self._writer("timeseries.csv", STEP_COLUMNS)
+        self._samples = self._writer("samples.csv", SAMPLE_COLUMNS)
+        self._events = open(self.directory / "events.log", "w")
+        self._files.append(self._events)
+
+    def _writer(self, name, columns):
+        handle = open(self.directory / name, "w", newline="")
+        self._files.append(handle)
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        return writer
+
+    def add_step(self, row: dict) -> None:
+        self._steps.writerow({k: _cell(v) for k, v in row.items()})
+
+    def add_sample(self, row: dict) -> None:
+        self._samples.writerow({k: _cell(v) for k, v in row.items()})
+        self.flush()
+
+    def event(self, time: float, level: str, text: str) -> None:
+        self._events.write(f"{time:10.6f} {level.upper():5s} {text}\n")
+        self._events.flush()
+
+    def flush(self) -> None:
+        for handle in self._files:
+            handle.flush()
+
+    def close(self) -> None:
+        for handle in self._files:
+            handle.close()

@@ -1,0 +1,20 @@
+"""Optional numba compilation of the numerical kernels.
+
+The kernels are plain scalar Python written in numba's nopython subset. With numba installed
+they are compiled (and cached on disk); without it they run as ordinary Python, slower but
+with the same results, so an FMU still works in an environment that has only numpy/scipy.
+"""
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is absent
+    numba = None
+
+HAVE_NUMBA = numba is not None
+
+
+def kernel(function):
+    """Compile `function` with numba in nopython mode when numba is available."""
+    if numba is None:  # pragma: no cover
+        return function
+    return numba.njit(cache=True, nogil=True)(function)

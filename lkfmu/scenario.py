@@ -1,0 +1,312 @@
+"""Scenarios: TOML data files, validated field by field into the library's objects.
+
+A scenario names the vehicle parameter set, the road and its obstacles, the initial state,
+the controller's settings (Tables 2-4) and the simulated time. Every error names the file, the
+field and what is allowed. Shipped scenarios live in `lkfmu/scenarios/`; `SCHEMA` below is
+the reference for the format.
+"""
+
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lkfmu.controller import SOLVERS, ControllerConfig
+from lkfmu.cost import cost_params
+from lkfmu.errors import LkfmuError, ScenarioError
+from lkfmu.params import PARAMETER_SETS, VehicleParams, vehicle_parameters
+from lkfmu.road import (OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line, parabolic_line,
+                        read_track_csv, straight_line, waypoint_line)
+
+INF = math.inf
+OPTIONAL = object()  # default of a field that is simply left out when absent
+
+
+@dataclass(frozen=True)
+class Field:
+    """One scenario field: its type, allowed range or choices, and default (None: required)."""
+
+    kind: type | tuple
+    low: float = -INF
+    high: float = INF
+    default: Any = None
+    choices: tuple = ()
+    doc: str = ""
+
+    def describe(self) -> str:
+        if self.choices:
+            return f"one of {list(self.choices)}"
+        name = {float: "a number", int: "an integer", str: "a string", bool: "true or false",
+                list: "a list"}.get(self.kind, str(self.kind))
+        if self.low > -INF or self.high < INF:
+            return f"{name} in [{self.low}, {self.high}]"
+        return name
+
+
+def _number(low=-INF, high=INF, default=None, doc=""):
+    return Field(float, low, high, default, doc=doc)
+
+
+BOX = {
+    "station": _number(doc="position of the box centre along the road [m]"),
+    "offset": _number(-50, 50, doc="lateral offset of the box centre from the centre line, left + [m]"),
+    "length": _number(0.01, 1000, doc="box length along the road [m]"),
+    "width": _number(0.01, 100, doc="box width across the road [m]"),
+}
+
+OBSTACLE = {
+    "name": Field(str, default="obstacle"),
+    "x0": _number(doc="start of the detour [m]"),
+    "xe": _number(doc="end of the detour [m]"),
+    "epsilon": _number(-50, 50, doc="detour amplitude, + to the left [m] (eq. 15)"),
+    "shape": Field(str, default="smooth", choices=OBSTACLE_SHAPES),
+    "box": Field(dict, default=OPTIONAL,
+                 doc="the obstacle's footprint; default: the paper's box, xe - x0 long and "
+                     "|epsilon| deep, at the lane edge opposite the detour"),
+}
+
+SCHEMA = {
+    "name": Field(str),
+    "description": Field(str, default=""),
+    "vehicle": {
+        "parameters": Field(str, default="paper", choices=tuple(PARAMETER_SETS)),
+        **{name: _number(0, 1e7, default=OPTIONAL, doc="overrides the parameter set")
+           for name in VehicleParams._fields},
+    },
+    "road": {
+        "type": Field(str, choices=("straight", "inclined", "parabolic", "track")),
+        "k": _number(-1, 1, default=0.0, doc="parabola coefficient [1/m] (eq. 14)"),
+        "a": _number(-10, 10, default=0.0, doc="slope of the inclined road [-]"),
+        "m": _number(-1e4, 1e4, default=0.0, doc="lateral offset of the road [m]"),
+        "length": _number(1, 1e5, default=100.0, doc="road length [m] (Table 2)"),
+        "lane_width": _number(0.5, 50, default=3.5, doc="lane width [m]"),
+        "track": Field(str, default="", doc="CSV of X,Y waypoints, relative to the scenario file"),
+    },
+    "obstacles": Field(list, default=[]),
+    "initial": {
+        "x": _number(-1e5, 1e5, default=0.01),
+        "y": _number(-1e5, 1e5, default=0.0),
+        "psi": _number(-math.pi, math.pi, default=0.0),
+        "vx": _number(0.1, 100, doc="initial longitudinal velocity [m/s] (> 0, Assumption 4)"),
+        "vy": _number(-50, 50, default=0.0),
+        "r": _number(-10, 10, default=0.0),
+    },
+    "controller": {
+        "n_divisions": Field(int, 1, 1_000_000, doc="N_d: dt_max = t_end / N_d (Algorithm 1)"),
+        "vmax": _number(0.01, 100, doc="target speed [m/s]"),
+        "weights": Field(list, doc="penalty weights [p1, p2, p3, p4] (eq. 25)"),
+        "slip_limit_deg": _number(0.1, 30, default=4.0, doc="xi_t of the slip barrier [deg]"),
+        "kappa": _number(1e-3, 1e5, default=100.0, doc="slip barrier sharpness [1/rad]"),
+        "lambda": _number(0, 10, default=2.0, doc="slip barrier level (eq. 24)"),
+        "delta_bounds": Field(list, default=[-0.06, 0.06], doc="[min, max] steering [rad]"),
+        "beta_bounds": Field(list, default=[-0.99, 0.99], doc="[min, max] braking ratio"),
+        "dt_min_fraction": _number(0.001, 1, default=0.05),
+        "predict_step": _number(1e-4, 1, default=0.01, doc="largest prediction RK4 step [s]"),
+        "solver": Field(str, default="lm", choices=SOLVERS),
+        "max_iterations": Field(int, 1, 10_000, default=30),
+    },
+    "simulation": {
+        "t_end": _number(0.01, 3600, doc="simulated time [s]"),
+        "step": _number(1e-5, 0.1, default=0.001, doc="largest plant integration step [s]"),
+    },
+    "evaluation": {
+        "slip_limit": _number(0, math.pi / 2, default=2 / math.pi,
+                              doc="slip range counted a Success [rad] (eq. 10, Table 2)"),
+        "paper_success": Field(bool, default=False, doc="the paper reports this scenario a Success"),
+    },
+    "risk": {
+        "tlc_warning": _number(0, 100, default=1.0, doc="lane-departure warning below this TLC [s]"),
+        "ttc_warning": _number(0, 100, default=2.0, doc="collision warning below this TTC [s]"),
+    },
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario, ready to simulate."""
+
+    name: str
+    description: str
+    source: str
+    vehicle: VehicleParams
+    road: Road
+    initial_state: np.ndarray
+    controller: ControllerConfig
+    t_end: float
+    step: float
+    slip_limit: float
+    paper_success: bool
+    tlc_warning: float
+    ttc_warning: float
+    data: dict  # the validated file contents with defaults filled, for records and FMU parameters
+
+
+def _check_value(where: str, path: str, spec: Field, value):
+    if spec.kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value) or not spec.low <= value <= spec.high:
+            raise ScenarioError(f"{where}: {path}: {value} is out of range, expected {spec.describe()}")
+        return value
+    if spec.kind is int:
+        if isinstance(value, bool) or not isinstance(value, int) or not spec.low <= value <= spec.high:
+            raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+        return value
+    if not isinstance(value, spec.kind):
+        raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+    if spec.choices and value not in spec.choices:
+        raise ScenarioError(f"{where}: {path}: {value!r} is not {spec.describe()}")
+    return value
+
+
+def _validate_table(where: str, prefix: str, schema: dict, table) -> dict:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: [{prefix}] must be a table, got {table!r}")
+    unknown = sorted(set(table) - set(schema))
+    if unknown:
+        raise ScenarioError(f"{where}: {prefix + '.' if prefix else ''}{unknown[0]}: unknown key "
+                            f"(allowed: {', '.join(schema)})")
+    out = {}
+    for key, spec in schema.items():
+        path = f"{prefix}.{key}" if prefix else key
+        if isinstance(spec, dict):
+            out[key] = _validate_table(where, path, spec, table.get(key, {}))
+        elif key in table:
+            out[key] = _check_value(where, path, spec, table[key])
+        elif spec.default is None:
+            raise ScenarioError(f"{where}: {path}: missing (expected {spec.describe()})")
+        elif spec.default is not OPTIONAL:
+            out[key] = spec.default
+    return out
+
+
+def _numbers(where: str, path: str, value, count: int, low=-INF, high=INF) -> list[float]:
+    if not (isinstance(value, list) and len(value) == count):
+        raise ScenarioError(f"{where}: {path}: expected a list of {count} numbers, got {value!r}")
+    spec = _number(low, high)
+    return [_check_value(where, f"{path}[{i}]", spec, v) for i, v in enumerate(value)]
+
+
+def paper_obstacle_box(x0: float, xe: float, epsilon: float, lane_width: float) -> dict:
+    """The paper's obstacle (Sec. II-B): xe - x0 long, |epsilon| deep, standing on the lane edge
+    on the side opposite the detour, in road coordinates."""
+    depth = abs(epsilon)
+    return {"station": 0.5 * (x0 + xe), "offset": -math.copysign(lane_width / 2 - depth / 2, epsilon),
+            "length": xe - x0, "width": depth}
+
+
+def _build_road(where: str, base: Path | None, road: dict, obstacles: list) -> Road:
+    kind = road["type"]
+    if kind == "track":
+        if not road["track"]:
+            raise ScenarioError(f"{where}: road.track: a track road needs a CSV file of X,Y waypoints")
+        track = Path(road["track"])
+        if not track.is_absolute() and base is not None:
+            track = base / track
+        centre = waypoint_line(read_track_csv(track))
+    elif kind == "straight":
+        centre = straight_line(road["m"], road["length"])
+    elif kind == "inclined":
+        centre = inclined_line(road["a"], road["m"], road["length"])
+    else:
+        centre = parabolic_line(road["k"], road["m"], road["length"])
+    built = []
+    for index, spec in enumerate(obstacles):
+        path = f"obstacles[{index}]"
+        if "box" in spec:
+            box = _validate_table(where, f"{path}.box", BOX, spec["box"])
+        elif spec["epsilon"] != 0:
+            box = paper_obstacle_box(spec["x0"], spec["xe"], spec["epsilon"], road["lane_width"])
+        else:
+            raise ScenarioError(f"{where}: {path}.box: an obstacle with epsilon = 0 needs an explicit box")
+        x, y = centre.position(box["station"])[0]
+        heading = centre.heading(box["station"])
+        centre_x = x - math.sin(heading) * box["offset"]
+        centre_y = y + math.cos(heading) * box["offset"]
+        try:
+            built.append(Obstacle(spec["x0"], spec["xe"], spec["epsilon"],
+                                  Box(centre_x, centre_y, box["length"], box["width"], heading),
+                                  spec["shape"], spec["name"]))
+        except LkfmuError as error:
+            raise ScenarioError(f"{where}: {path}: {error}") from error
+    return Road(centre, road["lane_width"], tuple(built))
+
+
+def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:
+    """Validate scenario TOML text; `base` resolves relative track paths."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(f"{where}: not valid TOML: {error}") from error
+    data = _validate_table(where, "", SCHEMA, raw)
+    data["obstacles"] = [_validate_table(where, f"obstacles[{i}]", OBSTACLE, o)
+                         for i, o in enumerate(data["obstacles"])]
+    ctl = data["controller"]
+    weights = _numbers(where, "controller.weights", ctl["weights"], 4, 0, 1e6)
+    delta_bounds = _numbers(where, "controller.delta_bounds", ctl["delta_bounds"], 2, -0.5, 0.5)
+    beta_bounds = _numbers(where, "controller.beta_bounds", ctl["beta_bounds"], 2, -0.999, 0.999)
+    for path, (lo, hi) in (("delta_bounds", delta_bounds), ("beta_bounds", beta_bounds)):
+        if not lo < hi:
+            raise ScenarioError(f"{where}: controller.{path}: lower bound must be below upper, got {[lo, hi]}")
+
+    vehicle_table = data["vehicle"]
+    params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
+    params.update({k: v for k, v in vehicle_table.items() if k != "parameters"})
+    data["vehicle"] = {"parameters": vehicle_table["parameters"], **params}
+    try:
+        vehicle = vehicle_parameters(**params)
+        road = _build_road(where, base, data["road"], data["obstacles"])
+        cost = cost_params(*weights, vmax=ctl["vmax"], slip_limit=math.radians(ctl["slip_limit_deg"]),
+                           kappa=ctl["kappa"], lam=ctl["lambda"])
+        sim = data["simulation"]
+        controller = ControllerConfig(
+            vehicle=vehicle, cost=cost, dt_max=sim["t_end"] / ctl["n_divisions"],
+            delta_bounds=tuple(delta_bounds), beta_bounds=tuple(beta_bounds),
+            dt_min_fraction=ctl["dt_min_fraction"], predict_step=ctl["predict_step"],
+            solver=ctl["solver"], max_iterations=ctl["max_iterations"])
+    except ScenarioError:
+        raise
+    except (LkfmuError, ValueError) as error:
+        raise ScenarioError(f"{where}: {error}") from error
+    init = data["initial"]
+    evaluation = data["evaluation"]
+    return Scenario(
+        name=data["name"], description=data["description"], source=where, vehicle=vehicle,
+        road=road, initial_state=np.array([init[k] for k in ("x", "y", "psi", "vx", "vy", "r")]),
+        controller=controller, t_end=sim["t_end"], step=sim["step"],
+        slip_limit=evaluation["slip_limit"], paper_success=evaluation["paper_success"],
+        tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data)
+
+
+def load_scenario(path) -> Scenario:
+    """Load and validate a scenario file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise ScenarioError(f"{path}: cannot read: {error.strerror}") from error
+    return parse_scenario(text, str(path), path.parent)
+
+
+def shipped_scenarios() -> dict[str, Path]:
+    """Name -> path of the scenarios shipped with the package, sorted by name."""
+    folder = resources.files("lkfmu") / "scenarios"
+    return {Path(str(p)).stem: Path(str(p)) for p in sorted(folder.iterdir(), key=lambda p: p.name)
+            if p.name.endswith(".toml")}
+
+
+def resolve_scenario(name_or_path: str) -> Scenario:
+    """A shipped scenario by name, or a scenario file by path."""
+    shipped = shipped_scenarios()
+    if name_or_path in shipped:
+        return load_scenario(shipped[name_or_path])
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        return load_scenario(path)
+    raise ScenarioError(f"no shipped scenario named {name_or_path!r} and no such file "
+                        f"(shipped: {', '.join(shipped)})")

@@ -1,0 +1,65 @@
+"""The closed loop in-process: Algorithm 1 driving the vehicle model on the scenario's road.
+
+Each sample's command is held for exactly the chosen dt (the last one ends at t_end), the plant
+integrating it in `plant_substeps(dt, step)` equal RK4 steps no longer than the scenario's base
+step; one trace row per substep. The co-simulation harness steps its FMUs to the same instants.
+"""
+
+import time as clock
+from dataclasses import dataclass
+
+from lkfmu.controller import LaneKeepingController
+from lkfmu.errors import ModelDomainError
+from lkfmu.scenario import Scenario
+from lkfmu.trace import Trace
+from lkfmu.vehicle import plant_substeps, simulate_hold
+
+COMPLETED, DOMAIN_ERROR, INTERRUPTED = "completed", "model_domain_error", "interrupted"
+END_TOLERANCE = 1e-9  # s: a remainder shorter than this does not start another sample
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    trace: Trace
+    status: str  # COMPLETED, DOMAIN_ERROR or INTERRUPTED
+    message: str
+    wall_time: float  # s
+
+
+def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
+    """Simulate a scenario; `progress(fraction)` is called after each sample when given.
+
+    A model-domain error or Ctrl-C ends the run early with its status set; what was recorded
+    until then stays in the trace and its sinks.
+    """
+    started = clock.perf_counter()
+    trace = Trace(scenario, sinks)
+    controller = LaneKeepingController(scenario.controller, scenario.road.ideal_line)
+    state = scenario.initial_state.copy()
+    t, sample = 0.0, 0
+    status, message = COMPLETED, f"simulated {scenario.t_end} s"
+    trace.event(0.0, "info", f"scenario {scenario.name} started")
+    try:
+        trace.record_step(0.0, 0, state, 0.0, 0.0)
+        while t < scenario.t_end - END_TOLERANCE:
+            decision = controller.step(state)
+            duration = min(decision.dt, scenario.t_end - t)
+            n = plant_substeps(duration, scenario.step)
+            trace.record_sample(t, sample, decision, duration)
+            for i in range(1, n + 1):
+                state = simulate_hold(state, decision.delta, decision.beta, duration / n,
+                                      scenario.vehicle, duration / n)
+                trace.record_step(t + duration * i / n, sample, state, decision.delta, decision.beta)
+            t += duration
+            sample += 1
+            if progress is not None:
+                progress(t / scenario.t_end)
+    except ModelDomainError as error:
+        status, message = DOMAIN_ERROR, str(error)
+        trace.event(t, "error", message)
+    except KeyboardInterrupt:
+        status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
+        trace.event(t, "warn", message)
+    trace.event(t, "info", f"scenario {scenario.name} ended: {status}")
+    return RunResult(scenario, trace, status, message, clock.perf_counter() - started)

@@ -1,0 +1,117 @@
+"""What a run records: one row per base step (plant) and one per controller sample.
+
+`Trace` derives every logged quantity from the state and command in one place, so that the
+in-process simulation and the FMU co-simulation record exactly the same columns. Rows are
+passed on to sinks (CSV writers, the Rerun recorder) as they come, so that a run cut short
+still leaves everything logged up to then.
+"""
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from lkfmu.controller import Decision
+from lkfmu.risk import RiskMonitor
+from lkfmu.scenario import Scenario
+from lkfmu.vehicle import PSI, VX, VY, X, Y, slip_angles
+
+STEP_COLUMNS = (
+    "time", "sample", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta",
+    "alpha_front", "alpha_rear", "lateral_deviation", "heading_error",
+    "tlc", "ttc", "obstacle_clearance", "lane_clearance", "cog_offset",
+    "lane_departure_warning", "collision_warning",
+)
+SAMPLE_COLUMNS = (
+    "time", "sample", "delta", "beta", "dt", "dt_applied", "cost", "cost_position",
+    "cost_orientation", "cost_speed", "cost_slip", "alpha_front_predicted", "alpha_rear_predicted",
+    "iterations", "evaluations", "status", "solve_time",
+)
+UNITS = {
+    "time": "s", "X": "m", "Y": "m", "psi": "rad", "vx": "m/s", "vy": "m/s", "r": "rad/s",
+    "speed": "m/s", "delta": "rad", "alpha_front": "rad", "alpha_rear": "rad",
+    "lateral_deviation": "m", "heading_error": "rad", "tlc": "s", "ttc": "s",
+    "obstacle_clearance": "m", "lane_clearance": "m", "cog_offset": "m", "dt": "s",
+    "dt_applied": "s", "alpha_front_predicted": "rad", "alpha_rear_predicted": "rad",
+    "solve_time": "s",
+}
+
+
+class Sink(Protocol):
+    def add_step(self, row: dict) -> None: ...
+    def add_sample(self, row: dict) -> None: ...
+    def event(self, time: float, level: str, text: str) -> None: ...
+
+
+class Trace:
+    """The rows of one run, kept in memory and passed to sinks as they come."""
+
+    def __init__(self, scenario: Scenario, sinks=()):
+        self.scenario = scenario
+        self.sinks = list(sinks)
+        self.steps: list[dict] = []
+        self.samples: list[dict] = []
+        self.events: list[tuple[float, str, str]] = []
+        self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
+                                 scenario.ttc_warning)
+        self._u = None
+        self._was = {"lane": False, "collision": False}
+
+    def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
+        """Derive and record the step row of a plant state under the applied command."""
+        p = self.scenario.vehicle
+        line = self.scenario.road.ideal_line
+        self._u, deviation, heading = line.project(state[X], state[Y], self._u)
+        vx, vy, psi = state[VX], state[VY], state[PSI]
+        course = psi + math.atan2(vy, vx)
+        alpha_front, alpha_rear = slip_angles(vx, vy, state[5], delta, p)
+        risk = self._risk.assess(state)
+        row = {"time": time, "sample": sample, **dict(zip(("X", "Y", "psi", "vx", "vy", "r"),
+                                                           map(float, state))),
+               "speed": math.hypot(vx, vy), "delta": delta, "beta": beta,
+               "alpha_front": alpha_front, "alpha_rear": alpha_rear,
+               "lateral_deviation": deviation,
+               "heading_error": math.remainder(course - heading, 2 * math.pi),
+               "tlc": risk.tlc, "ttc": risk.ttc, "obstacle_clearance": risk.obstacle_clearance,
+               "lane_clearance": risk.lane_clearance, "cog_offset": risk.cog_offset,
+               "lane_departure_warning": risk.lane_departure_warning,
+               "collision_warning": risk.collision_warning}
+        self.steps.append(row)
+        for sink in self.sinks:
+            sink.add_step(row)
+        self._edge_events(time, risk)
+        return row
+
+    def record_sample(self, time: float, sample: int, decision: Decision, dt_applied: float) -> dict:
+        """Record one controller sample."""
+        row = {"time": time, "sample": sample, "delta": decision.delta, "beta": decision.beta,
+               "dt": decision.dt, "dt_applied": dt_applied, "cost": decision.cost["total"],
+               **{f"cost_{k}": decision.cost[k] for k in ("position", "orientation", "speed", "slip")},
+               "alpha_front_predicted": decision.alpha_front,
+               "alpha_rear_predicted": decision.alpha_rear, "iterations": decision.iterations,
+               "evaluations": decision.evaluations, "status": decision.status,
+               "solve_time": decision.wall_time}
+        self.samples.append(row)
+        for sink in self.sinks:
+            sink.add_sample(row)
+        return row
+
+    def event(self, time: float, level: str, text: str) -> None:
+        """A text event (start, end, violations, faults), level "info", "warn" or "error"."""
+        self.events.append((time, level, text))
+        for sink in self.sinks:
+            sink.event(time, level, text)
+
+    def _edge_events(self, time, risk) -> None:
+        lane = risk.lane_clearance < 0
+        collision = risk.obstacle_clearance < 0
+        if lane and not self._was["lane"]:
+            self.event(time, "warn", f"lane departure: footprint {-risk.lane_clearance:.3f} m beyond the lane edge")
+        if collision and not self._was["collision"]:
+            self.event(time, "error", f"collision: footprint overlaps an obstacle by {-risk.obstacle_clearance:.3f} m")
+        self._was = {"lane": lane, "collision": collision}
+
+    def column(self, name: str, table: str = "steps") -> np.ndarray:
+        """One column as an array."""
+        rows = self.steps if table == "steps" else self.samples
+        return np.array([row[name] for row in rows])

@@ -1,0 +1,182 @@
+"""The 3-DOF four-wheel vehicle model (eqs. 1-5, 8-9, Assumptions 1-4).
+
+State vector, SI units: ``[X, Y, psi, vx, vy, r]``: global position of the CoG, yaw angle,
+longitudinal and lateral velocity in the body frame, yaw rate. Eqs. 1-3 are written in the body
+frame; the global position is integrated as in the source model (Falcone et al. 2007):
+X' = vx cos psi - vy sin psi, Y' = vx sin psi + vy cos psi.
+
+Inputs: steering angle delta of both front wheels (Assumption 1) and braking ratio beta in
+(-1, 1) applied at all four wheels (eq. 6). Wheels: 1 front-left, 2 front-right, 3 rear-left,
+4 rear-right.
+
+The kernels return a status instead of raising (they run inside the optimiser); the public
+functions `derivatives` and `simulate_hold` check the domain and raise `ModelDomainError`.
+"""
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from lkfmu._jit import kernel
+from lkfmu.errors import ModelDomainError
+from lkfmu.params import VehicleParams
+from lkfmu.tire import braking_eta, lateral_force, longitudinal_force
+
+STATE_NAMES = ("X", "Y", "psi", "vx", "vy", "r")
+STATE_UNITS = ("m", "m", "rad", "m/s", "m/s", "rad/s")
+X, Y, PSI, VX, VY, R = range(6)
+
+OK = 0
+OUT_OF_DOMAIN = 1  # vx <= 0 (Assumption 4), |beta| >= 1 (eq. 13) or a non-finite value
+
+
+class TireState(NamedTuple):
+    """Slip angles (eqs. 8-9) and tire-frame forces (eqs. 6-7) of one axle's wheels."""
+
+    alpha_front: float
+    alpha_rear: float
+    fx_front: float
+    fy_front: float
+    fx_rear: float
+    fy_rear: float
+
+
+@kernel
+def slip_angles(vx, vy, r, delta, p):
+    """Front and rear slip angles, alpha_1,2 (eq. 8) and alpha_3,4 (eq. 9)."""
+    return (vy + p.lf * r) / vx - delta, (vy - p.lr * r) / vx
+
+
+@kernel
+def in_domain(state, beta):
+    """True where the model is defined: finite state, vx > 0, |beta| < 1."""
+    for value in state:
+        if not math.isfinite(value):
+            return False
+    return state[VX] > 0.0 and abs(beta) < 1.0 and math.isfinite(beta)
+
+
+@kernel
+def _derivatives_into(state, delta, beta, p, out):
+    """Write d(state)/dt into `out` (eqs. 1-5); the caller guarantees the domain."""
+    psi, vx, vy, r = state[PSI], state[VX], state[VY], state[R]
+    alpha_f, alpha_r = slip_angles(vx, vy, r, delta, p)
+    eta = braking_eta(beta)
+    fx_f = longitudinal_force(beta, p.mu, p.fz_front)
+    fx_r = longitudinal_force(beta, p.mu, p.fz_rear)
+    fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
+    fy_r = lateral_force(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha)
+    cos_d, sin_d = math.cos(delta), math.sin(delta)
+    # eqs. 4-5 for wheels 1, 2 (steered by delta) and 3, 4 (delta_3 = delta_4 = 0)
+    fx1 = fx2 = fx_f * cos_d - fy_f * sin_d
+    fy1 = fy2 = fx_f * sin_d + fy_f * cos_d
+    fx3 = fx4 = fx_r
+    fy3 = fy4 = fy_r
+    out[X] = vx * math.cos(psi) - vy * math.sin(psi)
+    out[Y] = vx * math.sin(psi) + vy * math.cos(psi)
+    out[PSI] = r
+    out[VX] = vy * r + (fx1 + fx2 + fx3 + fx4) / p.m  # eq. 1
+    out[VY] = -vx * r + (fy1 + fy2 + fy3 + fy4) / p.m  # eq. 2
+    out[R] = (p.lf * (fy1 + fy2) - p.lr * (fy3 + fy4)  # eq. 3
+              + 0.5 * p.wt * (-fx1 + fx2 - fx3 + fx4)) / p.jz
+
+
+@kernel
+def rk4_hold(state, delta, beta, duration, n_steps, p, out):
+    """Integrate with delta and beta held for `duration`, in `n_steps` classical RK4 steps.
+
+    Writes the final state into `out` and returns OK, or OUT_OF_DOMAIN as soon as a stage
+    leaves the model's domain (out then holds the last state inside it).
+    """
+    h = duration / n_steps
+    k1 = np.empty(6)
+    k2 = np.empty(6)
+    k3 = np.empty(6)
+    k4 = np.empty(6)
+    stage = np.empty(6)
+    out[:] = state
+    if not in_domain(out, beta):
+        return OUT_OF_DOMAIN
+    for _ in range(n_steps):
+        _derivatives_into(out, delta, beta, p, k1)
+        stage[:] = out + 0.5 * h * k1
+        if not in_domain(stage, beta):
+            return OUT_OF_DOMAIN
+        _derivatives_into(stage, delta, beta, p, k2)
+        stage[:] = out + 0.5 * h * k2
+        if not in_domain(stage, beta):
+            return OUT_OF_DOMAIN
+        _derivatives_into(stage, delta, beta, p, k3)
+        stage[:] = out + h * k3
+        if not in_domain(stage, beta):
+            return OUT_OF_DOMAIN
+        _derivatives_into(stage, delta, beta, p, k4)
+        stage[:] = out + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if not in_domain(stage, beta):
+            return OUT_OF_DOMAIN
+        out[:] = stage
+    return OK
+
+
+def check_domain(state, delta: float, beta: float) -> np.ndarray:
+    """Return `state` as a float array, or raise ModelDomainError naming what is outside."""
+    state = np.asarray(state, dtype=float)
+    if state.shape != (6,):
+        raise ModelDomainError(f"state must have 6 entries {STATE_NAMES}, got shape {state.shape}")
+    for name, value in zip(STATE_NAMES, state):
+        if not math.isfinite(value):
+            raise ModelDomainError(f"state {name} is not finite ({value})")
+    if not math.isfinite(delta):
+        raise ModelDomainError(f"steering angle delta is not finite ({delta})")
+    if not (math.isfinite(beta) and abs(beta) < 1.0):
+        raise ModelDomainError(f"braking ratio beta={beta} outside (-1, 1): eq. 13 is singular")
+    if state[VX] <= 0.0:
+        raise ModelDomainError(
+            f"longitudinal velocity vx={state[VX]} m/s <= 0: eqs. 8-9 divide by vx (Assumption 4)"
+        )
+    return state
+
+
+def derivatives(state, delta: float, beta: float, p: VehicleParams) -> np.ndarray:
+    """d(state)/dt of eqs. 1-5 and the global kinematics."""
+    state = check_domain(state, delta, beta)
+    out = np.empty(6)
+    _derivatives_into(state, float(delta), float(beta), p, out)
+    return out
+
+
+def tire_state(state, delta: float, beta: float, p: VehicleParams) -> TireState:
+    """Slip angles and tire-frame forces at a state (eqs. 6-9)."""
+    state = check_domain(state, delta, beta)
+    alpha_f, alpha_r = slip_angles(state[VX], state[VY], state[R], delta, p)
+    eta = braking_eta(beta)
+    return TireState(
+        alpha_front=alpha_f,
+        alpha_rear=alpha_r,
+        fx_front=longitudinal_force(beta, p.mu, p.fz_front),
+        fy_front=lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha),
+        fx_rear=longitudinal_force(beta, p.mu, p.fz_rear),
+        fy_rear=lateral_force(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha),
+    )
+
+
+def plant_substeps(duration: float, max_step: float) -> int:
+    """Number of equal RK4 steps, none longer than max_step, that cover `duration`."""
+    return max(1, math.ceil(duration / max_step - 1e-9))
+
+
+def simulate_hold(state, delta: float, beta: float, duration: float, p: VehicleParams,
+                  max_step: float = 1e-3) -> np.ndarray:
+    """State after holding delta and beta for `duration` seconds (RK4, steps <= max_step)."""
+    state = check_domain(state, delta, beta)
+    if not (duration > 0 and max_step > 0):
+        raise ValueError(f"duration ({duration}) and max_step ({max_step}) must be > 0")
+    out = np.empty(6)
+    n_steps = plant_substeps(duration, max_step)
+    if rk4_hold(state, float(delta), float(beta), float(duration), n_steps, p, out) != OK:
+        raise ModelDomainError(
+            f"the vehicle left the model's domain while holding delta={delta}, beta={beta} "
+            f"(last valid state {dict(zip(STATE_NAMES, out.round(6)))}): vx must stay > 0"
+        )
+    return out

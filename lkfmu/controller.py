@@ -162,9 +162,9 @@ def solve_lm(x0, z0, lo, span, line, u0, vp, cp, n_sub, max_iterations, toleranc
     z = np.minimum(np.maximum(z0, 0.0), 1.0)
     cost, feasible = _evaluate(z, x0, lo, span, line, u0, vp, cp, n_sub, end_state, r)
     evaluations = 1
-    if not feasible:  # fall back to the neutral command with the shortest sample
-        z[0] = -lo[0] / span[0]
-        z[1] = -lo[1] / span[1]
+    if not feasible:  # fall back to the command nearest neutral, with the shortest sample
+        z[0] = min(max(-lo[0] / span[0], 0.0), 1.0)
+        z[1] = min(max(-lo[1] / span[1], 0.0), 1.0)
         z[2] = 0.0
         cost, feasible = _evaluate(z, x0, lo, span, line, u0, vp, cp, n_sub, end_state, r)
         evaluations += 1
@@ -237,7 +237,7 @@ class LaneKeepingController:
 
     def reset(self) -> None:
         """Forget the warm start: the next search starts from zero command and dt_max."""
-        self._z = np.array([-self._lo[0] / self._span[0], -self._lo[1] / self._span[1], 1.0])
+        self._z = np.clip([-self._lo[0] / self._span[0], -self._lo[1] / self._span[1], 1.0], 0.0, 1.0)
         self._u = None
 
     def step(self, state) -> Decision:

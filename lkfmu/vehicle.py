@@ -119,6 +119,10 @@ def rk4_hold(state, delta, beta, duration, n_steps, p, out):
     return OK
 
 
+def _describe(state) -> str:
+    return ", ".join(f"{name}={float(value):.6g}" for name, value in zip(STATE_NAMES, state))
+
+
 def check_domain(state, delta: float, beta: float) -> np.ndarray:
     """Return `state` as a float array, or raise ModelDomainError naming what is outside."""
     state = np.asarray(state, dtype=float)
@@ -177,6 +181,6 @@ def simulate_hold(state, delta: float, beta: float, duration: float, p: VehicleP
     if rk4_hold(state, float(delta), float(beta), float(duration), n_steps, p, out) != OK:
         raise ModelDomainError(
             f"the vehicle left the model's domain while holding delta={delta}, beta={beta} "
-            f"(last valid state {dict(zip(STATE_NAMES, out.round(6)))}): vx must stay > 0"
+            f"(last valid state {_describe(out)}): vx must stay > 0"
         )
     return out

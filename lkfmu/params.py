@@ -27,6 +27,20 @@ class VehicleParams(NamedTuple):
     rear_overhang: float  # rear axle to rear bumper [m] (footprint only)
 
 
+VEHICLE_DOCS = {
+    "m": "vehicle mass [kg]",
+    "jz": "yaw inertia J_z [kg m^2]",
+    "lf": "distance from the CoG to the front axle [m]",
+    "lr": "distance from the CoG to the rear axle [m]",
+    "wt": "track width w_t [m]",
+    "mu": "road friction coefficient [-]",
+    "c_alpha": "cornering stiffness of one tire [N/rad]",
+    "fz_front": "vertical load of each front wheel [N]",
+    "fz_rear": "vertical load of each rear wheel [N]",
+    "front_overhang": "front axle to front bumper (footprint only) [m]",
+    "rear_overhang": "rear axle to rear bumper (footprint only) [m]",
+}
+
 _POSITIVE = ("m", "jz", "lf", "lr", "wt", "c_alpha", "fz_front", "fz_rear")
 _NON_NEGATIVE = ("front_overhang", "rear_overhang")
 

@@ -18,7 +18,7 @@ import numpy as np
 from lkfmu.controller import SOLVERS, ControllerConfig
 from lkfmu.cost import cost_params
 from lkfmu.errors import LkfmuError, ScenarioError
-from lkfmu.params import PARAMETER_SETS, VehicleParams, vehicle_parameters
+from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
 from lkfmu.road import (OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line, parabolic_line,
                         read_track_csv, straight_line, waypoint_line)
 
@@ -28,20 +28,27 @@ OPTIONAL = object()  # default of a field that is simply left out when absent
 
 @dataclass(frozen=True)
 class Field:
-    """One scenario field: its type, allowed range or choices, and default (None: required)."""
+    """One scenario field: its type, allowed range or choices, and default (None: required).
 
-    kind: type | tuple
+    A list field has `items`: the names of its elements (each checked against `low`/`high`);
+    the FMUs expose those elements as parameters of their own.
+    """
+
+    kind: type
     low: float = -INF
     high: float = INF
     default: Any = None
     choices: tuple = ()
     doc: str = ""
+    items: tuple = ()
 
     def describe(self) -> str:
         if self.choices:
             return f"one of {list(self.choices)}"
         name = {float: "a number", int: "an integer", str: "a string", bool: "true or false",
-                list: "a list"}.get(self.kind, str(self.kind))
+                dict: "a table"}.get(self.kind, str(self.kind))
+        if self.items:
+            name = f"a list of {len(self.items)} numbers"
         if self.low > -INF or self.high < INF:
             return f"{name} in [{self.low}, {self.high}]"
         return name
@@ -49,6 +56,10 @@ class Field:
 
 def _number(low=-INF, high=INF, default=None, doc=""):
     return Field(float, low, high, default, doc=doc)
+
+
+def _pair(low, high, default, doc, names):
+    return Field(list, low, high, default, doc=doc, items=names)
 
 
 BOX = {
@@ -59,58 +70,62 @@ BOX = {
 }
 
 OBSTACLE = {
-    "name": Field(str, default="obstacle"),
-    "x0": _number(doc="start of the detour [m]"),
-    "xe": _number(doc="end of the detour [m]"),
+    "name": Field(str, default="obstacle", doc="name used in messages"),
+    "x0": _number(doc="start of the detour (station) [m]"),
+    "xe": _number(doc="end of the detour (station) [m]"),
     "epsilon": _number(-50, 50, doc="detour amplitude, + to the left [m] (eq. 15)"),
-    "shape": Field(str, default="smooth", choices=OBSTACLE_SHAPES),
+    "shape": Field(str, default="smooth", choices=OBSTACLE_SHAPES,
+                   doc="smooth: C1 Hermite detour; rough: linear (C0)"),
     "box": Field(dict, default=OPTIONAL,
                  doc="the obstacle's footprint; default: the paper's box, xe - x0 long and "
                      "|epsilon| deep, at the lane edge opposite the detour"),
 }
 
 SCHEMA = {
-    "name": Field(str),
-    "description": Field(str, default=""),
+    "name": Field(str, doc="scenario name"),
+    "description": Field(str, default="", doc="what the scenario is"),
     "vehicle": {
-        "parameters": Field(str, default="paper", choices=tuple(PARAMETER_SETS)),
-        **{name: _number(0, 1e7, default=OPTIONAL, doc="overrides the parameter set")
-           for name in VehicleParams._fields},
+        "parameters": Field(str, default="paper", choices=tuple(PARAMETER_SETS),
+                            doc="parameter set: paper (Table 1 as printed) or static loads"),
+        **{name: _number(0, 1e7, default=OPTIONAL, doc=f"{doc}; overrides the parameter set")
+           for name, doc in VEHICLE_DOCS.items()},
     },
     "road": {
-        "type": Field(str, choices=("straight", "inclined", "parabolic", "track")),
-        "k": _number(-1, 1, default=0.0, doc="parabola coefficient [1/m] (eq. 14)"),
-        "a": _number(-10, 10, default=0.0, doc="slope of the inclined road [-]"),
+        "type": Field(str, choices=("straight", "inclined", "parabolic", "track"), doc="centre line"),
+        "k": _number(-1, 1, default=0.0, doc="parabola coefficient of y = k x^2 + m [1/m] (eq. 14)"),
+        "a": _number(-10, 10, default=0.0, doc="slope of the inclined road y = a x + m [-]"),
         "m": _number(-1e4, 1e4, default=0.0, doc="lateral offset of the road [m]"),
         "length": _number(1, 1e5, default=100.0, doc="road length [m] (Table 2)"),
         "lane_width": _number(0.5, 50, default=3.5, doc="lane width [m]"),
-        "track": Field(str, default="", doc="CSV of X,Y waypoints, relative to the scenario file"),
+        "track": Field(str, default="", doc="CSV of X,Y waypoints [m], relative to the scenario file"),
     },
-    "obstacles": Field(list, default=[]),
+    "obstacles": Field(list, default=[], doc="obstacles"),
     "initial": {
-        "x": _number(-1e5, 1e5, default=0.01),
-        "y": _number(-1e5, 1e5, default=0.0),
-        "psi": _number(-math.pi, math.pi, default=0.0),
+        "x": _number(-1e5, 1e5, default=0.01, doc="initial X of the CoG [m]"),
+        "y": _number(-1e5, 1e5, default=0.0, doc="initial Y of the CoG [m]"),
+        "psi": _number(-math.pi, math.pi, default=0.0, doc="initial yaw angle [rad]"),
         "vx": _number(0.1, 100, doc="initial longitudinal velocity [m/s] (> 0, Assumption 4)"),
-        "vy": _number(-50, 50, default=0.0),
-        "r": _number(-10, 10, default=0.0),
+        "vy": _number(-50, 50, default=0.0, doc="initial lateral velocity [m/s]"),
+        "r": _number(-10, 10, default=0.0, doc="initial yaw rate [rad/s]"),
     },
     "controller": {
-        "n_divisions": Field(int, 1, 1_000_000, doc="N_d: dt_max = t_end / N_d (Algorithm 1)"),
-        "vmax": _number(0.01, 100, doc="target speed [m/s]"),
-        "weights": Field(list, doc="penalty weights [p1, p2, p3, p4] (eq. 25)"),
+        "n_divisions": Field(int, 1, 1_000_000, doc="N_d: dt_max = t_end / N_d (Algorithm 1) [-]"),
+        "vmax": _number(0.01, 100, doc="target speed vmax [m/s]"),
+        "weights": _pair(0, 1e6, None, "penalty weight [-] (eq. 25)", ("p1", "p2", "p3", "p4")),
         "slip_limit_deg": _number(0.1, 30, default=4.0, doc="xi_t of the slip barrier [deg]"),
-        "kappa": _number(1e-3, 1e5, default=100.0, doc="slip barrier sharpness [1/rad]"),
-        "lambda": _number(0, 10, default=2.0, doc="slip barrier level (eq. 24)"),
-        "delta_bounds": Field(list, default=[-0.06, 0.06], doc="[min, max] steering [rad]"),
-        "beta_bounds": Field(list, default=[-0.99, 0.99], doc="[min, max] braking ratio"),
-        "dt_min_fraction": _number(0.001, 1, default=0.05),
-        "predict_step": _number(1e-4, 1, default=0.01, doc="largest prediction RK4 step [s]"),
-        "solver": Field(str, default="lm", choices=SOLVERS),
-        "max_iterations": Field(int, 1, 10_000, default=30),
+        "kappa": _number(1e-3, 1e5, default=100.0, doc="slip barrier sharpness kappa [1/rad]"),
+        "lambda": _number(0, 10, default=2.0, doc="slip barrier level lambda [-] (eq. 24)"),
+        "delta_bounds": _pair(-0.5, 0.5, [-0.06, 0.06], "steering bound [rad] (Table 2)",
+                              ("delta_min", "delta_max")),
+        "beta_bounds": _pair(-0.999, 0.999, [-0.99, 0.99], "braking ratio bound [-] (Sec. II-C)",
+                             ("beta_min", "beta_max")),
+        "dt_min_fraction": _number(0.001, 1, default=0.05, doc="dt_min / dt_max [-] (Algorithm 1)"),
+        "predict_step": _number(1e-4, 1, default=0.01, doc="largest RK4 step of the prediction [s]"),
+        "solver": Field(str, default="lm", choices=SOLVERS, doc="lm (default) or lbfgsb (reference)"),
+        "max_iterations": Field(int, 1, 10_000, default=30, doc="solver iterations per sample [-]"),
     },
     "simulation": {
-        "t_end": _number(0.01, 3600, doc="simulated time [s]"),
+        "t_end": _number(0.01, 3600, doc="simulated time t_end [s]"),
         "step": _number(1e-5, 0.1, default=0.001, doc="largest plant integration step [s]"),
     },
     "evaluation": {
@@ -145,7 +160,13 @@ class Scenario:
     data: dict  # the validated file contents with defaults filled, for records and FMU parameters
 
 
-def _check_value(where: str, path: str, spec: Field, value):
+def check_value(where: str, path: str, spec: Field, value):
+    """`value` converted to the field's type, or a ScenarioError naming `where` and `path`."""
+    if spec.items:
+        if not (isinstance(value, list) and len(value) == len(spec.items)):
+            raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+        item = _number(spec.low, spec.high)
+        return [check_value(where, f"{path}[{i}]", item, v) for i, v in enumerate(value)]
     if spec.kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
@@ -177,19 +198,12 @@ def _validate_table(where: str, prefix: str, schema: dict, table) -> dict:
         if isinstance(spec, dict):
             out[key] = _validate_table(where, path, spec, table.get(key, {}))
         elif key in table:
-            out[key] = _check_value(where, path, spec, table[key])
+            out[key] = check_value(where, path, spec, table[key])
         elif spec.default is None:
             raise ScenarioError(f"{where}: {path}: missing (expected {spec.describe()})")
         elif spec.default is not OPTIONAL:
             out[key] = spec.default
     return out
-
-
-def _numbers(where: str, path: str, value, count: int, low=-INF, high=INF) -> list[float]:
-    if not (isinstance(value, list) and len(value) == count):
-        raise ScenarioError(f"{where}: {path}: expected a list of {count} numbers, got {value!r}")
-    spec = _number(low, high)
-    return [_check_value(where, f"{path}[{i}]", spec, v) for i, v in enumerate(value)]
 
 
 def paper_obstacle_box(x0: float, xe: float, epsilon: float, lane_width: float) -> dict:
@@ -219,7 +233,7 @@ def _build_road(where: str, base: Path | None, road: dict, obstacles: list) -> R
     for index, spec in enumerate(obstacles):
         path = f"obstacles[{index}]"
         if "box" in spec:
-            box = _validate_table(where, f"{path}.box", BOX, spec["box"])
+            box = spec["box"]
         elif spec["epsilon"] != 0:
             box = paper_obstacle_box(spec["x0"], spec["xe"], spec["epsilon"], road["lane_width"])
         else:
@@ -237,20 +251,17 @@ def _build_road(where: str, base: Path | None, road: dict, obstacles: list) -> R
     return Road(centre, road["lane_width"], tuple(built))
 
 
-def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:
-    """Validate scenario TOML text; `base` resolves relative track paths."""
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ScenarioError(f"{where}: not valid TOML: {error}") from error
+def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None = None) -> Scenario:
+    """Validate a scenario given as data (a parsed TOML file); `base` resolves track paths."""
     data = _validate_table(where, "", SCHEMA, raw)
     data["obstacles"] = [_validate_table(where, f"obstacles[{i}]", OBSTACLE, o)
                          for i, o in enumerate(data["obstacles"])]
+    for index, obstacle in enumerate(data["obstacles"]):
+        if "box" in obstacle:
+            obstacle["box"] = _validate_table(where, f"obstacles[{index}].box", BOX, obstacle["box"])
     ctl = data["controller"]
-    weights = _numbers(where, "controller.weights", ctl["weights"], 4, 0, 1e6)
-    delta_bounds = _numbers(where, "controller.delta_bounds", ctl["delta_bounds"], 2, -0.5, 0.5)
-    beta_bounds = _numbers(where, "controller.beta_bounds", ctl["beta_bounds"], 2, -0.999, 0.999)
-    for path, (lo, hi) in (("delta_bounds", delta_bounds), ("beta_bounds", beta_bounds)):
+    for path in ("delta_bounds", "beta_bounds"):
+        lo, hi = ctl[path]
         if not lo < hi:
             raise ScenarioError(f"{where}: controller.{path}: lower bound must be below upper, got {[lo, hi]}")
 
@@ -258,15 +269,16 @@ def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = Non
     params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
     params.update({k: v for k, v in vehicle_table.items() if k != "parameters"})
     data["vehicle"] = {"parameters": vehicle_table["parameters"], **params}
+    sim = data["simulation"]
     try:
         vehicle = vehicle_parameters(**params)
         road = _build_road(where, base, data["road"], data["obstacles"])
-        cost = cost_params(*weights, vmax=ctl["vmax"], slip_limit=math.radians(ctl["slip_limit_deg"]),
-                           kappa=ctl["kappa"], lam=ctl["lambda"])
-        sim = data["simulation"]
+        cost = cost_params(*ctl["weights"], vmax=ctl["vmax"],
+                           slip_limit=math.radians(ctl["slip_limit_deg"]), kappa=ctl["kappa"],
+                           lam=ctl["lambda"])
         controller = ControllerConfig(
             vehicle=vehicle, cost=cost, dt_max=sim["t_end"] / ctl["n_divisions"],
-            delta_bounds=tuple(delta_bounds), beta_bounds=tuple(beta_bounds),
+            delta_bounds=tuple(ctl["delta_bounds"]), beta_bounds=tuple(ctl["beta_bounds"]),
             dt_min_fraction=ctl["dt_min_fraction"], predict_step=ctl["predict_step"],
             solver=ctl["solver"], max_iterations=ctl["max_iterations"])
     except ScenarioError:
@@ -274,13 +286,21 @@ def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = Non
     except (LkfmuError, ValueError) as error:
         raise ScenarioError(f"{where}: {error}") from error
     init = data["initial"]
-    evaluation = data["evaluation"]
     return Scenario(
         name=data["name"], description=data["description"], source=where, vehicle=vehicle,
         road=road, initial_state=np.array([init[k] for k in ("x", "y", "psi", "vx", "vy", "r")]),
         controller=controller, t_end=sim["t_end"], step=sim["step"],
-        slip_limit=evaluation["slip_limit"], paper_success=evaluation["paper_success"],
+        slip_limit=data["evaluation"]["slip_limit"], paper_success=data["evaluation"]["paper_success"],
         tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data)
+
+
+def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:
+    """Validate scenario TOML text; `base` resolves relative track paths."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(f"{where}: not valid TOML: {error}") from error
+    return scenario_from_data(raw, where, base)
 
 
 def load_scenario(path) -> Scenario:

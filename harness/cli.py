@@ -8,6 +8,8 @@ from pathlib import Path
 from lkfmu.errors import LkfmuError
 
 DEFAULT_ROOT = Path("runs")
+DEFAULT_FMU_DIR = Path("build") / "fmu"
+DEFAULT_SCENARIO = "table4"
 
 
 class _Terminated(KeyboardInterrupt):
@@ -79,6 +81,47 @@ def cmd_simulate(args) -> int:
     return _finish(result, directory, files, args.quiet)
 
 
+def cmd_build(args) -> int:
+    from lkfmu.fmu.build import build_fmus
+
+    for name, path in build_fmus(Path(args.out), force=True).items():
+        print(f"{name}: {path}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from harness.cosim import CosimOptions, cosimulate
+    from harness.rundir import RunFiles, new_run_directory
+    from lkfmu.fmu.build import build_fmus
+    from lkfmu.scenario import resolve_scenario
+
+    scenario = resolve_scenario(args.scenario)
+    fmu_dir = Path(args.fmu_dir)
+    fmus = build_fmus(fmu_dir)
+    options = CosimOptions(
+        controller_fmu=fmus["LaneKeepingController"],
+        vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
+        cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time)
+    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+    files = RunFiles(directory, _scenario_text(scenario))
+    progress, close_progress = _progress(not args.quiet)
+    try:
+        result = cosimulate(scenario, options, sinks=[files], progress=progress)
+    except LkfmuError:
+        files.close()
+        raise
+    finally:
+        close_progress()
+    return _finish(result, directory, files, args.quiet)
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lkfmu", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -91,6 +134,24 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--out", help="run directory (default: a new folder under runs/)")
     sub.add_argument("--quiet", action="store_true", help="print only the run directory")
     sub.set_defaults(func=cmd_simulate)
+
+    sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu")
+    sub.add_argument("--out", default=str(DEFAULT_FMU_DIR), help=f"folder (default {DEFAULT_FMU_DIR})")
+    sub.set_defaults(func=cmd_build)
+
+    sub = commands.add_parser("run", help="co-simulate a scenario with the FMUs (the main job)")
+    sub.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
+                     help=f"a shipped scenario's name or a .toml file (default {DEFAULT_SCENARIO})")
+    sub.add_argument("--out", help="run directory (default: a new folder under runs/)")
+    sub.add_argument("--step", type=_positive, help="largest communication step [s] (default: the scenario's)")
+    sub.add_argument("--stop-time", type=_positive,
+                     help="stop time [s] (default: the scenario's t_end; also sets dt_max = t_end / N_d)")
+    sub.add_argument("--vehicle-fmu", help="an external vehicle FMU in place of VehicleDynamics.fmu "
+                                           "(inputs delta, beta; outputs X, Y, psi, vx, vy, r)")
+    sub.add_argument("--fmu-dir", default=str(DEFAULT_FMU_DIR),
+                     help=f"where the FMUs are built when missing or stale (default {DEFAULT_FMU_DIR})")
+    sub.add_argument("--quiet", action="store_true", help="print only the run directory")
+    sub.set_defaults(func=cmd_run)
     return parser
 
 

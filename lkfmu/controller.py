@@ -240,6 +240,15 @@ class LaneKeepingController:
         self._z = np.clip([-self._lo[0] / self._span[0], -self._lo[1] / self._span[1], 1.0], 0.0, 1.0)
         self._u = None
 
+    def warm_start(self) -> dict:
+        """The search's memory (last solution, line parameter) as plain data."""
+        return {"z": [float(v) for v in self._z], "u": self._u}
+
+    def restore_warm_start(self, memory: dict) -> None:
+        """Resume from `warm_start()`'s data, e.g. when an FMU state is restored."""
+        self._z = np.array(memory["z"], dtype=float)
+        self._u = memory["u"]
+
     def step(self, state) -> Decision:
         """Optimise the next sample from `state` (raises ModelDomainError outside the model)."""
         state = check_domain(state, 0.0, 0.0)

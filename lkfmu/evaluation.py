@@ -16,6 +16,9 @@ import numpy as np
 from lkfmu.simulation import COMPLETED, RunResult
 
 
+PAPER_TESTS = ("Vehicle Motion", "Steering Angle", "Braking Ratio", "Front Slip Angle", "Rear Slip Angle")
+
+
 def _range(values: np.ndarray) -> list[float]:
     return [float(values.min()), float(values.max())] if len(values) else [math.nan, math.nan]
 
@@ -27,7 +30,12 @@ def _finite_or_none(value: float):
 def evaluate(result: RunResult) -> dict:
     """The evaluation of a run as a JSON-ready dict."""
     scenario, trace = result.scenario, result.trace
-    steps = {name: trace.column(name) for name in trace.steps[0]} if trace.steps else {}
+    if len(trace.steps) < 2 or not trace.samples:  # cut short before the first sample ended
+        return {"scenario": scenario.name, "status": result.status, "message": result.message,
+                "paper_success": scenario.paper_success, "success": False,
+                "paper_table": [{"test": test, "value": None, "success": False} for test in PAPER_TESTS],
+                "metrics": None}
+    steps = {name: trace.column(name) for name in trace.steps[0]}
     config = scenario.controller
     half = scenario.road.lane_width / 2
     slip = scenario.slip_limit
@@ -38,14 +46,14 @@ def evaluate(result: RunResult) -> dict:
     no_collision = clearance > 0
     eps = 1e-12
     table = [
-        {"test": "Vehicle Motion", "value": None,
+        {"test": PAPER_TESTS[0], "value": None,
          "success": result.status == COMPLETED and cog_inside and no_collision},
-        {"test": "Steering Angle", "value": _range(delta),
+        {"test": PAPER_TESTS[1], "value": _range(delta),
          "success": bool(np.all((delta >= config.delta_bounds[0] - eps) & (delta <= config.delta_bounds[1] + eps)))},
-        {"test": "Braking Ratio", "value": _range(beta),
+        {"test": PAPER_TESTS[2], "value": _range(beta),
          "success": bool(np.all((beta >= config.beta_bounds[0] - eps) & (beta <= config.beta_bounds[1] + eps)))},
-        {"test": "Front Slip Angle", "value": _range(alpha_f), "success": bool(np.all(np.abs(alpha_f) <= slip))},
-        {"test": "Rear Slip Angle", "value": _range(alpha_r), "success": bool(np.all(np.abs(alpha_r) <= slip))},
+        {"test": PAPER_TESTS[3], "value": _range(alpha_f), "success": bool(np.all(np.abs(alpha_f) <= slip))},
+        {"test": PAPER_TESTS[4], "value": _range(alpha_r), "success": bool(np.all(np.abs(alpha_r) <= slip))},
     ]
     deviation = steps["lateral_deviation"]
     solve = np.array([row["solve_time"] for row in trace.samples]) * 1e3
@@ -97,6 +105,8 @@ def format_evaluation(evaluation: dict) -> str:
         value = "-" if row["value"] is None else f"in [{row['value'][0]:.3f}, {row['value'][1]:.3f}]"
         lines.append(f"{row['test']:<18}{value:<26}{'Success' if row['success'] else 'Failure'}")
     m = evaluation["metrics"]
+    if m is None:
+        return "\n".join(lines + ["", "no metrics: the run ended before its first sample"])
     timing = m["controller_time_ms"] or {"median": math.nan, "p99": math.nan, "max": math.nan}
     clearance = m["min_obstacle_clearance"]
     lines += [

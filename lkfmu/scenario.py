@@ -320,13 +320,18 @@ def shipped_scenarios() -> dict[str, Path]:
             if p.name.endswith(".toml")}
 
 
-def resolve_scenario(name_or_path: str) -> Scenario:
-    """A shipped scenario by name, or a scenario file by path."""
+def resolve_scenario_path(name_or_path: str) -> Path:
+    """The file of a shipped scenario by name, or the given scenario file."""
     shipped = shipped_scenarios()
     if name_or_path in shipped:
-        return load_scenario(shipped[name_or_path])
+        return shipped[name_or_path]
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
-        return load_scenario(path)
+        return path
     raise ScenarioError(f"no shipped scenario named {name_or_path!r} and no such file "
                         f"(shipped: {', '.join(shipped)})")
+
+
+def resolve_scenario(name_or_path: str) -> Scenario:
+    """A shipped scenario by name, or a scenario file by path."""
+    return load_scenario(resolve_scenario_path(name_or_path))

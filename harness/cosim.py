@@ -1,0 +1,125 @@
+"""The co-simulation master: the controller FMU and a vehicle FMU, stepped to the samples.
+
+At each communication point the master reads the vehicle's state, gives it to the controller
+and reads the controller's outputs (Gauss-Seidel, controller first, no delay). When the
+controller starts a sample, the master covers it in `plant_substeps(duration, step)` equal
+communication steps, as the in-process simulation does, so both runs agree to rounding.
+"""
+
+import copy
+import time as clock
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from harness.fmu_unit import FmuUnit, HarnessError
+from lkfmu.controller import STATUS_NAMES, Decision
+from lkfmu.scenario import Scenario, scenario_from_data
+from lkfmu.simulation import COMPLETED, END_TOLERANCE, INTERRUPTED, RunResult
+from lkfmu.trace import Trace
+from lkfmu.vehicle import STATE_NAMES, plant_substeps
+
+COMMAND = ("delta", "beta")
+SAMPLE_REALS = ("delta", "beta", "dt", "next_sample_time", "cost", "cost_position", "cost_orientation",
+                "cost_speed", "cost_slip", "alpha_front_predicted", "alpha_rear_predicted",
+                "solve_time", *(f"predicted.{n}" for n in STATE_NAMES))
+SAMPLE_INTEGERS = ("sample", "solver_status", "iterations", "evaluations")
+FMU_ERROR = "fmu_error"  # run status: an FMU call failed while stepping (the FMU's message says why)
+
+
+@dataclass(frozen=True)
+class CosimOptions:
+    """How to co-simulate: FMU files, overrides of the scenario's step and stop time."""
+
+    controller_fmu: Path
+    vehicle_fmu: Path
+    cache: Path  # where FMUs are extracted
+    step: float | None = None  # largest communication step [s]; default: simulation.step
+    stop_time: float | None = None  # default: simulation.t_end (also sets dt_max = t_end / N_d)
+
+
+def with_overrides(scenario: Scenario, step=None, stop_time=None) -> Scenario:
+    """The scenario with another base step or end time, validated as a file would be."""
+    data = copy.deepcopy(scenario.data)
+    if step is not None:
+        data["simulation"]["step"] = step
+    if stop_time is not None:
+        data["simulation"]["t_end"] = stop_time
+    source = Path(scenario.source)
+    return scenario_from_data(data, scenario.source, source.parent if source.is_file() else None)
+
+
+def _decision(reals: dict, integers: dict) -> Decision:
+    return Decision(
+        delta=reals["delta"], beta=reals["beta"], dt=reals["dt"],
+        cost={"position": reals["cost_position"], "orientation": reals["cost_orientation"],
+              "speed": reals["cost_speed"], "slip": reals["cost_slip"], "total": reals["cost"]},
+        alpha_front=reals["alpha_front_predicted"], alpha_rear=reals["alpha_rear_predicted"],
+        predicted_state=np.array([reals[f"predicted.{n}"] for n in STATE_NAMES]),
+        iterations=integers["iterations"], evaluations=integers["evaluations"],
+        status=STATUS_NAMES[integers["solver_status"]], wall_time=reals["solve_time"])
+
+
+def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=None) -> RunResult:
+    """Co-simulate a scenario given as a file; same result object as the in-process run."""
+    if not Path(scenario.source).is_file():
+        raise HarnessError("the co-simulation needs a scenario file (the FMUs load it by path)")
+    scenario = with_overrides(scenario, options.step, options.stop_time)
+    parameters = {"scenario": str(Path(scenario.source).resolve()),
+                  "simulation.step": scenario.step, "simulation.t_end": scenario.t_end}
+    started = clock.perf_counter()
+    trace = Trace(scenario, sinks)
+    units = [FmuUnit(options.controller_fmu, "controller", options.cache)]
+    try:
+        units.append(FmuUnit(options.vehicle_fmu, "vehicle", options.cache))
+        controller, vehicle = units
+        controller.require(inputs=STATE_NAMES, outputs=SAMPLE_REALS + SAMPLE_INTEGERS)
+        vehicle.require(inputs=COMMAND, outputs=STATE_NAMES)
+        for unit in units:
+            unit.start(0.0, scenario.t_end, parameters)
+        result = _step(scenario, controller, vehicle, trace, progress)
+    finally:
+        for unit in units:
+            unit.close()
+    return RunResult(scenario, trace, *result, clock.perf_counter() - started)
+
+
+def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress):
+    """The stepping loop; returns (status, message)."""
+    t = 0.0
+    status, message = COMPLETED, f"co-simulated {scenario.t_end} s"
+    trace.event(0.0, "info", f"scenario {scenario.name} started (FMU co-simulation)")
+    try:
+        state = vehicle.get_reals(STATE_NAMES)
+        trace.record_step(0.0, 0, state, 0.0, 0.0)
+        while t < scenario.t_end - END_TOLERANCE:
+            controller.set(dict(zip(STATE_NAMES, state)))
+            reals = dict(zip(SAMPLE_REALS, controller.get_reals(SAMPLE_REALS)))
+            integers = dict(zip(SAMPLE_INTEGERS, controller.get_integers(SAMPLE_INTEGERS)))
+            sample = integers["sample"]
+            duration = min(reals["dt"], scenario.t_end - t)  # as run_closed_loop, to the bit
+            n = plant_substeps(duration, scenario.step)
+            trace.record_sample(t, sample, _decision(reals, integers), duration)
+            vehicle.set({"delta": reals["delta"], "beta": reals["beta"]})
+            for i in range(n):
+                now = t + duration * i / n
+                for unit in (vehicle, controller):
+                    unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=duration / n)
+                state = vehicle.get_reals(STATE_NAMES)
+                if i < n - 1:
+                    controller.set(dict(zip(STATE_NAMES, state)))
+                trace.record_step(t + duration * (i + 1) / n, sample, state, reals["delta"], reals["beta"])
+            t += duration
+            if progress is not None:
+                progress(t / scenario.t_end)
+    except KeyboardInterrupt:
+        status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
+        trace.event(t, "warn", message)
+    except Exception as error:  # fmpy's FMICallException: the FMU logged why
+        failed = next((u for u in (vehicle, controller)
+                       if any(level in ("error", "fatal") for level, _ in u.messages)), vehicle)
+        status, message = FMU_ERROR, f"{failed.name} FMU: {failed.last_error()} ({error})"
+        trace.event(t, "error", message)
+    trace.event(t, "info", f"scenario {scenario.name} ended: {status}")
+    return status, message

@@ -1,0 +1,133 @@
+"""One FMU instance in a co-simulation, addressed by variable names (a thin layer over fmpy).
+
+FMUs are extracted once into a cache folder keyed by their content, so that what an FMU
+writes next to its code (numba's compiled kernels) is reused by later runs.
+"""
+
+import hashlib
+from ctypes import byref
+from pathlib import Path
+
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
+from fmpy.logging import addLoggerProxy
+
+from lkfmu.errors import LkfmuError
+
+STATUS_NAMES = ("ok", "warning", "discard", "error", "fatal", "pending")
+
+
+class HarnessError(LkfmuError):
+    """The co-simulation cannot be set up or an FMU call failed; the message says which."""
+
+
+def _extract_once(path: Path, cache: Path) -> Path:
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    target = (cache / f"{path.stem}-{digest}").resolve()
+    if not (target / "modelDescription.xml").exists():
+        target.mkdir(parents=True, exist_ok=True)
+        extract(str(path), str(target))
+    return target
+
+
+class FmuUnit:
+    """An instantiated co-simulation FMU; `messages` collects what it logged."""
+
+    def __init__(self, path, instance_name: str, cache: Path):
+        path = Path(path)
+        if not path.is_file():
+            raise HarnessError(f"no FMU at {path}")
+        try:
+            self.description = read_model_description(str(path))
+        except Exception as error:  # fmpy raises plain Exceptions for unreadable files
+            raise HarnessError(f"{path}: not a readable FMU: {error}") from error
+        if self.description.coSimulation is None:
+            raise HarnessError(f"{path}: not a co-simulation FMU")
+        self.path = path
+        self.name = instance_name
+        self.variables = {v.name: v for v in self.description.modelVariables}
+        self.messages: list[tuple[str, str]] = []
+        self._logger = fmi2CallbackLoggerTYPE(self._log)
+        self._callbacks = fmi2CallbackFunctions()
+        self._callbacks.logger = self._logger
+        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(self._callbacks))
+        self.fmu = FMU2Slave(guid=self.description.guid,
+                             unzipDirectory=str(_extract_once(path, Path(cache))),
+                             modelIdentifier=self.description.coSimulation.modelIdentifier,
+                             instanceName=instance_name)
+        self.instantiated = False
+
+    def _log(self, environment, instance, status, category, message):
+        self.messages.append((STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
+                              (message or b"").decode(errors="replace")))
+
+    def require(self, inputs=(), outputs=()) -> None:
+        """Raise HarnessError listing every named input or output the FMU lacks."""
+        missing = [f"input {n}" for n in inputs
+                   if n not in self.variables or self.variables[n].causality != "input"]
+        missing += [f"output {n}" for n in outputs
+                    if n not in self.variables or self.variables[n].causality != "output"]
+        if missing:
+            raise HarnessError(f"{self.path.name} lacks what the harness connects: {', '.join(missing)}")
+
+    def start(self, start_time: float, stop_time: float, parameters: dict) -> None:
+        """Instantiate, set the parameters it has, and initialise (HarnessError on failure)."""
+        try:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+            self.instantiated = True
+            self.fmu.setupExperiment(startTime=start_time, stopTime=stop_time)
+            self.fmu.enterInitializationMode()
+            self.set({name: value for name, value in parameters.items() if name in self.variables})
+            self.fmu.exitInitializationMode()
+        except Exception as error:  # fmpy raises FMICallException or plain Exception
+            raise HarnessError(f"{self.path.name} failed to initialise: {self.last_error()} ({error})") from error
+
+    def set(self, values: dict) -> None:
+        for name, value in values.items():
+            variable = self.variables[name]
+            vr = [variable.valueReference]
+            if variable.type == "Real":
+                self.fmu.setReal(vr, [float(value)])
+            elif variable.type in ("Integer", "Enumeration"):
+                self.fmu.setInteger(vr, [int(value)])
+            elif variable.type == "Boolean":
+                self.fmu.setBoolean(vr, [bool(value)])
+            else:
+                self.fmu.setString(vr, [str(value)])
+
+    def get_reals(self, names) -> list[float]:
+        return self.fmu.getReal([self.variables[n].valueReference for n in names])
+
+    def get_integers(self, names) -> list[int]:
+        return self.fmu.getInteger([self.variables[n].valueReference for n in names])
+
+    def get_booleans(self, names) -> list[bool]:
+        return self.fmu.getBoolean([self.variables[n].valueReference for n in names])
+
+    def last_error(self) -> str:
+        """Why the FMU failed: its last error-level message (the model's own words), else its
+        last fatal one (pythonfmu's report of the exception), else its last message."""
+        for level in ("error", "fatal"):
+            for status, message in reversed(self.messages):
+                if status == level:
+                    return message
+        return self.messages[-1][1] if self.messages else "no message logged"
+
+    @property
+    def fatal(self) -> bool:
+        """The FMU reported fmi2Fatal: FMI 2 allows no further call on the instance."""
+        return any(status == "fatal" for status, _ in self.messages)
+
+    def close(self) -> None:
+        """Terminate and free the instance (not after fmi2Fatal). The shared library stays
+        loaded: pythonfmu's binary crashes when reloaded after a fatal error."""
+        if self.instantiated and not self.fatal:
+            try:
+                self.fmu.terminate()
+            except Exception:  # an FMU in an error state may refuse; it is freed all the same
+                pass
+            self.fmu.freeInstance()
+        self.instantiated = False

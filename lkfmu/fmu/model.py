@@ -1,0 +1,278 @@
+"""What both FMU models share: variables, parameters taken from the scenario schema, errors.
+
+Parameters: every scenario field of the tables a model exposes becomes an FMU parameter of the
+same dotted name (list items by their own names: `controller.p1` ... `controller.p4`); up to
+`OBSTACLE_SLOTS` obstacles appear as `obstacle[i].x0` and so on. The String parameter `scenario`
+names a base scenario (a shipped name or a .toml path); the parameters a host sets override it.
+A value outside its range is logged as an error naming the variable and rejected (pythonfmu
+returns fmi2Fatal for it); so is a scenario that does not validate, at fmi2ExitInitializationMode.
+"""
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from lkfmu.errors import LkfmuError, ScenarioError
+from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, Field, Scenario, check_value, resolve_scenario_path,
+                            scenario_from_data)
+
+DEFAULT_SCENARIO = "table4"
+OBSTACLE_SLOTS = 4
+NO_OBSTACLE = "none"
+
+ERROR, WARNING = "error", "warning"
+
+
+@dataclass
+class Variable:
+    """One FMI scalar variable as the model declares it (pythonfmu builds it in `build.py`)."""
+
+    name: str
+    kind: str  # "Real", "Integer", "Boolean" or "String"
+    causality: str  # "parameter", "input" or "output"
+    description: str
+    getter: Callable[[], Any]
+    setter: Callable[[Any], None] | None = None
+
+    @property
+    def variability(self) -> str:
+        if self.causality == "parameter":
+            return "fixed"
+        return "continuous" if self.kind == "Real" else "discrete"
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """An FMU parameter and where it lands in a scenario's data."""
+
+    name: str
+    path: tuple  # keys (and list or obstacle indices) into the scenario data
+    spec: Field
+
+    @property
+    def kind(self) -> str:
+        kind = self.spec.kind
+        return {float: "Real", list: "Real", int: "Integer", bool: "Boolean", str: "String"}[kind]
+
+
+def schema_parameters(tables) -> list[Parameter]:
+    """The parameters of the given scenario tables, list fields expanded into their items."""
+    found = []
+    for table in tables:
+        for key, spec in SCHEMA[table].items():
+            if spec.items:
+                item = Field(float, spec.low, spec.high, doc=spec.doc)
+                found += [Parameter(f"{table}.{name}", (table, key, i), item)
+                          for i, name in enumerate(spec.items)]
+            else:
+                found.append(Parameter(f"{table}.{key}", (table, key), spec))
+    return found
+
+
+def obstacle_parameters() -> list[Parameter]:
+    """Obstacle slots: obstacle[1].shape ("none" leaves the slot empty), .x0, ..., .box_width."""
+    shape = Field(str, choices=OBSTACLE["shape"].choices + (NO_OBSTACLE,),
+                  doc=f"{OBSTACLE['shape'].doc}; {NO_OBSTACLE}: no obstacle in this slot")
+    found = []
+    for slot in range(OBSTACLE_SLOTS):
+        prefix = f"obstacle[{slot + 1}]"
+        found.append(Parameter(f"{prefix}.shape", ("obstacles", slot, "shape"), shape))
+        found += [Parameter(f"{prefix}.{key}", ("obstacles", slot, key), OBSTACLE[key])
+                  for key in ("x0", "xe", "epsilon")]
+        found += [Parameter(f"{prefix}.box_{key}", ("obstacles", slot, "box", key),
+                            Field(float, spec.low, spec.high,
+                                  doc=f"{spec.doc}; all box fields 0: the paper's box"))
+                  for key, spec in BOX.items()]
+    return found
+
+
+def _lookup(data: dict, path: tuple):
+    value = data
+    for key in path:
+        if isinstance(value, list):
+            if key >= len(value):
+                return None
+        elif key not in value:
+            return None
+        value = value[key]
+    return value
+
+
+def _fmu_names(message: str) -> str:
+    """Rewrite scenario paths in a message into FMU variable names."""
+    for table, fields in SCHEMA.items():
+        if isinstance(fields, dict):
+            for key, spec in fields.items():
+                for i, item in enumerate(spec.items):
+                    message = message.replace(f"{table}.{key}[{i}]", f"{table}.{item}")
+    for slot in range(OBSTACLE_SLOTS):
+        message = message.replace(f"obstacles[{slot}].box.", f"obstacle[{slot + 1}].box_")
+        message = message.replace(f"obstacles[{slot}]", f"obstacle[{slot + 1}]")
+    return message
+
+
+class ParameterStore:
+    """Parameter values: a base scenario plus the values a host set explicitly."""
+
+    def __init__(self, owner: str, parameters: list[Parameter]):
+        self.owner = owner
+        self.parameters = {p.name: p for p in parameters}
+        self.scenario_name = ""
+        self.explicit: dict[str, Any] = {}
+        self._base_raw, self._base_dir = self._load_base("")
+        self._base = scenario_from_data(copy.deepcopy(self._base_raw), owner, self._base_dir)
+
+    def _load_base(self, name: str):
+        path = resolve_scenario_path(name or DEFAULT_SCENARIO)
+        return tomllib.loads(path.read_text()), path.parent
+
+    def value(self, name: str):
+        """The current value: set explicitly, else the base scenario's."""
+        if name in self.explicit:
+            return self.explicit[name]
+        parameter = self.parameters[name]
+        value = _lookup(self._base.data, parameter.path)
+        if value is not None:
+            return value
+        if parameter.path[-1] == "shape":
+            return NO_OBSTACLE  # an empty obstacle slot
+        return "" if parameter.kind == "String" else 0  # a field the base leaves out
+
+    def set(self, name: str, value) -> None:
+        """Check and keep a host's value (ScenarioError naming the variable if it is invalid)."""
+        parameter = self.parameters[name]
+        if parameter.kind == "Integer" and isinstance(value, float) and value.is_integer():
+            value = int(value)
+        self.explicit[name] = check_value(self.owner, name, parameter.spec, value)
+
+    def set_scenario(self, name: str) -> None:
+        """Choose the base scenario (a shipped name or a .toml path; "" for the default)."""
+        try:
+            self._base_raw, self._base_dir = self._load_base(name)
+            self._base = scenario_from_data(copy.deepcopy(self._base_raw), f"{self.owner}: scenario {name}",
+                                            self._base_dir)
+        except (OSError, tomllib.TOMLDecodeError) as error:
+            raise ScenarioError(f"{self.owner}: scenario: cannot load {name!r}: {error}") from error
+        self.scenario_name = name
+
+    def scenario(self) -> Scenario:
+        """The scenario these values describe, validated as a whole."""
+        raw = copy.deepcopy(self._base_raw)
+        obstacles = raw.setdefault("obstacles", [])
+        for name, value in self.explicit.items():
+            path = self.parameters[name].path
+            if path[0] == "obstacles":
+                slot = path[1]
+                while len(obstacles) <= slot:
+                    obstacles.append({"shape": NO_OBSTACLE})
+                target = obstacles[slot]
+                for key in path[2:-1]:
+                    target = target.setdefault(key, {})
+                target[path[-1]] = value
+            elif len(path) == 3:
+                items = raw.setdefault(path[0], {}).setdefault(path[1], list(_lookup(self._base.data, path[:2])))
+                items[path[2]] = value
+            else:
+                raw.setdefault(path[0], {})[path[1]] = value
+        kept = []
+        for obstacle in obstacles:
+            if obstacle.get("shape") == NO_OBSTACLE:
+                continue
+            if "box" in obstacle and not any(obstacle["box"].values()):
+                del obstacle["box"]
+            elif "box" in obstacle:
+                obstacle["box"] = {**{k: 0.0 for k in BOX}, **obstacle["box"]}
+            kept.append(obstacle)
+        raw["obstacles"] = kept
+        try:
+            return scenario_from_data(raw, f"{self.owner} parameters", self._base_dir)
+        except ScenarioError as error:
+            raise ScenarioError(_fmu_names(str(error))) from error
+
+
+class FmuModel:
+    """Base of the two FMU models: parameters, variables, logging and saved state."""
+
+    model_name = ""
+    description = ""
+    parameter_tables: tuple = ()
+    with_obstacles = False
+
+    def __init__(self, log: Callable[[str, str], None]):
+        self.log = log
+        parameters = schema_parameters(self.parameter_tables)
+        if self.with_obstacles:
+            parameters += obstacle_parameters()
+        self.store = ParameterStore(self.model_name, parameters)
+        self.scenario: Scenario = self.store.scenario()  # replaced at fmi2ExitInitializationMode
+        self.time = 0.0
+        self.failure = ""
+
+    # -- declarations -------------------------------------------------------------------
+    def variables(self) -> list[Variable]:
+        """All variables: `scenario`, the parameters, then the model's inputs and outputs."""
+        declared = [Variable("scenario", "String", "parameter",
+                             f"base scenario: a shipped name or a .toml file; '' = {DEFAULT_SCENARIO}",
+                             lambda: self.store.scenario_name, self._guard(self.store.set_scenario))]
+        for name, parameter in self.store.parameters.items():
+            declared.append(Variable(name, parameter.kind, "parameter", parameter.spec.doc,
+                                     lambda n=name: self.store.value(n),
+                                     self._guard(lambda value, n=name: self.store.set(n, value))))
+        return declared + self.signals()
+
+    def signals(self) -> list[Variable]:
+        raise NotImplementedError
+
+    def _guard(self, setter):
+        def guarded(value):
+            try:
+                setter(value)
+            except LkfmuError as error:
+                self.log(str(error), ERROR)
+                raise
+        return guarded
+
+    # -- life cycle ---------------------------------------------------------------------
+    def setup_experiment(self, start_time: float) -> None:
+        self.time = float(start_time)
+
+    def exit_initialization_mode(self) -> None:
+        try:
+            self.scenario = self.store.scenario()
+        except LkfmuError as error:
+            self.log(str(error), ERROR)
+            raise
+        self.start()
+
+    def start(self) -> None:
+        """Set up the model from `self.scenario` at `self.time`."""
+        raise NotImplementedError
+
+    def fail(self, message: str) -> bool:
+        """Log an error and remember it: every later doStep is refused (fmi2Discard)."""
+        self.failure = message
+        self.log(message, ERROR)
+        return False
+
+    # -- saved state (fmi2GetFMUstate / fmi2SetFMUstate, JSON-serialisable) ---------------
+    def get_state(self) -> dict:
+        return {"time": self.time, "failure": self.failure, **self.dynamic_state()}
+
+    def set_state(self, state: dict) -> None:
+        self.time = state["time"]
+        self.failure = state["failure"]
+        self.restore_dynamic_state(state)
+
+    def dynamic_state(self) -> dict:
+        raise NotImplementedError
+
+    def restore_dynamic_state(self, state: dict) -> None:
+        raise NotImplementedError
+
+
+def finite_or_large(value: float, large: float = 1e9) -> float:
+    """inf as a large finite number, for outputs read by hosts that choke on inf."""
+    return value if math.isfinite(value) else math.copysign(large, value)

@@ -1,0 +1,85 @@
+"""The VehicleDynamics FMU model: the 3-DOF four-wheel vehicle (eqs. 1-13) as FMI 2.0 CS.
+
+Inputs: steering angle and braking ratio, held over each communication step. Outputs: the
+state, the speed, slip angles and tire-frame forces. Each doStep integrates in equal RK4 steps
+no longer than `simulation.step`. Leaving the model's domain (vx <= 0, |beta| >= 1) is logged
+as an error naming the quantity and the step returns fmi2Discard, the state kept at the last
+valid value.
+"""
+
+import math
+
+import numpy as np
+
+from lkfmu.errors import ModelDomainError
+from lkfmu.fmu.model import FmuModel, Variable
+from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, plant_substeps, simulate_hold, tire_state
+
+TIRE_OUTPUTS = {
+    "alpha_front": "slip angle of the front wheels (eq. 8) [rad]",
+    "alpha_rear": "slip angle of the rear wheels (eq. 9) [rad]",
+    "fx_front": "longitudinal force of each front tire, tire frame (eq. 6) [N]",
+    "fy_front": "lateral force of each front tire, tire frame (eq. 7) [N]",
+    "fx_rear": "longitudinal force of each rear tire (eq. 6) [N]",
+    "fy_rear": "lateral force of each rear tire (eq. 7) [N]",
+}
+
+
+class VehicleModel(FmuModel):
+    model_name = "VehicleDynamics"
+    description = ("3-DOF four-wheel vehicle with a modified Fiala tire model and braking ratio "
+                   "(Fahmy et al., eqs. 1-13; Falcone et al. 2007)")
+    parameter_tables = ("vehicle", "initial", "simulation")
+
+    def __init__(self, log):
+        super().__init__(log)
+        self.delta = 0.0
+        self.beta = 0.0
+        self.state = self.scenario.initial_state.copy()
+
+    def signals(self) -> list[Variable]:
+        inputs = [
+            Variable("delta", "Real", "input", "steering angle of the front wheels [rad]",
+                     lambda: self.delta, lambda v: setattr(self, "delta", float(v))),
+            Variable("beta", "Real", "input", "braking ratio in (-1, 1), -1 full braking [-]",
+                     lambda: self.beta, lambda v: setattr(self, "beta", float(v))),
+        ]
+        states = [Variable(name, "Real", "output", f"vehicle state {name} [{unit}]",
+                           lambda i=i: float(self.state[i]))
+                  for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS))]
+        derived = [Variable("speed", "Real", "output", "speed sqrt(vx^2 + vy^2) [m/s]",
+                            lambda: math.hypot(self.state[3], self.state[4]))]
+        derived += [Variable(name, "Real", "output", description, lambda n=name: self._tires(n))
+                    for name, description in TIRE_OUTPUTS.items()]
+        return inputs + states + derived
+
+    def _tires(self, name: str) -> float:
+        try:
+            return float(getattr(tire_state(self.state, self.delta, self.beta, self.scenario.vehicle), name))
+        except ModelDomainError:
+            return math.nan  # inputs outside the domain (|beta| >= 1): no forces defined
+
+    def start(self) -> None:
+        self.state = self.scenario.initial_state.copy()
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        if self.failure:
+            return self.fail(f"{self.model_name}: refusing doStep after an error: {self.failure}")
+        n = plant_substeps(step_size, self.scenario.step)
+        state = self.state
+        try:
+            for _ in range(n):
+                state = simulate_hold(state, self.delta, self.beta, step_size / n,
+                                      self.scenario.vehicle, step_size / n)
+        except ModelDomainError as error:
+            return self.fail(f"{self.model_name} at t = {current_time:.6f} s: {error}")
+        self.state = state
+        self.time = current_time + step_size
+        return True
+
+    def dynamic_state(self) -> dict:
+        return {"state": [float(v) for v in self.state], "delta": self.delta, "beta": self.beta}
+
+    def restore_dynamic_state(self, state: dict) -> None:
+        self.state = np.array(state["state"], dtype=float)
+        self.delta, self.beta = state["delta"], state["beta"]

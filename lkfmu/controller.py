@@ -183,8 +183,13 @@ def solve_lm(x0, z0, lo, span, line, u0, vp, cp, n_sub, max_iterations, toleranc
             evaluations += 1
             for i in range(N_RESIDUALS):
                 jac[i, j] = (r_trial[i] - r[i]) / step if ok else 0.0
-        gradient = jac.T @ r
-        normal = jac.T @ jac
+        gradient = np.zeros(n)  # J^T r and J^T J by hand: 5x3, and no BLAS in the kernel
+        normal = np.zeros((n, n))
+        for i in range(N_RESIDUALS):
+            for j in range(n):
+                gradient[j] += jac[i, j] * r[i]
+                for k in range(n):
+                    normal[j, k] += jac[i, j] * jac[i, k]
         free = np.ones(n, dtype=np.bool_)
         projected = 0.0
         for j in range(n):

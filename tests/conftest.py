@@ -12,3 +12,17 @@ def params(request):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261213)
+
+
+def require_tool(path_or_name: str, why: str) -> str:
+    """The tool's path; skips where it is missing, except in CI, which installs it (then fails)."""
+    import os
+    import shutil
+
+    found = shutil.which(path_or_name)
+    if found:
+        return found
+    message = f"{path_or_name} not found: {why}"
+    if os.environ.get("CI") == "true":
+        pytest.fail(message + " (CI installs it: see .ci/run)")
+    pytest.skip(message)

@@ -3,13 +3,21 @@
 Each FMU carries, in resources/, its entry module (a module name unique to it, since two
 pythonfmu FMUs with one module name cannot live in one process), the whole `lkfmu` package it
 runs, `requirements.txt` and `lkfmu_build.json` (the source fingerprint that tells whether an
-FMU is stale). Every FMU built is checked with `fmpy.validation`.
+FMU is stale, and whether it has the C-host shim). Every FMU built is checked with
+`fmpy.validation`.
+
+Non-Python hosts: where a C compiler is found, the Linux binary is `pyhost_shim.c`, which loads
+libpython for hosts that do not provide it and forwards to pythonfmu's binary (kept beside it
+as `<model>_pythonfmu.so`).
 """
 
 import hashlib
 import importlib.metadata
 import json
+import os
 import shutil
+import subprocess
+import sysconfig
 import tempfile
 import zipfile
 from pathlib import Path
@@ -94,6 +102,50 @@ def is_stale(path: Path) -> bool:
     return info.get("fingerprint") != source_fingerprint()
 
 
+def libpython() -> tuple[str, str]:
+    """(path, soname) of the running interpreter's shared libpython; path "" if it has none."""
+    soname = sysconfig.get_config_var("INSTSONAME") or "libpython3.so"
+    path = Path(sysconfig.get_config_var("LIBDIR") or "") / soname
+    return (str(path) if sysconfig.get_config_var("Py_ENABLE_SHARED") and path.exists() else ""), soname
+
+
+def c_compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+def _compile_shim(inner: str, target: Path) -> None:
+    from fmpy import __file__ as fmpy_file
+
+    headers = Path(fmpy_file).parent / "c-code"  # the FMI 2.0 standard headers fmpy ships
+    path, soname = libpython()
+    command = [c_compiler(), "-shared", "-fPIC", "-O2", f"-I{headers}", f'-DINNER_LIBRARY="{inner}"',
+               f'-DLIBPYTHON_PATH="{path}"', f'-DLIBPYTHON_SONAME="{soname}"',
+               "-o", str(target), str(Path(__file__).with_name("pyhost_shim.c")), "-ldl", "-lpthread"]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise FmuBuildError(f"compiling the C-host shim failed:\n{done.stderr}")
+
+
+def _add_c_host_shim(fmu: Path, name: str) -> None:
+    """Put the shim in place of pythonfmu's Linux binary, which moves to <name>_pythonfmu.so."""
+    binary, inner = f"binaries/linux64/{name}.so", f"{name}_pythonfmu.so"
+    with tempfile.TemporaryDirectory() as temp:
+        shim = Path(temp) / "shim.so"
+        _compile_shim(inner, shim)
+        rebuilt = Path(temp) / fmu.name
+        with zipfile.ZipFile(fmu) as source, zipfile.ZipFile(rebuilt, "w", zipfile.ZIP_DEFLATED) as target:
+            for item in source.infolist():
+                data = source.read(item)
+                if item.filename == binary:
+                    target.writestr(f"binaries/linux64/{inner}", data)
+                    target.write(shim, binary)
+                elif item.filename == f"resources/{BUILD_INFO}":
+                    target.writestr(item.filename, json.dumps({**json.loads(data), "c_host_shim": True}))
+                else:
+                    target.writestr(item, data)
+        shutil.move(rebuilt, fmu)
+
+
 def _build_one(name: str, directory: Path, fingerprint: str) -> Path:
     from pythonfmu import FmuBuilder
 
@@ -107,12 +159,14 @@ def _build_one(name: str, directory: Path, fingerprint: str) -> Path:
         shutil.copytree(PACKAGE_DIR, package, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         (temp / "requirements.txt").write_text(REQUIREMENTS)
         (temp / BUILD_INFO).write_text(json.dumps({"fingerprint": fingerprint, "fmu": name,
-                                                   "lkfmu": lkfmu.__version__}))
+                                                   "lkfmu": lkfmu.__version__, "c_host_shim": False}))
         target = fmu_path(directory, name)
         FmuBuilder.build_FMU(script, dest=target,
                              project_files=[package, temp / "requirements.txt", temp / BUILD_INFO],
                              needsExecutionTool=False, canHandleVariableCommunicationStepSize=True,
                              canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+    if c_compiler():
+        _add_c_host_shim(target, name)
     return target
 
 

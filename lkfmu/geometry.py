@@ -1,9 +1,14 @@
-"""Rectangles in the plane: the vehicle's footprint, distances and swept contact times."""
+"""Rectangles in the plane: the vehicle's footprint, distances and swept contact times.
+
+The distance and contact-time computations are compiled kernels over corner arrays (4, 2),
+counter-clockwise; the functions taking `Box` objects are the public interface.
+"""
 
 import math
 
 import numpy as np
 
+from lkfmu._jit import kernel
 from lkfmu.params import VehicleParams
 from lkfmu.road import Box
 
@@ -16,32 +21,85 @@ def vehicle_footprint(x: float, y: float, psi: float, p: VehicleParams) -> Box:
     return Box(x + shift * math.cos(psi), y + shift * math.sin(psi), front + rear, p.wt, psi)
 
 
-def _axes(corners: np.ndarray) -> np.ndarray:
-    edges = np.roll(corners, -1, axis=0) - corners
-    normals = np.column_stack([-edges[:, 1], edges[:, 0]])[:2]
-    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+@kernel
+def _axes(a, b):
+    """The four separating-axis candidates of two rectangles: two edge normals of each."""
+    axes = np.empty((4, 2))
+    for k, corners in enumerate((a, b)):
+        for e in range(2):
+            ex = corners[e + 1, 0] - corners[e, 0]
+            ey = corners[e + 1, 1] - corners[e, 1]
+            norm = math.sqrt(ex * ex + ey * ey)
+            axes[2 * k + e, 0] = -ey / norm
+            axes[2 * k + e, 1] = ex / norm
+    return axes
 
 
-def _point_segment_distance(point, a, b) -> float:
-    ab = b - a
-    t = np.clip(np.dot(point - a, ab) / np.dot(ab, ab), 0.0, 1.0)
-    return float(np.linalg.norm(point - (a + t * ab)))
+@kernel
+def _project(corners, ax, ay):
+    low, high = math.inf, -math.inf
+    for i in range(4):
+        value = corners[i, 0] * ax + corners[i, 1] * ay
+        low, high = min(low, value), max(high, value)
+    return low, high
+
+
+@kernel
+def _point_segment(px, py, ax, ay, bx, by):
+    dx, dy = bx - ax, by - ay
+    t = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
+    t = min(max(t, 0.0), 1.0)
+    return math.hypot(px - (ax + t * dx), py - (ay + t * dy))
+
+
+@kernel
+def corner_distance(a, b):
+    """Smallest distance between two rectangles; negative: penetration depth."""
+    overlap = math.inf
+    axes = _axes(a, b)
+    for k in range(4):
+        la, ha = _project(a, axes[k, 0], axes[k, 1])
+        lb, hb = _project(b, axes[k, 0], axes[k, 1])
+        gap = max(lb - ha, la - hb)
+        if gap > 0.0:
+            overlap = math.nan
+            break
+        overlap = min(overlap, -gap)
+    if not math.isnan(overlap):
+        return -overlap
+    best = math.inf
+    for p, q in ((a, b), (b, a)):
+        for i in range(4):
+            for j in range(4):
+                k = (j + 1) % 4
+                best = min(best, _point_segment(p[i, 0], p[i, 1], q[j, 0], q[j, 1], q[k, 0], q[k, 1]))
+    return best
+
+
+@kernel
+def corner_contact_time(moving, vx, vy, fixed):
+    """First time `moving` translating at (vx, vy) touches `fixed`; inf: never."""
+    enter, leave = -math.inf, math.inf
+    axes = _axes(moving, fixed)
+    for k in range(4):
+        ax, ay = axes[k, 0], axes[k, 1]
+        lm, hm = _project(moving, ax, ay)
+        lf, hf = _project(fixed, ax, ay)
+        speed = vx * ax + vy * ay
+        if abs(speed) < 1e-12:
+            if hm < lf or hf < lm:
+                return math.inf
+            continue
+        t1, t2 = (lf - hm) / speed, (hf - lm) / speed
+        enter, leave = max(enter, min(t1, t2)), min(leave, max(t1, t2))
+    if enter > leave or leave < 0.0:
+        return math.inf
+    return max(enter, 0.0)
 
 
 def box_distance(a: Box, b: Box) -> float:
     """Smallest distance between two boxes; negative: penetration depth where they overlap."""
-    ca, cb = a.corners(), b.corners()
-    overlap = math.inf
-    for axis in np.vstack([_axes(ca), _axes(cb)]):
-        pa, pb = ca @ axis, cb @ axis
-        gap = max(pb.min() - pa.max(), pa.min() - pb.max())
-        if gap > 0:
-            break
-        overlap = min(overlap, -gap)
-    else:
-        return -overlap
-    return min(min(_point_segment_distance(p, q[i], q[(i + 1) % 4]) for p in r for i in range(4))
-               for r, q in ((ca, cb), (cb, ca)))
+    return float(corner_distance(a.corners(), b.corners()))
 
 
 def time_to_contact(moving: Box, velocity, fixed: Box) -> float:
@@ -50,18 +108,5 @@ def time_to_contact(moving: Box, velocity, fixed: Box) -> float:
     Separating-axis test on the swept boxes; the heading is held, which is the usual
     constant-velocity assumption of a time-to-collision figure.
     """
-    cm, cf = moving.corners(), fixed.corners()
-    velocity = np.asarray(velocity, dtype=float)
-    enter, leave = -math.inf, math.inf
-    for axis in np.vstack([_axes(cm), _axes(cf)]):
-        pm, pf = cm @ axis, cf @ axis
-        speed = float(velocity @ axis)
-        if abs(speed) < 1e-12:
-            if pm.max() < pf.min() or pf.max() < pm.min():
-                return math.inf
-            continue
-        t1, t2 = (pf.min() - pm.max()) / speed, (pf.max() - pm.min()) / speed
-        enter, leave = max(enter, min(t1, t2)), min(leave, max(t1, t2))
-    if enter > leave or leave < 0:
-        return math.inf
-    return max(enter, 0.0)
+    vx, vy = (float(v) for v in velocity)
+    return float(corner_contact_time(moving.corners(), vx, vy, fixed.corners()))

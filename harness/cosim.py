@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.can.loop import CanLoop, CanOptions
 from harness.fmu_unit import FmuUnit, HarnessError
 from lkfmu.controller import STATUS_NAMES, Decision
 from lkfmu.scenario import Scenario, scenario_from_data
@@ -25,6 +26,8 @@ SAMPLE_REALS = ("delta", "beta", "dt", "next_sample_time", "cost", "cost_positio
                 "cost_speed", "cost_slip", "alpha_front_predicted", "alpha_rear_predicted",
                 "solve_time", *(f"predicted.{n}" for n in STATE_NAMES))
 SAMPLE_INTEGERS = ("sample", "solver_status", "iterations", "evaluations")
+SAMPLE_FLAGS = ("lane_departure_warning", "collision_warning")
+RISK_REALS = ("tlc", "ttc", "obstacle_clearance")
 FMU_ERROR = "fmu_error"  # run status: an FMU call failed while stepping (the FMU's message says why)
 
 
@@ -37,6 +40,8 @@ class CosimOptions:
     cache: Path  # where FMUs are extracted
     step: float | None = None  # largest communication step [s]; default: simulation.step
     stop_time: float | None = None  # default: simulation.t_end (also sets dt_max = t_end / N_d)
+    can: "CanOptions | None" = None  # None: commands go straight to the vehicle
+    log_directory: Path | None = None  # where the CAN frame logs go
 
 
 def with_overrides(scenario: Scenario, step=None, stop_time=None) -> Scenario:
@@ -74,42 +79,64 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
     try:
         units.append(FmuUnit(options.vehicle_fmu, "vehicle", options.cache))
         controller, vehicle = units
-        controller.require(inputs=STATE_NAMES, outputs=SAMPLE_REALS + SAMPLE_INTEGERS)
+        controller.require(inputs=STATE_NAMES, outputs=SAMPLE_REALS + SAMPLE_INTEGERS + SAMPLE_FLAGS + RISK_REALS)
         vehicle.require(inputs=COMMAND, outputs=STATE_NAMES)
         for unit in units:
             unit.start(0.0, scenario.t_end, parameters)
-        result = _step(scenario, controller, vehicle, trace, progress)
+        bus = CanLoop(options.can, options.log_directory, trace.event) if options.can else None
+        try:
+            status, message = _step(scenario, controller, vehicle, trace, progress, bus)
+        finally:
+            extra = {"can": bus.report()} if bus else {}
+            if bus:
+                bus.close()
     finally:
         for unit in units:
             unit.close()
-    return RunResult(scenario, trace, *result, clock.perf_counter() - started)
+    return RunResult(scenario, trace, status, message, clock.perf_counter() - started, extra)
 
 
-def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress):
+def _stops(t: float, duration: float, n: int, bus) -> list[float]:
+    """Communication points of a sample: n equal steps, plus the bus's cycle boundaries."""
+    stops = [t + duration * i / n for i in range(1, n + 1)]
+    if bus is not None:
+        cycles = np.arange(np.ceil(t / bus.cycle - 1e-9) * bus.cycle, t + duration, bus.cycle)
+        stops = sorted(set(stops) | {c for c in cycles if c > t + 1e-9})
+        stops = [s for k, s in enumerate(stops) if k == 0 or s - stops[k - 1] > 1e-9]
+    return stops
+
+
+def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress, bus):
     """The stepping loop; returns (status, message)."""
     t = 0.0
     status, message = COMPLETED, f"co-simulated {scenario.t_end} s"
-    trace.event(0.0, "info", f"scenario {scenario.name} started (FMU co-simulation)")
+    trace.event(0.0, "info", f"scenario {scenario.name} started (FMU co-simulation"
+                              f"{', commands over CAN' if bus else ''})")
     try:
         state = vehicle.get_reals(STATE_NAMES)
         trace.record_step(0.0, 0, state, 0.0, 0.0)
         while t < scenario.t_end - END_TOLERANCE:
-            controller.set(dict(zip(STATE_NAMES, state)))
+            seen = bus.controller_state(t, state) if bus else state
+            controller.set(dict(zip(STATE_NAMES, seen)))
             reals = dict(zip(SAMPLE_REALS, controller.get_reals(SAMPLE_REALS)))
             integers = dict(zip(SAMPLE_INTEGERS, controller.get_integers(SAMPLE_INTEGERS)))
             sample = integers["sample"]
             duration = min(reals["dt"], scenario.t_end - t)  # as run_closed_loop, to the bit
             n = plant_substeps(duration, scenario.step)
             trace.record_sample(t, sample, _decision(reals, integers), duration)
-            vehicle.set({"delta": reals["delta"], "beta": reals["beta"]})
-            for i in range(n):
-                now = t + duration * i / n
+            if bus:
+                flags = dict(zip(SAMPLE_FLAGS, controller.get_booleans(SAMPLE_FLAGS)))
+                risk = dict(zip(RISK_REALS, controller.get_reals(RISK_REALS)))
+                bus.new_sample(t, {**reals, **integers, **flags, **risk})
+            now = t
+            for end in _stops(t, duration, n, bus):
+                delta, beta = bus.command(now, end - now) if bus else (reals["delta"], reals["beta"])
+                vehicle.set({"delta": delta, "beta": beta})
                 for unit in (vehicle, controller):
-                    unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=duration / n)
+                    unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=end - now)
                 state = vehicle.get_reals(STATE_NAMES)
-                if i < n - 1:
-                    controller.set(dict(zip(STATE_NAMES, state)))
-                trace.record_step(t + duration * (i + 1) / n, sample, state, reals["delta"], reals["beta"])
+                trace.record_step(end, sample, state, delta, beta)
+                now = end
             t += duration
             if progress is not None:
                 progress(t / scenario.t_end)

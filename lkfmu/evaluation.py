@@ -23,6 +23,12 @@ def _range(values: np.ndarray) -> list[float]:
     return [float(values.min()), float(values.max())] if len(values) else [math.nan, math.nan]
 
 
+def _time_rms(time: np.ndarray, values: np.ndarray) -> float:
+    """RMS over time (trapezoidal), so that uneven steps weigh by their length."""
+    span = time[-1] - time[0]
+    return float(np.sqrt(np.trapezoid(values**2, time) / span)) if span > 0 else float(abs(values[-1]))
+
+
 def _finite_or_none(value: float):
     return float(value) if math.isfinite(value) else None
 
@@ -34,7 +40,7 @@ def evaluate(result: RunResult) -> dict:
         return {"scenario": scenario.name, "status": result.status, "message": result.message,
                 "paper_success": scenario.paper_success, "success": False,
                 "paper_table": [{"test": test, "value": None, "success": False} for test in PAPER_TESTS],
-                "metrics": None}
+                "metrics": None, **result.extra}
     steps = {name: trace.column(name) for name in trace.steps[0]}
     config = scenario.controller
     half = scenario.road.lane_width / 2
@@ -62,7 +68,7 @@ def evaluate(result: RunResult) -> dict:
     lower, upper = config.lower, config.upper
     sample_commands = np.array([[row["delta"], row["beta"], row["dt"]] for row in trace.samples]).reshape(-1, 3)
     metrics = {
-        "rms_lateral_deviation": float(np.sqrt(np.mean(deviation**2))),
+        "rms_lateral_deviation": _time_rms(steps["time"], deviation),
         "max_lateral_deviation": float(np.abs(deviation).max()),
         "final_lateral_deviation": float(deviation[-1]),
         "max_heading_error": float(np.abs(steps["heading_error"]).max()),
@@ -94,7 +100,7 @@ def evaluate(result: RunResult) -> dict:
     return {"scenario": scenario.name, "status": result.status, "message": result.message,
             "paper_success": scenario.paper_success,
             "success": all(row["success"] for row in table), "paper_table": table,
-            "metrics": metrics}
+            "metrics": metrics, **result.extra}
 
 
 def format_evaluation(evaluation: dict) -> str:

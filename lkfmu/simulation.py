@@ -6,7 +6,7 @@ step; one trace row per substep. The co-simulation harness steps its FMUs to the
 """
 
 import time as clock
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from lkfmu.controller import LaneKeepingController
 from lkfmu.errors import ModelDomainError
@@ -25,6 +25,7 @@ class RunResult:
     status: str  # COMPLETED, DOMAIN_ERROR or INTERRUPTED
     message: str
     wall_time: float  # s
+    extra: dict = field(default_factory=dict)  # what a harness adds, e.g. the CAN report
 
 
 def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:

@@ -93,7 +93,9 @@ def test_simulate_writes_a_run_directory_that_reads_back(tmp_path, capsys):
     with open(out / "samples.csv") as handle:
         samples = list(csv.DictReader(handle))
     deviation = np.array([float(row["lateral_deviation"]) for row in steps])
-    assert evaluation["metrics"]["rms_lateral_deviation"] == pytest.approx(math.sqrt(np.mean(deviation**2)))
+    times = np.array([float(row["time"]) for row in steps])
+    squares = 0.5 * (deviation[1:] ** 2 + deviation[:-1] ** 2) * np.diff(times)
+    assert evaluation["metrics"]["rms_lateral_deviation"] == pytest.approx(math.sqrt(squares.sum() / times[-1]))
     assert evaluation["metrics"]["samples"] == len(samples)
     delta = [float(row["delta"]) for row in steps[1:]]
     assert evaluation["paper_table"][1]["value"] == pytest.approx([min(delta), max(delta)])

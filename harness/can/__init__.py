@@ -1,0 +1,2 @@
+"""The CAN side: the DBC's frames with AUTOSAR E2E protection, the controller, actuator and
+vehicle nodes, fault injection, and the frame logs (candump .log and Vector .asc)."""

@@ -1,0 +1,138 @@
+"""Fault injection on the transmit path: drop, delay, corrupt, replay and spoof frames.
+
+A fault is given as `KIND[:key=value,...]`, e.g. `drop:rate=0.2,start=0.5,end=1.0` or
+`spoof:at=0.8`. Keys: `rate` (probability per matching frame, default 1), `start`/`end`
+(simulation time window [s], default the whole run), `at` (only the first matching frame at or
+after this time), `message` (a DBC message name or `commands`, the default: both commands),
+`delay` [s] (for delay, default 0.02), `seed` (default 0). Effects:
+- drop: the frame never reaches the bus;
+- delay: it reaches the bus `delay` seconds later;
+- corrupt: one payload bit is flipped after the CRC was computed (bad checksum);
+- replay: the previous frame of that ID is sent again in its place (stale counter);
+- spoof: a forged frame is sent in addition: the same ID, a full-left command, a valid CRC but a
+  counter out of sequence (what an attacker who knows the E2E scheme but not the state could do).
+"""
+
+import random
+from dataclasses import dataclass, field
+
+import can
+
+from harness.can.codec import FrameCodec
+from lkfmu.errors import LkfmuError
+
+KINDS = ("drop", "delay", "corrupt", "replay", "spoof")
+COMMANDS = ("SteeringCommand", "BrakeCommand")
+SPOOF_VALUES = {"SteeringCommand": {"SteeringAngle": 0.06, "SteerRequest": 1},
+                "BrakeCommand": {"BrakingRatio": 0.99, "BrakeRequest": 1}}
+
+
+class FaultSpecError(LkfmuError, ValueError):
+    """A fault specification cannot be read; the message says which part and why."""
+
+
+@dataclass
+class Fault:
+    kind: str
+    rate: float = 1.0
+    start: float = 0.0
+    end: float = float("inf")
+    at: float | None = None
+    messages: tuple = COMMANDS
+    delay: float = 0.02
+    seed: int = 0
+    fired: int = 0
+    rng: random.Random = field(default=None, repr=False)
+
+    def __post_init__(self):
+        self.rng = random.Random(self.seed)
+
+    def matches(self, name: str, t: float) -> bool:
+        if name not in self.messages or not (self.start <= t <= self.end):
+            return False
+        if self.at is not None:
+            return t >= self.at and self.fired == 0
+        return self.rng.random() < self.rate
+
+
+def parse_fault(text: str, codec: FrameCodec) -> Fault:
+    """A Fault from `KIND[:key=value,...]`, or FaultSpecError naming the bad part."""
+    kind, _, rest = text.partition(":")
+    if kind not in KINDS:
+        raise FaultSpecError(f"fault {text!r}: kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    fault = Fault(kind)
+    for item in filter(None, rest.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise FaultSpecError(f"fault {text!r}: expected key=value, got {item!r}")
+        try:
+            if key in ("rate", "start", "end", "at", "delay"):
+                number = float(value)
+                if key == "rate" and not 0 <= number <= 1:
+                    raise ValueError("a probability in [0, 1]")
+                if key != "rate" and number < 0:
+                    raise ValueError("a time >= 0")
+                setattr(fault, key, number)
+            elif key == "seed":
+                fault.seed = int(value)
+                fault.rng = random.Random(fault.seed)
+            elif key == "message":
+                names = COMMANDS if value == "commands" else (value,)
+                for name in names:
+                    codec.message(name)
+                fault.messages = names
+            else:
+                raise FaultSpecError(f"fault {text!r}: unknown key {key!r} "
+                                     "(rate, start, end, at, message, delay, seed)")
+        except KeyError:
+            raise FaultSpecError(f"fault {text!r}: no message {value!r} in the DBC") from None
+        except ValueError as error:
+            raise FaultSpecError(f"fault {text!r}: {key} must be {error}, got {value!r}") from None
+    if fault.kind == "spoof" and not set(fault.messages) <= set(COMMANDS):
+        raise FaultSpecError(f"fault {text!r}: spoof forges command frames only")
+    return fault
+
+
+class FaultInjector:
+    """Applies the faults to frames on their way to the bus; holds delayed frames."""
+
+    def __init__(self, faults, codec: FrameCodec):
+        self.faults = list(faults)
+        self.codec = codec
+        self.pending: list[tuple[float, can.Message]] = []
+        self.previous: dict[int, can.Message] = {}
+        self.injected: dict[str, int] = {kind: 0 for kind in KINDS}
+
+    def apply(self, name: str, frame: can.Message, t: float) -> list[can.Message]:
+        """The frames to put on the bus now in place of `frame` (delayed ones come later)."""
+        out = [frame]
+        for fault in self.faults:
+            if not out or not fault.matches(name, t):
+                continue
+            fault.fired += 1
+            self.injected[fault.kind] += 1
+            if fault.kind == "drop":
+                out = []
+            elif fault.kind == "delay":
+                self.pending.append((t + fault.delay, out.pop()))
+            elif fault.kind == "corrupt":
+                bad = bytearray(out[-1].data)
+                bad[-1] ^= 0x01
+                out[-1] = _copy(out[-1], bad)
+            elif fault.kind == "replay" and frame.arbitration_id in self.previous:
+                out[-1] = self.previous[frame.arbitration_id]
+            elif fault.kind == "spoof":
+                counter = (self.codec.decode(frame).counter + 8) % 16
+                out.append(self.codec.encode(name, SPOOF_VALUES[name], counter))
+        self.previous[frame.arbitration_id] = frame
+        return out
+
+    def due(self, t: float) -> list[can.Message]:
+        """Delayed frames whose time has come."""
+        ready = [frame for release, frame in self.pending if release <= t]
+        self.pending = [(release, frame) for release, frame in self.pending if release > t]
+        return ready
+
+
+def _copy(frame: can.Message, data) -> can.Message:
+    return can.Message(arbitration_id=frame.arbitration_id, data=data, is_extended_id=frame.is_extended_id)

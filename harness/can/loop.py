@@ -1,0 +1,75 @@
+"""The co-simulated loop closed through the bus: controller -> bus -> actuator -> vehicle.
+
+The master asks `CanLoop` for the command the vehicle gets over each communication step; with
+`state_over_can` the controller also takes its state from the vehicle's frames (quantised by
+the DBC). Actuator events (rejections, fallback, recovery) go to the run's events.
+"""
+
+from dataclasses import dataclass, field
+
+from harness.can.actuator import ActuatorLimits, ActuatorNode
+from harness.can.codec import FrameCodec
+from harness.can.faults import parse_fault
+from harness.can.network import CanNetwork, FrameLog
+from harness.can.nodes import ControllerNode, VehicleNode
+from lkfmu.vehicle import STATE_NAMES
+
+
+@dataclass(frozen=True)
+class CanOptions:
+    bus: str = "virtual"  # python-can INTERFACE[:CHANNEL]
+    state_over_can: bool = False
+    faults: tuple = ()  # fault specifications (harness.can.faults)
+    limits: ActuatorLimits = field(default_factory=ActuatorLimits)
+
+
+class CanLoop:
+    def __init__(self, options: CanOptions, log_directory, events):
+        self.codec = FrameCodec()
+        faults = [parse_fault(text, self.codec) for text in options.faults]
+        log = FrameLog(log_directory, parse_channel(options.bus)) if log_directory is not None else None
+        self.network = CanNetwork(options.bus, self.codec, faults, log)
+        self.controller = ControllerNode(self.network, self.codec)
+        self.vehicle = VehicleNode(self.network, self.codec)
+        self.actuator = ActuatorNode(self.codec, options.limits, events)
+        self.state_over_can = options.state_over_can
+        self.cycle = self.controller.cycle
+
+    def controller_state(self, t: float, state) -> list[float]:
+        """The state the controller sees: the plant's, or as decoded from the vehicle's frames."""
+        if not self.state_over_can:
+            return list(state)
+        self.vehicle.send_state(t, state)
+        decoded = self.controller.read_feedback()
+        return [decoded[name] for name in STATE_NAMES]
+
+    def new_sample(self, t: float, outputs: dict) -> None:
+        self.controller.new_sample(t, outputs)
+
+    def command(self, t: float, h: float) -> tuple[float, float]:
+        """Cyclic frames, delayed frames, the actuator's reading of the bus, its command."""
+        self.controller.tick(t)
+        self.network.release(t)
+        for frame in self.network.receive("actuator"):
+            self.actuator.receive(frame, t)
+        self.vehicle.drain()
+        if not self.state_over_can:
+            self.network.receive("controller")
+        return self.actuator.command(t, h)
+
+    def report(self) -> dict:
+        actuator = self.actuator.report
+        return {"bus": f"{self.network.interface}:{self.network.channel}",
+                "frames": sum(self.network.sent.values()),
+                "state_over_can": self.state_over_can,
+                "accepted": actuator.accepted, "lost_frames": actuator.lost_frames,
+                "rejected": dict(actuator.rejected), "fallbacks": actuator.fallbacks,
+                "recoveries": actuator.recoveries, "faults_injected": dict(self.network.injector.injected),
+                "feedback_errors": self.controller.feedback_errors}
+
+    def close(self) -> None:
+        self.network.close()
+
+
+def parse_channel(spec: str) -> str:
+    return spec.partition(":")[2] or "can0"

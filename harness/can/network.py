@@ -1,0 +1,116 @@
+"""The bus between the nodes: one python-can bus object per node, on one channel.
+
+`--can virtual` (python-can's in-process bus, the default), `--can socketcan:vcan0`, or any
+python-can `INTERFACE:CHANNEL`. Frames go through the fault injector, are logged as they reach
+the bus (candump .log and Vector .asc, timestamps in simulation time, or wall time in real-time
+runs) and are read back by the receiving nodes: a node reads until it has every frame the others
+put on the bus, so the simulated loop stays deterministic on a real interface too.
+"""
+
+import time
+
+import can
+
+from harness.can.codec import FrameCodec
+from harness.can.faults import FaultInjector
+from lkfmu.errors import LkfmuError
+
+NODES = ("controller", "actuator", "vehicle")
+RECEIVE_TIMEOUT = 1.0  # s: a frame on the bus that does not arrive by then is reported
+
+
+class CanError(LkfmuError):
+    """The bus cannot be opened or does not deliver frames."""
+
+
+def parse_bus(spec: str) -> tuple[str, str]:
+    """(interface, channel) from `virtual`, `socketcan:vcan0` or `INTERFACE:CHANNEL`."""
+    interface, _, channel = spec.partition(":")
+    if not interface:
+        raise CanError(f"--can {spec!r}: expected INTERFACE[:CHANNEL], e.g. virtual or socketcan:vcan0")
+    return interface, channel or ("lkfmu" if interface == "virtual" else "")
+
+
+class FrameLog:
+    """All frames on the bus in candump's log format and in Vector ASC."""
+
+    def __init__(self, directory, channel: str):
+        self.writers = [can.CanutilsLogWriter(str(directory / "frames.log"), channel=channel or "can0"),
+                        can.ASCWriter(str(directory / "frames.asc"))]
+        self.count = 0
+
+    def write(self, frame: can.Message, timestamp: float) -> None:
+        logged = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, timestamp=timestamp,
+                             is_extended_id=frame.is_extended_id, is_rx=False)
+        for writer in self.writers:
+            writer.on_message_received(logged)
+        self.count += 1
+
+    def flush(self) -> None:
+        for writer in self.writers:
+            writer.file.flush()
+
+    def close(self) -> None:
+        for writer in self.writers:
+            writer.stop()
+
+
+class CanNetwork:
+    """The three nodes' buses, the fault injector and the frame log."""
+
+    def __init__(self, spec: str, codec: FrameCodec, faults=(), log: FrameLog | None = None):
+        self.interface, self.channel = parse_bus(spec)
+        self.codec = codec
+        self.injector = FaultInjector(faults, codec)
+        self.log = log
+        self.buses = {}
+        try:
+            for node in NODES:
+                self.buses[node] = can.Bus(interface=self.interface, channel=self.channel,
+                                           receive_own_messages=False)
+        except (can.CanError, OSError, ValueError, ImportError) as error:
+            self.close()
+            raise CanError(f"cannot open CAN bus {spec!r}: {error}") from error
+        self.sent = {node: 0 for node in NODES}
+        self.received = {node: 0 for node in NODES}
+        self.wall_start = time.perf_counter()
+        self.realtime = False
+
+    def transmit(self, node: str, name: str, frame: can.Message, t: float) -> None:
+        """Send a node's frame through the fault injector (delayed frames go out later)."""
+        for out in self.injector.apply(name, frame, t):
+            self._put(node, out, t)
+
+    def release(self, t: float) -> None:
+        """Put delayed frames whose time has come on the bus (sent as the controller's)."""
+        for frame in self.injector.due(t):
+            self._put("controller", frame, t)
+
+    def _put(self, node: str, frame: can.Message, t: float) -> None:
+        try:
+            self.buses[node].send(frame)
+        except can.CanError as error:
+            raise CanError(f"{node}: sending 0x{frame.arbitration_id:X} failed: {error}") from error
+        self.sent[node] += 1
+        if self.log is not None:
+            self.log.write(frame, time.perf_counter() - self.wall_start if self.realtime else t)
+
+    def receive(self, node: str) -> list[can.Message]:
+        """Every frame the other nodes put on the bus since the node last read it."""
+        expected = sum(count for other, count in self.sent.items() if other != node)
+        frames = []
+        deadline = time.perf_counter() + RECEIVE_TIMEOUT
+        while self.received[node] < expected:
+            frame = self.buses[node].recv(timeout=max(0.0, deadline - time.perf_counter()))
+            if frame is None:
+                raise CanError(f"{node}: {expected - self.received[node]} frames sent on "
+                               f"{self.interface}:{self.channel} did not arrive within {RECEIVE_TIMEOUT} s")
+            self.received[node] += 1
+            frames.append(frame)
+        return frames
+
+    def close(self) -> None:
+        for bus in self.buses.values():
+            bus.shutdown()
+        if self.log is not None:
+            self.log.close()

@@ -1,0 +1,103 @@
+"""The controller's node (commands and status out, feedback in) and the vehicle's node.
+
+Commands and status go out on every new controller sample and, while a sample holds, again
+every GenMsgCycleTime (CyclicAndOnChange in the DBC). Each frame advances its message's rolling
+counter. The vehicle node sends the state when the controller takes it from the bus.
+"""
+
+import math
+
+from harness.can.codec import FrameCodec
+from harness.can.network import CanNetwork
+from lkfmu.vehicle import STATE_NAMES
+
+COMMAND_MESSAGES = ("SteeringCommand", "BrakeCommand", "ControllerStatus", "ControllerRisk")
+FEEDBACK = {  # message: {signal: state name}
+    "VehicleMotion": {"LongitudinalVelocity": "vx", "LateralVelocity": "vy", "YawRate": "r"},
+    "VehiclePose": {"PositionX": "X", "PositionY": "Y"},
+    "VehicleYaw": {"YawAngle": "psi"},
+}
+NONE_TIME = 655.35  # the DBC's "none" for TLC and TTC
+
+
+class _Counters:
+    def __init__(self):
+        self.values = {}
+
+    def next(self, name: str) -> int:
+        self.values[name] = self.values.get(name, -1) + 1
+        return self.values[name]
+
+
+class ControllerNode:
+    """Encodes the controller FMU's outputs into frames; decodes the vehicle's feedback."""
+
+    def __init__(self, network: CanNetwork, codec: FrameCodec):
+        self.network = network
+        self.codec = codec
+        self.counters = _Counters()
+        self.cycle = codec.cycle_time("SteeringCommand")
+        self.next_cyclic = 0.0
+        self.signals: dict[str, dict] = {}
+        self.state: dict[str, float] = {}
+        self.feedback_errors = 0
+
+    def new_sample(self, t: float, outputs: dict) -> None:
+        """A new sample: frames at once, and the cycle restarts."""
+        self.signals = {
+            "SteeringCommand": {"SteeringAngle": outputs["delta"], "SteerRequest": 1},
+            "BrakeCommand": {"BrakingRatio": outputs["beta"], "BrakeRequest": 1},
+            "ControllerStatus": {"Cost": outputs["cost"], "SampleLength": outputs["dt"],
+                                 "SolverStatus": outputs["solver_status"],
+                                 "LaneDepartureWarning": outputs["lane_departure_warning"],
+                                 "CollisionWarning": outputs["collision_warning"]},
+            "ControllerRisk": {"TimeToLaneCrossing": min(outputs["tlc"], NONE_TIME),
+                               "TimeToCollision": min(outputs["ttc"], NONE_TIME),
+                               "ObstacleClearance": outputs["obstacle_clearance"]},
+        }
+        self._send_all(t)
+        self.next_cyclic = t + self.cycle
+
+    def tick(self, t: float) -> None:
+        """Repeat the held sample's frames when a cycle time has passed."""
+        while self.signals and t >= self.next_cyclic - 1e-12:
+            self._send_all(t)
+            self.next_cyclic += self.cycle
+
+    def _send_all(self, t: float) -> None:
+        for name in COMMAND_MESSAGES:
+            frame = self.codec.encode(name, self.signals[name], self.counters.next(name))
+            self.network.transmit("controller", name, frame, t)
+
+    def read_feedback(self) -> dict[str, float]:
+        """The latest state from the bus (frames failing their CRC are dropped and counted)."""
+        for frame in self.network.receive("controller"):
+            decoded = self.codec.decode(frame)
+            if decoded is None or decoded.name not in FEEDBACK:
+                continue
+            if not decoded.checksum_ok:
+                self.feedback_errors += 1
+                continue
+            for signal, state_name in FEEDBACK[decoded.name].items():
+                self.state[state_name] = float(decoded.signals[signal])
+        return self.state
+
+
+class VehicleNode:
+    """Sends the vehicle state (VehicleMotion, VehiclePose, VehicleYaw)."""
+
+    def __init__(self, network: CanNetwork, codec: FrameCodec):
+        self.network = network
+        self.codec = codec
+        self.counters = _Counters()
+
+    def send_state(self, t: float, state) -> None:
+        values = dict(zip(STATE_NAMES, state))
+        values["psi"] = math.remainder(values["psi"], 2 * math.pi)
+        for name, signals in FEEDBACK.items():
+            frame = self.codec.encode(name, {s: values[n] for s, n in signals.items()}, self.counters.next(name))
+            self.network.transmit("vehicle", name, frame, t)
+
+    def drain(self) -> None:
+        """The vehicle reads nothing from the bus; its queue is emptied so it never fills."""
+        self.network.receive("vehicle")

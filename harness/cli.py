@@ -89,20 +89,48 @@ def cmd_build(args) -> int:
     return 0
 
 
+def _actuator_limits(text: str):
+    import dataclasses
+
+    from harness.can.actuator import ActuatorLimits
+
+    fields = {f.name: f.type for f in dataclasses.fields(ActuatorLimits)}
+    values = {}
+    for item in filter(None, text.split(",")):
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise argparse.ArgumentTypeError(f"unknown actuator setting {key!r} (known: {', '.join(fields)})")
+        try:
+            values[key] = int(value) if fields[key] in (int, "int") else float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"actuator setting {key} needs a number, got {value!r}") from None
+    try:
+        return ActuatorLimits(**values)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def cmd_run(args) -> int:
+    from harness.can.loop import CanOptions
     from harness.cosim import CosimOptions, cosimulate
     from harness.rundir import RunFiles, new_run_directory
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
+    if args.can == "none" and (args.fault or args.state_over_can or args.realtime):
+        raise LkfmuError("--fault, --state-over-can and --realtime need a bus (not --can none)")
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
+    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+    can = None if args.can == "none" else CanOptions(
+        bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
+        limits=args.actuator or _actuator_limits(""), realtime=args.realtime)
     options = CosimOptions(
         controller_fmu=fmus["LaneKeepingController"],
         vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
-        cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time)
-    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+        cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time, can=can,
+        log_directory=directory)
     files = RunFiles(directory, _scenario_text(scenario))
     progress, close_progress = _progress(not args.quiet)
     try:
@@ -150,6 +178,17 @@ def build_parser() -> argparse.ArgumentParser:
                                            "(inputs delta, beta; outputs X, Y, psi, vx, vy, r)")
     sub.add_argument("--fmu-dir", default=str(DEFAULT_FMU_DIR),
                      help=f"where the FMUs are built when missing or stale (default {DEFAULT_FMU_DIR})")
+    sub.add_argument("--can", default="virtual",
+                     help="the bus: virtual (default, in-process), socketcan:vcan0, any python-can "
+                          "INTERFACE:CHANNEL, or none (commands straight to the vehicle)")
+    sub.add_argument("--state-over-can", action="store_true",
+                     help="the controller takes the vehicle state from the bus as well")
+    sub.add_argument("--fault", action="append", default=[], metavar="KIND[:key=value,...]",
+                     help="inject faults: drop, delay, corrupt, replay, spoof; keys rate, start, end, at, "
+                          "message, delay, seed (repeatable; see harness/can/faults.py)")
+    sub.add_argument("--actuator", type=_actuator_limits, metavar="key=value,...",
+                     help="actuator limits, e.g. max_steering_rate=2,stale_cycles=5")
+    sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
     sub.add_argument("--quiet", action="store_true", help="print only the run directory")
     sub.set_defaults(func=cmd_run)
     return parser

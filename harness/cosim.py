@@ -97,11 +97,10 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
 
 
 def _stops(t: float, duration: float, n: int, bus) -> list[float]:
-    """Communication points of a sample: n equal steps, plus the bus's cycle boundaries."""
+    """Communication points of a sample: n equal steps, plus the times cyclic frames are due."""
     stops = [t + duration * i / n for i in range(1, n + 1)]
     if bus is not None:
-        cycles = np.arange(np.ceil(t / bus.cycle - 1e-9) * bus.cycle, t + duration, bus.cycle)
-        stops = sorted(set(stops) | {c for c in cycles if c > t + 1e-9})
+        stops = sorted(set(stops) | set(bus.controller.cyclic_due(t + duration)))
         stops = [s for k, s in enumerate(stops) if k == 0 or s - stops[k - 1] > 1e-9]
     return stops
 
@@ -130,6 +129,8 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 bus.new_sample(t, {**reals, **integers, **flags, **risk})
             now = t
             for end in _stops(t, duration, n, bus):
+                if bus:
+                    bus.wait_until(now)
                 delta, beta = bus.command(now, end - now) if bus else (reals["delta"], reals["beta"])
                 vehicle.set({"delta": delta, "beta": beta})
                 for unit in (vehicle, controller):

@@ -140,6 +140,8 @@ class ActuatorNode:
         if self.state == ACTIVE and stale:
             self.state = FALLBACK
             self.report.fallbacks += 1
+            for channel in self.channels.values():  # recovery counts frames after the fallback
+                channel.valid_run = 0
             self.events(t, "error", f"actuator fallback: no valid {' or '.join(stale)} for "
                                     f"{self.limits.stale_cycles:g} cycles; steering to 0, braking ratio "
                                     f"{self.limits.fallback_beta}")

@@ -5,7 +5,11 @@ The master asks `CanLoop` for the command the vehicle gets over each communicati
 the DBC). Actuator events (rejections, fallback, recovery) go to the run's events.
 """
 
+import gc
+import time
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from harness.can.actuator import ActuatorLimits, ActuatorNode
 from harness.can.codec import FrameCodec
@@ -21,6 +25,7 @@ class CanOptions:
     state_over_can: bool = False
     faults: tuple = ()  # fault specifications (harness.can.faults)
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
+    realtime: bool = False  # pace to the wall clock; frames leave on their cycle
 
 
 class CanLoop:
@@ -34,6 +39,26 @@ class CanLoop:
         self.actuator = ActuatorNode(self.codec, options.limits, events)
         self.state_over_can = options.state_over_can
         self.cycle = self.controller.cycle
+        self.network.realtime = options.realtime
+        self._clock_started = False
+
+    def wait_until(self, t: float) -> None:
+        """Real time: return when the wall clock reaches simulation time t (sleep, then spin).
+
+        The clock starts at the first call, after the first sample has been decided (the one
+        that pays for loading numba's compiled kernels)."""
+        if not self.network.realtime:
+            return
+        if not self._clock_started:
+            gc.freeze()  # no collector pauses in the paced loop; `close` turns it back on
+            gc.disable()
+            self.network.start_clock(True, offset=t)
+            self._clock_started = True
+        remaining = t - self.network.wall_time()
+        if remaining > 0.002:
+            time.sleep(remaining - 0.002)
+        while self.network.wall_time() < t:
+            pass
 
     def controller_state(self, t: float, state) -> list[float]:
         """The state the controller sees: the plant's, or as decoded from the vehicle's frames."""
@@ -65,9 +90,19 @@ class CanLoop:
                 "accepted": actuator.accepted, "lost_frames": actuator.lost_frames,
                 "rejected": dict(actuator.rejected), "fallbacks": actuator.fallbacks,
                 "recoveries": actuator.recoveries, "faults_injected": dict(self.network.injector.injected),
-                "feedback_errors": self.controller.feedback_errors}
+                "feedback_errors": self.controller.feedback_errors, **self._timing()}
+
+    def _timing(self) -> dict:
+        late = np.abs(self.controller.cyclic_lateness) * 1e3
+        if not self.network.realtime or not len(late):
+            return {}
+        return {"cyclic_frame_lateness_ms": {"p50": float(np.median(late)), "p99": float(np.percentile(late, 99)),
+                                             "max": float(late.max()), "frames": int(len(late))}}
 
     def close(self) -> None:
+        if self._clock_started:
+            gc.enable()
+            gc.unfreeze()
         self.network.close()
 
 

@@ -74,7 +74,16 @@ class CanNetwork:
         self.sent = {node: 0 for node in NODES}
         self.received = {node: 0 for node in NODES}
         self.wall_start = time.perf_counter()
-        self.realtime = False
+        self.realtime = False  # set by a real-time master: logs then carry wall time
+
+    def wall_time(self) -> float:
+        """Seconds since the network opened (the real-time master's clock)."""
+        return time.perf_counter() - self.wall_start
+
+    def start_clock(self, realtime: bool, offset: float = 0.0) -> None:
+        """Run the wall clock from now, reading `offset` seconds at this instant."""
+        self.realtime = realtime
+        self.wall_start = time.perf_counter() - offset
 
     def transmit(self, node: str, name: str, frame: can.Message, t: float) -> None:
         """Send a node's frame through the fault injector (delayed frames go out later)."""
@@ -93,7 +102,7 @@ class CanNetwork:
             raise CanError(f"{node}: sending 0x{frame.arbitration_id:X} failed: {error}") from error
         self.sent[node] += 1
         if self.log is not None:
-            self.log.write(frame, time.perf_counter() - self.wall_start if self.realtime else t)
+            self.log.write(frame, self.wall_time() if self.realtime else t)
 
     def receive(self, node: str) -> list[can.Message]:
         """Every frame the other nodes put on the bus since the node last read it."""

@@ -41,6 +41,7 @@ class ControllerNode:
         self.signals: dict[str, dict] = {}
         self.state: dict[str, float] = {}
         self.feedback_errors = 0
+        self.cyclic_lateness: list[float] = []  # real-time runs: wall send time - due time [s]
 
     def new_sample(self, t: float, outputs: dict) -> None:
         """A new sample: frames at once, and the cycle restarts."""
@@ -58,9 +59,16 @@ class ControllerNode:
         self._send_all(t)
         self.next_cyclic = t + self.cycle
 
+    def cyclic_due(self, until: float) -> list[float]:
+        """The times the held sample's frames are due again before `until`."""
+        count = max(0, math.ceil((until - self.next_cyclic) / self.cycle - 1e-9))
+        return [self.next_cyclic + k * self.cycle for k in range(count)]
+
     def tick(self, t: float) -> None:
         """Repeat the held sample's frames when a cycle time has passed."""
         while self.signals and t >= self.next_cyclic - 1e-12:
+            if self.network.realtime:
+                self.cyclic_lateness.append(self.network.wall_time() - self.next_cyclic)
             self._send_all(t)
             self.next_cyclic += self.cycle
 

@@ -1,0 +1,254 @@
+"""The DBC, E2E protection, the actuator's rules and the fault modes."""
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from harness.can.actuator import FALLBACK, ActuatorLimits, ActuatorNode
+from harness.can.codec import FrameCodec, load_database
+from harness.can.faults import FaultInjector, FaultSpecError, parse_fault
+from lkfmu.scenario import resolve_scenario
+
+CODEC = FrameCodec()
+CYCLE = 0.01
+
+
+def crc8_h2f(data: bytes) -> int:
+    """AUTOSAR CRC-8 (polynomial 0x2F, init 0xFF, final xor 0xFF), bit by bit."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def crc16_ccitt(data: bytes) -> int:
+    """AUTOSAR CRC-16 (CCITT, polynomial 0x1021, init 0xFFFF, no final xor), bit by bit."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def test_reference_crcs_meet_the_autosar_check_values():
+    assert crc8_h2f(b"123456789") == 0xDF
+    assert crc16_ccitt(b"123456789") == 0x29B1
+
+
+def test_dbc_loads_strict_with_cycle_times_comments_and_e2e():
+    db = load_database()
+    assert {m.name for m in db.messages} == {"SteeringCommand", "BrakeCommand", "ControllerStatus",
+                                              "ControllerRisk", "VehicleMotion", "VehiclePose", "VehicleYaw"}
+    for message in db.messages:
+        assert message.cycle_time == 10 and message.comment
+        assert all(signal.comment for signal in message.signals)
+        assert CODEC.e2e[message.name] is not None
+        assert {"Counter", "Checksum"} <= {s.name for s in message.signals}
+    data_ids = [CODEC.e2e[m.name].data_id for m in db.messages]
+    assert len(set(data_ids)) == len(data_ids)
+
+
+def test_controller_bounds_fit_the_dbc_with_margin():
+    config = resolve_scenario("table4").controller
+    steering = CODEC.message("SteeringCommand").get_signal_by_name("SteeringAngle")
+    braking = CODEC.message("BrakeCommand").get_signal_by_name("BrakingRatio")
+    assert steering.minimum <= 2 * config.delta_bounds[0] and 2 * config.delta_bounds[1] <= steering.maximum
+    assert braking.minimum <= config.beta_bounds[0] and config.beta_bounds[1] <= braking.maximum
+    assert steering.scale <= 1e-4 * (config.delta_bounds[1] - config.delta_bounds[0])
+    assert braking.scale <= 1e-4 * (config.beta_bounds[1] - config.beta_bounds[0])
+
+
+def _payload_signals(message):
+    return [s for s in message.signals if s.name not in ("Counter", "Checksum")]
+
+
+@pytest.mark.parametrize("name", [m.name for m in load_database().messages])
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_encode_decode_round_trip_over_the_range(name, data):
+    message = CODEC.message(name)
+    values = {s.name: data.draw(st.floats(s.minimum, s.maximum, allow_nan=False)) for s in _payload_signals(message)}
+    counter = data.draw(st.integers(0, 1000))
+    frame = CODEC.encode(name, values, counter)
+    decoded = CODEC.decode(frame)
+    assert decoded.name == name and decoded.checksum_ok
+    assert decoded.counter == counter % (16 if CODEC.e2e[name].profile == "P02" else 256)
+    for signal in _payload_signals(message):
+        assert abs(decoded.signals[signal.name] - values[signal.name]) <= signal.scale / 2 + 1e-12
+
+
+@pytest.mark.parametrize("name", ["SteeringCommand", "ControllerStatus", "VehicleMotion"])
+def test_checksums_match_the_reference_crcs(name):
+    e2e = CODEC.e2e[name]
+    values = {s.name: (s.minimum + s.maximum) / 3 for s in _payload_signals(CODEC.message(name))}
+    for counter in (0, 1, 7, 15, 16, 255):
+        data = bytes(CODEC.encode(name, values, counter).data)
+        if e2e.profile == "P02":
+            assert data[1] & 0x0F == counter % 16
+            assert data[0] == crc8_h2f(data[1:] + bytes([e2e.data_id_for(counter % 16)]))
+        else:
+            assert data[2] == counter % 256
+            crc = crc16_ccitt(data[2:] + bytes([e2e.data_id & 0xFF, e2e.data_id >> 8]))
+            assert data[0] | data[1] << 8 == crc
+
+
+def test_encoding_saturates_to_the_dbc_range():
+    decoded = CODEC.decode(CODEC.encode("ControllerRisk", {"TimeToLaneCrossing": 1e9, "TimeToCollision": 3.0,
+                                                           "ObstacleClearance": -50.0}, 0))
+    assert decoded.signals["TimeToLaneCrossing"] == pytest.approx(655.35)
+    assert decoded.signals["ObstacleClearance"] == pytest.approx(-6.4)
+
+
+def _steer(value, counter):
+    return CODEC.encode("SteeringCommand", {"SteeringAngle": value, "SteerRequest": 1}, counter)
+
+
+def _brake(value, counter):
+    return CODEC.encode("BrakeCommand", {"BrakingRatio": value, "BrakeRequest": 1}, counter)
+
+
+FREE = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)
+
+
+def _primed(limits=FREE):
+    actuator = ActuatorNode(CODEC, limits)
+    actuator.receive(_steer(0.02, 0), 0.0)
+    actuator.receive(_brake(-0.1, 0), 0.0)
+    actuator.command(0.0, 0.001)
+    return actuator
+
+
+def _raw_steer(raw: int, counter: int) -> can.Message:
+    """A steering frame with a raw angle beyond the DBC range but a valid E2E CRC."""
+    payload = bytearray(8)
+    payload[1] = counter | 0x10
+    payload[2:4] = raw.to_bytes(2, "little", signed=True)
+    payload[0] = crc8_h2f(bytes(payload[1:]) + bytes([CODEC.e2e["SteeringCommand"].data_id_for(counter)]))
+    return can.Message(arbitration_id=0x110, data=payload, is_extended_id=False)
+
+
+@pytest.mark.parametrize("frame, reason", [
+    (can.Message(arbitration_id=0x7A1, data=bytes(8), is_extended_id=False), "unexpected_id"),
+    (can.Message(arbitration_id=0x110, data=bytes(6), is_extended_id=False), "bad_length"),
+    (can.Message(arbitration_id=0x110, data=bytes(_steer(0.05, 1).data[:7]) + b"\x01", is_extended_id=False),
+     "bad_checksum"),
+    (_steer(0.05, 0), "repeated_counter"),
+    (_steer(0.05, 5), "wrong_sequence"),
+    (_raw_steer(31000, 1), "out_of_range"),
+    (_steer(0.08, 1), "magnitude"),
+])
+def test_every_rejection_is_counted_and_never_applied(frame, reason):
+    actuator = _primed()
+    actuator.receive(frame, 0.001)
+    assert actuator.report.rejected[reason] == 1
+    assert sum(actuator.report.rejected.values()) == 1
+    assert actuator.command(0.001, 0.001)[0] == pytest.approx(0.02)
+
+
+def test_known_frames_for_other_nodes_are_ignored():
+    actuator = _primed()
+    actuator.receive(CODEC.encode("VehicleYaw", {"YawAngle": 0.1}, 0), 0.001)
+    assert sum(actuator.report.rejected.values()) == 0
+
+
+def test_one_lost_frame_is_accepted_and_a_new_sequence_is_followed_after_three():
+    actuator = _primed()
+    actuator.receive(_steer(0.03, 2), 0.01)  # counter 1 lost
+    assert actuator.report.lost_frames == 1 and actuator.report.accepted == 3
+    for k, counter in enumerate((9, 10, 11)):  # a jump: rejected until 3 in a row
+        t = 0.02 + k * 0.01
+        actuator.receive(_steer(0.04, counter), t)
+        actuator.receive(_brake(-0.1, k + 1), t)
+    assert actuator.report.rejected["wrong_sequence"] == 2
+    assert actuator.command(0.045, 0.001)[0] == pytest.approx(0.04)
+
+
+def test_rate_limits_slew_the_applied_command():
+    limits = ActuatorLimits(max_steering_rate=1.0, max_braking_rate=2.0)
+    actuator = ActuatorNode(CODEC, limits)
+    actuator.receive(_steer(0.05, 0), 0.0)
+    actuator.receive(_brake(-0.5, 0), 0.0)
+    delta, beta = actuator.command(0.0, 0.01)
+    assert delta == pytest.approx(0.01) and beta == pytest.approx(-0.02)
+
+
+def test_stale_commands_fall_back_and_recover_after_five_valid_frames():
+    limits = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)
+    actuator = ActuatorNode(CODEC, limits)
+    t = 0.0
+    for counter in range(5):  # normal operation at 10 ms
+        actuator.receive(_steer(0.05, counter), t)
+        actuator.receive(_brake(0.1, counter), t)
+        assert actuator.command(t, CYCLE) == pytest.approx((0.05, 0.1))
+        t += CYCLE
+    last = t - CYCLE
+    for k in range(1, 30):  # silence, but within 3 cycles of the last frame
+        assert actuator.command(last + k * 0.001, 0.001) == pytest.approx((0.05, 0.1))
+    t = last + 3 * CYCLE + 0.001
+    assert actuator.command(t, 0.001) == pytest.approx((0.0, -0.2))  # stale: the fallback
+    assert actuator.state == FALLBACK and actuator.report.fallbacks == 1
+    for k, counter in enumerate(range(5, 10)):
+        actuator.receive(_steer(0.03, counter), t)
+        actuator.receive(_brake(0.05, counter), t)
+        applied = actuator.command(t, CYCLE)
+        if k < 4:
+            assert applied == pytest.approx((0.0, -0.2)), k
+        t += CYCLE
+    assert applied == pytest.approx((0.03, 0.05)) and actuator.report.recoveries == 1
+
+
+def _stream(faults, frames=12):
+    """Steering frames every 10 ms through a fault injector into an actuator."""
+    injector = FaultInjector([parse_fault(f, CODEC) for f in faults], CODEC)
+    actuator = ActuatorNode(CODEC, FREE)
+    delivered = []
+    for k in range(frames):
+        t = k * CYCLE
+        for frame in injector.apply("SteeringCommand", _steer(0.001 * k, k), t) + injector.due(t):
+            delivered.append((t, frame))
+            actuator.receive(frame, t)
+        actuator.receive(_brake(0.0, k), t)  # the brake channel stays fresh
+    return injector, actuator, delivered
+
+
+def test_drop_removes_frames():
+    injector, actuator, delivered = _stream(["drop:start=0.035,end=0.045"])
+    assert injector.injected["drop"] == 1 and len(delivered) == 11 and actuator.report.lost_frames == 1
+
+
+def test_delay_delivers_later():
+    injector, actuator, delivered = _stream(["delay:at=0.02,delay=0.025"])
+    times = {CODEC.decode(frame).counter: t for t, frame in delivered}
+    assert times[2] == pytest.approx(0.05) and len(delivered) == 12
+    assert actuator.report.rejected["wrong_sequence"] == 1  # counter 2 arrives after 5
+
+
+def test_corrupt_fails_the_checksum():
+    injector, actuator, _ = _stream(["corrupt:at=0.05"])
+    assert actuator.report.rejected["bad_checksum"] == 1 and injector.injected["corrupt"] == 1
+
+
+def test_replay_is_a_stale_counter():
+    _, actuator, delivered = _stream(["replay:at=0.05"])
+    assert actuator.report.rejected["repeated_counter"] == 1
+    assert [CODEC.decode(f).counter for _, f in delivered][5] == 4
+
+
+def test_spoof_is_rejected_and_never_steers():
+    injector, actuator, delivered = _stream(["spoof:at=0.05"])
+    assert len(delivered) == 13 and actuator.report.rejected["wrong_sequence"] == 1
+    assert actuator.command(0.11, 0.001)[0] == pytest.approx(0.011)
+
+
+@pytest.mark.parametrize("text, words", [
+    ("explode", "kind must be one of"), ("drop:rate=2", "rate must be"), ("drop:when=1", "unknown key"),
+    ("drop:message=Nope", "no message 'Nope'"), ("spoof:message=VehicleYaw", "command frames only"),
+    ("delay:delay=-1", "delay must be"), ("drop:rate", "key=value"),
+])
+def test_bad_fault_specifications_name_the_problem(text, words):
+    with pytest.raises(FaultSpecError, match=words):
+        parse_fault(text, CODEC)

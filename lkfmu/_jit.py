@@ -14,7 +14,14 @@ HAVE_NUMBA = numba is not None
 
 
 def kernel(function):
-    """Compile `function` with numba in nopython mode when numba is available."""
+    """Compile `function` with numba in nopython mode when numba is available.
+
+    Compiled code is cached next to the source; where no cache location is writable (a
+    read-only install, set NUMBA_CACHE_DIR to fix that) it is compiled anew in each process.
+    """
     if numba is None:  # pragma: no cover
         return function
-    return numba.njit(cache=True, nogil=True)(function)
+    try:
+        return numba.njit(cache=True, nogil=True)(function)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(cache=False, nogil=True)(function)

@@ -26,3 +26,17 @@ def require_tool(path_or_name: str, why: str) -> str:
     if os.environ.get("CI") == "true":
         pytest.fail(message + " (CI installs it: see .ci/run)")
     pytest.skip(message)
+
+
+def require_files(pattern: str, why: str) -> list[str]:
+    """The files matching a glob; skips where there are none, except in CI (then fails)."""
+    import glob
+    import os
+
+    found = sorted(glob.glob(pattern))
+    if found:
+        return found
+    message = f"nothing matches {pattern}: {why}"
+    if os.environ.get("CI") == "true":
+        pytest.fail(message + " (CI installs it: see .ci/run)")
+    pytest.skip(message)

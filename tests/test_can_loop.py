@@ -1,0 +1,93 @@
+"""The co-simulated loop through the bus: same evaluation within the DBC's quantisation, logs
+that python-can and can-utils read back, faults that act on the vehicle."""
+
+import json
+import subprocess
+
+import can
+import numpy as np
+import pytest
+
+from conftest import require_tool
+from harness.can.actuator import ActuatorLimits
+from harness.can.codec import FrameCodec
+from harness.can.loop import CanOptions
+from harness.cli import main
+from harness.cosim import CosimOptions, cosimulate
+from lkfmu.evaluation import evaluate
+from lkfmu.fmu.build import build_fmus
+from lkfmu.scenario import resolve_scenario
+
+NO_SLEW = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)  # only the DBC acts
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("fmus")
+    return build_fmus(folder), folder / "cache"
+
+
+def _options(fmus, **kw):
+    built, cache = fmus
+    return CosimOptions(built["LaneKeepingController"], built["VehicleDynamics"], cache, **kw)
+
+
+@pytest.mark.parametrize("state_over_can", [False, True])
+def test_through_the_bus_the_evaluation_is_the_same_within_quantisation(fmus, tmp_path, state_over_can):
+    scenario = resolve_scenario("table4")
+    direct = evaluate(cosimulate(scenario, _options(fmus)))
+    bus = evaluate(cosimulate(scenario, _options(fmus, can=CanOptions(limits=NO_SLEW, state_over_can=state_over_can),
+                                                 log_directory=tmp_path)))
+    codec = FrameCodec()
+    lsb = codec.message("SteeringCommand").get_signal_by_name("SteeringAngle").scale
+    assert [r["success"] for r in bus["paper_table"]] == [r["success"] for r in direct["paper_table"]]
+    assert bus["paper_table"][1]["value"] == pytest.approx(direct["paper_table"][1]["value"], abs=lsb / 2 + 1e-12)
+    for key, tolerance in (("rms_lateral_deviation", 1e-3), ("max_lateral_deviation", 1e-3),
+                           ("min_obstacle_clearance", 1e-3), ("final_speed", 1e-3), ("max_heading_error", 1e-3)):
+        assert bus["metrics"][key] == pytest.approx(direct["metrics"][key], abs=tolerance), key
+    assert sum(bus["can"]["rejected"].values()) == 0 and bus["can"]["fallbacks"] == 0
+
+
+def test_the_frame_logs_read_back_with_python_can_and_can_utils(fmus, tmp_path):
+    result = cosimulate(resolve_scenario("straight_6"), _options(fmus, can=CanOptions(), log_directory=tmp_path))
+    frames = list(can.LogReader(str(tmp_path / "frames.log")))
+    asc = list(can.LogReader(str(tmp_path / "frames.asc")))
+    assert len(frames) == len(asc) == result.extra["can"]["frames"] > 0
+    assert [bytes(f.data) for f in frames] == [bytes(f.data) for f in asc]
+    assert [f.arbitration_id for f in frames] == [f.arbitration_id for f in asc]
+    times = [f.timestamp for f in frames]
+    assert times == sorted(times) and times[-1] <= 3.0  # simulation time
+    codec = FrameCodec()
+    assert all(codec.decode(f).checksum_ok for f in frames)
+    log2long = require_tool("log2long", "can-utils decodes the candump log")
+    done = subprocess.run([log2long], stdin=open(tmp_path / "frames.log"), capture_output=True, text=True, check=True)
+    assert len(done.stdout.splitlines()) == len(frames)
+    assert "110" in done.stdout.split("\n")[0]
+
+
+def test_faults_act_on_the_vehicle_and_are_reported(fmus, tmp_path):
+    scenario = resolve_scenario("table4")
+    options = _options(fmus, can=CanOptions(limits=NO_SLEW, faults=("drop:start=0.5,end=0.6",)),
+                       log_directory=tmp_path)
+    result = cosimulate(scenario, options)
+    report = result.extra["can"]
+    assert report["faults_injected"]["drop"] > 0 and report["fallbacks"] == 1 and report["recoveries"] == 1
+    events = [text for _, _, text in result.trace.events]
+    assert any("actuator fallback" in text for text in events)
+    assert any("actuator recovered" in text for text in events)
+    steps = {k: result.trace.column(k) for k in ("time", "beta")}
+    during = (steps["time"] > 0.54) & (steps["time"] < 0.6)
+    assert np.allclose(steps["beta"][during], -0.2)  # the fallback brake reached the vehicle
+
+
+def test_cli_run_over_can_writes_logs_and_reports(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["run", "straight_3", "--out", str(out), "--fmu-dir", str(tmp_path / "fmu"), "--quiet",
+                 "--fault", "corrupt:at=1.0", "--actuator", "stale_cycles=4"])
+    assert code == 0
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["can"]["rejected"]["bad_checksum"] == 1
+    assert (out / "frames.log").stat().st_size > 0 and (out / "frames.asc").stat().st_size > 0
+    assert "bad_checksum" in (out / "events.log").read_text()
+    assert main(["run", "--can", "none", "--fault", "drop", "--out", str(tmp_path / "x")]) == 2
+    assert "need a bus" in capsys.readouterr().err

@@ -1,0 +1,112 @@
+"""A scenario on a real SocketCAN bus (vcan0) while candump records it.
+
+Where the host has vcan0, the test runs natively; elsewhere (this project's machines: the
+kernel has no CAN) it boots a virtme-ng guest with Debian's kernel under qemu, loads vcan there
+and runs the same commands. candump's capture is decoded with the DBC and compared with the
+harness's own frame log, frame by frame: IDs, payloads, counters, checksums and order.
+"""
+
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from conftest import require_files, require_tool
+from harness.can.codec import COUNTER_MODULUS, FrameCodec
+from lkfmu.fmu.build import build_fmus
+
+STOP_TIME = 0.5  # s of table4: a few dozen samples, a few hundred frames
+
+
+def _native_vcan() -> bool:
+    if not Path("/sys/class/net/vcan0").exists():
+        return False
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def _run_commands(out: Path, fmus: Path, guest: bool) -> str:
+    """Shell commands: vcan0 up (in a guest), candump in the background, the run, stop candump."""
+    setup = "modprobe vcan\nip link add dev vcan0 type vcan\nip link set up vcan0\n" if guest else ""
+    # in the emulated guest numba would compile for minutes: plain Python runs the short scenario
+    jit = "export NUMBA_DISABLE_JIT=1\n" if guest else ""
+    return textwrap.dedent(f"""\
+        set -e
+        {setup}candump -L vcan0 > {out}/capture.log &
+        DUMP=$!
+        sleep 0.3
+        {jit}{sys.executable} -m harness.cli run table4 --can socketcan:vcan0 --stop-time {STOP_TIME} \\
+            --out {out}/run --fmu-dir {fmus} --quiet
+        sleep 0.3
+        kill $DUMP
+        wait $DUMP || true
+        """)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    require_tool("candump", "records the bus (can-utils)")
+    out = tmp_path_factory.mktemp("socketcan")
+    fmus = out / "fmu"
+    build_fmus(fmus)
+    script = out / "run.sh"
+    if _native_vcan():
+        script.write_text(_run_commands(out, fmus, guest=False))
+        done = subprocess.run(["sh", str(script)], capture_output=True, text=True, timeout=900)
+    else:
+        vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
+        require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
+        kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
+        script.write_text(_run_commands(out, fmus, guest=True))
+        done = subprocess.run([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
+                               "--exec", f"sh {script}"], capture_output=True, text=True, timeout=1500,
+                              cwd=Path(__file__).parents[1])
+    assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
+    return out
+
+
+def _frames(path: Path) -> list[tuple[int, bytes]]:
+    frames = []
+    for line in path.read_text().splitlines():
+        _, channel, body = line.split()[:3]
+        assert channel == "vcan0"
+        identifier, _, data = body.partition("#")
+        frames.append((int(identifier, 16), bytes.fromhex(data)))
+    return frames
+
+
+def test_candump_sees_exactly_the_frames_the_harness_logged(capture):
+    on_bus = _frames(capture / "capture.log")
+    logged = _frames(capture / "run" / "frames.log")
+    assert len(on_bus) > 100
+    assert on_bus == logged  # IDs, payloads and order
+
+
+def test_the_captured_frames_decode_with_valid_counters_and_checksums(capture):
+    import can
+
+    codec = FrameCodec()
+    counters = {}
+    for identifier, data in _frames(capture / "capture.log"):
+        decoded = codec.decode(can.Message(arbitration_id=identifier, data=data, is_extended_id=False))
+        assert decoded is not None and decoded.checksum_ok, hex(identifier)
+        modulus = COUNTER_MODULUS[codec.e2e[decoded.name].profile]
+        if decoded.name in counters:
+            assert decoded.counter == (counters[decoded.name] + 1) % modulus, decoded.name
+        counters[decoded.name] = decoded.counter
+    assert {"SteeringCommand", "BrakeCommand", "ControllerStatus", "ControllerRisk"} <= set(counters)
+
+
+def test_the_run_on_vcan0_completed_and_reports_the_bus(capture):
+    evaluation = json.loads((capture / "run" / "evaluation.json").read_text())
+    assert evaluation["status"] == "completed"
+    assert evaluation["can"]["bus"] == "socketcan:vcan0"
+    assert evaluation["can"]["frames"] == len(_frames(capture / "capture.log"))
+    assert sum(evaluation["can"]["rejected"].values()) == 0

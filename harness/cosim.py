@@ -96,13 +96,16 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
     return RunResult(scenario, trace, status, message, clock.perf_counter() - started, extra)
 
 
-def _stops(t: float, duration: float, n: int, bus) -> list[float]:
-    """Communication points of a sample: n equal steps, plus the times cyclic frames are due."""
-    stops = [t + duration * i / n for i in range(1, n + 1)]
-    if bus is not None:
-        stops = sorted(set(stops) | set(bus.controller.cyclic_due(t + duration)))
-        stops = [s for k, s in enumerate(stops) if k == 0 or s - stops[k - 1] > 1e-9]
-    return stops
+def _steps(t: float, duration: float, n: int, bus) -> list[tuple[float, float]]:
+    """(start, length) of a sample's communication steps: n equal steps of duration / n, as
+    run_closed_loop takes them, split where a cyclic frame falls due in between."""
+    equal = [(t + duration * i / n, duration / n) for i in range(n)]
+    due = [c for c in (bus.controller.cyclic_due(t + duration) if bus else []) if c > t + 1e-9]
+    if not due:
+        return equal
+    points = sorted({start for start, _ in equal} | set(due) | {t + duration})
+    points = [p for k, p in enumerate(points) if k == 0 or p - points[k - 1] > 1e-9]
+    return list(zip(points[:-1], np.diff(points)))
 
 
 def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress, bus):
@@ -127,17 +130,17 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 flags = dict(zip(SAMPLE_FLAGS, controller.get_booleans(SAMPLE_FLAGS)))
                 risk = dict(zip(RISK_REALS, controller.get_reals(RISK_REALS)))
                 bus.new_sample(t, {**reals, **integers, **flags, **risk})
-            now = t
-            for end in _stops(t, duration, n, bus):
+            steps = _steps(t, duration, n, bus)
+            for k, (now, h) in enumerate(steps):
                 if bus:
                     bus.wait_until(now)
-                delta, beta = bus.command(now, end - now) if bus else (reals["delta"], reals["beta"])
+                delta, beta = bus.command(now, h) if bus else (reals["delta"], reals["beta"])
                 vehicle.set({"delta": delta, "beta": beta})
                 for unit in (vehicle, controller):
-                    unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=end - now)
+                    unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=h)
                 state = vehicle.get_reals(STATE_NAMES)
+                end = steps[k + 1][0] if k + 1 < len(steps) else t + duration
                 trace.record_step(end, sample, state, delta, beta)
-                now = end
             t += duration
             if progress is not None:
                 progress(t / scenario.t_end)

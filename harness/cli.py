@@ -50,14 +50,41 @@ def cmd_scenarios(args) -> int:
     return 0
 
 
-def _finish(result, directory: Path, files, quiet: bool) -> int:
+def _execute(scenario, directory: Path, args, start) -> int:
+    """Run `start(sinks, progress)` with the run directory's sinks; finish the files whatever
+    happens, so that an interrupted run leaves readable ones."""
+    from harness.recording import RerunRecorder
+    from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED
 
+    text = _scenario_text(scenario)
+    files = RunFiles(directory, text)
+    write_geometry(directory / "geometry.json", scenario)
+    recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text)
+    sinks = [files] + ([recorder] if recorder else [])
+    progress, close_progress = _progress(not args.quiet)
+    try:
+        result = start(sinks, progress)
+    except BaseException:
+        for sink in sinks:
+            sink.close()
+        raise
+    finally:
+        close_progress()
     files.close()
     evaluation = evaluate(result)
+    if recorder:
+        evaluation["recording"] = {"file": recorder.path.name, "application_id": "lkfmu",
+                                   "recording_id": recorder.recording_id}
     write_evaluation(evaluation, directory / "evaluation.json")
-    if not quiet:
+    if recorder:
+        recorder.finish(evaluation)
+    if args.plot:
+        from harness.plots import plot_run
+
+        plot_run(directory)
+    if not args.quiet:
         print(format_evaluation(evaluation))
     print(f"run directory: {directory}")
     if result.status == INTERRUPTED:
@@ -65,20 +92,19 @@ def _finish(result, directory: Path, files, quiet: bool) -> int:
     return 0 if result.status == COMPLETED else 1
 
 
+def _run_directory(args, scenario) -> Path:
+    from harness.rundir import new_run_directory
+
+    return Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+
+
 def cmd_simulate(args) -> int:
-    from harness.rundir import RunFiles, new_run_directory
     from lkfmu.scenario import resolve_scenario
     from lkfmu.simulation import run_closed_loop
 
     scenario = resolve_scenario(args.scenario)
-    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
-    files = RunFiles(directory, _scenario_text(scenario))
-    progress, close_progress = _progress(not args.quiet)
-    try:
-        result = run_closed_loop(scenario, sinks=[files], progress=progress)
-    finally:
-        close_progress()
-    return _finish(result, directory, files, args.quiet)
+    return _execute(scenario, _run_directory(args, scenario), args,
+                    lambda sinks, progress: run_closed_loop(scenario, sinks=sinks, progress=progress))
 
 
 def cmd_build(args) -> int:
@@ -113,7 +139,6 @@ def _actuator_limits(text: str):
 def cmd_run(args) -> int:
     from harness.can.loop import CanOptions
     from harness.cosim import CosimOptions, cosimulate
-    from harness.rundir import RunFiles, new_run_directory
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
@@ -122,7 +147,7 @@ def cmd_run(args) -> int:
         raise LkfmuError("--fault, --state-over-can and --realtime need a bus (not --can none)")
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
-    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+    directory = _run_directory(args, scenario)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
         limits=args.actuator or _actuator_limits(""), realtime=args.realtime)
@@ -131,16 +156,34 @@ def cmd_run(args) -> int:
         vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
         cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time, can=can,
         log_directory=directory)
-    files = RunFiles(directory, _scenario_text(scenario))
-    progress, close_progress = _progress(not args.quiet)
-    try:
-        result = cosimulate(scenario, options, sinks=[files], progress=progress)
-    except LkfmuError:
-        files.close()
-        raise
-    finally:
-        close_progress()
-    return _finish(result, directory, files, args.quiet)
+    return _execute(scenario, directory, args,
+                    lambda sinks, progress: cosimulate(scenario, options, sinks=sinks, progress=progress))
+
+
+def cmd_plot(args) -> int:
+    from harness.plots import plot_run
+
+    for path in plot_run(Path(args.run_dir)):
+        print(path)
+    return 0
+
+
+def cmd_view(args) -> int:
+    import os
+    import shutil
+    import subprocess
+
+    recording = Path(args.run_dir) / "run.rrd"
+    if not recording.is_file():
+        raise LkfmuError(f"{recording}: no recording (was the run made with --no-recording?)")
+    viewer = shutil.which("rerun")
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or viewer is None:
+        print(f"no display here{'' if viewer else ' (and no rerun viewer on PATH)'}. On a machine with one:\n"
+              f"    rerun {recording}\n"
+              f"or serve the web viewer from here and open the URL it prints in a browser:\n"
+              f"    rerun --web-viewer {recording}")
+        return 0
+    return subprocess.call([viewer, str(recording)])
 
 
 def _positive(text: str) -> float:
@@ -160,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = commands.add_parser("simulate", help="run a scenario in-process (no FMUs, no bus)")
     sub.add_argument("scenario", help="a shipped scenario's name or a scenario .toml file")
     sub.add_argument("--out", help="run directory (default: a new folder under runs/)")
-    sub.add_argument("--quiet", action="store_true", help="print only the run directory")
+    _output_options(sub)
     sub.set_defaults(func=cmd_simulate)
 
     sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu")
@@ -189,9 +232,23 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--actuator", type=_actuator_limits, metavar="key=value,...",
                      help="actuator limits, e.g. max_steering_rate=2,stale_cycles=5")
     sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
-    sub.add_argument("--quiet", action="store_true", help="print only the run directory")
+    _output_options(sub)
     sub.set_defaults(func=cmd_run)
+
+    sub = commands.add_parser("plot", help="write the paper's figures of a run as PNG")
+    sub.add_argument("run_dir")
+    sub.set_defaults(func=cmd_plot)
+
+    sub = commands.add_parser("view", help="open a run's recording in the Rerun viewer")
+    sub.add_argument("run_dir")
+    sub.set_defaults(func=cmd_view)
     return parser
+
+
+def _output_options(sub) -> None:
+    sub.add_argument("--plot", action="store_true", help="also write the PNG figures (see `lkfmu plot`)")
+    sub.add_argument("--no-recording", action="store_true", help="write no run.rrd")
+    sub.add_argument("--quiet", action="store_true", help="print only the run directory")
 
 
 def main(argv=None) -> int:

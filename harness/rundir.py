@@ -76,3 +76,22 @@ class RunFiles:
     def close(self) -> None:
         for handle in self._files:
             handle.close()
+
+
+def write_geometry(path: Path, scenario) -> None:
+    """The road as point lists (centre, ideal line, lane margins, obstacle boxes), for plots."""
+    import json
+
+    road = scenario.road
+    left, right = road.lane_edges(0.25)
+    geometry = {
+        "centre": road.centre.sample(0.25)[1].tolist(),
+        "ideal_line": road.ideal_line.sample(0.25)[1].tolist(),
+        "lane_margins": [left.tolist(), right.tolist()],
+        "obstacles": [{"name": o.name, "corners": o.box.corners().tolist()} for o in road.obstacles],
+        "delta_bounds": list(scenario.controller.delta_bounds),
+        "beta_bounds": list(scenario.controller.beta_bounds),
+        "slip_penalty_limit": scenario.controller.cost.slip_limit,
+        "vmax": scenario.controller.cost.vmax,
+    }
+    path.write_text(json.dumps(geometry))

@@ -55,7 +55,7 @@ class Trace:
         self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                  scenario.ttc_warning)
         self._u = None
-        self._was = {"lane": False, "collision": False}
+        self._was = {"lane": False, "collision": False, "alpha_front": False, "alpha_rear": False}
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""
@@ -79,7 +79,7 @@ class Trace:
         self.steps.append(row)
         for sink in self.sinks:
             sink.add_step(row)
-        self._edge_events(time, risk)
+        self._edge_events(time, risk, row)
         return row
 
     def record_sample(self, time: float, sample: int, decision: Decision, dt_applied: float) -> dict:
@@ -102,14 +102,20 @@ class Trace:
         for sink in self.sinks:
             sink.event(time, level, text)
 
-    def _edge_events(self, time, risk) -> None:
-        lane = risk.lane_clearance < 0
-        collision = risk.obstacle_clearance < 0
-        if lane and not self._was["lane"]:
+    def _edge_events(self, time, risk, row) -> None:
+        """Events where a condition begins: lane departure, collision, slip beyond the penalty limit."""
+        limit = self.scenario.controller.cost.slip_limit
+        now = {"lane": risk.lane_clearance < 0, "collision": risk.obstacle_clearance < 0,
+               "alpha_front": abs(row["alpha_front"]) > limit, "alpha_rear": abs(row["alpha_rear"]) > limit}
+        if now["lane"] and not self._was["lane"]:
             self.event(time, "warn", f"lane departure: footprint {-risk.lane_clearance:.3f} m beyond the lane edge")
-        if collision and not self._was["collision"]:
+        if now["collision"] and not self._was["collision"]:
             self.event(time, "error", f"collision: footprint overlaps an obstacle by {-risk.obstacle_clearance:.3f} m")
-        self._was = {"lane": lane, "collision": collision}
+        for key, axle in (("alpha_front", "front"), ("alpha_rear", "rear")):
+            if now[key] and not self._was[key]:
+                self.event(time, "warn", f"constraint: {axle} slip angle {row[key]:.4f} rad beyond the "
+                                         f"penalty limit {limit:.4f} rad")
+        self._was = now
 
     def column(self, name: str, table: str = "steps") -> np.ndarray:
         """One column as an array."""

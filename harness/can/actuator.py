@@ -100,6 +100,7 @@ class ActuatorNode:
             return self._reject(t, "bad_length", decoded.name, channel)
         if not decoded.checksum_ok:
             return self._reject(t, "bad_checksum", decoded.name, channel)
+        lost_before = self.report.lost_frames
         if not self._sequence_ok(decoded.counter, channel):
             reason = "repeated_counter" if decoded.counter == channel.last_counter else "wrong_sequence"
             return self._reject(t, reason, decoded.name, channel)
@@ -110,6 +111,9 @@ class ActuatorNode:
         limit = self.limits.max_steering if decoded.name == STEERING else self.limits.max_braking
         if abs(value) > limit + 1e-9:
             return self._reject(t, "magnitude", decoded.name, channel)
+        if self.report.lost_frames > lost_before:
+            self.events(t, "warn", f"actuator: {self.report.lost_frames - lost_before} {decoded.name} "
+                                   f"frame(s) missing before counter {decoded.counter}")
         channel.value = value
         channel.last_accepted = t
         channel.valid_run += 1

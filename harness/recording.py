@@ -1,0 +1,187 @@
+"""Every run recorded to Rerun (`run.rrd`), opening on a layout that pairs signals as the
+paper's figures do.
+
+Entities: `world/...` (static road: centre line, ideal line, lane margins, obstacle boxes; per
+step: the vehicle's footprint and CoG), `signals/...` on the `sim_time` (duration) and `step`
+(sequence) timelines, `events` (text log), `scenario` and `evaluation` (static text). Rows are
+buffered and sent as columns (about 20 times cheaper than a call per row), at least every
+`FLUSH_ROWS` rows and when the recording closes, which also happens after Ctrl-C and SIGTERM.
+"""
+
+import json
+import math
+import uuid
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from lkfmu.geometry import vehicle_footprint
+from lkfmu.scenario import Scenario
+
+APPLICATION_ID = "lkfmu"
+FLUSH_ROWS = 512
+ROAD_COLOUR, IDEAL_COLOUR, LANE_COLOUR = (150, 150, 150), (220, 40, 40), (20, 20, 20)
+OBSTACLE_COLOUR, VEHICLE_COLOUR = (250, 160, 0), (30, 110, 230)
+
+STEP_SIGNALS = {  # trace column: entity
+    "lateral_deviation": "signals/errors/lateral_deviation",
+    "heading_error": "signals/errors/orientation_error",
+    "delta": "signals/commands/steering/applied",
+    "beta": "signals/commands/braking/applied",
+    "alpha_front": "signals/slip/front",
+    "alpha_rear": "signals/slip/rear",
+    "speed": "signals/speed/speed",
+    "tlc": "signals/risk/time_to_lane_crossing",
+    "ttc": "signals/risk/time_to_collision",
+    "obstacle_clearance": "signals/risk/obstacle_clearance",
+    "lane_clearance": "signals/risk/lane_clearance",
+}
+SAMPLE_SIGNALS = {
+    "cost": "signals/cost/total",
+    "cost_position": "signals/cost/position",
+    "cost_orientation": "signals/cost/orientation",
+    "cost_speed": "signals/cost/speed",
+    "cost_slip": "signals/cost/slip",
+    "delta": "signals/commands/steering/commanded",
+    "beta": "signals/commands/braking/commanded",
+    "dt": "signals/sample_length/dt",
+}
+TEXT_LEVELS = {"info": "INFO", "warn": "WARN", "error": "ERROR"}
+
+
+def blueprint():
+    """The layout stored in every recording."""
+    import rerun.blueprint as rrb
+
+    trail = rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
+                                 end=rrb.TimeRangeBoundary.cursor_relative())
+    plots = [
+        ("Cost (eq. 25)", "signals/cost"),
+        ("Orientation error and deviation", "signals/errors"),
+        ("Steering angle", "signals/commands/steering"),
+        ("Braking ratio", "signals/commands/braking"),
+        ("Front and rear slip angles", "signals/slip"),
+        ("Sample length dt", "signals/sample_length"),
+        ("Speed and vmax", "signals/speed"),
+        ("Risk", "signals/risk"),
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(name="X-Y path", origin="world", time_ranges=trail,
+                                  contents="+ $origin/**\n- world/vehicle/footprint"),
+                rrb.Spatial2DView(name="Vehicle", origin="world"),
+                rrb.TextLogView(name="Events", origin="events"),
+                row_shares=[3, 2, 1],
+            ),
+            rrb.Grid(*(rrb.TimeSeriesView(name=name, origin=origin) for name, origin in plots),
+                     grid_columns=2),
+            rrb.Tabs(rrb.TextDocumentView(name="Scenario", origin="scenario"),
+                     rrb.TextDocumentView(name="Evaluation", origin="evaluation")),
+            column_shares=[3, 4, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
+def _closed(points: np.ndarray) -> np.ndarray:
+    return np.vstack([points, points[:1]])
+
+
+def _finite(value: float) -> float:
+    return value if math.isfinite(value) else math.nan  # a gap in the plot rather than inf
+
+
+class RerunRecorder:
+    """A trace sink writing one recording per run."""
+
+    def __init__(self, path: Path, scenario: Scenario, scenario_text: str):
+        import rerun as rr
+
+        self.rr = rr
+        self.path = Path(path)
+        self.recording_id = str(uuid.uuid4())
+        self.scenario = scenario
+        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+        self.stream.save(str(self.path))
+        self.stream.send_blueprint(blueprint())
+        self.rows: dict[str, list] = defaultdict(list)  # entity -> [(time, step, value)]
+        self.steps = 0
+        self.closed = False
+        self._static_world(scenario)
+        self.stream.log("scenario", rr.TextDocument(f"```toml\n{scenario_text}\n```", media_type="text/markdown"),
+                        static=True)
+
+    def _static_world(self, scenario: Scenario) -> None:
+        rr, road = self.rr, scenario.road
+        _, centre = road.centre.sample(0.25)
+        _, ideal = road.ideal_line.sample(0.25)
+        left, right = road.lane_edges(0.25)
+        log = self.stream.log
+        log("world/road/centre", rr.LineStrips2D([centre], colors=ROAD_COLOUR), static=True)
+        log("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR), static=True)
+        log("world/road/lane_margins", rr.LineStrips2D([left, right], colors=LANE_COLOUR), static=True)
+        if road.obstacles:
+            log("world/obstacles", rr.LineStrips2D([_closed(o.box.corners()) for o in road.obstacles],
+                                                   colors=OBSTACLE_COLOUR,
+                                                   labels=[o.name for o in road.obstacles]), static=True)
+
+    def add_step(self, row: dict) -> None:
+        t, step = row["time"], self.steps
+        self.steps += 1
+        for column, entity in STEP_SIGNALS.items():
+            self.rows[entity].append((t, step, _finite(float(row[column]))))
+        footprint = vehicle_footprint(row["X"], row["Y"], row["psi"], self.scenario.vehicle).corners()
+        self.rows["world/vehicle/footprint"].append((t, step, _closed(footprint)))
+        self.rows["world/vehicle/cog"].append((t, step, (row["X"], row["Y"])))
+        if len(self.rows["world/vehicle/cog"]) >= FLUSH_ROWS:
+            self.flush()
+
+    def add_sample(self, row: dict) -> None:
+        t, step = row["time"], max(self.steps - 1, 0)
+        for column, entity in SAMPLE_SIGNALS.items():
+            self.rows[entity].append((t, step, float(row[column])))
+        cost = self.scenario.controller.cost
+        for entity, value in (("signals/speed/vmax", cost.vmax), ("signals/slip/limit_upper", cost.slip_limit),
+                              ("signals/slip/limit_lower", -cost.slip_limit)):
+            self.rows[entity].append((t, step, value))
+
+    def event(self, time: float, level: str, text: str) -> None:
+        self.stream.set_time("sim_time", duration=time)
+        self.stream.set_time("step", sequence=max(self.steps - 1, 0))
+        self.stream.log("events", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
+
+    def flush(self) -> None:
+        """Send the buffered rows as columns."""
+        rr = self.rr
+        for entity, rows in self.rows.items():
+            if not rows:
+                continue
+            times, steps, values = zip(*rows)
+            indexes = [rr.TimeColumn("sim_time", duration=np.array(times)),
+                       rr.TimeColumn("step", sequence=np.array(steps))]
+            if entity == "world/vehicle/footprint":
+                columns = rr.LineStrips2D.columns(strips=list(values), colors=[VEHICLE_COLOUR] * len(values))
+                columns = columns.partition([1] * len(values))
+            elif entity == "world/vehicle/cog":
+                columns = rr.Points2D.columns(positions=np.array(values), colors=[VEHICLE_COLOUR] * len(values),
+                                              radii=[0.05] * len(values))
+            else:
+                columns = rr.Scalars.columns(scalars=np.array(values, dtype=float))
+            self.stream.send_columns(entity, indexes=indexes, columns=columns)
+            rows.clear()
+
+    def finish(self, evaluation: dict) -> None:
+        """Store the evaluation and close the file."""
+        self.flush()
+        text = json.dumps(evaluation, indent=2, allow_nan=False)
+        self.stream.log("evaluation", self.rr.TextDocument(f"```json\n{text}\n```", media_type="text/markdown"),
+                        static=True)
+        self.close()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.flush()
+            self.stream.disconnect()
+            self.closed = True

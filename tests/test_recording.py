@@ -1,0 +1,162 @@
+"""The Rerun recording read back, its durability under SIGINT and SIGTERM, and the PNG figures."""
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import require_tool
+from harness.cli import main
+from harness.recording import SAMPLE_SIGNALS, STEP_SIGNALS
+
+
+def read_rrd(path: Path) -> dict:
+    """entity path -> {column name: list of values} over all chunks, and the store entries."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    entities: dict[str, dict[str, list]] = {}
+    for chunk in reader.stream():
+        table = chunk.to_record_batch()
+        columns = entities.setdefault(str(chunk.entity_path), {})
+        for name in table.schema.names:
+            if name in ("log_time", "rerun.controls.RowId"):
+                continue
+            column = table.column(name)
+            values = column.cast("int64").to_pylist() if name in ("sim_time", "step") else column.to_pylist()
+            columns.setdefault(name, []).extend(values)
+    return {"entities": entities, "recordings": reader.recordings(), "blueprints": reader.blueprints()}
+
+
+def texts(entity: dict, column: str) -> list[str]:
+    """The strings of a text column (one list per row)."""
+    return [value for row in entity[column] for value in row]
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _scalars(entity: dict) -> np.ndarray:
+    order = np.argsort(entity["step"], kind="stable")
+    return np.array([v[0] for v in entity["Scalars:scalars"]])[order], np.array(entity["sim_time"])[order] * 1e-9
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "run"
+    assert main(["simulate", "table4", "--out", str(out), "--plot", "--quiet"]) == 0
+    return out, read_rrd(out / "run.rrd")
+
+
+def test_the_recording_holds_the_world_signals_events_and_texts(run):
+    _, rrd = run
+    entities = set(rrd["entities"])
+    expected = {"/world/road/centre", "/world/road/ideal_line", "/world/road/lane_margins", "/world/obstacles",
+                "/world/vehicle/footprint", "/world/vehicle/cog", "/events", "/scenario", "/evaluation",
+                "/signals/speed/vmax", "/signals/slip/limit_upper", "/signals/slip/limit_lower"}
+    expected |= {f"/{e}" for e in STEP_SIGNALS.values()} | {f"/{e}" for e in SAMPLE_SIGNALS.values()}
+    assert expected <= entities, expected - entities
+    assert [r.application_id for r in rrd["recordings"]] == ["lkfmu"]
+    assert rrd["blueprints"], "the layout is stored in the file"
+
+
+def test_timelines_and_values_equal_the_csv_files(run):
+    out, rrd = run
+    steps, samples = read_csv(out / "timeseries.csv"), read_csv(out / "samples.csv")
+    entities = rrd["entities"]
+    for column, entity in STEP_SIGNALS.items():
+        values, times = _scalars(entities[f"/{entity}"])
+        assert len(values) == len(steps)
+        expected = np.array([float(row[column]) for row in steps])
+        expected[~np.isfinite(expected)] = np.nan
+        np.testing.assert_array_equal(values, expected)
+        np.testing.assert_allclose(times, [float(row["time"]) for row in steps], atol=1e-9)
+    assert sorted(entities["/signals/errors/lateral_deviation"]["step"]) == list(range(len(steps)))
+    for column, entity in SAMPLE_SIGNALS.items():
+        values, times = _scalars(entities[f"/{entity}"])
+        assert len(values) == len(samples)
+        np.testing.assert_array_equal(values, [float(row[column]) for row in samples])
+    footprints = entities["/world/vehicle/footprint"]
+    assert len(footprints["sim_time"]) == len(steps)
+
+
+def test_the_evaluation_names_the_recording_and_is_stored_in_it(run):
+    out, rrd = run
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["recording"]["recording_id"] == rrd["recordings"][0].recording_id
+    text = texts(rrd["entities"]["/evaluation"], "TextDocument:text")[0]
+    assert f'"rms_lateral_deviation": {evaluation["metrics"]["rms_lateral_deviation"]}' in text
+    assert "table4" in texts(rrd["entities"]["/scenario"], "TextDocument:text")[0]
+    events = texts(rrd["entities"]["/events"], "TextLog:text")
+    assert "scenario table4 started" in events[0] and "ended: completed" in events[-1]
+    assert any("lane departure" in e for e in events)
+
+
+def test_the_figures_exist_decode_and_are_not_blank(run):
+    from matplotlib.image import imread
+
+    out, _ = run
+    for name in ("path", "cost", "errors", "commands", "slip", "sample_length"):
+        image = imread(out / f"{name}.png")
+        assert image.shape[0] > 200 and image.shape[1] > 400
+        assert image[..., :3].std() > 0.05, name  # more than a blank canvas
+
+
+LONG = """
+name = "long"
+[road]
+type = "straight"
+[initial]
+vx = 6.0
+y = 0.5
+[controller]
+n_divisions = 2000
+vmax = 6.0
+weights = [0.75, 0.45, 0.1, 0.1]
+[simulation]
+t_end = 300.0
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_run_leaves_a_complete_recording(tmp_path, signum):
+    rerun = require_tool("rerun", "verifies the .rrd (rerun-sdk's CLI)")
+    scenario = tmp_path / "long.toml"
+    scenario.write_text(LONG)
+    out = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-m", "harness.cli", "simulate", str(scenario), "--out", str(out),
+                                "--quiet"], cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline:  # interrupt well into the run
+        if (out / "samples.csv").exists() and len((out / "samples.csv").read_text().splitlines()) > 300:
+            break
+        time.sleep(0.2)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err[-2000:]
+    done = subprocess.run([rerun, "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["status"] == "interrupted"
+    steps = read_csv(out / "timeseries.csv")
+    rrd = read_rrd(out / "run.rrd")
+    assert len(rrd["entities"]["/signals/errors/lateral_deviation"]["step"]) == len(steps) > 1000
+    assert float(steps[-1]["time"]) < 300.0
+    assert any("interrupted" in e for e in texts(rrd["entities"]["/events"], "TextLog:text"))
+
+
+def test_view_without_a_display_says_what_to_run(run, capsys, monkeypatch):
+    out, _ = run
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(out)]) == 0
+    assert f"rerun {out / 'run.rrd'}" in capsys.readouterr().out
+    assert main(["view", str(out.parent / "nowhere")]) == 2

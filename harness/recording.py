@@ -9,9 +9,7 @@ buffered and sent as columns (about 20 times cheaper than a call per row), at le
 """
 
 import json
-import math
 import uuid
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -89,10 +87,6 @@ def _closed(points: np.ndarray) -> np.ndarray:
     return np.vstack([points, points[:1]])
 
 
-def _finite(value: float) -> float:
-    return value if math.isfinite(value) else math.nan  # a gap in the plot rather than inf
-
-
 class RerunRecorder:
     """A trace sink writing one recording per run."""
 
@@ -106,8 +100,9 @@ class RerunRecorder:
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.stream.save(str(self.path))
         self.stream.send_blueprint(blueprint())
-        self.rows: dict[str, list] = defaultdict(list)  # entity -> [(time, step, value)]
-        self.steps = 0
+        self.step_rows: list[dict] = []  # rows not yet sent
+        self.sample_rows: list[tuple[int, dict]] = []  # (step index, row)
+        self.steps = 0  # step rows sent
         self.closed = False
         self._static_world(scenario)
         self.stream.log("scenario", rr.TextDocument(f"```toml\n{scenario_text}\n```", media_type="text/markdown"),
@@ -119,6 +114,8 @@ class RerunRecorder:
         _, ideal = road.ideal_line.sample(0.25)
         left, right = road.lane_edges(0.25)
         log = self.stream.log
+        log("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR), static=True)
+        log("world/vehicle/cog", rr.Points2D.from_fields(colors=VEHICLE_COLOUR, radii=0.05), static=True)
         log("world/road/centre", rr.LineStrips2D([centre], colors=ROAD_COLOUR), static=True)
         log("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR), static=True)
         log("world/road/lane_margins", rr.LineStrips2D([left, right], colors=LANE_COLOUR), static=True)
@@ -128,49 +125,59 @@ class RerunRecorder:
                                                    labels=[o.name for o in road.obstacles]), static=True)
 
     def add_step(self, row: dict) -> None:
-        t, step = row["time"], self.steps
-        self.steps += 1
-        for column, entity in STEP_SIGNALS.items():
-            self.rows[entity].append((t, step, _finite(float(row[column]))))
-        footprint = vehicle_footprint(row["X"], row["Y"], row["psi"], self.scenario.vehicle).corners()
-        self.rows["world/vehicle/footprint"].append((t, step, _closed(footprint)))
-        self.rows["world/vehicle/cog"].append((t, step, (row["X"], row["Y"])))
-        if len(self.rows["world/vehicle/cog"]) >= FLUSH_ROWS:
+        self.step_rows.append(row)
+        if len(self.step_rows) >= FLUSH_ROWS:
             self.flush()
 
     def add_sample(self, row: dict) -> None:
-        t, step = row["time"], max(self.steps - 1, 0)
-        for column, entity in SAMPLE_SIGNALS.items():
-            self.rows[entity].append((t, step, float(row[column])))
-        cost = self.scenario.controller.cost
-        for entity, value in (("signals/speed/vmax", cost.vmax), ("signals/slip/limit_upper", cost.slip_limit),
-                              ("signals/slip/limit_lower", -cost.slip_limit)):
-            self.rows[entity].append((t, step, value))
+        self.sample_rows.append((max(self.steps + len(self.step_rows) - 1, 0), row))
 
     def event(self, time: float, level: str, text: str) -> None:
         self.stream.set_time("sim_time", duration=time)
-        self.stream.set_time("step", sequence=max(self.steps - 1, 0))
+        self.stream.set_time("step", sequence=max(self.steps + len(self.step_rows) - 1, 0))
         self.stream.log("events", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
 
-    def flush(self) -> None:
-        """Send the buffered rows as columns."""
+    def _send(self, entity: str, times, steps, columns) -> None:
         rr = self.rr
-        for entity, rows in self.rows.items():
-            if not rows:
-                continue
-            times, steps, values = zip(*rows)
-            indexes = [rr.TimeColumn("sim_time", duration=np.array(times)),
-                       rr.TimeColumn("step", sequence=np.array(steps))]
-            if entity == "world/vehicle/footprint":
-                columns = rr.LineStrips2D.columns(strips=list(values), colors=[VEHICLE_COLOUR] * len(values))
-                columns = columns.partition([1] * len(values))
-            elif entity == "world/vehicle/cog":
-                columns = rr.Points2D.columns(positions=np.array(values), colors=[VEHICLE_COLOUR] * len(values),
-                                              radii=[0.05] * len(values))
-            else:
-                columns = rr.Scalars.columns(scalars=np.array(values, dtype=float))
-            self.stream.send_columns(entity, indexes=indexes, columns=columns)
-            rows.clear()
+        self.stream.send_columns(entity, indexes=[rr.TimeColumn("sim_time", duration=times),
+                                                  rr.TimeColumn("step", sequence=steps)], columns=columns)
+
+    def flush(self) -> None:
+        """Send the buffered rows as columns, built with numpy."""
+        rr = self.rr
+        if self.step_rows:
+            rows, self.step_rows = self.step_rows, []
+            times = np.array([row["time"] for row in rows])
+            steps = np.arange(self.steps, self.steps + len(rows))
+            self.steps += len(rows)
+            for column, entity in STEP_SIGNALS.items():
+                values = np.array([row[column] for row in rows], dtype=float)
+                values[~np.isfinite(values)] = np.nan  # a gap in the plot rather than inf
+                self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
+            pose = np.array([(row["X"], row["Y"], row["psi"]) for row in rows])
+            self._send("world/vehicle/footprint", times, steps,
+                       rr.LineStrips2D.columns(strips=self._footprints(pose)).partition([1] * len(rows)))
+            self._send("world/vehicle/cog", times, steps, rr.Points2D.columns(positions=pose[:, :2]))
+        if self.sample_rows:
+            rows, self.sample_rows = self.sample_rows, []
+            times = np.array([row["time"] for _, row in rows])
+            steps = np.array([step for step, _ in rows])
+            cost = self.scenario.controller.cost
+            for column, entity in SAMPLE_SIGNALS.items():
+                values = np.array([row[column] for _, row in rows], dtype=float)
+                self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
+            for entity, value in (("signals/speed/vmax", cost.vmax), ("signals/slip/limit_upper", cost.slip_limit),
+                                  ("signals/slip/limit_lower", -cost.slip_limit)):
+                self._send(entity, times, steps, rr.Scalars.columns(scalars=np.full(len(rows), value)))
+
+    def _footprints(self, pose: np.ndarray) -> np.ndarray:
+        """Closed footprint outlines (N, 5, 2) for poses (N, 3), as geometry.vehicle_footprint."""
+        box = vehicle_footprint(0.0, 0.0, 0.0, self.scenario.vehicle)
+        local = _closed(box.corners())  # at the origin, heading 0
+        cos, sin = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
+        x = pose[:, :1] + cos * local[:, 0] - sin * local[:, 1]
+        y = pose[:, 1:2] + sin * local[:, 0] + cos * local[:, 1]
+        return np.stack([x, y], axis=-1)
 
     def finish(self, evaluation: dict) -> None:
         """Store the evaluation and close the file."""

@@ -129,6 +129,8 @@ t_end = 300.0
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_an_interrupted_run_leaves_a_complete_recording(tmp_path, signum):
     rerun = require_tool("rerun", "verifies the .rrd (rerun-sdk's CLI)")
+    # the CLI sends usage data unless opted out (it is on CI): a test sends nothing off this machine
+    subprocess.run([rerun, "analytics", "disable"], capture_output=True, timeout=60)
     scenario = tmp_path / "long.toml"
     scenario.write_text(LONG)
     out = tmp_path / "run"

@@ -14,29 +14,24 @@ def rng():
     return np.random.default_rng(20261213)
 
 
-def require_tool(path_or_name: str, why: str) -> str:
-    """The tool's path; skips where it is missing, except in CI, which installs it (then fails)."""
+def _missing(message: str):
+    """Skip for want of something, except in CI, which installs it: there the test fails."""
     import os
-    import shutil
 
-    found = shutil.which(path_or_name)
-    if found:
-        return found
-    message = f"{path_or_name} not found: {why}"
     if os.environ.get("CI") == "true":
         pytest.fail(message + " (CI installs it: see .ci/run)")
     pytest.skip(message)
+
+
+def require_tool(path_or_name: str, why: str) -> str:
+    """The tool's path, or a skip (a failure in CI) where it is missing."""
+    import shutil
+
+    return shutil.which(path_or_name) or _missing(f"{path_or_name} not found: {why}")
 
 
 def require_files(pattern: str, why: str) -> list[str]:
-    """The files matching a glob; skips where there are none, except in CI (then fails)."""
+    """The files matching a glob, or a skip (a failure in CI) where there are none."""
     import glob
-    import os
 
-    found = sorted(glob.glob(pattern))
-    if found:
-        return found
-    message = f"nothing matches {pattern}: {why}"
-    if os.environ.get("CI") == "true":
-        pytest.fail(message + " (CI installs it: see .ci/run)")
-    pytest.skip(message)
+    return sorted(glob.glob(pattern)) or _missing(f"nothing matches {pattern}: {why}")

@@ -3,7 +3,8 @@
 At each communication point the master reads the vehicle's state, gives it to the controller
 and reads the controller's outputs (Gauss-Seidel, controller first, no delay). When the
 controller starts a sample, the master covers it in `plant_substeps(duration, step)` equal
-communication steps, as the in-process simulation does, so both runs agree to rounding.
+communication steps, as the in-process simulation does, so both runs agree to the bit; with a
+bus, steps are also split where a cyclic frame falls due.
 """
 
 import copy
@@ -12,8 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from fmpy.fmi1 import FMICallException
 
 from harness.can.loop import CanLoop, CanOptions
+from harness.can.network import CanError
 from harness.fmu_unit import FmuUnit, HarnessError
 from lkfmu.controller import STATUS_NAMES, Decision
 from lkfmu.scenario import Scenario, scenario_from_data
@@ -22,13 +25,14 @@ from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES, plant_substeps
 
 COMMAND = ("delta", "beta")
-SAMPLE_REALS = ("delta", "beta", "dt", "next_sample_time", "cost", "cost_position", "cost_orientation",
+SAMPLE_REALS = ("delta", "beta", "dt", "cost", "cost_position", "cost_orientation",
                 "cost_speed", "cost_slip", "alpha_front_predicted", "alpha_rear_predicted",
                 "solve_time", *(f"predicted.{n}" for n in STATE_NAMES))
 SAMPLE_INTEGERS = ("sample", "solver_status", "iterations", "evaluations")
 SAMPLE_FLAGS = ("lane_departure_warning", "collision_warning")
 RISK_REALS = ("tlc", "ttc", "obstacle_clearance")
 FMU_ERROR = "fmu_error"  # run status: an FMU call failed while stepping (the FMU's message says why)
+CAN_ERROR = "can_error"  # run status: the bus failed (frames did not arrive, a send failed)
 
 
 @dataclass(frozen=True)
@@ -147,7 +151,10 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
     except KeyboardInterrupt:
         status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
         trace.event(t, "warn", message)
-    except Exception as error:  # fmpy's FMICallException: the FMU logged why
+    except CanError as error:
+        status, message = CAN_ERROR, str(error)
+        trace.event(t, "error", message)
+    except FMICallException as error:  # the FMU logged why
         failed = next((u for u in (vehicle, controller)
                        if any(level in ("error", "fatal") for level, _ in u.messages)), vehicle)
         status, message = FMU_ERROR, f"{failed.name} FMU: {failed.last_error()} ({error})"

@@ -1,6 +1,5 @@
 """The FMUs in a host that is not Python: a small C importer (tests/fmi_host/fmi2_host.c)."""
 
-import shutil
 import subprocess
 import zipfile
 from pathlib import Path

@@ -9,10 +9,10 @@ from pythonfmu import Boolean, DefaultExperiment, Fmi2Causality, Fmi2Initial, Fm
 from pythonfmu.enums import Fmi2Status
 
 from lkfmu import __version__
-from lkfmu.fmu.model import ERROR, FmuModel
+from lkfmu.fmu.model import ERROR, WARNING, FmuModel
 
 _TYPES = {"Real": Real, "Integer": Integer, "Boolean": Boolean, "String": String}
-_STATUS = {ERROR: Fmi2Status.error, "warning": Fmi2Status.warning}
+_STATUS = {ERROR: Fmi2Status.error, WARNING: Fmi2Status.warning}
 
 
 def bind(slave, model_class: type[FmuModel]) -> FmuModel:

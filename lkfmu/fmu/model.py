@@ -12,7 +12,6 @@ import copy
 import math
 import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable
 
 from lkfmu.errors import LkfmuError, ScenarioError

@@ -14,7 +14,7 @@ import numpy as np
 from harness.can.actuator import ActuatorLimits, ActuatorNode
 from harness.can.codec import FrameCodec
 from harness.can.faults import parse_fault
-from harness.can.network import CanNetwork, FrameLog
+from harness.can.network import CanNetwork, FrameLog, parse_bus
 from harness.can.nodes import ControllerNode, VehicleNode
 from lkfmu.vehicle import STATE_NAMES
 
@@ -32,7 +32,7 @@ class CanLoop:
     def __init__(self, options: CanOptions, log_directory, events):
         self.codec = FrameCodec()
         faults = [parse_fault(text, self.codec) for text in options.faults]
-        log = FrameLog(log_directory, parse_channel(options.bus)) if log_directory is not None else None
+        log = FrameLog(log_directory, parse_bus(options.bus)[1]) if log_directory is not None else None
         self.network = CanNetwork(options.bus, self.codec, faults, log)
         self.controller = ControllerNode(self.network, self.codec)
         self.vehicle = VehicleNode(self.network, self.codec)
@@ -104,7 +104,3 @@ class CanLoop:
             gc.enable()
             gc.unfreeze()
         self.network.close()
-
-
-def parse_channel(spec: str) -> str:
-    return spec.partition(":")[2] or "can0"

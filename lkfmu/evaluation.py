@@ -129,6 +129,12 @@ def format_evaluation(evaluation: dict) -> str:
         f"p99 {timing['p99']:.3f} ms, max {timing['max']:.3f} ms",
         f"run                 {m['simulated_time']:.3f} s simulated in {m['wall_time']:.2f} s",
     ]
+    if "can" in evaluation:
+        bus = evaluation["can"]
+        rejected = {k: v for k, v in bus["rejected"].items() if v}
+        lines.append(f"CAN                 {bus['frames']} frames on {bus['bus']}, {bus['accepted']} commands "
+                     f"accepted, rejected {rejected or 'none'}, {bus['lost_frames']} lost, "
+                     f"{bus['fallbacks']} fallbacks, {bus['recoveries']} recoveries")
     return "\n".join(lines)
 
 

@@ -255,3 +255,24 @@ def test_the_fmu_runs_without_the_lkfmu_package_installed(fmus, tmp_path):
     assert "resources" in location and "/lkfmu/" in location
     delta, dt = map(float, values.split())
     assert -0.06 <= delta <= 0.06 and 0.0 < dt <= 0.04
+
+
+def test_run_options_step_stop_time_and_an_external_vehicle_fmu(fmus, tmp_path):
+    import csv
+
+    from harness.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "straight_3", "--out", str(out), "--fmu-dir", str(fmus["LaneKeepingController"].parent),
+                 "--can", "none", "--step", "0.0005", "--stop-time", "1.0", "--no-recording", "--quiet",
+                 "--vehicle-fmu", str(fmus["VehicleDynamics"])]) == 0
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["metrics"]["simulated_time"] == pytest.approx(1.0)
+    with open(out / "samples.csv") as handle:
+        samples = list(csv.DictReader(handle))
+    assert max(float(row["dt"]) for row in samples) <= 1.0 / 75 + 1e-12  # dt_max = t_end / N_d
+    with open(out / "timeseries.csv") as handle:
+        times = [float(row["time"]) for row in csv.DictReader(handle)]
+    assert max(b - a for a, b in zip(times, times[1:])) <= 0.0005 + 1e-12
+    assert main(["run", "straight_3", "--vehicle-fmu", str(tmp_path / "missing.fmu"),
+                 "--fmu-dir", str(fmus["LaneKeepingController"].parent), "--out", str(tmp_path / "x")]) == 2

@@ -68,7 +68,7 @@ def blueprint():
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(name="X-Y path", origin="world", time_ranges=trail,
-                                  contents="+ $origin/**\n- world/vehicle/footprint"),
+                                  contents=["+ $origin/**", "- /world/vehicle/footprint"]),
                 rrb.Spatial2DView(name="Vehicle", origin="world"),
                 rrb.TextLogView(name="Events", origin="events"),
                 row_shares=[3, 2, 1],

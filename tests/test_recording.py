@@ -68,6 +68,32 @@ def test_the_recording_holds_the_world_signals_events_and_texts(run):
     assert rrd["blueprints"], "the layout is stored in the file"
 
 
+def _blueprint_views(path: Path) -> dict:
+    """View name -> contents queries, from the blueprint stored in a recording."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    names, queries = {}, {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        table = chunk.to_record_batch()
+        view = str(chunk.entity_path).split("/")[2] if str(chunk.entity_path).startswith("/view/") else None
+        if "ViewBlueprint:display_name" in table.schema.names:
+            names[view] = table.column("ViewBlueprint:display_name").to_pylist()[0][0]
+        if "ViewContents:query" in table.schema.names:
+            queries[view] = table.column("ViewContents:query").to_pylist()[0]
+    return {names[view]: queries.get(view) for view in names}
+
+
+def test_the_stored_layout_pairs_the_papers_figures(run):
+    out, _ = run
+    views = _blueprint_views(out / "run.rrd")
+    assert {"X-Y path", "Vehicle", "Events", "Cost (eq. 25)", "Orientation error and deviation",
+            "Steering angle", "Braking ratio", "Front and rear slip angles", "Sample length dt",
+            "Speed and vmax", "Risk", "Scenario", "Evaluation"} <= set(views)
+    # the trail view shows the CoG history but not every past footprint
+    assert views["X-Y path"] == ["+ $origin/**", "- /world/vehicle/footprint"]
+
+
 def test_timelines_and_values_equal_the_csv_files(run):
     out, rrd = run
     steps, samples = read_csv(out / "timeseries.csv"), read_csv(out / "samples.csv")

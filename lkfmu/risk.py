@@ -3,7 +3,7 @@
 - time to lane crossing (TLC): first-order, the footprint's corner nearest a lane edge moving at
   the vehicle's lateral speed relative to the lane;
 - time to collision (TTC) with the nearest obstacle ahead: the footprint translating at the
-  current global velocity against each obstacle box (`geometry.time_to_contact`);
+  current global velocity against each obstacle box (`geometry.corner_contact_time`);
 - the smallest clearance to obstacle boxes and to the lane edges (negative: overlap/exceedance);
 - warnings: lane departure when TLC < tlc_warning or a corner is beyond a lane edge,
   collision when TTC < ttc_warning.
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lkfmu.geometry import box_distance, time_to_contact, vehicle_footprint
+from lkfmu.geometry import corner_contact_time, corner_distance, vehicle_footprint
 from lkfmu.params import VehicleParams
 from lkfmu.road import Road
 
@@ -31,21 +31,28 @@ class Risk:
 
 
 class RiskMonitor:
-    """Computes `Risk` for states on one road."""
+    """Computes `Risk` for successive states on one road (the closest point of the centre line
+    is searched from the previous state's; `reset` forgets it)."""
 
     def __init__(self, road: Road, vehicle: VehicleParams, tlc_warning: float, ttc_warning: float):
         self.road = road
         self.vehicle = vehicle
         self.tlc_warning = tlc_warning
         self.ttc_warning = ttc_warning
+        self._obstacle_corners = [obstacle.box.corners() for obstacle in road.obstacles]
+        self._u = None
+
+    def reset(self) -> None:
+        """Search the closest point afresh at the next state (after a jump in state)."""
+        self._u = None
 
     def assess(self, state) -> Risk:
         x, y, psi, vx, vy, _ = (float(v) for v in state)
         centre = self.road.centre
         half = self.road.lane_width / 2
-        u, cog_offset, heading = centre.project(x, y)
-        footprint = vehicle_footprint(x, y, psi, self.vehicle)
-        offsets = [centre.project(cx, cy, u)[1] for cx, cy in footprint.corners()]
+        self._u, cog_offset, heading = centre.project(x, y, self._u)
+        corners = vehicle_footprint(x, y, psi, self.vehicle).corners()
+        offsets = [centre.project(cx, cy, self._u)[1] for cx, cy in corners]
         lane_clearance = half - max(max(offsets), -min(offsets))
         velocity = np.array([vx * math.cos(psi) - vy * math.sin(psi),
                              vx * math.sin(psi) + vy * math.cos(psi)])
@@ -57,9 +64,9 @@ class RiskMonitor:
         else:
             tlc = math.inf
         clearance, ttc = math.inf, math.inf
-        for obstacle in self.road.obstacles:
-            clearance = min(clearance, box_distance(footprint, obstacle.box))
-            ttc = min(ttc, time_to_contact(footprint, velocity, obstacle.box))
+        for obstacle in self._obstacle_corners:
+            clearance = min(clearance, float(corner_distance(corners, obstacle)))
+            ttc = min(ttc, float(corner_contact_time(corners, velocity[0], velocity[1], obstacle)))
         return Risk(tlc=tlc, ttc=ttc, obstacle_clearance=clearance, lane_clearance=lane_clearance,
                     cog_offset=cog_offset,
                     lane_departure_warning=bool(tlc < self.tlc_warning or lane_clearance < 0),

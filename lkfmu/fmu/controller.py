@@ -132,5 +132,7 @@ class ControllerModel(FmuModel):
     def restore_dynamic_state(self, state: dict) -> None:
         self.inputs = dict(state["inputs"])
         self.outputs = dict(state["outputs"])
+        if self.risk is not None:
+            self.risk.reset()
         if self.controller is not None and state["warm_start"] is not None:
             self.controller.restore_warm_start(state["warm_start"])

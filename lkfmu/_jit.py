@@ -10,8 +10,6 @@ try:
 except ImportError:  # pragma: no cover - exercised only where numba is absent
     numba = None
 
-HAVE_NUMBA = numba is not None
-
 
 def kernel(function):
     """Compile `function` with numba in nopython mode when numba is available.

@@ -242,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = commands.add_parser("view", help="open a run's recording in the Rerun viewer")
     sub.add_argument("run_dir")
     sub.set_defaults(func=cmd_view)
+
+    from harness.sweep.command import add_commands as add_sweep_commands
+
+    add_sweep_commands(commands)  # sweep, sweep-plot
     return parser
 
 

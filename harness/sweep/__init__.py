@@ -1,0 +1,1 @@
+"""Scenario sweeps on Dask: SPECs (spec), running them (run), their results (results), maps (plot)."""

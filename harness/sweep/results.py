@@ -1,0 +1,202 @@
+"""A sweep's results: one row per case in `results.csv` and `results.parquet`, written as cases
+finish.
+
+`results.csv` is the journal: each row is appended and flushed as its case finishes, so a sweep
+that is stopped or crashes keeps every finished case (a crash mid-line leaves a partial last
+line, which `--resume` drops). `results.parquet` is rewritten from all rows into a temporary
+file and renamed over the old one (atomic on POSIX), at most every few seconds and when the
+sweep ends, so it is always a complete file, never more than those seconds behind the journal.
+Rows are keyed by case id: a case already written is never written again (Dask may run a task
+twice when a worker dies).
+"""
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from lkfmu.errors import LkfmuError
+
+CSV_NAME, PARQUET_NAME = "results.csv", "results.parquet"
+METADATA_KEY = b"lkfmu.sweep"
+
+# the figures of a row (after case_id and the varied fields), with their types
+FIGURES = {
+    "status": pa.string(),  # the run's status (completed, model_domain_error), or "error" when the case raised
+    "success": pa.bool_(),  # the evaluation's verdict (evaluation.json "success")
+    "vehicle_motion": pa.bool_(),  # the paper table's Vehicle Motion row
+    "rms_deviation": pa.float64(),  # m, RMS over time of the deviation from the ideal line
+    "max_deviation": pa.float64(),  # m
+    "final_deviation": pa.float64(),  # m
+    "max_lane_exceedance": pa.float64(),  # m, the footprint beyond the lane edge
+    "max_cog_offset": pa.float64(),  # m, the CoG from the centre line
+    "min_clearance": pa.float64(),  # m, to the obstacle boxes (null: no obstacle)
+    "front_slip_peak": pa.float64(),  # rad, largest |alpha_front|
+    "rear_slip_peak": pa.float64(),  # rad, largest |alpha_rear|
+    "final_speed": pa.float64(),  # m/s
+    "samples": pa.int64(),  # controller samples
+    "time_per_sample_ms": pa.float64(),  # controller time per sample, median
+    "time_per_sample_p99_ms": pa.float64(),
+    "wall_time": pa.float64(),  # s, the case on its worker: validation, run and evaluation
+    "error": pa.string(),  # what a case that raised raised
+}
+
+
+def row_from_evaluation(evaluation: dict) -> dict:
+    """A row's figures from a run's evaluation (`lkfmu.evaluation.evaluate`); the one place that
+    knows the evaluation's layout. `wall_time` and `error` are the runner's."""
+    metrics = evaluation["metrics"] or {}
+    table = {row["test"]: row for row in evaluation["paper_table"]}
+
+    def peak(test):
+        value = table[test]["value"]
+        return None if value is None else max(abs(v) for v in value)
+
+    timing = metrics.get("controller_time_ms") or {}
+    return {
+        "status": evaluation["status"], "success": evaluation["success"],
+        "vehicle_motion": table["Vehicle Motion"]["success"],
+        "rms_deviation": metrics.get("rms_lateral_deviation"),
+        "max_deviation": metrics.get("max_lateral_deviation"),
+        "final_deviation": metrics.get("final_lateral_deviation"),
+        "max_lane_exceedance": metrics.get("max_lane_exceedance"),
+        "max_cog_offset": metrics.get("max_cog_offset"),
+        "min_clearance": metrics.get("min_obstacle_clearance"),
+        "front_slip_peak": peak("Front Slip Angle"), "rear_slip_peak": peak("Rear Slip Angle"),
+        "final_speed": metrics.get("final_speed"), "samples": metrics.get("samples"),
+        "time_per_sample_ms": timing.get("median"), "time_per_sample_p99_ms": timing.get("p99"),
+    }
+
+
+def error_row(error: BaseException) -> dict:
+    """The figures of a case that raised: the error's text, the rest empty."""
+    return {**{name: None for name in FIGURES}, "status": "error", "success": False,
+            "error": f"{type(error).__name__}: {error}"}
+
+
+def _field_type(values) -> pa.DataType:
+    if all(isinstance(v, bool) for v in values):
+        return pa.bool_()
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return pa.int64()
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return pa.float64()
+    return pa.string()
+
+
+def results_schema(sweep) -> pa.Schema:
+    """case_id, the varied fields (by dotted path) and the figures; the sweep's name and fields in
+    the schema's metadata."""
+    fields = [pa.field("case_id", pa.string(), nullable=False)]
+    fields += [pa.field(path, _field_type([case.values[path] for case in sweep.cases])) for path in sweep.fields]
+    fields += [pa.field(name, kind) for name, kind in FIGURES.items()]
+    meta = {"name": sweep.name, "fields": list(sweep.fields), "design": sweep.design, "context": sweep.context}
+    return pa.schema(fields, metadata={METADATA_KEY: json.dumps(meta).encode()})
+
+
+def _cell(value):
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else value
+
+
+def _parse(kind: pa.DataType, text: str):
+    if text == "":
+        return None
+    if kind == pa.bool_():
+        return text == "true"
+    if kind == pa.int64():
+        return int(text)
+    if kind == pa.float64():
+        return float(text)
+    return text
+
+
+class ResultsWriter:
+    """Appends rows to results.csv as they come, keeps results.parquet complete; one row per case."""
+
+    def __init__(self, directory: Path, schema: pa.Schema, resume: bool, parquet_interval: float = 5.0):
+        self.directory = Path(directory)
+        self.schema = schema
+        self.columns = schema.names
+        self.parquet_interval = parquet_interval
+        self.rows = read_journal(self.directory / CSV_NAME, schema) if resume else []
+        self.written = {row["case_id"] for row in self.rows}
+        self._handle = open(self.directory / CSV_NAME, "a" if resume else "w", newline="")
+        self._csv = csv.writer(self._handle)
+        if not self.rows and self._handle.tell() == 0:
+            self._csv.writerow(self.columns)
+            self._handle.flush()
+        self.write_parquet()
+
+    def add(self, row: dict) -> bool:
+        """Write a case's row; False (and nothing written) if that case has a row already."""
+        if row["case_id"] in self.written:
+            return False
+        self.written.add(row["case_id"])
+        self.rows.append(row)
+        self._csv.writerow([_cell(row.get(name)) for name in self.columns])
+        self._handle.flush()
+        if time.monotonic() - self._parquet_at >= self.parquet_interval:
+            self.write_parquet()
+        return True
+
+    def write_parquet(self) -> None:
+        table = pa.Table.from_pylist(self.rows, schema=self.schema)
+        temporary = self.directory / (PARQUET_NAME + ".tmp")
+        pq.write_table(table, temporary)
+        os.replace(temporary, self.directory / PARQUET_NAME)
+        self._parquet_at = time.monotonic()
+
+    def close(self) -> None:
+        self._handle.close()
+        self.write_parquet()
+
+
+def read_journal(path: Path, schema: pa.Schema) -> list[dict]:
+    """The complete rows of a results.csv (a partial last line, from a crash, is cut off the file)."""
+    if not path.is_file():
+        return []
+    with open(path, "rb+") as handle:
+        content = handle.read()
+        complete = content.rfind(b"\n") + 1
+        if complete < len(content):
+            handle.truncate(complete)
+    lines = content[:complete].decode().splitlines(keepends=True)
+    reader = csv.reader(lines)
+    header = next(reader, None)
+    if header != schema.names:
+        raise LkfmuError(f"{path}: its columns {header} are not this sweep's {schema.names}: "
+                         f"resume only the sweep that wrote it")
+    rows, seen = [], set()
+    for cells in reader:
+        row = {field.name: _parse(field.type, cell) for field, cell in zip(schema, cells)}
+        if row["case_id"] not in seen:
+            seen.add(row["case_id"])
+            rows.append(row)
+    return rows
+
+
+def read_results(path) -> tuple[pa.Table, dict]:
+    """A sweep's results (its folder, results.parquet or results.csv) and the sweep's metadata."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / PARQUET_NAME
+    if not path.is_file():
+        raise LkfmuError(f"{path}: no such results file (give a sweep folder or its {PARQUET_NAME})")
+    if path.suffix == ".csv":
+        parquet = path.with_name(PARQUET_NAME)
+        schema = pq.read_schema(parquet)
+        table = pa.Table.from_pylist(read_journal(path, schema), schema=schema)
+    else:
+        table = pq.read_table(path)
+    metadata = table.schema.metadata or {}
+    if METADATA_KEY not in metadata:
+        raise LkfmuError(f"{path}: not a sweep's results (no {METADATA_KEY.decode()} metadata)")
+    return table, json.loads(metadata[METADATA_KEY])

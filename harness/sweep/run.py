@@ -1,0 +1,153 @@
+"""Running a sweep on Dask: every case a task, in-process on a worker (`run_closed_loop` and
+`evaluate`, as `lkfmu simulate` runs it), rows written by the client as cases finish.
+
+By default a `distributed.LocalCluster` of worker processes (one per core, one thread each,
+listening on 127.0.0.1) is started and stopped with the sweep; `scheduler` connects to an
+existing cluster instead (`dask scheduler` and `dask worker` processes, which must import this
+lkfmu and, for `keep_runs` or track files, share the file system). A worker that dies mid-case
+is noticed by the scheduler, which runs its cases again elsewhere (up to Dask's
+`distributed.scheduler.allowed-failures`, 3, after which the case records KilledWorker). A
+case that raises records its error and the sweep goes on.
+"""
+
+import copy
+import json
+import logging
+import os
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from lkfmu.errors import LkfmuError
+from harness.sweep.results import ResultsWriter, error_row, results_schema, row_from_evaluation
+
+SPEC_COPY, SWEEP_JSON, RUNS = "sweep.toml", "sweep.json", "runs"
+
+
+@dataclass(frozen=True)
+class SweepOptions:
+    scheduler: str | None = None  # tcp://HOST:PORT of an existing cluster; None: a LocalCluster
+    workers: int | None = None  # LocalCluster: its processes (default: one per core); else: wait for as many
+    resume: bool = False  # run only the cases without a row in the folder's results
+    keep_runs: bool = False  # a run directory per case under runs/CASE_ID
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class SweepSummary:
+    cases: int  # in the SPEC
+    skipped: int  # had a row already (resume)
+    done: int  # rows written by this run
+    failed: int  # of those, cases that raised
+    interrupted: bool
+
+
+def run_case(data: dict, base_dir: str, run_dir: str | None = None) -> dict:
+    """One case on a worker: validate, simulate and evaluate its scenario; its row's figures."""
+    from harness.rundir import RunFiles, write_geometry
+    from lkfmu.evaluation import evaluate, write_evaluation
+    from lkfmu.scenario import scenario_from_data
+    from lkfmu.simulation import run_closed_loop
+
+    started = time.perf_counter()
+    scenario = scenario_from_data(copy.deepcopy(data), "sweep case", Path(base_dir))
+    files = None
+    if run_dir is not None:
+        import tomli_w
+
+        files = RunFiles(Path(run_dir), tomli_w.dumps(data))
+        write_geometry(Path(run_dir) / "geometry.json", scenario)
+    result = run_closed_loop(scenario, sinks=[files] if files else [])
+    evaluation = evaluate(result)
+    if files is not None:
+        files.close()
+        write_evaluation(evaluation, Path(run_dir) / "evaluation.json")
+    return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
+
+
+def _prepare(sweep, directory: Path, resume: bool) -> None:
+    """The sweep folder with its SPEC and description; a resume must find the same sweep there."""
+    described = {"name": sweep.name, "spec": sweep.source, "scenario": str(sweep.scenario_path),
+                 "design": sweep.design, "fields": list(sweep.fields), "cases": len(sweep.cases),
+                 "context": sweep.context}
+    record = directory / SWEEP_JSON
+    if resume:
+        if not record.is_file():
+            raise LkfmuError(f"{directory}: nothing to resume (no {SWEEP_JSON})")
+        before = json.loads(record.read_text())
+        if before["context"] != sweep.context or before["fields"] != list(sweep.fields):
+            raise LkfmuError(f"{directory}: was swept with another base scenario, [fixed] overrides or "
+                             f"varied fields ({before['spec']}); resume with that SPEC or use a new --out")
+    elif (directory / SWEEP_JSON).exists():
+        raise LkfmuError(f"{directory}: holds a sweep already (use --resume, or a new --out)")
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / SPEC_COPY).write_text(sweep.text)
+    record.write_text(json.dumps(described, indent=2) + "\n")
+
+
+def _client(options: SweepOptions):
+    """A Dask client and the cluster it started (None for an existing one)."""
+    from distributed import Client, LocalCluster
+
+    if options.scheduler:
+        client = Client(options.scheduler, timeout="30s")
+        if options.workers:
+            client.wait_for_workers(options.workers, timeout=120)
+        return client, None
+    cluster = LocalCluster(n_workers=options.workers or os.cpu_count(), threads_per_worker=1,
+                           processes=True, host="127.0.0.1", scheduler_port=0, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
+    """Run every case of a validated sweep (the missing ones with `resume`) into `directory`."""
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    directory = Path(directory)
+    _prepare(sweep, directory, options.resume)
+    writer = ResultsWriter(directory, results_schema(sweep), options.resume)
+    todo = [case for case in sweep.cases if case.case_id not in writer.written]
+    skipped = len(sweep.cases) - len(todo)
+    done = failed = 0
+    interrupted = False
+    client = cluster = None
+    bar = tqdm(total=len(todo), unit="case", desc=sweep.name, file=sys.stderr, disable=not options.progress,
+               dynamic_ncols=True, postfix="failed 0")
+    try:
+        if todo:
+            client, cluster = _client(options)
+            token = uuid.uuid4().hex[:8]
+            base_dir = str(sweep.scenario_path.parent.resolve())
+            futures = {}
+            for case in todo:
+                run_dir = str((directory / RUNS / case.case_id).resolve()) if options.keep_runs else None
+                future = client.submit(run_case, case.data, base_dir, run_dir, pure=False,
+                                       key=f"lkfmu-case-{case.case_id}-{token}")
+                futures[future.key] = (future, case)
+            for future in as_completed([f for f, _ in futures.values()]):
+                case = futures[future.key][1]
+                if future.status == "finished":
+                    figures = future.result()
+                else:
+                    failed += 1
+                    figures = error_row(future.exception() if future.status == "error"
+                                        else LkfmuError(f"the task was {future.status}"))
+                if writer.add({"case_id": case.case_id, **case.values, **figures}):
+                    done += 1
+                future.release()
+                bar.update(1)
+                bar.set_postfix_str(f"failed {failed}")
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        writer.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    return SweepSummary(len(sweep.cases), skipped, done, failed, interrupted)

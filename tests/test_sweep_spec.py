@@ -11,6 +11,7 @@ from harness.cli import main
 from harness.sweep import run as sweep_run
 from harness.sweep.results import ResultsWriter, read_journal, results_schema
 from harness.sweep.spec import SpecError, case_id, load_spec, parse_spec, shipped_specs
+from lkfmu.errors import LkfmuError
 from lkfmu.scenario import SCHEMA, resolve_scenario_path
 
 TABLE4 = tomllib.loads(resolve_scenario_path("table4").read_text())
@@ -162,3 +163,33 @@ def test_writer_keeps_one_row_per_case_and_survives_a_torn_line(tmp_path):
     rows = read_journal(tmp_path / "results.csv", schema)
     assert [r["case_id"] for r in rows] == [first.case_id, second.case_id, third.case_id]
     assert rows[2]["status"] == "completed" and rows[0]["rms_deviation"] == 0.1 + 0.2
+
+
+def test_sweep_plot_draws_a_map_per_panel_value(tmp_path):
+    from PIL import Image
+
+    from harness.sweep.plot import plot_sweep, stability_grids
+    from harness.sweep.results import read_results
+
+    sweep = parse_spec(spec('[vary]\n"obstacles.1.epsilon" = [0.1, 0.3]\n"initial.vx" = [8.0, 10.0, 12.0]\n'
+                            '"controller.solver" = ["lm", "lbfgsb"]\n'), "s.toml")
+    writer = ResultsWriter(tmp_path, results_schema(sweep), resume=False)
+    written = {}
+    for k, case in enumerate(sweep.cases):
+        written[tuple(case.values.values())] = (k % 3 != 0, 0.1 * k)
+        writer.add(_row(sweep, case, success=k % 3 != 0, min_clearance=0.1 * k))
+    writer.close()
+    assert main(["sweep-plot", str(tmp_path)]) == 0
+    path = tmp_path / "map-obstacles.1.epsilon-initial.vx-by-controller.solver.png"
+    assert Image.open(path).size[0] > Image.open(path).size[1]  # two panels side by side
+    grids = stability_grids(read_results(tmp_path)[0].to_pylist(), "obstacles.1.epsilon", "initial.vx",
+                            "controller.solver")
+    assert list(grids) == ["lbfgsb", "lm"]
+    for solver, (x_labels, y_labels, success, clearance) in grids.items():
+        assert x_labels == ["0.1", "0.3"] and y_labels == ["8", "10", "12"]
+        for i, epsilon in enumerate([0.1, 0.3]):
+            for j, vx in enumerate([8.0, 10.0, 12.0]):
+                good, gap = written[(epsilon, vx, solver)]
+                assert success[j, i] == float(good) and clearance[j, i] == gap
+    with pytest.raises(LkfmuError, match="initial.vy is not a varied field of this sweep"):
+        plot_sweep(tmp_path, x="initial.vy")

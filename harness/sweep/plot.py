@@ -42,6 +42,20 @@ def _grids(x_index, y_index, success, clearance, nx, ny):
         return np.where(count > 0, ok / np.maximum(count, 1), np.nan), closest
 
 
+def stability_grids(rows: list[dict], x: str, y: str | None, panel: str | None) -> dict:
+    """Per panel label: (x labels, y labels, success fraction[y, x], least clearance[y, x])."""
+    x_labels, x_index = _levels([r[x] for r in rows])
+    y_labels, y_index = _levels([r[y] for r in rows]) if y else ([""], [0] * len(rows))
+    p_labels, p_index = _levels([r[panel] for r in rows]) if panel else ([""], [0] * len(rows))
+    grids = {}
+    for k, label in enumerate(p_labels):
+        mine = [i for i, p in enumerate(p_index) if p == k]
+        grids[label] = (x_labels, y_labels, *_grids(
+            [x_index[i] for i in mine], [y_index[i] for i in mine], [rows[i]["success"] for i in mine],
+            [rows[i]["min_clearance"] for i in mine], len(x_labels), len(y_labels)))
+    return grids
+
+
 def plot_sweep(results, x: str | None = None, y: str | None = None, panel: str | None = None) -> list[Path]:
     """Draw the map of a sweep folder (or its results.parquet) into `map-X-Y[-by-PANEL].png` there."""
     import matplotlib
@@ -63,22 +77,16 @@ def plot_sweep(results, x: str | None = None, y: str | None = None, panel: str |
     if table.num_rows == 0:
         raise LkfmuError(f"{results}: no results yet")
     rows = table.to_pylist()
-    x_labels, x_index = _levels([r[x] for r in rows])
-    y_labels, y_index = _levels([r[y] for r in rows]) if y else ([""], [0] * len(rows))
-    p_labels, p_index = _levels([r[panel] for r in rows]) if panel else ([""], [0] * len(rows))
-    n = len(p_labels)
+    grids = stability_grids(rows, x, y, panel)
+    n = len(grids)
     figure, axes = plt.subplots(2, n, figsize=(1.2 + 3.6 * n, 6.4), squeeze=False, constrained_layout=True)
     clearances = [r["min_clearance"] for r in rows if r["min_clearance"] is not None]
-    top = max(clearances) if clearances else 1.0
-    for k, label in enumerate(p_labels):
-        mine = [i for i, p in enumerate(p_index) if p == k]
-        success, clearance = _grids([x_index[i] for i in mine], [y_index[i] for i in mine],
-                                    [rows[i]["success"] for i in mine], [rows[i]["min_clearance"] for i in mine],
-                                    len(x_labels), len(y_labels))
-        for row, (grid, cmap, vmax, name) in enumerate(
-                [(success, "RdYlGn", 1.0, "success"), (clearance, "viridis", top, "clearance [m]")]):
+    low, top = (min(min(clearances), 0.0), max(clearances)) if clearances else (0.0, 1.0)  # < 0: in the box
+    for k, (label, (x_labels, y_labels, success, clearance)) in enumerate(grids.items()):
+        for row, (grid, cmap, vmin, vmax, name) in enumerate(
+                [(success, "RdYlGn", 0.0, 1.0, "success"), (clearance, "viridis", low, top, "clearance [m]")]):
             ax = axes[row, k]
-            image = ax.imshow(grid, origin="lower", aspect="auto", cmap=cmap, vmin=0.0, vmax=vmax,
+            image = ax.imshow(grid, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax,
                               interpolation="nearest")
             ax.set_xticks(range(len(x_labels)), x_labels, rotation=45 if len(x_labels) > 6 else 0)
             ax.set_yticks(range(len(y_labels)), y_labels)
@@ -90,7 +98,7 @@ def plot_sweep(results, x: str | None = None, y: str | None = None, panel: str |
                 for (j, i), value in np.ndenumerate(grid):
                     if not math.isnan(value):
                         ax.text(i, j, f"{value:.2f}", ha="center", va="center", fontsize=7,
-                                color="black" if row == 0 or value > 0.5 * vmax else "white")
+                                color="black" if row == 0 or value > 0.5 * (vmin + vmax) else "white")
             if k == n - 1:
                 figure.colorbar(image, ax=ax, shrink=0.9)
     figure.suptitle(f"sweep {meta['name']}: {table.num_rows} cases", fontsize=11)

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lkfmu.errors import LkfmuError
-from harness.sweep.results import ResultsWriter, error_row, results_schema, row_from_evaluation
+from harness.sweep.results import (CSV_NAME, ResultsWriter, error_row, read_journal, results_schema,
+                                   row_from_evaluation)
 
 SPEC_COPY, SWEEP_JSON, RUNS = "sweep.toml", "sweep.json", "runs"
 
@@ -67,11 +68,8 @@ def run_case(data: dict, base_dir: str, run_dir: str | None = None) -> dict:
     return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
 
 
-def _prepare(sweep, directory: Path, resume: bool) -> None:
-    """The sweep folder with its SPEC and description; a resume must find the same sweep there."""
-    described = {"name": sweep.name, "spec": sweep.source, "scenario": str(sweep.scenario_path),
-                 "design": sweep.design, "fields": list(sweep.fields), "cases": len(sweep.cases),
-                 "context": sweep.context}
+def _check_folder(sweep, directory: Path, resume: bool) -> None:
+    """A new sweep needs a folder without one; a resume must find the same sweep there."""
     record = directory / SWEEP_JSON
     if resume:
         if not record.is_file():
@@ -80,11 +78,18 @@ def _prepare(sweep, directory: Path, resume: bool) -> None:
         if before["context"] != sweep.context or before["fields"] != list(sweep.fields):
             raise LkfmuError(f"{directory}: was swept with another base scenario, [fixed] overrides or "
                              f"varied fields ({before['spec']}); resume with that SPEC or use a new --out")
-    elif (directory / SWEEP_JSON).exists():
+    elif record.exists():
         raise LkfmuError(f"{directory}: holds a sweep already (use --resume, or a new --out)")
+
+
+def _describe_folder(sweep, directory: Path) -> None:
+    """The sweep folder with a copy of the SPEC and what the sweep is (sweep.json)."""
+    described = {"name": sweep.name, "spec": sweep.source, "scenario": str(sweep.scenario_path),
+                 "design": sweep.design, "fields": list(sweep.fields), "cases": len(sweep.cases),
+                 "context": sweep.context}
     directory.mkdir(parents=True, exist_ok=True)
     (directory / SPEC_COPY).write_text(sweep.text)
-    record.write_text(json.dumps(described, indent=2) + "\n")
+    (directory / SWEEP_JSON).write_text(json.dumps(described, indent=2) + "\n")
 
 
 def _client(options: SweepOptions):
@@ -92,9 +97,17 @@ def _client(options: SweepOptions):
     from distributed import Client, LocalCluster
 
     if options.scheduler:
-        client = Client(options.scheduler, timeout="30s")
+        try:
+            client = Client(options.scheduler, timeout="30s")
+        except (OSError, TimeoutError, ValueError) as error:
+            raise LkfmuError(f"--scheduler {options.scheduler}: cannot connect: {error}") from error
         if options.workers:
-            client.wait_for_workers(options.workers, timeout=120)
+            try:
+                client.wait_for_workers(options.workers, timeout=120)
+            except TimeoutError as error:
+                client.close()
+                raise LkfmuError(f"--scheduler {options.scheduler}: fewer than {options.workers} workers "
+                                 f"after 120 s") from error
         return client, None
     cluster = LocalCluster(n_workers=options.workers or os.cpu_count(), threads_per_worker=1,
                            processes=True, host="127.0.0.1", scheduler_port=0, dashboard_address=None,
@@ -102,52 +115,61 @@ def _client(options: SweepOptions):
     return Client(cluster), cluster
 
 
-def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
-    """Run every case of a validated sweep (the missing ones with `resume`) into `directory`."""
+def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, options: SweepOptions) -> tuple:
+    """Submit the cases and write each row as its case finishes; (rows written, cases that raised)."""
     from distributed import as_completed
     from tqdm import tqdm
 
+    token = uuid.uuid4().hex[:8]
+    base_dir = str(sweep.scenario_path.parent.resolve())
+    cases, submitted = {}, []
+    for case in todo:
+        run_dir = str((directory / RUNS / case.case_id).resolve()) if options.keep_runs else None
+        submitted.append(client.submit(run_case, case.data, base_dir, run_dir, pure=False,
+                                       key=f"lkfmu-case-{case.case_id}-{token}"))
+        cases[submitted[-1].key] = case
+    done = failed = 0
+    with tqdm(total=len(todo), unit="case", desc=sweep.name, file=sys.stderr, disable=not options.progress,
+              dynamic_ncols=True, postfix="failed 0") as bar:
+        for future in as_completed(submitted):
+            case = cases[future.key]
+            if future.status == "finished":
+                figures = future.result()
+            else:
+                failed += 1
+                figures = error_row(future.exception() if future.status == "error"
+                                    else LkfmuError(f"the task was {future.status}"))
+            done += writer.add({"case_id": case.case_id, **case.values, **figures})
+            future.release()
+            bar.update(1)
+            bar.set_postfix_str(f"failed {failed}")
+    return done, failed
+
+
+def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
+    """Run every case of a validated sweep (the missing ones with `resume`) into `directory`."""
     directory = Path(directory)
-    _prepare(sweep, directory, options.resume)
-    writer = ResultsWriter(directory, results_schema(sweep), options.resume)
-    todo = [case for case in sweep.cases if case.case_id not in writer.written]
-    skipped = len(sweep.cases) - len(todo)
+    _check_folder(sweep, directory, options.resume)
+    schema = results_schema(sweep)
+    finished = {row["case_id"] for row in read_journal(directory / CSV_NAME, schema)} if options.resume else set()
+    todo = [case for case in sweep.cases if case.case_id not in finished]
+    client = cluster = writer = None
     done = failed = 0
     interrupted = False
-    client = cluster = None
-    bar = tqdm(total=len(todo), unit="case", desc=sweep.name, file=sys.stderr, disable=not options.progress,
-               dynamic_ncols=True, postfix="failed 0")
     try:
-        if todo:
+        if todo:  # connected before anything is written: an unreachable scheduler leaves no folder
             client, cluster = _client(options)
-            token = uuid.uuid4().hex[:8]
-            base_dir = str(sweep.scenario_path.parent.resolve())
-            futures = {}
-            for case in todo:
-                run_dir = str((directory / RUNS / case.case_id).resolve()) if options.keep_runs else None
-                future = client.submit(run_case, case.data, base_dir, run_dir, pure=False,
-                                       key=f"lkfmu-case-{case.case_id}-{token}")
-                futures[future.key] = (future, case)
-            for future in as_completed([f for f, _ in futures.values()]):
-                case = futures[future.key][1]
-                if future.status == "finished":
-                    figures = future.result()
-                else:
-                    failed += 1
-                    figures = error_row(future.exception() if future.status == "error"
-                                        else LkfmuError(f"the task was {future.status}"))
-                if writer.add({"case_id": case.case_id, **case.values, **figures}):
-                    done += 1
-                future.release()
-                bar.update(1)
-                bar.set_postfix_str(f"failed {failed}")
+        _describe_folder(sweep, directory)
+        writer = ResultsWriter(directory, schema, options.resume)
+        if todo:
+            done, failed = _collect(client, sweep, todo, directory, writer, options)
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        bar.close()
-        writer.close()
+        if writer is not None:
+            writer.close()
         if client is not None:
             client.close()
         if cluster is not None:
             cluster.close()
-    return SweepSummary(len(sweep.cases), skipped, done, failed, interrupted)
+    return SweepSummary(len(sweep.cases), len(sweep.cases) - len(todo), done, failed, interrupted)

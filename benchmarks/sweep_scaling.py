@@ -1,0 +1,82 @@
+"""Sweep throughput on Dask: cases per second with 1 and 2 local workers, and the scheduling
+overhead per case against the case's own run time.
+
+Each case is Table 4 (t_end 2 s, about 0.3 s of work) at another initial speed and detour depth.
+Every cluster's workers run one case each before the timing starts, so that loading the
+compiled kernels (numba's cache, a few seconds per fresh process) is not counted. The sweep
+itself runs exactly as `lkfmu sweep --scheduler ADDRESS` does (run_sweep: submit, collect,
+write the CSV and Parquet rows).
+
+    python benchmarks/sweep_scaling.py [--cases 24] [--workers 1 2] [--t-end 2.0]
+
+Overhead per case = (elapsed x workers - the cases' own wall times) / cases: everything a
+worker-slot spends outside a case (scheduling, transfer, the client's writing, idle at the end).
+"""
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from harness.sweep.run import SweepOptions, run_case, run_sweep
+from harness.sweep.spec import parse_spec
+from harness.sweep.results import read_results
+
+
+def sweep_text(cases: int, t_end: float) -> str:
+    speeds = [round(7.0 + 6.0 * k / max(cases // 2 - 1, 1), 4) for k in range(cases // 2)]
+    return (f'name = "bench"\nscenario = "table4"\n[fixed]\n"simulation.t_end" = {t_end}\n'
+            f'[vary]\n"initial.vx" = {speeds}\n"obstacles.1.epsilon" = [0.1, 0.3]\n')
+
+
+def timed_sweep(sweep, workers: int, folder: Path) -> dict:
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        warm = sweep.cases[0]
+        client.run(run_case, warm.data, str(sweep.scenario_path.parent))  # load the kernels everywhere
+        started = time.perf_counter()
+        run_sweep(sweep, folder, SweepOptions(scheduler=cluster.scheduler_address, progress=False))
+        elapsed = time.perf_counter() - started
+    rows = read_results(folder)[0].to_pylist()
+    assert len(rows) == len(sweep.cases) and all(r["status"] == "completed" for r in rows)
+    own = [r["wall_time"] for r in rows]
+    overhead = (elapsed * workers - sum(own)) / len(rows)
+    return {"workers": workers, "elapsed": elapsed, "rate": len(rows) / elapsed,
+            "case": statistics.mean(own), "overhead": overhead}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, default=24)
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--t-end", type=float, default=2.0)
+    args = parser.parse_args()
+    sweep = parse_spec(sweep_text(args.cases, args.t_end), "<benchmark>")
+    base = str(sweep.scenario_path.parent)
+    run_case(sweep.cases[0].data, base)
+    started = time.perf_counter()
+    for case in sweep.cases:
+        run_case(case.data, base)
+    serial = time.perf_counter() - started
+    print(f"{len(sweep.cases)} cases of Table 4, t_end {args.t_end} s")
+    print(f"in-process, one after another: {len(sweep.cases) / serial:.2f} cases/s "
+          f"({serial / len(sweep.cases) * 1e3:.0f} ms per case)")
+    print(f"{'workers':>7} {'elapsed s':>9} {'cases/s':>8} {'speed-up':>8} {'case ms':>8} "
+          f"{'overhead ms':>11} {'overhead %':>10}")
+    first = None
+    with tempfile.TemporaryDirectory() as folder:
+        for workers in args.workers:
+            result = timed_sweep(sweep, workers, Path(folder) / f"w{workers}")
+            first = first or result
+            print(f"{workers:>7} {result['elapsed']:>9.2f} {result['rate']:>8.2f} "
+                  f"{result['rate'] / first['rate']:>8.2f} {result['case'] * 1e3:>8.0f} "
+                  f"{result['overhead'] * 1e3:>11.1f} {100 * result['overhead'] / result['case']:>10.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -146,10 +146,8 @@ class DaskCluster:
                 stdout=subprocess.DEVNULL, stderr=open(folder / f"worker-{k}.log", "w")))
 
     def stop(self):
-        for process in reversed(self.processes):
-            if process.poll() is None:
-                process.terminate()
-        for process in self.processes:
+        for process in reversed(self.processes):  # the workers first, while their scheduler listens
+            process.terminate()
             try:
                 process.wait(timeout=10)
             except subprocess.TimeoutExpired:

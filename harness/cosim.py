@@ -18,7 +18,7 @@ from fmpy.fmi1 import FMICallException
 from harness.can.loop import CanLoop, CanOptions
 from harness.can.network import CanError
 from harness.fmu_unit import FmuUnit, HarnessError
-from lkfmu.controller import STATUS_NAMES, Decision
+from lkfmu.control import STATUS_NAMES, Decision
 from lkfmu.scenario import Scenario, scenario_from_data
 from lkfmu.simulation import COMPLETED, END_TOLERANCE, INTERRUPTED, RunResult
 from lkfmu.trace import Trace

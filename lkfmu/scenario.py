@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from lkfmu.controller import SOLVERS, ControllerConfig
+from lkfmu.control import CONTROLLER_KINDS
+from lkfmu.control.paper import SOLVERS, ControllerConfig
 from lkfmu.cost import cost_params
 from lkfmu.errors import LkfmuError, ScenarioError
 from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
@@ -109,6 +110,8 @@ SCHEMA = {
         "r": _number(-10, 10, default=0.0, doc="initial yaw rate [rad/s]"),
     },
     "controller": {
+        "kind": Field(str, default="paper", choices=tuple(CONTROLLER_KINDS),
+                      doc="which controller: paper (Algorithm 1)"),
         "n_divisions": Field(int, 1, 1_000_000, doc="N_d: dt_max = t_end / N_d (Algorithm 1) [-]"),
         "vmax": _number(0.01, 100, doc="target speed vmax [m/s]"),
         "weights": _pair(0, 1e6, None, "penalty weight [-] (eq. 25)", ("p1", "p2", "p3", "p4")),
@@ -150,7 +153,8 @@ class Scenario:
     vehicle: VehicleParams
     road: Road
     initial_state: np.ndarray
-    controller: ControllerConfig
+    kind: str  # the controller kind (lkfmu.control.CONTROLLER_KINDS)
+    controller: ControllerConfig  # Algorithm 1's settings; bounds and cost shared by all kinds
     t_end: float
     step: float
     slip_limit: float
@@ -289,7 +293,7 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
     return Scenario(
         name=data["name"], description=data["description"], source=where, vehicle=vehicle,
         road=road, initial_state=np.array([init[k] for k in ("x", "y", "psi", "vx", "vy", "r")]),
-        controller=controller, t_end=sim["t_end"], step=sim["step"],
+        kind=ctl["kind"], controller=controller, t_end=sim["t_end"], step=sim["step"],
         slip_limit=data["evaluation"]["slip_limit"], paper_success=data["evaluation"]["paper_success"],
         tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data)
 

@@ -8,7 +8,7 @@ step; one trace row per substep. The co-simulation harness steps its FMUs to the
 import time as clock
 from dataclasses import dataclass, field
 
-from lkfmu.controller import LaneKeepingController
+from lkfmu.control import make_controller
 from lkfmu.errors import ModelDomainError
 from lkfmu.scenario import Scenario
 from lkfmu.trace import Trace
@@ -36,7 +36,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     """
     started = clock.perf_counter()
     trace = Trace(scenario, sinks)
-    controller = LaneKeepingController(scenario.controller, scenario.road.ideal_line)
+    controller = make_controller(scenario)
     state = scenario.initial_state.copy()
     t, sample = 0.0, 0
     status, message = COMPLETED, f"simulated {scenario.t_end} s"

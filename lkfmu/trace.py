@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from lkfmu.controller import Decision
+from lkfmu.control import Decision
 from lkfmu.risk import RiskMonitor
 from lkfmu.scenario import Scenario
 from lkfmu.vehicle import PSI, VX, VY, X, Y, slip_angles

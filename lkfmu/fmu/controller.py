@@ -13,7 +13,7 @@ the paper's sample lengths exactly; a fixed-step master realises them to its ste
 
 import numpy as np
 
-from lkfmu.controller import STATUS_NAMES, LaneKeepingController
+from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
 from lkfmu.fmu.model import FmuModel, Variable, finite_or_large
 from lkfmu.risk import RiskMonitor
@@ -77,7 +77,7 @@ class ControllerModel(FmuModel):
         return inputs + outputs
 
     def start(self) -> None:
-        self.controller = LaneKeepingController(self.scenario.controller, self.scenario.road.ideal_line)
+        self.controller = make_controller(self.scenario)
         s = self.scenario
         self.risk = RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning)
         self.outputs["next_sample_time"] = self.time

@@ -21,15 +21,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from lkfmu._jit import kernel
+from lkfmu.control.base import (CONVERGED, MAX_ITERATIONS, NO_FEASIBLE_POINT, STALLED, STATUS_NAMES,
+                                Decision)
 from lkfmu.cost import N_RESIDUALS, CostParams, residuals, split_components
 from lkfmu.params import VehicleParams
 from lkfmu.road import CentreLine
 from lkfmu.vehicle import OK, R, VX, VY, X, Y, check_domain, rk4_hold, slip_angles
 
 SOLVERS = ("lm", "lbfgsb")
-
-CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT = range(4)
-STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point")
 
 _FD_STEP = 1e-6  # forward-difference step in the scaled variables
 _INFEASIBLE_COST = 1e6  # stands in for C where the prediction leaves the model's domain
@@ -81,23 +80,6 @@ class ControllerConfig:
     def predict_substeps(self) -> int:
         """RK4 steps per prediction, fixed so that C is smooth in dt."""
         return max(1, math.ceil(self.dt_max / self.predict_step - 1e-9))
-
-
-@dataclass(frozen=True)
-class Decision:
-    """One sample of Algorithm 1: the command, its predicted outcome and the solver's figures."""
-
-    delta: float
-    beta: float
-    dt: float
-    cost: dict[str, float]  # components of eq. 25 and "total", at t_s + dt
-    alpha_front: float  # predicted slip angles at t_s + dt [rad]
-    alpha_rear: float
-    predicted_state: np.ndarray
-    iterations: int
-    evaluations: int
-    status: str
-    wall_time: float  # s
 
 
 @kernel
@@ -231,6 +213,10 @@ def solve_lm(x0, z0, lo, span, line, u0, vp, cp, n_sub, max_iterations, toleranc
 
 class LaneKeepingController:
     """Algorithm 1 on a road's ideal line; call `step(state)` at each sample instant."""
+
+    @classmethod
+    def from_scenario(cls, scenario) -> "LaneKeepingController":
+        return cls(scenario.controller, scenario.road.ideal_line)
 
     def __init__(self, config: ControllerConfig, line: CentreLine):
         self.config = config

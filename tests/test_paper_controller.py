@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from lkfmu.controller import ControllerConfig, LaneKeepingController
+from lkfmu.control.paper import ControllerConfig, LaneKeepingController
 from lkfmu.cost import cost_components, cost_params
 from lkfmu.params import paper_parameters
 from lkfmu.road import parabolic_line, straight_line

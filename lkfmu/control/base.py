@@ -1,0 +1,54 @@
+"""What every controller shares: the decision it returns and the interface it implements.
+
+A controller is built from a validated scenario (`from_scenario`) and called once per sample
+with the measured state; it returns a `Decision`: the command to hold, how long to hold it,
+the predicted outcome and the solver's figures. The simulation, the FMU and the bus nodes see
+controllers only through this interface.
+"""
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT = range(4)
+STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point")
+COST_COMPONENTS = ("position", "orientation", "speed", "slip")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One controller sample: the command, its predicted outcome and the solver's figures."""
+
+    delta: float  # steering angle to hold [rad]
+    beta: float  # braking ratio to hold [-]
+    dt: float  # how long to hold it [s]
+    cost: dict[str, float]  # COST_COMPONENTS and "total"
+    alpha_front: float  # predicted slip angles at the end of the sample [rad]
+    alpha_rear: float
+    predicted_state: np.ndarray  # predicted state at the end of the sample
+    iterations: int
+    evaluations: int
+    status: str  # one of STATUS_NAMES
+    wall_time: float  # s
+
+
+class Controller(Protocol):
+    """The interface of a controller kind (see `lkfmu.control.CONTROLLER_KINDS`)."""
+
+    @classmethod
+    def from_scenario(cls, scenario) -> "Controller":
+        """The controller a validated scenario describes."""
+
+    def step(self, state) -> Decision:
+        """Decide the next sample from the measured state (raises ModelDomainError outside
+        the model's domain)."""
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+
+    def warm_start(self) -> dict:
+        """The controller's memory as JSON-ready data (FMU state saving)."""
+
+    def restore_warm_start(self, memory: dict) -> None:
+        """Resume from `warm_start()`'s data."""

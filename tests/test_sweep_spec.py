@@ -12,7 +12,7 @@ from harness.sweep import run as sweep_run
 from harness.sweep.results import ResultsWriter, read_journal, results_schema
 from harness.sweep.spec import SpecError, case_id, load_spec, parse_spec, shipped_specs
 from lkfmu.errors import LkfmuError
-from lkfmu.scenario import SCHEMA, resolve_scenario_path
+from lkfmu.scenario import resolve_scenario_path
 
 TABLE4 = tomllib.loads(resolve_scenario_path("table4").read_text())
 
@@ -123,12 +123,15 @@ def test_shipped_specs_validate():
         assert case.data["controller"]["vmax"] == case.values["initial.vx"]
 
 
-def test_the_mpc_spec_validates_once_the_controller_has_a_kind():
-    if "kind" in SCHEMA["controller"]:
+def test_the_mpc_spec_validates_once_the_mpc_exists():
+    from lkfmu.control import CONTROLLER_KINDS
+
+    if "mpc" in CONTROLLER_KINDS:
         sweep = load_spec("paper_vs_mpc")
         assert {case.data["controller"]["kind"] for case in sweep.cases} == {"paper", "mpc"}
-    else:  # main has no controller.kind yet: the SPEC fails naming it
-        with pytest.raises(SpecError, match="controller.kind: no scenario field controller.kind"):
+        assert len(sweep.cases) == 5 * 5 * 2
+    else:  # no MPC yet: the SPEC fails before any run, naming the field and the value
+        with pytest.raises(SpecError, match=r"controller.kind = 'mpc'\): controller.kind: 'mpc' is not one of"):
             load_spec("paper_vs_mpc")
 
 

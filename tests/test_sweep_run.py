@@ -271,3 +271,31 @@ def test_apply_override_counts_obstacles_from_one():
     data["obstacles"].append(dict(data["obstacles"][0], name="second"))
     apply_override(data, "obstacles.2.epsilon", 0.3)
     assert data["obstacles"][1]["epsilon"] == 0.3 and data["obstacles"][0]["epsilon"] == 0.1
+
+
+def test_a_case_that_raises_records_its_error_and_the_sweep_goes_on(tmp_path):
+    import logging
+
+    from distributed import LocalCluster
+
+    from harness.sweep.run import SweepOptions, run_sweep
+    from harness.sweep.spec import parse_spec
+
+    for name in ("a.csv", "b.csv"):
+        (tmp_path / name).write_text("X,Y\n0,0\n30,0.5\n60,2\n90,4.5\n")
+    (tmp_path / "track.toml").write_text(
+        'name = "track"\n[road]\ntype = "track"\ntrack = "a.csv"\n[initial]\nvx = 5.0\n'
+        '[controller]\nn_divisions = 10\nvmax = 5.0\nweights = [0.75, 0.45, 0.1, 0.1]\n[simulation]\nt_end = 0.2\n')
+    sweep = parse_spec('name = "tracks"\nscenario = "track.toml"\n[vary]\n"road.track" = ["a.csv", "b.csv"]\n',
+                       str(tmp_path / "tracks.toml"), tmp_path)
+    (tmp_path / "b.csv").unlink()  # validated, then gone: as on a worker without the shared file system
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,  # in this process: inproc://
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+        summary = run_sweep(sweep, tmp_path / "out",
+                            SweepOptions(scheduler=cluster.scheduler_address, progress=False))
+    assert (summary.done, summary.failed, summary.interrupted) == (2, 1, False)
+    rows = {row["road.track"]: row for row in read_rows(tmp_path / "out")[1]}
+    assert rows["a.csv"]["status"] == "completed" and rows["a.csv"]["error"] is None
+    failed = rows["b.csv"]
+    assert failed["status"] == "error" and failed["success"] is False and failed["rms_deviation"] is None
+    assert failed["error"].startswith("ScenarioError: sweep case: cannot read track") and "b.csv" in failed["error"]

@@ -112,11 +112,20 @@ def _client(options: SweepOptions):
     cluster = LocalCluster(n_workers=options.workers or os.cpu_count(), threads_per_worker=1,
                            processes=True, host="127.0.0.1", scheduler_port=0, dashboard_address=None,
                            silence_logs=logging.ERROR)
-    return Client(cluster), cluster
+    client = Client(cluster)
+    client.run(_ignore_ctrl_c)
+    return client, cluster
 
 
-def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, options: SweepOptions) -> tuple:
-    """Submit the cases and write each row as its case finishes; (rows written, cases that raised)."""
+def _ignore_ctrl_c() -> None:
+    """In a local worker: Ctrl-C in the terminal reaches the workers too; the sweep stops them."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, options: SweepOptions) -> None:
+    """Submit the cases and write each row as its case finishes."""
     from distributed import as_completed
     from tqdm import tqdm
 
@@ -128,7 +137,7 @@ def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, option
         submitted.append(client.submit(run_case, case.data, base_dir, run_dir, pure=False,
                                        key=f"lkfmu-case-{case.case_id}-{token}"))
         cases[submitted[-1].key] = case
-    done = failed = 0
+    failed = 0
     with tqdm(total=len(todo), unit="case", desc=sweep.name, file=sys.stderr, disable=not options.progress,
               dynamic_ncols=True, postfix="failed 0") as bar:
         for future in as_completed(submitted):
@@ -139,11 +148,10 @@ def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, option
                 failed += 1
                 figures = error_row(future.exception() if future.status == "error"
                                     else LkfmuError(f"the task was {future.status}"))
-            done += writer.add({"case_id": case.case_id, **case.values, **figures})
+            writer.add({"case_id": case.case_id, **case.values, **figures})
             future.release()
             bar.update(1)
             bar.set_postfix_str(f"failed {failed}")
-    return done, failed
 
 
 def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
@@ -154,7 +162,6 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
     finished = {row["case_id"] for row in read_journal(directory / CSV_NAME, schema)} if options.resume else set()
     todo = [case for case in sweep.cases if case.case_id not in finished]
     client = cluster = writer = None
-    done = failed = 0
     interrupted = False
     try:
         if todo:  # connected before anything is written: an unreachable scheduler leaves no folder
@@ -162,7 +169,7 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
         _describe_folder(sweep, directory)
         writer = ResultsWriter(directory, schema, options.resume)
         if todo:
-            done, failed = _collect(client, sweep, todo, directory, writer, options)
+            _collect(client, sweep, todo, directory, writer, options)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -172,4 +179,6 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
             client.close()
         if cluster is not None:
             cluster.close()
-    return SweepSummary(len(sweep.cases), len(sweep.cases) - len(todo), done, failed, interrupted)
+    new = writer.rows[len(finished):] if writer is not None else []
+    return SweepSummary(len(sweep.cases), len(sweep.cases) - len(todo), len(new),
+                        sum(row["status"] == "error" for row in new), interrupted)

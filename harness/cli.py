@@ -50,25 +50,33 @@ def cmd_scenarios(args) -> int:
     return 0
 
 
-def _execute(scenario, directory: Path, args, start) -> int:
-    """Run `start(sinks, progress)` with the run directory's sinks; finish the files whatever
-    happens, so that an interrupted run leaves readable ones."""
+def _execute(scenario, args, start) -> int:
+    """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
+    whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
+    (an LkfmuError) removes the directory again."""
+    import shutil
+
     from harness.recording import RerunRecorder
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED
 
+    directory, created = _run_directory(args, scenario)
     text = _scenario_text(scenario)
-    files = RunFiles(directory, text)
-    write_geometry(directory / "geometry.json", scenario)
-    recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text)
-    sinks = [files] + ([recorder] if recorder else [])
+    sinks = []
     progress, close_progress = _progress(not args.quiet)
     try:
+        files = RunFiles(directory, text)
+        sinks.append(files)
+        write_geometry(directory / "geometry.json", scenario)
+        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text)
+        sinks += [recorder] if recorder else []
         result = start(sinks, progress)
-    except BaseException:
+    except BaseException as error:
         for sink in sinks:
             sink.close()
+        if isinstance(error, LkfmuError) and created:
+            shutil.rmtree(directory, ignore_errors=True)
         raise
     finally:
         close_progress()
@@ -92,10 +100,16 @@ def _execute(scenario, directory: Path, args, start) -> int:
     return 0 if result.status == COMPLETED else 1
 
 
-def _run_directory(args, scenario) -> Path:
+def _run_directory(args, scenario) -> tuple[Path, bool]:
+    """The run directory (made here) and whether it is new (else --out named an existing one)."""
     from harness.rundir import new_run_directory
 
-    return Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+    if not args.out:
+        return new_run_directory(DEFAULT_ROOT, scenario.name), True
+    directory = Path(args.out)
+    created = not directory.exists()
+    directory.mkdir(parents=True, exist_ok=True)
+    return directory, created
 
 
 def cmd_simulate(args) -> int:
@@ -103,7 +117,7 @@ def cmd_simulate(args) -> int:
     from lkfmu.simulation import run_closed_loop
 
     scenario = resolve_scenario(args.scenario)
-    return _execute(scenario, _run_directory(args, scenario), args,
+    return _execute(scenario, args,
                     lambda sinks, progress: run_closed_loop(scenario, sinks=sinks, progress=progress))
 
 
@@ -137,27 +151,35 @@ def _actuator_limits(text: str):
 
 
 def cmd_run(args) -> int:
+    from harness.can.codec import FrameCodec
+    from harness.can.faults import parse_fault
     from harness.can.loop import CanOptions
-    from harness.cosim import CosimOptions, cosimulate
+    from harness.cosim import CosimOptions, cosimulate, with_overrides
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
     if args.can == "none" and (args.fault or args.state_over_can or args.realtime):
         raise LkfmuError("--fault, --state-over-can and --realtime need a bus (not --can none)")
+    codec = FrameCodec() if args.fault else None
+    for text in args.fault:  # every input checked before the run directory exists
+        parse_fault(text, codec)
+    with_overrides(scenario, args.step, args.stop_time)
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
-    directory = _run_directory(args, scenario)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
         limits=args.actuator or _actuator_limits(""), realtime=args.realtime)
-    options = CosimOptions(
-        controller_fmu=fmus["LaneKeepingController"],
-        vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
-        cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time, can=can,
-        log_directory=directory)
-    return _execute(scenario, directory, args,
-                    lambda sinks, progress: cosimulate(scenario, options, sinks=sinks, progress=progress))
+
+    def start(sinks, progress):
+        options = CosimOptions(
+            controller_fmu=fmus["LaneKeepingController"],
+            vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
+            cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time, can=can,
+            log_directory=sinks[0].directory)
+        return cosimulate(scenario, options, sinks=sinks, progress=progress)
+
+    return _execute(scenario, args, start)
 
 
 def cmd_plot(args) -> int:

@@ -11,14 +11,19 @@ Rows are flushed after every controller sample, so a run cut short leaves readab
 
 import csv
 import math
+import re
 from datetime import datetime
 from pathlib import Path
 
+from lkfmu.errors import LkfmuError
+from lkfmu.scenario import NAME_PATTERN
 from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
 
 
 def new_run_directory(root: Path, name: str) -> Path:
-    """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`."""
+    """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`; NAME must be a plain name (no path)."""
+    if not re.fullmatch(NAME_PATTERN[0], name):
+        raise LkfmuError(f"run name {name[:64]!r}: expected {NAME_PATTERN[1]}")
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     for k in range(1000):
         path = root / (f"{name}-{stamp}" + (f"-{k}" if k else ""))

@@ -33,6 +33,9 @@ STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point")
 
 _FD_STEP = 1e-6  # forward-difference step in the scaled variables
 _INFEASIBLE_COST = 1e6  # stands in for C where the prediction leaves the model's domain
+# The cost a decision reports when no point is feasible (no residuals exist): the stand-in total.
+INFEASIBLE_COMPONENTS = {"position": 0.0, "orientation": 0.0, "speed": 0.0, "slip": 0.0,
+                         "total": _INFEASIBLE_COST}
 
 
 @dataclass(frozen=True)
@@ -90,7 +93,8 @@ class Decision:
     delta: float
     beta: float
     dt: float
-    cost: dict[str, float]  # components of eq. 25 and "total", at t_s + dt
+    cost: dict[str, float]  # components of eq. 25 and "total", at t_s + dt (no feasible point:
+    #                         INFEASIBLE_COMPONENTS)
     alpha_front: float  # predicted slip angles at t_s + dt [rad]
     alpha_rear: float
     predicted_state: np.ndarray
@@ -268,14 +272,15 @@ class LaneKeepingController:
             z, iterations, evaluations, status = self._solve_lbfgsb(args)
         end_state = np.empty(6)
         r = np.empty(N_RESIDUALS)
-        _evaluate(z, *args, end_state, r)
+        _, feasible = _evaluate(z, *args, end_state, r)
         wall_time = time.perf_counter() - started
         self._z, self._u = z, u
         delta, beta, dt = self._lo + z * self._span
         alpha_front, alpha_rear = slip_angles(end_state[VX], end_state[VY], end_state[R], delta,
                                               self.config.vehicle)
+        cost = split_components(r) if feasible else INFEASIBLE_COMPONENTS
         return Decision(delta=float(delta), beta=float(beta), dt=float(dt),
-                        cost=split_components(r), alpha_front=alpha_front, alpha_rear=alpha_rear,
+                        cost=dict(cost), alpha_front=alpha_front, alpha_rear=alpha_rear,
                         predicted_state=end_state, iterations=int(iterations),
                         evaluations=int(evaluations), status=STATUS_NAMES[status],
                         wall_time=wall_time)

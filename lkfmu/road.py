@@ -13,6 +13,7 @@ read as stations (chord length) along the track.
 
 import csv
 import math
+import reprlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -22,9 +23,14 @@ import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.errors import RoadError
+from lkfmu.files import read_text_file
 
 DEFAULT_LANE_WIDTH = 3.5  # m
 DEFAULT_ROAD_LENGTH = 100.0  # m (Table 2)
+MAX_ROAD_LENGTH = 1e5  # m: a road's or track's length (so that sampling it stays cheap)
+MAX_TRACK_BYTES = 8 << 20
+MAX_WAYPOINTS = 100_000
+MAX_COORDINATE = 1e5  # m: |X|, |Y| of a waypoint
 
 
 class LineArrays(NamedTuple):
@@ -192,12 +198,10 @@ def waypoint_line(points) -> CentreLine:
 
 
 def read_track_csv(path) -> np.ndarray:
-    """Waypoints from a CSV of X,Y rows (an optional header line is skipped)."""
+    """Waypoints from a CSV of X,Y rows (an optional header line is skipped); each error names
+    the file and row: not UTF-8, more than MAX_WAYPOINTS rows, a value beyond MAX_COORDINATE."""
     path = Path(path)
-    try:
-        rows = list(csv.reader(path.read_text().splitlines()))
-    except OSError as error:
-        raise RoadError(f"cannot read track {path}: {error.strerror}") from error
+    rows = csv.reader(read_text_file(path, MAX_TRACK_BYTES, RoadError).splitlines())
     points = []
     for number, row in enumerate(rows, start=1):
         if not row or all(not cell.strip() for cell in row):
@@ -207,8 +211,13 @@ def read_track_csv(path) -> np.ndarray:
         except ValueError:
             if number == 1:
                 continue  # header
-            raise RoadError(f"{path}:{number}: expected two numbers X,Y, got {row}") from None
+            raise RoadError(f"{path}:{number}: expected two numbers X,Y, got {reprlib.repr(row)}") from None
+        if not (abs(x) <= MAX_COORDINATE and abs(y) <= MAX_COORDINATE):
+            raise RoadError(f"{path}:{number}: X, Y must be in [-{MAX_COORDINATE:.0f}, "
+                            f"{MAX_COORDINATE:.0f}] m, got {reprlib.repr(row)}")
         points.append((x, y))
+        if len(points) > MAX_WAYPOINTS:
+            raise RoadError(f"{path}:{number}: at most {MAX_WAYPOINTS} waypoints")
     return np.array(points).reshape(-1, 2)
 
 

@@ -7,6 +7,8 @@ the reference for the format.
 """
 
 import math
+import re
+import reprlib
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -17,13 +19,32 @@ import numpy as np
 
 from lkfmu.controller import SOLVERS, ControllerConfig
 from lkfmu.cost import cost_params
-from lkfmu.errors import LkfmuError, ScenarioError
+from lkfmu.errors import LkfmuError, RoadError, ScenarioError
 from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
-from lkfmu.road import (OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line, parabolic_line,
-                        read_track_csv, straight_line, waypoint_line)
+from lkfmu.files import read_text_file
+from lkfmu.road import (MAX_ROAD_LENGTH, OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line,
+                        parabolic_line, read_track_csv, straight_line, waypoint_line)
 
 INF = math.inf
 OPTIONAL = object()  # default of a field that is simply left out when absent
+NAME_PATTERN = (r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}",  # a scenario name: also its run folder's
+                "letters, digits, '_', '.' and '-', at most 64 characters, not starting with '.' or '-'")
+MAX_FILE_BYTES = 1 << 20  # a scenario file; tracks: lkfmu.road.MAX_TRACK_BYTES
+MAX_OBSTACLES = 64
+# Bounds on a run's work, so that its cost is bounded (checked in `_check_work`):
+MIN_DT_MAX = 1e-3  # s: the longest sample t_end / n_divisions may not be shorter
+MAX_SAMPLES = 1_000_000  # samples at the shortest dt: n_divisions / dt_min_fraction
+MAX_PLANT_STEPS = 10_000_000  # t_end / simulation.step
+MAX_PREDICT_SUBSTEPS = 1000  # RK4 steps per prediction: dt_max / predict_step
+
+_ECHO = reprlib.Repr()
+_ECHO.maxlevel, _ECHO.maxlist, _ECHO.maxdict, _ECHO.maxstring, _ECHO.maxother = 2, 6, 4, 40, 40
+_ECHO.maxlong = 24
+
+
+def echo(value) -> str:
+    """A value as messages show it: a repr cut to some 60 characters, however large or deep."""
+    return _ECHO.repr(value)
 
 
 @dataclass(frozen=True)
@@ -31,7 +52,9 @@ class Field:
     """One scenario field: its type, allowed range or choices, and default (None: required).
 
     A list field has `items`: the names of its elements (each checked against `low`/`high`);
-    the FMUs expose those elements as parameters of their own.
+    the FMUs expose those elements as parameters of their own; a list without `items` holds at
+    most `high` entries. A string field has at most `max_length` characters, no NUL, and
+    matches `pattern` (a regular expression and its description) where one is given.
     """
 
     kind: type
@@ -41,11 +64,19 @@ class Field:
     choices: tuple = ()
     doc: str = ""
     items: tuple = ()
+    max_length: int = 4096
+    pattern: tuple = ()  # (regular expression, what it allows in words)
 
     def describe(self) -> str:
         if self.choices:
             return f"one of {list(self.choices)}"
-        name = {float: "a number", int: "an integer", str: "a string", bool: "true or false",
+        if self.pattern:
+            return self.pattern[1]
+        if self.kind is str:
+            return f"a string of at most {self.max_length} characters"
+        if self.kind is list and not self.items:
+            return f"a list of at most {self.high:g} items"
+        name = {float: "a number", int: "an integer", bool: "true or false",
                 dict: "a table"}.get(self.kind, str(self.kind))
         if self.items:
             name = f"a list of {len(self.items)} numbers"
@@ -62,8 +93,10 @@ def _pair(low, high, default, doc, names):
     return Field(list, low, high, default, doc=doc, items=names)
 
 
+STATION = MAX_ROAD_LENGTH  # m: stations (obstacles, boxes) lie on the road, at most road.length (checked)
+
 BOX = {
-    "station": _number(doc="position of the box centre along the road [m]"),
+    "station": _number(-STATION, STATION, doc="position of the box centre along the road [m]"),
     "offset": _number(-50, 50, doc="lateral offset of the box centre from the centre line, left + [m]"),
     "length": _number(0.01, 1000, doc="box length along the road [m]"),
     "width": _number(0.01, 100, doc="box width across the road [m]"),
@@ -71,8 +104,8 @@ BOX = {
 
 OBSTACLE = {
     "name": Field(str, default="obstacle", doc="name used in messages"),
-    "x0": _number(doc="start of the detour (station) [m]"),
-    "xe": _number(doc="end of the detour (station) [m]"),
+    "x0": _number(-STATION, STATION, doc="start of the detour (station, on the road) [m]"),
+    "xe": _number(-STATION, STATION, doc="end of the detour (station, on the road, > x0) [m]"),
     "epsilon": _number(-50, 50, doc="detour amplitude, + to the left [m] (eq. 15)"),
     "shape": Field(str, default="smooth", choices=OBSTACLE_SHAPES,
                    doc="smooth: C1 Hermite detour; rough: linear (C0)"),
@@ -81,13 +114,19 @@ OBSTACLE = {
                      "|epsilon| deep, at the lane edge opposite the detour"),
 }
 
+VEHICLE_RANGES = {  # physical ranges of a road car, so that the model stays meaningful
+    "m": (100, 1e5), "jz": (10, 1e6), "lf": (0.1, 10), "lr": (0.1, 10), "wt": (0.3, 5),
+    "mu": (0.05, 1), "c_alpha": (1e3, 1e7), "fz_front": (100, 1e6), "fz_rear": (100, 1e6),
+    "front_overhang": (0, 5), "rear_overhang": (0, 5),
+}
+
 SCHEMA = {
-    "name": Field(str, doc="scenario name"),
-    "description": Field(str, default="", doc="what the scenario is"),
+    "name": Field(str, doc="scenario name (also the run folder's)", max_length=64, pattern=NAME_PATTERN),
+    "description": Field(str, default="", doc="what the scenario is", max_length=10_000),
     "vehicle": {
         "parameters": Field(str, default="paper", choices=tuple(PARAMETER_SETS),
                             doc="parameter set: paper (Table 1 as printed) or static loads"),
-        **{name: _number(0, 1e7, default=OPTIONAL, doc=f"{doc}; overrides the parameter set")
+        **{name: _number(*VEHICLE_RANGES[name], default=OPTIONAL, doc=f"{doc}; overrides the parameter set")
            for name, doc in VEHICLE_DOCS.items()},
     },
     "road": {
@@ -95,11 +134,11 @@ SCHEMA = {
         "k": _number(-1, 1, default=0.0, doc="parabola coefficient of y = k x^2 + m [1/m] (eq. 14)"),
         "a": _number(-10, 10, default=0.0, doc="slope of the inclined road y = a x + m [-]"),
         "m": _number(-1e4, 1e4, default=0.0, doc="lateral offset of the road [m]"),
-        "length": _number(1, 1e5, default=100.0, doc="road length [m] (Table 2)"),
+        "length": _number(1, MAX_ROAD_LENGTH, default=100.0, doc="road length [m] (Table 2)"),
         "lane_width": _number(0.5, 50, default=3.5, doc="lane width [m]"),
         "track": Field(str, default="", doc="CSV of X,Y waypoints [m], relative to the scenario file"),
     },
-    "obstacles": Field(list, default=[], doc="obstacles"),
+    "obstacles": Field(list, 0, MAX_OBSTACLES, default=[], doc="obstacles"),
     "initial": {
         "x": _number(-1e5, 1e5, default=0.01, doc="initial X of the CoG [m]"),
         "y": _number(-1e5, 1e5, default=0.0, doc="initial Y of the CoG [m]"),
@@ -162,35 +201,47 @@ class Scenario:
 
 def check_value(where: str, path: str, spec: Field, value):
     """`value` converted to the field's type, or a ScenarioError naming `where` and `path`."""
+    def wrong(problem=None):
+        return ScenarioError(f"{where}: {path}: {problem or 'expected'} {spec.describe()}, got {echo(value)}")
+
     if spec.items:
         if not (isinstance(value, list) and len(value) == len(spec.items)):
-            raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+            raise wrong()
         item = _number(spec.low, spec.high)
         return [check_value(where, f"{path}[{i}]", item, v) for i, v in enumerate(value)]
     if spec.kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+            raise wrong()
+        if isinstance(value, int) and not -1e300 < value < 1e300:  # beyond any float's range
+            raise wrong("out of range, expected")
         value = float(value)
         if not math.isfinite(value) or not spec.low <= value <= spec.high:
             raise ScenarioError(f"{where}: {path}: {value} is out of range, expected {spec.describe()}")
         return value
     if spec.kind is int:
         if isinstance(value, bool) or not isinstance(value, int) or not spec.low <= value <= spec.high:
-            raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+            raise wrong()
         return value
     if not isinstance(value, spec.kind):
-        raise ScenarioError(f"{where}: {path}: expected {spec.describe()}, got {value!r}")
+        raise wrong()
+    if spec.kind is list and len(value) > spec.high:
+        raise wrong(f"{len(value)} items, expected")
+    if spec.kind is str:
+        if len(value) > spec.max_length or "\0" in value:
+            raise wrong(f"{len(value)} characters{' with a NUL' if chr(0) in value else ''}, expected")
+        if spec.pattern and not re.fullmatch(spec.pattern[0], value):
+            raise wrong()
     if spec.choices and value not in spec.choices:
-        raise ScenarioError(f"{where}: {path}: {value!r} is not {spec.describe()}")
+        raise ScenarioError(f"{where}: {path}: {echo(value)} is not {spec.describe()}")
     return value
 
 
 def _validate_table(where: str, prefix: str, schema: dict, table) -> dict:
     if not isinstance(table, dict):
-        raise ScenarioError(f"{where}: [{prefix}] must be a table, got {table!r}")
+        raise ScenarioError(f"{where}: [{prefix}] must be a table, got {echo(table)}")
     unknown = sorted(set(table) - set(schema))
     if unknown:
-        raise ScenarioError(f"{where}: {prefix + '.' if prefix else ''}{unknown[0]}: unknown key "
+        raise ScenarioError(f"{where}: {prefix + '.' if prefix else ''}{echo(unknown[0])[1:-1]}: unknown key "
                             f"(allowed: {', '.join(schema)})")
     out = {}
     for key, spec in schema.items():
@@ -222,18 +273,32 @@ def _build_road(where: str, base: Path | None, road: dict, obstacles: list) -> R
         track = Path(road["track"])
         if not track.is_absolute() and base is not None:
             track = base / track
-        centre = waypoint_line(read_track_csv(track))
+        try:
+            centre = waypoint_line(read_track_csv(track))
+            if centre.end > MAX_ROAD_LENGTH:
+                raise RoadError(f"{centre.end:.6g} m long, at most {MAX_ROAD_LENGTH:.0f} m")
+        except RoadError as error:  # the track's own fault: named first
+            text = str(error) if str(error).startswith(str(track)) else f"{track}: {error}"
+            raise ScenarioError(f"{text} (road.track of {where})") from error
     elif kind == "straight":
         centre = straight_line(road["m"], road["length"])
     elif kind == "inclined":
         centre = inclined_line(road["a"], road["m"], road["length"])
     else:
         centre = parabolic_line(road["k"], road["m"], road["length"])
+    on_road = f"on the road: in [{centre.start}, {centre.end:.6g}]"
     built = []
     for index, spec in enumerate(obstacles):
         path = f"obstacles[{index}]"
+        for key in ("x0", "xe"):
+            if not centre.start <= spec[key] <= centre.end:
+                raise ScenarioError(f"{where}: {path}.{key}: {spec[key]} is not {on_road} (road.length)")
+        if not spec["xe"] > spec["x0"]:
+            raise ScenarioError(f"{where}: {path}.xe: {spec['xe']} must be above x0 = {spec['x0']}")
         if "box" in spec:
             box = spec["box"]
+            if not centre.start <= box["station"] <= centre.end:
+                raise ScenarioError(f"{where}: {path}.box.station: {box['station']} is not {on_road}")
         elif spec["epsilon"] != 0:
             box = paper_obstacle_box(spec["x0"], spec["xe"], spec["epsilon"], road["lane_width"])
         else:
@@ -251,6 +316,30 @@ def _build_road(where: str, base: Path | None, road: dict, obstacles: list) -> R
     return Road(centre, road["lane_width"], tuple(built))
 
 
+def _check_work(where: str, ctl: dict, sim: dict) -> None:
+    """Bound the work a run takes (samples, RK4 steps of plant and prediction), naming the field."""
+    t_end, dt_max = sim["t_end"], sim["t_end"] / ctl["n_divisions"]
+    if dt_max < MIN_DT_MAX:
+        raise ScenarioError(
+            f"{where}: controller.n_divisions: dt_max = t_end / n_divisions = {dt_max:.3g} s, must be >= "
+            f"{MIN_DT_MAX} s: n_divisions at most {math.floor(t_end / MIN_DT_MAX)} for t_end = {t_end} s")
+    samples = ctl["n_divisions"] / ctl["dt_min_fraction"]
+    if samples > MAX_SAMPLES:
+        raise ScenarioError(
+            f"{where}: controller.n_divisions: up to n_divisions / dt_min_fraction = {samples:.3g} samples, "
+            f"at most {MAX_SAMPLES:.0e} allowed")
+    steps = t_end / sim["step"]
+    if steps > MAX_PLANT_STEPS:
+        raise ScenarioError(f"{where}: simulation.step: t_end / step = {steps:.3g} plant steps, at most "
+                            f"{MAX_PLANT_STEPS:.0e}: step at least {t_end / MAX_PLANT_STEPS:.3g} s")
+    substeps = dt_max / ctl["predict_step"]
+    if substeps > MAX_PREDICT_SUBSTEPS:
+        raise ScenarioError(
+            f"{where}: controller.predict_step: dt_max / predict_step = {substeps:.3g} RK4 steps per "
+            f"prediction, at most {MAX_PREDICT_SUBSTEPS}: predict_step at least "
+            f"{dt_max / MAX_PREDICT_SUBSTEPS:.3g} s (or more n_divisions)")
+
+
 def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None = None) -> Scenario:
     """Validate a scenario given as data (a parsed TOML file); `base` resolves track paths."""
     data = _validate_table(where, "", SCHEMA, raw)
@@ -264,6 +353,7 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
         lo, hi = ctl[path]
         if not lo < hi:
             raise ScenarioError(f"{where}: controller.{path}: lower bound must be below upper, got {[lo, hi]}")
+    _check_work(where, ctl, data["simulation"])
 
     vehicle_table = data["vehicle"]
     params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
@@ -300,17 +390,15 @@ def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = Non
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{where}: not valid TOML: {error}") from error
+    except RecursionError:
+        raise ScenarioError(f"{where}: not valid here: arrays or tables nested too deeply") from None
     return scenario_from_data(raw, where, base)
 
 
 def load_scenario(path) -> Scenario:
     """Load and validate a scenario file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise ScenarioError(f"{path}: cannot read: {error.strerror}") from error
-    return parse_scenario(text, str(path), path.parent)
+    return parse_scenario(read_text_file(path, MAX_FILE_BYTES, ScenarioError), str(path), path.parent)
 
 
 def shipped_scenarios() -> dict[str, Path]:
@@ -326,9 +414,12 @@ def resolve_scenario_path(name_or_path: str) -> Path:
     if name_or_path in shipped:
         return shipped[name_or_path]
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        return path
-    raise ScenarioError(f"no shipped scenario named {name_or_path!r} and no such file "
+    try:
+        if path.suffix == ".toml" or path.exists():
+            return path
+    except (OSError, ValueError):  # a name too long for a path, or with a NUL
+        pass
+    raise ScenarioError(f"no shipped scenario named {echo(name_or_path)} and no such file "
                         f"(shipped: {', '.join(shipped)})")
 
 

@@ -92,7 +92,7 @@ def _error(text, tmp_path, name="s.toml"):
     (lambda t: t.replace("type = \"straight\"", "type = \"track\""), ["road.track", "CSV"]),
     (lambda t: t.replace("type = \"straight\"", "type = \"track\"\ntrack = \"none.csv\""), ["none.csv", "cannot read"]),
     (lambda t: t + "[vehicle]\nparameters = \"sporty\"\n", ["vehicle.parameters", "paper", "static"]),
-    (lambda t: t + "[vehicle]\nmu = 2.0\n", ["mu must be in (0, 1]"]),
+    (lambda t: t + "[vehicle]\nmu = 2.0\n", ["vehicle.mu", "[0.05, 1]"]),
     (lambda t: t + "= broken", ["not valid TOML"]),
 ])
 def test_every_validation_error_names_the_file_and_field(tmp_path, edit, words):

@@ -1,23 +1,16 @@
 """The `lkfmu` command line: thin subcommands over the library and the harness."""
 
 import argparse
-import signal
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
+from lkfmu import interrupt
 from lkfmu.errors import LkfmuError
 
 DEFAULT_ROOT = Path("runs")
 DEFAULT_FMU_DIR = Path("build") / "fmu"
 DEFAULT_SCENARIO = "table4"
-
-
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C so that the run's files are completed."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Terminated()
 
 
 def _scenario_text(scenario) -> str:
@@ -61,6 +54,8 @@ def _execute(scenario, args, start) -> int:
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED
 
+    if interrupt.pending():
+        raise KeyboardInterrupt(interrupt.pending())  # before the run: nothing written
     directory, created = _run_directory(args, scenario)
     text = _scenario_text(scenario)
     sinks = []
@@ -274,13 +269,18 @@ def _output_options(sub) -> None:
 
 
 def main(argv=None) -> int:
+    """The CLI; `argv` None: the process's own arguments (then signals stay deferred to its end)."""
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    records_run = args.func in (cmd_run, cmd_simulate)
     try:
-        return args.func(args)
+        with interrupt.deferred_signals(restore=argv is not None) if records_run else nullcontext():
+            return args.func(args)
     except LkfmuError as error:
         print(f"lkfmu: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("lkfmu: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

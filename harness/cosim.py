@@ -18,9 +18,10 @@ from fmpy.fmi1 import FMICallException
 from harness.can.loop import CanLoop, CanOptions
 from harness.can.network import CanError
 from harness.fmu_unit import FmuUnit, HarnessError
+from lkfmu import interrupt
 from lkfmu.controller import STATUS_NAMES, Decision
 from lkfmu.scenario import Scenario, scenario_from_data
-from lkfmu.simulation import COMPLETED, END_TOLERANCE, INTERRUPTED, RunResult
+from lkfmu.simulation import COMPLETED, END_TOLERANCE, INTERRUPTED, RunResult, interrupted_message
 from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES, plant_substeps
 
@@ -136,6 +137,7 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 bus.new_sample(t, {**reals, **integers, **flags, **risk})
             steps = _steps(t, duration, n, bus)
             for k, (now, h) in enumerate(steps):
+                interrupt.check()
                 if bus:
                     bus.wait_until(now)
                 delta, beta = bus.command(now, h) if bus else (reals["delta"], reals["beta"])
@@ -148,16 +150,20 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
             t += duration
             if progress is not None:
                 progress(t / scenario.t_end)
-    except KeyboardInterrupt:
-        status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
+    except KeyboardInterrupt as signal:
+        status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)
     except CanError as error:
         status, message = CAN_ERROR, str(error)
         trace.event(t, "error", message)
     except FMICallException as error:  # the FMU logged why
-        failed = next((u for u in (vehicle, controller)
-                       if any(level in ("error", "fatal") for level, _ in u.messages)), vehicle)
-        status, message = FMU_ERROR, f"{failed.name} FMU: {failed.last_error()} ({error})"
-        trace.event(t, "error", message)
+        if interrupt.pending():  # a signal that reached FMU code (pythonfmu makes it an error)
+            status, message = INTERRUPTED, interrupted_message(KeyboardInterrupt(interrupt.pending()), t)
+            trace.event(t, "warn", message)
+        else:
+            failed = next((u for u in (vehicle, controller)
+                           if any(level in ("error", "fatal") for level, _ in u.messages)), vehicle)
+            status, message = FMU_ERROR, f"{failed.name} FMU: {failed.last_error()} ({error})"
+            trace.event(t, "error", message)
     trace.event(t, "info", f"scenario {scenario.name} ended: {status}")
     return status, message

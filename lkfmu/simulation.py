@@ -8,6 +8,7 @@ step; one trace row per substep. The co-simulation harness steps its FMUs to the
 import time as clock
 from dataclasses import dataclass, field
 
+from lkfmu import interrupt
 from lkfmu.controller import LaneKeepingController
 from lkfmu.errors import ModelDomainError
 from lkfmu.scenario import Scenario
@@ -28,11 +29,17 @@ class RunResult:
     extra: dict = field(default_factory=dict)  # what a harness adds, e.g. the CAN report
 
 
+def interrupted_message(signal: KeyboardInterrupt, t: float) -> str:
+    """What ended a run cut short by a signal (or Ctrl-C) at time t."""
+    return f"interrupted by {signal.args[0] if signal.args else 'SIGINT'} at t = {t:.3f} s"
+
+
 def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     """Simulate a scenario; `progress(fraction)` is called after each sample when given.
 
-    A model-domain error or Ctrl-C ends the run early with its status set; what was recorded
-    until then stays in the trace and its sinks.
+    A model-domain error or Ctrl-C (or a signal noted by `lkfmu.interrupt`, checked before
+    every plant step) ends the run early with its status set; what was recorded until then
+    stays in the trace and its sinks.
     """
     started = clock.perf_counter()
     trace = Trace(scenario, sinks)
@@ -49,6 +56,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
             n = plant_substeps(duration, scenario.step)
             trace.record_sample(t, sample, decision, duration)
             for i in range(1, n + 1):
+                interrupt.check()
                 state = simulate_hold(state, decision.delta, decision.beta, duration / n,
                                       scenario.vehicle, duration / n)
                 trace.record_step(t + duration * i / n, sample, state, decision.delta, decision.beta)
@@ -59,8 +67,8 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     except ModelDomainError as error:
         status, message = DOMAIN_ERROR, str(error)
         trace.event(t, "error", message)
-    except KeyboardInterrupt:
-        status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
+    except KeyboardInterrupt as signal:
+        status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)
     trace.event(t, "info", f"scenario {scenario.name} ended: {status}")
     return RunResult(scenario, trace, status, message, clock.perf_counter() - started)

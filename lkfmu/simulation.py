@@ -9,7 +9,7 @@ import time as clock
 from dataclasses import dataclass, field
 
 from lkfmu import interrupt
-from lkfmu.controller import LaneKeepingController
+from lkfmu.control import make_controller
 from lkfmu.errors import ModelDomainError
 from lkfmu.scenario import Scenario
 from lkfmu.trace import Trace
@@ -43,7 +43,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     """
     started = clock.perf_counter()
     trace = Trace(scenario, sinks)
-    controller = LaneKeepingController(scenario.controller, scenario.road.ideal_line)
+    controller = make_controller(scenario)
     state = scenario.initial_state.copy()
     t, sample = 0.0, 0
     status, message = COMPLETED, f"simulated {scenario.t_end} s"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from harness.cli import main
-from lkfmu.controller import LaneKeepingController
+from lkfmu.control.paper import LaneKeepingController
 from lkfmu.errors import ScenarioError
 from lkfmu.scenario import load_scenario, parse_scenario
 from test_scenario import MINIMAL as BASE

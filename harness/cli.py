@@ -138,19 +138,21 @@ def _actuator_limits(text: str):
 
 def cmd_run(args) -> int:
     from harness.can.loop import CanOptions
+    from harness.can.secoc import load_key
     from harness.cosim import CosimOptions, cosimulate
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
-    if args.can == "none" and (args.fault or args.state_over_can or args.realtime):
-        raise LkfmuError("--fault, --state-over-can and --realtime need a bus (not --can none)")
+    if args.can == "none" and (args.fault or args.state_over_can or args.realtime or args.secoc_key):
+        raise LkfmuError("--fault, --state-over-can, --realtime and --secoc-key need a bus (not --can none)")
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
     directory = _run_directory(args, scenario)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
-        limits=args.actuator or _actuator_limits(""), realtime=args.realtime)
+        limits=args.actuator or _actuator_limits(""), realtime=args.realtime,
+        secoc_key=load_key(args.secoc_key) if args.secoc_key else None)
     options = CosimOptions(
         controller_fmu=fmus["LaneKeepingController"],
         vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
@@ -227,10 +229,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--state-over-can", action="store_true",
                      help="the controller takes the vehicle state from the bus as well")
     sub.add_argument("--fault", action="append", default=[], metavar="KIND[:key=value,...]",
-                     help="inject faults: drop, delay, corrupt, replay, spoof; keys rate, start, end, at, "
+                     help="inject faults: drop, delay, corrupt, replay, spoof, forge; keys rate, start, end, at, "
                           "message, delay, seed (repeatable; see harness/can/faults.py)")
     sub.add_argument("--actuator", type=_actuator_limits, metavar="key=value,...",
                      help="actuator limits, e.g. max_steering_rate=2,stale_cycles=5")
+    sub.add_argument("--secoc-key", metavar="FILE", help="authenticate the commands (AUTOSAR SecOC profile 1) "
+                                                         "with the AES-128 key in FILE: 16 raw bytes or 32 hex digits")
     sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
     _output_options(sub)
     sub.set_defaults(func=cmd_run)

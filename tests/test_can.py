@@ -5,33 +5,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from e2e_reference import crc8_h2f, crc16_ccitt
 from harness.can.actuator import FALLBACK, ActuatorLimits, ActuatorNode
-from harness.can.codec import FrameCodec, load_database
+from harness.can.codec import PROTECTION_SIGNALS, FrameCodec, load_database
 from harness.can.faults import FaultInjector, FaultSpecError, parse_fault
 from lkfmu.scenario import resolve_scenario
 
 CODEC = FrameCodec()
 CYCLE = 0.01
-
-
-def crc8_h2f(data: bytes) -> int:
-    """AUTOSAR CRC-8 (polynomial 0x2F, init 0xFF, final xor 0xFF), bit by bit."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
-
-
-def crc16_ccitt(data: bytes) -> int:
-    """AUTOSAR CRC-16 (CCITT, polynomial 0x1021, init 0xFFFF, no final xor), bit by bit."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
-    return crc
 
 
 def test_reference_crcs_meet_the_autosar_check_values():
@@ -63,7 +44,7 @@ def test_controller_bounds_fit_the_dbc_with_margin():
 
 
 def _payload_signals(message):
-    return [s for s in message.signals if s.name not in ("Counter", "Checksum")]
+    return [s for s in message.signals if s.name not in ("Counter", *PROTECTION_SIGNALS)]
 
 
 @pytest.mark.parametrize("name", [m.name for m in load_database().messages])
@@ -132,7 +113,6 @@ def _raw_steer(raw: int, counter: int) -> can.Message:
 
 
 @pytest.mark.parametrize("frame, reason", [
-    (can.Message(arbitration_id=0x7A1, data=bytes(8), is_extended_id=False), "unexpected_id"),
     (can.Message(arbitration_id=0x110, data=bytes(6), is_extended_id=False), "bad_length"),
     (can.Message(arbitration_id=0x110, data=bytes(_steer(0.05, 1).data[:7]) + b"\x01", is_extended_id=False),
      "bad_checksum"),
@@ -149,10 +129,17 @@ def test_every_rejection_is_counted_and_never_applied(frame, reason):
     assert actuator.command(0.001, 0.001)[0] == pytest.approx(0.02)
 
 
-def test_known_frames_for_other_nodes_are_ignored():
+def test_frames_not_for_the_actuator_are_ignored_and_counted():
     actuator = _primed()
-    actuator.receive(CODEC.encode("VehicleYaw", {"YawAngle": 0.1}, 0), 0.001)
-    assert sum(actuator.report.rejected.values()) == 0
+    steer = _steer(0.05, 1)
+    for frame in (CODEC.encode("VehicleYaw", {"YawAngle": 0.1}, 0),
+                  can.Message(arbitration_id=0x7A1, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=0x110, data=steer.data, is_extended_id=True),
+                  can.Message(arbitration_id=0x110, is_remote_frame=True, is_extended_id=False),
+                  can.Message(arbitration_id=0x110, data=steer.data, is_fd=True, is_extended_id=False)):
+        assert not actuator.receive(frame, 0.001)
+    assert actuator.report.ignored == 5 and sum(actuator.report.rejected.values()) == 0
+    assert actuator.command(0.001, 0.001)[0] == pytest.approx(0.02)
 
 
 def test_one_lost_frame_is_accepted_and_a_new_sequence_is_followed_after_three():
@@ -252,3 +239,60 @@ def test_spoof_is_rejected_and_never_steers():
 def test_bad_fault_specifications_name_the_problem(text, words):
     with pytest.raises(FaultSpecError, match=words):
         parse_fault(text, CODEC)
+
+
+def _genuine_with_intruder(actuator, frames, intruder, start=0.0, first_counter=0):
+    """A valid sender's frames every 10 ms (both commands), each followed by the intruder's
+    frames for that cycle; the command is read at every ms. Returns the steering applied."""
+    applied = []
+    for k in range(frames):
+        t = start + k * CYCLE
+        counter = first_counter + k
+        actuator.receive(_steer(0.03, counter), t)
+        actuator.receive(_brake(-0.1, counter), t)
+        for frame in intruder(k, counter):
+            actuator.receive(frame, t + 0.0005)
+        for ms in range(10):
+            applied.append(actuator.command(t + ms * 0.001, 0.001)[0])
+    return applied
+
+
+def test_blocked_frames_leave_the_counter_state_untouched():
+    actuator = _primed()  # counter 0 accepted
+    for value in (0.25, -0.25):  # blocked (magnitude), with the counters the valid sender needs next
+        assert not actuator.receive(_steer(value, 1), 0.005)
+        assert not actuator.receive(_steer(value, 2), 0.005)
+    assert actuator.receive(_steer(0.03, 1), 0.01)  # a valid frame after blocked ones is accepted
+    assert actuator.report.rejected["magnitude"] == 4 and actuator.report.rejected["repeated_counter"] == 0
+    assert actuator.command(0.01, 0.001)[0] == pytest.approx(0.03)
+
+
+def test_35_blocked_frames_interleaved_do_not_lock_out_the_valid_sender():
+    """The issue's case: 35 blocked 0.25 rad frames with counters continuing the valid sender's."""
+    blocked = lambda k, counter: [_steer(0.25, counter + 1)] if k < 35 else []  # noqa: E731
+    actuator = ActuatorNode(CODEC, FREE)
+    applied = _genuine_with_intruder(actuator, 40, blocked)
+    assert actuator.report.rejected["magnitude"] == 35 and actuator.report.fallbacks == 0
+    assert sum(actuator.report.rejected.values()) == 35 and actuator.report.accepted == 80
+    assert applied == pytest.approx([0.03] * len(applied))
+
+
+def test_after_a_fallback_the_valid_sender_recovers_through_blocked_frames():
+    actuator = _primed()
+    actuator.command(0.05, 0.001)  # 5 cycles of silence: fallback
+    assert actuator.state == FALLBACK
+    blocked = lambda k, counter: [_steer(0.25, counter + 1), _brake(1.0, counter + 1)]  # noqa: E731
+    applied = _genuine_with_intruder(actuator, 8, blocked, start=0.06, first_counter=1)
+    assert actuator.report.recoveries == 1 and actuator.state != FALLBACK
+    assert applied[:40] == pytest.approx([0.0] * 40)  # 4 valid frames of each: still in fallback
+    assert applied[40:] == pytest.approx([0.03] * 40)  # the 5th ends it
+    assert actuator.report.rejected["magnitude"] == 16 and actuator.report.rejected["out_of_range"] == 0
+
+
+def test_the_first_frame_lost_falls_back_only_after_the_stale_time():
+    actuator = ActuatorNode(CODEC, FREE)  # the run starts at 0; the frames of t = 0 were lost
+    assert actuator.command(0.0, 0.001) == (0.0, 0.0) and actuator.state != FALLBACK
+    assert actuator.command(0.03, 0.001) == (0.0, 0.0) and actuator.state != FALLBACK
+    actuator.receive(_steer(0.02, 1), 0.01)  # only steering arrives
+    assert actuator.command(0.031, 0.001) == pytest.approx((0.0, -0.2))  # no brake for 3 cycles
+    assert actuator.state == FALLBACK

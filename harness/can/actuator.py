@@ -1,19 +1,27 @@
 """The actuator node: the paper's mechanical intervention module on the bus.
 
-For each command message (SteeringCommand, BrakeCommand) it checks every frame, in order:
-1. the ID: frames of IDs the DBC does not know are rejected (`unexpected_id`); known messages
-   addressed to other nodes are ignored;
-2. the length (`bad_length`) and the E2E CRC (`bad_checksum`);
-3. the counter (AUTOSAR E2E state machine): the same counter again is `repeated_counter`; a step
+Frames that are not for it (IDs other than SteeringCommand and BrakeCommand, extended, remote,
+error or CAN FD frames) are ignored and counted (`ignored`): on a real bus other nodes talk too.
+Each command frame is checked in this order, and the first failed check rejects it:
+1. the length (`bad_length`) and the E2E CRC (`bad_checksum`): faults;
+2. with SecOC on (harness/can/secoc.py), the MAC over the data ID, the frame and the freshness
+   value: `bad_mac` (forged, or a replay older than 256 frames) or `replayed`;
+3. the range of the DBC signal (`out_of_range`) and the actuator's magnitude limit (`magnitude`),
+   blocked as openpilot's panda safety blocks violations;
+4. the counter (AUTOSAR E2E state machine): the same counter again is `repeated_counter`; a step
    of 1..max_counter_delta is accepted (steps above 1 count `lost_frames`); a larger step is
    `wrong_sequence`, unless `resync_frames` frames in a row continue that new sequence, after
-   which the receiver follows it;
-4. the range of the DBC signal (`out_of_range`) and the actuator's magnitude limit
-   (`magnitude`), both rejecting the frame as openpilot's panda safety blocks violations.
+   which the receiver follows it.
+The rule: a rejected frame changes nothing but its count. The counter, the freshness value, the
+command and the run of accepted frames change only when a frame is accepted; the one exception
+is the candidate of a new sequence (the resync rule), which only frames that passed checks 1-3
+move. So blocked frames, whatever their counters, neither shift the counter state nor interrupt
+a valid sender's run, and with SecOC a forger without the key, or a replay, cannot resync.
 An accepted command is applied through a slew (rate) limit. When a command message has had no
-accepted frame for `stale_cycles` cycle times, the actuator falls back: steering to 0 and the
-braking ratio to `fallback_beta` (a gentle brake), both through the rate limits. It resumes only
-after `recovery_frames` accepted frames in a row of each command message.
+accepted frame for `stale_cycles` cycle times (counted from `start` before its first frame), the
+actuator falls back: steering to 0 and the braking ratio to `fallback_beta` (a gentle brake),
+both through the rate limits. It resumes after `recovery_frames` accepted frames of each command
+message since the fallback began (a new sequence followed starts that count again).
 """
 
 from dataclasses import dataclass, field
@@ -22,8 +30,8 @@ from harness.can.codec import FrameCodec
 
 STEERING, BRAKE = "SteeringCommand", "BrakeCommand"
 SIGNALS = {STEERING: "SteeringAngle", BRAKE: "BrakingRatio"}
-REASONS = ("unexpected_id", "bad_length", "bad_checksum", "repeated_counter", "wrong_sequence",
-           "out_of_range", "magnitude")
+REASONS = ("bad_length", "bad_checksum", "bad_mac", "replayed", "out_of_range", "magnitude",
+           "repeated_counter", "wrong_sequence")
 ACTIVE, FALLBACK = "active", "fallback"
 
 
@@ -53,17 +61,18 @@ class ActuatorLimits:
 class _Channel:
     """Receive state of one command message."""
 
+    last_accepted: float  # time of the last accepted frame (the run's start before the first)
     last_counter: int | None = None
     candidate: int | None = None  # last counter of a sequence not (yet) followed
     candidate_run: int = 0
-    valid_run: int = 0
-    last_accepted: float = float("-inf")
+    valid_run: int = 0  # accepted frames since the fallback began or a new sequence was followed
     value: float = 0.0
 
 
 @dataclass
 class ActuatorReport:
     accepted: int = 0
+    ignored: int = 0  # frames not for the actuator
     lost_frames: int = 0
     rejected: dict = field(default_factory=lambda: {reason: 0 for reason in REASONS})
     fallbacks: int = 0
@@ -71,70 +80,99 @@ class ActuatorReport:
 
 
 class ActuatorNode:
-    """Checks command frames and produces the (delta, beta) the vehicle gets."""
+    """Checks command frames and produces the (delta, beta) the vehicle gets.
 
-    def __init__(self, codec: FrameCodec, limits: ActuatorLimits = ActuatorLimits(), events=None):
+    `receive(frame, t)` takes every frame from the bus; `command(t, h)` gives the command over
+    [t, t + h]. `secoc` (a SecOcReceiver) turns authentication on; `start` is when the run begins
+    (the stale timer's origin); `events(t, level, text)` receives rejections, fallback, recovery."""
+
+    def __init__(self, codec: FrameCodec, limits: ActuatorLimits = ActuatorLimits(), events=None,
+                 secoc=None, start: float = 0.0):
         self.codec = codec
         self.limits = limits
         self.events = events or (lambda t, level, text: None)
-        self.channels = {STEERING: _Channel(), BRAKE: _Channel()}
+        self.secoc = secoc
+        self.channels = {STEERING: _Channel(start), BRAKE: _Channel(start)}
         self.cycle = {name: codec.cycle_time(name) for name in self.channels}
         self.report = ActuatorReport()
         self.state = ACTIVE
         self.applied = {STEERING: 0.0, BRAKE: 0.0}
 
-    def _reject(self, t: float, reason: str, name: str, channel: _Channel | None) -> None:
-        self.report.rejected[reason] += 1
-        if channel is not None:
-            channel.valid_run = 0
-        self.events(t, "warn", f"actuator rejected a {name} frame: {reason}")
-
-    def receive(self, frame, t: float) -> None:
+    def receive(self, frame, t: float) -> bool:
+        """Check one frame; True when it was accepted."""
         decoded = self.codec.decode(frame)
-        if decoded is None:
-            return self._reject(t, "unexpected_id", f"0x{frame.arbitration_id:X}", None)
-        channel = self.channels.get(decoded.name)
+        channel = self.channels.get(decoded.name) if decoded is not None else None
         if channel is None:
-            return  # a known message for another node
-        if decoded.counter is None:
-            return self._reject(t, "bad_length", decoded.name, channel)
-        if not decoded.checksum_ok:
-            return self._reject(t, "bad_checksum", decoded.name, channel)
-        lost_before = self.report.lost_frames
-        if not self._sequence_ok(decoded.counter, channel):
+            if self.report.ignored == 0:
+                self.events(t, "info", f"actuator: ignoring frames that are not commands (first: "
+                                       f"0x{frame.arbitration_id:X}); counted in the report")
+            self.report.ignored += 1
+            return False
+        reason, freshness, value = self._check(frame, decoded)
+        if reason is None and not self._sequence_ok(decoded.counter, channel):
             reason = "repeated_counter" if decoded.counter == channel.last_counter else "wrong_sequence"
-            return self._reject(t, reason, decoded.name, channel)
+        if reason is not None:
+            self.report.rejected[reason] += 1
+            self.events(t, "warn", f"actuator rejected a {decoded.name} frame: {reason}")
+            return False
+        self._accept(decoded, channel, freshness, value, t)
+        return True
+
+    def _check(self, frame, decoded) -> tuple[str | None, int, float]:
+        """Checks 1-3 of the module docstring, which change no state: (reason or None, SecOC
+        freshness value, the command's physical value)."""
+        if decoded.counter is None:
+            return "bad_length", 0, 0.0
+        if not decoded.checksum_ok:
+            return "bad_checksum", 0, 0.0
+        freshness = 0
+        if self.secoc is not None:
+            reason, freshness = self.secoc.verify(decoded.name, bytes(frame.data))
+            if reason is not None:
+                return reason, 0, 0.0
         signal = self.codec.message(decoded.name).get_signal_by_name(SIGNALS[decoded.name])
         value = float(decoded.signals[signal.name])
         if not signal.minimum <= value <= signal.maximum:
-            return self._reject(t, "out_of_range", decoded.name, channel)
+            return "out_of_range", 0, 0.0
         limit = self.limits.max_steering if decoded.name == STEERING else self.limits.max_braking
         if abs(value) > limit + 1e-9:
-            return self._reject(t, "magnitude", decoded.name, channel)
-        if self.report.lost_frames > lost_before:
-            self.events(t, "warn", f"actuator: {self.report.lost_frames - lost_before} {decoded.name} "
-                                   f"frame(s) missing before counter {decoded.counter}")
+            return "magnitude", 0, 0.0
+        return None, freshness, value
+
+    def _accept(self, decoded, channel: _Channel, freshness: int, value: float, t: float) -> None:
+        if channel.last_counter is None:
+            lost = 0
+        else:
+            lost = (decoded.counter - channel.last_counter) % 16 - 1
+        if channel.candidate_run >= self.limits.resync_frames:  # a new sequence followed
+            lost = 0
+            channel.valid_run = 0
+            self.events(t, "warn", f"actuator follows a new {decoded.name} sequence at counter {decoded.counter}")
+        elif lost > 0:
+            self.report.lost_frames += lost
+            self.events(t, "warn", f"actuator: {lost} {decoded.name} frame(s) missing before counter "
+                                   f"{decoded.counter}")
+        channel.last_counter, channel.candidate, channel.candidate_run = decoded.counter, None, 0
+        if self.secoc is not None:
+            self.secoc.accept(decoded.name, freshness)
         channel.value = value
         channel.last_accepted = t
         channel.valid_run += 1
         self.report.accepted += 1
 
     def _sequence_ok(self, counter: int, channel: _Channel) -> bool:
+        """Check 4: whether the counter continues the followed sequence, or completes a new one
+        (which moves the candidate, the only state a rejected frame can change)."""
         if channel.last_counter is None:
-            channel.last_counter = counter
             return True
         step = (counter - channel.last_counter) % 16
         if 1 <= step <= self.limits.max_counter_delta:
-            self.report.lost_frames += step - 1
-            channel.last_counter, channel.candidate, channel.candidate_run = counter, None, 0
             return True
         if step != 0:
             follows = channel.candidate is not None and (counter - channel.candidate) % 16 == 1
             channel.candidate_run = channel.candidate_run + 1 if follows else 1
             channel.candidate = counter
-            if channel.candidate_run >= self.limits.resync_frames:
-                channel.last_counter, channel.candidate, channel.candidate_run = counter, None, 0
-                return True
+            return channel.candidate_run >= self.limits.resync_frames
         return False
 
     def command(self, t: float, h: float) -> tuple[float, float]:

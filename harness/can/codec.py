@@ -1,10 +1,13 @@
 """Frames of the DBC with AUTOSAR E2E protection (rolling counter and CRC).
 
 Encoding from the DBC fills neither: `FrameCodec.encode` takes the counter, encodes the signals
-with the checksum zero and then applies the E2E CRC with `cantools.autosar`:
+with the checksum zero, lets a SecOC sender (harness/can/secoc.py) fill FreshnessValue and
+Authenticator where the message has them (else they stay 0), and then applies the E2E CRC, over
+the whole frame, with `cantools.autosar`:
 - profile 2 (CRC-8 in byte 0, 4-bit counter in byte 1): data ID list E2EDataID + counter;
 - profile 5 (CRC-16 in bytes 0-1, 8-bit counter in byte 2): data ID E2EDataID.
-Physical values are saturated to the signal's DBC range before encoding.
+Physical values are saturated to the signal's DBC range before encoding. `decode` knows only the
+DBC's frames: an extended, remote, error or CAN FD frame is none of them, whatever its ID.
 """
 
 from dataclasses import dataclass
@@ -17,6 +20,7 @@ from cantools.autosar.end_to_end import (check_profile2_crc, check_profile5_crc,
 from can_dbc import LKFMU_DBC
 
 COUNTER_MODULUS = {"P02": 16, "P05": 256}
+PROTECTION_SIGNALS = ("Checksum", "FreshnessValue", "Authenticator")  # filled by the codec, not the caller
 
 
 @dataclass(frozen=True)
@@ -69,20 +73,34 @@ class FrameCodec:
             out[key] = min(max(float(value), signal.minimum), signal.maximum)
         return out
 
-    def encode(self, name: str, signals: dict, counter: int) -> can.Message:
+    def encode(self, name: str, signals: dict, counter: int, secoc=None) -> can.Message:
+        """The frame of `signals` with E2E `counter`; `secoc` (a SecOcSender) authenticates the
+        messages it secures."""
         message = self.message(name)
         e2e = self.e2e[name]
         values = {**self.saturate(name, signals), "Counter": counter % COUNTER_MODULUS[e2e.profile]}
-        payload = bytearray(message.encode({**values, "Checksum": 0}, strict=True))
+        unset = {s.name: 0 for s in message.signals if s.name in PROTECTION_SIGNALS}
+        payload = message.encode({**values, **unset}, strict=True)
+        if secoc is not None and secoc.secures(name):
+            payload = secoc.secure(name, payload)
+        return self.with_crc(name, payload)
+
+    def with_crc(self, name: str, payload: bytes) -> can.Message:
+        """The frame of `payload` with its E2E CRC computed (over the counter it carries)."""
+        message = self.message(name)
+        e2e = self.e2e[name]
+        payload = bytearray(payload)
         if e2e.profile == "P02":
-            payload[0] = compute_profile2_crc(bytes(payload), e2e.data_id_for(values["Counter"]))
+            payload[0] = compute_profile2_crc(bytes(payload), e2e.data_id_for(payload[1] & 0x0F))
         else:
             crc = compute_profile5_crc(bytes(payload), e2e.data_id)
             payload[0], payload[1] = crc & 0xFF, crc >> 8
         return can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)
 
     def decode(self, frame: can.Message) -> Decoded | None:
-        """The frame's message, or None for an ID the DBC does not know."""
+        """The frame's message, or None for a frame that is none of the DBC's."""
+        if frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame or frame.is_fd:
+            return None
         try:
             message = self.db.get_message_by_frame_id(frame.arbitration_id)
         except KeyError:

@@ -10,7 +10,11 @@ after this time), `message` (a DBC message name or `commands`, the default: both
 - corrupt: one payload bit is flipped after the CRC was computed (bad checksum);
 - replay: the previous frame of that ID is sent again in its place (stale counter);
 - spoof: a forged frame is sent in addition: the same ID, a full-left command, a valid CRC but a
-  counter out of sequence (what an attacker who knows the E2E scheme but not the state could do).
+  counter out of sequence (what an attacker who knows the E2E scheme but not the state could do);
+- forge: a forged frame right after the real one: a full-left command with the next counter and
+  the next SecOC freshness value, a valid CRC and a random authenticator (an attacker who reads
+  the bus and knows E2E and the SecOC layout, but not the key). Without SecOC it takes the
+  channel over; with SecOC every one is a `bad_mac`.
 """
 
 import random
@@ -19,9 +23,10 @@ from dataclasses import dataclass, field
 import can
 
 from harness.can.codec import FrameCodec
+from harness.can.secoc import secured_layouts
 from lkfmu.errors import LkfmuError
 
-KINDS = ("drop", "delay", "corrupt", "replay", "spoof")
+KINDS = ("drop", "delay", "corrupt", "replay", "spoof", "forge")
 COMMANDS = ("SteeringCommand", "BrakeCommand")
 SPOOF_VALUES = {"SteeringCommand": {"SteeringAngle": 0.06, "SteerRequest": 1},
                 "BrakeCommand": {"BrakingRatio": 0.99, "BrakeRequest": 1}}
@@ -88,8 +93,8 @@ def parse_fault(text: str, codec: FrameCodec) -> Fault:
             raise FaultSpecError(f"fault {text!r}: no message {value!r} in the DBC") from None
         except ValueError as error:
             raise FaultSpecError(f"fault {text!r}: {key} must be {error}, got {value!r}") from None
-    if fault.kind == "spoof" and not set(fault.messages) <= set(COMMANDS):
-        raise FaultSpecError(f"fault {text!r}: spoof forges command frames only")
+    if fault.kind in ("spoof", "forge") and not set(fault.messages) <= set(COMMANDS):
+        raise FaultSpecError(f"fault {text!r}: {fault.kind} forges command frames only")
     return fault
 
 
@@ -102,6 +107,7 @@ class FaultInjector:
         self.pending: list[tuple[float, can.Message]] = []
         self.previous: dict[int, can.Message] = {}
         self.injected: dict[str, int] = {kind: 0 for kind in KINDS}
+        self.layouts = secured_layouts(codec)
 
     def apply(self, name: str, frame: can.Message, t: float) -> list[can.Message]:
         """The frames to put on the bus now in place of `frame` (delayed ones come later)."""
@@ -124,8 +130,19 @@ class FaultInjector:
             elif fault.kind == "spoof":
                 counter = (self.codec.decode(frame).counter + 8) % 16
                 out.append(self.codec.encode(name, SPOOF_VALUES[name], counter))
+            elif fault.kind == "forge":
+                out.append(self._forged(name, frame, fault.rng))
         self.previous[frame.arbitration_id] = frame
         return out
+
+    def _forged(self, name: str, frame: can.Message, rng: random.Random) -> can.Message:
+        """The next frame of `frame`'s sequence with the forger's command and a guessed MAC."""
+        payload = self.codec.encode(name, SPOOF_VALUES[name], self.codec.decode(frame).counter + 1).data
+        layout = self.layouts.get(name)
+        if layout is not None:
+            freshness, _ = layout.fields(bytes(frame.data))
+            payload = layout.with_fields(bytes(payload), freshness + 1, rng.getrandbits(layout.mac_bits))
+        return self.codec.with_crc(name, payload)
 
     def due(self, t: float) -> list[can.Message]:
         """Delayed frames whose time has come."""

@@ -2,7 +2,8 @@
 
 The master asks `CanLoop` for the command the vehicle gets over each communication step; with
 `state_over_can` the controller also takes its state from the vehicle's frames (quantised by
-the DBC). Actuator events (rejections, fallback, recovery) go to the run's events.
+the DBC); with `secoc_key` the command messages are authenticated (harness/can/secoc.py).
+Actuator events (rejections, fallback, recovery) go to the run's events.
 """
 
 import gc
@@ -16,6 +17,7 @@ from harness.can.codec import FrameCodec
 from harness.can.faults import parse_fault
 from harness.can.network import CanNetwork, FrameLog, parse_bus
 from harness.can.nodes import ControllerNode, VehicleNode
+from harness.can.secoc import PROFILE, SecOcReceiver, SecOcSender
 from lkfmu.vehicle import STATE_NAMES
 
 
@@ -26,6 +28,7 @@ class CanOptions:
     faults: tuple = ()  # fault specifications (harness.can.faults)
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
     realtime: bool = False  # pace to the wall clock; frames leave on their cycle
+    secoc_key: bytes | None = field(default=None, repr=False)  # AES-128 key: authenticate commands
 
 
 class CanLoop:
@@ -34,9 +37,12 @@ class CanLoop:
         faults = [parse_fault(text, self.codec) for text in options.faults]
         log = FrameLog(log_directory, parse_bus(options.bus)[1]) if log_directory is not None else None
         self.network = CanNetwork(options.bus, self.codec, faults, log)
-        self.controller = ControllerNode(self.network, self.codec)
+        key = options.secoc_key
+        self.secoc = key is not None
+        self.controller = ControllerNode(self.network, self.codec, SecOcSender(key, self.codec) if key else None)
         self.vehicle = VehicleNode(self.network, self.codec)
-        self.actuator = ActuatorNode(self.codec, options.limits, events)
+        self.actuator = ActuatorNode(self.codec, options.limits, events,
+                                     SecOcReceiver(key, self.codec) if key else None)
         self.state_over_can = options.state_over_can
         self.cycle = self.controller.cycle
         self.network.realtime = options.realtime
@@ -79,18 +85,21 @@ class CanLoop:
             self.actuator.receive(frame, t)
         self.vehicle.drain()
         if not self.state_over_can:
-            self.network.receive("controller")
+            self.controller.read_feedback()
         return self.actuator.command(t, h)
 
     def report(self) -> dict:
         actuator = self.actuator.report
         return {"bus": f"{self.network.interface}:{self.network.channel}",
                 "frames": sum(self.network.sent.values()),
-                "state_over_can": self.state_over_can,
+                "state_over_can": self.state_over_can, "secoc": PROFILE if self.secoc else None,
                 "accepted": actuator.accepted, "lost_frames": actuator.lost_frames,
                 "rejected": dict(actuator.rejected), "fallbacks": actuator.fallbacks,
                 "recoveries": actuator.recoveries, "faults_injected": dict(self.network.injector.injected),
-                "feedback_errors": self.controller.feedback_errors, **self._timing()}
+                "feedback_rejected": dict(self.controller.feedback_rejected),
+                "foreign_frames": dict(self.network.foreign),
+                "ignored": {"actuator": actuator.ignored, "controller": self.controller.ignored,
+                            "vehicle": self.vehicle.ignored}, **self._timing()}
 
     def _timing(self) -> dict:
         late = np.abs(self.controller.cyclic_lateness) * 1e3

@@ -3,11 +3,22 @@
 `--can virtual` (python-can's in-process bus, the default), `--can socketcan:vcan0`, or any
 python-can `INTERFACE:CHANNEL`. Frames go through the fault injector, are logged as they reach
 the bus (candump .log and Vector .asc, timestamps in simulation time, or wall time in real-time
-runs) and are read back by the receiving nodes: a node reads until it has every frame the others
-put on the bus, so the simulated loop stays deterministic on a real interface too.
+runs) and are read back by the receiving nodes. `receive` drains a node's queue: it waits until
+every frame the other nodes put on the bus has arrived (so the simulated loop stays deterministic
+on a real interface too), then takes whatever else has arrived. Frames no node of the harness
+sent (another ECU, cansend, an attacker) are `foreign` and counted; they never take the place of
+the harness's own, so they delay nothing. Which frames a node uses is the node's business (each
+ignores, and counts, those not for it).
+
+A frame is sent, logged and counted with SIGINT and SIGTERM held back, so that an interrupted
+run never has a frame counted but not logged (or on the bus but not in the log).
 """
 
+import signal
+import threading
 import time
+from collections import Counter
+from contextlib import contextmanager
 
 import can
 
@@ -17,6 +28,8 @@ from lkfmu.errors import LkfmuError
 
 NODES = ("controller", "actuator", "vehicle")
 RECEIVE_TIMEOUT = 1.0  # s: a frame on the bus that does not arrive by then is reported
+MAX_DRAIN = 4096  # frames beyond the expected taken per call (a flooded bus cannot stall a step)
+HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class CanError(LkfmuError):
@@ -72,7 +85,10 @@ class CanNetwork:
             self.close()
             raise CanError(f"cannot open CAN bus {spec!r}: {error}") from error
         self.sent = {node: 0 for node in NODES}
-        self.received = {node: 0 for node in NODES}
+        self.received = {node: 0 for node in NODES}  # frames of the harness's nodes
+        self.foreign = {node: 0 for node in NODES}  # frames no node of the harness sent
+        self._expected = {node: Counter() for node in NODES}  # sent by the others, not yet arrived
+        self._outstanding = {node: 0 for node in NODES}
         self.wall_start = time.perf_counter()
         self.realtime = False  # set by a real-time master: logs then carry wall time
 
@@ -96,30 +112,79 @@ class CanNetwork:
             self._put("controller", frame, t)
 
     def _put(self, node: str, frame: can.Message, t: float) -> None:
-        try:
-            self.buses[node].send(frame)
-        except can.CanError as error:
-            raise CanError(f"{node}: sending 0x{frame.arbitration_id:X} failed: {error}") from error
-        self.sent[node] += 1
-        if self.log is not None:
-            self.log.write(frame, self.wall_time() if self.realtime else t)
+        with _signals_held():
+            try:
+                self.buses[node].send(frame)
+            except can.CanError as error:
+                raise CanError(f"{node}: sending 0x{frame.arbitration_id:X} failed: {error}") from error
+            if self.log is not None:
+                self.log.write(frame, self.wall_time() if self.realtime else t)
+            self.sent[node] += 1
+            key = _key(frame)
+            for other in NODES:
+                if other != node:
+                    self._expected[other][key] += 1
+                    self._outstanding[other] += 1
 
     def receive(self, node: str) -> list[can.Message]:
-        """Every frame the other nodes put on the bus since the node last read it."""
-        expected = sum(count for other, count in self.sent.items() if other != node)
+        """Every frame that has arrived for the node, in order: all that the other nodes put on
+        the bus since it last read (waiting up to RECEIVE_TIMEOUT for them), and any foreign ones."""
         frames = []
         deadline = time.perf_counter() + RECEIVE_TIMEOUT
-        while self.received[node] < expected:
+        while self._outstanding[node] > 0:
             frame = self.buses[node].recv(timeout=max(0.0, deadline - time.perf_counter()))
             if frame is None:
-                raise CanError(f"{node}: {expected - self.received[node]} frames sent on "
+                raise CanError(f"{node}: {self._outstanding[node]} frames sent on "
                                f"{self.interface}:{self.channel} did not arrive within {RECEIVE_TIMEOUT} s")
-            self.received[node] += 1
+            self._sort(node, frame)
+            frames.append(frame)
+        for _ in range(MAX_DRAIN):
+            frame = self.buses[node].recv(timeout=0.0)
+            if frame is None:
+                break
+            self._sort(node, frame)
             frames.append(frame)
         return frames
+
+    def _sort(self, node: str, frame: can.Message) -> None:
+        """Count an arrived frame as one of the harness's (sent by another node) or foreign."""
+        expected = self._expected[node]
+        key = _key(frame)
+        if expected[key] > 0:
+            expected[key] -= 1
+            if not expected[key]:
+                del expected[key]
+            self._outstanding[node] -= 1
+            self.received[node] += 1
+        else:
+            self.foreign[node] += 1
 
     def close(self) -> None:
         for bus in self.buses.values():
             bus.shutdown()
         if self.log is not None:
             self.log.close()
+
+
+def _key(frame: can.Message) -> tuple:
+    return frame.arbitration_id, frame.is_extended_id, bytes(frame.data)
+
+
+@contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM wait until the block ends, then take effect (in the main thread, the
+    only one where Python runs signal handlers; elsewhere nothing is held)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = {}
+    try:
+        for signum in HELD_SIGNALS:
+            previous[signum] = signal.signal(signum, lambda number, _frame: caught.append(number))
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, signal.SIG_DFL if handler is None else handler)  # None: set outside Python
+        for signum in caught:
+            signal.raise_signal(signum)

@@ -2,7 +2,13 @@
 
 Commands and status go out on every new controller sample and, while a sample holds, again
 every GenMsgCycleTime (CyclicAndOnChange in the DBC). Each frame advances its message's rolling
-counter. The vehicle node sends the state when the controller takes it from the bus.
+counter; with SecOC on (harness/can/secoc.py) the command messages are authenticated. The
+vehicle node sends the state when the controller takes it from the bus.
+
+The controller takes a feedback frame (`receive`) only when its length and E2E CRC are right (the
+DBC ranges of the feedback signals span their raw values); it keeps the latest value of each state. Everything else is
+counted: rejected feedback by reason, and frames not for it (other IDs, its own messages, frames
+of no DBC message) as ignored. The vehicle node reads nothing and ignores every frame.
 """
 
 import math
@@ -18,6 +24,7 @@ FEEDBACK = {  # message: {signal: state name}
     "VehicleYaw": {"YawAngle": "psi"},
 }
 NONE_TIME = 655.35  # the DBC's "none" for TLC and TTC
+FEEDBACK_REASONS = ("bad_length", "bad_checksum")  # every raw value is in its signal's DBC range
 
 
 class _Counters:
@@ -32,15 +39,17 @@ class _Counters:
 class ControllerNode:
     """Encodes the controller FMU's outputs into frames; decodes the vehicle's feedback."""
 
-    def __init__(self, network: CanNetwork, codec: FrameCodec):
+    def __init__(self, network: CanNetwork, codec: FrameCodec, secoc=None):
         self.network = network
         self.codec = codec
+        self.secoc = secoc  # a SecOcSender, or None
         self.counters = _Counters()
         self.cycle = codec.cycle_time("SteeringCommand")
         self.next_cyclic = 0.0
         self.signals: dict[str, dict] = {}
         self.state: dict[str, float] = {}
-        self.feedback_errors = 0
+        self.feedback_rejected = {reason: 0 for reason in FEEDBACK_REASONS}
+        self.ignored = 0
         self.cyclic_lateness: list[float] = []  # real-time runs: wall send time - due time [s]
 
     def new_sample(self, t: float, outputs: dict) -> None:
@@ -74,21 +83,27 @@ class ControllerNode:
 
     def _send_all(self, t: float) -> None:
         for name in COMMAND_MESSAGES:
-            frame = self.codec.encode(name, self.signals[name], self.counters.next(name))
+            frame = self.codec.encode(name, self.signals[name], self.counters.next(name), self.secoc)
             self.network.transmit("controller", name, frame, t)
 
     def read_feedback(self) -> dict[str, float]:
-        """The latest state from the bus (frames failing their CRC are dropped and counted)."""
+        """The latest state from the bus, after taking every frame that has arrived."""
         for frame in self.network.receive("controller"):
-            decoded = self.codec.decode(frame)
-            if decoded is None or decoded.name not in FEEDBACK:
-                continue
-            if not decoded.checksum_ok:
-                self.feedback_errors += 1
-                continue
-            for signal, state_name in FEEDBACK[decoded.name].items():
-                self.state[state_name] = float(decoded.signals[signal])
+            self.receive(frame)
         return self.state
+
+    def receive(self, frame) -> bool:
+        """Take one frame; True when it updated the state."""
+        decoded = self.codec.decode(frame)
+        if decoded is None or decoded.name not in FEEDBACK:
+            self.ignored += 1
+            return False
+        if decoded.counter is None or not decoded.checksum_ok:
+            self.feedback_rejected["bad_length" if decoded.counter is None else "bad_checksum"] += 1
+            return False
+        for signal, state_name in FEEDBACK[decoded.name].items():
+            self.state[state_name] = float(decoded.signals[signal])
+        return True
 
 
 class VehicleNode:
@@ -98,6 +113,7 @@ class VehicleNode:
         self.network = network
         self.codec = codec
         self.counters = _Counters()
+        self.ignored = 0
 
     def send_state(self, t: float, state) -> None:
         values = dict(zip(STATE_NAMES, state))
@@ -108,4 +124,4 @@ class VehicleNode:
 
     def drain(self) -> None:
         """The vehicle reads nothing from the bus; its queue is emptied so it never fills."""
-        self.network.receive("vehicle")
+        self.ignored += len(self.network.receive("vehicle"))

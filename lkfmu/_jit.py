@@ -1,21 +1,98 @@
-"""Optional numba compilation of the numerical kernels.
+"""Optional numba compilation of the numerical kernels, cached per user.
 
 The kernels are plain scalar Python written in numba's nopython subset. With numba installed
-they are compiled (and cached on disk); without it they run as ordinary Python, slower but
-with the same results, so an FMU still works in an environment that has only numpy/scipy.
+they are compiled; without it they run as ordinary Python, slower but with the same results, so
+an FMU still works in an environment that has only numpy/scipy.
+
+Compiled kernels are cached in a per-user folder, `$LKFMU_CACHE_DIR`, else
+`$XDG_CACHE_HOME/lkfmu`, else `~/.cache/lkfmu`, under `numba/<key>`, where the key hashes the
+kernel modules and the lkfmu modules they import. numba's own locators key the cache by the
+source's folder, which for an FMU is the host's new temporary unzip folder on every run, so
+every host run compiled from scratch (seconds in the first doStep); keyed by content, the
+kernels compiled once on a machine serve every later run, of the library and of any FMU built
+from the same sources. Where that folder cannot be written, numba's locators apply.
 """
+
+import functools
+import hashlib
+import os
+import re
+from pathlib import Path
 
 try:
     import numba
 except ImportError:  # pragma: no cover - exercised only where numba is absent
     numba = None
 
+PACKAGE_DIR = Path(__file__).resolve().parent
+_LKFMU_IMPORT = re.compile(r"^from lkfmu\.(\w+) import", re.MULTILINE)
+_USES_KERNEL = "from lkfmu._jit import kernel"
+
+
+def cache_root() -> Path | None:
+    """The per-user cache folder of lkfmu (None where there is no home directory)."""
+    for variable, suffix in (("LKFMU_CACHE_DIR", ()), ("XDG_CACHE_HOME", ("lkfmu",))):
+        if os.environ.get(variable):
+            return Path(os.environ[variable], *suffix)
+    home = os.path.expanduser("~")
+    return Path(home, ".cache", "lkfmu") if home != "~" else None
+
+
+@functools.cache
+def kernel_sources_key() -> str:
+    """Hash of the modules that define kernels, of the lkfmu modules they import, and of this one."""
+    texts = {path.stem: path.read_bytes() for path in PACKAGE_DIR.glob("*.py")}
+    kernels = {name for name, text in texts.items() if _USES_KERNEL.encode() in text}
+    modules = kernels | {"_jit"}
+    for name in kernels:
+        modules |= set(_LKFMU_IMPORT.findall(texts[name].decode())) & set(texts)
+    digest = hashlib.sha256(numba.__version__.encode() if numba else b"")
+    for name in sorted(modules):
+        digest.update(name.encode() + b"\0" + texts[name] + b"\0")
+    return digest.hexdigest()[:16]
+
+
+def _register_user_cache_locator() -> None:
+    """Put a locator for lkfmu's kernels first in numba's list (a numba internal: where it has
+    moved, numba's own locators serve)."""
+    from numba.core import caching
+
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)  # numba >= 0.61 / older
+    if impl is None or not hasattr(caching, "_SourceFileBackedLocatorMixin"):  # pragma: no cover
+        return
+
+    class UserCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLocator):
+        """lkfmu's kernels in the per-user cache, keyed by their sources, not by their folder."""
+
+        package_dir = PACKAGE_DIR  # each copy of lkfmu in a process (FMUs carry their own) has one
+
+        def __init__(self, py_func, py_file):
+            self._py_file = py_file
+            self._lineno = py_func.__code__.co_firstlineno
+            self._cache_path = str(cache_root() / "numba" / kernel_sources_key())
+
+        def get_cache_path(self):
+            return self._cache_path
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            if cache_root() is None or Path(py_file).resolve().parent != cls.package_dir:
+                return None
+            return super().from_function(py_func, py_file)  # None where the folder is not writable
+
+    if not any(getattr(c, "package_dir", None) == PACKAGE_DIR for c in impl._locator_classes):
+        impl._locator_classes.insert(0, UserCacheLocator)
+
+
+if numba is not None:
+    _register_user_cache_locator()
+
 
 def kernel(function):
     """Compile `function` with numba in nopython mode when numba is available.
 
-    Compiled code is cached next to the source; where no cache location is writable (a
-    read-only install, set NUMBA_CACHE_DIR to fix that) it is compiled anew in each process.
+    Compiled code is cached (see the module's docstring); where no cache location is writable it
+    is compiled anew in each process.
     """
     if numba is None:  # pragma: no cover
         return function

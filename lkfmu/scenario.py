@@ -9,7 +9,6 @@ the reference for the format.
 import math
 import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +22,7 @@ from lkfmu.road import (OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line, par
                         read_track_csv, straight_line, waypoint_line)
 
 INF = math.inf
+INITIAL_FIELDS = ("x", "y", "psi", "vx", "vy", "r")  # the [initial] table, in the state's order
 OPTIONAL = object()  # default of a field that is simply left out when absent
 
 
@@ -288,7 +288,7 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
     init = data["initial"]
     return Scenario(
         name=data["name"], description=data["description"], source=where, vehicle=vehicle,
-        road=road, initial_state=np.array([init[k] for k in ("x", "y", "psi", "vx", "vy", "r")]),
+        road=road, initial_state=np.array([init[k] for k in INITIAL_FIELDS]),
         controller=controller, t_end=sim["t_end"], step=sim["step"],
         slip_limit=data["evaluation"]["slip_limit"], paper_success=data["evaluation"]["paper_success"],
         tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data)
@@ -313,16 +313,17 @@ def load_scenario(path) -> Scenario:
     return parse_scenario(text, str(path), path.parent)
 
 
-def shipped_scenarios() -> dict[str, Path]:
-    """Name -> path of the scenarios shipped with the package, sorted by name."""
-    folder = resources.files("lkfmu") / "scenarios"
-    return {Path(str(p)).stem: Path(str(p)) for p in sorted(folder.iterdir(), key=lambda p: p.name)
-            if p.name.endswith(".toml")}
+SHIPPED_DIR = Path(__file__).resolve().parent / "scenarios"  # this copy's (an FMU carries its own)
 
 
-def resolve_scenario_path(name_or_path: str) -> Path:
-    """The file of a shipped scenario by name, or the given scenario file."""
-    shipped = shipped_scenarios()
+def shipped_scenarios(folder: Path = SHIPPED_DIR) -> dict[str, Path]:
+    """Name -> path of the scenarios shipped in `folder` (the package's), sorted by name."""
+    return {path.stem: path for path in sorted(Path(folder).glob("*.toml"))}
+
+
+def resolve_scenario_path(name_or_path: str, shipped_folder: Path = SHIPPED_DIR) -> Path:
+    """The file of a shipped scenario (in `shipped_folder`) by name, or the given scenario file."""
+    shipped = shipped_scenarios(shipped_folder)
     if name_or_path in shipped:
         return shipped[name_or_path]
     path = Path(name_or_path)

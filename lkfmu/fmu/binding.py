@@ -17,7 +17,7 @@ _STATUS = {ERROR: Fmi2Status.error, WARNING: Fmi2Status.warning}
 
 def bind(slave, model_class: type[FmuModel]) -> FmuModel:
     """Create the model for a pythonfmu slave and register all its variables on the slave."""
-    model = model_class(lambda message, level: slave.log(message, _STATUS[level]))
+    model = model_class(lambda message, level: slave.log(message, _STATUS[level]), slave.resources)
     slave.modelName = model.model_name
     slave.description = model.description
     slave.author = "lkfmu"

@@ -57,8 +57,8 @@ class ControllerModel(FmuModel):
     parameter_tables = ("vehicle", "road", "controller", "simulation", "risk")
     with_obstacles = True
 
-    def __init__(self, log):
-        super().__init__(log)
+    def __init__(self, log, resources=None):
+        super().__init__(log, resources)
         self.inputs = {name: 0.0 for name in STATE_NAMES}
         self.inputs["vx"] = 1.0
         self.outputs = {name: (0 if kind != "Real" else 0.0) for name, (kind, _) in OUTPUTS.items()}
@@ -81,6 +81,11 @@ class ControllerModel(FmuModel):
         s = self.scenario
         self.risk = RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning)
         self.outputs["next_sample_time"] = self.time
+
+    def load_kernels(self) -> None:
+        s = self.scenario
+        LaneKeepingController(s.controller, s.road.ideal_line).step(s.initial_state)
+        RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning).assess(s.initial_state)
 
     def output(self, name: str):
         self.decide()

@@ -12,11 +12,12 @@ import copy
 import math
 import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 from lkfmu.errors import LkfmuError, ScenarioError
-from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, Field, Scenario, check_value, resolve_scenario_path,
-                            scenario_from_data)
+from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, SHIPPED_DIR, Field, Scenario, check_value,
+                            resolve_scenario_path, scenario_from_data)
 
 DEFAULT_SCENARIO = "table4"
 OBSTACLE_SLOTS = 4
@@ -116,16 +117,17 @@ def _fmu_names(message: str) -> str:
 class ParameterStore:
     """Parameter values: a base scenario plus the values a host set explicitly."""
 
-    def __init__(self, owner: str, parameters: list[Parameter]):
+    def __init__(self, owner: str, parameters: list[Parameter], shipped_folder: Path = SHIPPED_DIR):
         self.owner = owner
         self.parameters = {p.name: p for p in parameters}
+        self.shipped_folder = shipped_folder
         self.scenario_name = ""
         self.explicit: dict[str, Any] = {}
         self._base_raw, self._base_dir = self._load_base("")
         self._base = scenario_from_data(copy.deepcopy(self._base_raw), owner, self._base_dir)
 
     def _load_base(self, name: str):
-        path = resolve_scenario_path(name or DEFAULT_SCENARIO)
+        path = resolve_scenario_path(name or DEFAULT_SCENARIO, self.shipped_folder)
         return tomllib.loads(path.read_text()), path.parent
 
     def value(self, name: str):
@@ -200,15 +202,20 @@ class FmuModel:
     parameter_tables: tuple = ()
     with_obstacles = False
 
-    def __init__(self, log: Callable[[str, str], None]):
+    def __init__(self, log: Callable[[str, str], None], resources: str | None = None):
+        """`resources`: the FMU's resources folder, whose copy of the shipped scenarios serves
+        (the lkfmu package the host process imported may come from elsewhere)."""
         self.log = log
         parameters = schema_parameters(self.parameter_tables)
         if self.with_obstacles:
             parameters += obstacle_parameters()
-        self.store = ParameterStore(self.model_name, parameters)
+        own = Path(resources, "lkfmu", "scenarios") if resources else None
+        self.store = ParameterStore(self.model_name, parameters,
+                                    own if own is not None and own.is_dir() else SHIPPED_DIR)
         self.scenario: Scenario = self.store.scenario()  # replaced at fmi2ExitInitializationMode
         self.time = 0.0
         self.failure = ""
+        self.initializing = False  # between fmi2EnterInitializationMode and fmi2ExitInitializationMode
 
     # -- declarations -------------------------------------------------------------------
     def variables(self) -> list[Variable]:
@@ -238,16 +245,26 @@ class FmuModel:
     def setup_experiment(self, start_time: float) -> None:
         self.time = float(start_time)
 
+    def enter_initialization_mode(self) -> None:
+        self.initializing = True
+
     def exit_initialization_mode(self) -> None:
+        self.initializing = False
         try:
             self.scenario = self.store.scenario()
         except LkfmuError as error:
             self.log(str(error), ERROR)
             raise
         self.start()
+        self.load_kernels()
 
     def start(self) -> None:
         """Set up the model from `self.scenario` at `self.time`."""
+        raise NotImplementedError
+
+    def load_kernels(self) -> None:
+        """Run the model's compiled kernels once on throwaway objects, so that numba loads (or
+        compiles) them here, in initialisation, and not in a real-time host's first doStep."""
         raise NotImplementedError
 
     def fail(self, message: str) -> bool:

@@ -1,8 +1,10 @@
 """The VehicleDynamics FMU model: the 3-DOF four-wheel vehicle (eqs. 1-13) as FMI 2.0 CS.
 
 Inputs: steering angle and braking ratio, held over each communication step. Outputs: the
-state, the speed, slip angles and tire-frame forces. Each doStep integrates in equal RK4 steps
-no longer than `simulation.step`. Leaving the model's domain (vx <= 0, |beta| >= 1) is logged
+state, the speed, slip angles and tire-frame forces; in initialisation mode the state is the
+`initial.*` parameters' as set so far (a master that propagates values before
+fmi2ExitInitializationMode hands the controller the right first state). Each doStep integrates
+in equal RK4 steps no longer than `simulation.step`. Leaving the model's domain (vx <= 0, |beta| >= 1) is logged
 as an error naming the quantity and the step returns fmi2Discard, the state kept at the last
 valid value.
 """
@@ -11,8 +13,9 @@ import math
 
 import numpy as np
 
-from lkfmu.errors import ModelDomainError
+from lkfmu.errors import LkfmuError, ModelDomainError
 from lkfmu.fmu.model import FmuModel, Variable
+from lkfmu.scenario import INITIAL_FIELDS
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, plant_substeps, simulate_hold, tire_state
 
 TIRE_OUTPUTS = {
@@ -31,8 +34,8 @@ class VehicleModel(FmuModel):
                    "(Fahmy et al., eqs. 1-13; Falcone et al. 2007)")
     parameter_tables = ("vehicle", "initial", "simulation")
 
-    def __init__(self, log):
-        super().__init__(log)
+    def __init__(self, log, resources=None):
+        super().__init__(log, resources)
         self.delta = 0.0
         self.beta = 0.0
         self.state = self.scenario.initial_state.copy()
@@ -45,22 +48,33 @@ class VehicleModel(FmuModel):
                      lambda: self.beta, lambda v: setattr(self, "beta", float(v))),
         ]
         states = [Variable(name, "Real", "output", f"vehicle state {name} [{unit}]",
-                           lambda i=i: float(self.state[i]))
+                           lambda i=i: float(self.output_state()[i]))
                   for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS))]
         derived = [Variable("speed", "Real", "output", "speed sqrt(vx^2 + vy^2) [m/s]",
-                            lambda: math.hypot(self.state[3], self.state[4]))]
+                            lambda: math.hypot(*self.output_state()[3:5]))]
         derived += [Variable(name, "Real", "output", description, lambda n=name: self._tires(n))
                     for name, description in TIRE_OUTPUTS.items()]
         return inputs + states + derived
 
+    def output_state(self) -> np.ndarray:
+        """The state the outputs show: in initialisation mode the initial.* parameters'."""
+        if self.initializing:
+            return np.array([float(self.store.value(f"initial.{key}")) for key in INITIAL_FIELDS])
+        return self.state
+
     def _tires(self, name: str) -> float:
         try:
-            return float(getattr(tire_state(self.state, self.delta, self.beta, self.scenario.vehicle), name))
-        except ModelDomainError:
-            return math.nan  # inputs outside the domain (|beta| >= 1): no forces defined
+            vehicle = self.store.scenario().vehicle if self.initializing else self.scenario.vehicle
+            return float(getattr(tire_state(self.output_state(), self.delta, self.beta, vehicle), name))
+        except LkfmuError:
+            return math.nan  # inputs outside the domain (|beta| >= 1), parameters that do not validate
 
     def start(self) -> None:
         self.state = self.scenario.initial_state.copy()
+
+    def load_kernels(self) -> None:
+        simulate_hold(self.state, 0.0, 0.0, self.scenario.step, self.scenario.vehicle, self.scenario.step)
+        tire_state(self.state, 0.0, 0.0, self.scenario.vehicle)
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         if self.failure:

@@ -1,6 +1,7 @@
 """The FMUs in a host that is not Python: a small C importer (tests/fmi_host/fmi2_host.c)."""
 
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -36,7 +37,7 @@ def fmus(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmus"), force=True)
 
 
-def _run_host(host, fmu: Path, unzip: Path, name: str):
+def _run_host(host, fmu: Path, unzip: Path, name: str, env=None):
     description = read_model_description(str(fmu))
     extract(str(fmu), str(unzip))
     refs = {v.name: v.valueReference for v in description.modelVariables}
@@ -45,12 +46,27 @@ def _run_host(host, fmu: Path, unzip: Path, name: str):
     for key, value in inputs.items():
         args += [str(refs[key]), repr(value)]
     args += [str(len(outputs))] + [str(refs[o]) for o in outputs]
-    return subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=unzip)
+    return subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=unzip, env=env)
+
+
+def _environments(tmp_path: Path) -> dict[str, dict]:
+    """Host environments: as the tests run; empty (`env -i`); a desktop PATH; a PATH whose first
+    python3 is another Python's (a venv without numpy), which Python would take for its home."""
+    other = tmp_path / "other_python"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(other)], check=True)
+    return {"as tested": None, "env -i": {}, "desktop PATH": {"PATH": "/usr/local/bin:/usr/bin:/bin"},
+            "another python3 first on PATH": {"PATH": f"{other / 'bin'}:/usr/local/bin:/usr/bin:/bin"}}
 
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_c_host_runs_the_fmu_and_matches_fmpy(host, fmus, tmp_path, name):
-    done = _run_host(host, fmus[name], tmp_path / "unzipped", name)
+    environments = _environments(tmp_path)
+    runs = {label: _run_host(host, fmus[name], tmp_path / "unzipped", name, env)
+            for label, env in environments.items()}
+    for label, done in runs.items():
+        assert done.returncode == 0, f"{label}: {done.stderr[-2000:]}"
+        assert done.stdout == runs["as tested"].stdout, label
+    done = runs["as tested"]
     assert done.returncode == 0, done.stderr[-2000:]  # includes a clean exit (no heap corruption)
     rows = [[float(x) for x in line.split()] for line in done.stdout.splitlines()]
     assert len(rows) == STEPS + 1
@@ -102,3 +118,22 @@ def test_the_shim_names_a_missing_libpython(host, tmp_path, monkeypatch):
     done = _run_host(host, fmu, tmp_path / "unzipped", "VehicleDynamics")
     assert done.returncode != 0
     assert "lkfmu shim: cannot load libpython" in done.stderr and "libpython-absent.so.0" in done.stderr
+
+
+def test_python_home_can_be_named_and_a_missing_python_is_named(host, fmus, tmp_path, monkeypatch):
+    """$LKFMU_PYTHONHOME chooses the Python; without it the building Python must be there."""
+    import lkfmu.fmu.build as build
+
+    name = "VehicleDynamics"
+    home = _run_host(host, fmus[name], tmp_path / "unzipped", name, {"LKFMU_PYTHONHOME": sys.base_prefix})
+    assert home.returncode == 0, home.stderr[-2000:]
+    wrong = _run_host(host, fmus[name], tmp_path / "unzipped", name, {"LKFMU_PYTHONHOME": str(tmp_path)})
+    assert wrong.returncode != 0 and "lkfmu shim: starting Python" in wrong.stderr
+
+    missing = str(tmp_path / "gone" / "bin" / "python3")
+    monkeypatch.setattr(build, "python_executable", lambda: missing)
+    fmu = build.build_fmus(tmp_path / "fmus", force=True)[name]
+    done = _run_host(host, fmu, tmp_path / "unzipped2", name, {})
+    assert done.returncode != 0
+    assert f"the Python that built this FMU, {missing}, is not there" in done.stderr
+    assert "LKFMU_PYTHONHOME" in done.stderr

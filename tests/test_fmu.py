@@ -1,6 +1,7 @@
 """The FMUs: build, validation, FMI life cycle, errors, self-containment, co-simulation."""
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -249,7 +250,7 @@ def test_the_fmu_runs_without_the_lkfmu_package_installed(fmus, tmp_path):
         print(float(result["delta"][-1]), float(result["dt"][-1]))
     """)
     done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=600)
+                          timeout=600, env={**os.environ, "PYTHONPATH": ""})
     assert done.returncode == 0, done.stderr[-3000:]
     location, values = done.stdout.strip().splitlines()[-2:]
     assert "resources" in location and "/lkfmu/" in location

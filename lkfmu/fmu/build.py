@@ -6,9 +6,10 @@ runs, `requirements.txt` and `lkfmu_build.json` (the source fingerprint that tel
 FMU is stale, and whether it has the C-host shim). Every FMU built is checked with
 `fmpy.validation`.
 
-Non-Python hosts: where a C compiler is found, the Linux binary is `pyhost_shim.c`, which loads
-libpython for hosts that do not provide it and forwards to pythonfmu's binary (kept beside it
-as `<model>_pythonfmu.so`).
+Non-Python hosts: where a C compiler and the Python headers are found, the Linux binary is
+`pyhost_shim.c`, which loads libpython and starts the building Python's interpreter for hosts
+that do not provide one, and forwards to pythonfmu's binary (kept beside it as
+`<model>_pythonfmu.so`).
 """
 
 import hashlib
@@ -17,6 +18,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import sysconfig
 import tempfile
 import zipfile
@@ -130,13 +132,25 @@ def c_compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
+def python_executable() -> str:
+    """The Python the FMU's C-host shim starts: the one building it."""
+    return sys.executable
+
+
+def python_headers() -> Path | None:
+    """The running Python's include folder (the shim needs PyConfig's layout), if installed."""
+    folder = Path(sysconfig.get_paths()["include"])
+    return folder if (folder / "Python.h").is_file() else None
+
+
 def _compile_shim(inner: str, target: Path) -> None:
     from fmpy import __file__ as fmpy_file
 
     headers = Path(fmpy_file).parent / "c-code"  # the FMI 2.0 standard headers fmpy ships
     path, soname = libpython()
-    command = [c_compiler(), "-shared", "-fPIC", "-O2", f"-I{headers}", f'-DINNER_LIBRARY="{inner}"',
-               f'-DLIBPYTHON_PATH="{path}"', f'-DLIBPYTHON_SONAME="{soname}"',
+    command = [c_compiler(), "-shared", "-fPIC", "-O2", f"-I{headers}", f"-I{python_headers()}",
+               f'-DINNER_LIBRARY="{inner}"', f'-DLIBPYTHON_PATH="{path}"', f'-DLIBPYTHON_SONAME="{soname}"',
+               f'-DPYTHON_EXECUTABLE="{python_executable()}"',
                "-o", str(target), str(Path(__file__).with_name("pyhost_shim.c")), "-ldl", "-lpthread"]
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
@@ -182,7 +196,7 @@ def _build_one(name: str, directory: Path, fingerprint: str) -> Path:
                              project_files=[package, temp / "requirements.txt", temp / BUILD_INFO],
                              needsExecutionTool=False, canHandleVariableCommunicationStepSize=True,
                              canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-    if c_compiler():
+    if c_compiler() and python_headers():
         _add_c_host_shim(target, name)
     return target
 

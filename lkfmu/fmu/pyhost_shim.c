@@ -14,15 +14,25 @@
  * it while it is alive, through the library's own finalizePythonInterpreter().
  *
  * libpython: $LKFMU_LIBPYTHON if set, else the path recorded at build time (LIBPYTHON_PATH),
- * else the soname LIBPYTHON_SONAME on the loader's search path.
- * Built by lkfmu/fmu/build.py with -DINNER_LIBRARY, -DLIBPYTHON_PATH and -DLIBPYTHON_SONAME.
+ * else the soname LIBPYTHON_SONAME on the loader's search path; it must be of the Python version
+ * the FMU was built with. The interpreter is the Python that built the FMU (PYTHON_EXECUTABLE:
+ * its standard library and site-packages, a venv's too), not the first python3 on the host's
+ * PATH, which Python would otherwise search for its prefix; $LKFMU_PYTHONHOME names another
+ * Python prefix (PYTHONHOME) instead. When neither is there, the reason is logged and
+ * fmi2Instantiate fails.
+ * Built by lkfmu/fmu/build.py with -DINNER_LIBRARY, -DLIBPYTHON_PATH, -DLIBPYTHON_SONAME,
+ * -DPYTHON_EXECUTABLE and the include folder of that Python (for PyConfig's layout; every
+ * Python function is looked up in the libpython loaded).
  */
 #define _GNU_SOURCE
+#include <Python.h>
+
 #include <dlfcn.h>
 #include <pthread.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
 #include "fmi2Functions.h"
 
@@ -36,6 +46,66 @@ static void release_python_state(void)
     if (finalize != NULL) {
         finalize();
     }
+}
+
+/* NAME_: NAME looked up in LIB, with the type Python.h declares for it */
+#define LOOKUP(LIB, NAME) __typeof__(&NAME) NAME##_ = (__typeof__(&NAME))dlsym(LIB, #NAME)
+
+/* Start the interpreter of PYTHON_EXECUTABLE (or $LKFMU_PYTHONHOME); 0 and load_error on failure. */
+static int start_python(void *python)
+{
+    LOOKUP(python, Py_GetVersion);
+    LOOKUP(python, PyConfig_InitPythonConfig);
+    LOOKUP(python, PyConfig_SetBytesString);
+    LOOKUP(python, PyConfig_Clear);
+    LOOKUP(python, Py_InitializeFromConfig);
+    LOOKUP(python, PyStatus_Exception);
+    LOOKUP(python, PyEval_SaveThread);
+    if (!Py_GetVersion_ || !PyConfig_InitPythonConfig_ || !PyConfig_SetBytesString_ || !PyConfig_Clear_ ||
+        !Py_InitializeFromConfig_ || !PyStatus_Exception_ || !PyEval_SaveThread_) {
+        snprintf(load_error, sizeof load_error, "lkfmu shim: the libpython loaded lacks the PyConfig API");
+        return 0;
+    }
+    char built_for[16];
+    snprintf(built_for, sizeof built_for, "%d.%d.", PY_MAJOR_VERSION, PY_MINOR_VERSION);
+    if (strncmp(Py_GetVersion_(), built_for, strlen(built_for)) != 0) {
+        snprintf(load_error, sizeof load_error,
+                 "lkfmu shim: the FMU was built with Python %d.%d, the libpython loaded is Python %.20s",
+                 PY_MAJOR_VERSION, PY_MINOR_VERSION, Py_GetVersion_());
+        return 0;
+    }
+    const char *home = getenv("LKFMU_PYTHONHOME");
+    if ((home == NULL || home[0] == '\0') && access(PYTHON_EXECUTABLE, X_OK) != 0) {
+        snprintf(load_error, sizeof load_error,
+                 "lkfmu shim: the Python that built this FMU, %s, is not there; set LKFMU_PYTHONHOME to "
+                 "the prefix of a Python %d.%d that has numpy and scipy (and LKFMU_LIBPYTHON to its libpython)",
+                 PYTHON_EXECUTABLE, PY_MAJOR_VERSION, PY_MINOR_VERSION);
+        return 0;
+    }
+    PyConfig config;
+    PyConfig_InitPythonConfig_(&config);
+    config.install_signal_handlers = 0; /* the host keeps its signal handlers */
+    PyStatus status;
+    if (home != NULL && home[0] != '\0') {
+        status = PyConfig_SetBytesString_(&config, &config.home, home);
+    } else {
+        status = PyConfig_SetBytesString_(&config, &config.program_name, PYTHON_EXECUTABLE);
+        if (!PyStatus_Exception_(status)) {
+            status = PyConfig_SetBytesString_(&config, &config.executable, PYTHON_EXECUTABLE);
+        }
+    }
+    if (!PyStatus_Exception_(status)) {
+        status = Py_InitializeFromConfig_(&config);
+    }
+    PyConfig_Clear_(&config);
+    if (PyStatus_Exception_(status)) {
+        snprintf(load_error, sizeof load_error, "lkfmu shim: starting Python (%s) failed: %s%s%s",
+                 home != NULL && home[0] != '\0' ? home : PYTHON_EXECUTABLE, status.func ? status.func : "",
+                 status.func ? ": " : "", status.err_msg ? status.err_msg : "");
+        return 0;
+    }
+    PyEval_SaveThread_();
+    return 1;
 }
 
 static void load(void)
@@ -54,14 +124,9 @@ static void load(void)
                      LIBPYTHON_PATH, LIBPYTHON_SONAME, dlerror());
             return;
         }
-        void (*initialize)(int) = (void (*)(int))dlsym(python, "Py_InitializeEx");
-        void *(*release_gil)(void) = (void *(*)(void))dlsym(python, "PyEval_SaveThread");
-        if (initialize == NULL || release_gil == NULL) {
-            snprintf(load_error, sizeof load_error, "lkfmu shim: libpython lacks Py_InitializeEx");
+        if (!start_python(python)) {
             return;
         }
-        initialize(0); /* 0: the host keeps its signal handlers */
-        release_gil();
     }
     Dl_info self;
     if (dladdr((void *)&load, &self) == 0 || self.dli_fname == NULL) {

@@ -35,3 +35,11 @@ def require_files(pattern: str, why: str) -> list[str]:
     import glob
 
     return sorted(glob.glob(pattern)) or _missing(f"nothing matches {pattern}: {why}")
+
+
+@pytest.fixture(scope="session")
+def fmi2_fmus(tmp_path_factory):
+    """Both FMI 2.0 FMUs, built once per test session (with the C-host shim where gcc is found)."""
+    from lkfmu.fmu.build import build_fmus
+
+    return build_fmus(tmp_path_factory.mktemp("fmi2_fmus"), force=True)

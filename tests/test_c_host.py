@@ -11,7 +11,6 @@ from fmpy import extract, read_model_description
 
 from conftest import require_tool
 from harness.fmu_unit import FmuUnit
-from lkfmu.fmu.build import build_fmus
 
 HOST_SOURCE = Path(__file__).parent / "fmi_host" / "fmi2_host.c"
 CASES = {
@@ -32,9 +31,9 @@ def host(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
+def fmus(fmi2_fmus):
     require_tool("gcc", "compiles the FMUs' C-host shim")
-    return build_fmus(tmp_path_factory.mktemp("fmus"), force=True)
+    return fmi2_fmus
 
 
 def _run_host(host, fmu: Path, unzip: Path, name: str, env=None):

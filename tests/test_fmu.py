@@ -15,7 +15,8 @@ from fmpy.validation import validate_fmu
 
 from harness.cosim import CosimOptions, cosimulate
 from harness.fmu_unit import FmuUnit, HarnessError
-from lkfmu.fmu.build import build_fmus, is_stale
+from lkfmu.controller import LaneKeepingController
+from lkfmu.fmu.build import is_stale
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
 from lkfmu.simulation import COMPLETED, run_closed_loop
 from lkfmu.vehicle import STATE_NAMES
@@ -24,9 +25,8 @@ AGREEMENT = 1e-9  # largest |run - simulate| in any state: the master steps to t
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("fmus")
-    return {**build_fmus(folder, force=True), "cache": folder / ".extracted"}
+def fmus(fmi2_fmus, tmp_path_factory):
+    return {**fmi2_fmus, "cache": tmp_path_factory.mktemp("extracted")}
 
 
 def _model(path):
@@ -206,19 +206,44 @@ def test_obstacle_parameters_build_the_scenario_obstacles(fmus):
 
 @pytest.mark.parametrize("name, inputs, words", [
     ("LaneKeepingController", {"vx": -2.0}, ["vx", "Assumption 4"]),
+    ("LaneKeepingController", {"Y": float("nan")}, ["Y", "finite"]),
     ("VehicleDynamics", {"beta": 1.0}, ["beta", "eq. 13"]),
 ])
 def test_a_state_outside_the_domain_is_refused_naming_it(fmus, name, inputs, words):
     unit = _unit(fmus, name)
     try:
         unit.start(0.0, 2.0, {})
+        t = unit.get_reals(["next_sample_time"])[0] if name == "LaneKeepingController" else 0.01
+        unit.fmu.doStep(0.0, t)  # the controller's first sample, from its valid start values
         unit.set(inputs)
         with pytest.raises(FMICallException) as caught:
-            unit.fmu.doStep(0.0, 0.01)
+            unit.fmu.doStep(t, 0.01)
         assert caught.value.status == 2  # fmi2Discard
         logged = " ".join(message for level, message in unit.messages if level == "error")
         for word in words:
             assert word in logged, logged
+    finally:
+        unit.close()
+
+
+def test_the_first_sample_waits_for_a_state_in_the_domain(fmus):
+    """fmpy.ssp's master gives every input 0 in its first step: the controller holds 0, 0."""
+    unit = _unit(fmus, "LaneKeepingController")
+    try:
+        unit.start(0.0, 2.0, {})
+        unit.set(dict.fromkeys(STATE_NAMES, 0.0))
+        unit.fmu.doStep(0.0, 0.01)
+        assert unit.get_reals(["delta", "beta"]) == [0.0, 0.0]
+        assert unit.get_integers(["sample"]) == [-1]
+        assert any(level == "warning" and "vx" in message for level, message in unit.messages)
+        state = dict(zip(STATE_NAMES, [0.01, -1.0, 0.0, 10.0, 1.0, 0.0]))
+        unit.set(state)
+        unit.fmu.doStep(0.01, 0.01)
+        assert unit.get_integers(["sample"]) == [0]
+        reference = LaneKeepingController(resolve_scenario("table4").controller,
+                                          resolve_scenario("table4").road.ideal_line).step(
+            np.array(list(state.values())))
+        assert unit.get_reals(["delta", "beta", "dt"]) == [reference.delta, reference.beta, reference.dt]
     finally:
         unit.close()
 

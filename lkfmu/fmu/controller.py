@@ -9,13 +9,18 @@ communication point at or after the end of the current sample, from the inputs s
 command is then held until `next_sample_time`. A master that steps exactly to
 `next_sample_time` (as lkfmu's harness does; canHandleVariableCommunicationStepSize) realises
 the paper's sample lengths exactly; a fixed-step master realises them to its step.
+
+Inputs outside the model's domain (vx <= 0, a non-finite value) end the run with fmi2Discard,
+except before the first sample: a master may step the controller before it propagated the
+vehicle's state (fmpy.ssp gives every input 0 in its first step), so the first sample waits,
+with delta = beta = 0 and a warning, for the first communication point with a valid state.
 """
 
 import numpy as np
 
 from lkfmu.controller import STATUS_NAMES, LaneKeepingController
 from lkfmu.errors import ModelDomainError
-from lkfmu.fmu.model import FmuModel, Variable, finite_or_large
+from lkfmu.fmu.model import WARNING, FmuModel, Variable, finite_or_large
 from lkfmu.risk import RiskMonitor
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS
 
@@ -66,6 +71,7 @@ class ControllerModel(FmuModel):
                             collision_warning=False)
         self.controller = None
         self.risk = None
+        self.waiting = False  # the first sample waits for inputs in the domain (warned once)
 
     def signals(self) -> list[Variable]:
         inputs = [Variable(name, "Real", "input", f"vehicle state {name} [{unit}]",
@@ -101,7 +107,12 @@ class ControllerModel(FmuModel):
         try:
             decision = self.controller.step(state)
         except ModelDomainError as error:
-            self.fail(f"{self.model_name} at t = {self.time:.6f} s: input {error}")
+            if self.outputs["sample"] != NO_SAMPLE:
+                self.fail(f"{self.model_name} at t = {self.time:.6f} s: input {error}")
+            elif not self.waiting:
+                self.waiting = True
+                self.log(f"{self.model_name} at t = {self.time:.6f} s: no sample yet, input {error}; "
+                         "delta = beta = 0 until the inputs are a state in the model's domain", WARNING)
             return
         risk = self.risk.assess(state)
         self.outputs.update({

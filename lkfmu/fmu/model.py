@@ -142,6 +142,11 @@ class ParameterStore:
             return NO_OBSTACLE  # an empty obstacle slot
         return "" if parameter.kind == "String" else 0  # a field the base leaves out
 
+    def defined(self, name: str) -> bool:
+        """True when the value is set explicitly or the base scenario has it (not a placeholder:
+        an empty obstacle slot, a box left to the paper's, a field the base leaves out)."""
+        return name in self.explicit or _lookup(self._base.data, self.parameters[name].path) is not None
+
     def set(self, name: str, value) -> None:
         """Check and keep a host's value (ScenarioError naming the variable if it is invalid)."""
         parameter = self.parameters[name]

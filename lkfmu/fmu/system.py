@@ -38,15 +38,16 @@ def _ignore(message: str, level: str) -> None:
 
 
 def parameter_values(scenario: str) -> dict[str, list[tuple[str, str, object]]]:
-    """Per component, (name, FMI type, value) of every parameter for the scenario (a shipped
-    name or a .toml path), `scenario` first; ScenarioError if it does not load or validate."""
+    """Per component, (name, FMI type, value) of every parameter the scenario (a shipped name or
+    a .toml path) defines, `scenario` first; ScenarioError if it does not load or validate."""
     values = {}
     for component, (_, model_class) in COMPONENTS.items():
         model = model_class(_ignore)
         model.store.set_scenario(scenario)
         model.store.scenario()  # validates the whole scenario
         values[component] = [("scenario", "String", scenario)] + [
-            (name, parameter.kind, model.store.value(name)) for name, parameter in model.store.parameters.items()]
+            (name, parameter.kind, model.store.value(name)) for name, parameter in model.store.parameters.items()
+            if model.store.defined(name)]
     return values
 
 

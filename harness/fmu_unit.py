@@ -1,7 +1,8 @@
 """One FMU instance in a co-simulation, addressed by variable names (a thin layer over fmpy).
 
-FMUs are extracted once into a cache folder keyed by their content, so that what an FMU
-writes next to its code (numba's compiled kernels) is reused by later runs.
+FMI 2.0 and FMI 3.0 co-simulation FMUs alike: the names of the typed calls differ (getReal /
+getFloat64, getInteger / getInt32), the rest is the same to the master. FMUs are extracted once
+into a cache folder keyed by their content.
 """
 
 import hashlib
@@ -11,6 +12,7 @@ from pathlib import Path
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
+from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
 from lkfmu.errors import LkfmuError
@@ -48,19 +50,28 @@ class FmuUnit:
         self.name = instance_name
         self.variables = {v.name: v for v in self.description.modelVariables}
         self.messages: list[tuple[str, str]] = []
-        self._logger = fmi2CallbackLoggerTYPE(self._log)
-        self._callbacks = fmi2CallbackFunctions()
-        self._callbacks.logger = self._logger
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(byref(self._callbacks))
-        self.fmu = FMU2Slave(guid=self.description.guid,
-                             unzipDirectory=str(_extract_once(path, Path(cache))),
-                             modelIdentifier=self.description.coSimulation.modelIdentifier,
-                             instanceName=instance_name)
+        self.fmi3 = self.description.fmiVersion.startswith("3.")
+        arguments = dict(guid=self.description.guid, unzipDirectory=str(_extract_once(path, Path(cache))),
+                         modelIdentifier=self.description.coSimulation.modelIdentifier,
+                         instanceName=instance_name)
+        if self.fmi3:
+            self.fmu = FMU3Slave(**arguments)
+        else:
+            self._logger = fmi2CallbackLoggerTYPE(self._log)
+            self._callbacks = fmi2CallbackFunctions()
+            self._callbacks.logger = self._logger
+            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            addLoggerProxy(byref(self._callbacks))
+            self.fmu = FMU2Slave(**arguments)
         self.instantiated = False
 
     def _log(self, environment, instance, status, category, message):
+        """fmi2CallbackLogger (fmpy's proxy formats the message)."""
+        self._log3(environment, status, category, message)
+
+    def _log3(self, environment, status, category, message):
+        """fmi3LogMessageCallback."""
         self.messages.append((STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
                               (message or b"").decode(errors="replace")))
 
@@ -76,33 +87,44 @@ class FmuUnit:
     def start(self, start_time: float, stop_time: float, parameters: dict) -> None:
         """Instantiate, set the parameters it has, and initialise (HarnessError on failure)."""
         try:
-            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
-            self.instantiated = True
-            self.fmu.setupExperiment(startTime=start_time, stopTime=stop_time)
-            self.fmu.enterInitializationMode()
+            self.instantiate()
+            if self.fmi3:
+                self.fmu.enterInitializationMode(startTime=start_time, stopTime=stop_time)
+            else:
+                self.fmu.setupExperiment(startTime=start_time, stopTime=stop_time)
+                self.fmu.enterInitializationMode()
             self.set({name: value for name, value in parameters.items() if name in self.variables})
             self.fmu.exitInitializationMode()
         except Exception as error:  # fmpy raises FMICallException or plain Exception
             raise HarnessError(f"{self.path.name} failed to initialise: {self.last_error()} ({error})") from error
 
+    def instantiate(self) -> None:
+        if self.fmi3:
+            self.fmu.instantiate(loggingOn=True, logMessage=self._log3)
+        else:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+        self.instantiated = True
+
     def set(self, values: dict) -> None:
         for name, value in values.items():
             variable = self.variables[name]
             vr = [variable.valueReference]
-            if variable.type == "Real":
-                self.fmu.setReal(vr, [float(value)])
-            elif variable.type in ("Integer", "Enumeration"):
-                self.fmu.setInteger(vr, [int(value)])
+            if variable.type in ("Real", "Float64"):
+                (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [float(value)])
+            elif variable.type in ("Integer", "Enumeration", "Int32"):
+                (self.fmu.setInt32 if self.fmi3 else self.fmu.setInteger)(vr, [int(value)])
             elif variable.type == "Boolean":
                 self.fmu.setBoolean(vr, [bool(value)])
             else:
                 self.fmu.setString(vr, [str(value)])
 
     def get_reals(self, names) -> list[float]:
-        return self.fmu.getReal([self.variables[n].valueReference for n in names])
+        refs = [self.variables[n].valueReference for n in names]
+        return self.fmu.getFloat64(refs) if self.fmi3 else self.fmu.getReal(refs)
 
     def get_integers(self, names) -> list[int]:
-        return self.fmu.getInteger([self.variables[n].valueReference for n in names])
+        refs = [self.variables[n].valueReference for n in names]
+        return self.fmu.getInt32(refs) if self.fmi3 else self.fmu.getInteger(refs)
 
     def get_booleans(self, names) -> list[bool]:
         return self.fmu.getBoolean([self.variables[n].valueReference for n in names])

@@ -43,3 +43,11 @@ def fmi2_fmus(tmp_path_factory):
     from lkfmu.fmu.build import build_fmus
 
     return build_fmus(tmp_path_factory.mktemp("fmi2_fmus"), force=True)
+
+
+@pytest.fixture(scope="session")
+def fmi3_fmus(tmp_path_factory):
+    """Both FMI 3.0 FMUs (pythonfmu3), built once per test session."""
+    from lkfmu.fmu.build import build_fmus
+
+    return build_fmus(tmp_path_factory.mktemp("fmi3_fmus"), force=True, fmi=3)

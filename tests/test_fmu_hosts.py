@@ -75,8 +75,7 @@ def test_outputs_read_in_initialisation_mode_follow_the_parameters(fmi2_fmus, tm
     units = (vehicle, controller)
     try:
         for unit in units:
-            unit.fmu.instantiate(callbacks=unit._callbacks, loggingOn=True)
-            unit.instantiated = True
+            unit.instantiate()
             unit.fmu.setupExperiment(startTime=0.0)
             unit.fmu.enterInitializationMode()
         vehicle.set({"initial.y": -0.5, "initial.vx": 7.0, "initial.r": 0.1})

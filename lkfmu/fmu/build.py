@@ -1,4 +1,4 @@
-"""Packages the two FMU models as FMI 2.0 co-simulation FMUs with pythonfmu.
+"""Packages the two FMU models as FMI 2.0 (pythonfmu) or FMI 3.0 (pythonfmu3) co-simulation FMUs.
 
 Each FMU carries, in resources/, its entry module (a module name unique to it, since two
 pythonfmu FMUs with one module name cannot live in one process), the whole `lkfmu` package it
@@ -41,7 +41,7 @@ FMUS = {
     "VehicleDynamics": ("lkfmu_vehicle_fmu", "lkfmu.fmu.vehicle", "VehicleModel"),
 }
 
-# pythonfmu finds the slave class by the pattern "class NAME(Fmi2Slave):" in the entry module.
+# pythonfmu(3) finds the slave class by the pattern "class NAME(Fmi2Slave):" (Fmi3Slave) in the entry module.
 # The host's process may hold an lkfmu imported from an earlier FMU's unzip folder that the host
 # has deleted since (fmpy.simulate_fmu and libcosim do, for each run): it is forgotten, so that
 # the imports take this FMU's copy (pythonfmu puts resources/ first on sys.path).
@@ -98,8 +98,8 @@ numba>=0.59
 
 
 def source_fingerprint() -> str:
-    """Hash of the package's sources and data and of the pythonfmu version."""
-    digest = hashlib.sha256(importlib.metadata.version("pythonfmu").encode())
+    """Hash of the package's sources and data and of the pythonfmu and pythonfmu3 versions."""
+    digest = hashlib.sha256(" ".join(importlib.metadata.version(p) for p in ("pythonfmu", "pythonfmu3")).encode())
     for path in sorted(PACKAGE_DIR.rglob("*")):
         if path.is_file() and path.suffix in (".py", ".toml", ".csv") and "__pycache__" not in path.parts:
             digest.update(str(path.relative_to(PACKAGE_DIR)).encode())
@@ -111,14 +111,14 @@ def fmu_path(directory: Path, name: str) -> Path:
     return Path(directory) / f"{name}.fmu"
 
 
-def is_stale(path: Path) -> bool:
-    """True when the FMU is missing, unreadable or built from other sources."""
+def is_stale(path: Path, fmi: int = 2) -> bool:
+    """True when the FMU is missing, unreadable, of another FMI version or built from other sources."""
     try:
         with zipfile.ZipFile(path) as archive:
             info = json.loads(archive.read(f"resources/{BUILD_INFO}"))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile):
         return True
-    return info.get("fingerprint") != source_fingerprint()
+    return info.get("fingerprint") != source_fingerprint() or info.get("fmi", 2) != fmi
 
 
 def libpython() -> tuple[str, str]:
@@ -177,26 +177,35 @@ def _add_c_host_shim(fmu: Path, name: str) -> None:
         shutil.move(rebuilt, fmu)
 
 
-def _build_one(name: str, directory: Path, fingerprint: str) -> Path:
-    from pythonfmu import FmuBuilder
-
+def _build_one(name: str, directory: Path, fingerprint: str, fmi: int) -> Path:
     entry, module, model_class = FMUS[name]
+    entry += "3" if fmi == 3 else ""  # an FMI 2.0 and an FMI 3.0 FMU may share a process
     with tempfile.TemporaryDirectory(prefix="lkfmu_build_") as temp:
         temp = Path(temp)
         script = temp / f"{entry}.py"
         script.write_text(ENTRY_MODULE.format(name=name, version=lkfmu.__version__, module=module,
-                                              model_class=model_class, pythonfmu="pythonfmu", slave="Fmi2Slave"))
+                                              model_class=model_class, pythonfmu="pythonfmu3" if fmi == 3 else "pythonfmu",
+                                              slave=f"Fmi{fmi}Slave"))
         package = temp / "lkfmu"
         shutil.copytree(PACKAGE_DIR, package, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         (temp / "requirements.txt").write_text(REQUIREMENTS)
-        (temp / BUILD_INFO).write_text(json.dumps({"fingerprint": fingerprint, "fmu": name,
+        (temp / BUILD_INFO).write_text(json.dumps({"fingerprint": fingerprint, "fmu": name, "fmi": fmi,
                                                    "lkfmu": lkfmu.__version__, "c_host_shim": False}))
         target = fmu_path(directory, name)
-        FmuBuilder.build_FMU(script, dest=target,
-                             project_files=[package, temp / "requirements.txt", temp / BUILD_INFO],
-                             needsExecutionTool=False, canHandleVariableCommunicationStepSize=True,
-                             canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-    if c_compiler() and python_headers():
+        project_files = [package, temp / "requirements.txt", temp / BUILD_INFO]
+        if fmi == 3:
+            from pythonfmu3 import FmuBuilder as Fmi3Builder
+
+            Fmi3Builder.build_FMU(script, dest=directory, project_files=project_files, needsExecutionTool=False,
+                                  canHandleVariableCommunicationStepSize=True, canGetAndSetFMUState=True,
+                                  canSerializeFMUState=True)
+        else:
+            from pythonfmu import FmuBuilder
+
+            FmuBuilder.build_FMU(script, dest=target, project_files=project_files, needsExecutionTool=False,
+                                 canHandleVariableCommunicationStepSize=True, canGetAndSetFMUstate=True,
+                                 canSerializeFMUstate=True)
+    if fmi == 2 and c_compiler() and python_headers():
         _add_c_host_shim(target, name)
     return target
 
@@ -210,16 +219,19 @@ def validate(path: Path) -> None:
         raise FmuBuildError(f"{path.name} does not validate:\n  " + "\n  ".join(problems))
 
 
-def build_fmus(directory, force: bool = False) -> dict[str, Path]:
-    """Build (when missing or stale, or always with `force`) and validate both FMUs."""
+def build_fmus(directory, force: bool = False, fmi: int = 2) -> dict[str, Path]:
+    """Build (when missing or stale, or always with `force`) and validate both FMUs, for FMI 2.0
+    (pythonfmu) or FMI 3.0 (pythonfmu3)."""
+    if fmi not in (2, 3):
+        raise FmuBuildError(f"FMI version {fmi}: only 2 and 3 are built")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     fingerprint = source_fingerprint()
     built = {}
     for name in FMUS:
         path = fmu_path(directory, name)
-        if force or is_stale(path):
-            path = _build_one(name, directory, fingerprint)
+        if force or is_stale(path, fmi):
+            path = _build_one(name, directory, fingerprint, fmi)
             validate(path)
         built[name] = path
     return built

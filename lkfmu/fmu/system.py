@@ -146,3 +146,8 @@ def write_osp(directory: Path, scenario: str) -> Path:
     target = Path(directory) / OSP_FILE
     ET.ElementTree(root).write(target, xml_declaration=True, encoding="UTF-8")
     return target
+
+
+def write_system_files(directory: Path, fmus: dict[str, Path], scenario: str) -> dict[str, Path]:
+    """Both system files for the scenario, beside the FMI 2.0 FMUs."""
+    return {"SSP": write_ssp(directory, fmus, scenario), "OSP system structure": write_osp(directory, scenario)}

@@ -1,23 +1,16 @@
 """The `lkfmu` command line: thin subcommands over the library and the harness."""
 
 import argparse
-import signal
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
+from lkfmu import interrupt
 from lkfmu.errors import LkfmuError
 
 DEFAULT_ROOT = Path("runs")
 DEFAULT_FMU_DIR = Path("build") / "fmu"
 DEFAULT_SCENARIO = "table4"
-
-
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, handled like Ctrl-C so that the run's files are completed."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Terminated()
 
 
 def _scenario_text(scenario) -> str:
@@ -50,25 +43,35 @@ def cmd_scenarios(args) -> int:
     return 0
 
 
-def _execute(scenario, directory: Path, args, start) -> int:
-    """Run `start(sinks, progress)` with the run directory's sinks; finish the files whatever
-    happens, so that an interrupted run leaves readable ones."""
+def _execute(scenario, args, start) -> int:
+    """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
+    whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
+    (an LkfmuError) removes the directory again."""
+    import shutil
+
     from harness.recording import RerunRecorder
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED
 
+    if interrupt.pending():
+        raise KeyboardInterrupt(interrupt.pending())  # before the run: nothing written
+    directory, created = _run_directory(args, scenario)
     text = _scenario_text(scenario)
-    files = RunFiles(directory, text)
-    write_geometry(directory / "geometry.json", scenario)
-    recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text)
-    sinks = [files] + ([recorder] if recorder else [])
+    sinks = []
     progress, close_progress = _progress(not args.quiet)
     try:
+        files = RunFiles(directory, text)
+        sinks.append(files)
+        write_geometry(directory / "geometry.json", scenario)
+        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text)
+        sinks += [recorder] if recorder else []
         result = start(sinks, progress)
-    except BaseException:
+    except BaseException as error:
         for sink in sinks:
             sink.close()
+        if isinstance(error, LkfmuError) and created:
+            shutil.rmtree(directory, ignore_errors=True)
         raise
     finally:
         close_progress()
@@ -92,10 +95,16 @@ def _execute(scenario, directory: Path, args, start) -> int:
     return 0 if result.status == COMPLETED else 1
 
 
-def _run_directory(args, scenario) -> Path:
+def _run_directory(args, scenario) -> tuple[Path, bool]:
+    """The run directory (made here) and whether it is new (else --out named an existing one)."""
     from harness.rundir import new_run_directory
 
-    return Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, scenario.name)
+    if not args.out:
+        return new_run_directory(DEFAULT_ROOT, scenario.name), True
+    directory = Path(args.out)
+    created = not directory.exists()
+    directory.mkdir(parents=True, exist_ok=True)
+    return directory, created
 
 
 def cmd_simulate(args) -> int:
@@ -103,14 +112,19 @@ def cmd_simulate(args) -> int:
     from lkfmu.simulation import run_closed_loop
 
     scenario = resolve_scenario(args.scenario)
-    return _execute(scenario, _run_directory(args, scenario), args,
+    return _execute(scenario, args,
                     lambda sinks, progress: run_closed_loop(scenario, sinks=sinks, progress=progress))
 
 
 def cmd_build(args) -> int:
     from lkfmu.fmu.build import build_fmus
+    from lkfmu.fmu.system import write_system_files
 
-    for name, path in build_fmus(Path(args.out), force=True).items():
+    out = Path(args.out or (DEFAULT_FMU_DIR if args.fmi == 2 else DEFAULT_FMU_DIR.with_name("fmu3")))
+    files = build_fmus(out, force=True, fmi=args.fmi)
+    if args.fmi == 2:  # fmpy.ssp and libcosim's OSP loader take FMI 2.0 FMUs
+        files |= write_system_files(out, files, args.scenario)
+    for name, path in files.items():
         print(f"{name}: {path}")
     return 0
 
@@ -137,27 +151,37 @@ def _actuator_limits(text: str):
 
 
 def cmd_run(args) -> int:
+    from harness.can.codec import FrameCodec
+    from harness.can.faults import parse_fault
     from harness.can.loop import CanOptions
-    from harness.cosim import CosimOptions, cosimulate
+    from harness.can.secoc import load_key
+    from harness.cosim import CosimOptions, cosimulate, with_overrides
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
-    if args.can == "none" and (args.fault or args.state_over_can or args.realtime):
-        raise LkfmuError("--fault, --state-over-can and --realtime need a bus (not --can none)")
+    if args.can == "none" and (args.fault or args.state_over_can or args.realtime or args.secoc_key):
+        raise LkfmuError("--fault, --state-over-can, --realtime and --secoc-key need a bus (not --can none)")
+    codec = FrameCodec() if args.fault else None
+    for text in args.fault:  # every input checked before the run directory exists
+        parse_fault(text, codec)
+    with_overrides(scenario, args.step, args.stop_time)
+    secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
-    directory = _run_directory(args, scenario)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
-        limits=args.actuator or _actuator_limits(""), realtime=args.realtime)
-    options = CosimOptions(
-        controller_fmu=fmus["LaneKeepingController"],
-        vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
-        cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time, can=can,
-        log_directory=directory)
-    return _execute(scenario, directory, args,
-                    lambda sinks, progress: cosimulate(scenario, options, sinks=sinks, progress=progress))
+        limits=args.actuator or _actuator_limits(""), realtime=args.realtime, secoc_key=secoc_key)
+
+    def start(sinks, progress):
+        options = CosimOptions(
+            controller_fmu=fmus["LaneKeepingController"],
+            vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
+            cache=fmu_dir / ".extracted", step=args.step, stop_time=args.stop_time, can=can,
+            log_directory=sinks[0].directory)
+        return cosimulate(scenario, options, sinks=sinks, progress=progress)
+
+    return _execute(scenario, args, start)
 
 
 def cmd_plot(args) -> int:
@@ -206,8 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
     _output_options(sub)
     sub.set_defaults(func=cmd_simulate)
 
-    sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu")
-    sub.add_argument("--out", default=str(DEFAULT_FMU_DIR), help=f"folder (default {DEFAULT_FMU_DIR})")
+    sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu "
+                                            "(and, for FMI 2.0, the system files LaneKeeping.ssp, OspSystemStructure.xml)")
+    sub.add_argument("--out", help=f"folder (default {DEFAULT_FMU_DIR}, for FMI 3.0 build/fmu3)")
+    sub.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
+    sub.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                     help=f"the system files' parameter values (default {DEFAULT_SCENARIO})")
     sub.set_defaults(func=cmd_build)
 
     sub = commands.add_parser("run", help="co-simulate a scenario with the FMUs (the main job)")
@@ -227,10 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--state-over-can", action="store_true",
                      help="the controller takes the vehicle state from the bus as well")
     sub.add_argument("--fault", action="append", default=[], metavar="KIND[:key=value,...]",
-                     help="inject faults: drop, delay, corrupt, replay, spoof; keys rate, start, end, at, "
+                     help="inject faults: drop, delay, corrupt, replay, spoof, forge; keys rate, start, end, at, "
                           "message, delay, seed (repeatable; see harness/can/faults.py)")
     sub.add_argument("--actuator", type=_actuator_limits, metavar="key=value,...",
                      help="actuator limits, e.g. max_steering_rate=2,stale_cycles=5")
+    sub.add_argument("--secoc-key", metavar="FILE", help="authenticate the commands (AUTOSAR SecOC profile 1) "
+                                                         "with the AES-128 key in FILE: 16 raw bytes or 32 hex digits")
     sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
     _output_options(sub)
     sub.set_defaults(func=cmd_run)
@@ -256,13 +286,18 @@ def _output_options(sub) -> None:
 
 
 def main(argv=None) -> int:
+    """The CLI; `argv` None: the process's own arguments (then signals stay deferred to its end)."""
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    records_run = args.func in (cmd_run, cmd_simulate)
     try:
-        return args.func(args)
+        with interrupt.deferred_signals(restore=argv is not None) if records_run else nullcontext():
+            return args.func(args)
     except LkfmuError as error:
         print(f"lkfmu: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("lkfmu: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

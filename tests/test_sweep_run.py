@@ -298,4 +298,6 @@ def test_a_case_that_raises_records_its_error_and_the_sweep_goes_on(tmp_path):
     assert rows["a.csv"]["status"] == "completed" and rows["a.csv"]["error"] is None
     failed = rows["b.csv"]
     assert failed["status"] == "error" and failed["success"] is False and failed["rms_deviation"] is None
-    assert failed["error"].startswith("ScenarioError: sweep case: cannot read track") and "b.csv" in failed["error"]
+    error = failed["error"]
+    assert error.startswith("ScenarioError: ") and "b.csv: cannot read" in error, error
+    assert f"tracks.toml: case {failed['case_id']}" in error  # the SPEC and the case

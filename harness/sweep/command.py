@@ -1,5 +1,7 @@
 """`lkfmu sweep` and `lkfmu sweep-plot`: thin commands over harness.sweep."""
 
+import signal
+from contextlib import contextmanager
 from pathlib import Path
 
 from lkfmu.errors import LkfmuError
@@ -26,7 +28,8 @@ def cmd_sweep(args) -> int:
     directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, f"sweep-{sweep.name}")
     options = SweepOptions(scheduler=args.scheduler, workers=args.workers, resume=args.resume,
                            keep_runs=args.keep_runs, progress=not args.quiet)
-    summary = run_sweep(sweep, directory, options)
+    with _sigterm_as_ctrl_c():
+        summary = run_sweep(sweep, directory, options)
     print(f"{sweep.name}: {summary.cases} cases, {summary.skipped} done before, {summary.done} run now, "
           f"{summary.failed} raised{', interrupted' if summary.interrupted else ''}")
     if args.plot and not summary.interrupted:
@@ -35,6 +38,19 @@ def cmd_sweep(args) -> int:
     if summary.interrupted:
         return 130
     return 1 if summary.failed else 0
+
+
+@contextmanager
+def _sigterm_as_ctrl_c():
+    """SIGTERM stops a sweep as Ctrl-C does: the rows so far are kept, the cluster is stopped."""
+    def stop(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _plot(results, args) -> None:

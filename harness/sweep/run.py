@@ -45,7 +45,7 @@ class SweepSummary:
     interrupted: bool
 
 
-def run_case(data: dict, base_dir: str, run_dir: str | None = None) -> dict:
+def run_case(data: dict, base_dir: str, run_dir: str | None = None, where: str = "sweep case") -> dict:
     """One case on a worker: validate, simulate and evaluate its scenario; its row's figures."""
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, write_evaluation
@@ -53,7 +53,7 @@ def run_case(data: dict, base_dir: str, run_dir: str | None = None) -> dict:
     from lkfmu.simulation import run_closed_loop
 
     started = time.perf_counter()
-    scenario = scenario_from_data(copy.deepcopy(data), "sweep case", Path(base_dir))
+    scenario = scenario_from_data(copy.deepcopy(data), where, Path(base_dir))
     files = None
     if run_dir is not None:
         import tomli_w
@@ -134,7 +134,8 @@ def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, option
     cases, submitted = {}, []
     for case in todo:
         run_dir = str((directory / RUNS / case.case_id).resolve()) if options.keep_runs else None
-        submitted.append(client.submit(run_case, case.data, base_dir, run_dir, pure=False,
+        where = f"{sweep.source}: case {case.case_id}"
+        submitted.append(client.submit(run_case, case.data, base_dir, run_dir, where, pure=False,
                                        key=f"lkfmu-case-{case.case_id}-{token}"))
         cases[submitted[-1].key] = case
     failed = 0

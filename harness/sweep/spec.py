@@ -133,6 +133,10 @@ def _clean(value: float) -> float:
     return float(f"{value:.12g}")
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _scalar(where: str, value):
     if isinstance(value, (bool, int, float, str)) and not (isinstance(value, float) and not math.isfinite(value)):
         return value
@@ -161,8 +165,7 @@ def _field_values(where: str, spec, design: str, default_seed: int):
         bounds = spec["uniform"]
         if unknown:
             raise SpecError(f"{where}.{unknown[0]}: unknown key (allowed: {', '.join(sorted(UNIFORM_KEYS))})")
-        if not (isinstance(bounds, list) and len(bounds) == 2 and all(
-                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) for b in bounds)
+        if not (isinstance(bounds, list) and len(bounds) == 2 and all(_is_number(b) for b in bounds)
                 and bounds[0] < bounds[1]):
             raise SpecError(f"{where}.uniform: expected [low, high] with low < high, got {bounds!r}")
         if design == "random":
@@ -179,7 +182,7 @@ def _field_values(where: str, spec, design: str, default_seed: int):
     if set(spec) != RANGE_KEYS:
         raise SpecError(f"{where}: a range needs exactly start, stop and step, got {sorted(spec)}")
     start, stop, step = (spec[k] for k in ("start", "stop", "step"))
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (start, stop, step)):
+    if not all(_is_number(v) for v in (start, stop, step)):
         raise SpecError(f"{where}: start, stop and step must be numbers, got {spec!r}")
     if not (step > 0 and stop >= start):
         raise SpecError(f"{where}: expected step > 0 and stop >= start, got {spec!r}")

@@ -393,7 +393,8 @@ def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = Non
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
-        raise ScenarioError(f"{where}: not valid TOML: {error}") from error
+        text = str(error) if len(str(error)) <= 160 else f"{str(error)[:80]} ... {str(error)[-60:]}"
+        raise ScenarioError(f"{where}: not valid TOML: {text}") from error
     except RecursionError:
         raise ScenarioError(f"{where}: not valid here: arrays or tables nested too deeply") from None
     return scenario_from_data(raw, where, base)

@@ -26,6 +26,9 @@ from lkfmu.tire import braking_eta, lateral_force, longitudinal_force
 STATE_NAMES = ("X", "Y", "psi", "vx", "vy", "r")
 STATE_UNITS = ("m", "m", "rad", "m/s", "m/s", "rad/s")
 X, Y, PSI, VX, VY, R = range(6)
+# |state| bounds of the public API (positions of a road at most 1e5 m long, with margin; speeds;
+# yaw angle unwrapped for many turns), so that geometry at the state stays well conditioned.
+STATE_BOUNDS = (1e6, 1e6, 1e4, 1e3, 1e3, 1e3)
 
 OK = 0
 OUT_OF_DOMAIN = 1  # vx <= 0 (Assumption 4), |beta| >= 1 (eq. 13) or a non-finite value
@@ -128,9 +131,11 @@ def check_domain(state, delta: float, beta: float) -> np.ndarray:
     state = np.asarray(state, dtype=float)
     if state.shape != (6,):
         raise ModelDomainError(f"state must have 6 entries {STATE_NAMES}, got shape {state.shape}")
-    for name, value in zip(STATE_NAMES, state):
+    for name, value, bound in zip(STATE_NAMES, state, STATE_BOUNDS):
         if not math.isfinite(value):
             raise ModelDomainError(f"state {name} is not finite ({value})")
+        if abs(value) > bound:
+            raise ModelDomainError(f"state {name}={value:.6g} beyond +/-{bound:g} (no road car is there)")
     if not math.isfinite(delta):
         raise ModelDomainError(f"steering angle delta is not finite ({delta})")
     if not (math.isfinite(beta) and abs(beta) < 1.0):

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from lkfmu.errors import LkfmuError, ScenarioError
-from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, Field, Scenario, check_value, resolve_scenario_path,
-                            scenario_from_data)
+from lkfmu.files import read_text_file
+from lkfmu.scenario import (BOX, MAX_FILE_BYTES, OBSTACLE, SCHEMA, Field, Scenario, check_value, echo,
+                            resolve_scenario_path, scenario_from_data)
 
 DEFAULT_SCENARIO = "table4"
 OBSTACLE_SLOTS = 4
@@ -126,7 +127,7 @@ class ParameterStore:
 
     def _load_base(self, name: str):
         path = resolve_scenario_path(name or DEFAULT_SCENARIO)
-        return tomllib.loads(path.read_text()), path.parent
+        return tomllib.loads(read_text_file(path, MAX_FILE_BYTES, ScenarioError)), path.parent
 
     def value(self, name: str):
         """The current value: set explicitly, else the base scenario's."""
@@ -151,10 +152,11 @@ class ParameterStore:
         """Choose the base scenario (a shipped name or a .toml path; "" for the default)."""
         try:
             self._base_raw, self._base_dir = self._load_base(name)
-            self._base = scenario_from_data(copy.deepcopy(self._base_raw), f"{self.owner}: scenario {name}",
-                                            self._base_dir)
-        except (OSError, tomllib.TOMLDecodeError) as error:
-            raise ScenarioError(f"{self.owner}: scenario: cannot load {name!r}: {error}") from error
+        except (tomllib.TOMLDecodeError, RecursionError, ScenarioError) as error:
+            reason = "not valid TOML" if not isinstance(error, ScenarioError) else str(error)[-120:]
+            raise ScenarioError(f"{self.owner}: scenario: cannot load {echo(name)}: {reason}") from error
+        self._base = scenario_from_data(copy.deepcopy(self._base_raw), f"{self.owner}: scenario {echo(name)}",
+                                        self._base_dir)
         self.scenario_name = name
 
     def scenario(self) -> Scenario:

@@ -118,8 +118,13 @@ def cmd_simulate(args) -> int:
 
 def cmd_build(args) -> int:
     from lkfmu.fmu.build import build_fmus
+    from lkfmu.fmu.system import write_system_files
 
-    for name, path in build_fmus(Path(args.out), force=True).items():
+    out = Path(args.out or (DEFAULT_FMU_DIR if args.fmi == 2 else DEFAULT_FMU_DIR.with_name("fmu3")))
+    files = build_fmus(out, force=True, fmi=args.fmi)
+    if args.fmi == 2:  # fmpy.ssp and libcosim's OSP loader take FMI 2.0 FMUs
+        files |= write_system_files(out, files, args.scenario)
+    for name, path in files.items():
         print(f"{name}: {path}")
     return 0
 
@@ -149,22 +154,24 @@ def cmd_run(args) -> int:
     from harness.can.codec import FrameCodec
     from harness.can.faults import parse_fault
     from harness.can.loop import CanOptions
+    from harness.can.secoc import load_key
     from harness.cosim import CosimOptions, cosimulate, with_overrides
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
-    if args.can == "none" and (args.fault or args.state_over_can or args.realtime):
-        raise LkfmuError("--fault, --state-over-can and --realtime need a bus (not --can none)")
+    if args.can == "none" and (args.fault or args.state_over_can or args.realtime or args.secoc_key):
+        raise LkfmuError("--fault, --state-over-can, --realtime and --secoc-key need a bus (not --can none)")
     codec = FrameCodec() if args.fault else None
     for text in args.fault:  # every input checked before the run directory exists
         parse_fault(text, codec)
     with_overrides(scenario, args.step, args.stop_time)
+    secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
-        limits=args.actuator or _actuator_limits(""), realtime=args.realtime)
+        limits=args.actuator or _actuator_limits(""), realtime=args.realtime, secoc_key=secoc_key)
 
     def start(sinks, progress):
         options = CosimOptions(
@@ -223,8 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
     _output_options(sub)
     sub.set_defaults(func=cmd_simulate)
 
-    sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu")
-    sub.add_argument("--out", default=str(DEFAULT_FMU_DIR), help=f"folder (default {DEFAULT_FMU_DIR})")
+    sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu "
+                                            "(and, for FMI 2.0, the system files LaneKeeping.ssp, OspSystemStructure.xml)")
+    sub.add_argument("--out", help=f"folder (default {DEFAULT_FMU_DIR}, for FMI 3.0 build/fmu3)")
+    sub.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
+    sub.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                     help=f"the system files' parameter values (default {DEFAULT_SCENARIO})")
     sub.set_defaults(func=cmd_build)
 
     sub = commands.add_parser("run", help="co-simulate a scenario with the FMUs (the main job)")
@@ -244,10 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--state-over-can", action="store_true",
                      help="the controller takes the vehicle state from the bus as well")
     sub.add_argument("--fault", action="append", default=[], metavar="KIND[:key=value,...]",
-                     help="inject faults: drop, delay, corrupt, replay, spoof; keys rate, start, end, at, "
+                     help="inject faults: drop, delay, corrupt, replay, spoof, forge; keys rate, start, end, at, "
                           "message, delay, seed (repeatable; see harness/can/faults.py)")
     sub.add_argument("--actuator", type=_actuator_limits, metavar="key=value,...",
                      help="actuator limits, e.g. max_steering_rate=2,stale_cycles=5")
+    sub.add_argument("--secoc-key", metavar="FILE", help="authenticate the commands (AUTOSAR SecOC profile 1) "
+                                                         "with the AES-128 key in FILE: 16 raw bytes or 32 hex digits")
     sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
     _output_options(sub)
     sub.set_defaults(func=cmd_run)
@@ -259,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = commands.add_parser("view", help="open a run's recording in the Rerun viewer")
     sub.add_argument("run_dir")
     sub.set_defaults(func=cmd_view)
+
+    from harness.sweep.command import add_commands as add_sweep_commands
+
+    add_sweep_commands(commands)  # sweep, sweep-plot
     return parser
 
 

@@ -25,7 +25,7 @@ except ImportError:  # pragma: no cover - exercised only where numba is absent
     numba = None
 
 PACKAGE_DIR = Path(__file__).resolve().parent
-_LKFMU_IMPORT = re.compile(r"^from lkfmu\.(\w+) import", re.MULTILINE)
+_LKFMU_IMPORT = re.compile(r"^from lkfmu\.([\w.]+) import", re.MULTILINE)
 _USES_KERNEL = "from lkfmu._jit import kernel"
 
 
@@ -41,7 +41,10 @@ def cache_root() -> Path | None:
 @functools.cache
 def kernel_sources_key() -> str:
     """Hash of the modules that define kernels, of the lkfmu modules they import, and of this one."""
-    texts = {path.stem: path.read_bytes() for path in PACKAGE_DIR.glob("*.py")}
+    texts = {}
+    for path in PACKAGE_DIR.rglob("*.py"):
+        name = ".".join(path.relative_to(PACKAGE_DIR).with_suffix("").parts)
+        texts[name.removesuffix(".__init__") or "__init__"] = path.read_bytes()
     kernels = {name for name, text in texts.items() if _USES_KERNEL.encode() in text}
     modules = kernels | {"_jit"}
     for name in kernels:
@@ -76,7 +79,7 @@ def _register_user_cache_locator() -> None:
 
         @classmethod
         def from_function(cls, py_func, py_file):
-            if cache_root() is None or Path(py_file).resolve().parent != cls.package_dir:
+            if cache_root() is None or not Path(py_file).resolve().is_relative_to(cls.package_dir):
                 return None
             return super().from_function(py_func, py_file)  # None where the folder is not writable
 

@@ -15,7 +15,7 @@ from fmpy.validation import validate_fmu
 
 from harness.cosim import CosimOptions, cosimulate
 from harness.fmu_unit import FmuUnit, HarnessError
-from lkfmu.controller import LaneKeepingController
+from lkfmu.control import make_controller
 from lkfmu.fmu.build import is_stale
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
 from lkfmu.simulation import COMPLETED, run_closed_loop
@@ -240,9 +240,7 @@ def test_the_first_sample_waits_for_a_state_in_the_domain(fmus):
         unit.set(state)
         unit.fmu.doStep(0.01, 0.01)
         assert unit.get_integers(["sample"]) == [0]
-        reference = LaneKeepingController(resolve_scenario("table4").controller,
-                                          resolve_scenario("table4").road.ideal_line).step(
-            np.array(list(state.values())))
+        reference = make_controller(resolve_scenario("table4")).step(np.array(list(state.values())))
         assert unit.get_reals(["delta", "beta", "dt"]) == [reference.delta, reference.beta, reference.dt]
     finally:
         unit.close()

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from harness.fmu_unit import FmuUnit
-from lkfmu.controller import LaneKeepingController
+from lkfmu.control import make_controller
 from lkfmu.scenario import resolve_scenario
 from lkfmu.vehicle import STATE_NAMES
 
@@ -87,7 +87,7 @@ def test_outputs_read_in_initialisation_mode_follow_the_parameters(fmi2_fmus, tm
             unit.fmu.exitInitializationMode()
         controller.fmu.doStep(0.0, 0.001)
         table4 = resolve_scenario("table4")
-        reference = LaneKeepingController(table4.controller, table4.road.ideal_line).step(np.array(state))
+        reference = make_controller(table4).step(np.array(state))
         assert controller.get_reals(["delta", "beta", "dt"]) == [reference.delta, reference.beta, reference.dt]
         assert vehicle.get_reals(STATE_NAMES) == state  # after initialisation: the integrated state
     finally:

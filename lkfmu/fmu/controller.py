@@ -90,7 +90,7 @@ class ControllerModel(FmuModel):
 
     def load_kernels(self) -> None:
         s = self.scenario
-        LaneKeepingController(s.controller, s.road.ideal_line).step(s.initial_state)
+        make_controller(s).step(s.initial_state)
         RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning).assess(s.initial_state)
 
     def output(self, name: str):

@@ -146,13 +146,14 @@ def cmd_run(args) -> int:
     scenario = resolve_scenario(args.scenario)
     if args.can == "none" and (args.fault or args.state_over_can or args.realtime or args.secoc_key):
         raise LkfmuError("--fault, --state-over-can, --realtime and --secoc-key need a bus (not --can none)")
+    secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     fmu_dir = Path(args.fmu_dir)
     fmus = build_fmus(fmu_dir)
     directory = _run_directory(args, scenario)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
         limits=args.actuator or _actuator_limits(""), realtime=args.realtime,
-        secoc_key=load_key(args.secoc_key) if args.secoc_key else None)
+        secoc_key=secoc_key)
     options = CosimOptions(
         controller_fmu=fmus["LaneKeepingController"],
         vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],

@@ -91,3 +91,29 @@ def test_cli_run_over_can_writes_logs_and_reports(tmp_path, capsys):
     assert "bad_checksum" in (out / "events.log").read_text()
     assert main(["run", "--can", "none", "--fault", "drop", "--out", str(tmp_path / "x")]) == 2
     assert "need a bus" in capsys.readouterr().err
+
+
+def test_with_secoc_forged_commands_change_nothing(fmus, tmp_path):
+    """The forge fault (valid CRC, next counter and freshness, guessed MAC) after every command
+    frame for 1 s: with SecOC all are rejected and the vehicle gets the commands of a clean run."""
+    scenario = resolve_scenario("table4")
+    key = bytes(range(16))
+    clean = cosimulate(scenario, _options(fmus, stop_time=1.5, can=CanOptions()))
+    attacked = cosimulate(scenario, _options(fmus, stop_time=1.5, log_directory=tmp_path, can=CanOptions(
+        secoc_key=key, faults=("forge:start=0.2,end=1.2",))))
+    report = attacked.extra["can"]
+    assert report["faults_injected"]["forge"] > 100 and report["rejected"]["bad_mac"] == report["faults_injected"]["forge"]
+    assert sum(report["rejected"].values()) == report["rejected"]["bad_mac"] and report["fallbacks"] == 0
+    for column in ("time", "delta", "beta", "X", "Y"):
+        assert np.array_equal(attacked.trace.column(column), clean.trace.column(column)), column
+    assert report["secoc"].startswith("SecOC profile 1") and repr(key) not in repr(CanOptions(secoc_key=key))
+
+
+def test_cli_secoc_key_errors_name_the_file(tmp_path, capsys):
+    short = tmp_path / "short.key"
+    short.write_text("0011")
+    for path, words in ((tmp_path / "none.key", "cannot be read"), (short, "32 hex digits")):
+        assert main(["run", "straight_3", "--secoc-key", str(path), "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and words in err
+    assert not (tmp_path / "x").exists()

@@ -60,10 +60,13 @@ def run_case(data: dict, base_dir: str, run_dir: str | None = None, where: str =
 
         files = RunFiles(Path(run_dir), tomli_w.dumps(data))
         write_geometry(Path(run_dir) / "geometry.json", scenario)
-    result = run_closed_loop(scenario, sinks=[files] if files else [])
+    try:
+        result = run_closed_loop(scenario, sinks=[files] if files else [])
+    finally:
+        if files is not None:
+            files.close()
     evaluation = evaluate(result)
     if files is not None:
-        files.close()
         write_evaluation(evaluation, Path(run_dir) / "evaluation.json")
     return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
 

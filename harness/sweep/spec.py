@@ -40,7 +40,7 @@ DESIGNS = ("grid", "random")
 TOP_KEYS = ("name", "description", "scenario", "design", "samples", "seed", "fixed", "vary", "linked")
 RANGE_KEYS = {"start", "stop", "step"}
 UNIFORM_KEYS = {"uniform", "samples", "seed"}
-MAX_CASES = 1_000_000
+MAX_CASES = 100_000  # the client holds every case and its future
 
 
 class SpecError(ScenarioError):

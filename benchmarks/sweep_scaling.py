@@ -11,6 +11,9 @@ write the CSV and Parquet rows).
 
 Overhead per case = (elapsed x workers - the cases' own wall times) / cases: everything a
 worker-slot spends outside a case (scheduling, transfer, the client's writing, idle at the end).
+On a machine shared with other jobs the cases themselves slow down when more workers compete
+for the cores; "speed-up at equal case time" scales the speed-up by that slow-down (case time
+with N workers / with 1), i.e. what the scheduling alone leaves of the ideal N.
 """
 
 import argparse
@@ -67,7 +70,7 @@ def main() -> None:
     print(f"in-process, one after another: {len(sweep.cases) / serial:.2f} cases/s "
           f"({serial / len(sweep.cases) * 1e3:.0f} ms per case)")
     print(f"{'workers':>7} {'elapsed s':>9} {'cases/s':>8} {'speed-up':>8} {'case ms':>8} "
-          f"{'overhead ms':>11} {'overhead %':>10}")
+          f"{'overhead ms':>11} {'overhead %':>10} {'speed-up at equal case time':>27}")
     first = None
     with tempfile.TemporaryDirectory() as folder:
         for workers in args.workers:
@@ -75,7 +78,8 @@ def main() -> None:
             first = first or result
             print(f"{workers:>7} {result['elapsed']:>9.2f} {result['rate']:>8.2f} "
                   f"{result['rate'] / first['rate']:>8.2f} {result['case'] * 1e3:>8.0f} "
-                  f"{result['overhead'] * 1e3:>11.1f} {100 * result['overhead'] / result['case']:>10.1f}")
+                  f"{result['overhead'] * 1e3:>11.1f} {100 * result['overhead'] / result['case']:>10.1f} "
+                  f"{result['rate'] / first['rate'] * result['case'] / first['case']:>27.2f}")
 
 
 if __name__ == "__main__":

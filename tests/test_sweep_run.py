@@ -134,16 +134,23 @@ class DaskCluster:
             [dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
              "--scheduler-file", str(self.file)], env=ENV, cwd=folder,
             stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w"))]
-        deadline = time.monotonic() + 60
-        while not self.file.is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        self.address = json.loads(self.file.read_text())["address"]
+        self.address = self._address(deadline=time.monotonic() + 60)
         assert self.address.startswith("tcp://127.0.0.1:")
         for k in range(workers):
             self.processes.append(subprocess.Popen(
                 [dask, "worker", "--scheduler-file", str(self.file), "--host", "127.0.0.1", "--nthreads", "1",
                  "--no-nanny", "--no-dashboard", "--name", f"worker-{k}"], env=ENV, cwd=folder,
                 stdout=subprocess.DEVNULL, stderr=open(folder / f"worker-{k}.log", "w")))
+
+    def _address(self, deadline: float) -> str:
+        """The scheduler's address, once its file is written in full."""
+        while time.monotonic() < deadline:
+            try:
+                return json.loads(self.file.read_text())["address"]
+            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+                time.sleep(0.1)
+        self.stop()
+        raise AssertionError(f"no scheduler address in {self.file} after 60 s")
 
     def stop(self):
         for process in reversed(self.processes):  # the workers first, while their scheduler listens

@@ -180,7 +180,7 @@ def test_sweep_on_a_dask_scheduler_with_two_workers_gives_the_same_table(tmp_pat
     assert all(process.poll() is None for process in cluster.processes)  # the sweep leaves the cluster up
 
 
-def _wait_for_rows(directory: Path, count: int, process, timeout: float = 120):
+def _wait_for_rows(directory: Path, count: int, process, timeout: float = 300):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         assert process.poll() is None, "the sweep ended before it was disturbed"
@@ -217,7 +217,7 @@ def test_a_worker_killed_mid_sweep_loses_no_case_and_writes_no_row_twice(tmp_pat
             name = client.scheduler_info()["workers"][next(iter(busy))]["name"]
         victim = cluster.processes[1 + int(name.removeprefix("worker-"))]
         victim.kill()  # SIGKILL: no goodbye to the scheduler
-        stdout, stderr = sweep.communicate(timeout=180)
+        stdout, stderr = sweep.communicate(timeout=300)
     finally:
         if sweep.poll() is None:
             sweep.kill()

@@ -191,6 +191,16 @@ def _wait_for_rows(directory: Path, count: int, process, timeout: float = 300):
     raise AssertionError(f"no {count} rows in {timeout} s")
 
 
+def end_tree(process) -> None:
+    """Kill a sweep process left running by a failed test, and its local cluster's processes."""
+    if process.poll() is None:
+        children = psutil.Process(process.pid).children(recursive=True)
+        process.kill()
+        for child in children:
+            child.kill()
+        process.wait()
+
+
 def sweep_process(spec: Path, out: Path, *options: str):
     return subprocess.Popen([sys.executable, "-m", "harness.cli", "sweep", str(spec), "--out", str(out),
                              "--quiet", *options], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -219,8 +229,7 @@ def test_a_worker_killed_mid_sweep_loses_no_case_and_writes_no_row_twice(tmp_pat
         victim.kill()  # SIGKILL: no goodbye to the scheduler
         stdout, stderr = sweep.communicate(timeout=300)
     finally:
-        if sweep.poll() is None:
-            sweep.kill()
+        end_tree(sweep)
     assert sweep.returncode == 0, stderr
     assert [process.poll() is not None for process in cluster.processes].count(True) == 1
     assert victim.poll() is not None
@@ -244,8 +253,7 @@ def test_resume_after_an_interrupted_sweep_completes_it_without_duplicates(tmp_p
         sweep.send_signal(signal.SIGTERM)
         stdout, stderr = sweep.communicate(timeout=120)
     finally:
-        if sweep.poll() is None:
-            sweep.kill()
+        end_tree(sweep)
     assert sweep.returncode == 130, stderr
     assert "interrupted" in stdout
     gone, alive = psutil.wait_procs(workers, timeout=30)

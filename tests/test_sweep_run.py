@@ -130,17 +130,22 @@ class DaskCluster:
     def __init__(self, folder: Path, workers: int):
         dask = require_tool("dask", "the dask CLI comes with the dask package")
         self.file = folder / "scheduler.json"
+        # the HTTP server (metrics, health) listens even without a dashboard: on loopback too
+        loopback = ["--host", "127.0.0.1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0"]
         self.processes = [subprocess.Popen(
-            [dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(self.file)], env=ENV, cwd=folder,
-            stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w"))]
-        self.address = self._address(deadline=time.monotonic() + 60)
-        assert self.address.startswith("tcp://127.0.0.1:")
-        for k in range(workers):
-            self.processes.append(subprocess.Popen(
-                [dask, "worker", "--scheduler-file", str(self.file), "--host", "127.0.0.1", "--nthreads", "1",
-                 "--no-nanny", "--no-dashboard", "--name", f"worker-{k}"], env=ENV, cwd=folder,
-                stdout=subprocess.DEVNULL, stderr=open(folder / f"worker-{k}.log", "w")))
+            [dask, "scheduler", *loopback, "--port", "0", "--scheduler-file", str(self.file)], env=ENV,
+            cwd=folder, stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w"))]
+        try:
+            self.address = self._address(deadline=time.monotonic() + 60)
+            assert self.address.startswith("tcp://127.0.0.1:")
+            for k in range(workers):
+                self.processes.append(subprocess.Popen(
+                    [dask, "worker", *loopback, "--scheduler-file", str(self.file), "--nthreads", "1",
+                     "--no-nanny", "--name", f"worker-{k}"], env=ENV, cwd=folder,
+                    stdout=subprocess.DEVNULL, stderr=open(folder / f"worker-{k}.log", "w")))
+        except BaseException:
+            self.stop()
+            raise
 
     def _address(self, deadline: float) -> str:
         """The scheduler's address, once its file is written in full."""
@@ -149,7 +154,6 @@ class DaskCluster:
                 return json.loads(self.file.read_text())["address"]
             except (FileNotFoundError, json.JSONDecodeError, KeyError):
                 time.sleep(0.1)
-        self.stop()
         raise AssertionError(f"no scheduler address in {self.file} after 60 s")
 
     def stop(self):
@@ -178,6 +182,9 @@ def test_sweep_on_a_dask_scheduler_with_two_workers_gives_the_same_table(tmp_pat
     assert len(journal) == len(table) == 4
     assert_same_figures(table, simulated)
     assert all(process.poll() is None for process in cluster.processes)  # the sweep leaves the cluster up
+    for process in cluster.processes:  # and every Dask socket is on loopback
+        for socket in psutil.Process(process.pid).net_connections(kind="inet"):
+            assert socket.laddr.ip == "127.0.0.1", socket
 
 
 def _wait_for_rows(directory: Path, count: int, process, timeout: float = 300):

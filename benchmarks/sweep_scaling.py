@@ -39,7 +39,8 @@ def timed_sweep(sweep, workers: int, folder: Path) -> dict:
     from distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                      dashboard_address="127.0.0.1:0", worker_dashboard_address="127.0.0.1:0",
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         warm = sweep.cases[0]
         client.run(run_case, warm.data, str(sweep.scenario_path.parent))  # load the kernels everywhere
         started = time.perf_counter()

@@ -124,6 +124,21 @@ def test_local_cluster_sweep_equals_simulate_case_by_case(tmp_path, simulated):
     assert not alive, [p.cmdline() for p in alive]
 
 
+def test_the_local_cluster_listens_on_loopback_only():
+    from harness.sweep.run import SweepOptions, connect
+
+    client, cluster = connect(SweepOptions(workers=1))
+    try:
+        processes = [psutil.Process()] + psutil.Process().children(recursive=True)
+        listening = [socket.laddr for process in processes for socket in process.net_connections(kind="inet")
+                     if socket.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 3  # the scheduler's, the worker's, their HTTP servers
+        assert all(address.ip == "127.0.0.1" for address in listening), listening
+    finally:
+        client.close()
+        cluster.close()
+
+
 class DaskCluster:
     """`dask scheduler` and `dask worker` processes on 127.0.0.1, ended by `stop`."""
 

@@ -101,7 +101,7 @@ def test_a_bad_spec_fails_before_any_run(tmp_path, monkeypatch, capsys):
     def no_cluster(options):
         raise AssertionError("a cluster was started for a SPEC that does not validate")
 
-    monkeypatch.setattr(sweep_run, "_client", no_cluster)
+    monkeypatch.setattr(sweep_run, "connect", no_cluster)
     bad = tmp_path / "bad.toml"
     # the last case of the grid is the bad one: no case may run before validation finds it
     bad.write_text(spec('[vary]\n"initial.vx" = [8.0, 10.0, 0.0]\n'))

@@ -95,8 +95,9 @@ def _describe_folder(sweep, directory: Path) -> None:
     (directory / SWEEP_JSON).write_text(json.dumps(described, indent=2) + "\n")
 
 
-def _client(options: SweepOptions):
-    """A Dask client and the cluster it started (None for an existing one)."""
+def connect(options: SweepOptions):
+    """A Dask client of the existing cluster at `options.scheduler`, or of a LocalCluster started here;
+    and that LocalCluster (None for an existing one), for the caller to close."""
     from distributed import Client, LocalCluster
 
     if options.scheduler:
@@ -113,8 +114,9 @@ def _client(options: SweepOptions):
                                  f"after 120 s") from error
         return client, None
     cluster = LocalCluster(n_workers=options.workers or os.cpu_count(), threads_per_worker=1,
-                           processes=True, host="127.0.0.1", scheduler_port=0, dashboard_address=None,
-                           silence_logs=logging.ERROR)
+                           processes=True, host="127.0.0.1", scheduler_port=0, silence_logs=logging.ERROR,
+                           # their HTTP servers (metrics, health) too: loopback, any free port
+                           dashboard_address="127.0.0.1:0", worker_dashboard_address="127.0.0.1:0")
     client = Client(cluster)
     client.run(_ignore_ctrl_c)
     return client, cluster
@@ -169,7 +171,7 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
     interrupted = False
     try:
         if todo:  # connected before anything is written: an unreachable scheduler leaves no folder
-            client, cluster = _client(options)
+            client, cluster = connect(options)
         _describe_folder(sweep, directory)
         writer = ResultsWriter(directory, schema, options.resume)
         if todo:

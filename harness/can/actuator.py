@@ -93,6 +93,9 @@ class ActuatorNode:
         self.events = events or (lambda t, level, text: None)
         self.secoc = secoc
         self.channels = {STEERING: _Channel(start), BRAKE: _Channel(start)}
+        if secoc is not None and not all(secoc.secures(name) for name in self.channels):
+            raise ValueError(f"SecOC on, but the DBC does not secure {STEERING} and {BRAKE} "
+                             "(attribute SecOCDataID, signals FreshnessValue and Authenticator)")
         self.cycle = {name: codec.cycle_time(name) for name in self.channels}
         self.report = ActuatorReport()
         self.state = ACTIVE

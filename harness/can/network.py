@@ -18,7 +18,6 @@ import signal
 import threading
 import time
 from collections import Counter
-from contextlib import contextmanager
 
 import can
 
@@ -77,6 +76,7 @@ class CanNetwork:
         self.injector = FaultInjector(faults, codec)
         self.log = log
         self.buses = {}
+        self._hold = None  # SIGINT and SIGTERM held while a frame is sent, logged and counted
         try:
             for node in NODES:
                 self.buses[node] = can.Bus(interface=self.interface, channel=self.channel,
@@ -89,6 +89,7 @@ class CanNetwork:
         self.foreign = {node: 0 for node in NODES}  # frames no node of the harness sent
         self._expected = {node: Counter() for node in NODES}  # sent by the others, not yet arrived
         self._outstanding = {node: 0 for node in NODES}
+        self._hold = _SignalHold()
         self.wall_start = time.perf_counter()
         self.realtime = False  # set by a real-time master: logs then carry wall time
 
@@ -112,7 +113,8 @@ class CanNetwork:
             self._put("controller", frame, t)
 
     def _put(self, node: str, frame: can.Message, t: float) -> None:
-        with _signals_held():
+        self._hold.depth += 1
+        try:
             try:
                 self.buses[node].send(frame)
             except can.CanError as error:
@@ -125,6 +127,8 @@ class CanNetwork:
                 if other != node:
                     self._expected[other][key] += 1
                     self._outstanding[other] += 1
+        finally:
+            self._hold.release()
 
     def receive(self, node: str) -> list[can.Message]:
         """Every frame that has arrived for the node, in order: all that the other nodes put on
@@ -160,6 +164,8 @@ class CanNetwork:
             self.foreign[node] += 1
 
     def close(self) -> None:
+        if self._hold is not None:
+            self._hold.close()
         for bus in self.buses.values():
             bus.shutdown()
         if self.log is not None:
@@ -170,21 +176,42 @@ def _key(frame: can.Message) -> tuple:
     return frame.arbitration_id, frame.is_extended_id, bytes(frame.data)
 
 
-@contextmanager
-def _signals_held():
-    """SIGINT and SIGTERM wait until the block ends, then take effect (in the main thread, the
-    only one where Python runs signal handlers; elsewhere nothing is held)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught = []
-    previous = {}
-    try:
-        for signum in HELD_SIGNALS:
-            previous[signum] = signal.signal(signum, lambda number, _frame: caught.append(number))
-        yield
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, signal.SIG_DFL if handler is None else handler)  # None: set outside Python
-        for signum in caught:
+class _SignalHold:
+    """Holds SIGINT and SIGTERM back while `depth` > 0, then hands them to the handlers that were
+    installed before (so Ctrl-C still raises KeyboardInterrupt, just after the frame's books are
+    done). Installed for the network's lifetime, in the main thread only: Python runs handlers
+    nowhere else."""
+
+    def __init__(self):
+        self.depth = 0
+        self.pending: list[int] = []
+        self.previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in HELD_SIGNALS:
+                self.previous[signum] = signal.signal(signum, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.depth:
+            self.pending.append(signum)
+        else:
+            self._forward(signum, frame)
+
+    def _forward(self, signum, frame) -> None:
+        handler = self.previous[signum]
+        if callable(handler):
+            handler(signum, frame)
+        elif handler == signal.SIG_DFL:  # what would have happened: e.g. SIGTERM ends the process
+            signal.signal(signum, signal.SIG_DFL)
             signal.raise_signal(signum)
+
+    def release(self) -> None:
+        self.depth -= 1
+        while not self.depth and self.pending:
+            self._forward(self.pending.pop(0), None)
+
+    def close(self) -> None:
+        """Put the previous handlers back (unless someone installed others meanwhile)."""
+        for signum, handler in self.previous.items():
+            if signal.getsignal(signum) == self._handle:
+                signal.signal(signum, signal.SIG_DFL if handler is None else handler)  # None: set outside Python
+        self.previous = {}

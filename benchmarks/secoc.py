@@ -3,7 +3,9 @@ actuator, and the whole encode / receive with and without it.
 
     taskset -c 1 python benchmarks/secoc.py [--frames N] [--repeat R]
 
-Each figure is the best of R rounds of N frames (microseconds per frame). The CMAC is one AES-128
+Each figure is the best of R rounds of N frames (microseconds per frame); the rounds of all
+figures alternate, so that a loaded machine slows them alike and the best round of each is one
+with the core to itself. The CMAC is one AES-128
 CMAC of 18 bytes (two AES blocks) with the cryptography package; the rest is the codec's and the
 actuator's Python. A forged frame costs the actuator one CMAC, a replayed one two.
 """
@@ -20,67 +22,66 @@ NAME = "SteeringCommand"
 LIMITS = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)
 
 
-def _best(rounds: int, frames: int, work) -> float:
-    """Microseconds per frame of `work(k)` for k in range(frames), best of `rounds`."""
-    best = float("inf")
+def _best(rounds: int, frames: int, works: dict) -> dict:
+    """Microseconds per frame of each `work(k)` for k in range(frames), best of `rounds`; a round
+    runs every work once (a work may set itself up in `work(None)`, untimed)."""
+    best = dict.fromkeys(works, float("inf"))
     for _ in range(rounds):
-        start = time.perf_counter()
-        for k in range(frames):
-            work(k)
-        best = min(best, time.perf_counter() - start)
-    return best / frames * 1e6
+        for label, work in works.items():
+            work(None)
+            start = time.perf_counter()
+            for k in range(frames):
+                work(k)
+            best[label] = min(best[label], time.perf_counter() - start)
+    return {label: value / frames * 1e6 for label, value in best.items()}
 
 
 def _signals(k: int) -> dict:
     return {"SteeringAngle": 1e-5 * (k % 6000) - 0.03, "SteerRequest": 1}
 
 
+class _Receiving:
+    """An actuator receiving a fresh stream of frames (set up anew each round)."""
+
+    def __init__(self, codec, frames: int, secoc: bool):
+        self.codec, self.frames, self.secoc = codec, frames, secoc
+
+    def __call__(self, k):
+        if k is None:
+            sender = SecOcSender(KEY, self.codec) if self.secoc else None
+            self.stream = [self.codec.encode(NAME, _signals(j), j, sender) for j in range(self.frames)]
+            self.actuator = ActuatorNode(self.codec, LIMITS,
+                                         secoc=SecOcReceiver(KEY, self.codec) if self.secoc else None)
+        else:
+            assert self.actuator.receive(self.stream[k], k * 0.01)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=20000)
-    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=500)
+    parser.add_argument("--repeat", type=int, default=40)
     args = parser.parse_args()
     codec = FrameCodec()
-    n, rounds = args.frames, args.repeat
-
-    sender = SecOcSender(KEY, codec)
+    sender, receiver = SecOcSender(KEY, codec), SecOcReceiver(KEY, codec)
     payload = bytes(codec.encode(NAME, _signals(0), 0).data)
-    sign = _best(rounds, n, lambda k: sender.secure(NAME, payload))
-    encode_plain = _best(rounds, n, lambda k: codec.encode(NAME, _signals(k), k))
-    encode_secured = _best(rounds, n, lambda k: codec.encode(NAME, _signals(k), k, sender))
-
-    def receive_all(secoc):
-        """Receive time per frame of a fresh stream (a new sender and actuator per round)."""
-        best = float("inf")
-        for _ in range(rounds):
-            stream_sender = SecOcSender(KEY, codec) if secoc else None
-            frames = [codec.encode(NAME, _signals(k), k, stream_sender) for k in range(n)]
-            actuator = ActuatorNode(codec, LIMITS, secoc=SecOcReceiver(KEY, codec) if secoc else None)
-            start = time.perf_counter()
-            for k, frame in enumerate(frames):
-                actuator.receive(frame, k * 0.01)
-            best = min(best, time.perf_counter() - start)
-            assert actuator.report.accepted == n, actuator.report
-        return best / n * 1e6
-
-    receive_plain, receive_secured = receive_all(False), receive_all(True)
-    receiver = SecOcReceiver(KEY, codec)
     authentic = bytes(codec.encode(NAME, _signals(0), 0, SecOcSender(KEY, codec)).data)
-    verify = _best(rounds, n, lambda k: receiver.verify(NAME, authentic))  # nothing accepted: the same work
     forged = bytes(codec.encode(NAME, _signals(1), 1).data)  # a valid CRC, no MAC
-    reject = _best(rounds, n, lambda k: receiver.verify(NAME, forged))
-
+    works = {
+        "sign (freshness value, CMAC, fields)": lambda k: k is None or sender.secure(NAME, payload),
+        "verify (reconstruct, CMAC, compare)": lambda k: k is None or receiver.verify(NAME, authentic),
+        "verify a forged frame (rejected)": lambda k: k is None or receiver.verify(NAME, forged),
+        "encode without SecOC": lambda k: k is None or codec.encode(NAME, _signals(k), k),
+        "encode with SecOC": lambda k: k is None or codec.encode(NAME, _signals(k), k, sender),
+        "actuator receive without SecOC": _Receiving(codec, args.frames, False),
+        "actuator receive with SecOC": _Receiving(codec, args.frames, True),
+    }
+    best = _best(args.repeat, args.frames, works)
     print(f"{'per frame':44s}{'us':>8s}")
-    for label, value in (("sign (freshness value, CMAC, fields)", sign),
-                         ("verify (reconstruct, CMAC, compare)", verify),
-                         ("verify a forged frame (rejected)", reject),
-                         ("encode without SecOC", encode_plain),
-                         ("encode with SecOC", encode_secured),
-                         ("actuator receive without SecOC", receive_plain),
-                         ("actuator receive with SecOC", receive_secured)):
+    for label, value in best.items():
         print(f"{label:44s}{value:8.2f}")
-    print(f"SecOC adds {encode_secured - encode_plain:.2f} us per frame sent and "
-          f"{receive_secured - receive_plain:.2f} us per frame received ({n} frames, best of {rounds})")
+    print(f"SecOC adds {best['encode with SecOC'] - best['encode without SecOC']:.2f} us per frame sent and "
+          f"{best['actuator receive with SecOC'] - best['actuator receive without SecOC']:.2f} us per frame "
+          f"received ({args.frames} frames, best of {args.repeat} rounds)")
 
 
 if __name__ == "__main__":

@@ -3,14 +3,14 @@ puts foreign frames on it.
 
 Where the host has vcan0, the test runs natively; elsewhere (this project's machines: the
 kernel has no CAN) it boots a virtme-ng guest with Debian's kernel under qemu, loads vcan there
-and runs the same commands, three runs of table4:
+and runs the same commands, two runs of table4:
 - clean: candump's capture is decoded with the DBC and compared with the harness's own frame
   log, frame by frame: IDs, payloads, counters, checksums and order;
-- foreign: cansend puts 30 bad-CRC steering frames on the bus during the run; they are counted
-  and the vehicle gets every command at the same instant as in the clean run;
-- secoc: with --secoc-key, cansend puts a bad-CRC frame, a replay of the run's first steering
-  frame, three forged steering frames with valid CRCs and consecutive counters (a takeover
-  attempt) and a frame of an ID for no node on the bus: all rejected or ignored, and counted.
+- attacked, with --secoc-key: while it runs, cansend puts on the bus 30 bad-CRC steering frames,
+  a replay of the run's first steering frame (a stale counter and freshness value), three forged
+  steering frames with valid CRCs and consecutive counters (a takeover attempt) and a frame of an
+  ID for no node. All are rejected or ignored, and counted, and the vehicle gets every command at
+  the same instant as in the clean run (SecOC leaves the command signals as they are).
 """
 
 import json
@@ -26,7 +26,7 @@ from conftest import require_files, require_tool
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
 from lkfmu.fmu.build import build_fmus
 
-STOP_TIME = 0.5  # s of table4: a few dozen samples, a few hundred frames
+STOP_TIME = 0.3  # s of table4: a few dozen samples, over a hundred frames
 BAD_CRC_FRAMES = 30
 CODEC = FrameCodec()
 
@@ -57,8 +57,8 @@ def _native_vcan() -> bool:
 
 
 def _run_commands(out: Path, fmus: Path, guest: bool) -> str:
-    """Shell commands: vcan0 up (in a guest), the clean run under candump, the foreign-traffic
-    run and the SecOC run (cansend while each runs; `alive` marks a run still going after)."""
+    """Shell commands: vcan0 up (in a guest), the clean run under candump, then the attacked run
+    with cansend while it runs (`alive` marks it still going after the last frame)."""
     setup = "modprobe vcan\nip link add dev vcan0 type vcan\nip link set up vcan0\n" if guest else ""
     # in the emulated guest numba would compile for minutes: plain Python runs the short scenario
     jit = "export NUMBA_DISABLE_JIT=1\n" if guest else ""
@@ -75,23 +75,15 @@ def _run_commands(out: Path, fmus: Path, guest: bool) -> str:
         sleep 0.3
         kill $DUMP
         wait $DUMP || true
-        """) + f"""
-{run}/foreign &
-RUN=$!
-timeout 600 candump -n 1 vcan0 > /dev/null
-{bad_crc}
-if kill -0 $RUN; then touch {out}/foreign/alive; fi
-wait $RUN
-printf '%s' 000102030405060708090a0b0c0d0e0f > {out}/key.hex
-{run}/secoc --secoc-key {out}/key.hex &
+        """) + f"""printf '%s' 000102030405060708090a0b0c0d0e0f > {out}/key.hex
+{run}/attacked --secoc-key {out}/key.hex &
 RUN=$!
 timeout 600 candump -L -n 1 vcan0,110:7FF > {out}/first_steering.log
-sleep 0.5
-cansend vcan0 {_bad_crc(0)}
+{bad_crc}
 cansend vcan0 $(cut -d' ' -f3 {out}/first_steering.log)
 {forged}
 cansend vcan0 7A1#0102030405060708
-if kill -0 $RUN; then touch {out}/secoc/alive; fi
+if kill -0 $RUN; then touch {out}/attacked/alive; fi
 wait $RUN
 """
 
@@ -162,23 +154,16 @@ def _evaluation(capture: Path, run: str) -> dict:
     return json.loads((capture / run / "evaluation.json").read_text())
 
 
-def test_foreign_bad_crc_frames_are_counted_and_delay_no_command(capture):
-    assert (capture / "foreign" / "alive").exists(), "the run ended before cansend did"
-    can = _evaluation(capture, "foreign")["can"]
-    assert can["rejected"]["bad_checksum"] == BAD_CRC_FRAMES and can["foreign_frames"]["actuator"] == BAD_CRC_FRAMES
-    assert sum(can["rejected"].values()) == BAD_CRC_FRAMES and can["fallbacks"] == 0
-    # every plant step: the same applied command at the same time as in the clean run
-    assert (capture / "foreign" / "timeseries.csv").read_text() == (capture / "run" / "timeseries.csv").read_text()
-    assert can["frames"] == _evaluation(capture, "run")["can"]["frames"]
-
-
-def test_with_secoc_forged_replayed_and_bad_crc_frames_are_rejected_and_counted(capture):
-    assert (capture / "secoc" / "alive").exists(), "the run ended before cansend did"
-    evaluation = _evaluation(capture, "secoc")
+def test_foreign_frames_are_rejected_counted_and_delay_no_command(capture):
+    assert (capture / "attacked" / "alive").exists(), "the run ended before cansend did"
+    evaluation = _evaluation(capture, "attacked")
     can = evaluation["can"]
     assert evaluation["status"] == "completed" and can["secoc"].startswith("SecOC profile 1")
-    assert {k: v for k, v in can["rejected"].items() if v} == {"bad_checksum": 1, "replayed": 1, "bad_mac": 3}
-    assert can["foreign_frames"]["actuator"] == 6 and can["fallbacks"] == 0
-    assert (capture / "secoc" / "timeseries.csv").read_text() == (capture / "run" / "timeseries.csv").read_text()
-    events = (capture / "secoc" / "events.log").read_text()
+    rejected = {k: v for k, v in can["rejected"].items() if v}
+    assert rejected == {"bad_checksum": BAD_CRC_FRAMES, "replayed": 1, "bad_mac": 3}
+    assert can["foreign_frames"]["actuator"] == BAD_CRC_FRAMES + 5 and can["fallbacks"] == 0
+    assert can["frames"] == _evaluation(capture, "run")["can"]["frames"]
+    # every plant step: the same applied command at the same time as in the clean run
+    assert (capture / "attacked" / "timeseries.csv").read_text() == (capture / "run" / "timeseries.csv").read_text()
+    events = (capture / "attacked" / "events.log").read_text()
     assert events.count("rejected a SteeringCommand frame: bad_mac") == 3

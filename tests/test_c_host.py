@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import fmpy
 import pytest
 from fmpy import extract, read_model_description
 
-from conftest import require_tool
+from conftest import require_files, require_tool
 from harness.fmu_unit import FmuUnit
 
 HOST_SOURCE = Path(__file__).parent / "fmi_host" / "fmi2_host.c"
@@ -33,6 +34,7 @@ def host(tmp_path_factory):
 @pytest.fixture(scope="module")
 def fmus(fmi2_fmus):
     require_tool("gcc", "compiles the FMUs' C-host shim")
+    require_files(str(Path(sysconfig.get_paths()["include"]) / "Python.h"), "the C-host shim needs PyConfig's layout")
     return fmi2_fmus
 
 

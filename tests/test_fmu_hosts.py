@@ -6,6 +6,7 @@ the FMUs run the copy of lkfmu they carry and a crash shows as the subprocess's 
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from harness.fmu_unit import FmuUnit
+from lkfmu._jit import cache_root, kernel_sources_key
 from lkfmu.control import make_controller
 from lkfmu.scenario import resolve_scenario
 from lkfmu.vehicle import STATE_NAMES
@@ -26,10 +28,11 @@ sys.path[:] = [p for p in sys.path if "__editable__" not in p and p not in ("", 
 """
 
 
-def run_host(script: str, *args, cwd: Path, without_lkfmu: bool = True) -> subprocess.CompletedProcess:
-    """Run a host script in a fresh interpreter (lkfmu hidden unless asked); its last stdout line is JSON."""
+def run_host(script: str, *args, cwd: Path, without_lkfmu: bool = True, env=None) -> subprocess.CompletedProcess:
+    """Run a host script in a fresh interpreter (lkfmu hidden unless asked, `env` added to the
+    environment); its last stdout line is JSON."""
     code = (WITHOUT_LKFMU if without_lkfmu else "") + textwrap.dedent(script)
-    env = {**os.environ, "PYTHONPATH": "" if without_lkfmu else str(Path(__file__).parents[1])}
+    env = {**os.environ, "PYTHONPATH": "" if without_lkfmu else str(Path(__file__).parents[1]), **(env or {})}
     return subprocess.run([sys.executable, "-c", code, *map(str, args)], cwd=cwd, capture_output=True,
                           text=True, timeout=900, env=env)
 
@@ -150,3 +153,34 @@ def test_bad_input_is_an_error_status_and_a_message_never_a_crash(fmi2_fmus, tmp
         assert status not in ("accepted", "ok", "warning", 0, 1), case
         assert name in message, (case, message)
     assert all(status == 2 for _, status, _ in found[11:])  # fmi2Discard
+
+
+CACHE_HOST = """
+    import json, sys
+    from pathlib import Path
+    from fmpy import extract, simulate_fmu
+    unzipped = extract(sys.argv[1], sys.argv[2])
+    simulate_fmu(unzipped, stop_time=0.01, step_size=0.001, start_values={"delta": 0.02}, output=["X"])
+    print(json.dumps(sorted(str(p) for p in Path(unzipped).rglob("*.nb[ic]"))))
+"""
+
+
+def test_compiled_kernels_outlive_the_unzip_folder(fmi2_fmus, tmp_path):
+    """numba's cache goes to the per-user folder keyed by the sources, not next to the unzipped
+    sources: a second host run, unzipped elsewhere, compiles nothing and writes nothing. The
+    folder starts as a copy of this process's (the same sources, so the same key: what the
+    library compiled serves the FMUs) less the kernels of tire.py, which the first run compiles
+    and writes there."""
+    cache = tmp_path / "user_cache"
+    ours = cache_root() / "numba" / kernel_sources_key()
+    if ours.is_dir():
+        shutil.copytree(ours, cache / "numba" / kernel_sources_key(),
+                        ignore=lambda folder, names: [n for n in names if n.startswith("tire.")])
+    runs = []
+    for k in range(2):
+        done = run_host(CACHE_HOST, fmi2_fmus["VehicleDynamics"], tmp_path / f"unzip{k}", cwd=tmp_path,
+                        env={"LKFMU_CACHE_DIR": str(cache)})
+        assert last_json(done) == []  # nothing cached beside the unzipped sources
+        runs.append({p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()})
+    assert any(p.suffix == ".nbi" and p.name.startswith("tire.") for p in runs[0])
+    assert runs[1] == runs[0]

@@ -20,8 +20,10 @@ import shutil
 import numpy as np
 import pytest
 
-from fmpy.ssp.ssd import ParameterSet, read_ssv
+from fmpy.ssp.ssd import read_ssv
+from lkfmu.control import make_controller
 from lkfmu.fmu.system import OSP_FILE, SSP_FILE, write_osp, write_ssp
+from lkfmu.scenario import resolve_scenario
 from lkfmu.vehicle import STATE_NAMES
 from test_fmu_hosts import last_json, run_host
 
@@ -70,7 +72,9 @@ LIBCOSIM_HOST = """
     import json, sys
     from libcosimpy.CosimEnums import CosimVariableType
     from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimObserver import CosimObserver
+    log_output_level(CosimLogLevel.WARNING)  # libcosim logs to stdout
     osp, stop_time, names = sys.argv[1], float(sys.argv[2]), sys.argv[3].split(",")
     runs = []
     for _ in range(2):  # two executions in a row: libcosim deletes each one's unzip folders
@@ -141,3 +145,33 @@ def test_the_system_files_carry_the_scenario_and_its_connections(system):
                                       "osp:InitialValue", ns)}
     assert float(initial["initial.y"]) == -1.0 and float(initial["initial.vy"]) == 1.0
     assert system["ssp"].name == SSP_FILE and system["osp"].name == OSP_FILE
+
+
+LIBCOSIM_FIRST_SAMPLE_HOST = """
+    import json, sys
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    log_output_level(CosimLogLevel.WARNING)  # libcosim logs to stdout
+    execution = CosimExecution.from_osp_config_file(sys.argv[1])
+    vehicle = execution.slave_index_from_instance_name("vehicle")
+    controller = execution.slave_index_from_instance_name("controller")
+    refs = {index: {v.name.decode(): v.reference for v in execution.slave_variables(index)}
+            for index in (vehicle, controller)}
+    execution.real_initial_value(vehicle, refs[vehicle]["initial.y"], -0.5)
+    observer = CosimObserver.create_last_value()
+    execution.add_observer(observer)
+    assert execution.step(1)
+    names = ["delta", "beta", "dt", "predicted.Y"]
+    print(json.dumps(observer.last_real_values(controller, [refs[controller][n] for n in names])))
+"""
+
+
+def test_libcosim_hands_the_controller_the_initial_state_it_set(system, tmp_path):
+    """libcosim propagates the vehicle's outputs in initialisation mode: with initial.y = -0.5
+    set on the vehicle, the controller's first sample starts from Y = -0.5 (not table4's -1)."""
+    done = run_host(LIBCOSIM_FIRST_SAMPLE_HOST, system["osp"], cwd=tmp_path)
+    state = resolve_scenario(SCENARIO).initial_state.copy()
+    state[1] = -0.5
+    decision = make_controller(resolve_scenario(SCENARIO)).step(state)
+    assert last_json(done) == [decision.delta, decision.beta, decision.dt, decision.predicted_state[1]]

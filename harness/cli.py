@@ -242,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = commands.add_parser("view", help="open a run's recording in the Rerun viewer")
     sub.add_argument("run_dir")
     sub.set_defaults(func=cmd_view)
+
+    from harness.compare import add_parser as add_compare
+
+    add_compare(commands)
     return parser
 
 

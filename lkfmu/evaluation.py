@@ -1,4 +1,4 @@
-"""Evaluation of a run: the paper's evaluation tables (Tables 5-6) and engineering metrics.
+"""Evaluation of a run: the paper's evaluation tables (Tables 5-6), an engineering verdict, metrics.
 
 The paper's table has five rows, each "Success" or not:
 - Vehicle Motion: the run completed, the CoG stayed within the lane margins (the paper plots
@@ -6,6 +6,13 @@ The paper's table has five rows, each "Success" or not:
 - Steering Angle and Braking Ratio: the range used lies within the controller's bounds;
 - Front and Rear Slip Angle: the range lies within +/- the scenario's slip limit (eq. 10 and
   Table 2: 2/pi rad by default).
+Its own flag is `paper_table_success`. The engineering verdict (`success`) judges what a test
+engineer would: the run completed, the scenario's pass criterion (`evaluation.criterion`: the
+footprint within the lane, inside the ISO 3888-1 gates, or at most 0.3 m beyond the marking for
+Euro NCAP LSS), every obstacle box clear of the footprint, the commands within their bounds, and
+the thresholds the scenario states (deviation, settling, comfort). Beside it: the deviation, the
+largest lane exceedance, the clearance to each box, comfort figures and whether physics allows the
+path at all (`lkfmu.protocols.feasibility`), which a run cannot beat.
 """
 
 import json
@@ -13,9 +20,16 @@ import math
 
 import numpy as np
 
+from lkfmu.geometry import corner_distance, vehicle_footprint
+from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
 from lkfmu.simulation import COMPLETED, RunResult
 
 
+COMFORT_WINDOW = 0.1  # s: jerk is the change of lateral acceleration over this window
+STEP_NAMES = ("time", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta", "alpha_front",
+              "alpha_rear", "lateral_deviation", "heading_error", "tlc", "ttc", "obstacle_clearance",
+              "lane_clearance", "cog_offset", "lane_departure_warning")
+SAMPLE_NAMES = ("time", "delta", "beta", "dt", "solve_time", "status")
 PAPER_TESTS = ("Vehicle Motion", "Steering Angle", "Braking Ratio", "Front Slip Angle", "Rear Slip Angle")
 
 
@@ -33,15 +47,130 @@ def _finite_or_none(value: float):
     return float(value) if math.isfinite(value) else None
 
 
+def _trace_data(trace) -> tuple[dict, dict]:
+    """The columns the evaluation reads: the one place it touches the trace."""
+    n_steps = trace.n_steps if hasattr(trace, "n_steps") else len(trace.steps)
+    n_samples = trace.n_samples if hasattr(trace, "n_samples") else len(trace.samples)
+    if n_steps < 2 or n_samples == 0:
+        return {}, {}
+    return ({name: trace.column(name, "steps") for name in STEP_NAMES},
+            {name: trace.column(name, "samples") for name in SAMPLE_NAMES})
+
+
+def footprint_corners(steps: dict, vehicle) -> np.ndarray:
+    """The footprint's corners (n, 4, 2) at every step."""
+    return np.array([vehicle_footprint(x, y, psi, vehicle).corners()
+                     for x, y, psi in zip(steps["X"], steps["Y"], steps["psi"])]).reshape(-1, 4, 2)
+
+
+def gate_exceedance(corners: np.ndarray, gate) -> float:
+    """Largest distance [m] by which the footprint (corners (n, 4, 2)) crosses a cone line of
+    the gate, over the part of it between the gate's X; negative: the smallest margin; -inf:
+    never between them. The footprint's Y range over the strip is exact: its corners inside
+    the strip and its edges' crossings of the strip's two ends."""
+    x, y = corners[..., 0], corners[..., 1]
+    candidates = [np.where((x >= gate.x_start) & (x <= gate.x_end), y, np.nan)]
+    x_next, y_next = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for bound in (gate.x_start, gate.x_end):
+            t = (bound - x) / (x_next - x)
+            candidates.append(np.where((t >= 0) & (t <= 1), y + t * (y_next - y), np.nan))
+    ys = np.concatenate(candidates, axis=1)
+    inside = ~np.all(np.isnan(ys), axis=1)
+    if not inside.any():
+        return -math.inf
+    ys = ys[inside]
+    return float(max(np.nanmax(ys) - gate.high, gate.low - np.nanmin(ys)))
+
+
+def box_clearances(corners: np.ndarray, road) -> list[float]:
+    """Smallest distance [m] from the footprint to each obstacle box over the run (< 0: overlap)."""
+    return [float(min(corner_distance(c, obstacle.box.corners()) for c in corners))
+            for obstacle in road.obstacles]
+
+
+def lateral_acceleration(steps: dict) -> np.ndarray:
+    """a_y = vy' + vx r in the body frame [m/s^2] (vy' by central differences)."""
+    return np.gradient(steps["vy"], steps["time"]) + steps["vx"] * steps["r"]
+
+
+def peak_jerk(time: np.ndarray, ay: np.ndarray, window: float = COMFORT_WINDOW) -> float:
+    """Largest change of lateral acceleration over `window`, per second [m/s^3]."""
+    if time[-1] - time[0] < window:
+        return math.nan
+    t = np.arange(time[0], time[-1] - window, window / 10)
+    return float(np.abs(np.interp(t + window, time, ay) - np.interp(t, time, ay)).max() / window)
+
+
+def _check(name: str, value, limit, success: bool) -> dict:
+    return {"check": name, "value": value, "limit": limit, "success": bool(success)}
+
+
+def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
+    """The engineering verdict on a run (see the module's docstring) and the figures it rests on."""
+    settings = scenario.data["evaluation"]
+    criterion = settings["criterion"]
+    config = scenario.controller
+    corners = footprint_corners(steps, scenario.vehicle)
+    exceedance = float(max(0.0, -steps["lane_clearance"].min()))
+    deviation = np.abs(steps["lateral_deviation"])
+    ay = lateral_acceleration(steps)
+    rates = np.abs(np.diff(samples["delta"])) / np.maximum(np.diff(samples["time"]), 1e-12)
+    clearances = box_clearances(corners, scenario.road)
+    speed = max(float(scenario.initial_state[3]), config.cost.vmax)
+    physics = feasibility(scenario.road.ideal_line, scenario.vehicle, max(map(abs, config.delta_bounds)), speed)
+    checks = [_check("completed", status, COMPLETED, status == COMPLETED)]
+    if criterion == "iso3888":
+        gates = (check_gates(scenario.source, settings["gates"]) if "gates" in settings
+                 else iso3888_gates(scenario.vehicle.wt, settings["gate_start"]))
+        worst = [gate_exceedance(corners, gate) for gate in gates]
+        checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
+    else:
+        limit = NCAP_LSS_MARGIN if criterion == "ncap_lss" else settings["lane_tolerance"]
+        checks.append(_check("lane", exceedance, limit, exceedance <= limit))
+    if clearances:
+        checks.append(_check("obstacles", clearances, 0.0, min(clearances) > 0))
+    eps = 1e-12
+    delta, beta = steps["delta"][1:], steps["beta"][1:]
+    (d_lo, d_hi), (b_lo, b_hi) = config.delta_bounds, config.beta_bounds
+    checks.append(_check("steering", _range(delta), [d_lo, d_hi],
+                         np.all((delta >= d_lo - eps) & (delta <= d_hi + eps))))
+    checks.append(_check("braking", _range(beta), [b_lo, b_hi], np.all((beta >= b_lo - eps) & (beta <= b_hi + eps))))
+    if "max_deviation" in settings:
+        checks.append(_check("max_deviation", float(deviation.max()), settings["max_deviation"],
+                             deviation.max() <= settings["max_deviation"]))
+    if "settling_time" in settings:
+        after = deviation[steps["time"] >= settings["settling_time"]]
+        worst_after = float(after.max()) if len(after) else math.nan
+        checks.append(_check(f"settled after {settings['settling_time']} s", worst_after,
+                             settings["settled_deviation"], worst_after <= settings["settled_deviation"]))
+    if physics["forbidden"] == ["friction"]:  # graceful degradation: slow to what the bend allows
+        checks.append(_check("brakes", float(steps["speed"].min()), physics["allowed_speed"],
+                             steps["speed"].min() <= physics["allowed_speed"]))
+    comfort = {"peak_lateral_acceleration": float(np.abs(ay).max()),
+               "peak_lateral_jerk": _finite_or_none(peak_jerk(steps["time"], ay)),
+               "peak_steering_rate": float(rates.max()) if len(rates) else 0.0}
+    for key, figure in (("max_lateral_acceleration", "peak_lateral_acceleration"),
+                        ("max_lateral_jerk", "peak_lateral_jerk"), ("max_steering_rate", "peak_steering_rate")):
+        if key in settings:
+            value = comfort[figure]
+            checks.append(_check(figure, value, settings[key], value is not None and value <= settings[key]))
+    return {"criterion": criterion, "success": all(c["success"] for c in checks), "checks": checks,
+            "rms_deviation": _time_rms(steps["time"], steps["lateral_deviation"]),
+            "max_deviation": float(deviation.max()), "max_lane_exceedance": exceedance,
+            "box_clearances": clearances, "comfort": comfort, "physics": physics}
+
+
 def evaluate(result: RunResult) -> dict:
     """The evaluation of a run as a JSON-ready dict."""
-    scenario, trace = result.scenario, result.trace
-    if len(trace.steps) < 2 or not trace.samples:  # cut short before the first sample ended
-        return {"scenario": scenario.name, "status": result.status, "message": result.message,
-                "paper_success": scenario.paper_success, "success": False,
+    scenario = result.scenario
+    steps, samples = _trace_data(result.trace)
+    if not steps:  # cut short before the first sample ended
+        return {"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
+                "message": result.message, "paper_success": scenario.paper_success, "success": False,
+                "paper_table_success": False, "verdict": None,
                 "paper_table": [{"test": test, "value": None, "success": False} for test in PAPER_TESTS],
                 "metrics": None, **result.extra}
-    steps = {name: trace.column(name) for name in trace.steps[0]}
     config = scenario.controller
     half = scenario.road.lane_width / 2
     slip = scenario.slip_limit
@@ -62,11 +191,11 @@ def evaluate(result: RunResult) -> dict:
         {"test": PAPER_TESTS[4], "value": _range(alpha_r), "success": bool(np.all(np.abs(alpha_r) <= slip))},
     ]
     deviation = steps["lateral_deviation"]
-    solve = np.array([row["solve_time"] for row in trace.samples]) * 1e3
-    dts = np.array([row["dt"] for row in trace.samples])
-    statuses = [row["status"] for row in trace.samples]
+    solve = samples["solve_time"] * 1e3
+    dts = samples["dt"]
+    statuses = [str(name) for name in samples["status"]]
     lower, upper = config.lower, config.upper
-    sample_commands = np.array([[row["delta"], row["beta"], row["dt"]] for row in trace.samples]).reshape(-1, 3)
+    sample_commands = np.column_stack([samples["delta"], samples["beta"], dts]).reshape(-1, 3)
     metrics = {
         "rms_lateral_deviation": _time_rms(steps["time"], deviation),
         "max_lateral_deviation": float(np.abs(deviation).max()),
@@ -87,32 +216,35 @@ def evaluate(result: RunResult) -> dict:
             "front_slip_beyond_penalty": int(np.sum(np.abs(alpha_f) > config.cost.slip_limit)),
             "rear_slip_beyond_penalty": int(np.sum(np.abs(alpha_r) > config.cost.slip_limit)),
         },
-        "samples": len(trace.samples),
-        "sample_length": {"min": float(dts.min()), "median": float(np.median(dts)), "max": float(dts.max())}
-        if len(dts) else None,
+        "samples": len(dts),
+        "sample_length": {"min": float(dts.min()), "median": float(np.median(dts)), "max": float(dts.max())},
         "solver_status": {name: statuses.count(name) for name in sorted(set(statuses))},
         "controller_time_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
-                               "max": float(solve.max())} if len(solve) else None,
+                               "max": float(solve.max())},
         "simulated_time": float(steps["time"][-1]),
         "wall_time": result.wall_time,
         "real_time_factor": float(steps["time"][-1] / result.wall_time) if result.wall_time > 0 else None,
     }
-    return {"scenario": scenario.name, "status": result.status, "message": result.message,
-            "paper_success": scenario.paper_success,
-            "success": all(row["success"] for row in table), "paper_table": table,
-            "metrics": metrics, **result.extra}
+    judged = verdict(scenario, result.status, steps, samples)
+    return {"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
+            "message": result.message, "paper_success": scenario.paper_success,
+            "success": judged["success"], "paper_table_success": all(row["success"] for row in table),
+            "verdict": judged, "paper_table": table, "metrics": metrics, **result.extra}
 
 
 def format_evaluation(evaluation: dict) -> str:
     """The evaluation as a text table, as the paper prints it, with the metrics below."""
-    lines = [f"Scenario {evaluation['scenario']}: {evaluation['status']} ({evaluation['message']})",
+    lines = [f"Scenario {evaluation['scenario']} ({evaluation['kind']}): {evaluation['status']} "
+             f"({evaluation['message']})",
+             f"The paper's table: {'Success' if evaluation['paper_table_success'] else 'Failure'}",
              f"{'Test':<18}{'Value':<26}Evaluation"]
     for row in evaluation["paper_table"]:
         value = "-" if row["value"] is None else f"in [{row['value'][0]:.3f}, {row['value'][1]:.3f}]"
         lines.append(f"{row['test']:<18}{value:<26}{'Success' if row['success'] else 'Failure'}")
     m = evaluation["metrics"]
     if m is None:
-        return "\n".join(lines + ["", "no metrics: the run ended before its first sample"])
+        return "\n".join(lines + ["", "Verdict: Failure (the run ended before its first sample)"])
+    lines += ["", *format_verdict(evaluation["verdict"])]
     timing = m["controller_time_ms"] or {"median": math.nan, "p99": math.nan, "max": math.nan}
     clearance = m["min_obstacle_clearance"]
     lines += [
@@ -136,6 +268,32 @@ def format_evaluation(evaluation: dict) -> str:
                      f"accepted, rejected {rejected or 'none'}, {bus['lost_frames']} lost, "
                      f"{bus['fallbacks']} fallbacks, {bus['recoveries']} recoveries")
     return "\n".join(lines)
+
+
+def _figure(value) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(_figure(v) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return "-" if value is None else str(value)
+
+
+def format_verdict(judged: dict) -> list[str]:
+    """The verdict's lines: the outcome, each check, the comfort and physics figures."""
+    lines = [f"Verdict: {'Success' if judged['success'] else 'Failure'} (criterion {judged['criterion']})",
+             f"{'Check':<32}{'Value':<28}{'Limit':<18}Evaluation"]
+    for check in judged["checks"]:
+        lines.append(f"{check['check']:<32}{_figure(check['value']):<28}{_figure(check['limit']):<18}"
+                     f"{'Success' if check['success'] else 'Failure'}")
+    comfort, physics = judged["comfort"], judged["physics"]
+    lines += [f"comfort             peak lateral acceleration {comfort['peak_lateral_acceleration']:.2f} m/s^2, "
+              f"jerk {_figure(comfort['peak_lateral_jerk'])} m/s^3, steering rate "
+              f"{comfort['peak_steering_rate']:.2f} rad/s",
+              f"physics             path curvature up to {physics['max_curvature']:.4f} 1/m (steering bound "
+              f"{physics['curvature_limit']:.4f}), needs {physics['lateral_acceleration_needed']:.2f} m/s^2 "
+              f"(mu g {physics['lateral_acceleration_limit']:.2f}): "
+              + (f"forbidden by {' and '.join(physics['forbidden'])}" if physics["forbidden"] else "allowed")]
+    return lines
 
 
 def write_evaluation(evaluation: dict, path) -> None:

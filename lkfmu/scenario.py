@@ -20,6 +20,7 @@ from lkfmu.control.paper import SOLVERS, ControllerConfig
 from lkfmu.cost import cost_params
 from lkfmu.errors import LkfmuError, ScenarioError
 from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
+from lkfmu.protocols import CRITERIA, check_gates
 from lkfmu.road import (OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line, parabolic_line,
                         read_track_csv, straight_line, waypoint_line)
 
@@ -135,6 +136,24 @@ SCHEMA = {
         "slip_limit": _number(0, math.pi / 2, default=2 / math.pi,
                               doc="slip range counted a Success [rad] (eq. 10, Table 2)"),
         "paper_success": Field(bool, default=False, doc="the paper reports this scenario a Success"),
+        "criterion": Field(str, default="lane", choices=CRITERIA,
+                           doc="the pass criterion: lane (footprint within the lane + lane_tolerance), "
+                               "iso3888 (footprint inside every gate), ncap_lss (footprint at most "
+                               "0.3 m beyond the lane marking); always: run completed, no box touched, "
+                               "commands within bounds"),
+        "lane_tolerance": _number(0, 10, default=0.0,
+                                  doc="criterion lane: footprint allowed beyond the lane edge [m]"),
+        "gates": Field(list, default=OPTIONAL,
+                       doc="criterion iso3888: gates [x_start, x_end, y, width] in ground coordinates "
+                           "[m]; default: ISO 3888-1's for the vehicle width w_t, from gate_start"),
+        "gate_start": _number(-1e5, 1e5, default=0.0, doc="criterion iso3888: X of gate 1's entry [m]"),
+        "max_deviation": _number(0, 100, default=OPTIONAL, doc="largest deviation from the ideal line [m]"),
+        "settling_time": _number(0, 3600, default=OPTIONAL,
+                                 doc="from this time on the deviation stays within settled_deviation [s]"),
+        "settled_deviation": _number(0, 100, default=0.05, doc="deviation bound after settling_time [m]"),
+        "max_lateral_acceleration": _number(0, 100, default=OPTIONAL, doc="comfort bound [m/s^2]"),
+        "max_lateral_jerk": _number(0, 1e4, default=OPTIONAL, doc="comfort bound (over 0.1 s) [m/s^3]"),
+        "max_steering_rate": _number(0, 1e4, default=OPTIONAL, doc="commanded steering rate bound [rad/s]"),
     },
     "risk": {
         "tlc_warning": _number(0, 100, default=1.0, doc="lane-departure warning below this TLC [s]"),
@@ -269,6 +288,8 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
         if not lo < hi:
             raise ScenarioError(f"{where}: controller.{path}: lower bound must be below upper, got {[lo, hi]}")
 
+    if "gates" in data["evaluation"]:
+        check_gates(where, data["evaluation"]["gates"])
     vehicle_table = data["vehicle"]
     params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
     params.update({k: v for k, v in vehicle_table.items() if k != "parameters"})

@@ -1,0 +1,128 @@
+"""`lkfmu compare`: the controller kinds side by side on the same scenarios, in-process.
+
+Each scenario runs once per kind (its file with `controller.kind` replaced), is evaluated, and
+gives one row: the verdict and the check that failed, the paper table's flag, the deviation from
+the ideal line, the largest lane exceedance, the smallest clearance to a box and to a gate's
+cone line, and the controller's time per sample.
+"""
+
+import csv
+import io
+import json
+import math
+import sys
+import tomllib
+from pathlib import Path
+
+from lkfmu.errors import ScenarioError
+from lkfmu.evaluation import evaluate
+from lkfmu.scenario import resolve_scenario_path, scenario_from_data, shipped_scenarios
+from lkfmu.simulation import run_closed_loop
+
+COLUMNS = ("scenario", "kind", "verdict", "failed", "paper_table", "rms_deviation", "max_deviation",
+           "lane_exceedance", "box_clearance", "gate_margin", "final_speed", "median_ms", "p99_ms")
+
+
+def scenario_as(name_or_path: str, kind: str):
+    """The scenario with its controller kind replaced."""
+    path = resolve_scenario_path(name_or_path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as error:
+        raise ScenarioError(f"{path}: cannot read: {error.strerror}") from error
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(f"{path}: not valid TOML: {error}") from error
+    raw.setdefault("controller", {})["kind"] = kind
+    return scenario_from_data(raw, str(path), path.parent)
+
+
+def comparison_row(evaluation: dict) -> dict:
+    """The figures of one evaluated run, as `COLUMNS`."""
+    judged, metrics = evaluation["verdict"], evaluation["metrics"]
+    row = dict.fromkeys(COLUMNS)
+    row.update(scenario=evaluation["scenario"], kind=evaluation["kind"],
+               verdict="pass" if evaluation["success"] else "FAIL",
+               paper_table="Success" if evaluation["paper_table_success"] else "Failure")
+    if judged is None:
+        row["failed"] = evaluation["status"]
+        return row
+    gates = next((c["value"] for c in judged["checks"] if c["check"] == "gates"), None)
+    row.update(failed=" ".join(c["check"] for c in judged["checks"] if not c["success"]),
+               rms_deviation=judged["rms_deviation"], max_deviation=judged["max_deviation"],
+               lane_exceedance=judged["max_lane_exceedance"],
+               box_clearance=min(judged["box_clearances"]) if judged["box_clearances"] else None,
+               gate_margin=-max(v for v in gates if v is not None) if gates else None,
+               final_speed=metrics["final_speed"],
+               median_ms=metrics["controller_time_ms"]["median"], p99_ms=metrics["controller_time_ms"]["p99"])
+    return row
+
+
+def compare(scenarios, kinds, progress=None) -> list[dict]:
+    """One row per scenario and kind, in that order; `progress(row)` after each run."""
+    rows = []
+    for name in scenarios:
+        for kind in kinds:
+            row = comparison_row(evaluate(run_closed_loop(scenario_as(name, kind))))
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+    return rows
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "-" if not math.isfinite(value) else f"{value:.3f}"
+    return str(value)
+
+
+def format_table(rows: list[dict], markdown: bool = False) -> str:
+    """The rows as an aligned text table, or a Markdown table."""
+    cells = [list(COLUMNS)] + [[_cell(row[c]) for c in COLUMNS] for row in rows]
+    if markdown:
+        lines = ["| " + " | ".join(cells[0]) + " |", "|" + "---|" * len(COLUMNS)]
+        return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in cells[1:]])
+    widths = [max(len(r[i]) for r in cells) for i in range(len(COLUMNS))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() for r in cells)
+
+
+def format_csv(rows: list[dict]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
+
+
+def cmd_compare(args) -> int:
+    from lkfmu.control import CONTROLLER_KINDS
+
+    kinds = [k for k in args.kinds.split(",") if k]
+    unknown = [k for k in kinds if k not in CONTROLLER_KINDS]
+    if unknown or not kinds:
+        raise ScenarioError(f"--kinds: unknown kind {unknown[0] if unknown else '(none)'!r} "
+                            f"(known: {', '.join(CONTROLLER_KINDS)})")
+    names = args.scenario or list(shipped_scenarios())
+    rows = compare(names, kinds, progress=None if args.quiet else lambda row: print(
+        f"{row['scenario']} ({row['kind']}): {row['verdict']}", flush=True, file=sys.stderr))
+    text = {"json": lambda: json.dumps(rows, indent=2), "csv": lambda: format_csv(rows),
+            "markdown": lambda: format_table(rows, markdown=True), "text": lambda: format_table(rows)}[args.format]()
+    if args.output:
+        Path(args.output).write_text(text + ("" if text.endswith("\n") else "\n"))
+    else:
+        print(text)
+    return 0
+
+
+def add_parser(commands) -> None:
+    """Register `compare` on the CLI's subcommands."""
+    sub = commands.add_parser("compare", help="run the controller kinds on the same scenarios, one table")
+    sub.add_argument("scenario", nargs="*", help="shipped scenario names or .toml files (default: all shipped)")
+    sub.add_argument("--kinds", default="paper,mpc", help="comma-separated controller kinds (default paper,mpc)")
+    sub.add_argument("--format", choices=("text", "markdown", "json", "csv"), default="text")
+    sub.add_argument("--json", dest="format", action="store_const", const="json", help="same as --format json")
+    sub.add_argument("--csv", dest="format", action="store_const", const="csv", help="same as --format csv")
+    sub.add_argument("--output", help="write the table to this file instead of standard output")
+    sub.add_argument("--quiet", action="store_true", help="no progress lines on standard error")
+    sub.set_defaults(func=cmd_compare)

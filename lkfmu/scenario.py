@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from lkfmu.control import CONTROLLER_KINDS
+from lkfmu.control.mpc.config import MPC_FIELDS, MpcConfig
 from lkfmu.control.paper import SOLVERS, ControllerConfig
 from lkfmu.cost import cost_params
 from lkfmu.errors import LkfmuError, ScenarioError
@@ -111,10 +112,12 @@ SCHEMA = {
     },
     "controller": {
         "kind": Field(str, default="paper", choices=tuple(CONTROLLER_KINDS),
-                      doc="which controller: paper (Algorithm 1)"),
-        "n_divisions": Field(int, 1, 1_000_000, doc="N_d: dt_max = t_end / N_d (Algorithm 1) [-]"),
+                      doc="which controller: paper (Algorithm 1) or mpc (nonlinear MPC, settings in [mpc])"),
+        "n_divisions": Field(int, 1, 1_000_000, default=50,
+                             doc="N_d: dt_max = t_end / N_d (Algorithm 1; default Table 4's) [-]"),
         "vmax": _number(0.01, 100, doc="target speed vmax [m/s]"),
-        "weights": _pair(0, 1e6, None, "penalty weight [-] (eq. 25)", ("p1", "p2", "p3", "p4")),
+        "weights": _pair(0, 1e6, [0.75, 0.45, 0.1, 0.1], "penalty weight [-] (eq. 25; default Table 4's)",
+                         ("p1", "p2", "p3", "p4")),
         "slip_limit_deg": _number(0.1, 30, default=4.0, doc="xi_t of the slip barrier [deg]"),
         "kappa": _number(1e-3, 1e5, default=100.0, doc="slip barrier sharpness kappa [1/rad]"),
         "lambda": _number(0, 10, default=2.0, doc="slip barrier level lambda [-] (eq. 24)"),
@@ -127,6 +130,8 @@ SCHEMA = {
         "solver": Field(str, default="lm", choices=SOLVERS, doc="lm (default) or lbfgsb (reference)"),
         "max_iterations": Field(int, 1, 10_000, default=30, doc="solver iterations per sample [-]"),
     },
+    "mpc": {name: Field(kind, low, high, default, doc=doc)
+            for name, (kind, low, high, default, doc) in MPC_FIELDS.items()},
     "simulation": {
         "t_end": _number(0.01, 3600, doc="simulated time t_end [s]"),
         "step": _number(1e-5, 0.1, default=0.001, doc="largest plant integration step [s]"),
@@ -162,6 +167,7 @@ class Scenario:
     tlc_warning: float
     ttc_warning: float
     data: dict  # the validated file contents with defaults filled, for records and FMU parameters
+    mpc: MpcConfig  # the MPC's settings ([mpc] and the shared [controller] fields)
 
 
 def check_value(where: str, path: str, spec: Field, value):
@@ -285,6 +291,9 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
             delta_bounds=tuple(ctl["delta_bounds"]), beta_bounds=tuple(ctl["beta_bounds"]),
             dt_min_fraction=ctl["dt_min_fraction"], predict_step=ctl["predict_step"],
             solver=ctl["solver"], max_iterations=ctl["max_iterations"])
+        mpc = MpcConfig(vehicle=vehicle, vmax=ctl["vmax"], slip_limit=cost.slip_limit,
+                        delta_bounds=controller.delta_bounds, beta_bounds=controller.beta_bounds,
+                        **data["mpc"])
     except ScenarioError:
         raise
     except (LkfmuError, ValueError) as error:
@@ -295,7 +304,8 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
         road=road, initial_state=np.array([init[k] for k in ("x", "y", "psi", "vx", "vy", "r")]),
         kind=ctl["kind"], controller=controller, t_end=sim["t_end"], step=sim["step"],
         slip_limit=data["evaluation"]["slip_limit"], paper_success=data["evaluation"]["paper_success"],
-        tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data)
+        tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data,
+        mpc=mpc)
 
 
 def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:

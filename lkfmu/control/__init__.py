@@ -10,6 +10,7 @@ from lkfmu.control.base import STATUS_NAMES, Controller, Decision
 
 CONTROLLER_KINDS = {
     "paper": ("lkfmu.control.paper", "LaneKeepingController"),  # Algorithm 1 of the paper
+    "mpc": ("lkfmu.control.mpc", "MpcController"),  # nonlinear MPC, real-time iterations
 }
 
 __all__ = ["CONTROLLER_KINDS", "STATUS_NAMES", "Controller", "Decision", "controller_class",

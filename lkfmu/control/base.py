@@ -11,8 +11,9 @@ from typing import Protocol
 
 import numpy as np
 
-CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT = range(4)
-STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point")
+CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT, FALLBACK = range(5)
+# "fallback": the solve failed and the controller sent its previous plan's next command
+STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point", "fallback")
 COST_COMPONENTS = ("position", "orientation", "speed", "slip")
 
 

@@ -43,7 +43,7 @@ OUTPUTS = {  # name: (kind, description)
     "lane_clearance": ("Real", "footprint distance to the nearer lane edge, < 0 outside [m]"),
     "lane_departure_warning": ("Boolean", "TLC below risk.tlc_warning or outside the lane"),
     "collision_warning": ("Boolean", "TTC below risk.ttc_warning"),
-    "solver_status": ("Integer", "0 converged, 1 max iterations, 2 stalled, 3 no feasible point, -1 none"),
+    "solver_status": ("Integer", "0 converged, 1 max iterations, 2 stalled, 3 no feasible point, 4 fallback (MPC: previous plan), -1 none"),
     "iterations": ("Integer", "solver iterations of the sample [-]"),
     "evaluations": ("Integer", "cost evaluations of the sample [-]"),
     "solve_time": ("Real", "wall time of the sample's optimisation [s]"),
@@ -54,7 +54,7 @@ class ControllerModel(FmuModel):
     model_name = "LaneKeepingController"
     description = ("Lane-keeping and collision-avoidance controller (Fahmy et al., Algorithm 1): "
                    "steering angle, braking ratio and sample length by receding optimisation")
-    parameter_tables = ("vehicle", "road", "controller", "simulation", "risk")
+    parameter_tables = ("vehicle", "road", "controller", "mpc", "simulation", "risk")
     with_obstacles = True
 
     def __init__(self, log):

@@ -1,0 +1,78 @@
+"""The MPC's settings: the `[mpc]` table of a scenario and the validated `MpcConfig`.
+
+`MPC_FIELDS` lists the table's fields (name, type, range, default, doc); `lkfmu.scenario` turns
+them into its SCHEMA's `[mpc]` table, so the FMU exposes them as `mpc.*` parameters. The bounds,
+vmax and the slip limit are the scenario's `[controller]` fields, shared with Algorithm 1.
+"""
+
+import math
+from dataclasses import dataclass
+
+from lkfmu.params import VehicleParams
+
+# name: (type, low, high, default, doc)
+MPC_FIELDS = {
+    "period": (float, 1e-3, 1.0, 0.02, "control period: each command is held this long [s]"),
+    "horizon": (float, 0.05, 10.0, 1.5, "prediction horizon [s]"),
+    "intervals": (int, 2, 200, 20, "shooting intervals: the first one period long, the others equal [-]"),
+    "predict_step": (float, 1e-4, 1.0, 0.025, "largest RK4 step of the prediction [s]"),
+    "max_iterations": (int, 1, 50, 1, "Gauss-Newton SQP iterations per sample (1: real-time iteration) [-]"),
+    "w_lateral": (float, 0.0, 1e6, 1.0, "weight of the squared deviation from the ideal line [1/(m^2 s)]"),
+    "w_heading": (float, 0.0, 1e6, 1.0, "weight of the squared heading error to the ideal line [1/(rad^2 s)]"),
+    "w_speed": (float, 0.0, 1e6, 0.05, "weight of the squared speed error to vmax [s/m^2]"),
+    "w_steering_rate": (float, 0.0, 1e6, 0.05, "weight of the squared steering rate [s/rad^2]"),
+    "w_braking_rate": (float, 0.0, 1e6, 0.01, "weight of the squared braking-ratio rate [s]"),
+    "w_terminal_lateral": (float, 0.0, 1e6, 2.0, "terminal weight of the squared deviation [1/m^2]"),
+    "w_terminal_heading": (float, 0.0, 1e6, 2.0, "terminal weight of the squared heading error [1/rad^2]"),
+    "slack_linear": (float, 0.0, 1e9, 10.0, "L1 weight of each soft constraint's slack [1/m or 1/rad]"),
+    "slack_quadratic": (float, 1e-6, 1e9, 1e3, "L2 weight of each soft constraint's slack [1/m^2 or 1/rad^2]"),
+    "lane_margin": (float, 0.0, 5.0, 0.05, "footprint margin kept to the lane edges [m]"),
+    "obstacle_margin": (float, 0.0, 5.0, 0.2, "footprint margin kept to obstacle boxes [m]"),
+    "steering_rate_limit": (float, 1e-3, 1e4, 10.0, "hard bound on the steering rate [rad/s] (the actuator's slew limit)"),
+    "braking_rate_limit": (float, 1e-3, 1e5, 100.0, "hard bound on the braking-ratio rate [1/s] (the actuator's slew limit)"),
+}
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Everything the MPC needs besides the road."""
+
+    vehicle: VehicleParams
+    vmax: float  # m/s
+    slip_limit: float  # soft bound on |alpha| [rad] (the 4 deg penalty limit)
+    delta_bounds: tuple[float, float]  # rad (Table 2)
+    beta_bounds: tuple[float, float]  # (Sec. II-C)
+    period: float = 0.02
+    horizon: float = 1.5
+    intervals: int = 20
+    predict_step: float = 0.025
+    max_iterations: int = 1
+    w_lateral: float = 1.0
+    w_heading: float = 1.0
+    w_speed: float = 0.05
+    w_steering_rate: float = 0.05
+    w_braking_rate: float = 0.01
+    w_terminal_lateral: float = 2.0
+    w_terminal_heading: float = 2.0
+    slack_linear: float = 10.0
+    slack_quadratic: float = 1e3
+    lane_margin: float = 0.05
+    obstacle_margin: float = 0.2
+    steering_rate_limit: float = 10.0
+    braking_rate_limit: float = 100.0
+
+    def __post_init__(self):
+        if not self.horizon > self.period:
+            raise ValueError(f"mpc.horizon ({self.horizon} s) must exceed mpc.period ({self.period} s)")
+        lo, hi = self.delta_bounds
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"delta_bounds must be finite with lower < upper, got {self.delta_bounds}")
+        lo, hi = self.beta_bounds
+        if not -1 < lo < hi < 1:
+            raise ValueError(f"beta_bounds must lie inside (-1, 1), got {self.beta_bounds}")
+
+    @property
+    def interval_lengths(self) -> tuple[float, ...]:
+        """The shooting grid: one period, then equal intervals to the horizon [s]."""
+        rest = (self.horizon - self.period) / (self.intervals - 1)
+        return (self.period,) + (rest,) * (self.intervals - 1)

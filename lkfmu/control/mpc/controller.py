@@ -1,0 +1,212 @@
+"""Nonlinear MPC: warm-started real-time iterations (Gauss-Newton SQP) on the Frenet model.
+
+Each sample (every `period`): map the measured state onto the centre line, shift the last plan
+by one period (the warm start), linearise the shooting intervals around it, condense, solve the
+QP and take its step; the first interval's command is held for the period. A QP that fails (not
+solved, non-finite data) or a plan that leaves the model's domain keeps the shifted plan: its
+first command is sent, status "fallback". Deterministic: no wall-clock limits inside.
+"""
+
+import math
+import time
+
+import numpy as np
+
+from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
+from lkfmu.control.mpc.config import MpcConfig
+from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
+                                      global_to_frenet, ideal_errors_jacobian, linearise_intervals,
+                                      rk4_interval)
+from lkfmu.control.mpc.obstacles import ObstacleSides
+from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
+from lkfmu.road import Road
+from lkfmu.vehicle import R, VY, check_domain, plant_substeps, slip_angles
+
+STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
+
+
+class MpcController:
+    """The NMPC on a road; call `step(state)` every `config.period` seconds."""
+
+    @classmethod
+    def from_scenario(cls, scenario) -> "MpcController":
+        return cls(scenario.mpc, scenario.road)
+
+    def __init__(self, config: MpcConfig, road: Road):
+        self.config = config
+        self.road = road
+        self._centre = road.centre.arrays
+        self._ideal = road.ideal_line.arrays
+        p = config.vehicle
+        self.lengths = np.array(config.interval_lengths)
+        self.times = np.concatenate([[0.0], np.cumsum(self.lengths)])
+        self._steps = np.array([plant_substeps(h, config.predict_step) for h in self.lengths])
+        self._taus = np.concatenate([[config.period], self.lengths[:-1]])
+        (d_min, d_max), (b_min, b_max) = config.delta_bounds, config.beta_bounds
+        self._limits = np.array([d_min, d_max, b_min, b_max, config.steering_rate_limit,
+                                 config.braking_rate_limit, config.slip_limit])
+        self._weights = np.array([config.w_lateral, config.w_heading, config.w_speed,
+                                  config.w_steering_rate, config.w_braking_rate,
+                                  config.w_terminal_lateral, config.w_terminal_heading,
+                                  config.slack_linear, config.slack_quadratic, config.vmax])
+        self._geometry = np.array([p.lf, p.lr, p.lf + p.front_overhang, p.lr + p.rear_overhang,
+                                   0.5 * p.wt, 0.0, 0.0])
+        self._lane_bound = 0.5 * road.lane_width - config.lane_margin
+        spans = (d_max - d_min, b_max - b_min)
+        rates = (config.steering_rate_limit, config.braking_rate_limit)
+        # slew rows only where the limit can bind inside the bounds
+        self._rate_pairs = np.array([(k, j) for k in range(1, config.intervals) for j in range(2)
+                                     if rates[j] * self._taus[k] < spans[j]], dtype=np.int64).reshape(-1, 2)
+        self._obstacles = ObstacleSides(road, p, config.obstacle_margin)
+        n_int = config.intervals
+        self._n = N_INPUTS * n_int + N_SLACKS
+        self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
+        self._qp = QpSolver(self._n, self._m)
+        self._arrays = dict(
+            ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
+            b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
+            error_jac=np.zeros((n_int + 1, 2, 3)), h=np.empty((self._n, self._n)),
+            g=np.empty(self._n), c=np.empty((self._m, self._n)), rhs=np.empty(self._m),
+            lower=np.empty(self._n), upper=np.empty(self._n),
+            r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)))
+        self.profile = {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+        self.reset()
+
+    # -- memory ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the plan: the next sample starts from zero command."""
+        self._xs = None  # plan: node states (N+1, 6) and inputs (N, 2) from the last sample
+        self._us = None
+        self._u_prev = np.zeros(N_INPUTS)  # the command being held
+        self._line_u = None  # centre-line parameter of the last state (projection warm start)
+        self._ideal_u = None
+        self._qp.reset()
+
+    def warm_start(self) -> dict:
+        """The plan and the held command as plain data."""
+        return {"xs": None if self._xs is None else self._xs.tolist(),
+                "us": None if self._us is None else self._us.tolist(),
+                "u_prev": self._u_prev.tolist(), "line_u": self._line_u,
+                "ideal_u": None if self._ideal_u is None else self._ideal_u.tolist()}
+
+    def restore_warm_start(self, memory: dict) -> None:
+        self._xs = None if memory["xs"] is None else np.array(memory["xs"])
+        self._us = None if memory["us"] is None else np.array(memory["us"])
+        self._u_prev = np.array(memory["u_prev"])
+        self._line_u = memory["line_u"]
+        self._ideal_u = None if memory["ideal_u"] is None else np.array(memory["ideal_u"])
+        self._qp.reset()
+
+    # -- the sample --------------------------------------------------------------------------
+    def step(self, state) -> Decision:
+        """Decide the next period's command from `state` (raises ModelDomainError outside the
+        model's domain)."""
+        state = check_domain(state, 0.0, 0.0)
+        started = time.perf_counter()
+        u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
+        x0 = global_to_frenet(state, self._centre, float(u_guess))
+        xs, us = self._shifted_plan(x0)
+        status, iterations, evaluations, cost = FALLBACK, 0, 0, None
+        for _ in range(self.config.max_iterations):
+            iterations += 1
+            step = self._iterate(xs, us)
+            if step is None:
+                status = FALLBACK
+                break
+            xs, us, qp_iterations, cost, largest = step
+            evaluations += qp_iterations
+            status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
+            if status == CONVERGED:
+                break
+        if status == FALLBACK:
+            xs, us = self._shifted_plan(x0)
+            cost = None
+        command = np.clip(us[0], self._limits[[0, 2]], self._limits[[1, 3]])
+        self._xs, self._us, self._u_prev = xs, us, command
+        self._line_u = float(x0[U])
+        predicted = np.empty(N_STATES)
+        steps = plant_substeps(self.config.period, self.config.predict_step)
+        if rk4_interval(x0, command[0], command[1], self.config.period, steps, self._centre,
+                        self.config.vehicle, predicted) != OK:
+            predicted[:] = x0
+        predicted_global = frenet_to_global(predicted, self._centre)
+        alpha_front, alpha_rear = slip_angles(predicted[VX], predicted[VY], predicted[R], command[0],
+                                              self.config.vehicle)
+        return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
+                        cost=cost or dict.fromkeys(("position", "orientation", "speed", "slip", "total"),
+                                                   math.nan),
+                        alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
+                        predicted_state=predicted_global, iterations=iterations,
+                        evaluations=evaluations, status=STATUS_NAMES[status],
+                        wall_time=time.perf_counter() - started)
+
+    def _shifted_plan(self, x0):
+        """The last plan moved on by one period (inputs held, states interpolated), x0 first."""
+        n_int = self.config.intervals
+        if self._us is None:  # no plan yet: hold the current command, roll the model out
+            us = np.tile(self._u_prev, (n_int, 1))
+            xs = np.empty((n_int + 1, N_STATES))
+            xs[0] = x0
+            for k in range(n_int):
+                if rk4_interval(xs[k], us[k, 0], us[k, 1], self.lengths[k], self._steps[k],
+                                self._centre, self.config.vehicle, xs[k + 1]) != OK:
+                    xs[k + 1] = xs[k]
+            return xs, us
+        shifted = self.times + self.config.period
+        midpoints = 0.5 * (shifted[:-1] + shifted[1:])
+        index = np.minimum(np.searchsorted(self.times, midpoints, side="right") - 1, n_int - 1)
+        us = self._us[index].copy()
+        xs = np.column_stack([np.interp(shifted, self.times, self._xs[:, i]) for i in range(N_STATES)])
+        xs[0] = x0
+        return xs, us
+
+    def _iterate(self, xs, us):
+        """One Gauss-Newton iteration from the plan (xs, us): the new plan, or None on failure."""
+        cfg, arr = self.config, self._arrays
+        t0 = time.perf_counter()
+        if linearise_intervals(xs, us, self.lengths, self._steps, self._centre, cfg.vehicle,
+                               arr["ends"], arr["a"], arr["b"]) != OK:
+            return None
+        ideal_u = self._ideal_u if self._ideal_u is not None else xs[:, U].copy()
+        for k in range(1, cfg.intervals + 1):
+            e, h, ui, jac = ideal_errors_jacobian(xs[k], self._centre, self._ideal, float(ideal_u[k]))
+            arr["errors"][k] = e, h
+            arr["error_jac"][k] = jac
+            ideal_u[k] = ui
+        sides, bounds = self._obstacles.sides(xs)
+        front, rear, half_width = self._geometry[2:5]
+        left = footprint_lateral(xs[0, EY], xs[0, EPSI], front, rear, half_width, True)[0]
+        right = footprint_lateral(xs[0, EY], xs[0, EPSI], front, rear, half_width, False)[0]
+        self._geometry[5] = max(self._lane_bound, left)
+        self._geometry[6] = max(self._lane_bound, -right)
+        t1 = time.perf_counter()
+        gm, cm = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
+                          self.lengths, self._taus, self._u_prev, self._weights, self._limits,
+                          self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
+                          arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
+                          arr["r0"], arr["rj"])
+        t2 = time.perf_counter()
+        finite = all(np.all(np.isfinite(arr[k])) for k in ("h", "g", "c", "rhs"))
+        z, solved, qp_iterations, _ = (self._qp.solve(arr["h"], arr["g"], arr["c"], arr["rhs"],
+                                                      arr["lower"], arr["upper"])
+                                       if finite else (None, False, 0, math.nan))
+        t3 = time.perf_counter()
+        self.profile["linearisation"] += t1 - t0
+        self.profile["condensing"] += t2 - t1
+        self.profile["qp"] += t3 - t2
+        if not solved:
+            return None
+        self._ideal_u = ideal_u
+        n_u = N_INPUTS * cfg.intervals
+        du = z[:n_u].reshape(cfg.intervals, N_INPUTS)
+        new_us = us + du
+        new_xs = xs.copy()
+        new_xs[1:] += np.einsum("kij,j->ki", gm[1:], z[:n_u]) + cm[1:]
+        residuals = arr["r0"] + arr["rj"] @ z[:n_u]
+        squares = residuals.reshape(cfg.intervals, 5) ** 2
+        slacks = z[n_u:]
+        slack_cost = float(np.sum(cfg.slack_linear * slacks + cfg.slack_quadratic * slacks ** 2))
+        cost = {"position": float(squares[:, 0].sum()), "orientation": float(squares[:, 1].sum()),
+                "speed": float(squares[:, 2].sum()), "slip": slack_cost}
+        cost["total"] = float(squares.sum()) + slack_cost
+        return new_xs, new_us, qp_iterations, cost, float(np.max(np.abs(du)))

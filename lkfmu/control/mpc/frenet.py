@@ -1,0 +1,196 @@
+"""The vehicle model in road-aligned (Frenet) coordinates, and what the MPC measures on it.
+
+State ``[u, ey, epsi, vx, vy, r]``: the parameter u of the closest point of the road's centre
+line (X for the paper's roads, chord length on tracks), the lateral offset ey from the centre
+line (left +) and the yaw angle epsi relative to its tangent; vx, vy, r as in `lkfmu.vehicle`.
+With c(u) the centre line, g = |c'(u)| and kappa its curvature:
+
+    u'    = (vx cos epsi - vy sin epsi) / (g (1 - kappa ey))
+    ey'   = vx sin epsi + vy cos epsi
+    epsi' = r - kappa g u'
+
+and vx', vy', r' are eqs. 1-3 of `lkfmu.vehicle._derivatives_into` (one model, not a copy), so
+the curvature of the road ahead enters the prediction. The frame is the centre line's, which is
+smooth on every road (the ideal line is only C0 where a "rough" detour kinks); the deviation and
+heading error to the ideal line, detours included, are outputs measured by projecting the
+predicted pose on that line (`ideal_errors`).
+"""
+
+import math
+
+import numpy as np
+
+from lkfmu._jit import kernel
+from lkfmu.road import line_point, project_point
+from lkfmu.vehicle import OK, OUT_OF_DOMAIN, _derivatives_into
+
+U, EY, EPSI, VX, VY, R = range(6)
+N_STATES, N_INPUTS = 6, 2
+_FD_RELATIVE = 1.5e-8  # forward-difference step, relative to max(1, |value|)
+
+
+@kernel
+def wrap_angle(angle):
+    """The angle in [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@kernel
+def centre_frame(line, u):
+    """Point, tangent heading, speed of the parameter g = |c'(u)| and curvature at u."""
+    x, y, dx, dy, ddx, ddy = line_point(line, u)
+    g = math.sqrt(dx * dx + dy * dy)
+    return x, y, math.atan2(dy, dx), g, (dx * ddy - dy * ddx) / (g * g * g)
+
+
+@kernel
+def frenet_derivatives(x, delta, beta, line, p, work, out):
+    """Write d(x)/dt into `out`; returns OK or OUT_OF_DOMAIN. `work` is scratch of 12."""
+    for i in range(6):
+        if not math.isfinite(x[i]):
+            return OUT_OF_DOMAIN
+    if not (x[VX] > 0.0 and abs(beta) < 1.0 and math.isfinite(delta)):
+        return OUT_OF_DOMAIN
+    body = work[:6]
+    rates = work[6:]
+    body[0] = 0.0
+    body[1] = 0.0
+    body[2] = 0.0
+    body[3] = x[VX]
+    body[4] = x[VY]
+    body[5] = x[R]
+    _derivatives_into(body, delta, beta, p, rates)
+    _, _, _, g, kappa = centre_frame(line, x[U])
+    shrink = 1.0 - kappa * x[EY]
+    if shrink <= 0.0:  # beyond the centre of curvature: the frame is not defined
+        return OUT_OF_DOMAIN
+    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
+    along = (x[VX] * ce - x[VY] * se) / shrink  # speed along the centre line [m/s]
+    out[U] = along / g
+    out[EY] = x[VX] * se + x[VY] * ce
+    out[EPSI] = x[R] - kappa * along
+    out[VX] = rates[3]
+    out[VY] = rates[4]
+    out[R] = rates[5]
+    return OK
+
+
+@kernel
+def rk4_interval(x, delta, beta, duration, n_steps, line, p, out):
+    """Integrate with delta and beta held for `duration` in n_steps classical RK4 steps."""
+    h = duration / n_steps
+    k1 = np.empty(6)
+    k2 = np.empty(6)
+    k3 = np.empty(6)
+    k4 = np.empty(6)
+    stage = np.empty(6)
+    work = np.empty(12)
+    out[:] = x
+    for _ in range(n_steps):
+        if frenet_derivatives(out, delta, beta, line, p, work, k1) != OK:
+            return OUT_OF_DOMAIN
+        stage[:] = out + 0.5 * h * k1
+        if frenet_derivatives(stage, delta, beta, line, p, work, k2) != OK:
+            return OUT_OF_DOMAIN
+        stage[:] = out + 0.5 * h * k2
+        if frenet_derivatives(stage, delta, beta, line, p, work, k3) != OK:
+            return OUT_OF_DOMAIN
+        stage[:] = out + h * k3
+        if frenet_derivatives(stage, delta, beta, line, p, work, k4) != OK:
+            return OUT_OF_DOMAIN
+        out[:] = out + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    for i in range(6):
+        if not math.isfinite(out[i]):
+            return OUT_OF_DOMAIN
+    return OK
+
+
+@kernel
+def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
+    """The shooting intervals' end states F(x_k, u_k) and Jacobians A_k = dF/dx, B_k = dF/du.
+
+    xs (N+1, 6) and us (N, 2) are the linearisation point; forward differences of the RK4 map.
+    Returns OK or OUT_OF_DOMAIN.
+    """
+    trial = np.empty(6)
+    moved = np.empty(6)
+    for k in range(us.shape[0]):
+        delta, beta = us[k, 0], us[k, 1]
+        if rk4_interval(xs[k], delta, beta, lengths[k], steps[k], line, p, ends[k]) != OK:
+            return OUT_OF_DOMAIN
+        for j in range(6):
+            trial[:] = xs[k]
+            h = _FD_RELATIVE * max(1.0, abs(trial[j]))
+            trial[j] += h
+            if rk4_interval(trial, delta, beta, lengths[k], steps[k], line, p, moved) != OK:
+                return OUT_OF_DOMAIN
+            for i in range(6):
+                a[k, i, j] = (moved[i] - ends[k, i]) / h
+        for j in range(2):
+            h = _FD_RELATIVE * max(1.0, abs(us[k, j]))
+            d = delta + h if j == 0 else delta
+            e = beta + h if j == 1 else beta
+            if rk4_interval(xs[k], d, e, lengths[k], steps[k], line, p, moved) != OK:
+                return OUT_OF_DOMAIN
+            for i in range(6):
+                b[k, i, j] = (moved[i] - ends[k, i]) / h
+    return OK
+
+
+@kernel
+def frenet_to_global(x, line):
+    """The global state [X, Y, psi, vx, vy, r] of a Frenet state."""
+    px, py, theta, _, _ = centre_frame(line, x[U])
+    out = np.empty(6)
+    out[0] = px - math.sin(theta) * x[EY]
+    out[1] = py + math.cos(theta) * x[EY]
+    out[2] = theta + x[EPSI]
+    out[3] = x[VX]
+    out[4] = x[VY]
+    out[5] = x[R]
+    return out
+
+
+@kernel
+def global_to_frenet(state, line, u_guess):
+    """The Frenet state of a global state, projecting its position on the centre line."""
+    u, offset, tx, ty = project_point(line, state[0], state[1], u_guess)
+    out = np.empty(6)
+    out[U] = u
+    out[EY] = offset
+    out[EPSI] = wrap_angle(state[2] - math.atan2(ty, tx))
+    out[VX] = state[3]
+    out[VY] = state[4]
+    out[R] = state[5]
+    return out
+
+
+@kernel
+def ideal_errors(x, centre, ideal, u_guess):
+    """Deviation (left +) and yaw error to the ideal line at a Frenet state, and its parameter."""
+    px, py, theta, _, _ = centre_frame(centre, x[U])
+    gx = px - math.sin(theta) * x[EY]
+    gy = py + math.cos(theta) * x[EY]
+    u, offset, tx, ty = project_point(ideal, gx, gy, u_guess)
+    return offset, wrap_angle(theta + x[EPSI] - math.atan2(ty, tx)), u
+
+
+@kernel
+def ideal_errors_jacobian(x, centre, ideal, u_guess):
+    """The deviation and yaw error to the ideal line and their gradients in (u, ey, epsi).
+
+    Returns (deviation, heading error, ideal parameter, jacobian (2, 3)); forward differences
+    in u and ey, exact in epsi (the deviation does not depend on it, the error by 1).
+    """
+    e0, h0, ui = ideal_errors(x, centre, ideal, u_guess)
+    jac = np.zeros((2, 3))
+    trial = x.copy()
+    for j in range(2):
+        trial[:] = x
+        step = _FD_RELATIVE * max(1.0, abs(x[j]))
+        trial[j] += step
+        e1, h1, _ = ideal_errors(trial, centre, ideal, ui)
+        jac[0, j] = (e1 - e0) / step
+        jac[1, j] = wrap_angle(h1 - h0) / step
+    jac[1, 2] = 1.0
+    return e0, h0, ui, jac

@@ -1,0 +1,224 @@
+"""The QP of one Gauss-Newton iteration: condensed over the inputs, solved by proxsuite.
+
+Multiple shooting gives x_{k+1} = F(x_k, u_k) + A_k dx_k + B_k du_k (linearised); with
+dx_0 = 0 (the first node is the measurement) condensing eliminates the states,
+dx_{k+1} = G_{k+1} du + c_{k+1}, where c collects the shooting gaps. What is left is a dense QP
+in the input steps du (2 per interval) and three slacks (slip, lane, obstacles), each slack an
+L-infinity soft bound priced w1 s + w2 s^2:
+
+    min 1/2 z' H z + g' z   s.t.  C z <= b,  lower <= z <= upper
+
+H = 2 R'R is the Gauss-Newton Hessian of the weighted residuals R z + r0 (deviation and heading
+error to the ideal line, speed error, input rates); the box holds the hard bounds on delta and
+beta and the first step's slew limit, rows the later slew limits, the linearised slip angles,
+the footprint's lane edges and obstacle sides.
+
+Why proxsuite (dense ProxQP): measured on this machine for this QP's size (43 variables, 80-140
+rows, box constraints), update + solve takes 0.1-0.2 ms where OSQP takes 0.5 ms at a looser
+tolerance; it handles box constraints natively, warm-starts and is deterministic.
+"""
+
+import math
+
+import numpy as np
+
+from lkfmu._jit import kernel
+from lkfmu.control.mpc.frenet import EPSI, EY, R, U, VX, VY
+
+N_SLACKS = 3
+SLIP, LANE, OBSTACLE = range(N_SLACKS)
+INFINITE = 1e20
+
+
+def row_counts(n_intervals: int, rate_rows: int, with_obstacles: bool) -> int:
+    """Number of inequality rows: slip (4 per node), lane (2), obstacle (1) and slew rows."""
+    return n_intervals * (6 + (1 if with_obstacles else 0)) + rate_rows
+
+
+@kernel
+def footprint_lateral(ey, epsi, front, rear, half_width, upper):
+    """Largest (upper) or smallest lateral offset of the footprint's corners and d/d epsi."""
+    best, slope = -math.inf if upper else math.inf, 0.0
+    ce, se = math.cos(epsi), math.sin(epsi)
+    for a in (front, -rear):
+        for b in (half_width, -half_width):
+            value = ey + a * se + b * ce
+            if (upper and value > best) or (not upper and value < best):
+                best, slope = value, a * ce - b * se
+    return best, slope
+
+
+@kernel
+def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, limits,
+             geometry, obstacle_side, obstacle_bound, rate_pairs, with_obstacles,
+             h_out, g_out, c_out, b_out, lower, upper, r0, rj):
+    """Condense and fill the QP's arrays in place (see the module docstring).
+
+    weights: w_lateral, w_heading, w_speed, w_steering_rate, w_braking_rate, w_terminal_lateral,
+    w_terminal_heading, slack_linear, slack_quadratic, vmax. limits: delta_min, delta_max,
+    beta_min, beta_max, steering rate, braking rate, slip limit. geometry: lf, lr, front length,
+    rear length, half width, lane bound left, lane bound right (offsets from the centre line, the
+    lane half width less the margin, or the footprint's extent at the measurement where it is
+    already beyond that: an excess the car starts with is not made worse). rate_pairs (M, 2): (interval k >= 1,
+    input j) pairs whose slew limit can bind. r0 and rj receive the residuals and their
+    Jacobian (rows: lateral, heading, speed per node, two terminal, two rates per interval).
+    """
+    n_int = us.shape[0]
+    n_u = 2 * n_int
+    n = n_u + 3
+    gm = np.zeros((n_int + 1, 6, n_u))
+    cm = np.zeros((n_int + 1, 6))
+    for k in range(n_int):
+        gm[k + 1] = np.dot(a[k], gm[k])
+        gm[k + 1, :, 2 * k] += b[k, :, 0]
+        gm[k + 1, :, 2 * k + 1] += b[k, :, 1]
+        cm[k + 1] = np.dot(a[k], cm[k]) + ends[k] - xs[k + 1]
+    w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad, vmax = weights
+    rj[:] = 0.0
+    row = 0
+    for k in range(n_int):
+        node = k + 1
+        last = node == n_int
+        for q in range(3):
+            if q < 2:
+                scale = math.sqrt((w_lat if q == 0 else w_head) * lengths[k])
+                if last:
+                    scale = math.sqrt(scale * scale + (w_tl if q == 0 else w_th))
+                value = errors[node, q]
+                for i in range(3):
+                    value += error_jac[node, q, i] * cm[node, i]
+                    rj[row] += scale * error_jac[node, q, i] * gm[node, i]
+                r0[row] = scale * value
+            else:
+                scale = math.sqrt(w_speed * lengths[k])
+                r0[row] = scale * (xs[node, VX] + cm[node, VX] - vmax)
+                rj[row] = scale * gm[node, VX]
+            row += 1
+        for j in range(2):
+            scale = math.sqrt((w_sr if j == 0 else w_br) / taus[k])
+            before = u_prev[j] if k == 0 else us[k - 1, j]
+            r0[row] = scale * (us[k, j] - before)
+            rj[row, 2 * k + j] = scale
+            if k > 0:
+                rj[row, 2 * (k - 1) + j] = -scale
+            row += 1
+    h_out[:] = 0.0
+    h_out[:n_u, :n_u] = 2.0 * np.dot(rj.T, rj)
+    for i in range(n_u):
+        h_out[i, i] += 1e-9
+    g_out[:] = 0.0
+    g_out[:n_u] = 2.0 * np.dot(rj.T, r0)
+    for s in range(N_SLACKS):
+        h_out[n_u + s, n_u + s] = 2.0 * s_quad
+        g_out[n_u + s] = s_lin
+    # box: the hard bounds, and the first step's slew limit from the command being held
+    d_min, d_max, b_min, b_max, rate_d, rate_b, slip_limit = limits
+    for k in range(n_int):
+        lower[2 * k] = d_min - us[k, 0]
+        upper[2 * k] = d_max - us[k, 0]
+        lower[2 * k + 1] = b_min - us[k, 1]
+        upper[2 * k + 1] = b_max - us[k, 1]
+    lower[0] = max(lower[0], u_prev[0] - rate_d * taus[0] - us[0, 0])
+    upper[0] = min(upper[0], u_prev[0] + rate_d * taus[0] - us[0, 0])
+    lower[1] = max(lower[1], u_prev[1] - rate_b * taus[0] - us[0, 1])
+    upper[1] = min(upper[1], u_prev[1] + rate_b * taus[0] - us[0, 1])
+    for s in range(N_SLACKS):
+        lower[n_u + s] = 0.0
+        upper[n_u + s] = INFINITE
+    lf, lr, front, rear, half_width, lane_left, lane_right = geometry
+    c_out[:] = 0.0
+    row = 0
+    for k in range(n_int):
+        node = k + 1
+        x = xs[node]
+        vx, vy, r = x[VX], x[VY], x[R]
+        # slip angles at the interval's end under its command (eqs. 8-9), linearised
+        for axle in range(2):
+            arm = lf if axle == 0 else -lr
+            alpha = (vy + arm * r) / vx - (us[k, 0] if axle == 0 else 0.0)
+            d_vx, d_vy, d_r = -(vy + arm * r) / (vx * vx), 1.0 / vx, arm / vx
+            value = alpha + d_vx * cm[node, VX] + d_vy * cm[node, VY] + d_r * cm[node, R]
+            for sign in (1.0, -1.0):
+                for i in range(n_u):
+                    c_out[row, i] = sign * (d_vx * gm[node, VX, i] + d_vy * gm[node, VY, i]
+                                            + d_r * gm[node, R, i])
+                if axle == 0:
+                    c_out[row, 2 * k] -= sign
+                c_out[row, n_u + SLIP] = -1.0
+                b_out[row] = slip_limit - sign * value
+                row += 1
+        # the footprint inside the lane (offsets from the centre line)
+        for upper_side in (True, False):
+            lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, upper_side)
+            sign = 1.0 if upper_side else -1.0
+            value = lateral + cm[node, EY] + slope * cm[node, EPSI]
+            for i in range(n_u):
+                c_out[row, i] = sign * (gm[node, EY, i] + slope * gm[node, EPSI, i])
+            c_out[row, n_u + LANE] = -1.0
+            b_out[row] = (lane_left if upper_side else lane_right) - sign * value
+            row += 1
+        if with_obstacles:
+            side = obstacle_side[node]
+            if side == 0:
+                b_out[row] = INFINITE
+            else:  # side +1: the lowest corner above the bound; -1: the highest below it
+                lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, side < 0)
+                sign = -side
+                value = lateral + cm[node, EY] + slope * cm[node, EPSI]
+                for i in range(n_u):
+                    c_out[row, i] = sign * (gm[node, EY, i] + slope * gm[node, EPSI, i])
+                c_out[row, n_u + OBSTACLE] = -1.0
+                b_out[row] = sign * obstacle_bound[node] - sign * value
+            row += 1
+    for pair in range(rate_pairs.shape[0]):
+        k, j = rate_pairs[pair, 0], rate_pairs[pair, 1]
+        limit = (rate_d if j == 0 else rate_b) * taus[k]
+        change = us[k, j] - us[k - 1, j]
+        for sign in (1.0, -1.0):
+            c_out[row, 2 * k + j] = sign
+            c_out[row, 2 * (k - 1) + j] = -sign
+            b_out[row] = limit - sign * change
+            row += 1
+    return gm, cm
+
+
+class QpSolver:
+    """proxsuite's dense ProxQP for the condensed QP, one instance per controller."""
+
+    def __init__(self, n: int, m: int, tolerance: float = 1e-9, max_iterations: int = 200):
+        try:
+            import proxsuite
+        except ImportError as error:
+            raise ImportError(
+                "controller.kind = \"mpc\" needs the package proxsuite (its QP solver): "
+                "pip install proxsuite") from error
+        self._proxqp = proxsuite.proxqp
+        self.n, self.m = n, m
+        self._qp = None
+        self._tolerance, self._max_iterations = tolerance, max_iterations
+
+    def _new(self):
+        qp = self._proxqp.dense.QP(self.n, 0, self.m, True)
+        qp.settings.eps_abs = self._tolerance
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = self._max_iterations
+        qp.settings.verbose = False
+        qp.settings.initial_guess = self._proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        return qp
+
+    def solve(self, h, g, c, b, lower, upper):
+        """(z, solved, iterations, objective): z is None when the solver did not succeed."""
+        low = np.full(self.m, -INFINITE)
+        if self._qp is None:
+            self._qp = self._new()
+            self._qp.init(h, g, None, None, c, low, b, lower, upper)
+        else:
+            self._qp.update(H=h, g=g, C=c, l=low, u=b, l_box=lower, u_box=upper)
+        self._qp.solve()
+        info = self._qp.results.info
+        z = np.array(self._qp.results.x)
+        solved = info.status == self._proxqp.QPSolverOutput.PROXQP_SOLVED and bool(np.all(np.isfinite(z)))
+        return (z if solved else None), solved, int(info.iter), float(info.objValue)
+
+    def reset(self) -> None:
+        self._qp = None

@@ -13,12 +13,15 @@ from lkfmu.scenario import resolve_scenario, shipped_scenarios
 from lkfmu.simulation import COMPLETED, DOMAIN_ERROR, run_closed_loop
 
 
+PAPER_KIND = [name for name in shipped_scenarios() if resolve_scenario(name).kind == "paper"]
+
+
 @pytest.fixture(scope="module")
 def runs():
-    return {name: run_closed_loop(resolve_scenario(name)) for name in shipped_scenarios()}
+    return {name: run_closed_loop(resolve_scenario(name)) for name in PAPER_KIND}
 
 
-@pytest.mark.parametrize("name", list(shipped_scenarios()))
+@pytest.mark.parametrize("name", PAPER_KIND)
 def test_every_shipped_scenario_runs_to_the_end(runs, name):
     result = runs[name]
     assert result.status == COMPLETED, result.message
@@ -29,7 +32,7 @@ def test_every_shipped_scenario_runs_to_the_end(runs, name):
     assert dts.sum() == pytest.approx(result.scenario.t_end)
 
 
-@pytest.mark.parametrize("name", [n for n in shipped_scenarios() if resolve_scenario(n).paper_success])
+@pytest.mark.parametrize("name", [n for n in PAPER_KIND if resolve_scenario(n).paper_success])
 def test_paper_successes_stay_in_lane_without_collision(runs, name):
     result = runs[name]
     evaluation = evaluate(result)

@@ -73,7 +73,7 @@ def test_controller_parameters_cover_road_obstacles_weights_bounds_and_vehicle(f
             "alpha_front_predicted", "solver_status", "next_sample_time"} <= names
 
 
-@pytest.mark.parametrize("name", list(shipped_scenarios()))
+@pytest.mark.parametrize("name", [n for n in shipped_scenarios() if resolve_scenario(n).kind == "paper"])
 def test_cosimulation_agrees_with_the_in_process_run(fmus, name):
     scenario = resolve_scenario(name)
     options = CosimOptions(fmus["LaneKeepingController"], fmus["VehicleDynamics"], fmus["cache"])

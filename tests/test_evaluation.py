@@ -1,0 +1,191 @@
+"""The engineering verdict against hand-built traces whose answers are known by construction."""
+
+import math
+
+import numpy as np
+import pytest
+
+from lkfmu.control import Decision
+from lkfmu.evaluation import evaluate, format_evaluation, gate_exceedance
+from lkfmu.geometry import vehicle_footprint
+from lkfmu.params import static_parameters
+from lkfmu.protocols import Gate, feasibility, iso3888_gates
+from lkfmu.scenario import parse_scenario
+from lkfmu.simulation import COMPLETED, DOMAIN_ERROR, RunResult
+from lkfmu.trace import Trace
+
+P = static_parameters()
+HALF_WIDTH = P.wt / 2  # 0.815 m
+
+
+def _scenario(evaluation: str = "", road: str = 'type = "straight"\nlength = 200.0', extra: str = ""):
+    return parse_scenario(f"""
+name = "hand_built"
+[vehicle]
+parameters = "static"
+[road]
+{road}
+{extra}
+[initial]
+vx = 20.0
+[controller]
+n_divisions = 50
+vmax = 20.0
+weights = [0.75, 0.45, 0.1, 0.1]
+[simulation]
+t_end = 2.0
+[evaluation]
+{evaluation}
+""")
+
+
+def _decision(delta=0.0, beta=0.0, dt=0.02):
+    return Decision(delta=delta, beta=beta, dt=dt, cost=dict.fromkeys(("position", "orientation", "speed",
+                                                                       "slip", "total"), 0.0),
+                    alpha_front=0.0, alpha_rear=0.0, predicted_state=np.zeros(6), iterations=1,
+                    evaluations=1, status="converged", wall_time=1e-4)
+
+
+def _run(scenario, states, times=None, deltas=None, status=COMPLETED):
+    """A trace of the given states (one per step), one sample per step."""
+    trace = Trace(scenario)
+    times = np.arange(len(states)) * 0.02 if times is None else times
+    deltas = np.zeros(len(states)) if deltas is None else deltas
+    for k, (t, state, delta) in enumerate(zip(times, states, deltas)):
+        if k < len(states) - 1:
+            trace.record_sample(t, k, _decision(delta, dt=times[k + 1] - t), times[k + 1] - t)
+        trace.record_step(t, k, np.asarray(state, dtype=float), delta, 0.0)
+    return RunResult(scenario, trace, status, "hand-built", 1.0)
+
+
+def _straight(y, n=40, x0=0.0, speed=20.0, psi=0.0):
+    return [[x0 + speed * 0.02 * k, y, psi, speed, 0.0, 0.0] for k in range(n)]
+
+
+def _check(evaluation, name):
+    return next(c for c in evaluation["verdict"]["checks"] if c["check"] == name)
+
+
+@pytest.mark.parametrize("over, passes", [(0.31, False), (0.29, True)])
+def test_ncap_lss_allows_0_3_m_beyond_the_marking(over, passes):
+    scenario = _scenario('criterion = "ncap_lss"')
+    y = 1.75 + over - HALF_WIDTH  # the footprint's left edge `over` beyond the left marking
+    evaluation = evaluate(_run(scenario, _straight(y)))
+    lane = _check(evaluation, "lane")
+    assert lane["value"] == pytest.approx(over, abs=1e-9) and lane["limit"] == 0.3
+    assert lane["success"] is passes and evaluation["success"] is passes
+    # the paper's table judges the CoG, which stays inside the lane: its own flag says Success
+    assert evaluation["paper_table_success"] is True
+    assert evaluation["verdict"]["max_lane_exceedance"] == pytest.approx(over, abs=1e-9)
+
+
+def test_the_lane_criterion_takes_its_tolerance():
+    states = _straight(1.75 + 0.05 - HALF_WIDTH)
+    assert evaluate(_run(_scenario(), states))["success"] is False
+    assert evaluate(_run(_scenario("lane_tolerance = 0.06"), states))["success"] is True
+
+
+def test_a_touched_gate_fails_iso3888():
+    gate1 = iso3888_gates(P.wt)[0]
+    inside = _straight(gate1.high - HALF_WIDTH - 0.01, x0=-5.0)
+    touching = _straight(gate1.high - HALF_WIDTH + 0.02, x0=-5.0)
+    scenario = _scenario('criterion = "iso3888"', 'type = "straight"\nlane_width = 4.0')
+    ok, bad = evaluate(_run(scenario, inside)), evaluate(_run(scenario, touching))
+    assert _check(ok, "gates")["value"][0] == pytest.approx(-0.01, abs=1e-9) and ok["success"]
+    assert _check(bad, "gates")["value"][0] == pytest.approx(0.02, abs=1e-9)
+    assert not bad["success"] and _check(bad, "gates")["success"] is False
+    # gates 2 and 3 are never reached by this 15.6 m run (from X = -5 m): not judged
+    assert _check(ok, "gates")["value"][1:] == [None, None]
+
+
+def test_explicit_gates_are_read_from_the_scenario():
+    scenario = _scenario('criterion = "iso3888"\ngates = [[0.0, 10.0, 0.3, 2.0]]', 'type = "straight"\nlane_width = 4.0')
+    evaluation = evaluate(_run(scenario, _straight(0.0, x0=-5.0)))
+    # the footprint's right edge at -0.815, the gate's right line at 0.3 - 1.0 = -0.7
+    assert _check(evaluation, "gates")["value"] == [pytest.approx(0.115, abs=1e-9)]
+
+
+def test_gate_exceedance_is_exact_for_a_footprint_straddling_the_gate_end():
+    """A yawed footprint half inside the strip: its Y range there from a dense sampling of it."""
+    box = vehicle_footprint(10.0, 0.2, 0.15, P)
+    corners = box.corners()
+    gate = Gate(0.0, 10.5, 0.0, 2.0)
+    u, v = np.meshgrid(np.linspace(0, 1, 801), np.linspace(0, 1, 801))
+    points = (corners[0] + u[..., None] * (corners[1] - corners[0]) + v[..., None] * (corners[3] - corners[0]))
+    inside = points[(points[..., 0] >= gate.x_start) & (points[..., 0] <= gate.x_end)]
+    expected = max(inside[:, 1].max() - gate.high, gate.low - inside[:, 1].min())
+    assert gate_exceedance(corners[None], gate) == pytest.approx(expected, abs=5e-3)
+    assert gate_exceedance(corners[None], Gate(20.0, 30.0, 0.0, 2.0)) == -math.inf
+
+
+def test_clearance_to_each_box_is_the_gap_between_the_edges():
+    boxes = """
+[[obstacles]]
+x0 = 28.0
+xe = 32.0
+epsilon = 0.0
+box = { station = 30.0, offset = 2.0, length = 2.0, width = 1.0 }
+[[obstacles]]
+x0 = 60.0
+xe = 64.0
+epsilon = 0.0
+box = { station = 62.0, offset = -1.0, length = 2.0, width = 0.5 }
+"""
+    scenario = _scenario(road='type = "straight"\nlength = 200.0\nlane_width = 6.0', extra=boxes)
+    evaluation = evaluate(_run(scenario, _straight(0.0, n=200, speed=25.0)))
+    # box 1's lower edge at Y = 1.5, the footprint's upper edge at 0.815: 0.685 m apart;
+    # box 2 (upper edge at -0.75) overlaps the footprint (lower edge -0.815) by 0.065 m
+    assert evaluation["verdict"]["box_clearances"] == [pytest.approx(0.685, abs=1e-9),
+                                                       pytest.approx(-0.065, abs=1e-9)]
+    assert _check(evaluation, "obstacles")["success"] is False and not evaluation["success"]
+
+
+def test_deviation_settling_and_the_run_status():
+    scenario = _scenario("max_deviation = 0.5\nsettling_time = 0.4\nsettled_deviation = 0.05")
+    times = np.arange(40) * 0.02
+    decaying = [[20 * t, 0.4 * math.exp(-t / 0.1), 0, 20, 0, 0] for t in times]
+    evaluation = evaluate(_run(scenario, decaying, times))
+    assert _check(evaluation, "max_deviation")["value"] == pytest.approx(0.4)
+    settled = _check(evaluation, "settled after 0.4 s")
+    assert settled["value"] == pytest.approx(0.4 * math.exp(-4)) and settled["success"]
+    assert evaluation["success"]
+    weaving = [[20 * t, 0.1 * math.sin(8 * t), 0, 20, 0, 0] for t in times]
+    assert _check(evaluate(_run(scenario, weaving, times)), "settled after 0.4 s")["success"] is False
+    cut_short = evaluate(_run(scenario, decaying, times, status=DOMAIN_ERROR))
+    assert _check(cut_short, "completed")["success"] is False and not cut_short["success"]
+
+
+def test_comfort_figures_and_bounds():
+    scenario = _scenario("max_lateral_acceleration = 3.9\nmax_steering_rate = 2.0")
+    times = np.arange(40) * 0.02
+    circling = [[0.0, 0.0, 0.0, 20.0, 0.0, 0.2] for _ in times]  # a_y = vx r = 4 m/s^2
+    deltas = np.concatenate([np.zeros(20), np.full(20, 0.03)])  # one 0.03 rad step in 0.02 s
+    evaluation = evaluate(_run(scenario, circling, times, deltas))
+    comfort = evaluation["verdict"]["comfort"]
+    assert comfort["peak_lateral_acceleration"] == pytest.approx(4.0)
+    assert comfort["peak_lateral_jerk"] == pytest.approx(0.0, abs=1e-9)
+    assert comfort["peak_steering_rate"] == pytest.approx(1.5)
+    assert _check(evaluation, "peak_lateral_acceleration")["success"] is False
+    assert _check(evaluation, "peak_steering_rate")["success"] is True
+    beyond = evaluate(_run(scenario, circling, times, np.where(deltas > 0, 0.07, 0.0)))
+    assert _check(beyond, "steering")["success"] is False  # 0.07 rad beyond the 0.06 rad bound
+
+
+def test_physics_forbidden_figures():
+    steep = _scenario(road='type = "parabolic"\nk = 0.0125')
+    figures = feasibility(steep.road.ideal_line, P, 0.06, 10.0)
+    # y = k x^2 bends most at its vertex: 2k = 0.025 1/m, beyond 0.06 / (lf + lr) = 0.0207 1/m
+    assert figures["max_curvature"] == pytest.approx(0.025, rel=1e-3)
+    assert figures["curvature_limit"] == pytest.approx(0.06 / 2.9)
+    assert figures["forbidden"] == ["curvature"]
+    assert figures["lateral_acceleration_needed"] == pytest.approx(100 * 0.025, rel=1e-3)
+    fast = feasibility(steep.road.ideal_line, P, 0.06, 25.0)  # 15.6 m/s^2 > mu g
+    assert fast["forbidden"] == ["curvature", "friction"]
+    assert fast["allowed_speed"] == pytest.approx(math.sqrt(9.81 / 0.025), rel=1e-3)
+
+
+def test_format_prints_both_the_papers_table_and_the_verdict():
+    evaluation = evaluate(_run(_scenario('criterion = "ncap_lss"'), _straight(1.75 + 0.31 - HALF_WIDTH)))
+    text = format_evaluation(evaluation)
+    assert "The paper's table: Success" in text and "Verdict: Failure (criterion ncap_lss)" in text
+    assert "lane" in text and "0.310" in text

@@ -57,15 +57,39 @@ def comparison_row(evaluation: dict) -> dict:
     return row
 
 
-def compare(scenarios, kinds, progress=None) -> list[dict]:
-    """One row per scenario and kind, in that order; `progress(row)` after each run."""
+def _run(scenario, directory: Path | None):
+    """The scenario in closed loop; with a directory, its run files there too."""
+    if directory is None:
+        return run_closed_loop(scenario)
+    from harness.rundir import RunFiles, write_geometry
+
+    files = RunFiles(directory, Path(scenario.source).read_text())
+    write_geometry(directory / "geometry.json", scenario)
+    try:
+        return run_closed_loop(scenario, sinks=[files])
+    finally:
+        files.close()
+
+
+def compare(scenarios, kinds, progress=None, plot_dir: Path | None = None) -> list[dict]:
+    """One row per scenario and kind, in that order; `progress(row)` after each run. With
+    `plot_dir`, each run's files go to PLOT_DIR/SCENARIO-KIND/ and the overlays of the kinds
+    to PLOT_DIR/SCENARIO_path.png and SCENARIO_commands.png."""
     rows = []
     for name in scenarios:
+        directories = {}
         for kind in kinds:
-            row = comparison_row(evaluate(run_closed_loop(scenario_as(name, kind))))
+            scenario = scenario_as(name, kind)
+            directory = None if plot_dir is None else Path(plot_dir) / f"{scenario.name}-{kind}"
+            row = comparison_row(evaluate(_run(scenario, directory)))
             rows.append(row)
+            directories[kind] = directory
             if progress is not None:
                 progress(row)
+        if plot_dir is not None:
+            from harness.plots import plot_comparison
+
+            plot_comparison(directories, Path(plot_dir), f"{scenario.name}_")
     return rows
 
 
@@ -105,7 +129,8 @@ def cmd_compare(args) -> int:
                             f"(known: {', '.join(CONTROLLER_KINDS)})")
     names = args.scenario or list(shipped_scenarios())
     rows = compare(names, kinds, progress=None if args.quiet else lambda row: print(
-        f"{row['scenario']} ({row['kind']}): {row['verdict']}", flush=True, file=sys.stderr))
+        f"{row['scenario']} ({row['kind']}): {row['verdict']}", flush=True, file=sys.stderr),
+        plot_dir=Path(args.plot) if args.plot else None)
     text = {"json": lambda: json.dumps(rows, indent=2), "csv": lambda: format_csv(rows),
             "markdown": lambda: format_table(rows, markdown=True), "text": lambda: format_table(rows)}[args.format]()
     if args.output:
@@ -124,5 +149,7 @@ def add_parser(commands) -> None:
     sub.add_argument("--json", dest="format", action="store_const", const="json", help="same as --format json")
     sub.add_argument("--csv", dest="format", action="store_const", const="csv", help="same as --format csv")
     sub.add_argument("--output", help="write the table to this file instead of standard output")
+    sub.add_argument("--plot", metavar="DIR", help="also write each run's files under DIR and, per scenario, "
+                                                   "the kinds' paths and commands overlaid as PNG")
     sub.add_argument("--quiet", action="store_true", help="no progress lines on standard error")
     sub.set_defaults(func=cmd_compare)

@@ -79,8 +79,11 @@ class RunFiles:
 
 
 def write_geometry(path: Path, scenario) -> None:
-    """The road as point lists (centre, ideal line, lane margins, obstacle boxes), for plots."""
+    """The road as point lists (centre, ideal line, lane margins, obstacle boxes, the gates the
+    evaluation judges), for plots."""
     import json
+
+    from lkfmu.evaluation import scenario_gates
 
     road = scenario.road
     left, right = road.lane_edges(0.25)
@@ -89,6 +92,7 @@ def write_geometry(path: Path, scenario) -> None:
         "ideal_line": road.ideal_line.sample(0.25)[1].tolist(),
         "lane_margins": [left.tolist(), right.tolist()],
         "obstacles": [{"name": o.name, "corners": o.box.corners().tolist()} for o in road.obstacles],
+        "gates": [list(gate) for gate in scenario_gates(scenario)],  # [x_start, x_end, y, width]
         "delta_bounds": list(scenario.controller.delta_bounds),
         "beta_bounds": list(scenario.controller.beta_bounds),
         "slip_penalty_limit": scenario.controller.cost.slip_limit,

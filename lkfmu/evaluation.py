@@ -102,6 +102,17 @@ def peak_jerk(time: np.ndarray, ay: np.ndarray, window: float = COMFORT_WINDOW) 
     return float(np.abs(np.interp(t + window, time, ay) - np.interp(t, time, ay)).max() / window)
 
 
+def scenario_gates(scenario) -> list:
+    """The gates the scenario's criterion judges: its own, or ISO 3888-1's for the vehicle's
+    width from `gate_start`; none unless the criterion is iso3888."""
+    settings = scenario.data["evaluation"]
+    if settings["criterion"] != "iso3888":
+        return []
+    if "gates" in settings:
+        return check_gates(scenario.source, settings["gates"])
+    return iso3888_gates(scenario.vehicle.wt, settings["gate_start"])
+
+
 def _check(name: str, value, limit, success: bool) -> dict:
     return {"check": name, "value": value, "limit": limit, "success": bool(success)}
 
@@ -121,9 +132,7 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
     physics = feasibility(scenario.road.ideal_line, scenario.vehicle, max(map(abs, config.delta_bounds)), speed)
     checks = [_check("completed", status, COMPLETED, status == COMPLETED)]
     if criterion == "iso3888":
-        gates = (check_gates(scenario.source, settings["gates"]) if "gates" in settings
-                 else iso3888_gates(scenario.vehicle.wt, settings["gate_start"]))
-        worst = [gate_exceedance(corners, gate) for gate in gates]
+        worst = [gate_exceedance(corners, gate) for gate in scenario_gates(scenario)]
         checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
     else:
         limit = NCAP_LSS_MARGIN if criterion == "ncap_lss" else settings["lane_tolerance"]

@@ -1,0 +1,44 @@
+"""`lkfmu compare`: both controller kinds on one scenario, the table against the runs' own files."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from harness.cli import main
+
+
+def _columns(path):
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    return {key: np.array([float(row[key]) for row in rows]) for key in ("time", "lateral_deviation",
+                                                                          "obstacle_clearance", "lane_clearance")}
+
+
+def test_compare_runs_both_kinds_and_its_table_matches_the_run_files(tmp_path, capsys):
+    out, plots = tmp_path / "table.csv", tmp_path / "plots"
+    assert main(["compare", "table4", "--kinds", "paper,mpc", "--csv", "--output", str(out),
+                 "--plot", str(plots), "--quiet"]) == 0
+    with open(out, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [(r["scenario"], r["kind"]) for r in rows] == [("table4", "paper"), ("table4", "mpc")]
+    for row in rows:
+        steps = _columns(plots / f"table4-{row['kind']}" / "timeseries.csv")
+        d, t = steps["lateral_deviation"], steps["time"]
+        rms = np.sqrt(np.sum(0.5 * (d[1:] ** 2 + d[:-1] ** 2) * np.diff(t)) / (t[-1] - t[0]))
+        assert float(row["rms_deviation"]) == pytest.approx(rms, rel=1e-9)
+        assert float(row["box_clearance"]) == pytest.approx(steps["obstacle_clearance"].min(), abs=1e-9)
+        assert float(row["lane_exceedance"]) == pytest.approx(max(0.0, -steps["lane_clearance"].min()), abs=1e-9)
+        # table4 starts with the footprint 0.095 m beyond the lane: the lane criterion fails either way
+        assert row["verdict"] == "FAIL" and row["failed"] == "lane" and row["paper_table"] == "Success"
+    for name in ("table4_path.png", "table4_commands.png"):
+        assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_compare_prints_json_and_rejects_an_unknown_kind(tmp_path, capsys):
+    assert main(["compare", "straight_3", "--kinds", "paper", "--json", "--quiet"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) == 1 and rows[0]["kind"] == "paper" and rows[0]["verdict"] == "pass"
+    assert main(["compare", "straight_3", "--kinds", "paper,pid"]) == 2
+    assert "unknown kind 'pid'" in capsys.readouterr().err

@@ -15,12 +15,11 @@ import numpy as np
 from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
 from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
-                                      global_to_frenet, ideal_errors_jacobian, linearise_intervals,
-                                      rk4_interval)
+                                      global_to_frenet, ideal_errors_jacobian, linearise_intervals, rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
 from lkfmu.road import Road
-from lkfmu.vehicle import R, VY, check_domain, plant_substeps, slip_angles
+from lkfmu.vehicle import R, VY, check_domain, slip_angles
 
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 
@@ -40,7 +39,6 @@ class MpcController:
         p = config.vehicle
         self.lengths = np.array(config.interval_lengths)
         self.times = np.concatenate([[0.0], np.cumsum(self.lengths)])
-        self._steps = np.array([plant_substeps(h, config.predict_step) for h in self.lengths])
         self._taus = np.concatenate([[config.period], self.lengths[:-1]])
         (d_min, d_max), (b_min, b_max) = config.delta_bounds, config.beta_bounds
         self._limits = np.array([d_min, d_max, b_min, b_max, config.steering_rate_limit,
@@ -105,6 +103,7 @@ class MpcController:
         started = time.perf_counter()
         u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
         x0 = global_to_frenet(state, self._centre, float(u_guess))
+        self._steps = rk4_steps(self.lengths, x0[VX], self.config.predict_step, self.config.vehicle)
         xs, us = self._shifted_plan(x0)
         status, iterations, evaluations, cost = FALLBACK, 0, 0, None
         for _ in range(self.config.max_iterations):
@@ -121,14 +120,13 @@ class MpcController:
         if status == FALLBACK:
             xs, us = self._shifted_plan(x0)
             cost = None
-        command = np.clip(us[0], self._limits[[0, 2]], self._limits[[1, 3]])
+        command = self._within_bounds(us[0])
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
-        predicted = np.empty(N_STATES)
-        steps = plant_substeps(self.config.period, self.config.predict_step)
-        if rk4_interval(x0, command[0], command[1], self.config.period, steps, self._centre,
-                        self.config.vehicle, predicted) != OK:
-            predicted[:] = x0
+        status_end, predicted = rollout(x0, command[0], command[1], self.config.period,
+                                        int(self._steps[0]), self._centre, self.config.vehicle)
+        if status_end != OK:
+            predicted = x0
         predicted_global = frenet_to_global(predicted, self._centre)
         alpha_front, alpha_rear = slip_angles(predicted[VX], predicted[VY], predicted[R], command[0],
                                               self.config.vehicle)
@@ -140,6 +138,14 @@ class MpcController:
                         evaluations=evaluations, status=STATUS_NAMES[status],
                         wall_time=time.perf_counter() - started)
 
+    def _within_bounds(self, u) -> np.ndarray:
+        """`u` clipped exactly into the bounds and the slew limits from the held command (the
+        QP meets them only to its tolerance)."""
+        slew = self.config.period * self._limits[4:6]
+        lower = np.maximum(self._limits[[0, 2]], self._u_prev - slew)
+        upper = np.minimum(self._limits[[1, 3]], self._u_prev + slew)
+        return np.minimum(np.maximum(u, lower), upper)
+
     def _shifted_plan(self, x0):
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""
         n_int = self.config.intervals
@@ -148,9 +154,9 @@ class MpcController:
             xs = np.empty((n_int + 1, N_STATES))
             xs[0] = x0
             for k in range(n_int):
-                if rk4_interval(xs[k], us[k, 0], us[k, 1], self.lengths[k], self._steps[k],
-                                self._centre, self.config.vehicle, xs[k + 1]) != OK:
-                    xs[k + 1] = xs[k]
+                status, end = rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k], self._steps[k],
+                                      self._centre, self.config.vehicle)
+                xs[k + 1] = end if status == OK else xs[k]
             return xs, us
         shifted = self.times + self.config.period
         midpoints = 0.5 * (shifted[:-1] + shifted[1:])

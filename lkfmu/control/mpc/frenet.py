@@ -44,15 +44,13 @@ def centre_frame(line, u):
 
 
 @kernel
-def frenet_derivatives(x, delta, beta, line, p, work, out):
-    """Write d(x)/dt into `out`; returns OK or OUT_OF_DOMAIN. `work` is scratch of 12."""
+def frenet_derivatives(x, delta, beta, line, p, body, rates, out):
+    """Write d(x)/dt into `out`; returns OK or OUT_OF_DOMAIN. `body`, `rates`: scratch of 6."""
     for i in range(6):
         if not math.isfinite(x[i]):
             return OUT_OF_DOMAIN
     if not (x[VX] > 0.0 and abs(beta) < 1.0 and math.isfinite(delta)):
         return OUT_OF_DOMAIN
-    body = work[:6]
-    rates = work[6:]
     body[0] = 0.0
     body[1] = 0.0
     body[2] = 0.0
@@ -76,33 +74,38 @@ def frenet_derivatives(x, delta, beta, line, p, work, out):
 
 
 @kernel
-def rk4_interval(x, delta, beta, duration, n_steps, line, p, out):
-    """Integrate with delta and beta held for `duration` in n_steps classical RK4 steps."""
+def rk4_interval(x, delta, beta, duration, n_steps, line, p, out, scratch):
+    """Integrate with delta and beta held for `duration` in n_steps classical RK4 steps.
+
+    `scratch` (7, 6) holds the stages. Returns OK or OUT_OF_DOMAIN.
+    """
     h = duration / n_steps
-    k1 = np.empty(6)
-    k2 = np.empty(6)
-    k3 = np.empty(6)
-    k4 = np.empty(6)
-    stage = np.empty(6)
-    work = np.empty(12)
-    out[:] = x
+    k = scratch[:4]
+    stage, body, rates = scratch[4], scratch[5], scratch[6]
+    for i in range(6):
+        out[i] = x[i]
     for _ in range(n_steps):
-        if frenet_derivatives(out, delta, beta, line, p, work, k1) != OK:
+        if frenet_derivatives(out, delta, beta, line, p, body, rates, k[0]) != OK:
             return OUT_OF_DOMAIN
-        stage[:] = out + 0.5 * h * k1
-        if frenet_derivatives(stage, delta, beta, line, p, work, k2) != OK:
-            return OUT_OF_DOMAIN
-        stage[:] = out + 0.5 * h * k2
-        if frenet_derivatives(stage, delta, beta, line, p, work, k3) != OK:
-            return OUT_OF_DOMAIN
-        stage[:] = out + h * k3
-        if frenet_derivatives(stage, delta, beta, line, p, work, k4) != OK:
-            return OUT_OF_DOMAIN
-        out[:] = out + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        for s in range(1, 4):
+            fraction = h if s == 3 else 0.5 * h
+            for i in range(6):
+                stage[i] = out[i] + fraction * k[s - 1, i]
+            if frenet_derivatives(stage, delta, beta, line, p, body, rates, k[s]) != OK:
+                return OUT_OF_DOMAIN
+        for i in range(6):
+            out[i] += (h / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
     for i in range(6):
         if not math.isfinite(out[i]):
             return OUT_OF_DOMAIN
     return OK
+
+
+@kernel
+def rollout(x, delta, beta, duration, n_steps, line, p):
+    """(status, end state) of one interval; `rk4_interval` with its own buffers."""
+    out = np.empty(6)
+    return rk4_interval(x, delta, beta, duration, n_steps, line, p, out, np.empty((7, 6))), out
 
 
 @kernel
@@ -114,27 +117,44 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
     """
     trial = np.empty(6)
     moved = np.empty(6)
+    scratch = np.empty((7, 6))
     for k in range(us.shape[0]):
         delta, beta = us[k, 0], us[k, 1]
-        if rk4_interval(xs[k], delta, beta, lengths[k], steps[k], line, p, ends[k]) != OK:
+        if rk4_interval(xs[k], delta, beta, lengths[k], steps[k], line, p, ends[k], scratch) != OK:
             return OUT_OF_DOMAIN
-        for j in range(6):
-            trial[:] = xs[k]
-            h = _FD_RELATIVE * max(1.0, abs(trial[j]))
-            trial[j] += h
-            if rk4_interval(trial, delta, beta, lengths[k], steps[k], line, p, moved) != OK:
+        for j in range(8):
+            for i in range(6):
+                trial[i] = xs[k, i]
+            d, e = delta, beta
+            if j < 6:
+                h = _FD_RELATIVE * max(1.0, abs(trial[j]))
+                trial[j] += h
+            elif j == 6:
+                h = _FD_RELATIVE * max(1.0, abs(delta))
+                d += h
+            else:
+                h = _FD_RELATIVE * max(1.0, abs(beta))
+                e += h
+            if rk4_interval(trial, d, e, lengths[k], steps[k], line, p, moved, scratch) != OK:
                 return OUT_OF_DOMAIN
             for i in range(6):
-                a[k, i, j] = (moved[i] - ends[k, i]) / h
-        for j in range(2):
-            h = _FD_RELATIVE * max(1.0, abs(us[k, j]))
-            d = delta + h if j == 0 else delta
-            e = beta + h if j == 1 else beta
-            if rk4_interval(xs[k], d, e, lengths[k], steps[k], line, p, moved) != OK:
-                return OUT_OF_DOMAIN
-            for i in range(6):
-                b[k, i, j] = (moved[i] - ends[k, i]) / h
+                if j < 6:
+                    a[k, i, j] = (moved[i] - ends[k, i]) / h
+                else:
+                    b[k, i, j - 6] = (moved[i] - ends[k, i]) / h
     return OK
+
+
+RK4_STABLE = 2.5  # h lambda kept below RK4's stability limit on the real axis (2.785)
+
+
+def rk4_steps(lengths, vx: float, predict_step: float, p) -> np.ndarray:
+    """RK4 steps per interval: none longer than predict_step, nor than RK4's stability limit
+    for the lateral and yaw modes, whose rates 4 C_alpha / (m vx) + 2 C_alpha (lf^2 + lr^2) /
+    (J_z vx) grow as the speed falls."""
+    rate = (4.0 * p.c_alpha / p.m + 2.0 * p.c_alpha * (p.lf ** 2 + p.lr ** 2) / p.jz) / max(vx, 0.1)
+    largest = min(predict_step, RK4_STABLE / rate)
+    return np.array([max(1, math.ceil(h / largest - 1e-9)) for h in lengths], dtype=np.int64)
 
 
 @kernel

@@ -211,9 +211,7 @@ class QpSolver:
         low = np.full(self.m, -INFINITE)
         if self._qp is None:
             self._qp = self._new()
-            self._qp.init(h, g, None, None, c, low, b, lower, upper)
-        else:
-            self._qp.update(H=h, g=g, C=c, l=low, u=b, l_box=lower, u_box=upper)
+        self._qp.init(h, g, None, None, c, low, b, lower, upper)  # no history: restorable
         self._qp.solve()
         info = self._qp.results.info
         z = np.array(self._qp.results.x)

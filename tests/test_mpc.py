@@ -1,0 +1,228 @@
+"""The nonlinear MPC (controller.kind = "mpc"): its prediction against the plant, its
+linearisation against finite differences, symmetry, bounds, fallback, determinism, and the
+closed loop on straight roads at urban and highway speeds and on the paper's scenarios."""
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lkfmu.control import make_controller
+from lkfmu.control.mpc import MpcController
+from lkfmu.control.mpc.frenet import (frenet_to_global, global_to_frenet, ideal_errors, ideal_errors_jacobian,
+                                      linearise_intervals, rk4_steps, rollout)
+from lkfmu.errors import ModelDomainError, ScenarioError
+from lkfmu.scenario import load_scenario, resolve_scenario_path, scenario_from_data, shipped_scenarios
+from lkfmu.simulation import COMPLETED, run_closed_loop
+from lkfmu.vehicle import simulate_hold
+
+DATA = Path(__file__).parent / "data"
+
+
+def _straight(speed, kind="mpc", t_end=8.0, mpc=None, offset=-1.0):
+    """A straight road at `speed`, starting `offset` m off the centre line (static loads)."""
+    raw = {"name": f"straight_{speed}", "vehicle": {"parameters": "static"},
+           "road": {"type": "straight", "length": 400.0}, "initial": {"y": offset, "vx": speed},
+           "controller": {"kind": kind, "vmax": speed, "n_divisions": int(round(t_end / 0.04))},
+           "simulation": {"t_end": t_end}}
+    if mpc:
+        raw["mpc"] = mpc
+    return scenario_from_data(raw)
+
+
+def _with_mpc(name):
+    """A shipped scenario driven by the MPC."""
+    path = resolve_scenario_path(name)
+    raw = tomllib.loads(path.read_text())
+    raw["controller"]["kind"] = "mpc"
+    return scenario_from_data(raw, str(path), path.parent)
+
+
+@pytest.fixture(scope="module")
+def table4():
+    return load_scenario(DATA / "mpc_table4.toml")
+
+
+def test_the_prediction_is_the_plants_integration_mapped_to_the_road(table4, rng):
+    """Held commands integrated in Frenet coordinates equal lkfmu.vehicle.simulate_hold in the
+    global frame: to rounding with the plant's step, to 2 mm over the horizon with the default."""
+    controller = MpcController(table4.mpc, table4.road)
+    centre = table4.road.centre.arrays
+    state = table4.initial_state.copy()
+    commands = np.column_stack([rng.uniform(-0.06, 0.06, 20), rng.uniform(-0.3, 0.3, 20)])
+    for step, tolerance in ((1e-3, 1e-10), (table4.mpc.predict_step, 2e-3)):
+        steps = rk4_steps(controller.lengths, state[3], step, table4.vehicle)
+        x = global_to_frenet(state, centre, 0.0)
+        plant = state.copy()
+        for k, (delta, beta) in enumerate(commands):
+            status, x = rollout(x, delta, beta, controller.lengths[k], int(steps[k]), centre, table4.vehicle)
+            plant = simulate_hold(plant, delta, beta, controller.lengths[k], table4.vehicle, 1e-3)
+            assert status == 0
+            assert np.max(np.abs(frenet_to_global(x, centre) - plant)) <= tolerance, (step, k)
+
+
+def test_the_linearisation_matches_central_differences(table4, rng):
+    centre = table4.road.centre.arrays
+    n = 5
+    xs = np.array([[12.0 + 3 * k, -0.4 + 0.1 * k, 0.03, 9.5, 0.2, 0.05] for k in range(n + 1)])
+    us = np.column_stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.5, 0.5, n)])
+    lengths = np.full(n, 0.08)
+    steps = np.full(n, 2, dtype=np.int64)
+    ends, a, b = np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 6, 2))
+    assert linearise_intervals(xs, us, lengths, steps, centre, table4.vehicle, ends, a, b) == 0
+    h = 1e-5
+    for k in range(n):
+        def end(x, u):
+            return rollout(x, u[0], u[1], lengths[k], 2, centre, table4.vehicle)[1]
+        assert np.array_equal(ends[k], end(xs[k], us[k]))
+        for j in range(6):
+            e = np.eye(6)[j] * h
+            column = (end(xs[k] + e, us[k]) - end(xs[k] - e, us[k])) / (2 * h)
+            assert np.allclose(a[k][:, j], column, rtol=1e-4, atol=1e-6), (k, j)
+        for j in range(2):
+            e = np.eye(2)[j] * h
+            column = (end(xs[k], us[k] + e) - end(xs[k], us[k] - e)) / (2 * h)
+            assert np.allclose(b[k][:, j], column, rtol=1e-4, atol=1e-6), (k, j)
+
+
+def test_the_errors_to_the_ideal_line_and_their_gradient(table4):
+    """On Table 4's detour the deviation is the closest-point offset to the ideal line (checked
+    against a dense sampling of it) and the gradient matches central differences."""
+    centre, ideal = table4.road.centre.arrays, table4.road.ideal_line.arrays
+    x = np.array([16.0, 0.3, 0.02, 9.5, 0.0, 0.0])
+    deviation, _, _ = ideal_errors(x, centre, ideal, 16.0)
+    point = frenet_to_global(x, centre)[:2]
+    _, samples = table4.road.ideal_line.sample(0.001)
+    assert abs(deviation) == pytest.approx(np.min(np.linalg.norm(samples - point, axis=1)), abs=1e-6)
+    _, _, _, jac = ideal_errors_jacobian(x, centre, ideal, 16.0)
+    h = 1e-6
+    for j in range(3):
+        e = np.eye(6)[j] * h
+        plus, minus = ideal_errors(x + e, centre, ideal, 16.0), ideal_errors(x - e, centre, ideal, 16.0)
+        assert jac[:, j] == pytest.approx([(plus[i] - minus[i]) / (2 * h) for i in range(2)], abs=1e-5)
+
+
+@pytest.mark.parametrize("road", [{"type": "straight"}, {"type": "parabolic", "k": 0.004}])
+def test_a_mirrored_road_and_state_give_the_mirrored_command(road):
+    def controller(sign):
+        raw = {"name": "mirror", "road": {**road, "k": sign * road.get("k", 0.0)},
+               "initial": {"vx": 15.0}, "controller": {"kind": "mpc", "vmax": 15.0},
+               "simulation": {"t_end": 1.0}}
+        return make_controller(scenario_from_data(raw))
+
+    left, right = controller(1.0), controller(-1.0)
+    state = np.array([0.01, -0.7, 0.02, 15.0, 0.3, -0.05])
+    mirror = np.array([1, -1, -1, 1, -1, -1])
+    for _ in range(5):
+        a, b = left.step(state), right.step(state * mirror)
+        assert b.delta == pytest.approx(-a.delta, abs=1e-7)
+        assert b.beta == pytest.approx(a.beta, abs=1e-7)
+        assert b.predicted_state * mirror == pytest.approx(a.predicted_state, abs=1e-7)
+        state = simulate_hold(state, a.delta, a.beta, a.dt, left.config.vehicle)
+
+
+def test_the_bounds_hold_in_every_sample():
+    """|delta| <= 0.06, beta in the bounds and the steering rate limit between samples, on a run
+    that needs them (a slew limit of 0.5 rad/s, 1 m off the line at 10 m/s, braking to 5 m/s)."""
+    scenario = _straight(10.0, t_end=3.0, mpc={"steering_rate_limit": 0.5})
+    raw = dict(scenario.data, controller=dict(scenario.data["controller"], vmax=5.0))
+    scenario = scenario_from_data(raw)
+    result = run_closed_loop(scenario)
+    delta, beta = result.trace.column("delta", "samples"), result.trace.column("beta", "samples")
+    assert result.status == COMPLETED
+    assert np.all(np.abs(delta) <= 0.06) and np.all((beta >= -0.99) & (beta <= 0.99))
+    rates = np.abs(np.diff(np.concatenate([[0.0], delta]))) / scenario.mpc.period
+    assert np.max(rates) <= 0.5 + 1e-9
+    assert np.max(rates) >= 0.5 - 1e-6  # the limit binds: the test checks something
+    assert np.min(beta) < -0.1  # it brakes to reach vmax
+
+
+def test_a_failed_qp_falls_back_to_the_shifted_plan_and_says_so(table4, monkeypatch):
+    controller = MpcController(table4.mpc, table4.road)
+    state = table4.initial_state.copy()
+    first = controller.step(state)
+    assert first.status in ("converged", "max_iterations")
+    plan = controller._us.copy()
+    monkeypatch.setattr(controller._qp, "solve", lambda *args: (None, False, 7, float("nan")))
+    state = simulate_hold(state, first.delta, first.beta, first.dt, table4.vehicle)
+    failed = controller.step(state)
+    assert failed.status == "fallback"
+    # the plan's input for t = one period (interval 0 was the period; interval 1 follows it)
+    assert (failed.delta, failed.beta) == (plan[1, 0], plan[1, 1])
+    monkeypatch.undo()
+    assert controller.step(state).status in ("converged", "max_iterations")
+
+
+def test_non_finite_qp_data_fall_back_and_a_nan_state_is_refused(table4, monkeypatch):
+    controller = MpcController(table4.mpc, table4.road)
+    state = table4.initial_state.copy()
+    controller.step(state)
+    import lkfmu.control.mpc.controller as module
+
+    def poisoned(*args):
+        result = real(*args)
+        args[-8][0, 0] = np.nan  # the Hessian
+        return result
+    real = module.build_qp
+    monkeypatch.setattr(module, "build_qp", poisoned)
+    assert controller.step(state).status == "fallback"
+    with pytest.raises(ModelDomainError, match="vy"):
+        controller.step(np.array([0.01, -1.0, 0.0, 10.0, np.nan, 0.0]))
+
+
+def test_two_runs_are_identical_and_the_warm_start_round_trips(table4):
+    a, b = run_closed_loop(table4), run_closed_loop(table4)
+    keys = ("delta", "beta", "cost", "iterations", "evaluations", "status")
+    assert [[row[k] for k in keys] for row in a.trace.samples] == [[row[k] for k in keys] for row in b.trace.samples]
+    first, second = MpcController(table4.mpc, table4.road), MpcController(table4.mpc, table4.road)
+    state = table4.initial_state.copy()
+    decision = first.step(state)
+    second.restore_warm_start(first.warm_start())
+    state = simulate_hold(state, decision.delta, decision.beta, decision.dt, table4.vehicle)
+    assert first.step(state).delta == second.step(state).delta
+
+
+def _peaks(values):
+    """Local maxima of |values| between sign changes."""
+    signs = np.sign(values)
+    cuts = np.flatnonzero(np.diff(signs) != 0) + 1
+    return [float(np.max(np.abs(part))) for part in np.split(values, cuts) if len(part)]
+
+
+def _decays_without_weave(result, settle=3.0, band=0.05):
+    """The error settles below `band` m by `settle` s and stays; its peaks shrink after the first overshoot."""
+    t, dev = result.trace.column("time"), result.trace.column("lateral_deviation")
+    peaks = [p for p in _peaks(dev) if p > 1e-4]
+    shrinking = all(later <= earlier + 1e-6 for earlier, later in zip(peaks[1:], peaks[2:]))
+    return result.status == COMPLETED and np.max(np.abs(dev[t >= settle])) < band and shrinking
+
+
+@pytest.mark.parametrize("speed", [10.0, 15.0, 20.0, 25.0, 33.0])
+def test_on_a_straight_road_the_error_decays_without_weave(speed):
+    result = run_closed_loop(_straight(speed))
+    assert _decays_without_weave(result)
+    assert abs(result.trace.column("vx")[-1] - speed) < 0.05
+    assert set(result.trace.column("status", "samples")) <= {"converged", "max_iterations"}
+
+
+def test_algorithm_1_fails_the_same_check_at_20_m_s():
+    """The check above is not trivial: the paper's one-step search weaves and grows at 20 m/s."""
+    assert not _decays_without_weave(run_closed_loop(_straight(20.0, kind="paper")))
+
+
+@pytest.mark.parametrize("name", list(shipped_scenarios()))
+def test_the_papers_scenarios_with_the_mpc_touch_no_box(name):
+    result = run_closed_loop(_with_mpc(name))
+    assert result.status == COMPLETED
+    assert np.min(result.trace.column("obstacle_clearance")) > 0.0
+    assert np.max(np.abs(result.trace.column("delta"))) <= 0.06
+
+
+def test_mpc_settings_are_checked_naming_the_field():
+    with pytest.raises(ScenarioError, match="mpc.intervals"):
+        _straight(10.0, mpc={"intervals": 1})
+    with pytest.raises(ScenarioError, match="mpc.horizon"):
+        _straight(10.0, mpc={"horizon": 0.05, "period": 0.1})
+    with pytest.raises(ScenarioError, match="mpc.horizn: unknown key"):
+        _straight(10.0, mpc={"horizn": 1.0})

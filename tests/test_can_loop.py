@@ -3,6 +3,7 @@ that python-can and can-utils read back, faults that act on the vehicle."""
 
 import json
 import subprocess
+from pathlib import Path
 
 import can
 import numpy as np
@@ -46,6 +47,22 @@ def test_through_the_bus_the_evaluation_is_the_same_within_quantisation(fmus, tm
                            ("min_obstacle_clearance", 1e-3), ("final_speed", 1e-3), ("max_heading_error", 1e-3)):
         assert bus["metrics"][key] == pytest.approx(direct["metrics"][key], abs=tolerance), key
     assert sum(bus["can"]["rejected"].values()) == 0 and bus["can"]["fallbacks"] == 0
+
+
+def test_the_mpc_through_the_bus_agrees_with_the_direct_run_and_sends_bounded_commands(fmus, tmp_path):
+    scenario = resolve_scenario(str(Path(__file__).parent / "data" / "mpc_table4.toml"))
+    direct = cosimulate(scenario, _options(fmus))
+    bus = cosimulate(scenario, _options(fmus, can=CanOptions(limits=NO_SLEW), log_directory=tmp_path))
+    codec = FrameCodec()
+    lsb = codec.message("SteeringCommand").get_signal_by_name("SteeringAngle").scale
+    steering = [codec.decode(f).signals["SteeringAngle"] for f in can.LogReader(str(tmp_path / "frames.log"))
+                if f.arbitration_id == codec.message("SteeringCommand").frame_id]
+    assert len(steering) >= 100 and max(abs(v) for v in steering) <= 0.06 + lsb / 2
+    assert max(abs(v) for v in steering) >= 0.05  # the start needs the bound: the check bites
+    a, b = (np.array([[row[k] for k in ("X", "Y", "psi", "vx", "vy", "r")] for row in run.trace.steps])
+            for run in (direct, bus))
+    assert a.shape == b.shape and np.max(np.abs(a - b)) < 2e-3  # the DBC's quantisation only
+    assert sum(bus.extra["can"]["rejected"].values()) == 0 and bus.extra["can"]["fallbacks"] == 0
 
 
 def test_the_frame_logs_read_back_with_python_can_and_can_utils(fmus, tmp_path):

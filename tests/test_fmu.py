@@ -6,6 +6,7 @@ import sys
 import textwrap
 import zipfile
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -68,12 +69,16 @@ def test_controller_parameters_cover_road_obstacles_weights_bounds_and_vehicle(f
     assert {"scenario", "road.type", "road.k", "road.lane_width", "road.track", "obstacle[1].x0",
             "obstacle[4].box_width", "controller.p1", "controller.p4", "controller.delta_min",
             "controller.beta_max", "controller.vmax", "controller.n_divisions", "vehicle.m",
-            "vehicle.c_alpha"} <= names
+            "vehicle.c_alpha", "controller.kind", "mpc.period", "mpc.horizon", "mpc.intervals",
+            "mpc.w_lateral", "mpc.steering_rate_limit"} <= names
     assert {"X", "Y", "psi", "vx", "vy", "r", "delta", "beta", "dt", "cost_slip", "tlc", "ttc",
             "alpha_front_predicted", "solver_status", "next_sample_time"} <= names
 
 
-@pytest.mark.parametrize("name", list(shipped_scenarios()))
+MPC_SCENARIO = str(Path(__file__).parent / "data" / "mpc_table4.toml")  # controller.kind = "mpc"
+
+
+@pytest.mark.parametrize("name", list(shipped_scenarios()) + [MPC_SCENARIO])
 def test_cosimulation_agrees_with_the_in_process_run(fmus, name):
     scenario = resolve_scenario(name)
     options = CosimOptions(fmus["LaneKeepingController"], fmus["VehicleDynamics"], fmus["cache"])

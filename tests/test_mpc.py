@@ -13,7 +13,8 @@ from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.frenet import (frenet_to_global, global_to_frenet, ideal_errors, ideal_errors_jacobian,
                                       linearise_intervals, rk4_steps, rollout)
 from lkfmu.errors import ModelDomainError, ScenarioError
-from lkfmu.scenario import load_scenario, resolve_scenario_path, scenario_from_data, shipped_scenarios
+from lkfmu.scenario import (load_scenario, resolve_scenario, resolve_scenario_path, scenario_from_data,
+                            shipped_scenarios)
 from lkfmu.simulation import COMPLETED, run_closed_loop
 from lkfmu.vehicle import simulate_hold
 
@@ -211,7 +212,7 @@ def test_algorithm_1_fails_the_same_check_at_20_m_s():
     assert not _decays_without_weave(run_closed_loop(_straight(20.0, kind="paper")))
 
 
-@pytest.mark.parametrize("name", list(shipped_scenarios()))
+@pytest.mark.parametrize("name", [n for n in shipped_scenarios() if resolve_scenario(n).kind == "paper"])
 def test_the_papers_scenarios_with_the_mpc_touch_no_box(name):
     result = run_closed_loop(_with_mpc(name))
     assert result.status == COMPLETED

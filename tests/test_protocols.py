@@ -98,7 +98,7 @@ def test_the_curve_beyond_the_friction_limit_says_so():
 def test_every_protocol_states_its_pass_criterion():
     assert len(PROTOCOLS) >= 15
     for name in PROTOCOLS:
-        assert "Pass:" in resolve_scenario(name).description or name.endswith("_mpc"), name
+        assert "Pass:" in resolve_scenario(name).description, name
 
 
 def _with(name, section, **fields):

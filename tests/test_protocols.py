@@ -130,8 +130,8 @@ def test_the_mpc_passes_the_protocol(case):
     assert evaluation["status"] == COMPLETED and evaluation["success"], failed
 
 
-@pytest.mark.xfail(strict=True, reason="the NMPC brakes to 27.6 m/s by the bend (28.0 allowed at mu g), then "
-                                       "saturates the tires, spins and leaves the lane: footprint 24.5 m beyond it")
+@pytest.mark.xfail(strict=True, reason="the NMPC enters the bend at 28.8 m/s and brakes hard only once its footprint is "
+                                       "leaving the lane: 15.7 m beyond it, stopped (vx -> 0: model domain) at 6.7 s")
 def test_the_mpc_degrades_gracefully_beyond_the_friction_limit():
     evaluation = evaluate(run_closed_loop(resolve_scenario("curve_r80_30")))
     assert evaluation["success"], evaluation["verdict"]["checks"]

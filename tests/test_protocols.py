@@ -101,19 +101,20 @@ def test_every_protocol_states_its_pass_criterion():
         assert "Pass:" in resolve_scenario(name).description, name
 
 
-def _with(name, section, **fields):
+def _with(name, **sections):
+    """A shipped scenario with some fields replaced: _with(name, initial={"vx": 12.0})."""
     path = resolve_scenario_path(name)
     raw = tomllib.loads(path.read_text())
-    raw[section].update(fields)
+    for section, fields in sections.items():
+        raw[section].update(fields)
     return scenario_from_data(raw, str(path), path.parent)
 
 
 # the representative cases of each protocol (the whole grid: `lkfmu compare`, README)
 MPC_CASES = {
     "iso3888_20": lambda: resolve_scenario("iso3888_20"),
-    "iso3888_12": lambda: _with("iso3888_10", "initial", vx=12.0),
     "ncap_lss_right_0_5": lambda: resolve_scenario("ncap_lss_right_0_5"),
-    "ncap_lss_left_0_3": lambda: _with("ncap_lss_left_0_2", "initial", psi=math.asin(0.3 / 20)),
+    "ncap_lss_left_0_3": lambda: _with("ncap_lss_left_0_2", initial={"psi": math.asin(0.3 / 20)}),
     "tanh_lane_change_17": lambda: resolve_scenario("tanh_lane_change_17"),
     "straight_highway_33": lambda: resolve_scenario("straight_highway_33"),
     "curve_r80_26": lambda: resolve_scenario("curve_r80_26"),

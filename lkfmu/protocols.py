@@ -2,7 +2,9 @@
 
 - ISO 3888-1 double lane change: three gates of 1.1 b + 0.25, 1.2 b + 0.25 and 1.3 b + 0.25
   (b the vehicle width), 15, 25 and 15 m long, 30 and 25 m apart; the second gate's right-hand
-  cone line 3.5 m left of the first's, the third's aligned with the first's;
+  cone line 3.5 m left of the first's (the lane offset between like cone lines; Project Chrono's
+  implementation measures it from the first gate's centre line instead), the third's aligned
+  with the first's;
 - Euro NCAP LSS lane-keep drift: 72 km/h, lateral speeds 0.2 to 0.5 m/s toward an edge; the
   footprint may go no more than 0.3 m beyond the lane marking;
 - the tanh double lane change of Falcone et al. (2007, IEEE TCST 15(3), eq. 20): dy1 = 4.05 m,

@@ -227,10 +227,3 @@ def test_mpc_settings_are_checked_naming_the_field():
     with pytest.raises(ScenarioError, match="mpc.horizn: unknown key"):
         _straight(10.0, mpc={"horizn": 1.0})
 
-
-def test_without_proxsuite_the_mpc_names_the_missing_package(table4, monkeypatch):
-    import sys
-
-    monkeypatch.setitem(sys.modules, "proxsuite", None)  # import proxsuite raises ImportError
-    with pytest.raises(ImportError, match="needs the package proxsuite"):
-        MpcController(table4.mpc, table4.road)

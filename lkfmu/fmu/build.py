@@ -73,8 +73,6 @@ REQUIREMENTS = """\
 # The FMUs run on the host's Python 3.11+ with:
 numpy>=1.26
 scipy>=1.11
-# for controller.kind = "mpc" only: the MPC's QP solver
-proxsuite>=0.6
 # optional: compiles the kernels (about 100x faster); without it they run as plain Python
 numba>=0.59
 """

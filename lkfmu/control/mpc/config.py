@@ -15,7 +15,7 @@ MPC_FIELDS = {
     "period": (float, 1e-3, 1.0, 0.02, "control period: each command is held this long [s]"),
     "horizon": (float, 0.05, 10.0, 1.5, "prediction horizon [s]"),
     "intervals": (int, 2, 200, 20, "shooting intervals: the first one period long, the others equal [-]"),
-    "predict_step": (float, 1e-4, 1.0, 0.04, "largest RK4 step of the prediction (shorter at low speed, for stability) [s]"),
+    "predict_step": (float, 1e-4, 1.0, 0.08, "largest RK4 step of the prediction (shorter at low speed, for stability) [s]"),
     "max_iterations": (int, 1, 50, 1, "Gauss-Newton SQP iterations per sample (1: real-time iteration) [-]"),
     "w_lateral": (float, 0.0, 1e6, 1.0, "weight of the squared deviation from the ideal line [1/(m^2 s)]"),
     "w_heading": (float, 0.0, 1e6, 1.0, "weight of the squared heading error to the ideal line [1/(rad^2 s)]"),
@@ -45,7 +45,7 @@ class MpcConfig:
     period: float = 0.02
     horizon: float = 1.5
     intervals: int = 20
-    predict_step: float = 0.04
+    predict_step: float = 0.08
     max_iterations: int = 1
     w_lateral: float = 1.0
     w_heading: float = 1.0

@@ -15,7 +15,7 @@ import numpy as np
 from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
 from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
-                                      global_to_frenet, ideal_errors_jacobian, linearise_intervals, rk4_steps, rollout)
+                                      global_to_frenet, ideal_errors_along, linearise_intervals, rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
 from lkfmu.road import Road
@@ -103,7 +103,6 @@ class MpcController:
         started = time.perf_counter()
         u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
         x0 = global_to_frenet(state, self._centre, float(u_guess))
-        self._steps = rk4_steps(self.lengths, x0[VX], self.config.predict_step, self.config.vehicle)
         xs, us = self._shifted_plan(x0)
         status, iterations, evaluations, cost = FALLBACK, 0, 0, None
         for _ in range(self.config.max_iterations):
@@ -124,7 +123,7 @@ class MpcController:
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
         status_end, predicted = rollout(x0, command[0], command[1], self.config.period,
-                                        int(self._steps[0]), self._centre, self.config.vehicle)
+                                        int(self._steps_at(0, x0[VX])), self._centre, self.config.vehicle)
         if status_end != OK:
             predicted = x0
         predicted_global = frenet_to_global(predicted, self._centre)
@@ -149,15 +148,8 @@ class MpcController:
     def _shifted_plan(self, x0):
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""
         n_int = self.config.intervals
-        if self._us is None:  # no plan yet: hold the current command, roll the model out
-            us = np.tile(self._u_prev, (n_int, 1))
-            xs = np.empty((n_int + 1, N_STATES))
-            xs[0] = x0
-            for k in range(n_int):
-                status, end = rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k], self._steps[k],
-                                      self._centre, self.config.vehicle)
-                xs[k + 1] = end if status == OK else xs[k]
-            return xs, us
+        if self._us is None:  # no plan yet: hold the current command
+            return self._rolled_out(x0, np.tile(self._u_prev, (n_int, 1)))
         shifted = self.times + self.config.period
         midpoints = 0.5 * (shifted[:-1] + shifted[1:])
         index = np.minimum(np.searchsorted(self.times, midpoints, side="right") - 1, n_int - 1)
@@ -166,19 +158,37 @@ class MpcController:
         xs[0] = x0
         return xs, us
 
+    def _steps_at(self, k: int, speed: float) -> int:
+        """RK4 steps of interval k at a speed."""
+        return int(rk4_steps(self.lengths[k], speed, self.config.predict_step, self.config.vehicle))
+
+    def _rolled_out(self, x0, us):
+        """The plan of inputs `us` with the states of the model rolled out from x0."""
+        xs = np.empty((self.config.intervals + 1, N_STATES))
+        xs[0] = x0
+        for k in range(self.config.intervals):
+            status, end = rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k],
+                                  self._steps_at(k, xs[k, VX]), self._centre, self.config.vehicle)
+            xs[k + 1] = end if status == OK else xs[k]
+        return xs, us
+
     def _iterate(self, xs, us):
         """One Gauss-Newton iteration from the plan (xs, us): the new plan, or None on failure."""
         cfg, arr = self.config, self._arrays
         t0 = time.perf_counter()
-        if linearise_intervals(xs, us, self.lengths, self._steps, self._centre, cfg.vehicle,
+        steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step, cfg.vehicle)
+        if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
                                arr["ends"], arr["a"], arr["b"]) != OK:
-            return None
-        ideal_u = self._ideal_u if self._ideal_u is not None else xs[:, U].copy()
-        for k in range(1, cfg.intervals + 1):
-            e, h, ui, jac = ideal_errors_jacobian(xs[k], self._centre, self._ideal, float(ideal_u[k]))
-            arr["errors"][k] = e, h
-            arr["error_jac"][k] = jac
-            ideal_u[k] = ui
+            # the plan leaves the model's domain (it brakes to a stop within the horizon, vx <= 0):
+            # start again from its steering without braking, rolled out
+            xs, us = self._rolled_out(xs[0], np.column_stack([us[:, 0], np.maximum(us[:, 1], 0.0)]))
+            steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step,
+                              cfg.vehicle)
+            if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
+                                   arr["ends"], arr["a"], arr["b"]) != OK:
+                return None
+        ideal_u = self._ideal_u.copy() if self._ideal_u is not None else xs[:, U].copy()
+        ideal_errors_along(xs, self._centre, self._ideal, ideal_u, arr["errors"], arr["error_jac"])
         sides, bounds = self._obstacles.sides(xs)
         front, rear, half_width = self._geometry[2:5]
         left = footprint_lateral(xs[0, EY], xs[0, EPSI], front, rear, half_width, True)[0]
@@ -205,7 +215,7 @@ class MpcController:
         self._ideal_u = ideal_u
         n_u = N_INPUTS * cfg.intervals
         du = z[:n_u].reshape(cfg.intervals, N_INPUTS)
-        new_us = us + du
+        new_us = np.clip(us + du, self._limits[[0, 2]], self._limits[[1, 3]])  # exact bounds
         new_xs = xs.copy()
         new_xs[1:] += np.einsum("kij,j->ki", gm[1:], z[:n_u]) + cm[1:]
         residuals = arr["r0"] + arr["rj"] @ z[:n_u]

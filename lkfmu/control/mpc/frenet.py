@@ -148,13 +148,14 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
 RK4_STABLE = 2.5  # h lambda kept below RK4's stability limit on the real axis (2.785)
 
 
-def rk4_steps(lengths, vx: float, predict_step: float, p) -> np.ndarray:
+def rk4_steps(lengths, speeds, predict_step: float, p) -> np.ndarray:
     """RK4 steps per interval: none longer than predict_step, nor than RK4's stability limit
-    for the lateral and yaw modes, whose rates 4 C_alpha / (m vx) + 2 C_alpha (lf^2 + lr^2) /
-    (J_z vx) grow as the speed falls."""
-    rate = (4.0 * p.c_alpha / p.m + 2.0 * p.c_alpha * (p.lf ** 2 + p.lr ** 2) / p.jz) / max(vx, 0.1)
-    largest = min(predict_step, RK4_STABLE / rate)
-    return np.array([max(1, math.ceil(h / largest - 1e-9)) for h in lengths], dtype=np.int64)
+    for the lateral and yaw modes at the interval's speed (speeds: one per interval, or one for
+    all), whose rates 4 C_alpha / (m vx) + 2 C_alpha (lf^2 + lr^2) / (J_z vx) grow as it falls."""
+    stiffness = 4.0 * p.c_alpha / p.m + 2.0 * p.c_alpha * (p.lf ** 2 + p.lr ** 2) / p.jz
+    speeds = np.broadcast_to(np.maximum(np.asarray(speeds, dtype=float), 0.1), np.shape(lengths))
+    largest = np.minimum(predict_step, RK4_STABLE * speeds / stiffness)
+    return np.maximum(1, np.ceil(np.asarray(lengths) / largest - 1e-9)).astype(np.int64)
 
 
 @kernel
@@ -199,18 +200,37 @@ def ideal_errors(x, centre, ideal, u_guess):
 def ideal_errors_jacobian(x, centre, ideal, u_guess):
     """The deviation and yaw error to the ideal line and their gradients in (u, ey, epsi).
 
-    Returns (deviation, heading error, ideal parameter, jacobian (2, 3)); forward differences
-    in u and ey, exact in epsi (the deviation does not depend on it, the error by 1).
+    Returns (deviation, heading error, ideal parameter, jacobian (2, 3)). Analytic, with the
+    foot point moving along the ideal line: P = c(u) + ey n(u) gives dP/du = g (1 - kappa ey) t,
+    dP/dey = n; the deviation changes by n_i . dP, the foot point by t_i . dP / (1 - kappa_i e)
+    (kappa_i, t_i, n_i: the ideal line's curvature, tangent and normal at the foot), so a kink of
+    a "rough" detour (kappa_i = 0 on both sides) gives no spurious derivative.
     """
     e0, h0, ui = ideal_errors(x, centre, ideal, u_guess)
+    _, _, theta, g, kappa = centre_frame(centre, x[U])
+    _, _, theta_i, _, kappa_i = centre_frame(ideal, ui)
+    tx, ty = math.cos(theta), math.sin(theta)
+    tix, tiy = math.cos(theta_i), math.sin(theta_i)
+    along = g * (1.0 - kappa * x[EY])  # |dP/du|, along the centre line's tangent
+    t_dot_ti = tx * tix + ty * tiy
+    n_dot_ti = -ty * tix + tx * tiy  # the centre line's normal . the ideal line's tangent
+    shrink = 1.0 - kappa_i * e0
     jac = np.zeros((2, 3))
-    trial = x.copy()
-    for j in range(2):
-        trial[:] = x
-        step = _FD_RELATIVE * max(1.0, abs(x[j]))
-        trial[j] += step
-        e1, h1, _ = ideal_errors(trial, centre, ideal, ui)
-        jac[0, j] = (e1 - e0) / step
-        jac[1, j] = wrap_angle(h1 - h0) / step
+    jac[0, 0] = along * (-tiy * tx + tix * ty)  # n_i . t
+    jac[0, 1] = -tiy * (-ty) + tix * tx  # n_i . n
+    jac[1, 0] = kappa * g - kappa_i * along * t_dot_ti / shrink
+    jac[1, 1] = -kappa_i * n_dot_ti / shrink
     jac[1, 2] = 1.0
     return e0, h0, ui, jac
+
+
+@kernel
+def ideal_errors_along(xs, centre, ideal, ideal_u, errors, error_jac):
+    """`ideal_errors_jacobian` at nodes 1..N of a plan, warm-started from (and updating)
+    ideal_u; fills errors (N+1, 2) and error_jac (N+1, 2, 3)."""
+    for k in range(1, xs.shape[0]):
+        e, h, u, jac = ideal_errors_jacobian(xs[k], centre, ideal, ideal_u[k])
+        errors[k, 0] = e
+        errors[k, 1] = h
+        error_jac[k] = jac
+        ideal_u[k] = u

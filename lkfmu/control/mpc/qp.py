@@ -1,4 +1,4 @@
-"""The QP of one Gauss-Newton iteration: condensed over the inputs, solved by proxsuite.
+"""The QP of one Gauss-Newton iteration: condensed over the inputs, solved by a dual active-set method.
 
 Multiple shooting gives x_{k+1} = F(x_k, u_k) + A_k dx_k + B_k du_k (linearised); with
 dx_0 = 0 (the first node is the measurement) condensing eliminates the states,
@@ -13,9 +13,13 @@ error to the ideal line, speed error, input rates); the box holds the hard bound
 beta and the first step's slew limit, rows the later slew limits, the linearised slip angles,
 the footprint's lane edges and obstacle sides.
 
-Why proxsuite (dense ProxQP): measured on this machine for this QP's size (43 variables, 80-140
-rows, box constraints), update + solve takes 0.1-0.2 ms where OSQP takes 0.5 ms at a looser
-tolerance; it handles box constraints natively, warm-starts and is deterministic.
+Why a dual active-set method of our own (`dense_qp`, Goldfarb-Idnani) rather than a library:
+the QP is small and dense (43 variables, about 200 inequalities of which a few are active), so
+one Cholesky factorisation and a few rank-one updates solve it exactly. Measured on this loaded
+machine (taskset -c 1) on the MPC's QPs: see benchmarks/mpc_timing.py (proxsuite's dense
+ProxQP took 20-40 iterations, 2-7 ms, and reported some feasible random QPs primal
+infeasible; OSQP 0.5 ms at 1e-6 on a smaller random QP). It needs only numpy (and numba for
+speed), as the FMUs do.
 """
 
 import math
@@ -23,6 +27,7 @@ import math
 import numpy as np
 
 from lkfmu._jit import kernel
+from lkfmu.control.mpc.dense_qp import SOLVED, inequality_rows, solve_qp
 from lkfmu.control.mpc.frenet import EPSI, EY, R, U, VX, VY
 
 N_SLACKS = 3
@@ -183,40 +188,19 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
 
 
 class QpSolver:
-    """proxsuite's dense ProxQP for the condensed QP, one instance per controller."""
+    """The condensed QP's solver: Goldfarb-Idnani's dual active-set method (`dense_qp`)."""
 
-    def __init__(self, n: int, m: int, tolerance: float = 1e-9, max_iterations: int = 200):
-        try:
-            import proxsuite
-        except ImportError as error:
-            raise ImportError(
-                "controller.kind = \"mpc\" needs the package proxsuite (its QP solver): "
-                "pip install proxsuite") from error
-        self._proxqp = proxsuite.proxqp
+    def __init__(self, n: int, m: int, max_steps: int = 2000):
         self.n, self.m = n, m
-        self._qp = None
-        self._tolerance, self._max_iterations = tolerance, max_iterations
-
-    def _new(self):
-        qp = self._proxqp.dense.QP(self.n, 0, self.m, True)
-        qp.settings.eps_abs = self._tolerance
-        qp.settings.eps_rel = 0.0
-        qp.settings.max_iter = self._max_iterations
-        qp.settings.verbose = False
-        qp.settings.initial_guess = self._proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
-        return qp
+        self._max_steps = max_steps
 
     def solve(self, h, g, c, b, lower, upper):
-        """(z, solved, iterations, objective): z is None when the solver did not succeed."""
-        low = np.full(self.m, -INFINITE)
-        if self._qp is None:
-            self._qp = self._new()
-        self._qp.init(h, g, None, None, c, low, b, lower, upper)  # no history: restorable
-        self._qp.solve()
-        info = self._qp.results.info
-        z = np.array(self._qp.results.x)
-        solved = info.status == self._proxqp.QPSolverOutput.PROXQP_SOLVED and bool(np.all(np.isfinite(z)))
-        return (z if solved else None), solved, int(info.iter), float(info.objValue)
+        """(z, solved, steps, objective): z is None when the QP is infeasible or ill-posed."""
+        nm, rhs = inequality_rows(c, b, lower, upper, INFINITE / 2)
+        z, _, status, steps = solve_qp(h, g, nm, rhs, self._max_steps)
+        solved = status == SOLVED and bool(np.all(np.isfinite(z)))
+        objective = float(0.5 * z @ h @ z + g @ z) if solved else math.nan
+        return (z if solved else None), solved, int(steps), objective
 
     def reset(self) -> None:
-        self._qp = None
+        """Nothing to forget: every solve starts afresh."""

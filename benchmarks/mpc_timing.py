@@ -1,0 +1,155 @@
+"""NMPC time per sample, with a profile, and its QP solver against proxsuite and OSQP.
+
+    python benchmarks/mpc_timing.py [--repeat N] [--core C]
+
+Pinned to one core (default: core 1). Runs straight roads at 10, 20 and 33 m/s (1 m off the
+line) and the paper's scenarios with controller.kind = "mpc", at the default horizon (1.5 s,
+20 intervals); prints per scenario the controller's wall time per sample (median, p99, max) and
+where it goes (linearisation: the RK4 intervals' forward-difference Jacobians and the errors to
+the ideal line; condensing: building the dense QP; QP: the dual active-set solve; other: the
+Python glue, shift, projection of the measurement, the Decision). Then the QPs of the 20 m/s run
+are solved again by proxsuite (dense ProxQP) and OSQP where installed, for the solver choice.
+The first run of each scenario is a warm-up (numba loads its cache).
+"""
+
+import argparse
+import os
+import time
+import tomllib
+
+import numpy as np
+
+import lkfmu.simulation as simulation
+from lkfmu.control import make_controller
+from lkfmu.control.mpc.qp import INFINITE
+from lkfmu.scenario import resolve_scenario_path, scenario_from_data
+
+PAPER = ("table4", "table3", "table3_rough", "rough_obstacle", "inclined_12")
+
+
+def straight(speed):
+    return scenario_from_data({
+        "name": f"straight_{speed:g}_m_s", "vehicle": {"parameters": "static"},
+        "road": {"type": "straight", "length": 400.0}, "initial": {"y": -1.0, "vx": speed},
+        "controller": {"kind": "mpc", "vmax": speed}, "simulation": {"t_end": 6.0}})
+
+
+def paper(name):
+    path = resolve_scenario_path(name)
+    raw = tomllib.loads(path.read_text())
+    raw["controller"]["kind"] = "mpc"
+    return scenario_from_data(raw, str(path), path.parent)
+
+
+def run(scenario):
+    """The closed loop; returns the per-sample times [s] and the controller (for its profile)."""
+    made = []
+
+    def recording(s):
+        made.append(make_controller(s))
+        return made[-1]
+    simulation.make_controller, saved = recording, simulation.make_controller
+    try:
+        result = simulation.run_closed_loop(scenario)
+    finally:
+        simulation.make_controller = saved
+    return result.trace.column("solve_time", "samples"), made[0]
+
+
+def compare_qp_solvers(scenario, limit=150):
+    """Solve the QPs of a run again with proxsuite and OSQP (where installed)."""
+    controller = make_controller(scenario)
+    captured = []
+    solve = controller._qp.solve
+
+    def capture(*args):
+        captured.append(tuple(np.array(a) for a in args))
+        return solve(*args)
+    controller._qp.solve = capture
+    state = scenario.initial_state.copy()
+    for _ in range(limit):
+        decision = controller.step(state)
+        state = simulation.simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
+    controller._qp.solve = solve
+    solvers = {"dual active set (ours)": lambda h, g, c, b, lo, up: solve(h, g, c, b, lo, up)[0]}
+    try:
+        import proxsuite
+
+        def prox(h, g, c, b, lo, up):
+            qp = proxsuite.proxqp.dense.QP(len(g), 0, len(b), True)
+            qp.settings.eps_abs, qp.settings.eps_rel, qp.settings.verbose = 1e-9, 0.0, False
+            qp.init(h, g, None, None, c, np.full(len(b), -INFINITE), b, lo, up)
+            qp.solve()
+            return np.array(qp.results.x) if qp.results.info.status.name == "PROXQP_SOLVED" else None
+        solvers["proxsuite dense (1e-9)"] = prox
+    except ImportError:
+        pass
+    try:
+        import osqp
+        import scipy.sparse as sp
+
+        def osqp_solve(h, g, c, b, lo, up):
+            a = sp.csc_matrix(np.vstack([c, np.eye(len(g))]))
+            problem = osqp.OSQP()
+            problem.setup(sp.csc_matrix(np.triu(h)), g, a, np.r_[np.full(len(b), -np.inf), lo],
+                          np.r_[np.minimum(b, 1e30), np.minimum(up, 1e30)], verbose=False,
+                          eps_abs=1e-6, eps_rel=1e-6, polish=True)
+            result = problem.solve()
+            return result.x if result.info.status == "solved" else None
+        solvers["OSQP (1e-6, polished)"] = osqp_solve
+    except ImportError:
+        pass
+    reference = [solvers["dual active set (ours)"](*qp) for qp in captured]
+    print(f"\nthe {len(captured)} QPs of {scenario.name} ({len(captured[0][1])} variables, "
+          f"{len(captured[0][3])} rows + box), solved again:")
+    print(f"{'solver':26s}{'median ms':>11s}{'p99 ms':>9s}{'failed':>8s}{'max |dz - ours|':>17s}")
+    for name, solver in solvers.items():
+        times, failed, worst = [], 0, 0.0
+        for qp, ours in zip(captured, reference):
+            started = time.perf_counter()
+            z = solver(*qp)
+            times.append(time.perf_counter() - started)
+            if z is None:
+                failed += 1
+            elif ours is not None:
+                worst = max(worst, float(np.max(np.abs(z[:len(ours)] - ours))))
+        times = np.array(times) * 1e3
+        print(f"{name:26s}{np.median(times):11.3f}{np.percentile(times, 99):9.3f}{failed:8d}{worst:17.2e}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--core", type=int, default=1)
+    args = parser.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        cores = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {args.core if args.core in cores else min(cores)})
+    print(f"NMPC, default horizon; one core; {args.repeat} timed runs per scenario; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'scenario':18s}{'samples':>8s}{'median ms':>11s}{'p99 ms':>9s}{'max ms':>9s}"
+          f"{'lin %':>7s}{'cond %':>8s}{'QP %':>6s}{'other %':>9s}")
+    every = []
+    for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [paper(n) for n in PAPER]:
+        run(scenario)  # warm-up
+        times, profile = [], {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+        for _ in range(args.repeat):
+            t, controller = run(scenario)
+            times.append(t)
+            for key in profile:
+                profile[key] += controller.profile[key]
+        times = np.concatenate(times)
+        every.append(times)
+        total = times.sum()
+        shares = [100 * profile[k] / total for k in ("linearisation", "condensing", "qp")]
+        ms = times * 1e3
+        print(f"{scenario.name:18s}{len(ms) // args.repeat:8d}{np.median(ms):11.3f}{np.percentile(ms, 99):9.3f}"
+              f"{ms.max():9.3f}{shares[0]:7.0f}{shares[1]:8.0f}{shares[2]:6.0f}{100 - sum(shares):9.0f}")
+    ms = np.concatenate(every) * 1e3
+    print(f"{'all':18s}{len(ms):8d}{np.median(ms):11.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
+          f"   (target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC 0.2-0.3 ms mean)")
+    compare_qp_solvers(straight(20.0))
+
+
+if __name__ == "__main__":
+    main()

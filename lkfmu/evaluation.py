@@ -58,9 +58,12 @@ def _trace_data(trace) -> tuple[dict, dict]:
 
 
 def footprint_corners(steps: dict, vehicle) -> np.ndarray:
-    """The footprint's corners (n, 4, 2) at every step."""
-    return np.array([vehicle_footprint(x, y, psi, vehicle).corners()
-                     for x, y, psi in zip(steps["X"], steps["Y"], steps["psi"])]).reshape(-1, 4, 2)
+    """The footprint's corners (n, 4, 2) at every step: the footprint of a car at the origin
+    heading along X, rotated by psi about the CoG and moved to (X, Y)."""
+    local = vehicle_footprint(0.0, 0.0, 0.0, vehicle).corners()
+    c, s = np.cos(steps["psi"])[:, None], np.sin(steps["psi"])[:, None]
+    return np.stack([steps["X"][:, None] + c * local[:, 0] - s * local[:, 1],
+                     steps["Y"][:, None] + s * local[:, 0] + c * local[:, 1]], axis=-1)
 
 
 def gate_exceedance(corners: np.ndarray, gate) -> float:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lkfmu.control import Decision
-from lkfmu.evaluation import evaluate, format_evaluation, gate_exceedance
+from lkfmu.evaluation import evaluate, footprint_corners, format_evaluation, gate_exceedance
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.params import static_parameters
 from lkfmu.protocols import Gate, feasibility, iso3888_gates
@@ -116,6 +116,13 @@ def test_gate_exceedance_is_exact_for_a_footprint_straddling_the_gate_end():
     expected = max(inside[:, 1].max() - gate.high, gate.low - inside[:, 1].min())
     assert gate_exceedance(corners[None], gate) == pytest.approx(expected, abs=5e-3)
     assert gate_exceedance(corners[None], Gate(20.0, 30.0, 0.0, 2.0)) == -math.inf
+
+
+def test_footprint_corners_are_the_footprint_at_every_step(rng):
+    states = rng.uniform([-50, -5, -math.pi], [50, 5, math.pi], size=(20, 3))
+    steps = {"X": states[:, 0], "Y": states[:, 1], "psi": states[:, 2]}
+    expected = [vehicle_footprint(x, y, psi, P).corners() for x, y, psi in states]
+    assert np.allclose(footprint_corners(steps, P), expected, atol=1e-12)
 
 
 def test_clearance_to_each_box_is_the_gap_between_the_edges():

@@ -150,6 +150,7 @@ def test_a_failed_qp_falls_back_to_the_shifted_plan_and_says_so(table4, monkeypa
     assert failed.status == "fallback"
     # the plan's input for t = one period (interval 0 was the period; interval 1 follows it)
     assert (failed.delta, failed.beta) == (plan[1, 0], plan[1, 1])
+    assert failed.cost == first.cost  # the cost of the plan it follows: finite, for the bus
     monkeypatch.undo()
     assert controller.step(state).status in ("converged", "max_iterations")
 

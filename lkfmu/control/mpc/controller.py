@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
+from lkfmu.control.base import COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
 from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
                                       global_to_frenet, ideal_errors_along, linearise_intervals, rk4_steps, rollout)
@@ -59,7 +59,7 @@ class MpcController:
         n_int = config.intervals
         self._n = N_INPUTS * n_int + N_SLACKS
         self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
-        self._qp = QpSolver(self._n, self._m)
+        self._qp = QpSolver()  # no memory between solves: a restored warm start continues exactly
         self._arrays = dict(
             ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
             b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
@@ -78,14 +78,15 @@ class MpcController:
         self._u_prev = np.zeros(N_INPUTS)  # the command being held
         self._line_u = None  # centre-line parameter of the last state (projection warm start)
         self._ideal_u = None
-        self._qp.reset()
+        self._cost = dict.fromkeys(COST_COMPONENTS + ("total",), 0.0)  # of the plan being followed
 
     def warm_start(self) -> dict:
         """The plan and the held command as plain data."""
         return {"xs": None if self._xs is None else self._xs.tolist(),
                 "us": None if self._us is None else self._us.tolist(),
                 "u_prev": self._u_prev.tolist(), "line_u": self._line_u,
-                "ideal_u": None if self._ideal_u is None else self._ideal_u.tolist()}
+                "ideal_u": None if self._ideal_u is None else self._ideal_u.tolist(),
+                "cost": dict(self._cost)}
 
     def restore_warm_start(self, memory: dict) -> None:
         self._xs = None if memory["xs"] is None else np.array(memory["xs"])
@@ -93,7 +94,7 @@ class MpcController:
         self._u_prev = np.array(memory["u_prev"])
         self._line_u = memory["line_u"]
         self._ideal_u = None if memory["ideal_u"] is None else np.array(memory["ideal_u"])
-        self._qp.reset()
+        self._cost = dict(memory["cost"])
 
     # -- the sample --------------------------------------------------------------------------
     def step(self, state) -> Decision:
@@ -116,9 +117,10 @@ class MpcController:
             status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
             if status == CONVERGED:
                 break
-        if status == FALLBACK:
+        if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
             xs, us = self._shifted_plan(x0)
-            cost = None
+            cost = self._cost
+        self._cost = cost
         command = self._within_bounds(us[0])
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
@@ -130,8 +132,7 @@ class MpcController:
         alpha_front, alpha_rear = slip_angles(predicted[VX], predicted[VY], predicted[R], command[0],
                                               self.config.vehicle)
         return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
-                        cost=cost or dict.fromkeys(("position", "orientation", "speed", "slip", "total"),
-                                                   math.nan),
+                        cost=dict(cost),
                         alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
                         predicted_state=predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],

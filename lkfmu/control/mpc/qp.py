@@ -190,8 +190,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
 class QpSolver:
     """The condensed QP's solver: Goldfarb-Idnani's dual active-set method (`dense_qp`)."""
 
-    def __init__(self, n: int, m: int, max_steps: int = 2000):
-        self.n, self.m = n, m
+    def __init__(self, max_steps: int = 2000):
         self._max_steps = max_steps
 
     def solve(self, h, g, c, b, lower, upper):
@@ -201,6 +200,3 @@ class QpSolver:
         solved = status == SOLVED and bool(np.all(np.isfinite(z)))
         objective = float(0.5 * z @ h @ z + g @ z) if solved else math.nan
         return (z if solved else None), solved, int(steps), objective
-
-    def reset(self) -> None:
-        """Nothing to forget: every solve starts afresh."""

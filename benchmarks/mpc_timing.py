@@ -42,18 +42,22 @@ def paper(name):
 
 
 def run(scenario):
-    """The closed loop; returns the per-sample times [s] and the controller (for its profile)."""
-    made = []
-
-    def recording(s):
-        made.append(make_controller(s))
-        return made[-1]
-    simulation.make_controller, saved = recording, simulation.make_controller
-    try:
-        result = simulation.run_closed_loop(scenario)
-    finally:
-        simulation.make_controller = saved
-    return result.trace.column("solve_time", "samples"), made[0]
+    """The closed loop (as lkfmu.simulation runs it); per-sample wall and CPU times [s] and the
+    controller (for its profile). CPU time (this thread's) leaves out the time the loaded
+    machine gives to other processes."""
+    controller = make_controller(scenario)
+    state, t = scenario.initial_state.copy(), 0.0
+    wall, cpu = [], []
+    while t < scenario.t_end - simulation.END_TOLERANCE:
+        started, started_cpu = time.perf_counter(), time.thread_time()
+        decision = controller.step(state)
+        cpu.append(time.thread_time() - started_cpu)
+        wall.append(time.perf_counter() - started)
+        duration = min(decision.dt, scenario.t_end - t)
+        state = simulation.simulate_hold(state, decision.delta, decision.beta, duration, scenario.vehicle,
+                                         scenario.step)
+        t += duration
+    return np.array(wall), np.array(cpu), controller
 
 
 def compare_qp_solvers(scenario, limit=150):
@@ -127,27 +131,31 @@ def main():
         os.sched_setaffinity(0, {args.core if args.core in cores else min(cores)})
     print(f"NMPC, default horizon; one core; {args.repeat} timed runs per scenario; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'scenario':18s}{'samples':>8s}{'median ms':>11s}{'p99 ms':>9s}{'max ms':>9s}"
-          f"{'lin %':>7s}{'cond %':>8s}{'QP %':>6s}{'other %':>9s}")
-    every = []
+    print(f"{'':26s}{'wall time per sample [ms]':^27s}{'CPU time [ms]':^18s}{'share of wall time [%]':^30s}")
+    print(f"{'scenario':18s}{'samples':>8s}{'median':>9s}{'p99':>9s}{'max':>9s}{'median':>9s}{'p99':>9s}"
+          f"{'lin':>7s}{'cond':>7s}{'QP':>7s}{'other':>9s}")
+    every, every_cpu = [], []
     for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [paper(n) for n in PAPER]:
         run(scenario)  # warm-up
-        times, profile = [], {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+        wall, cpu, profile = [], [], {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
         for _ in range(args.repeat):
-            t, controller = run(scenario)
-            times.append(t)
+            w, c, controller = run(scenario)
+            wall.append(w)
+            cpu.append(c)
             for key in profile:
                 profile[key] += controller.profile[key]
-        times = np.concatenate(times)
-        every.append(times)
-        total = times.sum()
-        shares = [100 * profile[k] / total for k in ("linearisation", "condensing", "qp")]
-        ms = times * 1e3
-        print(f"{scenario.name:18s}{len(ms) // args.repeat:8d}{np.median(ms):11.3f}{np.percentile(ms, 99):9.3f}"
-              f"{ms.max():9.3f}{shares[0]:7.0f}{shares[1]:8.0f}{shares[2]:6.0f}{100 - sum(shares):9.0f}")
-    ms = np.concatenate(every) * 1e3
-    print(f"{'all':18s}{len(ms):8d}{np.median(ms):11.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
-          f"   (target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC 0.2-0.3 ms mean)")
+        wall, cpu = np.concatenate(wall), np.concatenate(cpu)
+        every.append(wall)
+        every_cpu.append(cpu)
+        shares = [100 * profile[k] / wall.sum() for k in ("linearisation", "condensing", "qp")]
+        ms, cms = wall * 1e3, cpu * 1e3
+        print(f"{scenario.name:18s}{len(ms) // args.repeat:8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
+              f"{ms.max():9.3f}{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}"
+              f"{shares[0]:7.0f}{shares[1]:7.0f}{shares[2]:7.0f}{100 - sum(shares):9.0f}")
+    ms, cms = np.concatenate(every) * 1e3, np.concatenate(every_cpu) * 1e3
+    print(f"{'all':18s}{len(ms):8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
+          f"{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}")
+    print("target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
     compare_qp_solvers(straight(20.0))
 
 

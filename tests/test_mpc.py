@@ -62,19 +62,22 @@ def test_the_prediction_is_the_plants_integration_mapped_to_the_road(table4, rng
             assert np.max(np.abs(frenet_to_global(x, centre) - plant)) <= tolerance, (step, k)
 
 
-def test_the_linearisation_matches_central_differences(table4, rng):
+def test_the_linearisation_matches_central_differences(table4, params, rng):
+    """Both vehicle sets, on Table 4's curved road; the last intervals with the tires saturated
+    (static loads) and hard braking."""
     centre = table4.road.centre.arrays
-    n = 5
-    xs = np.array([[12.0 + 3 * k, -0.4 + 0.1 * k, 0.03, 9.5, 0.2, 0.05] for k in range(n + 1)])
+    n = 6
+    xs = np.array([[12.0 + 3 * k, -0.4 + 0.1 * k, 0.03, 9.5, 0.2 + 0.5 * k, 0.05] for k in range(n + 1)])
     us = np.column_stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.5, 0.5, n)])
+    us[-1, 1] = -0.95
     lengths = np.full(n, 0.08)
     steps = np.full(n, 2, dtype=np.int64)
     ends, a, b = np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 6, 2))
-    assert linearise_intervals(xs, us, lengths, steps, centre, table4.vehicle, ends, a, b) == 0
+    assert linearise_intervals(xs, us, lengths, steps, centre, params, ends, a, b) == 0
     h = 1e-5
     for k in range(n):
         def end(x, u):
-            return rollout(x, u[0], u[1], lengths[k], 2, centre, table4.vehicle)[1]
+            return rollout(x, u[0], u[1], lengths[k], 2, centre, params)[1]
         assert np.array_equal(ends[k], end(xs[k], us[k]))
         for j in range(6):
             e = np.eye(6)[j] * h

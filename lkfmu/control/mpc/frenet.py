@@ -22,6 +22,7 @@ import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.road import line_point, project_point
+from lkfmu.tire import lateral_force, slip_limit_angle
 from lkfmu.vehicle import OK, OUT_OF_DOMAIN, _derivatives_into
 
 U, EY, EPSI, VX, VY, R = range(6)
@@ -109,39 +110,129 @@ def rollout(x, delta, beta, duration, n_steps, line, p):
 
 
 @kernel
+def _tire_derivatives(alpha, eta, mu, fz, c_alpha):
+    """d/d alpha and d/d eta of the modified Fiala lateral force (eq. 7, `lkfmu.tire`)."""
+    saturation = eta * mu * fz
+    if abs(alpha) >= slip_limit_angle(eta, mu, fz, c_alpha):
+        return 0.0, -mu * fz * math.copysign(1.0, alpha)  # (7b): -eta mu F_z sign(alpha)
+    t = math.tan(alpha)
+    d_t = -c_alpha + 2.0 * c_alpha ** 2 / (3.0 * saturation) * abs(t) - c_alpha ** 3 / (9.0 * saturation ** 2) * t * t
+    d_saturation = (-c_alpha ** 2 / (3.0 * saturation ** 2) * abs(t) * t
+                    + 2.0 * c_alpha ** 3 / (27.0 * saturation ** 3) * t ** 3)
+    return d_t * (1.0 + t * t), d_saturation * mu * fz
+
+
+@kernel
+def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
+    """f = d(x)/dt (as `frenet_derivatives`) and its Jacobian jac (6, 8) in (x, delta, beta).
+
+    Analytic (eqs. 1-3, 6-9 differentiated), except d/du of the centre line's g and kappa, by a
+    forward difference. Returns OK or OUT_OF_DOMAIN."""
+    if frenet_derivatives(x, delta, beta, line, p, body, rates, f) != OK:
+        return OUT_OF_DOMAIN
+    vx, vy, r = x[VX], x[VY], x[R]
+    eta = math.sqrt(1.0 - beta * beta)
+    alpha_f = (vy + p.lf * r) / vx - delta
+    alpha_r = (vy - p.lr * r) / vx
+    fx_f, fx_r = beta * p.mu * p.fz_front, beta * p.mu * p.fz_rear
+    fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
+    fyf_a, fyf_e = _tire_derivatives(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
+    fyr_a, fyr_e = _tire_derivatives(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha)
+    cd, sd = math.cos(delta), math.sin(delta)
+    d_eta = -beta / eta
+    for i in range(6):
+        for j in range(8):
+            jac[i, j] = 0.0
+    # w = vx, vy, r, delta, beta: columns 3, 4, 5, 6, 7
+    for w in range(5):
+        col = 3 + w
+        daf = (-(vy + p.lf * r) / (vx * vx), 1.0 / vx, p.lf / vx, -1.0, 0.0)[w]
+        dar = (-(vy - p.lr * r) / (vx * vx), 1.0 / vx, -p.lr / vx, 0.0, 0.0)[w]
+        de = d_eta if w == 4 else 0.0
+        dfxf = p.mu * p.fz_front if w == 4 else 0.0
+        dfxr = p.mu * p.fz_rear if w == 4 else 0.0
+        dfyf = fyf_a * daf + fyf_e * de
+        dfyr = fyr_a * dar + fyr_e * de
+        dfx1 = dfxf * cd - dfyf * sd
+        dfy1 = dfxf * sd + dfyf * cd
+        if w == 3:
+            dfx1 += -fx_f * sd - fy_f * cd
+            dfy1 += fx_f * cd - fy_f * sd
+        jac[VX, col] = 2.0 * (dfx1 + dfxr) / p.m + (r if w == 1 else 0.0) + (vy if w == 2 else 0.0)
+        jac[VY, col] = 2.0 * (dfy1 + dfyr) / p.m - (r if w == 0 else 0.0) - (vx if w == 2 else 0.0)
+        jac[R, col] = 2.0 * (p.lf * dfy1 - p.lr * dfyr) / p.jz
+    _, _, _, g, kappa = centre_frame(line, x[U])
+    shrink = 1.0 - kappa * x[EY]
+    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
+    along = (vx * ce - vy * se) / shrink
+    d_along = ((vx * ce - vy * se) * kappa / (shrink * shrink), (-vx * se - vy * ce) / shrink,
+               ce / shrink, -se / shrink)  # in ey, epsi, vx, vy
+    for i, col in enumerate((EY, EPSI, VX, VY)):
+        jac[U, col] = d_along[i] / g
+        jac[EPSI, col] = -kappa * d_along[i]
+    jac[EY, EPSI] = vx * ce - vy * se
+    jac[EY, VX] = se
+    jac[EY, VY] = ce
+    jac[EPSI, R] = 1.0
+    h = _FD_RELATIVE * max(1.0, abs(x[U]))
+    _, _, _, g_h, kappa_h = centre_frame(line, x[U] + h)
+    along_h = (vx * ce - vy * se) / (1.0 - kappa_h * x[EY])
+    jac[U, U] = (along_h / g_h - along / g) / h
+    jac[EPSI, U] = -(kappa_h * along_h - kappa * along) / h
+    return OK
+
+
+@kernel
 def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
     """The shooting intervals' end states F(x_k, u_k) and Jacobians A_k = dF/dx, B_k = dF/du.
 
-    xs (N+1, 6) and us (N, 2) are the linearisation point; forward differences of the RK4 map.
-    Returns OK or OUT_OF_DOMAIN.
+    xs (N+1, 6) and us (N, 2) are the linearisation point. The sensitivities of the RK4 map
+    itself (each stage's slope differentiated with `frenet_jacobian`), so A and B are the exact
+    derivatives of what `rollout` computes. Returns OK or OUT_OF_DOMAIN.
     """
-    trial = np.empty(6)
-    moved = np.empty(6)
-    scratch = np.empty((7, 6))
+    y = np.empty(6)
+    stage = np.empty(6)
+    body = np.empty(6)
+    rates = np.empty(6)
+    f = np.empty((4, 6))
+    jac = np.empty((6, 8))
+    sens = np.empty((6, 8))
+    stage_sens = np.empty((6, 8))
+    dk = np.empty((4, 6, 8))
     for k in range(us.shape[0]):
         delta, beta = us[k, 0], us[k, 1]
-        if rk4_interval(xs[k], delta, beta, lengths[k], steps[k], line, p, ends[k], scratch) != OK:
-            return OUT_OF_DOMAIN
-        for j in range(8):
+        h = lengths[k] / steps[k]
+        for i in range(6):
+            y[i] = xs[k, i]
+            for j in range(8):
+                sens[i, j] = 1.0 if i == j else 0.0
+        for _ in range(steps[k]):
+            for s in range(4):
+                fraction = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
+                for i in range(6):
+                    stage[i] = y[i] + fraction * f[s - 1, i] if s > 0 else y[i]
+                    for j in range(8):
+                        stage_sens[i, j] = sens[i, j] + fraction * dk[s - 1, i, j] if s > 0 else sens[i, j]
+                if frenet_jacobian(stage, delta, beta, line, p, body, rates, f[s], jac) != OK:
+                    return OUT_OF_DOMAIN
+                for i in range(6):
+                    for j in range(8):
+                        acc = jac[i, j] if j >= 6 else 0.0
+                        for m in range(6):
+                            acc += jac[i, m] * stage_sens[m, j]
+                        dk[s, i, j] = acc
             for i in range(6):
-                trial[i] = xs[k, i]
-            d, e = delta, beta
-            if j < 6:
-                h = _FD_RELATIVE * max(1.0, abs(trial[j]))
-                trial[j] += h
-            elif j == 6:
-                h = _FD_RELATIVE * max(1.0, abs(delta))
-                d += h
-            else:
-                h = _FD_RELATIVE * max(1.0, abs(beta))
-                e += h
-            if rk4_interval(trial, d, e, lengths[k], steps[k], line, p, moved, scratch) != OK:
+                y[i] += (h / 6.0) * (f[0, i] + 2.0 * f[1, i] + 2.0 * f[2, i] + f[3, i])
+                for j in range(8):
+                    sens[i, j] += (h / 6.0) * (dk[0, i, j] + 2.0 * dk[1, i, j] + 2.0 * dk[2, i, j] + dk[3, i, j])
+        for i in range(6):
+            if not math.isfinite(y[i]):
                 return OUT_OF_DOMAIN
-            for i in range(6):
-                if j < 6:
-                    a[k, i, j] = (moved[i] - ends[k, i]) / h
-                else:
-                    b[k, i, j - 6] = (moved[i] - ends[k, i]) / h
+            ends[k, i] = y[i]
+            for j in range(6):
+                a[k, i, j] = sens[i, j]
+            b[k, i, 0] = sens[i, 6]
+            b[k, i, 1] = sens[i, 7]
     return OK
 
 

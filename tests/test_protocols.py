@@ -131,8 +131,8 @@ def test_the_mpc_passes_the_protocol(case):
     assert evaluation["status"] == COMPLETED and evaluation["success"], failed
 
 
-@pytest.mark.xfail(strict=True, reason="the NMPC enters the bend at 28.7 m/s (28.0 allowed at mu g) and brakes hard "
-                                       "only once its footprint leaves the lane: it ends 49.6 m beyond it")
+@pytest.mark.xfail(strict=True, reason="the NMPC enters the bend at 28.7 m/s (28.0 allowed at mu g), its rear tires "
+                                       "slide, its footprint leaves the lane at 3.7 s and ends 36.7 m beyond it")
 def test_the_mpc_degrades_gracefully_beyond_the_friction_limit():
     evaluation = evaluate(run_closed_loop(resolve_scenario("curve_r80_30")))
     assert evaluation["success"], evaluation["verdict"]["checks"]

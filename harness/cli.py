@@ -276,6 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     from harness.sweep.command import add_commands as add_sweep_commands
 
     add_sweep_commands(commands)  # sweep, sweep-plot
+
+    from harness.compare import add_parser as add_compare
+
+    add_compare(commands)
     return parser
 
 

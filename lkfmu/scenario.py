@@ -17,11 +17,13 @@ from typing import Any
 import numpy as np
 
 from lkfmu.control import CONTROLLER_KINDS
+from lkfmu.control.mpc.config import MPC_FIELDS, MpcConfig
 from lkfmu.control.paper import SOLVERS, ControllerConfig
 from lkfmu.cost import cost_params
 from lkfmu.errors import LkfmuError, RoadError, ScenarioError
 from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
 from lkfmu.files import read_text_file
+from lkfmu.protocols import CRITERIA, check_gates
 from lkfmu.road import (MAX_ROAD_LENGTH, OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line,
                         parabolic_line, read_track_csv, straight_line, waypoint_line)
 
@@ -150,10 +152,12 @@ SCHEMA = {
     },
     "controller": {
         "kind": Field(str, default="paper", choices=tuple(CONTROLLER_KINDS),
-                      doc="which controller: paper (Algorithm 1)"),
-        "n_divisions": Field(int, 1, 1_000_000, doc="N_d: dt_max = t_end / N_d (Algorithm 1) [-]"),
+                      doc="which controller: paper (Algorithm 1) or mpc (nonlinear MPC, settings in [mpc])"),
+        "n_divisions": Field(int, 1, 1_000_000, default=50,
+                             doc="N_d: dt_max = t_end / N_d (Algorithm 1; default Table 4's) [-]"),
         "vmax": _number(0.01, 100, doc="target speed vmax [m/s]"),
-        "weights": _pair(0, 1e6, None, "penalty weight [-] (eq. 25)", ("p1", "p2", "p3", "p4")),
+        "weights": _pair(0, 1e6, [0.75, 0.45, 0.1, 0.1], "penalty weight [-] (eq. 25; default Table 4's)",
+                         ("p1", "p2", "p3", "p4")),
         "slip_limit_deg": _number(0.1, 30, default=4.0, doc="xi_t of the slip barrier [deg]"),
         "kappa": _number(1e-3, 1e5, default=100.0, doc="slip barrier sharpness kappa [1/rad]"),
         "lambda": _number(0, 10, default=2.0, doc="slip barrier level lambda [-] (eq. 24)"),
@@ -166,6 +170,8 @@ SCHEMA = {
         "solver": Field(str, default="lm", choices=SOLVERS, doc="lm (default) or lbfgsb (reference)"),
         "max_iterations": Field(int, 1, 10_000, default=30, doc="solver iterations per sample [-]"),
     },
+    "mpc": {name: Field(kind, low, high, default, doc=doc)
+            for name, (kind, low, high, default, doc) in MPC_FIELDS.items()},
     "simulation": {
         "t_end": _number(0.01, 3600, doc="simulated time t_end [s]"),
         "step": _number(1e-5, 0.1, default=0.001, doc="largest plant integration step [s]"),
@@ -174,6 +180,24 @@ SCHEMA = {
         "slip_limit": _number(0, math.pi / 2, default=2 / math.pi,
                               doc="slip range counted a Success [rad] (eq. 10, Table 2)"),
         "paper_success": Field(bool, default=False, doc="the paper reports this scenario a Success"),
+        "criterion": Field(str, default="lane", choices=CRITERIA,
+                           doc="the pass criterion: lane (footprint within the lane + lane_tolerance), "
+                               "iso3888 (footprint inside every gate), ncap_lss (footprint at most "
+                               "0.3 m beyond the lane marking); always: run completed, no box touched, "
+                               "commands within bounds"),
+        "lane_tolerance": _number(0, 10, default=0.0,
+                                  doc="criterion lane: footprint allowed beyond the lane edge [m]"),
+        "gates": Field(list, default=OPTIONAL,
+                       doc="criterion iso3888: gates [x_start, x_end, y, width] in ground coordinates "
+                           "[m]; default: ISO 3888-1's for the vehicle width w_t, from gate_start"),
+        "gate_start": _number(-1e5, 1e5, default=0.0, doc="criterion iso3888: X of gate 1's entry [m]"),
+        "max_deviation": _number(0, 100, default=OPTIONAL, doc="largest deviation from the ideal line [m]"),
+        "settling_time": _number(0, 3600, default=OPTIONAL,
+                                 doc="from this time on the deviation stays within settled_deviation [s]"),
+        "settled_deviation": _number(0, 100, default=0.05, doc="deviation bound after settling_time [m]"),
+        "max_lateral_acceleration": _number(0, 100, default=OPTIONAL, doc="comfort bound [m/s^2]"),
+        "max_lateral_jerk": _number(0, 1e4, default=OPTIONAL, doc="comfort bound (over 0.1 s) [m/s^3]"),
+        "max_steering_rate": _number(0, 1e4, default=OPTIONAL, doc="commanded steering rate bound [rad/s]"),
     },
     "risk": {
         "tlc_warning": _number(0, 100, default=1.0, doc="lane-departure warning below this TLC [s]"),
@@ -201,6 +225,7 @@ class Scenario:
     tlc_warning: float
     ttc_warning: float
     data: dict  # the validated file contents with defaults filled, for records and FMU parameters
+    mpc: MpcConfig  # the MPC's settings ([mpc] and the shared [controller] fields)
 
 
 def check_value(where: str, path: str, spec: Field, value):
@@ -359,6 +384,8 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
             raise ScenarioError(f"{where}: controller.{path}: lower bound must be below upper, got {[lo, hi]}")
     _check_work(where, ctl, data["simulation"])
 
+    if "gates" in data["evaluation"]:
+        check_gates(where, data["evaluation"]["gates"])
     vehicle_table = data["vehicle"]
     params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
     params.update({k: v for k, v in vehicle_table.items() if k != "parameters"})
@@ -375,6 +402,9 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
             delta_bounds=tuple(ctl["delta_bounds"]), beta_bounds=tuple(ctl["beta_bounds"]),
             dt_min_fraction=ctl["dt_min_fraction"], predict_step=ctl["predict_step"],
             solver=ctl["solver"], max_iterations=ctl["max_iterations"])
+        mpc = MpcConfig(vehicle=vehicle, vmax=ctl["vmax"], slip_limit=cost.slip_limit,
+                        delta_bounds=controller.delta_bounds, beta_bounds=controller.beta_bounds,
+                        **data["mpc"])
     except ScenarioError:
         raise
     except (LkfmuError, ValueError) as error:
@@ -385,7 +415,8 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
         road=road, initial_state=np.array([init[k] for k in INITIAL_FIELDS]),
         kind=ctl["kind"], controller=controller, t_end=sim["t_end"], step=sim["step"],
         slip_limit=data["evaluation"]["slip_limit"], paper_success=data["evaluation"]["paper_success"],
-        tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data)
+        tlc_warning=data["risk"]["tlc_warning"], ttc_warning=data["risk"]["ttc_warning"], data=data,
+        mpc=mpc)
 
 
 def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:

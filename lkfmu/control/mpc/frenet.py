@@ -1,0 +1,327 @@
+"""The vehicle model in road-aligned (Frenet) coordinates, and what the MPC measures on it.
+
+State ``[u, ey, epsi, vx, vy, r]``: the parameter u of the closest point of the road's centre
+line (X for the paper's roads, chord length on tracks), the lateral offset ey from the centre
+line (left +) and the yaw angle epsi relative to its tangent; vx, vy, r as in `lkfmu.vehicle`.
+With c(u) the centre line, g = |c'(u)| and kappa its curvature:
+
+    u'    = (vx cos epsi - vy sin epsi) / (g (1 - kappa ey))
+    ey'   = vx sin epsi + vy cos epsi
+    epsi' = r - kappa g u'
+
+and vx', vy', r' are eqs. 1-3 of `lkfmu.vehicle._derivatives_into` (one model, not a copy), so
+the curvature of the road ahead enters the prediction. The frame is the centre line's, which is
+smooth on every road (the ideal line is only C0 where a "rough" detour kinks); the deviation and
+heading error to the ideal line, detours included, are outputs measured by projecting the
+predicted pose on that line (`ideal_errors`).
+"""
+
+import math
+
+import numpy as np
+
+from lkfmu._jit import kernel
+from lkfmu.road import line_point, project_point
+from lkfmu.tire import lateral_force, slip_limit_angle
+from lkfmu.vehicle import OK, OUT_OF_DOMAIN, _derivatives_into
+
+U, EY, EPSI, VX, VY, R = range(6)
+N_STATES, N_INPUTS = 6, 2
+_FD_RELATIVE = 1.5e-8  # forward-difference step, relative to max(1, |value|)
+
+
+@kernel
+def wrap_angle(angle):
+    """The angle in [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@kernel
+def centre_frame(line, u):
+    """Point, tangent heading, speed of the parameter g = |c'(u)| and curvature at u."""
+    x, y, dx, dy, ddx, ddy = line_point(line, u)
+    g = math.sqrt(dx * dx + dy * dy)
+    return x, y, math.atan2(dy, dx), g, (dx * ddy - dy * ddx) / (g * g * g)
+
+
+@kernel
+def frenet_derivatives(x, delta, beta, line, p, body, rates, out):
+    """Write d(x)/dt into `out`; returns OK or OUT_OF_DOMAIN. `body`, `rates`: scratch of 6."""
+    for i in range(6):
+        if not math.isfinite(x[i]):
+            return OUT_OF_DOMAIN
+    if not (x[VX] > 0.0 and abs(beta) < 1.0 and math.isfinite(delta)):
+        return OUT_OF_DOMAIN
+    body[0] = 0.0
+    body[1] = 0.0
+    body[2] = 0.0
+    body[3] = x[VX]
+    body[4] = x[VY]
+    body[5] = x[R]
+    _derivatives_into(body, delta, beta, p, rates)
+    _, _, _, g, kappa = centre_frame(line, x[U])
+    shrink = 1.0 - kappa * x[EY]
+    if shrink <= 0.0:  # beyond the centre of curvature: the frame is not defined
+        return OUT_OF_DOMAIN
+    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
+    along = (x[VX] * ce - x[VY] * se) / shrink  # speed along the centre line [m/s]
+    out[U] = along / g
+    out[EY] = x[VX] * se + x[VY] * ce
+    out[EPSI] = x[R] - kappa * along
+    out[VX] = rates[3]
+    out[VY] = rates[4]
+    out[R] = rates[5]
+    return OK
+
+
+@kernel
+def rk4_interval(x, delta, beta, duration, n_steps, line, p, out, scratch):
+    """Integrate with delta and beta held for `duration` in n_steps classical RK4 steps.
+
+    `scratch` (7, 6) holds the stages. Returns OK or OUT_OF_DOMAIN.
+    """
+    h = duration / n_steps
+    k = scratch[:4]
+    stage, body, rates = scratch[4], scratch[5], scratch[6]
+    for i in range(6):
+        out[i] = x[i]
+    for _ in range(n_steps):
+        if frenet_derivatives(out, delta, beta, line, p, body, rates, k[0]) != OK:
+            return OUT_OF_DOMAIN
+        for s in range(1, 4):
+            fraction = h if s == 3 else 0.5 * h
+            for i in range(6):
+                stage[i] = out[i] + fraction * k[s - 1, i]
+            if frenet_derivatives(stage, delta, beta, line, p, body, rates, k[s]) != OK:
+                return OUT_OF_DOMAIN
+        for i in range(6):
+            out[i] += (h / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+    for i in range(6):
+        if not math.isfinite(out[i]):
+            return OUT_OF_DOMAIN
+    return OK
+
+
+@kernel
+def rollout(x, delta, beta, duration, n_steps, line, p):
+    """(status, end state) of one interval; `rk4_interval` with its own buffers."""
+    out = np.empty(6)
+    return rk4_interval(x, delta, beta, duration, n_steps, line, p, out, np.empty((7, 6))), out
+
+
+@kernel
+def _tire_derivatives(alpha, eta, mu, fz, c_alpha):
+    """d/d alpha and d/d eta of the modified Fiala lateral force (eq. 7, `lkfmu.tire`)."""
+    saturation = eta * mu * fz
+    if abs(alpha) >= slip_limit_angle(eta, mu, fz, c_alpha):
+        return 0.0, -mu * fz * math.copysign(1.0, alpha)  # (7b): -eta mu F_z sign(alpha)
+    t = math.tan(alpha)
+    d_t = -c_alpha + 2.0 * c_alpha ** 2 / (3.0 * saturation) * abs(t) - c_alpha ** 3 / (9.0 * saturation ** 2) * t * t
+    d_saturation = (-c_alpha ** 2 / (3.0 * saturation ** 2) * abs(t) * t
+                    + 2.0 * c_alpha ** 3 / (27.0 * saturation ** 3) * t ** 3)
+    return d_t * (1.0 + t * t), d_saturation * mu * fz
+
+
+@kernel
+def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
+    """f = d(x)/dt (as `frenet_derivatives`) and its Jacobian jac (6, 8) in (x, delta, beta).
+
+    Analytic (eqs. 1-3, 6-9 differentiated), except d/du of the centre line's g and kappa, by a
+    forward difference. Returns OK or OUT_OF_DOMAIN."""
+    if frenet_derivatives(x, delta, beta, line, p, body, rates, f) != OK:
+        return OUT_OF_DOMAIN
+    vx, vy, r = x[VX], x[VY], x[R]
+    eta = math.sqrt(1.0 - beta * beta)
+    alpha_f = (vy + p.lf * r) / vx - delta
+    alpha_r = (vy - p.lr * r) / vx
+    fx_f, fx_r = beta * p.mu * p.fz_front, beta * p.mu * p.fz_rear
+    fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
+    fyf_a, fyf_e = _tire_derivatives(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
+    fyr_a, fyr_e = _tire_derivatives(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha)
+    cd, sd = math.cos(delta), math.sin(delta)
+    d_eta = -beta / eta
+    for i in range(6):
+        for j in range(8):
+            jac[i, j] = 0.0
+    # w = vx, vy, r, delta, beta: columns 3, 4, 5, 6, 7
+    for w in range(5):
+        col = 3 + w
+        daf = (-(vy + p.lf * r) / (vx * vx), 1.0 / vx, p.lf / vx, -1.0, 0.0)[w]
+        dar = (-(vy - p.lr * r) / (vx * vx), 1.0 / vx, -p.lr / vx, 0.0, 0.0)[w]
+        de = d_eta if w == 4 else 0.0
+        dfxf = p.mu * p.fz_front if w == 4 else 0.0
+        dfxr = p.mu * p.fz_rear if w == 4 else 0.0
+        dfyf = fyf_a * daf + fyf_e * de
+        dfyr = fyr_a * dar + fyr_e * de
+        dfx1 = dfxf * cd - dfyf * sd
+        dfy1 = dfxf * sd + dfyf * cd
+        if w == 3:
+            dfx1 += -fx_f * sd - fy_f * cd
+            dfy1 += fx_f * cd - fy_f * sd
+        jac[VX, col] = 2.0 * (dfx1 + dfxr) / p.m + (r if w == 1 else 0.0) + (vy if w == 2 else 0.0)
+        jac[VY, col] = 2.0 * (dfy1 + dfyr) / p.m - (r if w == 0 else 0.0) - (vx if w == 2 else 0.0)
+        jac[R, col] = 2.0 * (p.lf * dfy1 - p.lr * dfyr) / p.jz
+    _, _, _, g, kappa = centre_frame(line, x[U])
+    shrink = 1.0 - kappa * x[EY]
+    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
+    along = (vx * ce - vy * se) / shrink
+    d_along = ((vx * ce - vy * se) * kappa / (shrink * shrink), (-vx * se - vy * ce) / shrink,
+               ce / shrink, -se / shrink)  # in ey, epsi, vx, vy
+    for i, col in enumerate((EY, EPSI, VX, VY)):
+        jac[U, col] = d_along[i] / g
+        jac[EPSI, col] = -kappa * d_along[i]
+    jac[EY, EPSI] = vx * ce - vy * se
+    jac[EY, VX] = se
+    jac[EY, VY] = ce
+    jac[EPSI, R] = 1.0
+    h = _FD_RELATIVE * max(1.0, abs(x[U]))
+    _, _, _, g_h, kappa_h = centre_frame(line, x[U] + h)
+    along_h = (vx * ce - vy * se) / (1.0 - kappa_h * x[EY])
+    jac[U, U] = (along_h / g_h - along / g) / h
+    jac[EPSI, U] = -(kappa_h * along_h - kappa * along) / h
+    return OK
+
+
+@kernel
+def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
+    """The shooting intervals' end states F(x_k, u_k) and Jacobians A_k = dF/dx, B_k = dF/du.
+
+    xs (N+1, 6) and us (N, 2) are the linearisation point. The sensitivities of the RK4 map
+    itself (each stage's slope differentiated with `frenet_jacobian`), so A and B are the exact
+    derivatives of what `rollout` computes. Returns OK or OUT_OF_DOMAIN.
+    """
+    y = np.empty(6)
+    stage = np.empty(6)
+    body = np.empty(6)
+    rates = np.empty(6)
+    f = np.empty((4, 6))
+    jac = np.empty((6, 8))
+    sens = np.empty((6, 8))
+    stage_sens = np.empty((6, 8))
+    dk = np.empty((4, 6, 8))
+    for k in range(us.shape[0]):
+        delta, beta = us[k, 0], us[k, 1]
+        h = lengths[k] / steps[k]
+        for i in range(6):
+            y[i] = xs[k, i]
+            for j in range(8):
+                sens[i, j] = 1.0 if i == j else 0.0
+        for _ in range(steps[k]):
+            for s in range(4):
+                fraction = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
+                for i in range(6):
+                    stage[i] = y[i] + fraction * f[s - 1, i] if s > 0 else y[i]
+                    for j in range(8):
+                        stage_sens[i, j] = sens[i, j] + fraction * dk[s - 1, i, j] if s > 0 else sens[i, j]
+                if frenet_jacobian(stage, delta, beta, line, p, body, rates, f[s], jac) != OK:
+                    return OUT_OF_DOMAIN
+                for i in range(6):
+                    for j in range(8):
+                        acc = jac[i, j] if j >= 6 else 0.0
+                        for m in range(6):
+                            acc += jac[i, m] * stage_sens[m, j]
+                        dk[s, i, j] = acc
+            for i in range(6):
+                y[i] += (h / 6.0) * (f[0, i] + 2.0 * f[1, i] + 2.0 * f[2, i] + f[3, i])
+                for j in range(8):
+                    sens[i, j] += (h / 6.0) * (dk[0, i, j] + 2.0 * dk[1, i, j] + 2.0 * dk[2, i, j] + dk[3, i, j])
+        for i in range(6):
+            if not math.isfinite(y[i]):
+                return OUT_OF_DOMAIN
+            ends[k, i] = y[i]
+            for j in range(6):
+                a[k, i, j] = sens[i, j]
+            b[k, i, 0] = sens[i, 6]
+            b[k, i, 1] = sens[i, 7]
+    return OK
+
+
+RK4_STABLE = 2.5  # h lambda kept below RK4's stability limit on the real axis (2.785)
+
+
+def rk4_steps(lengths, speeds, predict_step: float, p) -> np.ndarray:
+    """RK4 steps per interval: none longer than predict_step, nor than RK4's stability limit
+    for the lateral and yaw modes at the interval's speed (speeds: one per interval, or one for
+    all), whose rates 4 C_alpha / (m vx) + 2 C_alpha (lf^2 + lr^2) / (J_z vx) grow as it falls."""
+    stiffness = 4.0 * p.c_alpha / p.m + 2.0 * p.c_alpha * (p.lf ** 2 + p.lr ** 2) / p.jz
+    speeds = np.broadcast_to(np.maximum(np.asarray(speeds, dtype=float), 0.1), np.shape(lengths))
+    largest = np.minimum(predict_step, RK4_STABLE * speeds / stiffness)
+    return np.maximum(1, np.ceil(np.asarray(lengths) / largest - 1e-9)).astype(np.int64)
+
+
+@kernel
+def frenet_to_global(x, line):
+    """The global state [X, Y, psi, vx, vy, r] of a Frenet state."""
+    px, py, theta, _, _ = centre_frame(line, x[U])
+    out = np.empty(6)
+    out[0] = px - math.sin(theta) * x[EY]
+    out[1] = py + math.cos(theta) * x[EY]
+    out[2] = theta + x[EPSI]
+    out[3] = x[VX]
+    out[4] = x[VY]
+    out[5] = x[R]
+    return out
+
+
+@kernel
+def global_to_frenet(state, line, u_guess):
+    """The Frenet state of a global state, projecting its position on the centre line."""
+    u, offset, tx, ty = project_point(line, state[0], state[1], u_guess)
+    out = np.empty(6)
+    out[U] = u
+    out[EY] = offset
+    out[EPSI] = wrap_angle(state[2] - math.atan2(ty, tx))
+    out[VX] = state[3]
+    out[VY] = state[4]
+    out[R] = state[5]
+    return out
+
+
+@kernel
+def ideal_errors(x, centre, ideal, u_guess):
+    """Deviation (left +) and yaw error to the ideal line at a Frenet state, and its parameter."""
+    px, py, theta, _, _ = centre_frame(centre, x[U])
+    gx = px - math.sin(theta) * x[EY]
+    gy = py + math.cos(theta) * x[EY]
+    u, offset, tx, ty = project_point(ideal, gx, gy, u_guess)
+    return offset, wrap_angle(theta + x[EPSI] - math.atan2(ty, tx)), u
+
+
+@kernel
+def ideal_errors_jacobian(x, centre, ideal, u_guess):
+    """The deviation and yaw error to the ideal line and their gradients in (u, ey, epsi).
+
+    Returns (deviation, heading error, ideal parameter, jacobian (2, 3)). Analytic, with the
+    foot point moving along the ideal line: P = c(u) + ey n(u) gives dP/du = g (1 - kappa ey) t,
+    dP/dey = n; the deviation changes by n_i . dP, the foot point by t_i . dP / (1 - kappa_i e)
+    (kappa_i, t_i, n_i: the ideal line's curvature, tangent and normal at the foot), so a kink of
+    a "rough" detour (kappa_i = 0 on both sides) gives no spurious derivative.
+    """
+    e0, h0, ui = ideal_errors(x, centre, ideal, u_guess)
+    _, _, theta, g, kappa = centre_frame(centre, x[U])
+    _, _, theta_i, _, kappa_i = centre_frame(ideal, ui)
+    tx, ty = math.cos(theta), math.sin(theta)
+    tix, tiy = math.cos(theta_i), math.sin(theta_i)
+    along = g * (1.0 - kappa * x[EY])  # |dP/du|, along the centre line's tangent
+    t_dot_ti = tx * tix + ty * tiy
+    n_dot_ti = -ty * tix + tx * tiy  # the centre line's normal . the ideal line's tangent
+    shrink = 1.0 - kappa_i * e0
+    jac = np.zeros((2, 3))
+    jac[0, 0] = along * (-tiy * tx + tix * ty)  # n_i . t
+    jac[0, 1] = -tiy * (-ty) + tix * tx  # n_i . n
+    jac[1, 0] = kappa * g - kappa_i * along * t_dot_ti / shrink
+    jac[1, 1] = -kappa_i * n_dot_ti / shrink
+    jac[1, 2] = 1.0
+    return e0, h0, ui, jac
+
+
+@kernel
+def ideal_errors_along(xs, centre, ideal, ideal_u, errors, error_jac):
+    """`ideal_errors_jacobian` at nodes 1..N of a plan, warm-started from (and updating)
+    ideal_u; fills errors (N+1, 2) and error_jac (N+1, 2, 3)."""
+    for k in range(1, xs.shape[0]):
+        e, h, u, jac = ideal_errors_jacobian(xs[k], centre, ideal, ideal_u[k])
+        errors[k, 0] = e
+        errors[k, 1] = h
+        error_jac[k] = jac
+        ideal_u[k] = u

@@ -43,7 +43,9 @@ def spec_text(t_end: float, vx=VX, name="tiny") -> str:
 def figures_of(evaluation: dict) -> dict:
     """The row figures read from an evaluation.json, by the evaluation's own names."""
     m, table = evaluation["metrics"], evaluation["paper_table"]
+    failed = [check["check"] for check in evaluation["verdict"]["checks"] if not check["success"]]
     return {"status": evaluation["status"], "success": evaluation["success"],
+            "failed_checks": ",".join(failed) or None, "paper_table_success": evaluation["paper_table_success"],
             "vehicle_motion": table[0]["success"],
             "rms_deviation": m["rms_lateral_deviation"], "max_deviation": m["max_lateral_deviation"],
             "final_deviation": m["final_lateral_deviation"], "max_lane_exceedance": m["max_lane_exceedance"],

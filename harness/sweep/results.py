@@ -27,7 +27,9 @@ METADATA_KEY = b"lkfmu.sweep"
 # the figures of a row (after case_id and the varied fields), with their types
 FIGURES = {
     "status": pa.string(),  # the run's status (completed, model_domain_error), or "error" when the case raised
-    "success": pa.bool_(),  # the evaluation's verdict (evaluation.json "success")
+    "success": pa.bool_(),  # the engineering verdict (evaluation.json "success")
+    "failed_checks": pa.string(),  # the verdict's checks that failed, comma-separated (null if none)
+    "paper_table_success": pa.bool_(),  # the paper's table, all five rows (Tables 5-6)
     "vehicle_motion": pa.bool_(),  # the paper table's Vehicle Motion row
     "rms_deviation": pa.float64(),  # m, RMS over time of the deviation from the ideal line
     "max_deviation": pa.float64(),  # m
@@ -57,8 +59,11 @@ def row_from_evaluation(evaluation: dict) -> dict:
         return None if value is None else max(abs(v) for v in value)
 
     timing = metrics.get("controller_time_ms") or {}
+    checks = (evaluation.get("verdict") or {}).get("checks", [])
     return {
         "status": evaluation["status"], "success": evaluation["success"],
+        "failed_checks": ",".join(check["check"] for check in checks if not check["success"]) or None,
+        "paper_table_success": evaluation["paper_table_success"],
         "vehicle_motion": table["Vehicle Motion"]["success"],
         "rms_deviation": metrics.get("rms_lateral_deviation"),
         "max_deviation": metrics.get("max_lateral_deviation"),

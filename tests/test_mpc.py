@@ -231,3 +231,20 @@ def test_mpc_settings_are_checked_naming_the_field():
     with pytest.raises(ScenarioError, match="mpc.horizn: unknown key"):
         _straight(10.0, mpc={"horizn": 1.0})
 
+
+
+def test_without_numba_the_mpc_gives_the_same_commands(table4):
+    """The FMUs may run where numba is missing: the kernels as plain Python decide the same."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = ("import json, sys; from lkfmu.scenario import load_scenario; from lkfmu.control import make_controller\n"
+              "s = load_scenario(sys.argv[1]); c = make_controller(s)\n"
+              "print(json.dumps([[d.delta, d.beta] for d in (c.step(s.initial_state) for _ in range(2))]))")
+    done = subprocess.run([sys.executable, "-c", script, str(DATA / "mpc_table4.toml")], capture_output=True,
+                          text=True, check=True, env={**os.environ, "NUMBA_DISABLE_JIT": "1"})
+    controller = make_controller(table4)
+    compiled = [[d.delta, d.beta] for d in (controller.step(table4.initial_state) for _ in range(2))]
+    assert np.allclose(json.loads(done.stdout), compiled, rtol=0, atol=1e-9)

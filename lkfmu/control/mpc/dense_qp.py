@@ -90,9 +90,13 @@ def inequality_rows(c, upper_rows, lower, upper, infinite):
     m, n = c.shape
     count = 0
     for i in range(m):
-        count += upper_rows[i] < infinite
+        if upper_rows[i] < infinite:
+            count += 1
     for j in range(n):
-        count += (lower[j] > -infinite) + (upper[j] < infinite)
+        if lower[j] > -infinite:
+            count += 1
+        if upper[j] < infinite:
+            count += 1
     nm = np.zeros((count, n))
     b = np.empty(count)
     row = 0

@@ -52,7 +52,7 @@ def test_the_prediction_is_the_plants_integration_mapped_to_the_road(table4, rng
     state = table4.initial_state.copy()
     commands = np.column_stack([rng.uniform(-0.06, 0.06, 20), rng.uniform(-0.3, 0.3, 20)])
     for step, tolerance in ((1e-3, 1e-10), (table4.mpc.predict_step, 2e-3)):
-        steps = rk4_steps(controller.lengths, state[3], step, table4.vehicle)
+        steps = rk4_steps(controller.lengths, np.full(20, state[3]), step, table4.vehicle)
         x = global_to_frenet(state, centre, 0.0)
         plant = state.copy()
         for k, (delta, beta) in enumerate(commands):
@@ -165,9 +165,8 @@ def test_non_finite_qp_data_fall_back_and_a_nan_state_is_refused(table4, monkeyp
     import lkfmu.control.mpc.controller as module
 
     def poisoned(*args):
-        result = real(*args)
-        args[-8][0, 0] = np.nan  # the Hessian
-        return result
+        args[5][1, 0] = np.nan  # the deviation at node 1, so the gradient
+        return real(*args)
     real = module.build_qp
     monkeypatch.setattr(module, "build_qp", poisoned)
     assert controller.step(state).status == "fallback"

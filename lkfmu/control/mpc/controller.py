@@ -15,7 +15,8 @@ import numpy as np
 from lkfmu.control.base import COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
 from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
-                                      global_to_frenet, ideal_errors_along, linearise_intervals, rk4_steps, rollout)
+                                      global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
+                                      rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
 from lkfmu.road import Road
@@ -161,7 +162,7 @@ class MpcController:
 
     def _steps_at(self, k: int, speed: float) -> int:
         """RK4 steps of interval k at a speed."""
-        return int(rk4_steps(self.lengths[k], speed, self.config.predict_step, self.config.vehicle))
+        return rk4_step_count(self.lengths[k], speed, self.config.predict_step, self.config.vehicle)
 
     def _rolled_out(self, x0, us):
         """The plan of inputs `us` with the states of the model rolled out from x0."""
@@ -197,13 +198,12 @@ class MpcController:
         self._geometry[5] = max(self._lane_bound, left)
         self._geometry[6] = max(self._lane_bound, -right)
         t1 = time.perf_counter()
-        gm, cm = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
+        gm, cm, finite = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
                           self.lengths, self._taus, self._u_prev, self._weights, self._limits,
                           self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
                           arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
                           arr["r0"], arr["rj"])
         t2 = time.perf_counter()
-        finite = all(np.all(np.isfinite(arr[k])) for k in ("h", "g", "c", "rhs"))
         z, solved, qp_iterations, _ = (self._qp.solve(arr["h"], arr["g"], arr["c"], arr["rhs"],
                                                       arr["lower"], arr["upper"])
                                        if finite else (None, False, 0, math.nan))

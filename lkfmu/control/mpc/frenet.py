@@ -239,14 +239,23 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
 RK4_STABLE = 2.5  # h lambda kept below RK4's stability limit on the real axis (2.785)
 
 
-def rk4_steps(lengths, speeds, predict_step: float, p) -> np.ndarray:
-    """RK4 steps per interval: none longer than predict_step, nor than RK4's stability limit
-    for the lateral and yaw modes at the interval's speed (speeds: one per interval, or one for
-    all), whose rates 4 C_alpha / (m vx) + 2 C_alpha (lf^2 + lr^2) / (J_z vx) grow as it falls."""
+@kernel
+def rk4_step_count(length, speed, predict_step, p):
+    """RK4 steps for an interval: none longer than predict_step, nor than RK4's stability limit
+    for the lateral and yaw modes at the speed, whose rates 4 C_alpha / (m vx) + 2 C_alpha
+    (lf^2 + lr^2) / (J_z vx) grow as it falls."""
     stiffness = 4.0 * p.c_alpha / p.m + 2.0 * p.c_alpha * (p.lf ** 2 + p.lr ** 2) / p.jz
-    speeds = np.broadcast_to(np.maximum(np.asarray(speeds, dtype=float), 0.1), np.shape(lengths))
-    largest = np.minimum(predict_step, RK4_STABLE * speeds / stiffness)
-    return np.maximum(1, np.ceil(np.asarray(lengths) / largest - 1e-9)).astype(np.int64)
+    largest = min(predict_step, RK4_STABLE * max(speed, 0.1) / stiffness)
+    return max(1, int(math.ceil(length / largest - 1e-9)))
+
+
+@kernel
+def rk4_steps(lengths, speeds, predict_step, p):
+    """`rk4_step_count` of each interval at its speed."""
+    out = np.empty(lengths.shape[0], dtype=np.int64)
+    for k in range(lengths.shape[0]):
+        out[k] = rk4_step_count(lengths[k], speeds[k], predict_step, p)
+    return out
 
 
 @kernel

@@ -184,7 +184,16 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             c_out[row, 2 * (k - 1) + j] = -sign
             b_out[row] = limit - sign * change
             row += 1
-    return gm, cm
+    finite = True  # every entry of the QP's data (a NaN or inf anywhere: the solve is not tried)
+    for value in h_out.ravel():
+        finite = finite and math.isfinite(value)
+    for value in c_out.ravel():
+        finite = finite and math.isfinite(value)
+    for i in range(g_out.shape[0]):
+        finite = finite and math.isfinite(g_out[i])
+    for i in range(b_out.shape[0]):
+        finite = finite and math.isfinite(b_out[i])
+    return gm, cm, finite
 
 
 class QpSolver:

@@ -11,14 +11,19 @@ Rows are flushed after every controller sample, so a run cut short leaves readab
 
 import csv
 import math
+import re
 from datetime import datetime
 from pathlib import Path
 
+from lkfmu.errors import LkfmuError
+from lkfmu.scenario import NAME_PATTERN
 from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
 
 
 def new_run_directory(root: Path, name: str) -> Path:
-    """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`."""
+    """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`; NAME must be a plain name (no path)."""
+    if not re.fullmatch(NAME_PATTERN[0], name):
+        raise LkfmuError(f"run name {name[:64]!r}: expected {NAME_PATTERN[1]}")
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     for k in range(1000):
         path = root / (f"{name}-{stamp}" + (f"-{k}" if k else ""))
@@ -79,8 +84,11 @@ class RunFiles:
 
 
 def write_geometry(path: Path, scenario) -> None:
-    """The road as point lists (centre, ideal line, lane margins, obstacle boxes), for plots."""
+    """The road as point lists (centre, ideal line, lane margins, obstacle boxes, the gates the
+    evaluation judges), for plots."""
     import json
+
+    from lkfmu.evaluation import scenario_gates
 
     road = scenario.road
     left, right = road.lane_edges(0.25)
@@ -89,6 +97,7 @@ def write_geometry(path: Path, scenario) -> None:
         "ideal_line": road.ideal_line.sample(0.25)[1].tolist(),
         "lane_margins": [left.tolist(), right.tolist()],
         "obstacles": [{"name": o.name, "corners": o.box.corners().tolist()} for o in road.obstacles],
+        "gates": [list(gate) for gate in scenario_gates(scenario)],  # [x_start, x_end, y, width]
         "delta_bounds": list(scenario.controller.delta_bounds),
         "beta_bounds": list(scenario.controller.beta_bounds),
         "slip_penalty_limit": scenario.controller.cost.slip_limit,

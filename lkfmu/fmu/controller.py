@@ -9,13 +9,18 @@ communication point at or after the end of the current sample, from the inputs s
 command is then held until `next_sample_time`. A master that steps exactly to
 `next_sample_time` (as lkfmu's harness does; canHandleVariableCommunicationStepSize) realises
 the paper's sample lengths exactly; a fixed-step master realises them to its step.
+
+Inputs outside the model's domain (vx <= 0, a non-finite value) end the run with fmi2Discard,
+except before the first sample: a master may step the controller before it propagated the
+vehicle's state (fmpy.ssp gives every input 0 in its first step), so the first sample waits,
+with delta = beta = 0 and a warning, for the first communication point with a valid state.
 """
 
 import numpy as np
 
 from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
-from lkfmu.fmu.model import FmuModel, Variable, finite_or_large
+from lkfmu.fmu.model import WARNING, FmuModel, Variable, finite_or_large
 from lkfmu.risk import RiskMonitor
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS
 
@@ -57,8 +62,8 @@ class ControllerModel(FmuModel):
     parameter_tables = ("vehicle", "road", "controller", "mpc", "simulation", "risk")
     with_obstacles = True
 
-    def __init__(self, log):
-        super().__init__(log)
+    def __init__(self, log, resources=None):
+        super().__init__(log, resources)
         self.inputs = {name: 0.0 for name in STATE_NAMES}
         self.inputs["vx"] = 1.0
         self.outputs = {name: (0 if kind != "Real" else 0.0) for name, (kind, _) in OUTPUTS.items()}
@@ -66,6 +71,7 @@ class ControllerModel(FmuModel):
                             collision_warning=False)
         self.controller = None
         self.risk = None
+        self.waiting = False  # the first sample waits for inputs in the domain (warned once)
 
     def signals(self) -> list[Variable]:
         inputs = [Variable(name, "Real", "input", f"vehicle state {name} [{unit}]",
@@ -82,6 +88,11 @@ class ControllerModel(FmuModel):
         self.risk = RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning)
         self.outputs["next_sample_time"] = self.time
 
+    def load_kernels(self) -> None:
+        s = self.scenario
+        make_controller(s).step(s.initial_state)
+        RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning).assess(s.initial_state)
+
     def output(self, name: str):
         self.decide()
         return self.outputs[name]
@@ -96,7 +107,12 @@ class ControllerModel(FmuModel):
         try:
             decision = self.controller.step(state)
         except ModelDomainError as error:
-            self.fail(f"{self.model_name} at t = {self.time:.6f} s: input {error}")
+            if self.outputs["sample"] != NO_SAMPLE:
+                self.fail(f"{self.model_name} at t = {self.time:.6f} s: input {error}")
+            elif not self.waiting:
+                self.waiting = True
+                self.log(f"{self.model_name} at t = {self.time:.6f} s: no sample yet, input {error}; "
+                         "delta = beta = 0 until the inputs are a state in the model's domain", WARNING)
             return
         risk = self.risk.assess(state)
         self.outputs.update({

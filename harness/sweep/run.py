@@ -45,7 +45,7 @@ class SweepSummary:
     interrupted: bool
 
 
-def run_case(data: dict, base_dir: str, run_dir: str | None = None) -> dict:
+def run_case(data: dict, base_dir: str, run_dir: str | None = None, where: str = "sweep case") -> dict:
     """One case on a worker: validate, simulate and evaluate its scenario; its row's figures."""
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, write_evaluation
@@ -53,17 +53,20 @@ def run_case(data: dict, base_dir: str, run_dir: str | None = None) -> dict:
     from lkfmu.simulation import run_closed_loop
 
     started = time.perf_counter()
-    scenario = scenario_from_data(copy.deepcopy(data), "sweep case", Path(base_dir))
+    scenario = scenario_from_data(copy.deepcopy(data), where, Path(base_dir))
     files = None
     if run_dir is not None:
         import tomli_w
 
         files = RunFiles(Path(run_dir), tomli_w.dumps(data))
         write_geometry(Path(run_dir) / "geometry.json", scenario)
-    result = run_closed_loop(scenario, sinks=[files] if files else [])
+    try:
+        result = run_closed_loop(scenario, sinks=[files] if files else [])
+    finally:
+        if files is not None:
+            files.close()
     evaluation = evaluate(result)
     if files is not None:
-        files.close()
         write_evaluation(evaluation, Path(run_dir) / "evaluation.json")
     return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
 
@@ -92,8 +95,9 @@ def _describe_folder(sweep, directory: Path) -> None:
     (directory / SWEEP_JSON).write_text(json.dumps(described, indent=2) + "\n")
 
 
-def _client(options: SweepOptions):
-    """A Dask client and the cluster it started (None for an existing one)."""
+def connect(options: SweepOptions):
+    """A Dask client of the existing cluster at `options.scheduler`, or of a LocalCluster started here;
+    and that LocalCluster (None for an existing one), for the caller to close."""
     from distributed import Client, LocalCluster
 
     if options.scheduler:
@@ -110,8 +114,9 @@ def _client(options: SweepOptions):
                                  f"after 120 s") from error
         return client, None
     cluster = LocalCluster(n_workers=options.workers or os.cpu_count(), threads_per_worker=1,
-                           processes=True, host="127.0.0.1", scheduler_port=0, dashboard_address=None,
-                           silence_logs=logging.ERROR)
+                           processes=True, host="127.0.0.1", scheduler_port=0, silence_logs=logging.ERROR,
+                           # their HTTP servers (metrics, health) too: loopback, any free port
+                           dashboard_address="127.0.0.1:0", worker_dashboard_address="127.0.0.1:0")
     client = Client(cluster)
     client.run(_ignore_ctrl_c)
     return client, cluster
@@ -134,7 +139,8 @@ def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, option
     cases, submitted = {}, []
     for case in todo:
         run_dir = str((directory / RUNS / case.case_id).resolve()) if options.keep_runs else None
-        submitted.append(client.submit(run_case, case.data, base_dir, run_dir, pure=False,
+        where = f"{sweep.source}: case {case.case_id}"
+        submitted.append(client.submit(run_case, case.data, base_dir, run_dir, where, pure=False,
                                        key=f"lkfmu-case-{case.case_id}-{token}"))
         cases[submitted[-1].key] = case
     failed = 0
@@ -165,7 +171,7 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
     interrupted = False
     try:
         if todo:  # connected before anything is written: an unreachable scheduler leaves no folder
-            client, cluster = _client(options)
+            client, cluster = connect(options)
         _describe_folder(sweep, directory)
         writer = ResultsWriter(directory, schema, options.resume)
         if todo:

@@ -137,6 +137,10 @@ def _actuator_limits(text: str):
 
 
 def cmd_run(args) -> int:
+    if args.nodes:  # ecu and plant as two processes (harness/nodes/launcher.py)
+        from harness.nodes.launcher import run_nodes
+
+        return run_nodes(args)
     from harness.can.loop import CanOptions
     from harness.can.secoc import load_key
     from harness.cosim import CosimOptions, cosimulate
@@ -238,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
     _output_options(sub)
     sub.set_defaults(func=cmd_run)
+
+    from harness.nodes.commands import add_node_commands  # lkfmu ecu, lkfmu plant, run --nodes
+
+    add_node_commands(commands, sub, _output_options, _actuator_limits)
 
     sub = commands.add_parser("plot", help="write the paper's figures of a run as PNG")
     sub.add_argument("run_dir")

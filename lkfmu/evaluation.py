@@ -36,7 +36,7 @@ def _finite_or_none(value: float):
 def evaluate(result: RunResult) -> dict:
     """The evaluation of a run as a JSON-ready dict."""
     scenario, trace = result.scenario, result.trace
-    if len(trace.steps) < 2 or not trace.samples:  # cut short before the first sample ended
+    if len(trace.steps) < 2:  # cut short before the first sample ended (a plant node has no samples)
         return {"scenario": scenario.name, "status": result.status, "message": result.message,
                 "paper_success": scenario.paper_success, "success": False,
                 "paper_table": [{"test": test, "value": None, "success": False} for test in PAPER_TESTS],

@@ -52,9 +52,10 @@ class FrameLog:
                         can.ASCWriter(str(directory / "frames.asc"))]
         self.count = 0
 
-    def write(self, frame: can.Message, timestamp: float) -> None:
+    def write(self, frame: can.Message, timestamp: float, is_rx: bool = False) -> None:
+        """Log a frame sent (T in candump's log, Tx in ASC) or, for a bus node, received."""
         logged = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, timestamp=timestamp,
-                             is_extended_id=frame.is_extended_id, is_rx=False)
+                             is_extended_id=frame.is_extended_id, is_rx=is_rx)
         for writer in self.writers:
             writer.on_message_received(logged)
         self.count += 1

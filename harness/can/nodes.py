@@ -52,11 +52,12 @@ class ControllerNode:
         self.ignored = 0
         self.cyclic_lateness: list[float] = []  # real-time runs: wall send time - due time [s]
 
-    def new_sample(self, t: float, outputs: dict) -> None:
-        """A new sample: frames at once, and the cycle restarts."""
+    def new_sample(self, t: float, outputs: dict, request: bool = True) -> None:
+        """A new sample: frames at once, and the cycle restarts. `request` False sends the
+        commands with SteerRequest and BrakeRequest cleared (a bus node whose inputs failed)."""
         self.signals = {
-            "SteeringCommand": {"SteeringAngle": outputs["delta"], "SteerRequest": 1},
-            "BrakeCommand": {"BrakingRatio": outputs["beta"], "BrakeRequest": 1},
+            "SteeringCommand": {"SteeringAngle": outputs["delta"], "SteerRequest": int(request)},
+            "BrakeCommand": {"BrakingRatio": outputs["beta"], "BrakeRequest": int(request)},
             "ControllerStatus": {"Cost": outputs["cost"], "SampleLength": outputs["dt"],
                                  "SolverStatus": outputs["solver_status"],
                                  "LaneDepartureWarning": outputs["lane_departure_warning"],

@@ -1,0 +1,61 @@
+"""A node's real-time clock: simulated seconds on the wall clock, absolute deadlines.
+
+`NodeClock.now()` reads simulated time since `start()`: wall seconds divided by `time_scale`
+(1: real time; 20: a simulated second takes 20 wall seconds, for slow machines such as an
+emulated guest). Deadlines are absolute (the k-th step is due at k h, never "h after the last
+one"), so lateness never accumulates into drift. `wait_until` sleeps until shortly before the
+deadline and spins the rest.
+"""
+
+import gc
+import time
+from contextlib import contextmanager
+
+SPIN = 0.0003  # wall s spun before a deadline (the sleep's wake-up is later by up to about that)
+
+
+class NodeClock:
+    def __init__(self, time_scale: float = 1.0):
+        if not time_scale > 0:
+            raise ValueError(f"time scale must be > 0 (wall seconds per simulated second), got {time_scale}")
+        self.time_scale = time_scale
+        self.origin = time.perf_counter()
+
+    def start(self, offset: float = 0.0) -> None:
+        """Simulated time `offset` is now."""
+        self.origin = time.perf_counter() - offset * self.time_scale
+
+    def now(self) -> float:
+        return (time.perf_counter() - self.origin) / self.time_scale
+
+    def wall(self, t: float) -> float:
+        """The perf_counter reading at simulated time t."""
+        return self.origin + t * self.time_scale
+
+    def remaining(self, t: float) -> float:
+        """Wall seconds until simulated time t (negative: past)."""
+        return self.wall(t) - time.perf_counter()
+
+    def wait_until(self, t: float) -> float:
+        """Return at simulated time t (sleep, then spin the last SPIN); the lateness in
+        simulated seconds."""
+        deadline = self.wall(t)
+        remaining = deadline - time.perf_counter()
+        if remaining > SPIN:
+            time.sleep(remaining - SPIN)
+        while (now := time.perf_counter()) < deadline:
+            pass
+        return (now - deadline) / self.time_scale
+
+
+@contextmanager
+def no_collector_pauses():
+    """Freeze the objects so far and switch the cyclic collector off for a paced loop."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()

@@ -1,0 +1,419 @@
+"""`lkfmu ecu`: the controller as a bus node of its own, in real time.
+
+The ECU knows the vehicle only from the bus: the feedback messages of the DBC (VehicleMotion,
+VehiclePose, VehicleYaw), checked frame by frame with the actuator's rules (`FeedbackInput`:
+length, E2E CRC and the E2E counter state machine of harness/can/actuator.py). The three
+messages the plant sends at one instant form a feedback set; the sets come every cycle time c
+(10 ms) and set n holds the state at bus time n c, where bus time starts with the first set that
+arrived (a set's index: the one nearest its arrival time on the cycle grid that its E2E counter
+fits, so arrival jitter below 8 cycles does not change it).
+
+Schedule. Sample k starts at bus time T_k (T_0 = 0, T_k+1 = T_k + dt_k, dt the controller's
+choice: Algorithm 1's own variable length, the MPC's fixed period). It waits until set
+floor(T_k / c) has arrived, for at most `WAIT_CYCLES` cycles past T_k, then decides from that
+set's state advanced to T_k with the vehicle model under the commands the ECU gave since (the
+feedback is up to one cycle old; the paper's controller samples every 2 ms at times). A sample
+on the feedback grid (the MPC's 20 ms) starts as the set arrives. Decisions depend only on the
+frames and their sets, not on how late a computation ran: an ECU fed a recorded plant log
+answers with the same commands (`replay`). Commands, status and risk go out at once, and again
+every cycle while the sample holds (harness/can/nodes.py ControllerNode).
+
+Request. SteerRequest and BrakeRequest are set only while the inputs are valid. The ECU drops
+them (commands 0 with the request bits clear) and logs why when a feedback message has had no
+valid frame for FEEDBACK_TIMEOUT_CYCLES cycle times (10, as opendbc's CANParser), after
+MAX_BAD_FRAMES rejected feedback frames in a row, or when the controller reports a model-domain
+error; it requests again once every feedback message has had `recovery_frames` valid frames in a
+row (a domain error: at the next sample that succeeds).
+"""
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from harness.can.actuator import ActuatorLimits, ActuatorNode, _Channel
+from harness.can.codec import COUNTER_MODULUS, FrameCodec
+from harness.can.network import CanError
+from harness.can.nodes import FEEDBACK, NONE_TIME, ControllerNode
+from harness.can.secoc import SecOcSender
+from harness.cosim import CAN_ERROR
+from harness.nodes.bus import NodeBus
+from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
+from lkfmu.control import STATUS_NAMES, make_controller
+from lkfmu.errors import ModelDomainError
+from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
+from lkfmu.trace import Trace
+from lkfmu.vehicle import STATE_NAMES, simulate_hold
+
+FEEDBACK_TIMEOUT_CYCLES = 10  # no valid frame of a feedback message for this many cycles: stale
+MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
+WAIT_CYCLES = 0.5  # how long past T_k a sample waits for its feedback set [cycles]
+HISTORY = 8  # feedback sets kept
+REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
+NO_SOLVER_STATUS = 7  # the DBC's SolverStatus "none"
+
+
+class FeedbackInput(ActuatorNode):
+    """The actuator's frame checks applied to the feedback messages: length, E2E CRC, counter.
+
+    `receive(frame, t)` is the actuator's; what differs is the set of messages and that a
+    feedback frame has no command value to range-check (every raw value is in its DBC range)."""
+
+    def __init__(self, codec: FrameCodec, limits: ActuatorLimits, events, start: float):
+        super().__init__(codec, limits, lambda t, level, text: events(t, level, text.replace("actuator", "ecu")),
+                         start=start)
+        self.channels = {name: _Channel(start) for name in FEEDBACK}
+        self.cycle = {name: codec.cycle_time(name) for name in FEEDBACK}
+        self.good_run = {name: 0 for name in FEEDBACK}  # accepted frames in a row
+        self.bad_run = 0  # rejected frames in a row, any feedback message
+        self.signals: dict[str, dict] = {}  # the last accepted frame's signals per message
+
+    def _check(self, frame, decoded):
+        if decoded.counter is None:
+            return "bad_length", 0, 0.0
+        if not decoded.checksum_ok:
+            return "bad_checksum", 0, 0.0
+        return None, 0, 0.0
+
+    def _accept(self, decoded, channel, freshness, value, t) -> None:
+        super()._accept(decoded, channel, freshness, value, t)
+        self.signals[decoded.name] = decoded.signals
+
+    def take(self, frame, t: float) -> str | None:
+        """Check a frame: the feedback message it updated, or None (rejected or not feedback)."""
+        rejected = sum(self.report.rejected.values())
+        if self.receive(frame, t):
+            name = self.codec.decode(frame).name
+            self.good_run[name] += 1
+            self.bad_run = 0
+            return name
+        if sum(self.report.rejected.values()) > rejected:
+            self.bad_run += 1
+            self.good_run = dict.fromkeys(self.good_run, 0)
+        return None
+
+
+@dataclass
+class FeedbackSet:
+    index: int  # the state is the plant's at bus time index * cycle
+    state: np.ndarray
+    arrival: float  # bus time the set was complete
+
+
+class EcuCore:
+    """The ECU's logic, driven by `take(frame, t)` and `service(t)` (t: the ECU's clock, in
+    simulated seconds); `network` sends (a NodeBus, or a recorder in a replay)."""
+
+    def __init__(self, scenario, network, trace, limits: ActuatorLimits = ActuatorLimits(), secoc=None,
+                 realtime: bool = True):
+        self.scenario = scenario
+        self.trace = trace
+        self.codec = FrameCodec()
+        self.network = network
+        self.realtime = realtime
+        self.controller = make_controller(scenario)
+        self.limits = limits
+        self.input = FeedbackInput(self.codec, limits, trace.event, start=0.0)
+        self.node = ControllerNode(self, self.codec, secoc)
+        self.cycle = self.codec.cycle_time("VehicleMotion")
+        self.timeout = FEEDBACK_TIMEOUT_CYCLES * self.cycle
+        self.anchor = None  # ECU time of bus time 0
+        self.counter_origin = 0  # the E2E counter of set 0
+        self.pending: dict[int, dict] = {}  # set index: {message: signals}
+        self.sets: list[FeedbackSet] = []
+        self.next_sample = 0.0  # bus time
+        self.sample = 0
+        self.commands = [(-math.inf, 0.0, 0.0)]  # (bus time, delta, beta) the plant was told
+        self.requesting = False
+        self.recovering = False
+        self.drops = dict.fromkeys(REQUEST_DROPS, 0)
+        self.resumes = 0
+        self.latency: list[float] = []  # feedback set complete -> the command that used it sent [s]
+        self.send_lateness: list[float] = []  # command sent - sample time T_k [s]
+        self.missed_cycles = 0  # cyclic repetitions skipped after a stall
+        self.finished = False
+        self._now = 0.0
+
+    # the network interface ControllerNode sends through
+    def transmit(self, node, name, frame, t) -> None:
+        self.network.transmit(node, name, frame, t)
+
+    def wall_time(self) -> float:
+        return self._clock_now() - self.anchor
+
+    def warm_up(self) -> None:
+        """Load the compiled kernels (controller, model, risk) before the clock matters."""
+        state = self.scenario.initial_state.copy()
+        self.controller.step(state)
+        self.controller.reset()
+        simulate_hold(state, 0.0, 0.0, self.cycle, self.scenario.vehicle, self.scenario.step)
+        Trace(self.scenario).record_step(0.0, 0, state, 0.0, 0.0)
+
+    def take(self, frame, t: float) -> None:
+        """A frame received at ECU time t."""
+        self._now = t
+        tau = t - self.anchor if self.anchor is not None else 0.0
+        name = self.input.take(frame, tau)
+        if name is None:
+            return
+        index = self._set_index(tau, int(self.input.signals[name]["Counter"]))
+        parts = self.pending.setdefault(index, {})
+        parts[name] = self.input.signals[name]
+        if len(parts) < len(FEEDBACK):
+            return
+        del self.pending[index]
+        self.pending = {k: v for k, v in self.pending.items() if k > index}
+        if self.anchor is None:
+            self.anchor = t
+            self.counter_origin = int(self.input.signals[name]["Counter"])
+            tau = 0.0
+            self.trace.event(0.0, "info", "ecu: first feedback set; bus time starts")
+        values = {state_name: float(parts[message][signal])
+                  for message, signals in FEEDBACK.items() for signal, state_name in signals.items()}
+        self.sets = (self.sets + [FeedbackSet(index, np.array([values[n] for n in STATE_NAMES]), tau)])[-HISTORY:]
+
+    def _set_index(self, tau: float, counter: int) -> int:
+        """The set a frame belongs to: the index nearest tau / c whose E2E counter it carries
+        (the three messages of a set share their counter), so arrival jitter up to 8 cycles is
+        tolerated."""
+        if self.anchor is None:
+            return 0
+        estimate = round(tau / self.cycle)
+        step = (counter - self.counter_origin - estimate) % COUNTER_MODULUS["P02"]
+        return estimate + (step - COUNTER_MODULUS["P02"] if step >= COUNTER_MODULUS["P02"] // 2 else step)
+
+    def next_deadline(self) -> float:
+        """ECU time of the next thing due (inf before the first feedback set)."""
+        if self.anchor is None or self.finished:
+            return math.inf
+        times = [self._sample_deadline(), self.node.next_cyclic if self.node.signals else math.inf]
+        if self.requesting:
+            times.append(min(ch.last_accepted for ch in self.input.channels.values()) + self.timeout)
+        return self.anchor + min(times)
+
+    def _sample_deadline(self) -> float:
+        """The next sample's time, or the end of its wait while its feedback set is missing (the
+        set's arrival calls `service` anyway)."""
+        needed = math.floor(self.next_sample / self.cycle + 1e-9)
+        if self.next_sample >= self.scenario.t_end - 1e-9 or any(s.index >= needed for s in self.sets):
+            return self.next_sample
+        return self.next_sample + WAIT_CYCLES * self.cycle
+
+    def service(self, t: float) -> None:
+        """Do what is due at ECU time t: request checks, the sample, cyclic frames."""
+        self._now = t
+        if self.anchor is None or self.finished:
+            return
+        tau = t - self.anchor
+        problem = self._input_problem(tau)
+        if self.requesting and problem:
+            self._drop(tau, *problem)
+        if tau >= self.next_sample - 1e-12:
+            if self.next_sample >= self.scenario.t_end - 1e-9:
+                self.finished = True
+                return
+            self._sample(tau, problem)
+        missed = math.floor((tau - self.node.next_cyclic) / self.node.cycle) if self.node.signals else 0
+        if missed > 0:  # after a stall, the held frames go out once, not once per missed cycle
+            self.node.next_cyclic += missed * self.node.cycle
+            self.missed_cycles += missed
+        self.node.tick(tau)
+
+    def _input_problem(self, tau: float) -> tuple[str, str] | None:
+        stale = [name for name, ch in self.input.channels.items() if tau - ch.last_accepted > self.timeout]
+        if stale:
+            return "stale_feedback", f"no valid {' or '.join(stale)} for {FEEDBACK_TIMEOUT_CYCLES} cycles"
+        if self.input.bad_run >= MAX_BAD_FRAMES:
+            return "bad_frames", f"{self.input.bad_run} rejected feedback frames in a row"
+        if self.recovering and min(self.input.good_run.values()) < self.limits.recovery_frames:
+            return "recovering", ""
+        self.recovering = False
+        return None
+
+    def _drop(self, tau: float, reason: str, why: str) -> None:
+        self.requesting = False
+        self.recovering = reason != "model_domain_error"
+        self.drops[reason] += 1
+        self.trace.event(tau, "error", f"ecu: request dropped ({reason}): {why}")
+        self.commands.append((tau, 0.0, 0.0))
+        self.node.new_sample(tau, {"delta": 0.0, "beta": 0.0, "cost": 0.0, "dt": 0.0,
+                                   "solver_status": NO_SOLVER_STATUS, "lane_departure_warning": False,
+                                   "collision_warning": False, "tlc": NONE_TIME, "ttc": NONE_TIME,
+                                   "obstacle_clearance": 0.0}, request=False)
+
+    def _feedback_for(self, when: float, tau: float) -> FeedbackSet | None:
+        """The newest set at or before `when`, once it has arrived or the wait is over."""
+        needed = math.floor(when / self.cycle + 1e-9)
+        usable = [s for s in self.sets if s.index <= needed]
+        if usable and usable[-1].index == needed:
+            return usable[-1]
+        if tau < when + WAIT_CYCLES * self.cycle:
+            return None
+        return usable[-1] if usable else (self.sets[0] if self.sets else None)
+
+    def _sample(self, tau: float, problem) -> None:
+        when = self.next_sample
+        if problem:
+            self.next_sample = when + self.cycle  # look again at the next feedback cycle
+            return
+        feedback = self._feedback_for(when, tau)
+        if feedback is None:
+            return  # waiting for the set
+        try:
+            state = self._predict(feedback, when)
+            decision = self.controller.step(state)
+        except ModelDomainError as error:
+            if self.requesting:
+                self._drop(tau, "model_domain_error", str(error))
+            self.next_sample = when + self.cycle
+            return
+        row = self.trace.record_step(when, self.sample, state, decision.delta, decision.beta)
+        outputs = {"delta": decision.delta, "beta": decision.beta, "cost": decision.cost["total"],
+                   "dt": decision.dt, "solver_status": STATUS_NAMES.index(decision.status),
+                   "lane_departure_warning": row["lane_departure_warning"],
+                   "collision_warning": row["collision_warning"], "tlc": row["tlc"], "ttc": row["ttc"],
+                   "obstacle_clearance": row["obstacle_clearance"]}
+        if not self.requesting:
+            if self.sample > 0:
+                self.resumes += 1
+                self.trace.event(when, "info", "ecu: request resumed, feedback valid again")
+            self.requesting = True
+        self.node.new_sample(when, outputs)
+        sent = self._clock_now() - self.anchor
+        self.latency.append(sent - feedback.arrival)
+        self.send_lateness.append(sent - when)
+        self.commands.append((when, decision.delta, decision.beta))
+        self.trace.record_sample(when, self.sample, decision, min(decision.dt, self.scenario.t_end - when))
+        self.sample += 1
+        self.next_sample = when + decision.dt
+
+    def _clock_now(self) -> float:
+        return self.network.clock.now() if self.realtime else self._now
+
+    def _predict(self, feedback: FeedbackSet, when: float) -> np.ndarray:
+        """The set's state advanced to `when` under the commands given since (held piecewise)."""
+        state = feedback.state
+        t = feedback.index * self.cycle
+        if when <= t:
+            return state
+        for k, (start, delta, beta) in enumerate(self.commands):
+            end = self.commands[k + 1][0] if k + 1 < len(self.commands) else math.inf
+            a, b = max(start, t), min(end, when)
+            if b - a > 1e-12:
+                state = simulate_hold(state, delta, beta, b - a, self.scenario.vehicle, self.scenario.step)
+        return state
+
+    def report(self) -> dict:
+        feedback = self.input.report
+        return {"bus": self.network.spec if hasattr(self.network, "spec") else None,
+                "frames_sent": self.network.sent, "frames_received": self.network.received,
+                "feedback_accepted": feedback.accepted, "feedback_lost": feedback.lost_frames,
+                "feedback_rejected": dict(feedback.rejected), "ignored": feedback.ignored,
+                "request_drops": dict(self.drops), "request_resumes": self.resumes,
+                "missed_cycles": self.missed_cycles,
+                "samples": self.sample, **timing_figures(self)}
+
+
+def _figures(values) -> dict | None:
+    values = np.abs(np.asarray([v for v in values if math.isfinite(v)])) * 1e3
+    if not len(values):
+        return None
+    return {"p50": float(np.median(values)), "p99": float(np.percentile(values, 99)),
+            "max": float(values.max()), "count": int(len(values))}
+
+
+def timing_figures(core: EcuCore) -> dict:
+    """Latency (feedback set complete -> command out), command lateness and period jitter [ms]."""
+    if not core.realtime:
+        return {}
+    jitter = np.diff(core.send_lateness)  # (sent_k - sent_k-1) - (T_k - T_k-1)
+    return {"state_to_command_latency_ms": _figures(core.latency),
+            "command_lateness_ms": _figures(core.send_lateness),
+            "command_period_jitter_ms": _figures(jitter),
+            "cyclic_frame_lateness_ms": _figures(core.node.cyclic_lateness)}
+
+def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:
+    """Run the ECU on `options.bus` until the scenario's end in bus time, a stop or a failure."""
+    started = time.perf_counter()
+    trace = Trace(scenario, sinks)
+    clock = NodeClock(options.time_scale)
+    bus = NodeBus(options.bus, options.directory, clock)
+    secoc = SecOcSender(options.secoc_key, FrameCodec()) if options.secoc_key else None
+    core = EcuCore(scenario, bus, trace, options.limits, secoc)
+    status, message = COMPLETED, f"ran {scenario.t_end} s of bus time"
+    try:
+        core.warm_up()
+        trace.event(0.0, "info", f"ecu: scenario {scenario.name} ({scenario.kind}), listening on {options.bus}")
+        options.ready()
+        with no_collector_pauses():
+            clock.start()
+            _serve(core, bus, clock, options, progress)
+    except KeyboardInterrupt:
+        status, message = INTERRUPTED, "interrupted"
+        trace.event(core.wall_time() if core.anchor is not None else 0.0, "warn", "ecu: interrupted")
+    except CanError as error:
+        status, message = CAN_ERROR, str(error)
+        trace.event(0.0, "error", message)
+    finally:
+        bus.close()
+    trace.event(core.next_sample, "info", f"ecu: scenario {scenario.name} ended: {status}")
+    return RunResult(scenario, trace, status, message, time.perf_counter() - started, {"ecu": core.report()})
+
+
+def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
+    waited_from = time.perf_counter()
+    flushed = 0
+    while not core.finished:
+        deadline = core.next_deadline()
+        if core.anchor is None and time.perf_counter() - waited_from > options.feedback_wait:
+            raise CanError(f"no complete feedback set on {options.bus} within {options.feedback_wait:g} s")
+        timeout = min(clock.remaining(deadline) - SPIN, 0.1) if math.isfinite(deadline) else 0.1
+        frame = bus.recv(max(0.0, timeout))
+        if frame is not None:
+            core.take(frame, clock.now())
+        elif math.isfinite(deadline):
+            clock.wait_until(deadline)
+        core.service(clock.now())
+        if core.sample >= flushed + 64:
+            flushed = core.sample
+            bus.flush()
+            if progress is not None:
+                progress(min(core.next_sample / core.scenario.t_end, 1.0))
+
+
+class _Recorder:
+    """The network of a replayed ECU: keeps the frames it sends."""
+
+    spec = "replay"
+
+    def __init__(self):
+        self.frames = []
+        self.received = 0
+
+    @property
+    def sent(self) -> int:
+        return len(self.frames)
+
+    def transmit(self, node, name, frame, t) -> None:
+        self.frames.append((t, frame))
+
+
+def replay(scenario, frames, sinks=()) -> tuple[EcuCore, list]:
+    """Feed an ECU recorded frames (an iterable of can.Message with timestamps, e.g. a plant's
+    frames.log through can.LogReader) at their recorded times, open loop, without waiting:
+    returns the ECU and the frames it sent, as (bus time, frame)."""
+    recorder = _Recorder()
+    core = EcuCore(scenario, recorder, Trace(scenario, sinks), realtime=False)
+    start = None
+    for frame in frames:
+        start = frame.timestamp if start is None else start
+        t = frame.timestamp - start
+        while core.next_deadline() <= t and not core.finished:
+            core.service(core.next_deadline())
+        recorder.received += 1
+        core.take(frame, t)
+        core.service(t)
+    while math.isfinite(core.next_deadline()) and not core.finished:
+        core.service(core.next_deadline())
+    return core, recorder.frames

@@ -1,0 +1,111 @@
+"""`lkfmu plant`: the rig as a bus node: the vehicle FMU in real time behind the actuator node.
+
+Every `step` (1 ms) of simulated time, on absolute deadlines: the frames that arrived go to the
+actuator node (harness/can/actuator.py: its checks, slew limits and fallback, unchanged), the
+vehicle's feedback frames go out when their DBC cycle is due (the state at the start of the step),
+the actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
+controller on the bus; it runs for the scenario's time or until stopped. How late each step began
+is measured (`step_lateness_ms` in the evaluation).
+"""
+
+import time
+
+import numpy as np
+from fmpy.fmi1 import FMICallException
+
+from harness.can.actuator import ActuatorNode
+from harness.can.codec import FrameCodec
+from harness.can.network import CanError
+from harness.can.nodes import VehicleNode
+from harness.can.secoc import SecOcReceiver
+from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR
+from harness.fmu_unit import FmuUnit
+from harness.nodes.bus import NodeBus
+from harness.nodes.clock import NodeClock, no_collector_pauses
+from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
+from lkfmu.trace import Trace
+from lkfmu.vehicle import STATE_NAMES
+
+FLUSH_STEPS = 200  # steps between flushes of the frame log
+
+
+def _warm_up(scenario, vehicle: FmuUnit, step: float) -> None:
+    """Load the compiled kernels the loop calls (the FMU's step, the trace's risk figures) before
+    the clock runs: one step of the FMU from a saved state, restored after, where it can."""
+    Trace(scenario).record_step(0.0, 0, scenario.initial_state, 0.0, 0.0)
+    if vehicle.description.coSimulation.canGetAndSetFMUstate:
+        saved = vehicle.fmu.getFMUstate()
+        vehicle.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=step)
+        vehicle.fmu.setFMUstate(saved)
+        vehicle.fmu.freeFMUstate(saved)
+
+
+def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunResult:
+    """Run the rig on `options.bus` with the vehicle FMU at `vehicle_fmu`."""
+    started = time.perf_counter()
+    codec = FrameCodec()
+    trace = Trace(scenario, sinks)
+    clock = NodeClock(options.time_scale)
+    vehicle = FmuUnit(vehicle_fmu, "vehicle", options.fmu_dir / ".extracted")
+    bus = None
+    lateness = []
+    actuator = ActuatorNode(codec, options.limits, trace.event,
+                            SecOcReceiver(options.secoc_key, codec) if options.secoc_key else None)
+    status, message, t = COMPLETED, f"ran {scenario.t_end} s", 0.0
+    try:
+        vehicle.require(inputs=COMMAND, outputs=STATE_NAMES)
+        vehicle.start(0.0, scenario.t_end, {"scenario": str(scenario.source), "simulation.step": options.step,
+                                            "simulation.t_end": scenario.t_end})
+        bus = NodeBus(options.bus, options.directory, clock)
+        feedback = VehicleNode(bus, codec)
+        every = round(codec.cycle_time("VehicleMotion") / options.step)
+        steps = round(scenario.t_end / options.step)
+        state = vehicle.get_reals(STATE_NAMES)
+        trace.record_step(0.0, 0, state, 0.0, 0.0)
+        trace.event(0.0, "info", f"plant: scenario {scenario.name}, vehicle {vehicle.path.name}, "
+                                 f"step {options.step * 1e3:g} ms on {options.bus}")
+        _warm_up(scenario, vehicle, options.step)
+        options.ready()
+        with no_collector_pauses():
+            clock.start()
+            for k in range(steps):
+                t = k * options.step
+                lateness.append(clock.wait_until(t))
+                while (frame := bus.recv(0.0)) is not None:
+                    actuator.receive(frame, t)
+                if k % every == 0:
+                    feedback.send_state(t, state)
+                delta, beta = actuator.command(t, options.step)
+                vehicle.set({"delta": delta, "beta": beta})
+                vehicle.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=options.step)
+                state = vehicle.get_reals(STATE_NAMES)
+                trace.record_step(t + options.step, 0, state, delta, beta)
+                if k % FLUSH_STEPS == 0:
+                    bus.flush()
+                    if progress is not None:
+                        progress(t / scenario.t_end)
+            t = steps * options.step
+    except KeyboardInterrupt:
+        status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
+        trace.event(t, "warn", message)
+    except CanError as error:
+        status, message = CAN_ERROR, str(error)
+        trace.event(t, "error", message)
+    except FMICallException as error:
+        status, message = FMU_ERROR, f"vehicle FMU: {vehicle.last_error()} ({error})"
+        trace.event(t, "error", message)
+    finally:
+        if bus is not None:
+            bus.close()
+        vehicle.close()
+    trace.event(t, "info", f"plant: scenario {scenario.name} ended: {status}")
+    report = actuator.report
+    late = np.array(lateness) * 1e3
+    extra = {"can": {"bus": options.bus, "frames": (bus.sent + bus.received) if bus else 0, "frames_sent": bus.sent if bus else 0,
+                     "frames_received": bus.received if bus else 0, "accepted": report.accepted,
+                     "lost_frames": report.lost_frames, "rejected": dict(report.rejected),
+                     "ignored": report.ignored, "fallbacks": report.fallbacks, "recoveries": report.recoveries},
+             "plant": {"step": options.step, "time_scale": options.time_scale, "steps": len(late),
+                       "step_lateness_ms": {"p50": float(np.median(late)), "p99": float(np.percentile(late, 99)),
+                                            "max": float(late.max())} if len(late) else None}}
+    return RunResult(scenario, trace, status, message, time.perf_counter() - started, extra)

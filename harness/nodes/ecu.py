@@ -48,10 +48,11 @@ from lkfmu.vehicle import STATE_NAMES, simulate_hold
 
 FEEDBACK_TIMEOUT_CYCLES = 10  # no valid frame of a feedback message for this many cycles: stale
 MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
-WAIT_CYCLES = 0.5  # how long past T_k a sample waits for its feedback set [cycles]
+WAIT_CYCLES = 1.0  # how long past T_k a sample waits for its feedback set [cycles]
 HISTORY = 8  # feedback sets kept
 REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
 NO_SOLVER_STATUS = 7  # the DBC's SolverStatus "none"
+REPLAY_STEP = 1e-9  # s: a replay serves a deadline this much after it (a real clock is always past it)
 
 
 class FeedbackInput(ActuatorNode):
@@ -196,7 +197,7 @@ class EcuCore:
         """The next sample's time, or the end of its wait while its feedback set is missing (the
         set's arrival calls `service` anyway)."""
         needed = math.floor(self.next_sample / self.cycle + 1e-9)
-        if self.next_sample >= self.scenario.t_end - 1e-9 or any(s.index >= needed for s in self.sets):
+        if self.next_sample >= self.scenario.t_end - 1e-9 or any(s.index == needed for s in self.sets):
             return self.next_sample
         return self.next_sample + WAIT_CYCLES * self.cycle
 
@@ -245,7 +246,7 @@ class EcuCore:
     def _feedback_for(self, when: float, tau: float) -> FeedbackSet | None:
         """The newest set at or before `when`, once it has arrived or the wait is over."""
         needed = math.floor(when / self.cycle + 1e-9)
-        usable = [s for s in self.sets if s.index <= needed]
+        usable = sorted((s for s in self.sets if s.index <= needed), key=lambda s: s.index)
         if usable and usable[-1].index == needed:
             return usable[-1]
         if tau < when + WAIT_CYCLES * self.cycle:
@@ -399,21 +400,21 @@ class _Recorder:
         self.frames.append((t, frame))
 
 
-def replay(scenario, frames, sinks=()) -> tuple[EcuCore, list]:
+def replay(scenario, frames, sinks=(), time_scale: float = 1.0) -> tuple[EcuCore, list]:
     """Feed an ECU recorded frames (an iterable of can.Message with timestamps, e.g. a plant's
-    frames.log through can.LogReader) at their recorded times, open loop, without waiting:
-    returns the ECU and the frames it sent, as (bus time, frame)."""
+    frames.log through can.LogReader; recorded with `time_scale`) at their recorded times, open
+    loop, without waiting: returns the ECU and the frames it sent, as (bus time, frame)."""
     recorder = _Recorder()
     core = EcuCore(scenario, recorder, Trace(scenario, sinks), realtime=False)
     start = None
     for frame in frames:
         start = frame.timestamp if start is None else start
-        t = frame.timestamp - start
+        t = (frame.timestamp - start) / time_scale
         while core.next_deadline() <= t and not core.finished:
-            core.service(core.next_deadline())
+            core.service(core.next_deadline() + REPLAY_STEP)
         recorder.received += 1
         core.take(frame, t)
         core.service(t)
     while math.isfinite(core.next_deadline()) and not core.finished:
-        core.service(core.next_deadline())
+        core.service(core.next_deadline() + REPLAY_STEP)
     return core, recorder.frames

@@ -1,0 +1,221 @@
+"""The ECU and the plant as two processes on one bus (`lkfmu run --nodes`, `lkfmu ecu`, `lkfmu
+plant`), here on python-can's udp_multicast inside a network namespace of the test's own
+(`unshare -n`, a multicast route on lo: no traffic leaves it), with numba, on a slowed clock
+(TIME_SCALE wall seconds per simulated second: the machine is shared). The SocketCAN route in a
+virtme-ng guest is tests/test_nodes_vcan.py.
+
+What is checked: table4 completes with the in-process run's evaluation within tolerances the bus
+explains; each node received exactly what the other sent; an ECU fed the recorded plant frames
+(open loop) decides the same commands in the same states; killing the ECU makes the actuator fall
+back within its stale time, killing the plant makes the ECU drop its request within its timeout.
+"""
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from conftest import require_tool
+from harness.can.actuator import ActuatorLimits
+from harness.can.codec import FrameCodec
+from harness.cosim import with_overrides
+from harness.nodes.ecu import FEEDBACK_TIMEOUT_CYCLES, replay
+from lkfmu.evaluation import evaluate
+from lkfmu.fmu.build import build_fmus
+from lkfmu.scenario import resolve_scenario
+from lkfmu.simulation import run_closed_loop
+
+REPO = Path(__file__).parents[1]
+UDP = "udp_multicast:239.74.163.2"
+STOP_TIME = 1.0  # s of table4
+TIME_SCALE = 5.0
+CODEC = FrameCodec()
+CYCLE = CODEC.cycle_time("SteeringCommand")
+
+
+def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
+                setup: str = "", run_extra: str = "", kills: bool = True) -> str:
+    """Shell commands: `run --nodes` (with `run_extra` while it runs), then, with `kills`, an
+    ECU killed (SIGTERM) and a plant killed (SIGKILL) half way through their runs."""
+    common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet"
+    half = stop * scale / 2
+    kill_runs = textwrap.dedent(f"""\
+        pair() {{
+            mkdir -p $1
+            $L ecu {common} --out $1/ecu > $1/ecu.out 2>&1 &
+            ECU=$!
+            until grep -q listening $1/ecu.out; do sleep 0.1; done
+            $L plant {common} --out $1/plant --fmu-dir {fmus} > $1/plant.out 2>&1 &
+            PLANT=$!
+            until grep -q listening $1/plant.out; do sleep 0.05; done
+            sleep {half}
+        }}
+        pair {out}/kill_ecu
+        kill -TERM $ECU
+        wait $ECU; echo $? > {out}/kill_ecu/ecu.status
+        wait $PLANT; echo $? > {out}/kill_ecu/plant.status
+        pair {out}/kill_plant
+        kill -KILL $PLANT
+        wait $PLANT; echo $? > {out}/kill_plant/plant.status
+        wait $ECU; echo $? > {out}/kill_plant/ecu.status
+        """) if kills else ""
+    return f"""set -u
+{setup}cd {REPO}
+export PYTHONPATH={REPO}
+L="{python} -m harness.cli"
+$L run {common} --nodes --out {out}/run --fmu-dir {fmus} > {out}/run.out 2>&1 &
+RUN=$!
+{run_extra}wait $RUN; echo $? > {out}/run.status
+{kill_runs}"""
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    require_tool("unshare", "a network namespace of the test's own for udp_multicast (util-linux)")
+    require_tool("ip", "the namespace's loopback and multicast route (iproute2)")
+    out = tmp_path_factory.mktemp("nodes")
+    build_fmus(out / "fmu")
+    script = out / "run.sh"
+    script.write_text(node_script(out, out / "fmu", UDP, STOP_TIME, TIME_SCALE,
+                                  setup="ip link set lo up\nip route add 224.0.0.0/4 dev lo\n"))
+    done = subprocess.run(["unshare", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
+    return out
+
+
+def frames(path: Path, rx: bool | None = None) -> list:
+    """The frames of a node's log (rx: only received, only sent, or both)."""
+    return [f for f in can.LogReader(str(path)) if rx is None or f.is_rx == rx]
+
+
+def keys(messages) -> list:
+    return [(f.arbitration_id, bytes(f.data)) for f in messages]
+
+
+def evaluation(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def check_close_to_in_process(run: Path, stop: float) -> None:
+    """The plant's evaluation against the in-process run. They differ because the ECU decides
+    from feedback up to a cycle (10 ms) old and DBC-quantised, advanced to the sample instant by
+    its model, and its command reaches the vehicle at the plant's next 1 ms step after it arrives
+    (bus latency and computation), through the actuator's slew limits; the in-process loop
+    applies the exact command at the exact instant."""
+    reference = evaluate(run_closed_loop(with_overrides(resolve_scenario("table4"), stop_time=stop)))
+    plant = evaluation(run / "plant" / "evaluation.json")
+    assert plant["status"] == "completed" and evaluation(run / "evaluation.json")["exit_status"] == {"ecu": 0,
+                                                                                                     "plant": 0}
+    assert [r["success"] for r in plant["paper_table"]] == [r["success"] for r in reference["paper_table"]]
+    for key, tolerance in (("rms_lateral_deviation", 0.02), ("max_lateral_deviation", 0.02),
+                           ("max_heading_error", 0.02), ("min_obstacle_clearance", 0.05), ("final_speed", 0.1)):
+        assert plant["metrics"][key] == pytest.approx(reference["metrics"][key], abs=tolerance), key
+    assert plant["can"]["fallbacks"] == 0
+    ecu = evaluation(run / "ecu" / "evaluation.json")["ecu"]
+    assert ecu["samples"] > 0.5 * reference["metrics"]["samples"]
+
+
+def test_two_processes_complete_table4_close_to_the_in_process_run(runs):
+    check_close_to_in_process(runs / "run", STOP_TIME)
+
+
+def test_each_node_received_exactly_what_the_other_sent(runs):
+    ecu, plant = runs / "run" / "ecu" / "frames.log", runs / "run" / "plant" / "frames.log"
+    assert keys(frames(ecu, rx=True)) == keys(frames(plant, rx=False))
+    assert keys(frames(plant, rx=True)) == keys(frames(ecu, rx=False))
+    assert len(frames(ecu, rx=False)) > 100
+    for message in frames(ecu, rx=False) + frames(plant, rx=False):
+        assert CODEC.decode(message).checksum_ok
+
+
+def test_an_ecu_fed_the_recorded_plant_frames_answers_with_the_recorded_commands(runs):
+    run = runs / "run"
+    scenario = with_overrides(resolve_scenario("table4"), stop_time=STOP_TIME)
+    core, sent = replay(scenario, frames(run / "plant" / "frames.log", rx=False), time_scale=TIME_SCALE)
+    recorded = {name: np.genfromtxt(run / "ecu" / name, delimiter=",", names=True)
+                for name in ("samples.csv", "timeseries.csv")}
+    samples = core.trace.samples
+    assert len(samples) == len(recorded["samples.csv"])
+    steering = CODEC.message("SteeringCommand").get_signal_by_name("SteeringAngle").scale
+    braking = CODEC.message("BrakeCommand").get_signal_by_name("BrakingRatio").scale
+    replayed = {k: np.array([row[k] for row in samples]) for k in ("time", "delta", "beta")}
+    assert replayed["time"] == pytest.approx(recorded["samples.csv"]["time"], abs=1e-9)
+    assert np.all(np.abs(replayed["delta"] - recorded["samples.csv"]["delta"]) <= steering / 2)
+    assert np.all(np.abs(replayed["beta"] - recorded["samples.csv"]["beta"]) <= braking / 2)
+    states = np.array([[row[k] for k in ("X", "Y", "psi", "vx", "vy", "r")] for row in core.trace.steps])
+    recorded_states = np.array([list(row)[2:8] for row in recorded["timeseries.csv"]])
+    assert states == pytest.approx(recorded_states, abs=1e-9)
+    # its frames carry the commands of the closed-loop ECU's log (how often a held command was
+    # repeated differs: the real-time ECU skips the repetitions a stall made it miss)
+    assert _command_stream(f for _, f in sent) == _command_stream(frames(run / "ecu" / "frames.log", rx=False))
+
+
+def _command_stream(messages) -> list:
+    """The (SteeringAngle, SteerRequest, BrakingRatio) values sent, repetitions collapsed."""
+    stream, current = [], {}
+    for message in messages:
+        decoded = CODEC.decode(message)
+        if decoded.name in ("SteeringCommand", "BrakeCommand"):
+            current.update({k: v for k, v in decoded.signals.items() if k in ("SteeringAngle", "SteerRequest",
+                                                                             "BrakingRatio")})
+            if decoded.name == "BrakeCommand" and (not stream or stream[-1] != current):
+                stream.append(dict(current))
+    return stream
+
+
+def _bus_times(path: Path, origin: float, scale: float, rx: bool, name: str, **signals) -> list[float]:
+    """Simulated times (from `origin`, an epoch timestamp) of a node's frames of one message,
+    optionally only those whose signals have the given values."""
+    out = []
+    for message in frames(path, rx=rx):
+        decoded = CODEC.decode(message)
+        if decoded.name == name and all(decoded.signals[k] == v for k, v in signals.items()):
+            out.append((message.timestamp - origin) / scale)
+    return out
+
+
+def check_ecu_killed(run: Path, scale: float) -> None:
+    """The plant's actuator falls back within its stale time once the ECU's frames stop, and the
+    vehicle stays in the model's domain (the plant completes)."""
+    assert (run / "ecu.status").read_text().strip() == "130"  # SIGTERM: files finished
+    assert evaluation(run / "ecu" / "evaluation.json")["status"] == "interrupted"
+    plant = evaluation(run / "plant" / "evaluation.json")
+    assert plant["status"] == "completed" and plant["can"]["fallbacks"] == 1
+    log = run / "plant" / "frames.log"
+    origin = frames(log, rx=False)[0].timestamp  # the first feedback frame: plant time 0
+    last_command = max(_bus_times(log, origin, scale, True, "SteeringCommand"))
+    fallback = next(float(line.split()[0]) for line in (run / "plant" / "events.log").read_text().splitlines()
+                    if "actuator fallback" in line)
+    stale = ActuatorLimits().stale_cycles * CYCLE
+    assert 0 < fallback - last_command <= stale + 0.005
+    steps = np.genfromtxt(run / "plant" / "timeseries.csv", delimiter=",", names=True)
+    after = steps["time"] > fallback + 0.05
+    assert np.allclose(steps["beta"][after], ActuatorLimits().fallback_beta)
+    assert steps["vx"].min() > 0
+
+
+def check_plant_killed(run: Path, scale: float) -> None:
+    """The ECU drops its request within its feedback timeout once the plant's frames stop."""
+    assert (run / "ecu.status").read_text().strip() == "0"
+    ecu = evaluation(run / "ecu" / "evaluation.json")
+    assert ecu["ecu"]["request_drops"]["stale_feedback"] == 1
+    log = run / "ecu" / "frames.log"
+    origin = frames(log, rx=True)[0].timestamp
+    last_feedback = max(_bus_times(log, origin, scale, True, "VehicleMotion"))
+    dropped = _bus_times(log, origin, scale, False, "SteeringCommand", SteerRequest=0)
+    assert dropped and all(t > last_feedback for t in dropped)
+    assert dropped[0] - last_feedback <= FEEDBACK_TIMEOUT_CYCLES * CYCLE + 0.005
+    assert "request dropped (stale_feedback)" in (run / "ecu" / "events.log").read_text()
+
+
+def test_killing_the_ecu_makes_the_actuator_fall_back_within_its_stale_time(runs):
+    check_ecu_killed(runs / "kill_ecu", TIME_SCALE)
+
+
+def test_killing_the_plant_makes_the_ecu_drop_its_request_within_its_timeout(runs):
+    check_plant_killed(runs / "kill_plant", TIME_SCALE)

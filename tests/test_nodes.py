@@ -39,9 +39,10 @@ CYCLE = CODEC.cycle_time("SteeringCommand")
 
 
 def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
-                setup: str = "", run_extra: str = "", kills: bool = True) -> str:
+                setup: str = "", run_extra: str = "", kills: bool = True, also: str = "") -> str:
     """Shell commands: `run --nodes` (with `run_extra` while it runs), then, with `kills`, an
-    ECU killed (SIGTERM) and a plant killed (SIGKILL) half way through their runs."""
+    ECU killed (SIGTERM) and a plant killed (SIGKILL) half way through their runs; `also`: a
+    second scenario's `run --nodes` (into out/also)."""
     common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet"
     half = stop * scale / 2
     kill_runs = textwrap.dedent(f"""\
@@ -71,7 +72,9 @@ L="{python} -m harness.cli"
 $L run {common} --nodes --out {out}/run --fmu-dir {fmus} > {out}/run.out 2>&1 &
 RUN=$!
 {run_extra}wait $RUN; echo $? > {out}/run.status
-{kill_runs}"""
+{kill_runs}""" + (f"""$L run {also} --can {bus} --stop-time {stop} --time-scale {scale} --quiet --nodes \
+    --out {out}/also --fmu-dir {fmus} > {out}/also.out 2>&1; echo $? > {out}/also.status
+""" if also else "")
 
 
 @pytest.fixture(scope="module")
@@ -101,13 +104,13 @@ def evaluation(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def check_close_to_in_process(run: Path, stop: float) -> None:
+def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4") -> None:
     """The plant's evaluation against the in-process run. They differ because the ECU decides
     from feedback up to a cycle (10 ms) old and DBC-quantised, advanced to the sample instant by
     its model, and its command reaches the vehicle at the plant's next 1 ms step after it arrives
     (bus latency and computation), through the actuator's slew limits; the in-process loop
     applies the exact command at the exact instant."""
-    reference = evaluate(run_closed_loop(with_overrides(resolve_scenario("table4"), stop_time=stop)))
+    reference = evaluate(run_closed_loop(with_overrides(resolve_scenario(scenario), stop_time=stop)))
     plant = evaluation(run / "plant" / "evaluation.json")
     assert plant["status"] == "completed" and evaluation(run / "evaluation.json")["exit_status"] == {"ecu": 0,
                                                                                                      "plant": 0}

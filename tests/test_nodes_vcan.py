@@ -1,0 +1,129 @@
+"""The ECU and the plant as two processes on SocketCAN (vcan0) in a virtme-ng guest, while
+candump records the bus and cansend injects frames. As in tests/test_socketcan.py, the guest boots
+Debian's kernel under qemu (no KVM here) and runs without numba, so the scenario is short and the
+clock slowed (TIME_SCALE wall seconds per simulated second) to leave the plain-Python kernels
+time under emulation. The ECU and plant kill cases run on the host route (tests/test_nodes.py)
+to keep this to one guest run.
+
+Checked: table4 completes close to the in-process run; candump's capture equals what the two
+nodes logged (each sent its frames, and received every other frame on the bus, in bus order);
+a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the plant,
+a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log replays
+with canplayer.
+"""
+
+import subprocess
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from conftest import require_files, require_tool
+from harness.can.codec import FrameCodec
+from lkfmu.fmu.build import build_fmus
+from test_nodes import check_close_to_in_process, frames, keys, node_script
+
+STOP_TIME = 0.3  # s of table4
+TIME_SCALE = 60.0
+CODEC = FrameCodec()
+
+
+def _cansend_text(message) -> str:
+    return f"{message.arbitration_id:03X}#{bytes(message.data).hex().upper()}"
+
+
+def injected_frames():
+    """A steering command with its CRC spoilt and a forged one (valid E2E, 0.2 rad: within the
+    DBC's range, beyond the actuator's 0.07 rad limit)."""
+    good = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.01, "SteerRequest": 1}, 3)
+    bad = bytearray(good.data)
+    bad[0] ^= 0xFF
+    forged = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.2, "SteerRequest": 1}, 7)
+    return [f"{good.arbitration_id:03X}#{bytes(bad).hex().upper()}", _cansend_text(forged)]
+
+
+def _injection(out: Path) -> str:
+    bad_crc, forged = injected_frames()
+    return f"""until grep -q "plant: listening" {out}/run.out; do sleep 0.2; done
+sleep 2
+cansend vcan0 {bad_crc}
+cansend vcan0 {forged}
+STALE=$(candump -n 1 -L vcan0,300:7FF | cut -d' ' -f3)
+cansend vcan0 $STALE
+echo $STALE > {out}/stale.txt
+"""
+
+
+@pytest.fixture(scope="module")
+def guest_run(tmp_path_factory):
+    require_tool("candump", "records the bus (can-utils)")
+    vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
+    require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
+    kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
+    out = tmp_path_factory.mktemp("nodes_vcan")
+    build_fmus(out / "fmu")
+    setup = ("modprobe vcan\nip link add dev vcan0 type vcan\nip link set up vcan0\n"
+             "export NUMBA_DISABLE_JIT=1\n"  # numba would compile for minutes under emulation
+             f"candump -L vcan0 > {out}/capture.log &\nDUMP=$!\nsleep 0.3\n")
+    script = node_script(out, out / "fmu", "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
+                         run_extra=_injection(out), kills=False)
+    script += f"""sleep 0.3
+kill $DUMP
+candump -L vcan0 > {out}/replayed.log &
+DUMP=$!
+sleep 0.3
+canplayer -t -I {out}/run/plant/frames.log
+sleep 0.3
+kill $DUMP
+"""
+    (out / "run.sh").write_text(script)
+    done = subprocess.run([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
+                           "--exec", f"sh {out / 'run.sh'}"], capture_output=True, text=True, timeout=1500,
+                          cwd=Path(__file__).parents[1])
+    assert done.returncode == 0 and (out / "run.status").read_text().strip() == "0", (
+        done.stdout[-3000:], done.stderr[-3000:], (out / "run.out").read_text()[-2000:])
+    return out
+
+
+def _without(sequence: list, removed: list) -> list:
+    """`sequence` with one occurrence of each of `removed` taken out, order kept."""
+    left = Counter(removed)
+    out = []
+    for item in sequence:
+        if left[item]:
+            left[item] -= 1
+        else:
+            out.append(item)
+    return out
+
+
+def test_two_processes_on_vcan0_complete_table4_close_to_the_in_process_run(guest_run):
+    check_close_to_in_process(guest_run / "run", STOP_TIME)
+
+
+def test_candump_capture_equals_the_union_of_both_nodes_logs(guest_run):
+    capture = keys(frames(guest_run / "capture.log"))
+    ecu, plant = guest_run / "run" / "ecu" / "frames.log", guest_run / "run" / "plant" / "frames.log"
+    ecu_sent, plant_sent = keys(frames(ecu, rx=False)), keys(frames(plant, rx=False))
+    stale = guest_run.joinpath("stale.txt").read_text().strip()
+    injected = [(int(text.split("#")[0], 16), bytes.fromhex(text.split("#")[1]))
+                for text in injected_frames() + [stale]]
+    assert Counter(capture) == Counter(ecu_sent + plant_sent + injected)
+    assert keys(frames(ecu, rx=True)) == _without(capture, ecu_sent)  # everything else, in bus order
+    assert keys(frames(plant, rx=True)) == _without(capture, plant_sent)
+    assert len(ecu_sent) > 50 and len(plant_sent) > 50
+
+
+def test_injected_frames_are_rejected_by_the_node_they_target_and_counted(guest_run):
+    import json
+
+    plant = json.loads((guest_run / "run" / "plant" / "evaluation.json").read_text())["can"]
+    assert plant["rejected"]["bad_checksum"] == 1 and plant["rejected"]["magnitude"] == 1
+    ecu = json.loads((guest_run / "run" / "ecu" / "evaluation.json").read_text())["ecu"]
+    assert ecu["feedback_rejected"]["repeated_counter"] + ecu["feedback_rejected"]["wrong_sequence"] == 1
+    assert sum(ecu["feedback_rejected"].values()) == 1 and ecu["request_drops"]["bad_frames"] == 0
+    assert "rejected a VehicleMotion frame" in (guest_run / "run" / "ecu" / "events.log").read_text()
+
+
+def test_the_plant_log_replays_with_canplayer(guest_run):
+    assert keys(frames(guest_run / "replayed.log")) == keys(frames(guest_run / "run" / "plant" / "frames.log"))

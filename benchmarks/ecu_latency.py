@@ -11,8 +11,8 @@ Per run and ECU it prints p50, p99 and max of
   against the one decided;
 - the command lateness (sent_k - T_k) and the plant's step lateness.
 Scenarios: `table4` (the paper's controller, its own sample lengths 2..40 ms) and `table4_20ms`
-(the same controller held to a fixed 20 ms period: N_d = 100, dt_min_fraction = 1, the MPC's
-period). Targets at 20 ms: p99 jitter <= 1 ms, latency <= 2 ms. Figures are in simulated ms
+(the same controller held to a fixed 20 ms period: N_d = 100, dt_min_fraction = 1) and
+`mpc_table4` (the MPC, period 20 ms, 1 s). Targets at 20 ms: p99 jitter <= 1 ms, latency <= 2 ms. Figures are in simulated ms
 (wall ms / time scale).
 """
 
@@ -41,7 +41,8 @@ def fixed_period_scenario(folder: Path) -> Path:
 
 def inside(args) -> None:
     folder = Path(tempfile.mkdtemp(prefix="lkfmu_ecu_latency_"))
-    scenarios = {"table4": "table4", "table4_20ms": str(fixed_period_scenario(folder))}
+    scenarios = {"table4": "table4", "table4_20ms": str(fixed_period_scenario(folder)),
+                 "mpc_table4": str(REPO / "tests" / "data" / "mpc_table4.toml")}
     print(f"{'scenario':13s}{'run':>4s}{'samples':>8s}" + "".join(f"{label + ' p50/p99/max ms':>28s}"
                                                              for _, label in FIGURES) + f"{'plant step late p99':>22s}")
     for name, scenario in scenarios.items():

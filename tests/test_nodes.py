@@ -4,8 +4,8 @@ plant`), here on python-can's udp_multicast inside a network namespace of the te
 (TIME_SCALE wall seconds per simulated second: the machine is shared). The SocketCAN route in a
 virtme-ng guest is tests/test_nodes_vcan.py.
 
-What is checked: table4 completes with the in-process run's evaluation within tolerances the bus
-explains; each node received exactly what the other sent; an ECU fed the recorded plant frames
+What is checked: table4 (Algorithm 1) and mpc_table4 (the MPC) complete with the in-process
+run's evaluation within tolerances the bus explains; each node received exactly what the other sent; an ECU fed the recorded plant frames
 (open loop) decides the same commands in the same states; killing the ECU makes the actuator fall
 back within its stale time, killing the plant makes the ECU drop its request within its timeout.
 """
@@ -32,6 +32,7 @@ from lkfmu.simulation import run_closed_loop
 
 REPO = Path(__file__).parents[1]
 UDP = "udp_multicast:239.74.163.2"
+MPC = REPO / "tests" / "data" / "mpc_table4.toml"  # table4's road and start, controller.kind "mpc"
 STOP_TIME = 1.0  # s of table4
 TIME_SCALE = 5.0
 CODEC = FrameCodec()
@@ -85,7 +86,7 @@ def runs(tmp_path_factory):
     build_fmus(out / "fmu")
     script = out / "run.sh"
     script.write_text(node_script(out, out / "fmu", UDP, STOP_TIME, TIME_SCALE,
-                                  setup="ip link set lo up\nip route add 224.0.0.0/4 dev lo\n"))
+                                  setup="ip link set lo up\nip route add 224.0.0.0/4 dev lo\n", also=str(MPC)))
     done = subprocess.run(["unshare", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
     return out
@@ -125,6 +126,12 @@ def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4") 
 
 def test_two_processes_complete_table4_close_to_the_in_process_run(runs):
     check_close_to_in_process(runs / "run", STOP_TIME)
+
+
+def test_the_mpc_as_the_ecu_completes_close_to_the_in_process_run_at_its_fixed_period(runs):
+    check_close_to_in_process(runs / "also", STOP_TIME, str(MPC))
+    samples = np.genfromtxt(runs / "also" / "ecu" / "samples.csv", delimiter=",", names=True)
+    assert np.allclose(np.diff(samples["time"]), 0.02)  # the MPC's period, on the feedback grid
 
 
 def test_each_node_received_exactly_what_the_other_sent(runs):

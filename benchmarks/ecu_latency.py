@@ -44,19 +44,20 @@ def inside(args) -> None:
     scenarios = {"table4": "table4", "table4_20ms": str(fixed_period_scenario(folder)),
                  "mpc_table4": str(REPO / "tests" / "data" / "mpc_table4.toml")}
     print(f"{'scenario':13s}{'run':>4s}{'samples':>8s}" + "".join(f"{label + ' p50/p99/max ms':>28s}"
-                                                             for _, label in FIGURES) + f"{'plant step late p99':>22s}")
+                                                             for _, label in FIGURES) + f"{'plant step late p99':>22s}  plant status")
     for name, scenario in scenarios.items():
         for run in range(args.runs):
             out = folder / f"{name}-{run}"
             subprocess.run([sys.executable, "-m", "harness.cli", "run", scenario, "--nodes", "--can", BUS,
                             "--out", str(out), "--quiet", "--no-recording", "--fmu-dir", str(folder / "fmu"),
-                            "--time-scale", str(args.time_scale)], check=True, cwd=REPO,
+                            "--time-scale", str(args.time_scale)], cwd=REPO,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL)
             evaluation = json.loads((out / "evaluation.json").read_text())
             ecu = evaluation["ecu_evaluation"]["ecu"]
             cells = "".join(f"{ecu[key]['p50']:9.3f}{ecu[key]['p99']:9.3f}{ecu[key]['max']:10.3f}" for key, _ in FIGURES)
             print(f"{name:13s}{run:4d}{ecu['samples']:8d}{cells}"
-                  f"{evaluation['plant']['step_lateness_ms']['p99']:22.3f}")
+                  f"{evaluation['plant']['step_lateness_ms']['p99']:22.3f}  {evaluation['status']}, "
+                  f"{sum(ecu['request_drops'].values())} request drops, {evaluation['can']['fallbacks']} fallbacks")
 
 
 def main():

@@ -1,7 +1,7 @@
 """`lkfmu run --nodes`: `lkfmu ecu` and `lkfmu plant` as two OS processes on one bus.
 
 The ECU starts first; once it listens, the plant starts (its first feedback set starts the
-ECU's bus time). Both write their run directories under one (`ecu/`, `plant/`); the launcher
+ECU's bus time; the plant builds VehicleDynamics.fmu first where it is missing or stale). Both write their run directories under one (`ecu/`, `plant/`); the launcher
 waits for both, passes Ctrl-C or SIGTERM on to them (they finish their files and exit with 130),
 and writes `evaluation.json` with both evaluations: the plant's (the vehicle's motion, what the
 paper's table judges) at the top, the ECU's under "ecu_evaluation".
@@ -15,7 +15,9 @@ from pathlib import Path
 
 from lkfmu.errors import LkfmuError
 
-READY_TIMEOUT = 120.0  # s for the ECU to load and listen (an emulated guest is slow)
+READY_TIMEOUT = 120.0  # s for the ECU to exit once it failed to start
+ECU_GRACE = 60.0  # s the ECU may run on after the plant ended (then it is stopped)
+FEEDBACK_WAIT = 3600.0  # s the ECU waits for the plant's first frames (the plant loads meanwhile: slow in a guest)
 
 
 def _child(args, node: str, directory: Path, scenario: str) -> list[str]:
@@ -36,12 +38,18 @@ def _child(args, node: str, directory: Path, scenario: str) -> list[str]:
     return command
 
 
-def run_nodes(args) -> int:
+def _directory(args) -> Path:
+    if args.out:
+        return Path(args.out)
     from harness.cli import _run_directory
-    from lkfmu.evaluation import format_evaluation
-    from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
+    return _run_directory(args, resolve_scenario(args.scenario))
+
+
+def run_nodes(args) -> int:
+    """Start both nodes (the ECU first: heavy imports here wait until both run), wait for them,
+    combine their evaluations."""
     if args.can in ("none", "virtual") or args.can.startswith("virtual:"):
         raise LkfmuError("--nodes needs a bus two processes share: --can socketcan:vcan0, a real adapter, or "
                          "udp_multicast:239.74.163.2 inside a network namespace (python-can's virtual bus "
@@ -49,11 +57,10 @@ def run_nodes(args) -> int:
     if args.fault or args.state_over_can or args.realtime:
         raise LkfmuError("--nodes runs in real time with the state over the bus; --fault, --state-over-can "
                          "and --realtime belong to the in-process run")
-    scenario = resolve_scenario(args.scenario)
-    directory = _run_directory(args, scenario)
-    build_fmus(Path(args.fmu_dir))
-    source = str(Path(scenario.source).resolve()) if Path(scenario.source).is_file() else args.scenario
-    ecu = subprocess.Popen(_child(args, "ecu", directory / "ecu", source), stdout=subprocess.PIPE, text=True)
+    directory = _directory(args)
+    source = str(Path(args.scenario).resolve()) if Path(args.scenario).is_file() else args.scenario
+    ecu = subprocess.Popen(_child(args, "ecu", directory / "ecu", source) + ["--feedback-wait", repr(FEEDBACK_WAIT)],
+                           stdout=subprocess.PIPE, text=True)
     plant = None
     interrupted = False
     try:
@@ -63,7 +70,11 @@ def run_nodes(args) -> int:
             raise LkfmuError(f"the ECU did not start (exit status {ecu.returncode}): {line.strip()}")
         plant = subprocess.Popen(_child(args, "plant", directory / "plant", source))
         plant.wait()
-        ecu.wait()
+        try:  # the ECU ends with its scenario time, soon after the plant; not if the plant never ran
+            ecu.wait(timeout=ECU_GRACE)
+        except subprocess.TimeoutExpired:
+            ecu.terminate()
+            ecu.wait()
     except KeyboardInterrupt:
         interrupted = True
         for process in (plant, ecu):
@@ -76,6 +87,8 @@ def run_nodes(args) -> int:
         if ecu.poll() is None:
             ecu.kill()
             ecu.wait()
+    from lkfmu.evaluation import format_evaluation
+
     evaluations = {}
     for node in ("plant", "ecu"):
         path = directory / node / "evaluation.json"

@@ -34,17 +34,17 @@ REPO = Path(__file__).parents[1]
 UDP = "udp_multicast:239.74.163.2"
 MPC = REPO / "tests" / "data" / "mpc_table4.toml"  # table4's road and start, controller.kind "mpc"
 STOP_TIME = 1.0  # s of table4
-TIME_SCALE = 5.0
+TIME_SCALE = 10.0
 CODEC = FrameCodec()
 CYCLE = CODEC.cycle_time("SteeringCommand")
 
 
 def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
-                setup: str = "", run_extra: str = "", kills: bool = True, also: str = "") -> str:
+                setup: str = "", run_extra: str = "", kills: bool = True, also: str = "", options: str = "") -> str:
     """Shell commands: `run --nodes` (with `run_extra` while it runs), then, with `kills`, an
     ECU killed (SIGTERM) and a plant killed (SIGKILL) half way through their runs; `also`: a
     second scenario's `run --nodes` (into out/also)."""
-    common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet"
+    common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet {options}"
     half = stop * scale / 2
     kill_runs = textwrap.dedent(f"""\
         pair() {{

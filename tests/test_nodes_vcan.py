@@ -24,7 +24,7 @@ from lkfmu.fmu.build import build_fmus
 from test_nodes import check_close_to_in_process, frames, keys, node_script
 
 STOP_TIME = 0.3  # s of table4
-TIME_SCALE = 60.0
+TIME_SCALE = 150.0
 CODEC = FrameCodec()
 
 
@@ -66,7 +66,7 @@ def guest_run(tmp_path_factory):
              "export NUMBA_DISABLE_JIT=1\n"  # numba would compile for minutes under emulation
              f"candump -L vcan0 > {out}/capture.log &\nDUMP=$!\nsleep 0.3\n")
     script = node_script(out, out / "fmu", "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
-                         run_extra=_injection(out), kills=False)
+                         run_extra=_injection(out), kills=False, options="--no-recording")  # rerun's import is slow there
     script += f"""sleep 0.3
 kill $DUMP
 candump -L vcan0 > {out}/replayed.log &

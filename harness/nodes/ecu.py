@@ -62,8 +62,7 @@ class FeedbackInput(ActuatorNode):
     feedback frame has no command value to range-check (every raw value is in its DBC range)."""
 
     def __init__(self, codec: FrameCodec, limits: ActuatorLimits, events, start: float):
-        super().__init__(codec, limits, lambda t, level, text: events(t, level, text.replace("actuator", "ecu")),
-                         start=start)
+        super().__init__(codec, limits, lambda t, level, text: events(t, level, _as_ecu(text)), start=start)
         self.channels = {name: _Channel(start) for name in FEEDBACK}
         self.cycle = {name: codec.cycle_time(name) for name in FEEDBACK}
         self.good_run = {name: 0 for name in FEEDBACK}  # accepted frames in a row
@@ -93,6 +92,11 @@ class FeedbackInput(ActuatorNode):
             self.bad_run += 1
             self.good_run = dict.fromkeys(self.good_run, 0)
         return None
+
+
+def _as_ecu(text: str) -> str:
+    """The actuator's event texts, worded for the ECU's feedback input."""
+    return text.replace("actuator", "ecu", 1).replace("not commands", "not feedback")
 
 
 @dataclass

@@ -105,7 +105,7 @@ def evaluation(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4") -> None:
+def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4", speed_tolerance: float = 0.1) -> None:
     """The plant's evaluation against the in-process run. They differ because the ECU decides
     from feedback up to a cycle (10 ms) old and DBC-quantised, advanced to the sample instant by
     its model, and its command reaches the vehicle at the plant's next 1 ms step after it arrives
@@ -117,7 +117,7 @@ def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4") 
                                                                                                      "plant": 0}
     assert [r["success"] for r in plant["paper_table"]] == [r["success"] for r in reference["paper_table"]]
     for key, tolerance in (("rms_lateral_deviation", 0.02), ("max_lateral_deviation", 0.02),
-                           ("max_heading_error", 0.02), ("min_obstacle_clearance", 0.05), ("final_speed", 0.1)):
+                           ("max_heading_error", 0.02), ("min_obstacle_clearance", 0.05), ("final_speed", speed_tolerance)):
         assert plant["metrics"][key] == pytest.approx(reference["metrics"][key], abs=tolerance), key
     assert plant["can"]["fallbacks"] == 0
     ecu = evaluation(run / "ecu" / "evaluation.json")["ecu"]

@@ -52,7 +52,7 @@ def _execute(scenario, args, start) -> int:
     from harness.recording import RerunRecorder
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
-    from lkfmu.simulation import COMPLETED, INTERRUPTED
+    from lkfmu.simulation import COMPLETED, INTERRUPTED, STOPPED
 
     if interrupt.pending():
         raise KeyboardInterrupt(interrupt.pending())  # before the run: nothing written
@@ -92,7 +92,7 @@ def _execute(scenario, args, start) -> int:
     print(f"run directory: {directory}")
     if result.status == INTERRUPTED:
         return 130
-    return 0 if result.status == COMPLETED else 1
+    return 0 if result.status in (COMPLETED, STOPPED) else 1
 
 
 def _run_directory(args, scenario) -> tuple[Path, bool]:

@@ -21,9 +21,10 @@ from harness.fmu_unit import FmuUnit, HarnessError
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, Decision
 from lkfmu.scenario import Scenario, scenario_from_data
-from lkfmu.simulation import COMPLETED, END_TOLERANCE, INTERRUPTED, RunResult, interrupted_message
+from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
+                              interrupted_message)
 from lkfmu.trace import Trace
-from lkfmu.vehicle import STATE_NAMES, plant_substeps
+from lkfmu.vehicle import STATE_NAMES, VX, plant_substeps
 
 COMMAND = ("delta", "beta")
 SAMPLE_REALS = ("delta", "beta", "dt", "cost", "cost_position", "cost_orientation",
@@ -147,9 +148,14 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 state = vehicle.get_reals(STATE_NAMES)
                 end = steps[k + 1][0] if k + 1 < len(steps) else t + duration
                 trace.record_step(end, sample, state, delta, beta)
+                if state[VX] <= 0.0:  # at rest (our vehicle's stopped regime), or an external one's
+                    raise VehicleAtRest(end)
             t += duration
             if progress is not None:
                 progress(t / scenario.t_end)
+    except VehicleAtRest as stop:
+        status, message, t = STOPPED, str(stop), stop.time
+        trace.event(t, "info", message)
     except KeyboardInterrupt as signal:
         status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from lkfmu.simulation import COMPLETED, RunResult
+from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
 PAPER_TESTS = ("Vehicle Motion", "Steering Angle", "Braking Ratio", "Front Slip Angle", "Rear Slip Angle")
@@ -53,7 +53,7 @@ def evaluate(result: RunResult) -> dict:
     eps = 1e-12
     table = [
         {"test": PAPER_TESTS[0], "value": None,
-         "success": result.status == COMPLETED and cog_inside and no_collision},
+         "success": result.status in (COMPLETED, STOPPED) and cog_inside and no_collision},
         {"test": PAPER_TESTS[1], "value": _range(delta),
          "success": bool(np.all((delta >= config.delta_bounds[0] - eps) & (delta <= config.delta_bounds[1] + eps)))},
         {"test": PAPER_TESTS[2], "value": _range(beta),

@@ -13,9 +13,10 @@ from lkfmu.control import make_controller
 from lkfmu.errors import ModelDomainError
 from lkfmu.scenario import Scenario
 from lkfmu.trace import Trace
-from lkfmu.vehicle import plant_substeps, simulate_hold
+from lkfmu.vehicle import V_STOP, at_rest, plant_step, plant_substeps
 
 COMPLETED, DOMAIN_ERROR, INTERRUPTED = "completed", "model_domain_error", "interrupted"
+STOPPED = "stopped"  # the vehicle came to rest (the plant's stopped regime): a run that ended well
 END_TOLERANCE = 1e-9  # s: a remainder shorter than this does not start another sample
 
 
@@ -23,10 +24,18 @@ END_TOLERANCE = 1e-9  # s: a remainder shorter than this does not start another 
 class RunResult:
     scenario: Scenario
     trace: Trace
-    status: str  # COMPLETED, DOMAIN_ERROR or INTERRUPTED
+    status: str  # COMPLETED, STOPPED, DOMAIN_ERROR or INTERRUPTED (or a harness's own)
     message: str
     wall_time: float  # s
     extra: dict = field(default_factory=dict)  # what a harness adds, e.g. the CAN report
+
+
+class VehicleAtRest(Exception):
+    """Raised by a loop when the plant has come to rest at `time`: the run ends there."""
+
+    def __init__(self, time: float):
+        super().__init__(f"the vehicle came to rest at t = {time:.3f} s (braked below {V_STOP} m/s)")
+        self.time = time
 
 
 def interrupted_message(signal: KeyboardInterrupt, t: float) -> str:
@@ -37,7 +46,8 @@ def interrupted_message(signal: KeyboardInterrupt, t: float) -> str:
 def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     """Simulate a scenario; `progress(fraction)` is called after each sample when given.
 
-    A model-domain error or Ctrl-C (or a signal noted by `lkfmu.interrupt`, checked before
+    A vehicle braked to rest ends the run as STOPPED (the plant's stopped regime, see
+    `lkfmu.vehicle.plant_step`). A model-domain error or Ctrl-C (or a signal noted by `lkfmu.interrupt`, checked before
     every plant step) ends the run early with its status set; what was recorded until then
     stays in the trace and its sinks.
     """
@@ -57,13 +67,17 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
             trace.record_sample(t, sample, decision, duration)
             for i in range(1, n + 1):
                 interrupt.check()
-                state = simulate_hold(state, decision.delta, decision.beta, duration / n,
-                                      scenario.vehicle, duration / n)
+                state = plant_step(state, decision.delta, decision.beta, duration / n, scenario.vehicle)
                 trace.record_step(t + duration * i / n, sample, state, decision.delta, decision.beta)
+                if at_rest(state):
+                    raise VehicleAtRest(t + duration * i / n)
             t += duration
             sample += 1
             if progress is not None:
                 progress(t / scenario.t_end)
+    except VehicleAtRest as stop:
+        status, message, t = STOPPED, str(stop), stop.time
+        trace.event(t, "info", message)
     except ModelDomainError as error:
         status, message = DOMAIN_ERROR, str(error)
         trace.event(t, "error", message)

@@ -64,7 +64,7 @@ class Trace:
         self._u, deviation, heading = line.project(state[X], state[Y], self._u)
         vx, vy, psi = state[VX], state[VY], state[PSI]
         course = psi + math.atan2(vy, vx)
-        alpha_front, alpha_rear = slip_angles(vx, vy, state[5], delta, p)
+        alpha_front, alpha_rear = slip_angles(vx, vy, state[5], delta, p) if vx != 0 else (0.0, 0.0)  # at rest
         risk = self._risk.assess(state)
         row = {"time": time, "sample": sample, **dict(zip(("X", "Y", "psi", "vx", "vy", "r"),
                                                            map(float, state))),

@@ -11,6 +11,8 @@ Inputs: steering angle delta of both front wheels (Assumption 1) and braking rat
 
 The kernels return a status instead of raising (they run inside the optimiser); the public
 functions `derivatives` and `simulate_hold` check the domain and raise `ModelDomainError`.
+The plant (`plant_step`, for the closed loop and the vehicle FMU) adds a stopped regime: a car
+braked below V_STOP comes to rest and stays there instead of leaving the domain at vx = 0.
 """
 
 import math
@@ -32,6 +34,7 @@ STATE_BOUNDS = (1e6, 1e6, 1e4, 1e3, 1e3, 1e3)
 
 OK = 0
 OUT_OF_DOMAIN = 1  # vx <= 0 (Assumption 4), |beta| >= 1 (eq. 13) or a non-finite value
+V_STOP = 0.3  # m/s: braked (beta <= 0) below this speed, the plant comes to rest (`plant_step`)
 
 
 class TireState(NamedTuple):
@@ -126,6 +129,11 @@ def _describe(state) -> str:
     return ", ".join(f"{name}={float(value):.6g}" for name, value in zip(STATE_NAMES, state))
 
 
+def _left_domain(delta: float, beta: float, last_valid) -> ModelDomainError:
+    return ModelDomainError(f"the vehicle left the model's domain while holding delta={delta}, "
+                            f"beta={beta} (last valid state {_describe(last_valid)}): vx must stay > 0")
+
+
 def check_domain(state, delta: float, beta: float) -> np.ndarray:
     """Return `state` as a float array, or raise ModelDomainError naming what is outside."""
     state = np.asarray(state, dtype=float)
@@ -170,6 +178,36 @@ def tire_state(state, delta: float, beta: float, p: VehicleParams) -> TireState:
     )
 
 
+def at_rest(state) -> bool:
+    """True for a vehicle at rest: vx = vy = r = 0 (the plant's stopped regime)."""
+    return state[VX] == 0.0 and state[VY] == 0.0 and state[R] == 0.0
+
+
+def plant_step(state, delta: float, beta: float, h: float, p: VehicleParams) -> np.ndarray:
+    """The plant over one step of length h: one RK4 step of eqs. 1-5, or the stopped regime.
+
+    Eqs. 8-9 divide by vx, so the model cannot follow a car braked to a halt. Below V_STOP with
+    the brakes on or released (beta <= 0), or where a braked step would take vx to 0, the
+    vehicle comes to rest: vx = vy = r = 0 with its position and heading kept, and it stays at
+    rest whatever the command (driving off from rest is outside the model). The controller's
+    predictions do not use this regime (there such a state is infeasible, Algorithm 1 as is).
+    """
+    if at_rest(state) or (state[VX] < V_STOP and beta <= 0.0):
+        return rest(state)
+    state = check_domain(state, delta, beta)
+    out = np.empty(6)
+    if rk4_hold(state, float(delta), float(beta), float(h), 1, p, out) == OK:
+        return out
+    if beta < 0.0 and in_domain(out, beta):  # braked through vx = 0 within the step
+        return rest(out)
+    raise _left_domain(delta, beta, out)
+
+
+def rest(state) -> np.ndarray:
+    """The state at rest where `state` stands: position and heading kept, velocities zero."""
+    return np.array([state[X], state[Y], state[PSI], 0.0, 0.0, 0.0])
+
+
 def plant_substeps(duration: float, max_step: float) -> int:
     """Number of equal RK4 steps, none longer than max_step, that cover `duration`."""
     return max(1, math.ceil(duration / max_step - 1e-9))
@@ -184,8 +222,5 @@ def simulate_hold(state, delta: float, beta: float, duration: float, p: VehicleP
     out = np.empty(6)
     n_steps = plant_substeps(duration, max_step)
     if rk4_hold(state, float(delta), float(beta), float(duration), n_steps, p, out) != OK:
-        raise ModelDomainError(
-            f"the vehicle left the model's domain while holding delta={delta}, beta={beta} "
-            f"(last valid state {_describe(out)}): vx must stay > 0"
-        )
+        raise _left_domain(delta, beta, out)
     return out

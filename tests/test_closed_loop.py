@@ -10,7 +10,7 @@ import pytest
 from harness.cli import main
 from lkfmu.evaluation import evaluate
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
-from lkfmu.simulation import COMPLETED, DOMAIN_ERROR, run_closed_loop
+from lkfmu.simulation import COMPLETED, STOPPED, run_closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,9 @@ def test_table3_brakes_to_vmax(runs):
     assert speed[0] > 18 and speed[-1] == pytest.approx(2.5, abs=0.05)
 
 
-def test_a_run_that_leaves_the_domain_ends_with_its_trace():
+def test_a_run_forced_to_brake_ends_stopped_with_its_trace():
+    """Braking forced (beta <= -0.98) from 1 m/s: the car comes to rest, the run ends there
+    (it used to leave the model's domain at vx = 0)."""
     from lkfmu.scenario import parse_scenario
 
     forced_stop = parse_scenario("""
@@ -77,10 +79,10 @@ beta_bounds = [-0.99, -0.98]
 t_end = 2.0
 """)
     result = run_closed_loop(forced_stop)
-    assert result.status == DOMAIN_ERROR and "vx" in result.message
+    assert result.status == STOPPED and "came to rest" in result.message
     assert len(result.trace.steps) > 1
-    assert result.trace.steps[-1]["vx"] > 0
-    assert evaluate(result)["paper_table"][0]["success"] is False
+    assert result.trace.steps[-1]["vx"] == 0.0 and result.trace.column("vx").min() >= 0.0
+    assert evaluate(result)["status"] == STOPPED
 
 
 def test_simulate_writes_a_run_directory_that_reads_back(tmp_path, capsys):

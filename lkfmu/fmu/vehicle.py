@@ -4,9 +4,11 @@ Inputs: steering angle and braking ratio, held over each communication step. Out
 state, the speed, slip angles and tire-frame forces; in initialisation mode the state is the
 `initial.*` parameters' as set so far (a master that propagates values before
 fmi2ExitInitializationMode hands the controller the right first state). Each doStep integrates
-in equal RK4 steps no longer than `simulation.step`. Leaving the model's domain (vx <= 0, |beta| >= 1) is logged
-as an error naming the quantity and the step returns fmi2Discard, the state kept at the last
-valid value.
+in equal RK4 steps no longer than `simulation.step`. Braked below V_STOP (0.3 m/s) the vehicle
+comes to rest and stays there (`lkfmu.vehicle.plant_step`: vx = vy = r = 0, position kept; the
+tire outputs 0).
+Leaving the model's domain otherwise (|beta| >= 1, a non-finite input) is logged as an error
+naming the quantity and the step returns fmi2Discard, the state kept at the last valid value.
 """
 
 import math
@@ -16,7 +18,7 @@ import numpy as np
 from lkfmu.errors import LkfmuError, ModelDomainError
 from lkfmu.fmu.model import FmuModel, Variable
 from lkfmu.scenario import INITIAL_FIELDS
-from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, plant_substeps, simulate_hold, tire_state
+from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, at_rest, plant_step, plant_substeps, tire_state
 
 TIRE_OUTPUTS = {
     "alpha_front": "slip angle of the front wheels (eq. 8) [rad]",
@@ -63,6 +65,8 @@ class VehicleModel(FmuModel):
         return self.state
 
     def _tires(self, name: str) -> float:
+        if at_rest(self.state):
+            return 0.0  # no slip, no force: the car stands
         try:
             vehicle = self.store.scenario().vehicle if self.initializing else self.scenario.vehicle
             return float(getattr(tire_state(self.output_state(), self.delta, self.beta, vehicle), name))
@@ -73,7 +77,7 @@ class VehicleModel(FmuModel):
         self.state = self.scenario.initial_state.copy()
 
     def load_kernels(self) -> None:
-        simulate_hold(self.state, 0.0, 0.0, self.scenario.step, self.scenario.vehicle, self.scenario.step)
+        plant_step(self.state, 0.0, 0.0, self.scenario.step, self.scenario.vehicle)
         tire_state(self.state, 0.0, 0.0, self.scenario.vehicle)
 
     def do_step(self, current_time: float, step_size: float) -> bool:
@@ -83,8 +87,7 @@ class VehicleModel(FmuModel):
         state = self.state
         try:
             for _ in range(n):
-                state = simulate_hold(state, self.delta, self.beta, step_size / n,
-                                      self.scenario.vehicle, step_size / n)
+                state = plant_step(state, self.delta, self.beta, step_size / n, self.scenario.vehicle)
         except ModelDomainError as error:
             return self.fail(f"{self.model_name} at t = {current_time:.6f} s: {error}")
         self.state = state

@@ -6,6 +6,7 @@ step: the vehicle's footprint and CoG), `signals/...` on the `sim_time` (duratio
 (sequence) timelines, `events` (text log), `scenario` and `evaluation` (static text). Rows are
 buffered and sent as columns (about 20 times cheaper than a call per row), at least every
 `FLUSH_ROWS` rows and when the recording closes, which also happens after Ctrl-C and SIGTERM.
+A closed recorder leaves nothing behind in a long-lived process (`close`).
 """
 
 import json
@@ -83,6 +84,22 @@ def blueprint():
     )
 
 
+def _send_blueprint(rr, stream) -> None:
+    """Store the layout in the recording, as `stream.send_blueprint(blueprint())` does, but
+    releasing the blueprint's own stream afterwards: rerun's (0.41) in-memory blueprint stream
+    and its storage refer to each other, so that stream and its two threads (about 1 MiB) would
+    stay for the life of the process. Disconnecting it breaks the cycle."""
+    from rerun.recording_stream import RecordingStream
+
+    layout = RecordingStream._from_native(rr.bindings.new_blueprint(
+        application_id=APPLICATION_ID, make_default=False, make_thread_default=False, default_enabled=True))
+    layout.set_time("blueprint", sequence=0)
+    blueprint()._log_to_stream(layout)
+    memory = layout.memory_recording()
+    rr.bindings.send_blueprint(memory.storage, True, True, recording=stream.to_native())
+    layout.disconnect()
+
+
 def _closed(points: np.ndarray) -> np.ndarray:
     return np.vstack([points, points[:1]])
 
@@ -99,7 +116,7 @@ class RerunRecorder:
         self.scenario = scenario
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.stream.save(str(self.path))
-        self.stream.send_blueprint(blueprint())
+        _send_blueprint(rr, self.stream)
         self.step_rows: list[dict] = []  # rows not yet sent
         self.sample_rows: list[tuple[int, dict]] = []  # (step index, row)
         self.steps = 0  # step rows sent
@@ -188,7 +205,12 @@ class RerunRecorder:
         self.close()
 
     def close(self) -> None:
+        """Send what is buffered and close the file; the SDK's stream is released entirely."""
         if not self.closed:
             self.flush()
             self.stream.disconnect()
+            self.stream = None
+            # rerun keeps every stream (its batcher and sink threads, about 0.35 MiB) until
+            # swept once it has no Python reference left
+            self.rr.bindings.flush_and_cleanup_orphaned_recordings()
             self.closed = True

@@ -3,7 +3,8 @@
 `Trace` derives every logged quantity from the state and command in one place, so that the
 in-process simulation and the FMU co-simulation record exactly the same columns. Rows are
 passed on to sinks (CSV writers, the Rerun recorder) as they come, so that a run cut short
-still leaves everything logged up to then.
+still leaves everything logged up to then, and kept in compact column tables
+(`lkfmu.columns`: blocks on disk), so that a long run's memory stays flat.
 """
 
 import math
@@ -11,6 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
+from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
 from lkfmu.risk import RiskMonitor
 from lkfmu.scenario import Scenario
@@ -27,6 +29,8 @@ SAMPLE_COLUMNS = (
     "cost_orientation", "cost_speed", "cost_slip", "alpha_front_predicted", "alpha_rear_predicted",
     "iterations", "evaluations", "status", "solve_time",
 )
+STEP_KINDS = {"sample": INT, "lane_departure_warning": BOOL, "collision_warning": BOOL}
+SAMPLE_KINDS = {"sample": INT, "iterations": INT, "evaluations": INT, "status": STR}
 UNITS = {
     "time": "s", "X": "m", "Y": "m", "psi": "rad", "vx": "m/s", "vy": "m/s", "r": "rad/s",
     "speed": "m/s", "delta": "rad", "alpha_front": "rad", "alpha_rear": "rad",
@@ -44,13 +48,14 @@ class Sink(Protocol):
 
 
 class Trace:
-    """The rows of one run, kept in memory and passed to sinks as they come."""
+    """The rows of one run, passed to sinks as they come and kept in column tables (`steps`,
+    `samples`: sequences of row dicts; `column` reads one column)."""
 
     def __init__(self, scenario: Scenario, sinks=()):
         self.scenario = scenario
         self.sinks = list(sinks)
-        self.steps: list[dict] = []
-        self.samples: list[dict] = []
+        self.steps = ColumnTable(STEP_COLUMNS, STEP_KINDS)
+        self.samples = ColumnTable(SAMPLE_COLUMNS, SAMPLE_KINDS)
         self.events: list[tuple[float, str, str]] = []
         self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                  scenario.ttc_warning)
@@ -117,7 +122,14 @@ class Trace:
                                          f"penalty limit {limit:.4f} rad")
         self._was = now
 
+    @property
+    def n_steps(self) -> int:
+        return len(self.steps)
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.samples)
+
     def column(self, name: str, table: str = "steps") -> np.ndarray:
         """One column as an array."""
-        rows = self.steps if table == "steps" else self.samples
-        return np.array([row[name] for row in rows])
+        return (self.steps if table == "steps" else self.samples).column(name)

@@ -188,3 +188,28 @@ def test_view_without_a_display_says_what_to_run(run, capsys, monkeypatch):
     assert main(["view", str(out)]) == 0
     assert f"rerun {out / 'run.rrd'}" in capsys.readouterr().out
     assert main(["view", str(out.parent / "nowhere")]) == 2
+
+
+def test_recordings_in_one_process_each_carry_the_layout_and_leave_no_threads(run, tmp_path):
+    """A long-lived process (a sweep, a notebook) records run after run: each file has its own
+    recording and the layout, and the SDK's stream threads go with each closed recorder."""
+    import os
+
+    from harness.recording import RerunRecorder
+    from lkfmu.scenario import resolve_scenario
+
+    def threads():
+        return len(os.listdir("/proc/self/task"))
+
+    scenario = resolve_scenario("straight_3")
+    recorder = RerunRecorder(tmp_path / "warm.rrd", scenario, "")
+    recorder.finish({})
+    before = threads()
+    for k in range(3):
+        recorder = RerunRecorder(tmp_path / f"{k}.rrd", scenario, "")
+        recorder.finish({"run": k})
+    assert threads() == before
+    files = [read_rrd(tmp_path / f"{k}.rrd") for k in range(3)]
+    assert all(len(rrd["recordings"]) == 1 and rrd["blueprints"] for rrd in files)
+    assert len({str(rrd["recordings"][0]) for rrd in files}) == 3
+    assert _blueprint_views(tmp_path / "2.rrd") == _blueprint_views(run[0] / "run.rrd")

@@ -7,7 +7,7 @@
    each, growth from run 5 (warmed up) to run 50.
 
 Targets: growth under 5 MiB in both. Run with `taskset -c 1 python benchmarks/memory.py`
-(`--minutes`, `--runs` to scale).
+(`--minutes`, `--runs` to scale, `--no-recording` to leave run.rrd out of the long run).
 """
 
 import argparse
@@ -44,7 +44,7 @@ def scenario_file(folder: Path, t_end: float) -> Path:
     return path
 
 
-def recorded_run(scenario, directory: Path, progress=None):
+def recorded_run(scenario, directory: Path, progress=None, recording: bool = True):
     """A run as the CLI makes it: CSV files and run.rrd as sinks, then the evaluation."""
     from harness.recording import RerunRecorder
     from harness.rundir import RunFiles
@@ -53,16 +53,17 @@ def recorded_run(scenario, directory: Path, progress=None):
 
     text = Path(scenario.source).read_text()
     files = RunFiles(directory, text)
-    recorder = RerunRecorder(directory / "run.rrd", scenario, text)
-    result = run_closed_loop(scenario, sinks=[files, recorder], progress=progress)
+    recorder = RerunRecorder(directory / "run.rrd", scenario, text) if recording else None
+    result = run_closed_loop(scenario, sinks=[files] + ([recorder] if recorder else []), progress=progress)
     files.close()
     evaluation = evaluate(result)
     write_evaluation(evaluation, directory / "evaluation.json")
-    recorder.finish(evaluation)
+    if recorder:
+        recorder.finish(evaluation)
     return result
 
 
-def long_run(folder: Path, minutes: float) -> None:
+def long_run(folder: Path, minutes: float, recording: bool) -> None:
     from lkfmu.scenario import load_scenario
 
     scenario = load_scenario(scenario_file(folder, 60 * minutes))
@@ -73,11 +74,12 @@ def long_run(folder: Path, minutes: float) -> None:
             marks.append((fraction, rss_mib()))
 
     before = rss_mib()
-    result = recorded_run(scenario, folder / "long", progress)
+    result = recorded_run(scenario, folder / "long", progress, recording)
     steps = result.trace.n_steps
     del result
     gc.collect()
-    print(f"{minutes:g}-minute run ({steps} plant steps): RSS at start {before:.1f} MiB")
+    print(f"{minutes:g}-minute run ({steps} plant steps, {'with' if recording else 'without'} run.rrd): "
+          f"RSS at start {before:.1f} MiB")
     for fraction, rss in marks:
         print(f"  at {fraction:4.0%} of the run: {rss:7.1f} MiB")
     print(f"  growth from 10 % to the end of the run: {marks[-1][1] - marks[0][1]:+.1f} MiB; "
@@ -101,11 +103,14 @@ def many_runs(folder: Path, runs: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--minutes", type=float, default=10.0, help="simulated length of the long run")
-    parser.add_argument("--runs", type=int, default=50, help="runs in one process")
+    parser.add_argument("--runs", type=int, default=50, help="runs in one process (0: none)")
+    parser.add_argument("--no-recording", action="store_true", help="the long run without run.rrd")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
-        many_runs(Path(folder), args.runs)
-        long_run(Path(folder), args.minutes)
+        if args.runs:
+            many_runs(Path(folder), args.runs)
+        if args.minutes:
+            long_run(Path(folder), args.minutes, not args.no_recording)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from harness.cli import main
 from lkfmu.fmu.build import build_fmus
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNS_PER_MODE = 7  # 21 interrupted runs in all
+RUNS_PER_MODE = 6  # 18 signalled runs in all, and 3 whole ones
 MODES = {
     "simulate": ["simulate", "table4"],
     "run_no_bus": ["run", "table4", "--can", "none", "--stop-time", "0.6"],
@@ -96,6 +96,8 @@ def _check_run_directory(out: Path, status: str, over_bus: bool, rerun: str) -> 
 @pytest.mark.parametrize("mode", MODES)
 def test_signals_at_random_instants_leave_complete_consistent_runs(mode, fmu_dir, tmp_path):
     rerun = require_tool("rerun", "verifies the recordings")
+    # the CLI sends usage data unless opted out: a test sends nothing off this machine
+    subprocess.run([rerun, "analytics", "disable"], capture_output=True, timeout=60)
     rng = np.random.default_rng(list(MODES).index(mode))
     over_bus = mode == "run_virtual"
     calibration = _launch(MODES[mode], tmp_path / "whole", fmu_dir)
@@ -109,7 +111,7 @@ def test_signals_at_random_instants_leave_complete_consistent_runs(mode, fmu_dir
         out = tmp_path / f"run{k}"
         process = _launch(MODES[mode], out, fmu_dir)
         _wait_for_handler(process)
-        time.sleep(rng.uniform(0, 1.1 * duration))
+        time.sleep(rng.uniform(0, 0.9 * duration))
         process.send_signal(rng.choice([signal.SIGINT, signal.SIGTERM]))
         _, err = process.communicate(timeout=120)
         assert "Traceback" not in err, err

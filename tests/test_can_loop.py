@@ -3,6 +3,7 @@ that python-can and can-utils read back, faults that act on the vehicle."""
 
 import json
 import subprocess
+from pathlib import Path
 
 import can
 import numpy as np
@@ -48,6 +49,22 @@ def test_through_the_bus_the_evaluation_is_the_same_within_quantisation(fmus, tm
     assert sum(bus["can"]["rejected"].values()) == 0 and bus["can"]["fallbacks"] == 0
 
 
+def test_the_mpc_through_the_bus_agrees_with_the_direct_run_and_sends_bounded_commands(fmus, tmp_path):
+    scenario = resolve_scenario(str(Path(__file__).parent / "data" / "mpc_table4.toml"))
+    direct = cosimulate(scenario, _options(fmus))
+    bus = cosimulate(scenario, _options(fmus, can=CanOptions(limits=NO_SLEW), log_directory=tmp_path))
+    codec = FrameCodec()
+    lsb = codec.message("SteeringCommand").get_signal_by_name("SteeringAngle").scale
+    steering = [codec.decode(f).signals["SteeringAngle"] for f in can.LogReader(str(tmp_path / "frames.log"))
+                if f.arbitration_id == codec.message("SteeringCommand").frame_id]
+    assert len(steering) >= 100 and max(abs(v) for v in steering) <= 0.06 + lsb / 2
+    assert max(abs(v) for v in steering) >= 0.05  # the start needs the bound: the check bites
+    a, b = (np.array([[row[k] for k in ("X", "Y", "psi", "vx", "vy", "r")] for row in run.trace.steps])
+            for run in (direct, bus))
+    assert a.shape == b.shape and np.max(np.abs(a - b)) < 2e-3  # the DBC's quantisation only
+    assert sum(bus.extra["can"]["rejected"].values()) == 0 and bus.extra["can"]["fallbacks"] == 0
+
+
 def test_the_frame_logs_read_back_with_python_can_and_can_utils(fmus, tmp_path):
     result = cosimulate(resolve_scenario("straight_6"), _options(fmus, can=CanOptions(), log_directory=tmp_path))
     frames = list(can.LogReader(str(tmp_path / "frames.log")))
@@ -91,3 +108,29 @@ def test_cli_run_over_can_writes_logs_and_reports(tmp_path, capsys):
     assert "bad_checksum" in (out / "events.log").read_text()
     assert main(["run", "--can", "none", "--fault", "drop", "--out", str(tmp_path / "x")]) == 2
     assert "need a bus" in capsys.readouterr().err
+
+
+def test_with_secoc_forged_commands_change_nothing(fmus, tmp_path):
+    """The forge fault (valid CRC, next counter and freshness, guessed MAC) after every command
+    frame for 1 s: with SecOC all are rejected and the vehicle gets the commands of a clean run."""
+    scenario = resolve_scenario("table4")
+    key = bytes(range(16))
+    clean = cosimulate(scenario, _options(fmus, stop_time=1.5, can=CanOptions()))
+    attacked = cosimulate(scenario, _options(fmus, stop_time=1.5, log_directory=tmp_path, can=CanOptions(
+        secoc_key=key, faults=("forge:start=0.2,end=1.2",))))
+    report = attacked.extra["can"]
+    assert report["faults_injected"]["forge"] > 100 and report["rejected"]["bad_mac"] == report["faults_injected"]["forge"]
+    assert sum(report["rejected"].values()) == report["rejected"]["bad_mac"] and report["fallbacks"] == 0
+    for column in ("time", "delta", "beta", "X", "Y"):
+        assert np.array_equal(attacked.trace.column(column), clean.trace.column(column)), column
+    assert report["secoc"].startswith("SecOC profile 1") and repr(key) not in repr(CanOptions(secoc_key=key))
+
+
+def test_cli_secoc_key_errors_name_the_file(tmp_path, capsys):
+    short = tmp_path / "short.key"
+    short.write_text("0011")
+    for path, words in ((tmp_path / "none.key", "cannot be read"), (short, "32 hex digits")):
+        assert main(["run", "straight_3", "--secoc-key", str(path), "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and words in err
+    assert not (tmp_path / "x").exists()

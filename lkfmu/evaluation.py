@@ -51,10 +51,10 @@ def _trace_data(trace) -> tuple[dict, dict]:
     """The columns the evaluation reads: the one place it touches the trace."""
     n_steps = trace.n_steps if hasattr(trace, "n_steps") else len(trace.steps)
     n_samples = trace.n_samples if hasattr(trace, "n_samples") else len(trace.samples)
-    if n_steps < 2 or n_samples == 0:
+    if n_steps < 2:  # cut short before the first step (a plant node's run has no samples)
         return {}, {}
     return ({name: trace.column(name, "steps") for name in STEP_NAMES},
-            {name: trace.column(name, "samples") for name in SAMPLE_NAMES})
+            {name: trace.column(name, "samples") if n_samples else np.array([]) for name in SAMPLE_NAMES})
 
 
 def footprint_corners(steps: dict, vehicle) -> np.ndarray:
@@ -177,7 +177,7 @@ def evaluate(result: RunResult) -> dict:
     """The evaluation of a run as a JSON-ready dict."""
     scenario = result.scenario
     steps, samples = _trace_data(result.trace)
-    if not steps:  # cut short before the first sample ended
+    if not steps:  # cut short before the first step
         return {"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
                 "message": result.message, "paper_success": scenario.paper_success, "success": False,
                 "paper_table_success": False, "verdict": None,
@@ -229,10 +229,11 @@ def evaluate(result: RunResult) -> dict:
             "rear_slip_beyond_penalty": int(np.sum(np.abs(alpha_r) > config.cost.slip_limit)),
         },
         "samples": len(dts),
-        "sample_length": {"min": float(dts.min()), "median": float(np.median(dts)), "max": float(dts.max())},
+        "sample_length": {"min": float(dts.min()), "median": float(np.median(dts)),
+                          "max": float(dts.max())} if len(dts) else None,
         "solver_status": {name: statuses.count(name) for name in sorted(set(statuses))},
         "controller_time_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
-                               "max": float(solve.max())},
+                               "max": float(solve.max())} if len(solve) else None,
         "simulated_time": float(steps["time"][-1]),
         "wall_time": result.wall_time,
         "real_time_factor": float(steps["time"][-1] / result.wall_time) if result.wall_time > 0 else None,

@@ -53,7 +53,7 @@ def test_the_prediction_is_the_plants_integration_mapped_to_the_road(table4, rng
     state = table4.initial_state.copy()
     commands = np.column_stack([rng.uniform(-0.06, 0.06, 20), rng.uniform(-0.3, 0.3, 20)])
     for step, tolerance in ((1e-3, 1e-10), (table4.mpc.predict_step, 2e-3)):
-        steps = rk4_steps(controller.lengths, state[3], step, table4.vehicle)
+        steps = rk4_steps(controller.lengths, np.full(20, state[3]), step, table4.vehicle)
         x = global_to_frenet(state, centre, 0.0)
         plant = state.copy()
         for k, (delta, beta) in enumerate(commands):
@@ -166,9 +166,8 @@ def test_non_finite_qp_data_fall_back_and_a_nan_state_is_refused(table4, monkeyp
     import lkfmu.control.mpc.controller as module
 
     def poisoned(*args):
-        result = real(*args)
-        args[-8][0, 0] = np.nan  # the Hessian
-        return result
+        args[5][1, 0] = np.nan  # the deviation at node 1, so the gradient
+        return real(*args)
     real = module.build_qp
     monkeypatch.setattr(module, "build_qp", poisoned)
     assert controller.step(state).status == "fallback"
@@ -232,3 +231,20 @@ def test_mpc_settings_are_checked_naming_the_field():
     with pytest.raises(ScenarioError, match="mpc.horizn: unknown key"):
         _straight(10.0, mpc={"horizn": 1.0})
 
+
+
+def test_without_numba_the_mpc_gives_the_same_commands(table4):
+    """The FMUs may run where numba is missing: the kernels as plain Python decide the same."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = ("import json, sys; from lkfmu.scenario import load_scenario; from lkfmu.control import make_controller\n"
+              "s = load_scenario(sys.argv[1]); c = make_controller(s)\n"
+              "print(json.dumps([[d.delta, d.beta] for d in (c.step(s.initial_state) for _ in range(2))]))")
+    done = subprocess.run([sys.executable, "-c", script, str(DATA / "mpc_table4.toml")], capture_output=True,
+                          text=True, check=True, env={**os.environ, "NUMBA_DISABLE_JIT": "1"})
+    controller = make_controller(table4)
+    compiled = [[d.delta, d.beta] for d in (controller.step(table4.initial_state) for _ in range(2))]
+    assert np.allclose(json.loads(done.stdout), compiled, rtol=0, atol=1e-9)

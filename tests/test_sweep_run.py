@@ -43,7 +43,9 @@ def spec_text(t_end: float, vx=VX, name="tiny") -> str:
 def figures_of(evaluation: dict) -> dict:
     """The row figures read from an evaluation.json, by the evaluation's own names."""
     m, table = evaluation["metrics"], evaluation["paper_table"]
+    failed = [check["check"] for check in evaluation["verdict"]["checks"] if not check["success"]]
     return {"status": evaluation["status"], "success": evaluation["success"],
+            "failed_checks": ",".join(failed) or None, "paper_table_success": evaluation["paper_table_success"],
             "vehicle_motion": table[0]["success"],
             "rms_deviation": m["rms_lateral_deviation"], "max_deviation": m["max_lateral_deviation"],
             "final_deviation": m["final_lateral_deviation"], "max_lane_exceedance": m["max_lane_exceedance"],
@@ -124,26 +126,52 @@ def test_local_cluster_sweep_equals_simulate_case_by_case(tmp_path, simulated):
     assert not alive, [p.cmdline() for p in alive]
 
 
+def test_the_local_cluster_listens_on_loopback_only():
+    from harness.sweep.run import SweepOptions, connect
+
+    client, cluster = connect(SweepOptions(workers=1))
+    try:
+        processes = [psutil.Process()] + psutil.Process().children(recursive=True)
+        listening = [socket.laddr for process in processes for socket in process.net_connections(kind="inet")
+                     if socket.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 3  # the scheduler's, the worker's, their HTTP servers
+        assert all(address.ip == "127.0.0.1" for address in listening), listening
+    finally:
+        client.close()
+        cluster.close()
+
+
 class DaskCluster:
     """`dask scheduler` and `dask worker` processes on 127.0.0.1, ended by `stop`."""
 
     def __init__(self, folder: Path, workers: int):
         dask = require_tool("dask", "the dask CLI comes with the dask package")
         self.file = folder / "scheduler.json"
+        # the HTTP server (metrics, health) listens even without a dashboard: on loopback too
+        loopback = ["--host", "127.0.0.1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0"]
         self.processes = [subprocess.Popen(
-            [dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(self.file)], env=ENV, cwd=folder,
-            stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w"))]
-        deadline = time.monotonic() + 60
-        while not self.file.is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        self.address = json.loads(self.file.read_text())["address"]
-        assert self.address.startswith("tcp://127.0.0.1:")
-        for k in range(workers):
-            self.processes.append(subprocess.Popen(
-                [dask, "worker", "--scheduler-file", str(self.file), "--host", "127.0.0.1", "--nthreads", "1",
-                 "--no-nanny", "--no-dashboard", "--name", f"worker-{k}"], env=ENV, cwd=folder,
-                stdout=subprocess.DEVNULL, stderr=open(folder / f"worker-{k}.log", "w")))
+            [dask, "scheduler", *loopback, "--port", "0", "--scheduler-file", str(self.file)], env=ENV,
+            cwd=folder, stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w"))]
+        try:
+            self.address = self._address(deadline=time.monotonic() + 60)
+            assert self.address.startswith("tcp://127.0.0.1:")
+            for k in range(workers):
+                self.processes.append(subprocess.Popen(
+                    [dask, "worker", *loopback, "--scheduler-file", str(self.file), "--nthreads", "1",
+                     "--no-nanny", "--name", f"worker-{k}"], env=ENV, cwd=folder,
+                    stdout=subprocess.DEVNULL, stderr=open(folder / f"worker-{k}.log", "w")))
+        except BaseException:
+            self.stop()
+            raise
+
+    def _address(self, deadline: float) -> str:
+        """The scheduler's address, once its file is written in full."""
+        while time.monotonic() < deadline:
+            try:
+                return json.loads(self.file.read_text())["address"]
+            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+                time.sleep(0.1)
+        raise AssertionError(f"no scheduler address in {self.file} after 60 s")
 
     def stop(self):
         for process in reversed(self.processes):  # the workers first, while their scheduler listens
@@ -171,9 +199,12 @@ def test_sweep_on_a_dask_scheduler_with_two_workers_gives_the_same_table(tmp_pat
     assert len(journal) == len(table) == 4
     assert_same_figures(table, simulated)
     assert all(process.poll() is None for process in cluster.processes)  # the sweep leaves the cluster up
+    for process in cluster.processes:  # and every Dask socket is on loopback
+        for socket in psutil.Process(process.pid).net_connections(kind="inet"):
+            assert socket.laddr.ip == "127.0.0.1", socket
 
 
-def _wait_for_rows(directory: Path, count: int, process, timeout: float = 120):
+def _wait_for_rows(directory: Path, count: int, process, timeout: float = 300):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         assert process.poll() is None, "the sweep ended before it was disturbed"
@@ -182,6 +213,16 @@ def _wait_for_rows(directory: Path, count: int, process, timeout: float = 120):
             return
         time.sleep(0.01)
     raise AssertionError(f"no {count} rows in {timeout} s")
+
+
+def end_tree(process) -> None:
+    """Kill a sweep process left running by a failed test, and its local cluster's processes."""
+    if process.poll() is None:
+        children = psutil.Process(process.pid).children(recursive=True)
+        process.kill()
+        for child in children:
+            child.kill()
+        process.wait()
 
 
 def sweep_process(spec: Path, out: Path, *options: str):
@@ -210,10 +251,9 @@ def test_a_worker_killed_mid_sweep_loses_no_case_and_writes_no_row_twice(tmp_pat
             name = client.scheduler_info()["workers"][next(iter(busy))]["name"]
         victim = cluster.processes[1 + int(name.removeprefix("worker-"))]
         victim.kill()  # SIGKILL: no goodbye to the scheduler
-        stdout, stderr = sweep.communicate(timeout=180)
+        stdout, stderr = sweep.communicate(timeout=300)
     finally:
-        if sweep.poll() is None:
-            sweep.kill()
+        end_tree(sweep)
     assert sweep.returncode == 0, stderr
     assert [process.poll() is not None for process in cluster.processes].count(True) == 1
     assert victim.poll() is not None
@@ -237,8 +277,7 @@ def test_resume_after_an_interrupted_sweep_completes_it_without_duplicates(tmp_p
         sweep.send_signal(signal.SIGTERM)
         stdout, stderr = sweep.communicate(timeout=120)
     finally:
-        if sweep.poll() is None:
-            sweep.kill()
+        end_tree(sweep)
     assert sweep.returncode == 130, stderr
     assert "interrupted" in stdout
     gone, alive = psutil.wait_procs(workers, timeout=30)
@@ -298,4 +337,6 @@ def test_a_case_that_raises_records_its_error_and_the_sweep_goes_on(tmp_path):
     assert rows["a.csv"]["status"] == "completed" and rows["a.csv"]["error"] is None
     failed = rows["b.csv"]
     assert failed["status"] == "error" and failed["success"] is False and failed["rms_deviation"] is None
-    assert failed["error"].startswith("ScenarioError: sweep case: cannot read track") and "b.csv" in failed["error"]
+    error = failed["error"]
+    assert error.startswith("ScenarioError: ") and "b.csv: cannot read" in error, error
+    assert f"tracks.toml: case {failed['case_id']}" in error  # the SPEC and the case

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from lkfmu.errors import LkfmuError, ScenarioError
 from lkfmu.fmu.controller import ControllerModel
 from lkfmu.fmu.vehicle import VehicleModel
-from lkfmu.scenario import load_scenario, shipped_scenarios
+from lkfmu.scenario import SHIPPED_DIR, load_scenario, shipped_scenarios
 from test_scenario import MINIMAL
 
 MAX_MESSAGE = 300
@@ -101,8 +101,9 @@ def _load(path: Path, record: str) -> None:
         scenario = load_scenario(path)
     except ScenarioError as error:
         outcomes[f"{record}: clean error"] += 1
-        _check_error(str(error), path if not str(error).startswith(str(path.parent / "t.csv")) else
-                     path.parent / "t.csv")
+        message = str(error)
+        track = message.split(": ")[0] if message.endswith(f"(road.track of {path})") else None
+        _check_error(message, Path(track) if track else path)
         return
     scenario.road.ideal_line.sample(0.25)
     scenario.road.lane_edges(0.25)
@@ -112,6 +113,8 @@ def _load(path: Path, record: str) -> None:
 @settings(BUDGET, max_examples=200)
 @given(data=_mutated_file())
 def test_mutated_scenario_files_validate_or_fail_cleanly(tmp_path, data):
+    if not (tmp_path / "tracks").exists():  # the shipped tracks, where the shipped files find them
+        (tmp_path / "tracks").symlink_to(SHIPPED_DIR / "tracks")
     path = tmp_path / "s.toml"
     path.write_bytes(data)
     _load(path, "toml")
@@ -123,8 +126,11 @@ def _track(draw) -> bytes:
                        st.integers(-10**30, 10**30))
     rows = draw(st.lists(st.tuples(number, number), max_size=60))
     text = "X,Y\n" + "".join(f"{x},{y}\n" for x, y in rows)
-    kind = draw(st.sampled_from(["rows", "rows", "text", "bytes", "utf-16", "long", "columns"]))
-    if kind == "text":
+    kind = draw(st.sampled_from(["rows", "rows", "road", "road", "text", "bytes", "utf-16", "long", "columns"]))
+    if kind == "road":  # a plausible track, X rising: mostly valid
+        ys = draw(st.lists(st.floats(-5, 5), min_size=2, max_size=40))
+        text = "X,Y\n" + "".join(f"{10 * i},{y}\n" for i, y in enumerate(ys))
+    elif kind == "text":
         text += draw(st.text(max_size=200))
     elif kind == "columns":
         text += ",".join(["1"] * draw(st.integers(0, 5))) + "\n"

@@ -39,6 +39,17 @@ CODEC = FrameCodec()
 CYCLE = CODEC.cycle_time("SteeringCommand")
 
 
+WAIT_FOR = """wait_for() {  # until file $2 holds $1; fails at once if process $3 ends, after 300 s at most
+    i=0
+    until grep -q "$1" "$2" 2>/dev/null; do
+        kill -0 "$3" 2>/dev/null || return 1
+        i=$((i + 1)); [ $i -le 3000 ] || return 1
+        sleep 0.1
+    done
+}
+"""
+
+
 def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
                 setup: str = "", run_extra: str = "", kills: bool = True, also: str = "", options: str = "") -> str:
     """Shell commands: `run --nodes` (with `run_extra` while it runs), then, with `kills`, an
@@ -51,10 +62,10 @@ def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, pyth
             mkdir -p $1
             $L ecu {common} --out $1/ecu > $1/ecu.out 2>&1 &
             ECU=$!
-            until grep -q listening $1/ecu.out; do sleep 0.1; done
+            wait_for listening $1/ecu.out $ECU || return
             $L plant {common} --out $1/plant --fmu-dir {fmus} > $1/plant.out 2>&1 &
             PLANT=$!
-            until grep -q listening $1/plant.out; do sleep 0.05; done
+            wait_for listening $1/plant.out $PLANT || return
             sleep {half}
         }}
         pair {out}/kill_ecu
@@ -67,7 +78,7 @@ def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, pyth
         wait $ECU; echo $? > {out}/kill_plant/ecu.status
         """) if kills else ""
     return f"""set -u
-{setup}cd {REPO}
+{WAIT_FOR}{setup}cd {REPO}
 export PYTHONPATH={REPO}
 L="{python} -m harness.cli"
 $L run {common} --nodes --out {out}/run --fmu-dir {fmus} > {out}/run.out 2>&1 &

@@ -44,7 +44,7 @@ def injected_frames():
 
 def _injection(out: Path) -> str:
     bad_crc, forged = injected_frames()
-    return f"""until grep -q "plant: listening" {out}/run.out; do sleep 0.2; done
+    return f"""wait_for "plant: listening" {out}/run.out $RUN
 sleep 2
 cansend vcan0 {bad_crc}
 cansend vcan0 {forged}

@@ -50,8 +50,7 @@ def _positive(text: str) -> float:
     return positive(text)
 
 
-def _options(args, directory: Path, node: str):
-    from harness.can.secoc import load_key
+def _options(args, directory: Path, node: str, secoc_key):
     from harness.nodes.options import NodeOptions
 
     extra = {}
@@ -66,25 +65,30 @@ def _options(args, directory: Path, node: str):
         print(f"lkfmu {args.command}: listening on {args.can}", flush=True)
 
     return NodeOptions(bus=args.can, directory=directory, time_scale=args.time_scale,
-                       secoc_key=load_key(args.secoc_key) if args.secoc_key else None, ready=ready, **extra)
+                       secoc_key=secoc_key, ready=ready, **extra)
 
 
 def _run_node(args, node: str) -> int:
-    from harness.cli import _execute, _run_directory
+    """Check every input, then run the node in a run directory made by the CLI's `_execute`
+    (so that bad input leaves none behind and a signal leaves complete files)."""
+    from harness.can.secoc import load_key
+    from harness.cli import _execute
     from harness.cosim import with_overrides
     from lkfmu.scenario import resolve_scenario
 
     scenario = with_overrides(resolve_scenario(args.scenario), stop_time=args.stop_time)
-    directory = _run_directory(args, scenario)
-    options = _options(args, directory, node)
+    secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     if node == "ecu":
         from harness.nodes.ecu import run_ecu
 
-        return _execute(scenario, directory, args,
-                        lambda sinks, progress: run_ecu(scenario, options, sinks, progress))
-    from harness.nodes.plant import run_plant
-    from lkfmu.fmu.build import build_fmus
+        def start(sinks, progress):
+            return run_ecu(scenario, _options(args, sinks[0].directory, node, secoc_key), sinks, progress)
+    else:
+        from harness.nodes.plant import run_plant
+        from lkfmu.fmu.build import build_fmus
 
-    fmu = Path(args.vehicle_fmu) if args.vehicle_fmu else build_fmus(options.fmu_dir)["VehicleDynamics"]
-    return _execute(scenario, directory, args,
-                    lambda sinks, progress: run_plant(scenario, options, fmu, sinks, progress))
+        fmu = Path(args.vehicle_fmu) if args.vehicle_fmu else build_fmus(Path(args.fmu_dir))["VehicleDynamics"]
+
+        def start(sinks, progress):
+            return run_plant(scenario, _options(args, sinks[0].directory, node, secoc_key), fmu, sinks, progress)
+    return _execute(scenario, args, start)

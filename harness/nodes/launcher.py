@@ -44,7 +44,7 @@ def _directory(args) -> Path:
     from harness.cli import _run_directory
     from lkfmu.scenario import resolve_scenario
 
-    return _run_directory(args, resolve_scenario(args.scenario))
+    return _run_directory(args, resolve_scenario(args.scenario))[0]
 
 
 def run_nodes(args) -> int:

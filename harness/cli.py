@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("scenario", help="a shipped scenario's name or a scenario .toml file")
     sub.add_argument("--out", help="run directory (default: a new folder under runs/)")
     _output_options(sub)
-    sub.set_defaults(func=cmd_simulate)
+    sub.set_defaults(func=cmd_simulate, records_run=True)
 
     sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu "
                                             "(and, for FMI 2.0, the system files LaneKeeping.ssp, OspSystemStructure.xml)")
@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "with the AES-128 key in FILE: 16 raw bytes or 32 hex digits")
     sub.add_argument("--realtime", action="store_true", help="pace to the wall clock")
     _output_options(sub)
-    sub.set_defaults(func=cmd_run)
+    sub.set_defaults(func=cmd_run, records_run=True)
 
     from harness.nodes.commands import add_node_commands  # lkfmu ecu, lkfmu plant, run --nodes
 
@@ -300,7 +300,7 @@ def _output_options(sub) -> None:
 def main(argv=None) -> int:
     """The CLI; `argv` None: the process's own arguments (then signals stay deferred to its end)."""
     args = build_parser().parse_args(argv)
-    records_run = args.func in (cmd_run, cmd_simulate)
+    records_run = getattr(args, "records_run", False)  # a run: signals deferred to its next step
     try:
         with interrupt.deferred_signals(restore=argv is not None) if records_run else nullcontext():
             return args.func(args)

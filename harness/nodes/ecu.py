@@ -40,6 +40,7 @@ from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
+from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
 from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
@@ -370,6 +371,7 @@ def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
     waited_from = time.perf_counter()
     flushed = 0
     while not core.finished:
+        interrupt.check()
         deadline = core.next_deadline()
         if core.anchor is None and time.perf_counter() - waited_from > options.feedback_wait:
             raise CanError(f"no complete feedback set on {options.bus} within {options.feedback_wait:g} s")

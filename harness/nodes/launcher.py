@@ -10,9 +10,11 @@ paper's table judges) at the top, the ECU's under "ecu_evaluation".
 import json
 import subprocess
 import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 
+from lkfmu import interrupt
 from lkfmu.errors import LkfmuError
 
 READY_TIMEOUT = 120.0  # s for the ECU to exit once it failed to start
@@ -36,6 +38,18 @@ def _child(args, node: str, directory: Path, scenario: str) -> list[str]:
         if args.step:
             command += ["--step", repr(args.step)]
     return command
+
+
+def _wait(process: subprocess.Popen, timeout: float | None = None) -> int:
+    """Wait for a child process; a signal noted meanwhile (lkfmu.interrupt) raises
+    KeyboardInterrupt here."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while process.poll() is None:
+        interrupt.check()
+        if deadline is not None and time.monotonic() > deadline:
+            raise subprocess.TimeoutExpired(process.args, timeout)
+        time.sleep(0.05)
+    return process.returncode
 
 
 def _directory(args) -> Path:
@@ -69,9 +83,9 @@ def run_nodes(args) -> int:
             ecu.wait(timeout=READY_TIMEOUT)
             raise LkfmuError(f"the ECU did not start (exit status {ecu.returncode}): {line.strip()}")
         plant = subprocess.Popen(_child(args, "plant", directory / "plant", source))
-        plant.wait()
+        _wait(plant)
         try:  # the ECU ends with its scenario time, soon after the plant; not if the plant never ran
-            ecu.wait(timeout=ECU_GRACE)
+            _wait(ecu, ECU_GRACE)
         except subprocess.TimeoutExpired:
             ecu.terminate()
             ecu.wait()

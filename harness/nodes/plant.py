@@ -22,6 +22,7 @@ from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
+from lkfmu import interrupt
 from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
 from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES
@@ -70,6 +71,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
             clock.start()
             for k in range(steps):
                 t = k * options.step
+                interrupt.check()
                 lateness.append(clock.wait_until(t))
                 while (frame := bus.recv(0.0)) is not None:
                     actuator.receive(frame, t)

@@ -12,7 +12,10 @@ from lkfmu.control import make_controller
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.frenet import (frenet_to_global, global_to_frenet, ideal_errors, ideal_errors_jacobian,
                                       linearise_intervals, rk4_steps, rollout)
+from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.errors import ModelDomainError, ScenarioError
+from lkfmu.params import GRAVITY
+from lkfmu.protocols import line_curvature
 from lkfmu.scenario import (load_scenario, resolve_scenario, resolve_scenario_path, scenario_from_data,
                             shipped_scenarios)
 from lkfmu.simulation import COMPLETED, run_closed_loop
@@ -230,6 +233,29 @@ def test_mpc_settings_are_checked_naming_the_field():
         _straight(10.0, mpc={"horizon": 0.05, "period": 0.1})
     with pytest.raises(ScenarioError, match="mpc.horizn: unknown key"):
         _straight(10.0, mpc={"horizn": 1.0})
+    with pytest.raises(ScenarioError, match="mpc.lateral_acceleration_fraction"):
+        _straight(10.0, mpc={"lateral_acceleration_fraction": 0.0})
+
+
+def test_the_speed_reference_keeps_bends_within_the_grip_and_brakes_before_them():
+    """On the 80 m arc after a 60 m straight: in the arc v^2 / R is the set fraction of mu g; the
+    lateral acceleration v^2 |kappa| (kappa measured from the line's sampled heading, not the
+    spline's derivatives) never exceeds it; from every station the next ones are reachable
+    braking at the set fraction of mu g; the straight starts at vmax."""
+    line = resolve_scenario("curve_r80_30").road.centre
+    mu, lateral, braking = 1.0, 0.85, 0.3
+    profile = SpeedProfile(line.arrays, 30.0, mu, lateral, braking)
+    arc = profile.at(np.linspace(100.0, 250.0, 31))
+    assert arc == pytest.approx(np.sqrt(lateral * mu * GRAVITY * 80.0), rel=2e-3)
+    stations, kappa = line_curvature(line)
+    assert np.max(profile.at(stations) ** 2 * np.abs(kappa)) <= lateral * mu * GRAVITY * 1.01
+    v, s = profile.speed, profile.u
+    later = s[None, :] > s[:, None]
+    reachable = v[None, :] ** 2 + 2 * braking * mu * GRAVITY * (s[None, :] - s[:, None]) >= v[:, None] ** 2 * 0.999
+    assert np.all(reachable | ~later)
+    assert profile.at(0.0) == 30.0 and profile.at(60.0) < 25.83
+    straight = _straight(33.0).road.centre
+    assert np.all(SpeedProfile(straight.arrays, 33.0, mu, lateral, braking).speed == 33.0)
 
 
 

@@ -131,8 +131,13 @@ def test_the_mpc_passes_the_protocol(case):
     assert evaluation["status"] == COMPLETED and evaluation["success"], failed
 
 
-@pytest.mark.xfail(strict=True, reason="the NMPC enters the bend at 28.7 m/s (28.0 allowed at mu g), its rear tires "
-                                       "slide, its footprint leaves the lane at 3.7 s and ends 36.7 m beyond it")
 def test_the_mpc_degrades_gracefully_beyond_the_friction_limit():
-    evaluation = evaluate(run_closed_loop(resolve_scenario("curve_r80_30")))
-    assert evaluation["success"], evaluation["verdict"]["checks"]
+    """curve_r80_30 asks 115 % of mu g: the NMPC brakes on the straight, before the bend (braking
+    in it would cost lateral grip, eq. 13), to below the 28.0 m/s the bend allows at mu g, and keeps
+    the footprint in the lane."""
+    result = run_closed_loop(resolve_scenario("curve_r80_30"))
+    evaluation = evaluate(result)
+    assert evaluation["status"] == COMPLETED and evaluation["success"], evaluation["verdict"]["checks"]
+    x, speed = result.trace.column("X"), result.trace.column("speed")
+    allowed = math.sqrt(P.mu * 9.81 * 80.0)
+    assert speed[np.argmax(x >= 60.0)] < allowed  # at the bend's entry

@@ -19,11 +19,13 @@ MPC_FIELDS = {
     "max_iterations": (int, 1, 50, 1, "Gauss-Newton SQP iterations per sample (1: real-time iteration) [-]"),
     "w_lateral": (float, 0.0, 1e6, 1.0, "weight of the squared deviation from the ideal line [1/(m^2 s)]"),
     "w_heading": (float, 0.0, 1e6, 1.0, "weight of the squared heading error to the ideal line [1/(rad^2 s)]"),
-    "w_speed": (float, 0.0, 1e6, 0.05, "weight of the squared speed error to vmax [s/m^2]"),
+    "w_speed": (float, 0.0, 1e6, 0.05, "weight of the squared speed error to the speed reference (vmax, less before and in bends) [s/m^2]"),
     "w_steering_rate": (float, 0.0, 1e6, 0.05, "weight of the squared steering rate [s/rad^2]"),
     "w_braking_rate": (float, 0.0, 1e6, 0.01, "weight of the squared braking-ratio rate [s]"),
     "w_terminal_lateral": (float, 0.0, 1e6, 2.0, "terminal weight of the squared deviation [1/m^2]"),
     "w_terminal_heading": (float, 0.0, 1e6, 2.0, "terminal weight of the squared heading error [1/rad^2]"),
+    "lateral_acceleration_fraction": (float, 0.05, 1.0, 0.85, "the speed reference's lateral acceleration in bends, a fraction of mu g [-]"),
+    "braking_fraction": (float, 0.0, 1.0, 0.3, "the speed reference's deceleration before bends, a fraction of mu g (0: no preview) [-]"),
     "slack_linear": (float, 0.0, 1e9, 10.0, "L1 weight of each soft constraint's slack [1/m or 1/rad]"),
     "slack_quadratic": (float, 1e-6, 1e9, 1e3, "L2 weight of each soft constraint's slack [1/m^2 or 1/rad^2]"),
     "lane_margin": (float, 0.0, 5.0, 0.05, "footprint margin kept to the lane edges [m]"),
@@ -54,6 +56,8 @@ class MpcConfig:
     w_braking_rate: float = 0.01
     w_terminal_lateral: float = 2.0
     w_terminal_heading: float = 2.0
+    lateral_acceleration_fraction: float = 0.85
+    braking_fraction: float = 0.3
     slack_linear: float = 10.0
     slack_quadratic: float = 1e3
     lane_margin: float = 0.05

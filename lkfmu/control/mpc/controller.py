@@ -19,6 +19,7 @@ from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, f
                                       rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
+from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, check_domain, slip_angles
 
@@ -47,7 +48,9 @@ class MpcController:
         self._weights = np.array([config.w_lateral, config.w_heading, config.w_speed,
                                   config.w_steering_rate, config.w_braking_rate,
                                   config.w_terminal_lateral, config.w_terminal_heading,
-                                  config.slack_linear, config.slack_quadratic, config.vmax])
+                                  config.slack_linear, config.slack_quadratic])
+        self._speed_profile = SpeedProfile(self._centre, config.vmax, p.mu, config.lateral_acceleration_fraction,
+                                           config.braking_fraction)
         self._geometry = np.array([p.lf, p.lr, p.lf + p.front_overhang, p.lr + p.rear_overhang,
                                    0.5 * p.wt, 0.0, 0.0])
         self._lane_bound = 0.5 * road.lane_width - config.lane_margin
@@ -199,7 +202,8 @@ class MpcController:
         self._geometry[6] = max(self._lane_bound, -right)
         t1 = time.perf_counter()
         gm, cm, finite = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
-                          self.lengths, self._taus, self._u_prev, self._weights, self._limits,
+                          self.lengths, self._taus, self._u_prev, self._weights,
+                          self._speed_profile.at(xs[:, U]), self._limits,
                           self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
                           arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
                           arr["r0"], arr["rj"])

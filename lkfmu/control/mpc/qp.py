@@ -9,9 +9,9 @@ L-infinity soft bound priced w1 s + w2 s^2:
     min 1/2 z' H z + g' z   s.t.  C z <= b,  lower <= z <= upper
 
 H = 2 R'R is the Gauss-Newton Hessian of the weighted residuals R z + r0 (deviation and heading
-error to the ideal line, speed error, input rates); the box holds the hard bounds on delta and
-beta and the first step's slew limit, rows the later slew limits, the linearised slip angles,
-the footprint's lane edges and obstacle sides.
+error to the ideal line, speed error to the curvature-aware reference of `speed_profile`, input
+rates); the box holds the hard bounds on delta and beta and the first step's slew limit, rows
+the later slew limits, the linearised slip angles, the footprint's lane edges and obstacle sides.
 
 Why a dual active-set method of our own (`dense_qp`, Goldfarb-Idnani) rather than a library:
 the QP is small and dense (43 variables, about 200 inequalities of which a few are active), so
@@ -54,13 +54,14 @@ def footprint_lateral(ey, epsi, front, rear, half_width, upper):
 
 
 @kernel
-def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, limits,
+def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
              geometry, obstacle_side, obstacle_bound, rate_pairs, with_obstacles,
              h_out, g_out, c_out, b_out, lower, upper, r0, rj):
     """Condense and fill the QP's arrays in place (see the module docstring).
 
     weights: w_lateral, w_heading, w_speed, w_steering_rate, w_braking_rate, w_terminal_lateral,
-    w_terminal_heading, slack_linear, slack_quadratic, vmax. limits: delta_min, delta_max,
+    w_terminal_heading, slack_linear, slack_quadratic. speed_ref (N+1): the speed reference at
+    each node (`speed_profile`). limits: delta_min, delta_max,
     beta_min, beta_max, steering rate, braking rate, slip limit. geometry: lf, lr, front length,
     rear length, half width, lane bound left, lane bound right (offsets from the centre line, the
     lane half width less the margin, or the footprint's extent at the measurement where it is
@@ -78,7 +79,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         gm[k + 1, :, 2 * k] += b[k, :, 0]
         gm[k + 1, :, 2 * k + 1] += b[k, :, 1]
         cm[k + 1] = np.dot(a[k], cm[k]) + ends[k] - xs[k + 1]
-    w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad, vmax = weights
+    w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad = weights
     rj[:] = 0.0
     row = 0
     for k in range(n_int):
@@ -96,7 +97,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
                 r0[row] = scale * value
             else:
                 scale = math.sqrt(w_speed * lengths[k])
-                r0[row] = scale * (xs[node, VX] + cm[node, VX] - vmax)
+                r0[row] = scale * (xs[node, VX] + cm[node, VX] - speed_ref[node])
                 rj[row] = scale * gm[node, VX]
             row += 1
         for j in range(2):

@@ -3,11 +3,12 @@
     python benchmarks/mpc_timing.py [--repeat N] [--core C]
 
 Pinned to one core (default: core 1). Runs straight roads at 10, 20 and 33 m/s (1 m off the
-line) and the paper's scenarios with controller.kind = "mpc", at the default horizon (1.5 s,
-20 intervals); prints per scenario the controller's wall time per sample (median, p99, max) and
-where it goes (linearisation: the RK4 intervals' forward-difference Jacobians and the errors to
-the ideal line; condensing: building the dense QP; QP: the dual active-set solve; other: the
-Python glue, shift, projection of the measurement, the Decision). Then the QPs of the 20 m/s run
+line), the paper's scenarios with controller.kind = "mpc" and the 80 m bend beyond the friction
+limit (curve_r80_30: the speed reference brakes, the slip bounds are active), at the default
+horizon (1.5 s, 20 intervals); prints per scenario the controller's wall time per sample
+(median, p99, max) and where it goes (linearisation: the RK4 intervals' forward-difference
+Jacobians and the errors to the ideal line; condensing: building the dense QP; QP: the dual
+active-set solve; other: the Python glue, shift, projection of the measurement, the Decision). Then the QPs of the 20 m/s run
 are solved again by proxsuite (dense ProxQP) and OSQP where installed, for the solver choice.
 The first run of each scenario is a warm-up (numba loads its cache).
 """
@@ -24,7 +25,7 @@ from lkfmu.control import make_controller
 from lkfmu.control.mpc.qp import INFINITE
 from lkfmu.scenario import resolve_scenario_path, scenario_from_data
 
-PAPER = ("table4", "table3", "table3_rough", "rough_obstacle", "inclined_12")
+SHIPPED = ("table4", "table3", "table3_rough", "rough_obstacle", "inclined_12", "curve_r80_30")
 
 
 def straight(speed):
@@ -34,7 +35,7 @@ def straight(speed):
         "controller": {"kind": "mpc", "vmax": speed}, "simulation": {"t_end": 6.0}})
 
 
-def paper(name):
+def shipped_as_mpc(name):
     path = resolve_scenario_path(name)
     raw = tomllib.loads(path.read_text())
     raw["controller"]["kind"] = "mpc"
@@ -135,7 +136,7 @@ def main():
     print(f"{'scenario':18s}{'samples':>8s}{'median':>9s}{'p99':>9s}{'max':>9s}{'median':>9s}{'p99':>9s}"
           f"{'lin':>7s}{'cond':>7s}{'QP':>7s}{'other':>9s}")
     every, every_cpu = [], []
-    for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [paper(n) for n in PAPER]:
+    for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [shipped_as_mpc(n) for n in SHIPPED]:
         run(scenario)  # warm-up
         wall, cpu, profile = [], [], {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
         for _ in range(args.repeat):

@@ -131,13 +131,18 @@ def test_the_mpc_passes_the_protocol(case):
     assert evaluation["status"] == COMPLETED and evaluation["success"], failed
 
 
-def test_the_mpc_degrades_gracefully_beyond_the_friction_limit():
-    """curve_r80_30 asks 115 % of mu g: the NMPC brakes on the straight, before the bend (braking
-    in it would cost lateral grip, eq. 13), to below the 28.0 m/s the bend allows at mu g, and keeps
-    the footprint in the lane."""
-    result = run_closed_loop(resolve_scenario("curve_r80_30"))
+@pytest.mark.parametrize("case", ["dry", "wet"])
+def test_the_mpc_degrades_gracefully_beyond_the_friction_limit(case):
+    """curve_r80_30 asks 115 % of mu g (and on a wet road, mu 0.5 at 22 m/s, 123 %): the NMPC
+    brakes on the straight, before the bend (braking in it would cost lateral grip, eq. 13), to
+    below the speed the bend allows at mu g, and keeps the footprint in the lane."""
+    scenario = (resolve_scenario("curve_r80_30") if case == "dry" else
+                _with("curve_r80_30", vehicle={"mu": 0.5}, initial={"vx": 22.0}, controller={"vmax": 22.0}))
+    allowed = math.sqrt(scenario.vehicle.mu * 9.81 * 80.0)
+    assert feasibility(scenario.road.ideal_line, scenario.vehicle, 0.06, scenario.initial_state[3])["forbidden"] == [
+        "friction"]
+    result = run_closed_loop(scenario)
     evaluation = evaluate(result)
     assert evaluation["status"] == COMPLETED and evaluation["success"], evaluation["verdict"]["checks"]
     x, speed = result.trace.column("X"), result.trace.column("speed")
-    allowed = math.sqrt(P.mu * 9.81 * 80.0)
     assert speed[np.argmax(x >= 60.0)] < allowed  # at the bend's entry

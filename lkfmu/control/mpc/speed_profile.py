@@ -12,7 +12,9 @@ f_brake mu g (the backward pass of the usual forward-backward speed profile):
 
 Braking in the bend itself costs lateral grip (eta = sqrt(1 - beta^2), eq. 13), so the reference
 slows the car on the straight before it. kappa is the centre line's (the Frenet frame's), so a
-straight road, detours included, keeps v_ref = vmax.
+straight road, detours included, keeps v_ref = vmax. The MPC reads v_ref at each node's station
+in the plan it linearises about and holds it over the iteration (its slope along the road is
+left out of the Gauss-Newton step).
 """
 
 import numpy as np
@@ -24,7 +26,8 @@ SPACING = 0.5  # m between the profile's stations along the centre line
 
 
 class SpeedProfile:
-    """v_ref along a centre line, tabulated at its parameter u; `at(u)` interpolates."""
+    """v_ref along a centre line (its `LineArrays`), tabulated at its parameter u; `at(u)`
+    interpolates."""
 
     def __init__(self, line, vmax: float, mu: float, lateral_fraction: float, braking_fraction: float):
         breaks = line.breaks

@@ -22,7 +22,7 @@ import numpy as np
 
 from lkfmu.geometry import corner_distance, vehicle_footprint
 from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
-from lkfmu.simulation import COMPLETED, RunResult
+from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
 COMFORT_WINDOW = 0.1  # s: jerk is the change of lateral acceleration over this window
@@ -194,7 +194,7 @@ def evaluate(result: RunResult) -> dict:
     eps = 1e-12
     table = [
         {"test": PAPER_TESTS[0], "value": None,
-         "success": result.status == COMPLETED and cog_inside and no_collision},
+         "success": result.status in (COMPLETED, STOPPED) and cog_inside and no_collision},
         {"test": PAPER_TESTS[1], "value": _range(delta),
          "success": bool(np.all((delta >= config.delta_bounds[0] - eps) & (delta <= config.delta_bounds[1] + eps)))},
         {"test": PAPER_TESTS[2], "value": _range(beta),

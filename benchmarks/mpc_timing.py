@@ -24,6 +24,7 @@ import lkfmu.simulation as simulation
 from lkfmu.control import make_controller
 from lkfmu.control.mpc.qp import INFINITE
 from lkfmu.scenario import resolve_scenario_path, scenario_from_data
+from lkfmu.vehicle import simulate_hold
 
 SHIPPED = ("table4", "table3", "table3_rough", "rough_obstacle", "inclined_12", "curve_r80_30")
 
@@ -55,8 +56,8 @@ def run(scenario):
         cpu.append(time.thread_time() - started_cpu)
         wall.append(time.perf_counter() - started)
         duration = min(decision.dt, scenario.t_end - t)
-        state = simulation.simulate_hold(state, decision.delta, decision.beta, duration, scenario.vehicle,
-                                         scenario.step)
+        state = simulate_hold(state, decision.delta, decision.beta, duration, scenario.vehicle,
+                              scenario.step)
         t += duration
     return np.array(wall), np.array(cpu), controller
 
@@ -74,7 +75,7 @@ def compare_qp_solvers(scenario, limit=150):
     state = scenario.initial_state.copy()
     for _ in range(limit):
         decision = controller.step(state)
-        state = simulation.simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
+        state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
     controller._qp.solve = solve
     solvers = {"dual active set (ours)": lambda h, g, c, b, lo, up: solve(h, g, c, b, lo, up)[0]}
     try:

@@ -154,6 +154,16 @@ def test_one_lost_frame_is_accepted_and_a_new_sequence_is_followed_after_three()
     assert actuator.command(0.045, 0.001)[0] == pytest.approx(0.04)
 
 
+def test_a_command_whose_request_bit_is_clear_hands_back_control():
+    actuator = _primed()
+    released = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.05, "SteerRequest": 0}, 1)
+    assert actuator.receive(released, 0.01)  # valid: it keeps the channel alive, but applies nothing
+    assert actuator.command(0.01, 0.001) == pytest.approx((0.0, -0.1))
+    actuator.receive(_steer(0.05, 2), 0.02)
+    assert actuator.command(0.02, 0.001) == pytest.approx((0.05, -0.1))
+    assert actuator.state != FALLBACK and sum(actuator.report.rejected.values()) == 0
+
+
 def test_rate_limits_slew_the_applied_command():
     limits = ActuatorLimits(max_steering_rate=1.0, max_braking_rate=2.0)
     actuator = ActuatorNode(CODEC, limits)

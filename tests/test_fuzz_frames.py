@@ -147,7 +147,8 @@ def test_the_actuator_applies_exactly_the_frames_the_rules_accept(actions):
         if accepted:
             name, _, scale, _, _ = COMMANDS[frame.arbitration_id]
             raw = int.from_bytes(bytes(frame.data[2:4]), "little", signed=True)
-            assert actuator.channels[name].value == pytest.approx(raw * scale, abs=1e-12)
+            requested = frame.data[1] & 0x10  # bit 12: SteerRequest / BrakeRequest
+            assert actuator.channels[name].value == pytest.approx(raw * scale if requested else 0.0, abs=1e-12)
     report = actuator.report
     assert report.accepted + report.ignored + sum(report.rejected.values()) == fed
     TRIED["actuator"] += fed

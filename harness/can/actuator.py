@@ -17,7 +17,10 @@ command and the run of accepted frames change only when a frame is accepted; the
 is the candidate of a new sequence (the resync rule), which only frames that passed checks 1-3
 move. So blocked frames, whatever their counters, neither shift the counter state nor interrupt
 a valid sender's run, and with SecOC a forger without the key, or a replay, cannot resync.
-An accepted command is applied through a slew (rate) limit. When a command message has had no
+An accepted command is applied through a slew (rate) limit, while its request bit
+(SteerRequest, BrakeRequest) is set; an accepted frame with the bit clear is the controller
+handing back: that command goes to 0 (no intervention) through the same limit, and the frames
+still count as valid for the stale timer and recovery. When a command message has had no
 accepted frame for `stale_cycles` cycle times (counted from `start` before its first frame), the
 actuator falls back: steering to 0 and the braking ratio to `fallback_beta` (a gentle brake),
 both through the rate limits. It resumes after `recovery_frames` accepted frames of each command
@@ -30,6 +33,7 @@ from harness.can.codec import FrameCodec
 
 STEERING, BRAKE = "SteeringCommand", "BrakeCommand"
 SIGNALS = {STEERING: "SteeringAngle", BRAKE: "BrakingRatio"}
+REQUESTS = {STEERING: "SteerRequest", BRAKE: "BrakeRequest"}
 REASONS = ("bad_length", "bad_checksum", "bad_mac", "replayed", "out_of_range", "magnitude",
            "repeated_counter", "wrong_sequence")
 ACTIVE, FALLBACK = "active", "fallback"
@@ -66,7 +70,7 @@ class _Channel:
     candidate: int | None = None  # last counter of a sequence not (yet) followed
     candidate_run: int = 0
     valid_run: int = 0  # accepted frames since the fallback began or a new sequence was followed
-    value: float = 0.0
+    value: float = 0.0  # the last accepted command, 0 where its request bit was clear
 
 
 @dataclass
@@ -158,7 +162,7 @@ class ActuatorNode:
         channel.last_counter, channel.candidate, channel.candidate_run = decoded.counter, None, 0
         if self.secoc is not None:
             self.secoc.accept(decoded.name, freshness)
-        channel.value = value
+        channel.value = value if decoded.signals[REQUESTS[decoded.name]] else 0.0
         channel.last_accepted = t
         channel.valid_run += 1
         self.report.accepted += 1

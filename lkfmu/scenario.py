@@ -6,6 +6,7 @@ field and what is allowed. Shipped scenarios live in `lkfmu/scenarios/`; `SCHEMA
 the reference for the format.
 """
 
+import difflib
 import math
 import re
 import reprlib
@@ -265,13 +266,26 @@ def check_value(where: str, path: str, spec: Field, value):
     return value
 
 
+def _key_list(schema: dict, width: int = 90) -> str:
+    """A table's keys for a message, cut to about `width` characters (the SCHEMA has them all)."""
+    shown, length = [], 0
+    for key in schema:
+        if shown and length + len(key) > width:
+            return f"{', '.join(shown)}, ... ({len(schema)} keys, see lkfmu/scenario.py SCHEMA)"
+        shown.append(key)
+        length += len(key) + 2
+    return ", ".join(shown)
+
+
 def _validate_table(where: str, prefix: str, schema: dict, table) -> dict:
     if not isinstance(table, dict):
         raise ScenarioError(f"{where}: [{prefix}] must be a table, got {echo(table)}")
     unknown = sorted(set(table) - set(schema))
     if unknown:
+        close = difflib.get_close_matches(str(unknown[0]), list(schema), n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
         raise ScenarioError(f"{where}: {prefix + '.' if prefix else ''}{echo(unknown[0])[1:-1]}: unknown key "
-                            f"(allowed: {', '.join(schema)})")
+                            f"({hint}allowed: {_key_list(schema)})")
     out = {}
     for key, spec in schema.items():
         path = f"{prefix}.{key}" if prefix else key

@@ -77,6 +77,7 @@ def _error(text, tmp_path, name="s.toml"):
     (lambda t: t.replace("weights = [0.75, 0.45, 0.1, 0.1]", "weights = [1, 2, -3, 4]"),
      ["controller.weights[2]", "out of range"]),
     (lambda t: t + "[controller.extra]\n", ["controller.extra", "unknown key"]),
+    (lambda t: t + "[mpc]\nhorizn = 2.0\n", ["mpc.horizn", "unknown key", "did you mean 'horizon'?", "keys, see"]),
     (lambda t: t.replace("[controller]\n", "[controller]\nbeta_bounds = [0.5, -0.5]\n"),
      ["controller.beta_bounds", "lower bound"]),
     (lambda t: t.replace("[controller]\n", "[controller]\nbeta_bounds = [-1.0, 0.5]\n"),

@@ -162,7 +162,8 @@ class ActuatorNode:
         channel.last_counter, channel.candidate, channel.candidate_run = decoded.counter, None, 0
         if self.secoc is not None:
             self.secoc.accept(decoded.name, freshness)
-        channel.value = value if decoded.signals[REQUESTS[decoded.name]] else 0.0
+        request = REQUESTS.get(decoded.name)  # None: a message without one (the ECU's feedback input)
+        channel.value = value if request is None or decoded.signals[request] else 0.0
         channel.last_accepted = t
         channel.valid_run += 1
         self.report.accepted += 1

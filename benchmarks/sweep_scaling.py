@@ -20,6 +20,7 @@ import argparse
 import statistics
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from harness.sweep.run import SweepOptions, run_case, run_sweep
@@ -54,6 +55,24 @@ def timed_sweep(sweep, workers: int, folder: Path) -> dict:
             "case": statistics.mean(own), "overhead": overhead}
 
 
+def _spin(_=None) -> float:
+    """Seconds for a fixed plain-Python loop (no I/O, no memory traffic)."""
+    started = time.perf_counter()
+    total = 0
+    for i in range(10_000_000):
+        total += i
+    return time.perf_counter() - started
+
+
+def machine_ceiling(workers: int) -> float:
+    """The speed-up the machine itself gives `workers` CPU-bound processes against one: what
+    bounds any sweep here, whatever its scheduling."""
+    with ProcessPoolExecutor(workers) as pool:
+        alone = min(pool.submit(_spin).result() for _ in range(2))
+        together = max(pool.map(_spin, range(workers)))
+    return workers * alone / together
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=24)
@@ -81,6 +100,9 @@ def main() -> None:
                   f"{result['rate'] / first['rate']:>8.2f} {result['case'] * 1e3:>8.0f} "
                   f"{result['overhead'] * 1e3:>11.1f} {100 * result['overhead'] / result['case']:>10.1f} "
                   f"{result['rate'] / first['rate'] * result['case'] / first['case']:>27.2f}")
+    for workers in args.workers[1:]:
+        print(f"this machine's own ceiling for {workers} CPU-bound processes (a plain loop, alone and "
+              f"{workers} at once): {machine_ceiling(workers):.2f}x")
 
 
 if __name__ == "__main__":

@@ -49,12 +49,10 @@ def _finite_or_none(value: float):
 
 def _trace_data(trace) -> tuple[dict, dict]:
     """The columns the evaluation reads: the one place it touches the trace."""
-    n_steps = trace.n_steps if hasattr(trace, "n_steps") else len(trace.steps)
-    n_samples = trace.n_samples if hasattr(trace, "n_samples") else len(trace.samples)
-    if n_steps < 2:  # cut short before the first step (a plant node's run has no samples)
+    if trace.n_steps < 2:  # cut short before the first step (a plant node's run has no samples)
         return {}, {}
     return ({name: trace.column(name, "steps") for name in STEP_NAMES},
-            {name: trace.column(name, "samples") if n_samples else np.array([]) for name in SAMPLE_NAMES})
+            {name: trace.column(name, "samples") for name in SAMPLE_NAMES})
 
 
 def footprint_corners(steps: dict, vehicle) -> np.ndarray:

@@ -2,12 +2,14 @@
 plant`), here on python-can's udp_multicast inside a network namespace of the test's own
 (`unshare -n`, a multicast route on lo: no traffic leaves it), with numba, on a slowed clock
 (TIME_SCALE wall seconds per simulated second: the machine is shared). The SocketCAN route in a
-virtme-ng guest is tests/test_nodes_vcan.py.
+virtme-ng guest, tests/test_nodes_vcan.py, runs the same node script (node_script) and checks
+(the check_* helpers) on vcan0, with candump, cansend and canplayer besides.
 
 What is checked: table4 (Algorithm 1) and mpc_table4 (the MPC) complete with the in-process
-run's evaluation within tolerances the bus explains; each node received exactly what the other sent; an ECU fed the recorded plant frames
-(open loop) decides the same commands in the same states; killing the ECU makes the actuator fall
-back within its stale time, killing the plant makes the ECU drop its request within its timeout.
+run's evaluation within tolerances the bus explains; each node received exactly what the other
+sent; an ECU fed the recorded plant frames (open loop) decides the same commands in the same
+states; killing the ECU makes the actuator fall back within its stale time, killing the plant
+makes the ECU drop its request within its timeout.
 """
 
 import json
@@ -25,6 +27,7 @@ from harness.can.actuator import ActuatorLimits
 from harness.can.codec import FrameCodec
 from harness.cosim import with_overrides
 from harness.nodes.ecu import FEEDBACK_TIMEOUT_CYCLES, replay
+from harness.nodes.launcher import FEEDBACK_WAIT
 from lkfmu.evaluation import evaluate
 from lkfmu.fmu.build import build_fmus
 from lkfmu.scenario import resolve_scenario
@@ -51,16 +54,18 @@ WAIT_FOR = """wait_for() {  # until file $2 holds $1; fails at once if process $
 
 
 def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
-                setup: str = "", run_extra: str = "", kills: bool = True, also: str = "", options: str = "") -> str:
-    """Shell commands: `run --nodes` (with `run_extra` while it runs), then, with `kills`, an
-    ECU killed (SIGTERM) and a plant killed (SIGKILL) half way through their runs; `also`: a
-    second scenario's `run --nodes` (into out/also)."""
+                setup: str = "", run_extra: str = "", after_run: str = "", kills: bool = True, also: str = "",
+                options: str = "") -> str:
+    """Shell commands: `run --nodes` (with `run_extra` while it runs, `after_run` once it
+    ended), then, with `kills`, an ECU killed (SIGTERM) and a plant killed (SIGKILL) half way
+    through their runs; `also`: a second scenario's `run --nodes` (into out/also). `options` go
+    to every run; a PYTHONPATH that `setup` exports is kept (after the repository)."""
     common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet {options}"
     half = stop * scale / 2
     kill_runs = textwrap.dedent(f"""\
         pair() {{
             mkdir -p $1
-            $L ecu {common} --out $1/ecu > $1/ecu.out 2>&1 &
+            $L ecu {common} --out $1/ecu --feedback-wait {FEEDBACK_WAIT} > $1/ecu.out 2>&1 &  # as run --nodes
             ECU=$!
             wait_for listening $1/ecu.out $ECU || return
             $L plant {common} --out $1/plant --fmu-dir {fmus} > $1/plant.out 2>&1 &
@@ -79,13 +84,13 @@ def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, pyth
         """) if kills else ""
     return f"""set -u
 {WAIT_FOR}{setup}cd {REPO}
-export PYTHONPATH={REPO}
+export PYTHONPATH={REPO}${{PYTHONPATH:+:$PYTHONPATH}}
 L="{python} -m harness.cli"
 $L run {common} --nodes --out {out}/run --fmu-dir {fmus} > {out}/run.out 2>&1 &
 RUN=$!
 {run_extra}wait $RUN; echo $? > {out}/run.status
-{kill_runs}""" + (f"""$L run {also} --can {bus} --stop-time {stop} --time-scale {scale} --quiet --nodes \
-    --out {out}/also --fmu-dir {fmus} > {out}/also.out 2>&1; echo $? > {out}/also.status
+{after_run}{kill_runs}""" + (f"""$L run {also} --can {bus} --stop-time {stop} --time-scale {scale} --quiet {options} \
+    --nodes --out {out}/also --fmu-dir {fmus} > {out}/also.out 2>&1; echo $? > {out}/also.status
 """ if also else "")
 
 
@@ -139,10 +144,16 @@ def test_two_processes_complete_table4_close_to_the_in_process_run(runs):
     check_close_to_in_process(runs / "run", STOP_TIME)
 
 
+def check_mpc_close_to_in_process(run: Path, stop: float, **tolerances) -> None:
+    """The MPC as the ECU (mpc_table4): close to the in-process run, every sample at its fixed
+    period on the feedback grid."""
+    check_close_to_in_process(run, stop, str(MPC), **tolerances)
+    samples = np.genfromtxt(run / "ecu" / "samples.csv", delimiter=",", names=True)
+    assert np.allclose(np.diff(samples["time"]), 0.02)
+
+
 def test_the_mpc_as_the_ecu_completes_close_to_the_in_process_run_at_its_fixed_period(runs):
-    check_close_to_in_process(runs / "also", STOP_TIME, str(MPC))
-    samples = np.genfromtxt(runs / "also" / "ecu" / "samples.csv", delimiter=",", names=True)
-    assert np.allclose(np.diff(samples["time"]), 0.02)  # the MPC's period, on the feedback grid
+    check_mpc_close_to_in_process(runs / "also", STOP_TIME)
 
 
 def test_each_node_received_exactly_what_the_other_sent(runs):

@@ -1,15 +1,18 @@
 """The ECU and the plant as two processes on SocketCAN (vcan0) in a virtme-ng guest, while
 candump records the bus and cansend injects frames. As in tests/test_socketcan.py, the guest boots
-Debian's kernel under qemu (no KVM here) and runs without numba, so the scenario is short and the
-clock slowed (TIME_SCALE wall seconds per simulated second) to leave the plain-Python kernels
-time under emulation. The ECU and plant kill cases run on the host route (tests/test_nodes.py)
-to keep this to one guest run.
+Debian's kernel under qemu (no KVM here) and runs without numba, so the scenarios are short and
+the clock slowed (TIME_SCALE wall seconds per simulated second) to leave the plain-Python kernels
+time under emulation. One guest boot runs everything below, one node script after the other
+(tests/test_nodes.py's node_script, as on the host route).
 
-Checked: table4 completes close to the in-process run; candump's capture equals what the two
-nodes logged (each sent its frames, and received every other frame on the bus, in bus order);
-a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the plant,
-a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log replays
-with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE).
+Checked: table4 completes close to the in-process run; candump's capture of that run equals what
+the two nodes logged (each sent its frames, and received every other frame on the bus, in bus
+order); a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the
+plant, a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log
+replays with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE); the MPC
+(mpc_table4) completes close to its in-process run at its fixed period; killing the ECU makes the
+actuator fall back within its stale time with the vehicle in the domain, killing the plant makes
+the ECU drop its request within its timeout.
 """
 
 import subprocess
@@ -21,7 +24,8 @@ import pytest
 from conftest import require_files, require_tool
 from harness.can.codec import FrameCodec
 from lkfmu.fmu.build import build_fmus
-from test_nodes import check_close_to_in_process, frames, keys, node_script
+from test_nodes import (MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
+                        check_plant_killed, frames, keys, node_script)
 
 STOP_TIME = 0.3  # s of table4
 TIME_SCALE = 150.0
@@ -62,12 +66,16 @@ def guest_run(tmp_path_factory):
     kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
     out = tmp_path_factory.mktemp("nodes_vcan")
     build_fmus(out / "fmu")
+    # numba would compile for minutes under emulation, and even disabled (NUMBA_DISABLE_JIT) its
+    # import costs ~18 s a process there and its wrappers slow the kernels: the guest runs them as
+    # where numba is not installed (lkfmu/_jit.py)
+    hidden = out / "without_numba" / "numba"
+    hidden.mkdir(parents=True)
+    (hidden / "__init__.py").write_text('raise ImportError("numba is hidden in the guest")\n')
     setup = ("modprobe vcan\nip link add dev vcan0 type vcan\nip link set up vcan0\n"
-             "export NUMBA_DISABLE_JIT=1\n"  # numba would compile for minutes under emulation
+             f"export PYTHONPATH={hidden.parent}\n"
              f"candump -L vcan0 > {out}/capture.log &\nDUMP=$!\nsleep 0.3\n")
-    script = node_script(out, out / "fmu", "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
-                         run_extra=_injection(out), kills=False, options="--no-recording")  # rerun's import is slow there
-    script += f"""sleep 0.3
+    replay = f"""sleep 0.3
 kill $DUMP
 candump -L vcan0 > {out}/replayed.log &
 DUMP=$!
@@ -78,6 +86,9 @@ canplayer -I {out}/plant_fast.log
 sleep 0.3
 kill $DUMP
 """
+    script = node_script(out, out / "fmu", "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
+                         run_extra=_injection(out), after_run=replay, also=str(MPC),
+                         options="--no-recording")  # rerun's import is slow there
     (out / "run.sh").write_text(script)
     done = subprocess.run([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
                            "--exec", f"sh {out / 'run.sh'}"], capture_output=True, text=True, timeout=1500,
@@ -133,3 +144,15 @@ def test_injected_frames_are_rejected_by_the_node_they_target_and_counted(guest_
 
 def test_the_plant_log_replays_with_canplayer(guest_run):
     assert keys(frames(guest_run / "replayed.log")) == keys(frames(guest_run / "run" / "plant" / "frames.log"))
+
+
+def test_the_mpc_as_the_ecu_completes_on_vcan0_close_to_the_in_process_run(guest_run):
+    check_mpc_close_to_in_process(guest_run / "also", STOP_TIME)
+
+
+def test_killing_the_ecu_makes_the_actuator_fall_back_within_its_stale_time(guest_run):
+    check_ecu_killed(guest_run / "kill_ecu", TIME_SCALE)
+
+
+def test_killing_the_plant_makes_the_ecu_drop_its_request_within_its_timeout(guest_run):
+    check_plant_killed(guest_run / "kill_plant", TIME_SCALE)

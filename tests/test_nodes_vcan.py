@@ -158,7 +158,7 @@ def test_killing_the_plant_makes_the_ecu_drop_its_request_within_its_timeout(gue
     # the ECU's timeout runs from when its loop took the last frame, not from the frame's arrival:
     # under emulation the loop is busy with a sample (2.5-7 ms of bus time) when frames arrive, and
     # takes them that much later (seen: the last set logged as taken after a command sent 4.4 ms
-    # after it arrived; drops 100.0, 104.3, 104.5 ms after the last feedback frame in three runs, the
-    # drop frame out 0.1 ms after the decision), so the guest allows a feedback cycle. A known
-    # weakness of the ECU, negligible on the host (there 5 ms is allowed).
+    # after it arrived; in five runs drops 100.0, 104.3, 104.5, 104.8, 105.3 ms after the last
+    # feedback frame, the drop frame out 0.1-0.8 ms after the decision), so the guest allows a
+    # feedback cycle. A known weakness of the ECU, negligible on the host (there 5 ms is allowed).
     check_plant_killed(guest_run / "kill_plant", TIME_SCALE, slack=CYCLE)

@@ -2,7 +2,8 @@
 
 1. One 10-minute simulated run (straight road at 10 m/s, 1 ms plant steps: 600,000 rows) with
    the run directory's files and the Rerun recording as sinks, as `lkfmu simulate` writes them:
-   RSS every 10 % of the run, and after the evaluation.
+   RSS every 10 % of the run and its peak in between (a batch sent to the recording is a brief
+   high-water mark, so the peaks show the trend more steadily), and after the evaluation.
 2. 50 recorded runs of 1 s in one process (files, recording, evaluation each time): RSS after
    each, growth from run 5 (warmed up) to run 50.
 
@@ -31,11 +32,17 @@ t_end = {t_end}
 """
 
 
-def rss_mib() -> float:
+def rss_mib(field: str = "VmRSS") -> float:
+    """The resident set now (VmRSS), or its peak since `reset_peak` (VmHWM) [MiB]."""
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(field + ":"):
             return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
+    raise RuntimeError(f"no {field} in /proc/self/status")
+
+
+def reset_peak() -> None:
+    """Start a new window for VmHWM (Linux: clear_refs 5 resets the peak to the current RSS)."""
+    Path("/proc/self/clear_refs").write_text("5")
 
 
 def scenario_file(folder: Path, t_end: float) -> Path:
@@ -71,18 +78,21 @@ def long_run(folder: Path, minutes: float, recording: bool) -> None:
 
     def progress(fraction):
         if fraction >= (len(marks) + 1) / 10:
-            marks.append((fraction, rss_mib()))
+            marks.append((fraction, rss_mib(), rss_mib("VmHWM")))
+            reset_peak()
 
     before = rss_mib()
+    reset_peak()
     result = recorded_run(scenario, folder / "long", progress, recording)
     steps = result.trace.n_steps
     del result
     gc.collect()
     print(f"{minutes:g}-minute run ({steps} plant steps, {'with' if recording else 'without'} run.rrd): "
           f"RSS at start {before:.1f} MiB")
-    for fraction, rss in marks:
-        print(f"  at {fraction:4.0%} of the run: {rss:7.1f} MiB")
-    print(f"  growth from 10 % to the end of the run: {marks[-1][1] - marks[0][1]:+.1f} MiB; "
+    for fraction, rss, peak in marks:
+        print(f"  at {fraction:4.0%} of the run: {rss:7.1f} MiB (peak since the last mark {peak:7.1f})")
+    print(f"  growth from 10 % to the end of the run: {marks[-1][1] - marks[0][1]:+.1f} MiB; of the peak, from "
+          f"the 10-20 % window to the last: {marks[-1][2] - marks[1][2]:+.1f} MiB; "
           f"after the evaluation: {rss_mib():.1f} MiB")
 
 

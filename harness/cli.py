@@ -49,7 +49,7 @@ def _execute(scenario, args, start) -> int:
     (an LkfmuError) removes the directory again."""
     import shutil
 
-    from harness.recording import RerunRecorder
+    from harness.recording import BATCH_ROWS, REALTIME_BATCH_ROWS, RerunRecorder
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED, STOPPED
@@ -64,7 +64,9 @@ def _execute(scenario, args, start) -> int:
         files = RunFiles(directory, text)
         sinks.append(files)
         write_geometry(directory / "geometry.json", scenario)
-        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text)
+        paced = getattr(args, "paced", False) or getattr(args, "realtime", False)  # a bus node or --realtime
+        batch = REALTIME_BATCH_ROWS if paced else BATCH_ROWS
+        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text, batch)
         sinks += [recorder] if recorder else []
         result = start(sinks, progress)
     except BaseException as error:

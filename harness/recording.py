@@ -4,8 +4,12 @@ paper's figures do.
 Entities: `world/...` (static road: centre line, ideal line, lane margins, obstacle boxes; per
 step: the vehicle's footprint and CoG), `signals/...` on the `sim_time` (duration) and `step`
 (sequence) timelines, `events` (text log), `scenario` and `evaluation` (static text). Rows are
-buffered and sent as columns (about 20 times cheaper than a call per row), at least every
-`FLUSH_ROWS` rows and when the recording closes, which also happens after Ctrl-C and SIGTERM.
+buffered in preallocated arrays and sent as columns (about 20 times cheaper than a call per
+row) when a batch has gathered and when the recording closes, which also happens after Ctrl-C
+and SIGTERM. Batches are large because rerun's file encoder (0.41) keeps an index entry of one
+to two KiB per chunk (a batch of one entity) until the file closes, the RRD footer's manifest: a
+10-minute run at 1 ms in 512-row batches grew by 30 MiB. A paced loop (a bus node, `run
+--realtime`) sends smaller ones, since a batch stalls the loop about 2 us a row while it goes.
 A closed recorder leaves nothing behind in a long-lived process (`close`).
 """
 
@@ -19,7 +23,8 @@ from lkfmu.geometry import vehicle_footprint
 from lkfmu.scenario import Scenario
 
 APPLICATION_ID = "lkfmu"
-FLUSH_ROWS = 512
+BATCH_ROWS = 16384  # rows a batch: a 10-minute run at 1 ms keeps about 0.7 MiB of index
+REALTIME_BATCH_ROWS = 4096  # in a paced loop: a stall of about 9 ms every 4 s at 1 ms
 ROAD_COLOUR, IDEAL_COLOUR, LANE_COLOUR = (150, 150, 150), (220, 40, 40), (20, 20, 20)
 OBSTACLE_COLOUR, VEHICLE_COLOUR = (250, 160, 0), (30, 110, 230)
 
@@ -47,6 +52,8 @@ SAMPLE_SIGNALS = {
     "dt": "signals/sample_length/dt",
 }
 TEXT_LEVELS = {"info": "INFO", "warn": "WARN", "error": "ERROR"}
+STEP_COLUMNS = ("time", *STEP_SIGNALS, "X", "Y", "psi")
+SAMPLE_COLUMNS = ("time", "step", *SAMPLE_SIGNALS)
 
 
 def blueprint():
@@ -104,10 +111,30 @@ def _closed(points: np.ndarray) -> np.ndarray:
     return np.vstack([points, points[:1]])
 
 
+class _Rows:
+    """Rows of named floats gathered in a preallocated array until they are sent as columns."""
+
+    def __init__(self, names: tuple[str, ...], capacity: int):
+        self.index = {name: k for k, name in enumerate(names)}
+        self.values = np.empty((capacity, len(names)))
+        self.count = 0
+
+    def append(self, values: list) -> bool:
+        """Store one row (values in the order of the names); True once the array is full."""
+        self.values[self.count] = values
+        self.count += 1
+        return self.count == len(self.values)
+
+    def take(self) -> dict[str, np.ndarray]:
+        """The stored rows as columns, leaving the array empty."""
+        rows, self.count = self.values[:self.count], 0
+        return {name: rows[:, k].copy() for name, k in self.index.items()}
+
+
 class RerunRecorder:
     """A trace sink writing one recording per run."""
 
-    def __init__(self, path: Path, scenario: Scenario, scenario_text: str):
+    def __init__(self, path: Path, scenario: Scenario, scenario_text: str, batch_rows: int = BATCH_ROWS):
         import rerun as rr
 
         self.rr = rr
@@ -117,8 +144,8 @@ class RerunRecorder:
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.stream.save(str(self.path))
         _send_blueprint(rr, self.stream)
-        self.step_rows: list[dict] = []  # rows not yet sent
-        self.sample_rows: list[tuple[int, dict]] = []  # (step index, row)
+        self.step_rows = _Rows(STEP_COLUMNS, batch_rows)  # rows not yet sent
+        self.sample_rows = _Rows(SAMPLE_COLUMNS, batch_rows)  # with the index of the step they came at
         self.steps = 0  # step rows sent
         self.closed = False
         self._static_world(scenario)
@@ -142,16 +169,20 @@ class RerunRecorder:
                                                    labels=[o.name for o in road.obstacles]), static=True)
 
     def add_step(self, row: dict) -> None:
-        self.step_rows.append(row)
-        if len(self.step_rows) >= FLUSH_ROWS:
-            self.flush()
+        if self.step_rows.append([row[name] for name in STEP_COLUMNS]):
+            self._send_steps()
 
     def add_sample(self, row: dict) -> None:
-        self.sample_rows.append((max(self.steps + len(self.step_rows) - 1, 0), row))
+        step = self._current_step()
+        if self.sample_rows.append([step if name == "step" else row[name] for name in SAMPLE_COLUMNS]):
+            self._send_samples()
+
+    def _current_step(self) -> int:
+        return max(self.steps + self.step_rows.count - 1, 0)
 
     def event(self, time: float, level: str, text: str) -> None:
         self.stream.set_time("sim_time", duration=time)
-        self.stream.set_time("step", sequence=max(self.steps + len(self.step_rows) - 1, 0))
+        self.stream.set_time("step", sequence=self._current_step())
         self.stream.log("events", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
 
     def _send(self, entity: str, times, steps, columns) -> None:
@@ -160,32 +191,35 @@ class RerunRecorder:
                                                   rr.TimeColumn("step", sequence=steps)], columns=columns)
 
     def flush(self) -> None:
-        """Send the buffered rows as columns, built with numpy."""
-        rr = self.rr
-        if self.step_rows:
-            rows, self.step_rows = self.step_rows, []
-            times = np.array([row["time"] for row in rows])
-            steps = np.arange(self.steps, self.steps + len(rows))
-            self.steps += len(rows)
-            for column, entity in STEP_SIGNALS.items():
-                values = np.array([row[column] for row in rows], dtype=float)
-                values[~np.isfinite(values)] = np.nan  # a gap in the plot rather than inf
-                self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
-            pose = np.array([(row["X"], row["Y"], row["psi"]) for row in rows])
-            self._send("world/vehicle/footprint", times, steps,
-                       rr.LineStrips2D.columns(strips=self._footprints(pose)).partition([1] * len(rows)))
-            self._send("world/vehicle/cog", times, steps, rr.Points2D.columns(positions=pose[:, :2]))
-        if self.sample_rows:
-            rows, self.sample_rows = self.sample_rows, []
-            times = np.array([row["time"] for _, row in rows])
-            steps = np.array([step for step, _ in rows])
-            cost = self.scenario.controller.cost
-            for column, entity in SAMPLE_SIGNALS.items():
-                values = np.array([row[column] for _, row in rows], dtype=float)
-                self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
-            for entity, value in (("signals/speed/vmax", cost.vmax), ("signals/slip/limit_upper", cost.slip_limit),
-                                  ("signals/slip/limit_lower", -cost.slip_limit)):
-                self._send(entity, times, steps, rr.Scalars.columns(scalars=np.full(len(rows), value)))
+        """Send every buffered row."""
+        if self.step_rows.count:
+            self._send_steps()
+        if self.sample_rows.count:
+            self._send_samples()
+
+    def _send_steps(self) -> None:
+        rr, rows = self.rr, self.step_rows.take()
+        times, count = rows["time"], len(rows["time"])
+        steps = np.arange(self.steps, self.steps + count)
+        self.steps += count
+        for column, entity in STEP_SIGNALS.items():
+            values = rows[column]
+            values[~np.isfinite(values)] = np.nan  # a gap in the plot rather than inf
+            self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
+        pose = np.column_stack([rows["X"], rows["Y"], rows["psi"]])
+        self._send("world/vehicle/footprint", times, steps,
+                   rr.LineStrips2D.columns(strips=self._footprints(pose)).partition([1] * count))
+        self._send("world/vehicle/cog", times, steps, rr.Points2D.columns(positions=pose[:, :2]))
+
+    def _send_samples(self) -> None:
+        rr, rows = self.rr, self.sample_rows.take()
+        times, steps = rows["time"], rows["step"].astype(np.int64)
+        for column, entity in SAMPLE_SIGNALS.items():
+            self._send(entity, times, steps, rr.Scalars.columns(scalars=rows[column]))
+        cost = self.scenario.controller.cost
+        for entity, value in (("signals/speed/vmax", cost.vmax), ("signals/slip/limit_upper", cost.slip_limit),
+                              ("signals/slip/limit_lower", -cost.slip_limit)):
+            self._send(entity, times, steps, rr.Scalars.columns(scalars=np.full(len(times), value)))
 
     def _footprints(self, pose: np.ndarray) -> np.ndarray:
         """Closed footprint outlines (N, 5, 2) for poses (N, 3), as geometry.vehicle_footprint."""

@@ -14,16 +14,20 @@ import pytest
 from conftest import require_tool
 from harness.cli import main
 from harness.recording import SAMPLE_SIGNALS, STEP_SIGNALS
+from lkfmu.scenario import resolve_scenario
 
 
 def read_rrd(path: Path) -> dict:
-    """entity path -> {column name: list of values} over all chunks, and the store entries."""
+    """entity path -> {column name: list of values} over all chunks, the chunks' row counts per
+    entity, and the store entries."""
     from rerun.chunk import RrdReader
 
     reader = RrdReader(path)
     entities: dict[str, dict[str, list]] = {}
+    chunk_rows: dict[str, list[int]] = {}
     for chunk in reader.stream():
         table = chunk.to_record_batch()
+        chunk_rows.setdefault(str(chunk.entity_path), []).append(table.num_rows)
         columns = entities.setdefault(str(chunk.entity_path), {})
         for name in table.schema.names:
             if name in ("log_time", "rerun.controls.RowId"):
@@ -31,7 +35,8 @@ def read_rrd(path: Path) -> dict:
             column = table.column(name)
             values = column.cast("int64").to_pylist() if name in ("sim_time", "step") else column.to_pylist()
             columns.setdefault(name, []).extend(values)
-    return {"entities": entities, "recordings": reader.recordings(), "blueprints": reader.blueprints()}
+    return {"entities": entities, "chunk_rows": chunk_rows, "recordings": reader.recordings(),
+            "blueprints": reader.blueprints()}
 
 
 def texts(entity: dict, column: str) -> list[str]:
@@ -112,6 +117,33 @@ def test_timelines_and_values_equal_the_csv_files(run):
         np.testing.assert_array_equal(values, [float(row[column]) for row in samples])
     footprints = entities["/world/vehicle/footprint"]
     assert len(footprints["sim_time"]) == len(steps)
+
+
+def test_rows_go_out_in_full_batches(tmp_path):
+    # rerun's file encoder keeps an index entry per chunk until the file closes: a long run's
+    # memory grows with the number of chunks, so every chunk but the last holds a full batch
+    from harness.recording import RerunRecorder
+    from harness.rundir import RunFiles
+    from lkfmu.simulation import run_closed_loop
+
+    batch = 1000
+    scenario = resolve_scenario("table4")
+    files = RunFiles(tmp_path / "run", "")
+    recorder = RerunRecorder(tmp_path / "run.rrd", scenario, "", batch_rows=batch)
+    run_closed_loop(scenario, sinks=[files, recorder])
+    files.close()
+    recorder.close()
+    rrd = read_rrd(tmp_path / "run.rrd")
+    counts = {"step": len(read_csv(tmp_path / "run" / "timeseries.csv")),
+              "sample": len(read_csv(tmp_path / "run" / "samples.csv"))}
+    assert counts["step"] > 2 * batch
+    for kind, entities in (("step", [*STEP_SIGNALS.values(), "world/vehicle/footprint", "world/vehicle/cog"]),
+                           ("sample", SAMPLE_SIGNALS.values())):
+        full, last = divmod(counts[kind], batch)
+        expected = [batch] * full + ([last] if last else [])
+        for entity in entities:
+            static = [1] if entity.startswith("world/") else []  # the vehicle's colours, logged once
+            assert sorted(rrd["chunk_rows"][f"/{entity}"]) == sorted(static + expected), entity
 
 
 def test_the_evaluation_names_the_recording_and_is_stored_in_it(run):

@@ -23,7 +23,7 @@ def add_node_commands(commands, run, output_options, actuator_limits) -> None:
         sub.add_argument("--secoc-key", metavar="FILE", help="authenticate the commands (AUTOSAR SecOC profile 1) "
                                                              "with the AES-128 key in FILE")
         output_options(sub)
-        sub.set_defaults(func=lambda args: _run_node(args, node), records_run=True)
+        sub.set_defaults(func=lambda args: _run_node(args, node), records_run=True, paced=True)
 
     sub = commands.add_parser("ecu", help="the controller as a bus node in real time (feedback in, commands out)")
     common(sub, "ecu")

@@ -10,10 +10,11 @@ Per run and ECU it prints p50, p99 and max of
 - the command period jitter: (sent_k - sent_k-1) - (T_k - T_k-1), the sample period as realised
   against the one decided;
 - the command lateness (sent_k - T_k) and the plant's step lateness.
-Scenarios: `table4` (the paper's controller, its own sample lengths 2..40 ms) and `table4_20ms`
-(the same controller held to a fixed 20 ms period: N_d = 100, dt_min_fraction = 1) and
-`mpc_table4` (the MPC, period 20 ms, 1 s). Targets at 20 ms: p99 jitter <= 1 ms, latency <= 2 ms. Figures are in simulated ms
-(wall ms / time scale).
+Scenarios: `table4` (the paper's controller, its own sample lengths 2..40 ms, 2 s), `table4_20ms`
+(the same controller held to a fixed 20 ms period: N_d = 100, dt_min_fraction = 1), and the MPC
+(period 20 ms) on `table4_mpc` (2 s, 100 samples) and `iso3888_15` (the double lane change at
+15 m/s, 10 s, 500 samples). Targets at 20 ms: p99 jitter <= 1 ms, latency <= 2 ms. Figures are
+in simulated ms (wall ms / time scale).
 """
 
 import argparse
@@ -40,9 +41,13 @@ def fixed_period_scenario(folder: Path) -> Path:
 
 
 def inside(args) -> None:
-    folder = Path(tempfile.mkdtemp(prefix="lkfmu_ecu_latency_"))
+    with tempfile.TemporaryDirectory(prefix="lkfmu_ecu_latency_") as folder:
+        runs(args, Path(folder))
+
+
+def runs(args, folder: Path) -> None:
     scenarios = {"table4": "table4", "table4_20ms": str(fixed_period_scenario(folder)),
-                 "mpc_table4": str(REPO / "tests" / "data" / "mpc_table4.toml")}
+                 "table4_mpc": "table4_mpc", "iso3888_15": "iso3888_15"}
     print(f"{'scenario':13s}{'run':>4s}{'samples':>8s}" + "".join(f"{label + ' p50/p99/max ms':>28s}"
                                                              for _, label in FIGURES) + f"{'plant step late p99':>22s}  plant status")
     for name, scenario in scenarios.items():

@@ -174,6 +174,11 @@ def test_an_ecu_fed_the_recorded_plant_frames_answers_with_the_recorded_commands
     # its frames carry the commands of the closed-loop ECU's log (how often a held command was
     # repeated differs: the real-time ECU skips the repetitions a stall made it miss)
     assert _command_stream(f for _, f in sent) == _command_stream(frames(run / "ecu" / "frames.log", rx=False))
+    # the commands it keeps for its predictions: from the one in force at the oldest kept set on
+    # (a long run's list stays this short)
+    oldest = core.sets[0].index * core.cycle
+    starts = [start for start, _, _ in core.commands]
+    assert starts[0] <= oldest and all(start > oldest for start in starts[1:]) and len(starts) < core.sample
 
 
 def _command_stream(messages) -> list:

@@ -10,8 +10,6 @@ import gc
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from harness.can.actuator import ActuatorLimits, ActuatorNode
 from harness.can.codec import FrameCodec
 from harness.can.faults import parse_fault
@@ -102,11 +100,10 @@ class CanLoop:
                             "vehicle": self.vehicle.ignored}, **self._timing()}
 
     def _timing(self) -> dict:
-        late = np.abs(self.controller.cyclic_lateness) * 1e3
-        if not self.network.realtime or not len(late):
+        late = self.controller.cyclic_lateness.figures()
+        if not self.network.realtime or late is None:
             return {}
-        return {"cyclic_frame_lateness_ms": {"p50": float(np.median(late)), "p99": float(np.percentile(late, 99)),
-                                             "max": float(late.max()), "frames": int(len(late))}}
+        return {"cyclic_frame_lateness_ms": late}
 
     def close(self) -> None:
         if self._clock_started:

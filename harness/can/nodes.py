@@ -15,6 +15,7 @@ import math
 
 from harness.can.codec import FrameCodec
 from harness.can.network import CanNetwork
+from harness.timing import TimingFigures
 from lkfmu.vehicle import STATE_NAMES
 
 COMMAND_MESSAGES = ("SteeringCommand", "BrakeCommand", "ControllerStatus", "ControllerRisk")
@@ -50,24 +51,32 @@ class ControllerNode:
         self.state: dict[str, float] = {}
         self.feedback_rejected = {reason: 0 for reason in FEEDBACK_REASONS}
         self.ignored = 0
-        self.cyclic_lateness: list[float] = []  # real-time runs: wall send time - due time [s]
+        self.cyclic_lateness = TimingFigures()  # real-time runs: wall send time - due time
 
     def new_sample(self, t: float, outputs: dict, request: bool = True) -> None:
-        """A new sample: frames at once, and the cycle restarts. `request` False sends the
-        commands with SteerRequest and BrakeRequest cleared (a bus node whose inputs failed)."""
-        self.signals = {
-            "SteeringCommand": {"SteeringAngle": outputs["delta"], "SteerRequest": int(request)},
-            "BrakeCommand": {"BrakingRatio": outputs["beta"], "BrakeRequest": int(request)},
-            "ControllerStatus": {"Cost": outputs["cost"], "SampleLength": outputs["dt"],
-                                 "SolverStatus": outputs["solver_status"],
-                                 "LaneDepartureWarning": outputs["lane_departure_warning"],
-                                 "CollisionWarning": outputs["collision_warning"]},
-            "ControllerRisk": {"TimeToLaneCrossing": min(outputs["tlc"], NONE_TIME),
-                               "TimeToCollision": min(outputs["ttc"], NONE_TIME),
-                               "ObstacleClearance": outputs["obstacle_clearance"]},
-        }
-        self._send_all(t)
+        """A new sample: its commands, then its status and risk (`send_commands`, `send_status`)."""
+        self.send_commands(t, outputs["delta"], outputs["beta"], request)
+        self.send_status(t, outputs)
+
+    def send_commands(self, t: float, delta: float, beta: float, request: bool = True) -> None:
+        """A new sample's commands: out at once, and the cycle restarts. `request` False sends
+        them with SteerRequest and BrakeRequest cleared (a bus node whose inputs failed)."""
+        self.signals["SteeringCommand"] = {"SteeringAngle": delta, "SteerRequest": int(request)}
+        self.signals["BrakeCommand"] = {"BrakingRatio": beta, "BrakeRequest": int(request)}
+        self._send(t, COMMAND_MESSAGES[:2])
         self.next_cyclic = t + self.cycle
+
+    def send_status(self, t: float, outputs: dict) -> None:
+        """The sample's status and risk, sent after its commands (a bus node sends the commands
+        first and computes the risk while they travel)."""
+        self.signals["ControllerStatus"] = {"Cost": outputs["cost"], "SampleLength": outputs["dt"],
+                                            "SolverStatus": outputs["solver_status"],
+                                            "LaneDepartureWarning": outputs["lane_departure_warning"],
+                                            "CollisionWarning": outputs["collision_warning"]}
+        self.signals["ControllerRisk"] = {"TimeToLaneCrossing": min(outputs["tlc"], NONE_TIME),
+                                          "TimeToCollision": min(outputs["ttc"], NONE_TIME),
+                                          "ObstacleClearance": outputs["obstacle_clearance"]}
+        self._send(t, COMMAND_MESSAGES[2:])
 
     def cyclic_due(self, until: float) -> list[float]:
         """The times the held sample's frames are due again before `until`."""
@@ -78,12 +87,12 @@ class ControllerNode:
         """Repeat the held sample's frames when a cycle time has passed."""
         while self.signals and t >= self.next_cyclic - 1e-12:
             if self.network.realtime:
-                self.cyclic_lateness.append(self.network.wall_time() - self.next_cyclic)
-            self._send_all(t)
+                self.cyclic_lateness.add(self.network.wall_time() - self.next_cyclic)
+            self._send(t, COMMAND_MESSAGES)
             self.next_cyclic += self.cycle
 
-    def _send_all(self, t: float) -> None:
-        for name in COMMAND_MESSAGES:
+    def _send(self, t: float, names) -> None:
+        for name in names:
             frame = self.codec.encode(name, self.signals[name], self.counters.next(name), self.secoc)
             self.network.transmit("controller", name, frame, t)
 

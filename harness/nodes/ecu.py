@@ -15,8 +15,9 @@ set's state advanced to T_k with the vehicle model under the commands the ECU ga
 feedback is up to one cycle old; the paper's controller samples every 2 ms at times). A sample
 on the feedback grid (the MPC's 20 ms) starts as the set arrives. Decisions depend only on the
 frames and their sets, not on how late a computation ran: an ECU fed a recorded plant log
-answers with the same commands (`replay`). Commands, status and risk go out at once, and again
-every cycle while the sample holds (harness/can/nodes.py ControllerNode).
+answers with the same commands (`replay`). The commands go out at once, status and risk right
+after them (the risk is computed while the commands travel), and all four again every cycle
+while the sample holds (harness/can/nodes.py ControllerNode).
 
 Request. SteerRequest and BrakeRequest are set only while the inputs are valid. The ECU drops
 them (commands 0 with the request bits clear) and logs why when a feedback message has had no
@@ -28,6 +29,7 @@ row (a domain error: at the next sample that succeeds).
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +42,7 @@ from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
+from harness.timing import TimingFigures
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
@@ -130,13 +133,15 @@ class EcuCore:
         self.sets: list[FeedbackSet] = []
         self.next_sample = 0.0  # bus time
         self.sample = 0
-        self.commands = [(-math.inf, 0.0, 0.0)]  # (bus time, delta, beta) the plant was told
+        self.commands = deque([(-math.inf, 0.0, 0.0)])  # (bus time, delta, beta) the plant was told
         self.requesting = False
         self.recovering = False
         self.drops = dict.fromkeys(REQUEST_DROPS, 0)
         self.resumes = 0
-        self.latency: list[float] = []  # feedback set complete -> the command that used it sent [s]
-        self.send_lateness: list[float] = []  # command sent - sample time T_k [s]
+        self.latency = TimingFigures()  # feedback set complete -> the command that used it sent
+        self.send_lateness = TimingFigures()  # command sent - sample time T_k
+        self.jitter = TimingFigures()  # (sent_k - sent_k-1) - (T_k - T_k-1): successive lateness differences
+        self.last_lateness = math.nan
         self.missed_cycles = 0  # cyclic repetitions skipped after a stall
         self.finished = False
         self._now = 0.0
@@ -242,7 +247,7 @@ class EcuCore:
         self.recovering = reason != "model_domain_error"
         self.drops[reason] += 1
         self.trace.event(tau, "error", f"ecu: request dropped ({reason}): {why}")
-        self.commands.append((tau, 0.0, 0.0))
+        self._commanded(tau, 0.0, 0.0)
         self.node.new_sample(tau, {"delta": 0.0, "beta": 0.0, "cost": 0.0, "dt": 0.0,
                                    "solver_status": NO_SOLVER_STATUS, "lane_departure_warning": False,
                                    "collision_warning": False, "tlc": NONE_TIME, "ttc": NONE_TIME,
@@ -274,25 +279,34 @@ class EcuCore:
                 self._drop(tau, "model_domain_error", str(error))
             self.next_sample = when + self.cycle
             return
-        row = self.trace.record_step(when, self.sample, state, decision.delta, decision.beta)
-        outputs = {"delta": decision.delta, "beta": decision.beta, "cost": decision.cost["total"],
-                   "dt": decision.dt, "solver_status": STATUS_NAMES.index(decision.status),
-                   "lane_departure_warning": row["lane_departure_warning"],
-                   "collision_warning": row["collision_warning"], "tlc": row["tlc"], "ttc": row["ttc"],
-                   "obstacle_clearance": row["obstacle_clearance"]}
+        self.node.send_commands(when, decision.delta, decision.beta)
+        sent = self._clock_now() - self.anchor
+        self._commanded(when, decision.delta, decision.beta)
         if not self.requesting:
             if self.sample > 0:
                 self.resumes += 1
                 self.trace.event(when, "info", "ecu: request resumed, feedback valid again")
             self.requesting = True
-        self.node.new_sample(when, outputs)
-        sent = self._clock_now() - self.anchor
-        self.latency.append(sent - feedback.arrival)
-        self.send_lateness.append(sent - when)
-        self.commands.append((when, decision.delta, decision.beta))
+        row = self.trace.record_step(when, self.sample, state, decision.delta, decision.beta)
+        self.node.send_status(when, {"cost": decision.cost["total"], "dt": decision.dt,
+                                     "solver_status": STATUS_NAMES.index(decision.status),
+                                     "lane_departure_warning": row["lane_departure_warning"],
+                                     "collision_warning": row["collision_warning"], "tlc": row["tlc"],
+                                     "ttc": row["ttc"], "obstacle_clearance": row["obstacle_clearance"]})
+        self.latency.add(sent - feedback.arrival)
+        self.send_lateness.add(sent - when)
+        self.jitter.add((sent - when) - self.last_lateness)
+        self.last_lateness = sent - when
         self.trace.record_sample(when, self.sample, decision, min(decision.dt, self.scenario.t_end - when))
         self.sample += 1
         self.next_sample = when + decision.dt
+
+    def _commanded(self, t: float, delta: float, beta: float) -> None:
+        """Note a command given at bus time t, forgetting those no kept feedback set needs."""
+        self.commands.append((t, delta, beta))
+        oldest = self.sets[0].index * self.cycle if self.sets else t
+        while len(self.commands) > 1 and self.commands[1][0] <= oldest:
+            self.commands.popleft()
 
     def _clock_now(self) -> float:
         return self.network.clock.now() if self.realtime else self._now
@@ -321,23 +335,14 @@ class EcuCore:
                 "samples": self.sample, **timing_figures(self)}
 
 
-def _figures(values) -> dict | None:
-    values = np.abs(np.asarray([v for v in values if math.isfinite(v)])) * 1e3
-    if not len(values):
-        return None
-    return {"p50": float(np.median(values)), "p99": float(np.percentile(values, 99)),
-            "max": float(values.max()), "count": int(len(values))}
-
-
 def timing_figures(core: EcuCore) -> dict:
     """Latency (feedback set complete -> command out), command lateness and period jitter [ms]."""
     if not core.realtime:
         return {}
-    jitter = np.diff(core.send_lateness)  # (sent_k - sent_k-1) - (T_k - T_k-1)
-    return {"state_to_command_latency_ms": _figures(core.latency),
-            "command_lateness_ms": _figures(core.send_lateness),
-            "command_period_jitter_ms": _figures(jitter),
-            "cyclic_frame_lateness_ms": _figures(core.node.cyclic_lateness)}
+    return {"state_to_command_latency_ms": core.latency.figures(),
+            "command_lateness_ms": core.send_lateness.figures(),
+            "command_period_jitter_ms": core.jitter.figures(),
+            "cyclic_frame_lateness_ms": core.node.cyclic_lateness.figures()}
 
 def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:
     """Run the ECU on `options.bus` until the scenario's end in bus time, a stop or a failure."""

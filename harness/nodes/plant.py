@@ -10,7 +10,6 @@ is measured (`step_lateness_ms` in the evaluation).
 
 import time
 
-import numpy as np
 from fmpy.fmi1 import FMICallException
 
 from harness.can.actuator import ActuatorNode
@@ -22,6 +21,7 @@ from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
+from harness.timing import TimingFigures
 from lkfmu import interrupt
 from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
 from lkfmu.trace import Trace
@@ -49,7 +49,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
     clock = NodeClock(options.time_scale)
     vehicle = FmuUnit(vehicle_fmu, "vehicle", options.fmu_dir / ".extracted")
     bus = None
-    lateness = []
+    lateness = TimingFigures()
     actuator = ActuatorNode(codec, options.limits, trace.event,
                             SecOcReceiver(options.secoc_key, codec) if options.secoc_key else None)
     status, message, t = COMPLETED, f"ran {scenario.t_end} s", 0.0
@@ -72,7 +72,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
             for k in range(steps):
                 t = k * options.step
                 interrupt.check()
-                lateness.append(clock.wait_until(t))
+                lateness.add(clock.wait_until(t))
                 while (frame := bus.recv(0.0)) is not None:
                     actuator.receive(frame, t)
                 if k % every == 0:
@@ -102,12 +102,10 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
         vehicle.close()
     trace.event(t, "info", f"plant: scenario {scenario.name} ended: {status}")
     report = actuator.report
-    late = np.array(lateness) * 1e3
     extra = {"can": {"bus": options.bus, "frames": (bus.sent + bus.received) if bus else 0, "frames_sent": bus.sent if bus else 0,
                      "frames_received": bus.received if bus else 0, "accepted": report.accepted,
                      "lost_frames": report.lost_frames, "rejected": dict(report.rejected),
                      "ignored": report.ignored, "fallbacks": report.fallbacks, "recoveries": report.recoveries},
-             "plant": {"step": options.step, "time_scale": options.time_scale, "steps": len(late),
-                       "step_lateness_ms": {"p50": float(np.median(late)), "p99": float(np.percentile(late, 99)),
-                                            "max": float(late.max())} if len(late) else None}}
+             "plant": {"step": options.step, "time_scale": options.time_scale, "steps": lateness.count,
+                       "step_lateness_ms": lateness.figures()}}
     return RunResult(scenario, trace, status, message, time.perf_counter() - started, extra)

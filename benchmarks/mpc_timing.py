@@ -43,14 +43,17 @@ def shipped_as_mpc(name):
     return scenario_from_data(raw, str(path), path.parent)
 
 
-def run(scenario):
+def run(scenario, idle: float = 0.0):
     """The closed loop (as lkfmu.simulation runs it); per-sample wall and CPU times [s] and the
     controller (for its profile). CPU time (this thread's) leaves out the time the loaded
-    machine gives to other processes."""
+    machine gives to other processes. `idle`: seconds slept before each sample, as a paced loop
+    waits for its next period."""
     controller = make_controller(scenario)
     state, t = scenario.initial_state.copy(), 0.0
     wall, cpu = [], []
     while t < scenario.t_end - simulation.END_TOLERANCE:
+        if idle:
+            time.sleep(idle)
         started, started_cpu = time.perf_counter(), time.thread_time()
         decision = controller.step(state)
         cpu.append(time.thread_time() - started_cpu)
@@ -158,7 +161,17 @@ def main():
     print(f"{'all':18s}{len(ms):8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
           f"{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}")
     print("target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
+    idle_after(straight(20.0))
     compare_qp_solvers(straight(20.0))
+
+
+def idle_after(scenario, idle: float = 0.018) -> None:
+    """The samples back to back against each after `idle` s asleep, as in the ECU's 20 ms loop:
+    a sample that starts on a cold core (caches, predictors) takes longer."""
+    print(f"\n{scenario.name}, wall time per sample [ms]:{'median':>9s}{'p99':>9s}{'max':>9s}")
+    for label, pause in (("back to back", 0.0), (f"after {idle * 1e3:g} ms idle", idle)):
+        ms = run(scenario, pause)[0] * 1e3
+        print(f"  {label:39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}")
 
 
 if __name__ == "__main__":

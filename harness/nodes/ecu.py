@@ -4,9 +4,11 @@ The ECU knows the vehicle only from the bus: the feedback messages of the DBC (V
 VehiclePose, VehicleYaw), checked frame by frame with the actuator's rules (`FeedbackInput`:
 length, E2E CRC and the E2E counter state machine of harness/can/actuator.py). The three
 messages the plant sends at one instant form a feedback set; the sets come every cycle time c
-(10 ms) and set n holds the state at bus time n c, where bus time starts with the first set that
-arrived (a set's index: the one nearest its arrival time on the cycle grid that its E2E counter
-fits, so arrival jitter below 8 cycles does not change it).
+(10 ms) and set n holds the state at bus time n c. Bus time starts with the first set that
+arrived and is moved back whenever a set comes sooner after its bus time than any before, so
+that the grid follows the plant's least delay, not the first set's (a set's index: the one
+nearest its arrival time on the cycle grid that its E2E counter fits, so arrival jitter below 8
+cycles does not change it).
 
 Schedule. Sample k starts at bus time T_k (T_0 = 0, T_k+1 = T_k + dt_k, dt the controller's
 choice: Algorithm 1's own variable length, the MPC's fixed period). It waits until set
@@ -180,9 +182,22 @@ class EcuCore:
             self.counter_origin = int(self.input.signals[name]["Counter"])
             tau = 0.0
             self.trace.event(0.0, "info", "ecu: first feedback set; bus time starts")
+        elif tau < index * self.cycle:
+            tau = self._move_anchor(index * self.cycle - tau)
         values = {state_name: float(parts[message][signal])
                   for message, signals in FEEDBACK.items() for signal, state_name in signals.items()}
         self.sets = (self.sets + [FeedbackSet(index, np.array([values[n] for n in STATE_NAMES]), tau)])[-HISTORY:]
+
+    def _move_anchor(self, earlier: float) -> float:
+        """Bus time 0 moved `earlier` ECU seconds back, since a set came sooner after its bus time
+        than the first one did (the first set's own delay, not the bus's, set the anchor): the
+        bus times noted so far move on by as much. Returns the current bus time."""
+        self.anchor -= earlier
+        for channel in self.input.channels.values():
+            channel.last_accepted += earlier
+        for kept in self.sets:
+            kept.arrival += earlier
+        return self._now - self.anchor
 
     def _set_index(self, tau: float, counter: int) -> int:
         """The set a frame belongs to: the index nearest tau / c whose E2E counter it carries

@@ -1,9 +1,10 @@
 """`lkfmu plant`: the rig as a bus node: the vehicle FMU in real time behind the actuator node.
 
-Every `step` (1 ms) of simulated time, on absolute deadlines: the frames that arrived go to the
+Every `step` (1 ms) of simulated time, on absolute deadlines: the vehicle's feedback frames go
+out first when their DBC cycle is due (the state at the start of the step; first, so that their
+timing does not depend on how many frames are waiting), the frames that arrived go to the
 actuator node (harness/can/actuator.py: its checks, slew limits and fallback, unchanged), the
-vehicle's feedback frames go out when their DBC cycle is due (the state at the start of the step),
-the actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
+actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
 controller on the bus; it runs for the scenario's time or until stopped. How late each step began
 is measured (`step_lateness_ms` in the evaluation).
 """
@@ -73,10 +74,10 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
                 t = k * options.step
                 interrupt.check()
                 lateness.add(clock.wait_until(t))
-                while (frame := bus.recv(0.0)) is not None:
-                    actuator.receive(frame, t)
                 if k % every == 0:
                     feedback.send_state(t, state)
+                while (frame := bus.recv(0.0)) is not None:
+                    actuator.receive(frame, t)
                 delta, beta = actuator.command(t, options.step)
                 vehicle.set({"delta": delta, "beta": beta})
                 vehicle.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=options.step)

@@ -274,3 +274,16 @@ def test_without_numba_the_mpc_gives_the_same_commands(table4):
     controller = make_controller(table4)
     compiled = [[d.delta, d.beta] for d in (controller.step(table4.initial_state) for _ in range(2))]
     assert np.allclose(json.loads(done.stdout), compiled, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("mpc", [None, {"horizon": 1.0, "intervals": 7, "period": 0.03}])
+def test_the_shifted_plan_interpolates_as_np_interp_to_the_bit(mpc, rng):
+    controller = make_controller(_straight(10.0, mpc=mpc))
+    times, period, shift = controller.times, controller.config.period, controller._shift
+    for _ in range(50):
+        xs = rng.normal(size=(len(times), 6)) * rng.uniform(0.1, 100.0)
+        expected = np.column_stack([np.interp(times + period, times, xs[:, i]) for i in range(6)])
+        assert np.array_equal(shift.states(xs), expected)
+    midpoints = 0.5 * (times[1:] + times[:-1]) + period  # each new interval's input: the one in force there
+    assert all(times[k] <= m < times[k + 1] or (k == len(times) - 2 and m >= times[k])
+               for k, m in zip(shift.inputs, midpoints))

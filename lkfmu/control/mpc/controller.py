@@ -26,6 +26,27 @@ from lkfmu.vehicle import R, VY, check_domain, slip_angles
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 
 
+class _Shift:
+    """The plan's nodes moved on by one period, with the interpolation worked out once: states
+    interpolated linearly between the old nodes (as np.interp, to the bit; held beyond the
+    horizon), inputs those in force at each new interval's midpoint."""
+
+    def __init__(self, times: np.ndarray, period: float):
+        shifted = times + period
+        midpoints = 0.5 * (shifted[:-1] + shifted[1:])
+        self.inputs = np.minimum(np.searchsorted(times, midpoints, side="right") - 1, len(times) - 2)
+        self.inside = np.flatnonzero(shifted < times[-1])
+        self.node = np.searchsorted(times, shifted[self.inside], side="right") - 1
+        self.span = (times[self.node + 1] - times[self.node])[:, None]
+        self.offset = (shifted[self.inside] - times[self.node])[:, None]
+
+    def states(self, xs: np.ndarray) -> np.ndarray:
+        out = np.repeat(xs[-1:], len(xs), axis=0)
+        low, high = xs[self.node], xs[self.node + 1]
+        out[self.inside] = (high - low) / self.span * self.offset + low
+        return out
+
+
 class MpcController:
     """The NMPC on a road; call `step(state)` every `config.period` seconds."""
 
@@ -72,6 +93,7 @@ class MpcController:
             lower=np.empty(self._n), upper=np.empty(self._n),
             r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)))
         self.profile = {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+        self._shift = _Shift(self.times, config.period)
         self.reset()
 
     # -- memory ------------------------------------------------------------------------------
@@ -152,14 +174,9 @@ class MpcController:
 
     def _shifted_plan(self, x0):
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""
-        n_int = self.config.intervals
         if self._us is None:  # no plan yet: hold the current command
-            return self._rolled_out(x0, np.tile(self._u_prev, (n_int, 1)))
-        shifted = self.times + self.config.period
-        midpoints = 0.5 * (shifted[:-1] + shifted[1:])
-        index = np.minimum(np.searchsorted(self.times, midpoints, side="right") - 1, n_int - 1)
-        us = self._us[index].copy()
-        xs = np.column_stack([np.interp(shifted, self.times, self._xs[:, i]) for i in range(N_STATES)])
+            return self._rolled_out(x0, np.tile(self._u_prev, (self.config.intervals, 1)))
+        xs, us = self._shift.states(self._xs), self._us[self._shift.inputs]
         xs[0] = x0
         return xs, us
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from lkfmu.errors import LkfmuError, ScenarioError
@@ -185,6 +185,8 @@ def _fmu_session(draw):
 
 @settings(BUDGET, max_examples=100)
 @given(session=_fmu_session())
+@example(session=(ControllerModel, [], [(0.03125, {"vx": 9.279435693112295e-265})]))  # found by the fuzz
+@example(session=(ControllerModel, [("controller.kind", "mpc")], [(0.02, {"vx": 5e-324})]))
 def test_fmu_parameters_and_inputs_never_raise_but_lkfmu_errors(session):
     """As a host would: set parameters (each refused with an error naming it, or kept), leave
     initialisation (a combination that does not validate is an error), then step with any

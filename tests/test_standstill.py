@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 
 from harness.can.loop import CanOptions
+from lkfmu.control import make_controller
+from lkfmu.control.base import MIN_SPEED
+from lkfmu.errors import ModelDomainError
 from harness.cosim import CosimOptions, cosimulate
 from lkfmu.evaluation import evaluate
 from lkfmu.fmu.build import build_fmus
@@ -84,3 +87,17 @@ def test_the_can_fallback_brakes_a_cosimulation_to_a_stop_not_an_error(fmus, tmp
     assert vx.min() >= 0.0 and vx[-1] == 0.0
     stop_time = result.trace.column("time")[-1]
     assert stop_time < scenario.t_end
+
+
+@pytest.mark.parametrize("name", ["table4", "table4_mpc"])
+def test_controllers_refuse_a_car_slower_than_their_floor_and_steer_one_just_above(name):
+    scenario = resolve_scenario(name)
+    for vx in (0.9 * MIN_SPEED, 1e-8, 9.3e-265, 5e-324):  # the fuzz found 9.3e-265: a division by zero
+        state = scenario.initial_state.copy()
+        state[VX] = vx
+        with pytest.raises(ModelDomainError, match="vx="):
+            make_controller(scenario).step(state)
+    state = scenario.initial_state.copy()
+    state[VX] = 2 * MIN_SPEED
+    decision = make_controller(scenario).step(state)
+    assert np.isfinite([decision.delta, decision.beta, decision.cost["total"]]).all()

@@ -11,6 +11,10 @@ from typing import Protocol
 
 import numpy as np
 
+from lkfmu.errors import ModelDomainError
+from lkfmu.vehicle import VX, check_domain
+
+MIN_SPEED = 0.01  # m/s: the slowest car a controller steers (its predictions divide by vx, eqs. 8-9)
 CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT, FALLBACK = range(5)
 # "fallback": the solve failed and the controller sent its previous plan's next command
 STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point", "fallback")
@@ -32,6 +36,17 @@ class Decision:
     evaluations: int
     status: str  # one of STATUS_NAMES
     wall_time: float  # s
+
+
+def check_state(state) -> np.ndarray:
+    """A measured state as a float array, or ModelDomainError: in the model's domain and moving
+    at MIN_SPEED at least (slower, the predictions' divisions by vx lose all precision: at 1e-8
+    m/s Algorithm 1 finds no feasible point, at 1e-200 m/s they divide by zero)."""
+    state = check_domain(state, 0.0, 0.0)
+    if state[VX] < MIN_SPEED:
+        raise ModelDomainError(f"longitudinal velocity vx={state[VX]:.3g} m/s below {MIN_SPEED} m/s: "
+                               "a controller steers a moving car (eqs. 8-9 divide by vx)")
+    return state
 
 
 class Controller(Protocol):

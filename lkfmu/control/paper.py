@@ -22,11 +22,11 @@ import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.control.base import (CONVERGED, MAX_ITERATIONS, NO_FEASIBLE_POINT, STALLED, STATUS_NAMES,
-                                Decision)
+                                Decision, check_state)
 from lkfmu.cost import N_RESIDUALS, CostParams, residuals, split_components
 from lkfmu.params import VehicleParams
 from lkfmu.road import CentreLine
-from lkfmu.vehicle import OK, R, VX, VY, X, Y, check_domain, rk4_hold, slip_angles
+from lkfmu.vehicle import OK, R, VX, VY, X, Y, rk4_hold, slip_angles
 
 SOLVERS = ("lm", "lbfgsb")
 
@@ -245,7 +245,7 @@ class LaneKeepingController:
 
     def step(self, state) -> Decision:
         """Optimise the next sample from `state` (raises ModelDomainError outside the model)."""
-        state = check_domain(state, 0.0, 0.0)
+        state = check_state(state)
         started = time.perf_counter()
         u, _, _ = self.line.project(state[X], state[Y], self._u)
         args = (state, self._lo, self._span, self.line.arrays, u, self.config.vehicle,

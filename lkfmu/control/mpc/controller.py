@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from lkfmu.control.base import COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision
+from lkfmu.control.base import (COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision,
+                                check_state)
 from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
                                       global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
@@ -21,7 +22,7 @@ from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.road import Road
-from lkfmu.vehicle import R, VY, check_domain, slip_angles
+from lkfmu.vehicle import R, VY, slip_angles
 
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 
@@ -126,7 +127,7 @@ class MpcController:
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
-        state = check_domain(state, 0.0, 0.0)
+        state = check_state(state)
         started = time.perf_counter()
         u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
         x0 = global_to_frenet(state, self._centre, float(u_guess))

@@ -99,11 +99,12 @@ def _pair(low, high, default, doc, names):
 
 STATION = MAX_ROAD_LENGTH  # m: stations (obstacles, boxes) lie on the road, at most road.length (checked)
 
+MIN_BOX_SIDE = 0.01  # m: a box thinner than this has no usable edges (risk and the MPC divide by them)
 BOX = {
     "station": _number(-STATION, STATION, doc="position of the box centre along the road [m]"),
     "offset": _number(-50, 50, doc="lateral offset of the box centre from the centre line, left + [m]"),
-    "length": _number(0.01, 1000, doc="box length along the road [m]"),
-    "width": _number(0.01, 100, doc="box width across the road [m]"),
+    "length": _number(MIN_BOX_SIDE, 1000, doc="box length along the road [m]"),
+    "width": _number(MIN_BOX_SIDE, 100, doc="box width across the road [m]"),
 }
 
 OBSTACLE = {
@@ -344,6 +345,11 @@ def _build_road(where: str, base: Path | None, road: dict, obstacles: list) -> R
                 raise ScenarioError(f"{where}: {path}.box.station: {box['station']} is not {on_road}")
         elif spec["epsilon"] != 0:
             box = paper_obstacle_box(spec["x0"], spec["xe"], spec["epsilon"], road["lane_width"])
+            for key, side, what in (("xe", "length", "xe - x0"), ("epsilon", "width", "|epsilon|")):
+                if box[side] < MIN_BOX_SIDE:
+                    raise ScenarioError(f"{where}: {path}.{key}: the paper's box is {what} = {box[side]:.3g} m "
+                                        f"{'long' if side == 'length' else 'deep'}, below {MIN_BOX_SIDE} m; "
+                                        "give a larger one or an explicit box")
         else:
             raise ScenarioError(f"{where}: {path}.box: an obstacle with epsilon = 0 needs an explicit box")
         x, y = centre.position(box["station"])[0]

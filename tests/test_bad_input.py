@@ -46,6 +46,9 @@ def _write(tmp_path, text, name="s.toml"):
     (lambda t: t + "[[obstacles]]\nx0 = 20.0\nxe = 10.0\nepsilon = 0.5\n", ["obstacles[0].xe", "above x0"]),
     (lambda t: t + "[[obstacles]]\nx0 = 10\nxe = 20\nepsilon = 0.5\nbox = {station = 1e9, offset = 0, "
                    "length = 1, width = 1}\n", ["obstacles[0].box.station"]),
+    (lambda t: t + "[[obstacles]]\nx0 = 10\nxe = 20\nepsilon = 2.2250738585072014e-308\n",  # found by the fuzz
+     ["obstacles[0].epsilon", "0.01 m"]),
+    (lambda t: t + "[[obstacles]]\nx0 = 10\nxe = 10.001\nepsilon = 0.5\n", ["obstacles[0].xe", "0.01 m"]),
     (lambda t: t + "[vehicle]\nmu = 1e-300\n", ["vehicle.mu", "[0.05, 1"]),
     (lambda t: t + "[vehicle]\nm = 1e-300\n", ["vehicle.m", "[100"]),
     (lambda t: t + "[vehicle]\nc_alpha = 1e-300\n", ["vehicle.c_alpha"]),
@@ -111,7 +114,7 @@ def test_without_a_feasible_point_the_cost_is_deterministic():
     within dt_min whatever the command): a fixed stand-in cost, the same on every call."""
     scenario = parse_scenario(BASE)
     controller = LaneKeepingController(scenario.controller, scenario.road.ideal_line)
-    state = np.array([0.0, 0.0, 0.0, 1e-3, 20.0, -20.0])
+    state = np.array([0.0, 0.0, 0.0, 0.02, 20.0, -20.0])
     decisions = [controller.step(state) for _ in range(3)]
     for decision in decisions:
         assert decision.status == "no_feasible_point"

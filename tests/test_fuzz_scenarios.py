@@ -187,6 +187,7 @@ def _fmu_session(draw):
 @given(session=_fmu_session())
 @example(session=(ControllerModel, [], [(0.03125, {"vx": 9.279435693112295e-265})]))  # found by the fuzz
 @example(session=(ControllerModel, [("controller.kind", "mpc")], [(0.02, {"vx": 5e-324})]))
+@example(session=(ControllerModel, [("obstacle[1].epsilon", 2.2250738585072014e-308)], []))  # a 1e-308 m box
 def test_fmu_parameters_and_inputs_never_raise_but_lkfmu_errors(session):
     """As a host would: set parameters (each refused with an error naming it, or kept), leave
     initialisation (a combination that does not validate is an error), then step with any

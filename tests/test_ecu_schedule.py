@@ -1,5 +1,6 @@
 """The ECU's schedule against feedback sets of known arrival times (harness/nodes/ecu.py, no bus):
-a sample on the feedback grid starts as its set arrives, whatever the first set's delay."""
+a sample on the feedback grid starts as its set arrives, whatever the first set's delay; and a
+frame counts from its receive timestamp (harness/nodes/clock.py)."""
 
 import pytest
 
@@ -55,3 +56,15 @@ def test_grid_samples_start_as_their_set_arrives_when_the_first_set_came_late():
     assert core.anchor == pytest.approx(DELAY, abs=1e-12)
     assert core.sample >= 9 and starts[1:] == pytest.approx([arrivals[2 * k] for k in range(1, core.sample)],
                                                             abs=1e-9)
+
+
+def test_a_frame_arrived_at_its_receive_timestamp_on_the_node_clock():
+    import time
+
+    from harness.nodes.clock import NodeClock
+
+    clock = NodeClock(time_scale=10.0)
+    clock.start(5.0)
+    assert clock.arrival(time.time() - 0.02) == pytest.approx(clock.now() - 0.002, abs=2e-4)  # 20 wall ms
+    for stamp in (None, 0.0, 12345.6, time.time() + 60.0):  # none, another time base, the future: now
+        assert clock.arrival(stamp) == pytest.approx(clock.now(), abs=2e-4)

@@ -4,14 +4,17 @@
 (1: real time; 20: a simulated second takes 20 wall seconds, for slow machines such as an
 emulated guest). Deadlines are absolute (the k-th step is due at k h, never "h after the last
 one"), so lateness never accumulates into drift. `wait_until` sleeps until shortly before the
-deadline and spins the rest.
+deadline and spins the rest. `arrival` reads a frame's receive timestamp (SocketCAN's and
+udp_multicast's: the kernel's, on the epoch clock) on this clock.
 """
 
 import gc
+import math
 import time
 from contextlib import contextmanager
 
 SPIN = 0.0003  # wall s spun before a deadline (the sleep's wake-up is later by up to about that)
+TRUSTED_AGE = 1.0  # wall s: an older receive timestamp is taken for another time base's
 
 
 class NodeClock:
@@ -24,6 +27,14 @@ class NodeClock:
     def start(self, offset: float = 0.0) -> None:
         """Simulated time `offset` is now."""
         self.origin = time.perf_counter() - offset * self.time_scale
+
+    def arrival(self, stamp: float | None) -> float:
+        """The simulated time a frame with receive timestamp `stamp` arrived: the stamp read on
+        this clock when it is an epoch time of the last TRUSTED_AGE wall seconds, else now (an
+        interface with another time base, or none)."""
+        now = self.now()
+        age = time.time() - stamp if stamp else math.inf
+        return now - age / self.time_scale if 0.0 <= age <= TRUSTED_AGE else now
 
     def now(self) -> float:
         return (time.perf_counter() - self.origin) / self.time_scale

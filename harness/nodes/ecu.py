@@ -397,8 +397,8 @@ def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
             raise CanError(f"no complete feedback set on {options.bus} within {options.feedback_wait:g} s")
         timeout = min(clock.remaining(deadline) - SPIN, 0.1) if math.isfinite(deadline) else 0.1
         frame = bus.recv(max(0.0, timeout))
-        if frame is not None:
-            core.take(frame, clock.now())
+        if frame is not None:  # taken at its arrival: the stale timers and the latency count from there
+            core.take(frame, clock.arrival(frame.timestamp))
         elif math.isfinite(deadline):
             clock.wait_until(deadline)
         core.service(clock.now())

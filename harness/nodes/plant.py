@@ -1,16 +1,16 @@
 """`lkfmu plant`: the rig as a bus node: the vehicle FMU in real time behind the actuator node.
 
-Every `step` (1 ms) of simulated time, on absolute deadlines: the frames that arrived go to the
+Every `step` (1 ms) of simulated time, on absolute deadlines: the vehicle's feedback frames go
+out first when their DBC cycle is due (the state at the start of the step; first, so that their
+timing does not depend on how many frames are waiting), the frames that arrived go to the
 actuator node (harness/can/actuator.py: its checks, slew limits and fallback, unchanged), the
-vehicle's feedback frames go out when their DBC cycle is due (the state at the start of the step),
-the actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
+actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
 controller on the bus; it runs for the scenario's time or until stopped. How late each step began
 is measured (`step_lateness_ms` in the evaluation).
 """
 
 import time
 
-import numpy as np
 from fmpy.fmi1 import FMICallException
 
 from harness.can.actuator import ActuatorNode
@@ -22,6 +22,7 @@ from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
+from harness.timing import TimingFigures
 from lkfmu import interrupt
 from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
 from lkfmu.trace import Trace
@@ -49,7 +50,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
     clock = NodeClock(options.time_scale)
     vehicle = FmuUnit(vehicle_fmu, "vehicle", options.fmu_dir / ".extracted")
     bus = None
-    lateness = []
+    lateness = TimingFigures()
     actuator = ActuatorNode(codec, options.limits, trace.event,
                             SecOcReceiver(options.secoc_key, codec) if options.secoc_key else None)
     status, message, t = COMPLETED, f"ran {scenario.t_end} s", 0.0
@@ -72,11 +73,11 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
             for k in range(steps):
                 t = k * options.step
                 interrupt.check()
-                lateness.append(clock.wait_until(t))
-                while (frame := bus.recv(0.0)) is not None:
-                    actuator.receive(frame, t)
+                lateness.add(clock.wait_until(t))
                 if k % every == 0:
                     feedback.send_state(t, state)
+                while (frame := bus.recv(0.0)) is not None:
+                    actuator.receive(frame, t)
                 delta, beta = actuator.command(t, options.step)
                 vehicle.set({"delta": delta, "beta": beta})
                 vehicle.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=options.step)
@@ -102,12 +103,10 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
         vehicle.close()
     trace.event(t, "info", f"plant: scenario {scenario.name} ended: {status}")
     report = actuator.report
-    late = np.array(lateness) * 1e3
     extra = {"can": {"bus": options.bus, "frames": (bus.sent + bus.received) if bus else 0, "frames_sent": bus.sent if bus else 0,
                      "frames_received": bus.received if bus else 0, "accepted": report.accepted,
                      "lost_frames": report.lost_frames, "rejected": dict(report.rejected),
                      "ignored": report.ignored, "fallbacks": report.fallbacks, "recoveries": report.recoveries},
-             "plant": {"step": options.step, "time_scale": options.time_scale, "steps": len(late),
-                       "step_lateness_ms": {"p50": float(np.median(late)), "p99": float(np.percentile(late, 99)),
-                                            "max": float(late.max())} if len(late) else None}}
+             "plant": {"step": options.step, "time_scale": options.time_scale, "steps": lateness.count,
+                       "step_lateness_ms": lateness.figures()}}
     return RunResult(scenario, trace, status, message, time.perf_counter() - started, extra)

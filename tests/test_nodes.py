@@ -236,9 +236,8 @@ def check_ecu_killed(run: Path, scale: float) -> None:
     assert steps["vx"].min() > 0
 
 
-def check_plant_killed(run: Path, scale: float, slack: float = 0.005) -> None:
-    """The ECU drops its request within its feedback timeout (and `slack`: the ECU's loop) once
-    the plant's frames stop."""
+def check_plant_killed(run: Path, scale: float) -> None:
+    """The ECU drops its request within its feedback timeout once the plant's frames stop."""
     assert (run / "ecu.status").read_text().strip() == "0"
     ecu = evaluation(run / "ecu" / "evaluation.json")
     assert ecu["ecu"]["request_drops"]["stale_feedback"] == 1
@@ -247,7 +246,7 @@ def check_plant_killed(run: Path, scale: float, slack: float = 0.005) -> None:
     last_feedback = max(_bus_times(log, origin, scale, True, "VehicleMotion"))
     dropped = _bus_times(log, origin, scale, False, "SteeringCommand", SteerRequest=0)
     assert dropped and all(t > last_feedback for t in dropped)
-    assert dropped[0] - last_feedback <= FEEDBACK_TIMEOUT_CYCLES * CYCLE + slack
+    assert dropped[0] - last_feedback <= FEEDBACK_TIMEOUT_CYCLES * CYCLE + 0.005
     assert "request dropped (stale_feedback)" in (run / "ecu" / "events.log").read_text()
 
 

@@ -24,7 +24,7 @@ import pytest
 from conftest import require_files, require_tool
 from harness.can.codec import FrameCodec
 from lkfmu.fmu.build import build_fmus
-from test_nodes import (CYCLE, MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
+from test_nodes import (MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
                         check_plant_killed, frames, keys, node_script)
 
 STOP_TIME = 0.3  # s of table4
@@ -155,10 +155,4 @@ def test_killing_the_ecu_makes_the_actuator_fall_back_within_its_stale_time(gues
 
 
 def test_killing_the_plant_makes_the_ecu_drop_its_request_within_its_timeout(guest_run):
-    # the ECU's timeout runs from when its loop took the last frame, not from the frame's arrival:
-    # under emulation the loop is busy with a sample (2.5-7 ms of bus time) when frames arrive, and
-    # takes them that much later (seen: the last set logged as taken after a command sent 4.4 ms
-    # after it arrived; in five runs drops 100.0, 104.3, 104.5, 104.8, 105.3 ms after the last
-    # feedback frame, the drop frame out 0.1-0.8 ms after the decision), so the guest allows a
-    # feedback cycle. A known weakness of the ECU, negligible on the host (there 5 ms is allowed).
-    check_plant_killed(guest_run / "kill_plant", TIME_SCALE, slack=CYCLE)
+    check_plant_killed(guest_run / "kill_plant", TIME_SCALE)

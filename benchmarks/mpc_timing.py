@@ -8,8 +8,10 @@ limit (curve_r80_30: the speed reference brakes, the slip bounds are active), at
 horizon (1.5 s, 20 intervals); prints per scenario the controller's wall time per sample
 (median, p99, max) and where it goes (linearisation: the RK4 intervals' forward-difference
 Jacobians and the errors to the ideal line; condensing: building the dense QP; QP: the dual
-active-set solve; other: the Python glue, shift, projection of the measurement, the Decision). Then the QPs of the 20 m/s run
-are solved again by proxsuite (dense ProxQP) and OSQP where installed, for the solver choice.
+active-set solve; other: the Python glue, shift, projection of the measurement, the Decision).
+Then iso3888_15 back to back against 18 ms asleep before each sample (as in the ECU's loop), and
+the QPs of the 20 m/s run solved again by proxsuite (dense ProxQP) and OSQP where installed, for
+the solver choice.
 The first run of each scenario is a warm-up (numba loads its cache).
 """
 
@@ -161,7 +163,7 @@ def main():
     print(f"{'all':18s}{len(ms):8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
           f"{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}")
     print("target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
-    idle_after(straight(20.0))
+    idle_after(shipped_as_mpc("iso3888_15"))
     compare_qp_solvers(straight(20.0))
 
 

@@ -173,8 +173,7 @@ class RerunRecorder:
             self._send_steps()
 
     def add_sample(self, row: dict) -> None:
-        step = self._current_step()
-        if self.sample_rows.append([step if name == "step" else row[name] for name in SAMPLE_COLUMNS]):
+        if self.sample_rows.append([row["time"], self._current_step(), *(row[name] for name in SAMPLE_SIGNALS)]):
             self._send_samples()
 
     def _current_step(self) -> int:

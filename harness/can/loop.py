@@ -100,10 +100,8 @@ class CanLoop:
                             "vehicle": self.vehicle.ignored}, **self._timing()}
 
     def _timing(self) -> dict:
-        late = self.controller.cyclic_lateness.figures()
-        if not self.network.realtime or late is None:
-            return {}
-        return {"cyclic_frame_lateness_ms": late}
+        late = self.controller.cyclic_lateness.figures()  # counted in real-time runs only
+        return {"cyclic_frame_lateness_ms": late} if late else {}
 
     def close(self) -> None:
         if self._clock_started:

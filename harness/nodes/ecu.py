@@ -74,6 +74,7 @@ class FeedbackInput(ActuatorNode):
         self.good_run = {name: 0 for name in FEEDBACK}  # accepted frames in a row
         self.bad_run = 0  # rejected frames in a row, any feedback message
         self.signals: dict[str, dict] = {}  # the last accepted frame's signals per message
+        self.last_accepted: str | None = None  # the message of the frame accepted last
 
     def _check(self, frame, decoded):
         if decoded.counter is None:
@@ -85,15 +86,15 @@ class FeedbackInput(ActuatorNode):
     def _accept(self, decoded, channel, freshness, value, t) -> None:
         super()._accept(decoded, channel, freshness, value, t)
         self.signals[decoded.name] = decoded.signals
+        self.last_accepted = decoded.name
 
     def take(self, frame, t: float) -> str | None:
         """Check a frame: the feedback message it updated, or None (rejected or not feedback)."""
         rejected = sum(self.report.rejected.values())
         if self.receive(frame, t):
-            name = self.codec.decode(frame).name
-            self.good_run[name] += 1
+            self.good_run[self.last_accepted] += 1
             self.bad_run = 0
-            return name
+            return self.last_accepted
         if sum(self.report.rejected.values()) > rejected:
             self.bad_run += 1
             self.good_run = dict.fromkeys(self.good_run, 0)
@@ -175,7 +176,6 @@ class EcuCore:
         parts[name] = self.input.signals[name]
         if len(parts) < len(FEEDBACK):
             return
-        del self.pending[index]
         self.pending = {k: v for k, v in self.pending.items() if k > index}
         if self.anchor is None:
             self.anchor = t
@@ -341,7 +341,7 @@ class EcuCore:
 
     def report(self) -> dict:
         feedback = self.input.report
-        return {"bus": self.network.spec if hasattr(self.network, "spec") else None,
+        return {"bus": self.network.spec,
                 "frames_sent": self.network.sent, "frames_received": self.network.received,
                 "feedback_accepted": feedback.accepted, "feedback_lost": feedback.lost_frames,
                 "feedback_rejected": dict(feedback.rejected), "ignored": feedback.ignored,

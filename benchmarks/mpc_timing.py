@@ -18,14 +18,14 @@ The first run of each scenario is a warm-up (numba loads its cache).
 import argparse
 import os
 import time
-import tomllib
 
 import numpy as np
 
 import lkfmu.simulation as simulation
+from harness.compare import scenario_as
 from lkfmu.control import make_controller
 from lkfmu.control.mpc.qp import INFINITE
-from lkfmu.scenario import resolve_scenario_path, scenario_from_data
+from lkfmu.scenario import scenario_from_data
 from lkfmu.vehicle import simulate_hold
 
 SHIPPED = ("table4", "table3", "table3_rough", "rough_obstacle", "inclined_12", "curve_r80_30")
@@ -36,13 +36,6 @@ def straight(speed):
         "name": f"straight_{speed:g}_m_s", "vehicle": {"parameters": "static"},
         "road": {"type": "straight", "length": 400.0}, "initial": {"y": -1.0, "vx": speed},
         "controller": {"kind": "mpc", "vmax": speed}, "simulation": {"t_end": 6.0}})
-
-
-def shipped_as_mpc(name):
-    path = resolve_scenario_path(name)
-    raw = tomllib.loads(path.read_text())
-    raw["controller"]["kind"] = "mpc"
-    return scenario_from_data(raw, str(path), path.parent)
 
 
 def run(scenario, idle: float = 0.0):
@@ -142,7 +135,7 @@ def main():
     print(f"{'scenario':18s}{'samples':>8s}{'median':>9s}{'p99':>9s}{'max':>9s}{'median':>9s}{'p99':>9s}"
           f"{'lin':>7s}{'cond':>7s}{'QP':>7s}{'other':>9s}")
     every, every_cpu = [], []
-    for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [shipped_as_mpc(n) for n in SHIPPED]:
+    for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [scenario_as(n, "mpc") for n in SHIPPED]:
         run(scenario)  # warm-up
         wall, cpu, profile = [], [], {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
         for _ in range(args.repeat):
@@ -163,7 +156,7 @@ def main():
     print(f"{'all':18s}{len(ms):8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
           f"{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}")
     print("target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
-    idle_after(shipped_as_mpc("iso3888_15"))
+    idle_after(scenario_as("iso3888_15", "mpc"))
     compare_qp_solvers(straight(20.0))
 
 

@@ -11,12 +11,11 @@ import io
 import json
 import math
 import sys
-import tomllib
 from pathlib import Path
 
 from lkfmu.errors import ScenarioError
 from lkfmu.evaluation import evaluate
-from lkfmu.scenario import resolve_scenario_path, scenario_from_data, shipped_scenarios
+from lkfmu.scenario import load_scenario_tables, resolve_scenario_path, scenario_from_data, shipped_scenarios
 from lkfmu.simulation import run_closed_loop
 
 COLUMNS = ("scenario", "kind", "verdict", "failed", "paper_table", "rms_deviation", "max_deviation",
@@ -26,12 +25,7 @@ COLUMNS = ("scenario", "kind", "verdict", "failed", "paper_table", "rms_deviatio
 def scenario_as(name_or_path: str, kind: str):
     """The scenario with its controller kind replaced."""
     path = resolve_scenario_path(name_or_path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as error:
-        raise ScenarioError(f"{path}: cannot read: {error.strerror}") from error
-    except tomllib.TOMLDecodeError as error:
-        raise ScenarioError(f"{path}: not valid TOML: {error}") from error
+    raw = load_scenario_tables(path)
     raw.setdefault("controller", {})["kind"] = kind
     return scenario_from_data(raw, str(path), path.parent)
 

@@ -439,22 +439,32 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
         mpc=mpc)
 
 
-def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:
-    """Validate scenario TOML text; `base` resolves relative track paths."""
+def scenario_tables(text: str, where: str = "<scenario>") -> dict:
+    """The tables of scenario TOML text, not yet validated (ScenarioError: not TOML here)."""
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         text = str(error) if len(str(error)) <= 160 else f"{str(error)[:80]} ... {str(error)[-60:]}"
         raise ScenarioError(f"{where}: not valid TOML: {text}") from error
     except RecursionError:
         raise ScenarioError(f"{where}: not valid here: arrays or tables nested too deeply") from None
-    return scenario_from_data(raw, where, base)
+
+
+def parse_scenario(text: str, where: str = "<scenario>", base: Path | None = None) -> Scenario:
+    """Validate scenario TOML text; `base` resolves relative track paths."""
+    return scenario_from_data(scenario_tables(text, where), where, base)
+
+
+def load_scenario_tables(path) -> dict:
+    """The tables of a scenario file, read within the file limits, not yet validated."""
+    path = Path(path)
+    return scenario_tables(read_text_file(path, MAX_FILE_BYTES, ScenarioError), str(path))
 
 
 def load_scenario(path) -> Scenario:
     """Load and validate a scenario file."""
     path = Path(path)
-    return parse_scenario(read_text_file(path, MAX_FILE_BYTES, ScenarioError), str(path), path.parent)
+    return scenario_from_data(load_scenario_tables(path), str(path), path.parent)
 
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "scenarios"  # this copy's (an FMU carries its own)

@@ -2,12 +2,12 @@
 linearisation against finite differences, symmetry, bounds, fallback, determinism, and the
 closed loop on straight roads at urban and highway speeds and on the paper's scenarios."""
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from harness.compare import scenario_as
 from lkfmu.control import make_controller
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.frenet import (frenet_to_global, global_to_frenet, ideal_errors, ideal_errors_jacobian,
@@ -16,8 +16,7 @@ from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.errors import ModelDomainError, ScenarioError
 from lkfmu.params import GRAVITY
 from lkfmu.protocols import line_curvature
-from lkfmu.scenario import (load_scenario, resolve_scenario, resolve_scenario_path, scenario_from_data,
-                            shipped_scenarios)
+from lkfmu.scenario import load_scenario, resolve_scenario, scenario_from_data, shipped_scenarios
 from lkfmu.simulation import COMPLETED, run_closed_loop
 from lkfmu.vehicle import simulate_hold
 
@@ -33,14 +32,6 @@ def _straight(speed, kind="mpc", t_end=8.0, mpc=None, offset=-1.0):
     if mpc:
         raw["mpc"] = mpc
     return scenario_from_data(raw)
-
-
-def _with_mpc(name):
-    """A shipped scenario driven by the MPC."""
-    path = resolve_scenario_path(name)
-    raw = tomllib.loads(path.read_text())
-    raw["controller"]["kind"] = "mpc"
-    return scenario_from_data(raw, str(path), path.parent)
 
 
 @pytest.fixture(scope="module")
@@ -220,7 +211,7 @@ def test_algorithm_1_fails_the_same_check_at_20_m_s():
 
 @pytest.mark.parametrize("name", [n for n in shipped_scenarios() if resolve_scenario(n).kind == "paper"])
 def test_the_papers_scenarios_with_the_mpc_touch_no_box(name):
-    result = run_closed_loop(_with_mpc(name))
+    result = run_closed_loop(scenario_as(name, "mpc"))
     assert result.status == COMPLETED
     assert np.min(result.trace.column("obstacle_clearance")) > 0.0
     assert np.max(np.abs(result.trace.column("delta"))) <= 0.06

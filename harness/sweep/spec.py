@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from lkfmu.errors import ScenarioError
-from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, Field, resolve_scenario_path,
+from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, Field, load_scenario_tables, resolve_scenario_path,
                             scenario_from_data)
 
 DESIGNS = ("grid", "random")
@@ -255,8 +255,8 @@ def parse_spec(text: str, where: str, base: Path | None = None) -> Sweep:
         raise SpecError(f"{where}: samples: only a random design has it (this one is {design})")
     scenario_path = _scenario_path(where, raw["scenario"], base)
     try:
-        base_raw = tomllib.loads(scenario_path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
+        base_raw = load_scenario_tables(scenario_path)
+    except ScenarioError as error:
         raise SpecError(f"{where}: scenario: cannot load {scenario_path}: {error}") from error
     for section in ("fixed", "vary", "linked"):
         if not isinstance(raw.get(section, {}), dict):

@@ -89,9 +89,12 @@ class ControllerModel(FmuModel):
         self.outputs["next_sample_time"] = self.time
 
     def load_kernels(self) -> None:
-        s = self.scenario
-        make_controller(s).step(s.initial_state)
-        RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning).assess(s.initial_state)
+        """One sample and one risk assessment, then both forgotten (`start` built them)."""
+        state = self.scenario.initial_state
+        self.controller.step(state)
+        self.controller.reset()
+        self.risk.assess(state)
+        self.risk.reset()
 
     def output(self, name: str):
         self.decide()

@@ -16,16 +16,14 @@ from harness.can.loop import CanOptions
 from harness.cli import main
 from harness.cosim import CosimOptions, cosimulate
 from lkfmu.evaluation import evaluate
-from lkfmu.fmu.build import build_fmus
 from lkfmu.scenario import resolve_scenario
 
 NO_SLEW = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)  # only the DBC acts
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("fmus")
-    return build_fmus(folder), folder / "cache"
+def fmus(fmi2_fmus, tmp_path_factory):
+    return fmi2_fmus, tmp_path_factory.mktemp("cache")
 
 
 def _options(fmus, **kw):

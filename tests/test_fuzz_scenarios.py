@@ -14,7 +14,6 @@ import re
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
@@ -227,4 +226,3 @@ def test_fmu_parameters_and_inputs_never_raise_but_lkfmu_errors(session):
 def _report():
     yield
     print("\nfuzz outcomes:", dict(sorted(outcomes.items())), "total", sum(outcomes.values()))
-    assert np.all([count >= 0 for count in outcomes.values()])

@@ -228,7 +228,6 @@ def test_recordings_in_one_process_each_carry_the_layout_and_leave_no_threads(ru
     import os
 
     from harness.recording import RerunRecorder
-    from lkfmu.scenario import resolve_scenario
 
     def threads():
         return len(os.listdir("/proc/self/task"))

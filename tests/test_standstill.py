@@ -11,7 +11,6 @@ from lkfmu.control.base import MIN_SPEED
 from lkfmu.errors import ModelDomainError
 from harness.cosim import CosimOptions, cosimulate
 from lkfmu.evaluation import evaluate
-from lkfmu.fmu.build import build_fmus
 from lkfmu.fmu.vehicle import VehicleModel
 from lkfmu.scenario import load_scenario, resolve_scenario
 from lkfmu.simulation import STOPPED, run_closed_loop
@@ -68,9 +67,8 @@ def test_the_vehicle_fmu_model_stays_at_rest_without_discarding():
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("fmus")
-    return build_fmus(folder), folder / "cache"
+def fmus(fmi2_fmus, tmp_path_factory):
+    return fmi2_fmus, tmp_path_factory.mktemp("cache")
 
 
 def test_the_can_fallback_brakes_a_cosimulation_to_a_stop_not_an_error(fmus, tmp_path):

@@ -7,9 +7,11 @@ line), the paper's scenarios with controller.kind = "mpc" and the 80 m bend beyo
 limit (curve_r80_30: the speed reference brakes, the slip bounds are active), at the default
 horizon (1.5 s, 20 intervals); prints per scenario the controller's wall time per sample
 (median, p99, max) and where it goes (linearisation: the RK4 intervals' forward-difference
-Jacobians and the errors to the ideal line; condensing: building the dense QP; QP: the dual
-active-set solve; other: the Python glue, shift, projection of the measurement, the Decision).
-Then iso3888_15 back to back against 18 ms asleep before each sample (as in the ECU's loop), and
+Jacobians and the errors to the ideal line; condensing: building the dense QP; QP: moving it to
+the measurement and the dual active-set solve; other: the Python glue, shift, projection of the
+measurement, the Decision).
+Then iso3888_15 back to back against 18 ms asleep before each sample (as in the ECU's loop), the
+whole step and its feedback phase alone (the ECU calls `prepare()` after each sample), and
 the QPs of the 20 m/s run solved again by proxsuite (dense ProxQP) and OSQP where installed, for
 the solver choice.
 The first run of each scenario is a warm-up (numba loads its cache).
@@ -38,11 +40,12 @@ def straight(speed):
         "controller": {"kind": "mpc", "vmax": speed}, "simulation": {"t_end": 6.0}})
 
 
-def run(scenario, idle: float = 0.0):
+def run(scenario, idle: float = 0.0, prepared: list | None = None):
     """The closed loop (as lkfmu.simulation runs it); per-sample wall and CPU times [s] and the
     controller (for its profile). CPU time (this thread's) leaves out the time the loaded
     machine gives to other processes. `idle`: seconds slept before each sample, as a paced loop
-    waits for its next period."""
+    waits for its next period. `prepared`: a list that receives the wall time of `prepare()`,
+    called after each sample as the ECU does (the step then times only the feedback phase)."""
     controller = make_controller(scenario)
     state, t = scenario.initial_state.copy(), 0.0
     wall, cpu = [], []
@@ -53,6 +56,10 @@ def run(scenario, idle: float = 0.0):
         decision = controller.step(state)
         cpu.append(time.thread_time() - started_cpu)
         wall.append(time.perf_counter() - started)
+        if prepared is not None:
+            started = time.perf_counter()
+            controller.prepare()
+            prepared.append(time.perf_counter() - started)
         duration = min(decision.dt, scenario.t_end - t)
         state = simulate_hold(state, decision.delta, decision.beta, duration, scenario.vehicle,
                               scenario.step)
@@ -161,12 +168,19 @@ def main():
 
 
 def idle_after(scenario, idle: float = 0.018) -> None:
-    """The samples back to back against each after `idle` s asleep, as in the ECU's 20 ms loop:
-    a sample that starts on a cold core (caches, predictors) takes longer."""
+    """The samples back to back against each after `idle` s asleep, as in the ECU's 20 ms loop
+    (a sample that starts on a cold core, caches and predictors, takes longer); the whole step,
+    and the feedback phase alone with `prepare()` called after each sample, as the ECU does."""
     print(f"\n{scenario.name}, wall time per sample [ms]:{'median':>9s}{'p99':>9s}{'max':>9s}")
     for label, pause in (("back to back", 0.0), (f"after {idle * 1e3:g} ms idle", idle)):
         ms = run(scenario, pause)[0] * 1e3
-        print(f"  {label:39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}")
+        print(f"  {label + ', whole step':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}")
+        preparations = []
+        ms, prepared = run(scenario, pause, preparations)[0] * 1e3, np.array(preparations) * 1e3
+        print(f"  {label + ', feedback after prepare()':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
+              f"{ms.max():9.3f}")
+        print(f"  {label + ', prepare()':39s}{np.median(prepared):9.3f}{np.percentile(prepared, 99):9.3f}"
+              f"{prepared.max():9.3f}")
 
 
 if __name__ == "__main__":

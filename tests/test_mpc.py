@@ -12,6 +12,7 @@ from lkfmu.control import make_controller
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.frenet import (frenet_to_global, global_to_frenet, ideal_errors, ideal_errors_jacobian,
                                       linearise_intervals, rk4_steps, rollout)
+from lkfmu.control.mpc.qp import INFINITE, feedback_qp
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.errors import ModelDomainError, ScenarioError
 from lkfmu.params import GRAVITY
@@ -142,7 +143,7 @@ def test_a_failed_qp_falls_back_to_the_shifted_plan_and_says_so(table4, monkeypa
     first = controller.step(state)
     assert first.status in ("converged", "max_iterations")
     plan = controller._us.copy()
-    monkeypatch.setattr(controller._qp, "solve", lambda *args: (None, False, 7, float("nan")))
+    monkeypatch.setattr(controller._qp, "solve", lambda *args: (None, False, 7))
     state = simulate_hold(state, first.delta, first.beta, first.dt, table4.vehicle)
     failed = controller.step(state)
     assert failed.status == "fallback"
@@ -179,6 +180,54 @@ def test_two_runs_are_identical_and_the_warm_start_round_trips(table4):
     second.restore_warm_start(first.warm_start())
     state = simulate_hold(state, decision.delta, decision.beta, decision.dt, table4.vehicle)
     assert first.step(state).delta == second.step(state).delta
+
+
+def test_preparing_between_samples_changes_nothing_but_when_the_work_is_done(table4):
+    """`prepare` as the ECU calls it while it waits, and a warm start restored after it, give
+    the commands of a controller that prepares inside `step`; gusts make the measurement differ
+    from the state the preparation assumed."""
+    inline, prepared = MpcController(table4.mpc, table4.road), MpcController(table4.mpc, table4.road)
+    state = table4.initial_state.copy()
+    for k in range(30):
+        a, b = inline.step(state), prepared.step(state)
+        assert (a.delta, a.beta, a.cost, a.status) == (b.delta, b.beta, b.cost, b.status)
+        prepared.prepare()
+        if k == 15:
+            memory, prepared = prepared.warm_start(), MpcController(table4.mpc, table4.road)
+            prepared.restore_warm_start(memory)
+        state = simulate_hold(state, a.delta, a.beta, a.dt, table4.vehicle)
+        state[4] += 0.05 if k % 7 == 3 else 0.0  # a lateral gust [m/s]
+
+
+def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(table4):
+    """`feedback_qp` (the Jacobians in dx_0 through Phi_k = A_k-1 ... A_0): the residuals and
+    row bounds of the QP prepared at the predicted state, moved to a measurement dx0 away, are
+    those of the QP condensed at the measurement up to O(|dx0|^2); unmoved they are off by
+    O(|dx0|)."""
+    controller = MpcController(table4.mpc, table4.road)
+    controller.step(table4.initial_state)
+    xs, us = controller._shifted_plan(controller._predicted)
+    arrays = controller._arrays
+    direction = np.array([0.3, 0.2, 0.01, 0.2, 0.05, 0.02])  # u, ey, epsi, vx, vy, r
+
+    def data():
+        rhs = arrays["rhs"]
+        return np.concatenate([arrays["r0"], rhs[rhs < INFINITE]])
+    moved, unmoved = {}, {}
+    for size in (1e-3, 1e-4):
+        measured = xs.copy()
+        measured[0] += size * direction
+        controller._condensed(measured, us)
+        exact = data()
+        controller._condensed(xs, us)
+        unmoved[size] = np.max(np.abs(data() - exact))
+        feedback_qp(measured[0], xs[0], controller._geometry, controller._lane_bound, controller._obstacles.any,
+                    arrays["rj"], arrays["r0"], arrays["r_dx0"], arrays["c_dx0"], arrays["g"], arrays["rhs"],
+                    np.empty(6))
+        moved[size] = np.max(np.abs(data() - exact))
+    assert 5 < unmoved[1e-3] / unmoved[1e-4] < 20  # first order
+    assert 30 < moved[1e-3] / moved[1e-4] < 300  # second order
+    assert moved[1e-3] < 0.05 * unmoved[1e-3]
 
 
 def _peaks(values):

@@ -56,6 +56,10 @@ class Controller(Protocol):
     def from_scenario(cls, scenario) -> "Controller":
         """The controller a validated scenario describes."""
 
+    def prepare(self) -> None:
+        """Do the next sample's work that needs no measurement (a real-time loop calls it while
+        it waits; `step` does it itself when it was not called, with the same result)."""
+
     def step(self, state) -> Decision:
         """Decide the next sample from the measured state (raises ModelDomainError outside
         the model's domain)."""

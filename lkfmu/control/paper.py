@@ -243,6 +243,9 @@ class LaneKeepingController:
         self._z = np.array(memory["z"], dtype=float)
         self._u = memory["u"]
 
+    def prepare(self) -> None:
+        """Nothing to prepare: every step of Algorithm 1 starts from the measurement."""
+
     def step(self, state) -> Decision:
         """Optimise the next sample from `state` (raises ModelDomainError outside the model)."""
         state = check_state(state)

@@ -1,25 +1,29 @@
 """Nonlinear MPC: warm-started real-time iterations (Gauss-Newton SQP) on the Frenet model.
 
-Each sample (every `period`): map the measured state onto the centre line, shift the last plan
-by one period (the warm start), linearise the shooting intervals around it, condense, solve the
-QP and take its step; the first interval's command is held for the period. A QP that fails (not
-solved, non-finite data) or a plan that leaves the model's domain keeps the shifted plan: its
-first command is sent, status "fallback". Deterministic: no wall-clock limits inside.
+Each sample (every `period`) is a real-time iteration in two phases (Diehl, Bock, Schloeder
+2005). The preparation (`prepare`, between samples) shifts the last plan by one period (the
+warm start), starts it at the state the held command predicts, linearises the shooting
+intervals around it and condenses the QP. The feedback (`step`) maps the measured state onto
+the centre line, moves the QP to it (`feedback_qp`: affine in the difference) and solves it;
+the first interval's command is held for the period. A QP that fails (not solved, non-finite
+data) or a plan that leaves the model's domain keeps the shifted plan: its first command is
+sent, status "fallback". Deterministic: no wall-clock limits inside, and the same commands
+whether `prepare` was called between samples or `step` prepared for itself.
 """
 
-import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from lkfmu.control.base import (COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision,
                                 check_state)
 from lkfmu.control.mpc.config import MpcConfig
-from lkfmu.control.mpc.frenet import (EPSI, EY, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
+from lkfmu.control.mpc.frenet import (N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
                                       global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
                                       rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
-from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, footprint_lateral, row_counts
+from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, slip_angles
@@ -46,6 +50,21 @@ class _Shift:
         low, high = xs[self.node], xs[self.node + 1]
         out[self.inside] = (high - low) / self.span * self.offset + low
         return out
+
+
+@dataclass
+class _Condensed:
+    """A QP condensed around the plan (xs, us), whose first node xs[0] the measurement will be
+    compared with; its data are in the controller's arrays. `finite` False: no QP to solve
+    (the plan left the model's domain, or the data are not finite)."""
+
+    xs: np.ndarray
+    us: np.ndarray
+    ideal_u: np.ndarray | None = None
+    gm: np.ndarray | None = None
+    cm: np.ndarray | None = None
+    phi: np.ndarray | None = None
+    finite: bool = False
 
 
 class MpcController:
@@ -92,7 +111,8 @@ class MpcController:
             error_jac=np.zeros((n_int + 1, 2, 3)), h=np.empty((self._n, self._n)),
             g=np.empty(self._n), c=np.empty((self._m, self._n)), rhs=np.empty(self._m),
             lower=np.empty(self._n), upper=np.empty(self._n),
-            r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)))
+            r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)),
+            r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)))
         self.profile = {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
         self._shift = _Shift(self.times, config.period)
         self.reset()
@@ -105,7 +125,9 @@ class MpcController:
         self._u_prev = np.zeros(N_INPUTS)  # the command being held
         self._line_u = None  # centre-line parameter of the last state (projection warm start)
         self._ideal_u = None
+        self._predicted = None  # the state the held command leads to, in the Frenet frame
         self._cost = dict.fromkeys(COST_COMPONENTS + ("total",), 0.0)  # of the plan being followed
+        self._prepared = None  # the next sample's _Condensed, once `prepare` has run
 
     def warm_start(self) -> dict:
         """The plan and the held command as plain data."""
@@ -113,6 +135,7 @@ class MpcController:
                 "us": None if self._us is None else self._us.tolist(),
                 "u_prev": self._u_prev.tolist(), "line_u": self._line_u,
                 "ideal_u": None if self._ideal_u is None else self._ideal_u.tolist(),
+                "predicted": None if self._predicted is None else self._predicted.tolist(),
                 "cost": dict(self._cost)}
 
     def restore_warm_start(self, memory: dict) -> None:
@@ -121,9 +144,17 @@ class MpcController:
         self._u_prev = np.array(memory["u_prev"])
         self._line_u = memory["line_u"]
         self._ideal_u = None if memory["ideal_u"] is None else np.array(memory["ideal_u"])
+        self._predicted = None if memory["predicted"] is None else np.array(memory["predicted"])
         self._cost = dict(memory["cost"])
+        self._prepared = None
 
     # -- the sample --------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """The real-time iteration's preparation for the next sample: the plan shifted by one
+        period from the predicted state, linearised and condensed (call it between samples)."""
+        if self._prepared is None and self._us is not None:
+            self._prepared = self._condensed(*self._shifted_plan(self._predicted))
+
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
@@ -131,19 +162,24 @@ class MpcController:
         started = time.perf_counter()
         u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
         x0 = global_to_frenet(state, self._centre, float(u_guess))
-        xs, us = self._shifted_plan(x0)
-        status, iterations, evaluations, cost = FALLBACK, 0, 0, None
-        for _ in range(self.config.max_iterations):
-            iterations += 1
-            step = self._iterate(xs, us)
-            if step is None:
+        if self._us is None:  # no plan yet: prepared around the measurement itself
+            condensed = self._condensed(*self._shifted_plan(x0))
+        else:
+            self.prepare()
+            condensed = self._prepared
+        self._prepared = None
+        status, evaluations, cost = FALLBACK, 0, None
+        for iterations in range(1, self.config.max_iterations + 1):
+            solution = self._solved(condensed, x0)
+            if solution is None:
                 status = FALLBACK
                 break
-            xs, us, qp_iterations, cost, largest = step
+            xs, us, qp_iterations, cost, largest = solution
             evaluations += qp_iterations
             status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
-            if status == CONVERGED:
+            if status == CONVERGED or iterations == self.config.max_iterations:
                 break
+            condensed = self._condensed(xs, us)
         if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
             xs, us = self._shifted_plan(x0)
             cost = self._cost
@@ -153,11 +189,10 @@ class MpcController:
         self._line_u = float(x0[U])
         status_end, predicted = rollout(x0, command[0], command[1], self.config.period,
                                         int(self._steps_at(0, x0[VX])), self._centre, self.config.vehicle)
-        if status_end != OK:
-            predicted = x0
-        predicted_global = frenet_to_global(predicted, self._centre)
-        alpha_front, alpha_rear = slip_angles(predicted[VX], predicted[VY], predicted[R], command[0],
-                                              self.config.vehicle)
+        self._predicted = predicted if status_end == OK else x0
+        predicted_global = frenet_to_global(self._predicted, self._centre)
+        alpha_front, alpha_rear = slip_angles(self._predicted[VX], self._predicted[VY], self._predicted[R],
+                                              command[0], self.config.vehicle)
         return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
                         cost=dict(cost),
                         alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
@@ -195,8 +230,8 @@ class MpcController:
             xs[k + 1] = end if status == OK else xs[k]
         return xs, us
 
-    def _iterate(self, xs, us):
-        """One Gauss-Newton iteration from the plan (xs, us): the new plan, or None on failure."""
+    def _condensed(self, xs, us) -> _Condensed:
+        """The QP of one Gauss-Newton iteration condensed around the plan (xs, us)."""
         cfg, arr = self.config, self._arrays
         t0 = time.perf_counter()
         steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step, cfg.vehicle)
@@ -209,43 +244,41 @@ class MpcController:
                               cfg.vehicle)
             if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
                                    arr["ends"], arr["a"], arr["b"]) != OK:
-                return None
+                return _Condensed(xs, us)
         ideal_u = self._ideal_u.copy() if self._ideal_u is not None else xs[:, U].copy()
         ideal_errors_along(xs, self._centre, self._ideal, ideal_u, arr["errors"], arr["error_jac"])
         sides, bounds = self._obstacles.sides(xs)
-        front, rear, half_width = self._geometry[2:5]
-        left = footprint_lateral(xs[0, EY], xs[0, EPSI], front, rear, half_width, True)[0]
-        right = footprint_lateral(xs[0, EY], xs[0, EPSI], front, rear, half_width, False)[0]
-        self._geometry[5] = max(self._lane_bound, left)
-        self._geometry[6] = max(self._lane_bound, -right)
+        self._geometry[5:] = lane_bounds(xs[0], self._geometry, self._lane_bound)
         t1 = time.perf_counter()
-        gm, cm, finite = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
-                          self.lengths, self._taus, self._u_prev, self._weights,
-                          self._speed_profile.at(xs[:, U]), self._limits,
-                          self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
-                          arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
-                          arr["r0"], arr["rj"])
-        t2 = time.perf_counter()
-        z, solved, qp_iterations, _ = (self._qp.solve(arr["h"], arr["g"], arr["c"], arr["rhs"],
-                                                      arr["lower"], arr["upper"])
-                                       if finite else (None, False, 0, math.nan))
-        t3 = time.perf_counter()
+        gm, cm, phi, finite = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
+                                       self.lengths, self._taus, self._u_prev, self._weights,
+                                       self._speed_profile.at(xs[:, U]), self._limits,
+                                       self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
+                                       arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
+                                       arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"])
         self.profile["linearisation"] += t1 - t0
-        self.profile["condensing"] += t2 - t1
-        self.profile["qp"] += t3 - t2
+        self.profile["condensing"] += time.perf_counter() - t1
+        return _Condensed(xs, us, ideal_u, gm, cm, phi, finite)
+
+    def _solved(self, condensed: _Condensed, x0):
+        """The QP moved to the measurement x0 and solved: (plan, QP steps, cost, largest input
+        step), or None when there is none."""
+        if not condensed.finite:
+            return None
+        arr = self._arrays
+        t0 = time.perf_counter()
+        dx0 = np.empty(N_STATES)
+        feedback_qp(x0, condensed.xs[0], self._geometry, self._lane_bound, self._obstacles.any, arr["rj"], arr["r0"],
+                    arr["r_dx0"], arr["c_dx0"], arr["g"], arr["rhs"], dx0)
+        z, solved, qp_iterations = self._qp.solve(arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"],
+                                                  arr["upper"])
+        self.profile["qp"] += time.perf_counter() - t0
         if not solved:
             return None
-        self._ideal_u = ideal_u
-        n_u = N_INPUTS * cfg.intervals
-        du = z[:n_u].reshape(cfg.intervals, N_INPUTS)
-        new_us = np.clip(us + du, self._limits[[0, 2]], self._limits[[1, 3]])  # exact bounds
-        new_xs = xs.copy()
-        new_xs[1:] += np.einsum("kij,j->ki", gm[1:], z[:n_u]) + cm[1:]
-        residuals = arr["r0"] + arr["rj"] @ z[:n_u]
-        squares = residuals.reshape(cfg.intervals, 5) ** 2
-        slacks = z[n_u:]
-        slack_cost = float(np.sum(cfg.slack_linear * slacks + cfg.slack_quadratic * slacks ** 2))
-        cost = {"position": float(squares[:, 0].sum()), "orientation": float(squares[:, 1].sum()),
-                "speed": float(squares[:, 2].sum()), "slip": slack_cost}
-        cost["total"] = float(squares.sum()) + slack_cost
-        return new_xs, new_us, qp_iterations, cost, float(np.max(np.abs(du)))
+        self._ideal_u = condensed.ideal_u
+        new_xs, new_us, cost = np.empty_like(condensed.xs), np.empty_like(condensed.us), np.empty(5)
+        largest = step_plan(z, dx0, condensed.xs, condensed.us, condensed.gm, condensed.cm, condensed.phi, arr["r0"],
+                            arr["rj"], self._limits, self._weights[7:], new_xs, new_us, cost)
+        new_xs[0] = x0
+        cost = dict(zip(COST_COMPONENTS + ("total",), cost.tolist()))
+        return new_xs, new_us, qp_iterations, cost, largest

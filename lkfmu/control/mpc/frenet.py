@@ -134,7 +134,7 @@ def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
     eta = math.sqrt(1.0 - beta * beta)
     alpha_f = (vy + p.lf * r) / vx - delta
     alpha_r = (vy - p.lr * r) / vx
-    fx_f, fx_r = beta * p.mu * p.fz_front, beta * p.mu * p.fz_rear
+    fx_f = beta * p.mu * p.fz_front
     fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
     fyf_a, fyf_e = _tire_derivatives(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
     fyr_a, fyr_e = _tire_derivatives(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha)

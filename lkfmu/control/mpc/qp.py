@@ -1,8 +1,11 @@
 """The QP of one Gauss-Newton iteration: condensed over the inputs, solved by a dual active-set method.
 
-Multiple shooting gives x_{k+1} = F(x_k, u_k) + A_k dx_k + B_k du_k (linearised); with
-dx_0 = 0 (the first node is the measurement) condensing eliminates the states,
-dx_{k+1} = G_{k+1} du + c_{k+1}, where c collects the shooting gaps. What is left is a dense QP
+Multiple shooting gives x_{k+1} = F(x_k, u_k) + A_k dx_k + B_k du_k (linearised); condensing
+eliminates the states, dx_k = G_k du + Phi_k dx_0 + c_k, where c collects the shooting gaps and
+dx_0 is the measurement's deviation from the first node. `build_qp` condenses at dx_0 = 0 and
+keeps the Jacobians in dx_0 (Phi_k = A_k-1 ... A_0), so the real-time iteration prepares the QP
+around the state it predicts before the measurement comes, and `feedback_qp` moves it to the
+measurement (Diehl, Bock, Schloeder 2005; acados' rti_phase). What is left is a dense QP
 in the input steps du (2 per interval) and three slacks (slip, lane, obstacles), each slack an
 L-infinity soft bound priced w1 s + w2 s^2:
 
@@ -28,16 +31,19 @@ import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.control.mpc.dense_qp import SOLVED, inequality_rows, solve_qp
-from lkfmu.control.mpc.frenet import EPSI, EY, R, U, VX, VY
+from lkfmu.control.mpc.frenet import EPSI, EY, R, VX, VY, wrap_angle
 
 N_SLACKS = 3
 SLIP, LANE, OBSTACLE = range(N_SLACKS)
 INFINITE = 1e20
 
 
+SLIP_ROWS, LANE_ROWS = 4, 2  # a node's rows: slip, then lane (upper edge, lower edge), then its obstacle's
+
+
 def row_counts(n_intervals: int, rate_rows: int, with_obstacles: bool) -> int:
     """Number of inequality rows: slip (4 per node), lane (2), obstacle (1) and slew rows."""
-    return n_intervals * (6 + (1 if with_obstacles else 0)) + rate_rows
+    return n_intervals * (SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)) + rate_rows
 
 
 @kernel
@@ -54,51 +60,78 @@ def footprint_lateral(ey, epsi, front, rear, half_width, upper):
 
 
 @kernel
+def _state_row(coef, node, gm, phi, cm, scale, row_du, row_dx0):
+    """A quantity linear in the state deviation at a node, coef . dx_node, through the
+    condensed states dx_node = G du + Phi dx_0 + c: scale times its row in du (into row_du)
+    and in dx_0 (row_dx0); returns coef . c, its value from the shooting gaps alone."""
+    for i in range(row_du.shape[0]):
+        acc = 0.0
+        for s in range(6):
+            acc += coef[s] * gm[node, s, i]
+        row_du[i] = scale * acc
+    for i in range(6):
+        acc = 0.0
+        for s in range(6):
+            acc += coef[s] * phi[node, s, i]
+        row_dx0[i] = scale * acc
+    value = 0.0
+    for s in range(6):
+        value += coef[s] * cm[node, s]
+    return value
+
+
+@kernel
 def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
              geometry, obstacle_side, obstacle_bound, rate_pairs, with_obstacles,
-             h_out, g_out, c_out, b_out, lower, upper, r0, rj):
-    """Condense and fill the QP's arrays in place (see the module docstring).
+             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0):
+    """Condense and fill the QP's arrays in place (see the module docstring), at dx_0 = 0.
 
     weights: w_lateral, w_heading, w_speed, w_steering_rate, w_braking_rate, w_terminal_lateral,
     w_terminal_heading, slack_linear, slack_quadratic. speed_ref (N+1): the speed reference at
     each node (`speed_profile`). limits: delta_min, delta_max,
     beta_min, beta_max, steering rate, braking rate, slip limit. geometry: lf, lr, front length,
     rear length, half width, lane bound left, lane bound right (offsets from the centre line, the
-    lane half width less the margin, or the footprint's extent at the measurement where it is
+    lane half width less the margin, or the footprint's extent at the first node where it is
     already beyond that: an excess the car starts with is not made worse). rate_pairs (M, 2): (interval k >= 1,
     input j) pairs whose slew limit can bind. r0 and rj receive the residuals and their
-    Jacobian (rows: lateral, heading, speed per node, two terminal, two rates per interval).
+    Jacobian in du (rows: lateral, heading, speed per node, two terminal, two rates per
+    interval); r_dx0 and c_dx0 the residuals' and the inequality rows' Jacobians in dx_0, for
+    `feedback_qp`. Returns (G, c, Phi, finite).
     """
     n_int = us.shape[0]
     n_u = 2 * n_int
-    n = n_u + 3
     gm = np.zeros((n_int + 1, 6, n_u))
     cm = np.zeros((n_int + 1, 6))
+    phi = np.zeros((n_int + 1, 6, 6))
+    for i in range(6):
+        phi[0, i, i] = 1.0
     for k in range(n_int):
         gm[k + 1] = np.dot(a[k], gm[k])
         gm[k + 1, :, 2 * k] += b[k, :, 0]
         gm[k + 1, :, 2 * k + 1] += b[k, :, 1]
         cm[k + 1] = np.dot(a[k], cm[k]) + ends[k] - xs[k + 1]
+        phi[k + 1] = np.dot(a[k], phi[k])
+    coef = np.zeros(6)
     w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad = weights
     rj[:] = 0.0
+    r_dx0[:] = 0.0
     row = 0
     for k in range(n_int):
         node = k + 1
         last = node == n_int
         for q in range(3):
+            coef[:] = 0.0
             if q < 2:
                 scale = math.sqrt((w_lat if q == 0 else w_head) * lengths[k])
                 if last:
                     scale = math.sqrt(scale * scale + (w_tl if q == 0 else w_th))
-                value = errors[node, q]
-                for i in range(3):
-                    value += error_jac[node, q, i] * cm[node, i]
-                    rj[row] += scale * error_jac[node, q, i] * gm[node, i]
-                r0[row] = scale * value
+                coef[:3] = error_jac[node, q]
+                base = errors[node, q]
             else:
                 scale = math.sqrt(w_speed * lengths[k])
-                r0[row] = scale * (xs[node, VX] + cm[node, VX] - speed_ref[node])
-                rj[row] = scale * gm[node, VX]
+                coef[VX] = 1.0
+                base = xs[node, VX] - speed_ref[node]
+            r0[row] = scale * (base + _state_row(coef, node, gm, phi, cm, scale, rj[row], r_dx0[row]))
             row += 1
         for j in range(2):
             scale = math.sqrt((w_sr if j == 0 else w_br) / taus[k])
@@ -133,6 +166,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         upper[n_u + s] = INFINITE
     lf, lr, front, rear, half_width, lane_left, lane_right = geometry
     c_out[:] = 0.0
+    c_dx0[:] = 0.0
     row = 0
     for k in range(n_int):
         node = k + 1
@@ -142,37 +176,33 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         for axle in range(2):
             arm = lf if axle == 0 else -lr
             alpha = (vy + arm * r) / vx - (us[k, 0] if axle == 0 else 0.0)
-            d_vx, d_vy, d_r = -(vy + arm * r) / (vx * vx), 1.0 / vx, arm / vx
-            value = alpha + d_vx * cm[node, VX] + d_vy * cm[node, VY] + d_r * cm[node, R]
+            coef[:] = 0.0
+            coef[VX], coef[VY], coef[R] = -(vy + arm * r) / (vx * vx), 1.0 / vx, arm / vx
             for sign in (1.0, -1.0):
-                for i in range(n_u):
-                    c_out[row, i] = sign * (d_vx * gm[node, VX, i] + d_vy * gm[node, VY, i]
-                                            + d_r * gm[node, R, i])
+                value = alpha + _state_row(coef, node, gm, phi, cm, sign, c_out[row, :n_u], c_dx0[row])
                 if axle == 0:
                     c_out[row, 2 * k] -= sign
                 c_out[row, n_u + SLIP] = -1.0
                 b_out[row] = slip_limit - sign * value
                 row += 1
-        # the footprint inside the lane (offsets from the centre line)
-        for upper_side in (True, False):
-            lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, upper_side)
-            sign = 1.0 if upper_side else -1.0
-            value = lateral + cm[node, EY] + slope * cm[node, EPSI]
-            for i in range(n_u):
-                c_out[row, i] = sign * (gm[node, EY, i] + slope * gm[node, EPSI, i])
-            c_out[row, n_u + LANE] = -1.0
-            b_out[row] = (lane_left if upper_side else lane_right) - sign * value
-            row += 1
-        if with_obstacles:
-            side = obstacle_side[node]
-            if side == 0:
+        # the footprint inside the lane (offsets from the centre line), and beside an obstacle
+        # (side +1: its lowest corner above the bound; -1: its highest below it)
+        for kind in range(3 if with_obstacles else 2):
+            side = 0 if kind < 2 else obstacle_side[node]
+            if kind == 2 and side == 0:
                 b_out[row] = INFINITE
-            else:  # side +1: the lowest corner above the bound; -1: the highest below it
-                lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, side < 0)
-                sign = -side
-                value = lateral + cm[node, EY] + slope * cm[node, EPSI]
-                for i in range(n_u):
-                    c_out[row, i] = sign * (gm[node, EY, i] + slope * gm[node, EPSI, i])
+                row += 1
+                continue
+            upper_side = kind == 0 if kind < 2 else side < 0
+            sign = (1.0 if upper_side else -1.0) if kind < 2 else -side
+            lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, upper_side)
+            coef[:] = 0.0
+            coef[EY], coef[EPSI] = 1.0, slope
+            value = lateral + _state_row(coef, node, gm, phi, cm, sign, c_out[row, :n_u], c_dx0[row])
+            if kind < 2:
+                c_out[row, n_u + LANE] = -1.0
+                b_out[row] = (lane_left if upper_side else lane_right) - sign * value
+            else:
                 c_out[row, n_u + OBSTACLE] = -1.0
                 b_out[row] = sign * obstacle_bound[node] - sign * value
             row += 1
@@ -190,11 +220,86 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         finite = finite and math.isfinite(value)
     for value in c_out.ravel():
         finite = finite and math.isfinite(value)
+    for value in c_dx0.ravel():
+        finite = finite and math.isfinite(value)
+    for value in r_dx0.ravel():
+        finite = finite and math.isfinite(value)
     for i in range(g_out.shape[0]):
         finite = finite and math.isfinite(g_out[i])
     for i in range(b_out.shape[0]):
         finite = finite and math.isfinite(b_out[i])
-    return gm, cm, finite
+    return gm, cm, phi, finite
+
+
+@kernel
+def lane_bounds(x, geometry, lane_bound):
+    """The lane bounds for `build_qp`'s geometry (left, right offsets from the centre line): the
+    lane's half width less the margin `lane_bound`, or the footprint's extent at the first node
+    x where it is already beyond that."""
+    front, rear, half_width = geometry[2], geometry[3], geometry[4]
+    left = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, True)[0]
+    right = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, False)[0]
+    return max(lane_bound, left), max(lane_bound, -right)
+
+
+@kernel
+def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_out, b_out, dx0):
+    """The QP `build_qp` condensed at dx_0 = 0 around a plan starting at first_node, moved to
+    the measurement x0 (the real-time iteration's feedback): the residuals r0 and the rows'
+    bounds b_out in place, the gradient, and the lane rows to the measurement's `lane_bounds`.
+    dx0 receives x0 - first_node (the heading difference wrapped)."""
+    for i in range(6):
+        dx0[i] = x0[i] - first_node[i]
+    dx0[EPSI] = wrap_angle(dx0[EPSI])
+    n_u = rj.shape[1]
+    r0 += np.dot(r_dx0, dx0)
+    g_out[:n_u] = 2.0 * np.dot(rj.T, r0)
+    for row in range(b_out.shape[0]):
+        if b_out[row] < INFINITE:
+            b_out[row] -= np.dot(c_dx0[row], dx0)
+    left, right = lane_bounds(x0, geometry, lane_bound)
+    per_node = SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)
+    for k in range(n_u // 2):
+        b_out[k * per_node + SLIP_ROWS] += left - geometry[5]
+        b_out[k * per_node + SLIP_ROWS + 1] += right - geometry[6]
+
+
+@kernel
+def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs, new_us, cost):
+    """Take the QP's step z (after `feedback_qp`): the inputs us + du clipped exactly into their
+    bounds, the states xs + G du + Phi dx0 + c at nodes 1..N, and the new plan's cost from its
+    residuals r0 + R du (cost: position, orientation, speed, slip, total; slack_weights: linear,
+    quadratic). Returns the largest |du|."""
+    n_int = us.shape[0]
+    n_u = 2 * n_int
+    largest = 0.0
+    for k in range(n_int):
+        for j in range(2):
+            du = z[2 * k + j]
+            largest = max(largest, abs(du))
+            new_us[k, j] = min(max(us[k, j] + du, limits[2 * j]), limits[2 * j + 1])
+    for node in range(1, n_int + 1):
+        for i in range(6):
+            acc = xs[node, i] + cm[node, i]
+            for col in range(n_u):
+                acc += gm[node, i, col] * z[col]
+            for s in range(6):
+                acc += phi[node, i, s] * dx0[s]
+            new_xs[node, i] = acc
+    cost[:] = 0.0
+    for row in range(r0.shape[0]):
+        residual = r0[row]
+        for col in range(n_u):
+            residual += rj[row, col] * z[col]
+        square = residual * residual
+        if row % 5 < 3:  # lateral, heading, speed; then the two rates
+            cost[row % 5] += square
+        cost[4] += square
+    for s in range(N_SLACKS):
+        slack = z[n_u + s]
+        cost[3] += slack_weights[0] * slack + slack_weights[1] * slack * slack
+    cost[4] += cost[3]
+    return largest
 
 
 class QpSolver:
@@ -204,9 +309,8 @@ class QpSolver:
         self._max_steps = max_steps
 
     def solve(self, h, g, c, b, lower, upper):
-        """(z, solved, steps, objective): z is None when the QP is infeasible or ill-posed."""
+        """(z, solved, steps): z is None when the QP is infeasible or ill-posed."""
         nm, rhs = inequality_rows(c, b, lower, upper, INFINITE / 2)
         z, _, status, steps = solve_qp(h, g, nm, rhs, self._max_steps)
         solved = status == SOLVED and bool(np.all(np.isfinite(z)))
-        objective = float(0.5 * z @ h @ z + g @ z) if solved else math.nan
-        return (z if solved else None), solved, int(steps), objective
+        return (z if solved else None), solved, int(steps)

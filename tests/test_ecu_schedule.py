@@ -7,7 +7,7 @@ import pytest
 from harness.can.codec import FrameCodec
 from harness.can.nodes import VehicleNode
 from harness.cosim import with_overrides
-from harness.nodes.ecu import REPLAY_STEP, EcuCore
+from harness.nodes.ecu import REPEAT_HOLD_CYCLES, REPLAY_STEP, WAIT_CYCLES, EcuCore
 from lkfmu.scenario import resolve_scenario
 from lkfmu.trace import Trace
 
@@ -16,17 +16,22 @@ FIRST_DELAY, DELAY = 0.003, 0.0002  # s after its bus time: set 0, every later s
 
 
 class _Wire:
-    """The network on both sides: keeps the feedback frames a VehicleNode sends."""
+    """The network on both sides: keeps the feedback frames a VehicleNode sends, and the ECU's
+    clock at each SteeringCommand it sends."""
 
     realtime = False
     sent = received = 0
 
     def __init__(self):
         self.feedback = []
+        self.steering = []
+        self.core = None
 
     def transmit(self, node, name, frame, t) -> None:
         if node == "vehicle":
             self.feedback.append(frame)
+        elif name == "SteeringCommand":
+            self.steering.append(self.core._now)
 
 
 def _serve_until(core, t: float) -> None:
@@ -34,28 +39,53 @@ def _serve_until(core, t: float) -> None:
         core.service(core.next_deadline() + REPLAY_STEP)
 
 
-def test_grid_samples_start_as_their_set_arrives_when_the_first_set_came_late():
-    scenario = with_overrides(resolve_scenario("table4_mpc"), stop_time=0.2)  # 20 ms samples
+def _fed(delays: dict, t_end: float = 0.2):
+    """An MPC ECU (20 ms samples) fed sets n at n c + DELAY, or + delays[n] (None: lost on the
+    way)."""
+    scenario = with_overrides(resolve_scenario("table4_mpc"), stop_time=t_end)
     wire = _Wire()
-    core = EcuCore(scenario, wire, Trace(scenario), realtime=False)
+    core = wire.core = EcuCore(scenario, wire, Trace(scenario), realtime=False)
     starts = []  # the ECU's clock when each sample's commands went out
     send = core.node.send_commands
     core.node.send_commands = lambda *args, **kwargs: (starts.append(core._now), send(*args, **kwargs))
     vehicle = VehicleNode(wire, FrameCodec())
     arrivals = []
     for n in range(round(scenario.t_end / CYCLE) + 1):
-        arrival = n * CYCLE + (FIRST_DELAY if n == 0 else DELAY)
-        _serve_until(core, arrival)
+        delay = delays.get(n, DELAY)
+        arrivals.append(None if delay is None else n * CYCLE + delay)
         wire.feedback.clear()
-        vehicle.send_state(n * CYCLE, scenario.initial_state)
+        vehicle.send_state(n * CYCLE, scenario.initial_state)  # its counters move on, lost or not
+        if delay is None:
+            continue
+        _serve_until(core, arrivals[-1])
         for frame in wire.feedback:
-            core.take(frame, arrival)
-            core.service(arrival)
-        arrivals.append(arrival)
+            core.take(frame, arrivals[-1])
+            core.service(arrivals[-1])
+    return core, wire, starts, arrivals
+
+
+def test_grid_samples_start_as_their_set_arrives_when_the_first_set_came_late():
+    core, wire, starts, arrivals = _fed({0: FIRST_DELAY})
     # bus time 0 follows the sets' least delay, not the first set's
     assert core.anchor == pytest.approx(DELAY, abs=1e-12)
     assert core.sample >= 9 and starts[1:] == pytest.approx([arrivals[2 * k] for k in range(1, core.sample)],
                                                             abs=1e-9)
+    # the commands every cycle: a sample's own as its set arrives, and one repeat a cycle after;
+    # no repeat goes out just before a sample's set arrives, ahead of its new commands
+    repeats = [core.anchor + (2 * k + 1) * CYCLE for k in range(1, core.sample)]
+    assert wire.steering[2:] == pytest.approx(sorted(starts[1:] + repeats)[:len(wire.steering) - 2], abs=1e-6)
+
+
+def test_a_repeat_waits_for_its_sample_only_so_long():
+    """Set 4 (sample 2's) is lost: the repeat due at sample 2 goes out REPEAT_HOLD_CYCLES late;
+    sample 2 waits its WAIT_CYCLES, then decides from set 3."""
+    core, wire, starts, _ = _fed({4: None})
+    due = core.anchor + 4 * CYCLE
+    late = [t for t in wire.steering if due - 1e-9 <= t < due + CYCLE + 1e-6]
+    assert late == pytest.approx([due + REPEAT_HOLD_CYCLES * CYCLE, due + WAIT_CYCLES * CYCLE], abs=1e-6)
+    assert starts[2] == pytest.approx(due + WAIT_CYCLES * CYCLE, abs=1e-6)
+    assert starts[3] == pytest.approx(due + 2 * CYCLE, abs=1e-6)  # back on the grid
+    assert min(b - a for a, b in zip(wire.steering, wire.steering[1:])) > 0.5 * CYCLE
 
 
 def test_a_frame_arrived_at_its_receive_timestamp_on_the_node_clock():

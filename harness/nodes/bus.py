@@ -5,7 +5,10 @@ FrameLog) carries wall-clock (epoch) timestamps, the clock candump uses, so two 
 capture of the bus can be laid side by side. A received frame keeps the timestamp the interface
 gave it (SocketCAN: the kernel's receive time). `udp_multicast` delivers a node's own frames back
 to it; they are recognised (same ID and payload as one sent and not yet seen) and dropped, as
-SocketCAN drops them. The node classes of harness/can/nodes.py send through `transmit`.
+SocketCAN drops them. The node classes of harness/can/nodes.py send through `transmit`. Frames
+are written to the log by `write_log`, which a node's loop calls once its urgent work is done,
+so that logging is never between a frame's arrival and the answer to it; `flush` and `close`
+write what is left.
 """
 
 import time
@@ -40,6 +43,7 @@ class NodeBus:
         self.clock = clock
         self.realtime = True
         self.log = FrameLog(directory, self.channel)
+        self._unlogged = []  # (frame, epoch timestamp, received) not yet written to the log
         self.sent = 0
         self.received = 0
         self._echoes = Counter() if self.interface in ECHOING_INTERFACES else None
@@ -52,14 +56,14 @@ class NodeBus:
             self.bus.send(frame)
         except can.CanError as error:
             raise CanError(f"{node}: sending {name} (0x{frame.arbitration_id:X}) failed: {error}") from error
-        self.log.write(frame, time.time())
+        self._unlogged.append((frame, time.time(), False))
         self.sent += 1
         if self._echoes is not None:
             self._echoes[_key(frame)] += 1
 
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame of another node within `timeout` wall seconds (0: only one already
-        there), logged; None when none came."""
+        there); None when none came."""
         deadline = time.perf_counter() + timeout
         while True:
             frame = self.bus.recv(timeout=max(0.0, deadline - time.perf_counter()))
@@ -68,13 +72,21 @@ class NodeBus:
             if self._echoes is not None and self._echoes[_key(frame)] > 0:
                 self._echoes[_key(frame)] -= 1
                 continue
-            self.log.write(frame, frame.timestamp or time.time(), is_rx=True)
+            self._unlogged.append((frame, frame.timestamp or time.time(), True))
             self.received += 1
             return frame
 
+    def write_log(self) -> None:
+        """Log the frames sent and received since the last call, in their order."""
+        for frame, timestamp, received in self._unlogged:
+            self.log.write(frame, timestamp, is_rx=received)
+        self._unlogged.clear()
+
     def flush(self) -> None:
+        self.write_log()
         self.log.flush()
 
     def close(self) -> None:
         self.bus.shutdown()
+        self.write_log()
         self.log.close()

@@ -55,6 +55,7 @@ from lkfmu.vehicle import STATE_NAMES, simulate_hold
 FEEDBACK_TIMEOUT_CYCLES = 10  # no valid frame of a feedback message for this many cycles: stale
 MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
 WAIT_CYCLES = 1.0  # how long past T_k a sample waits for its feedback set [cycles]
+REPEAT_HOLD_CYCLES = 0.25  # a repeat of the held frames due when a sample is waits this long for it [cycles]
 HISTORY = 8  # feedback sets kept
 REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
 NO_SOLVER_STATUS = 7  # the DBC's SolverStatus "none"
@@ -213,7 +214,7 @@ class EcuCore:
         """ECU time of the next thing due (inf before the first feedback set)."""
         if self.anchor is None or self.finished:
             return math.inf
-        times = [self._sample_deadline(), self.node.next_cyclic if self.node.signals else math.inf]
+        times = [self._sample_deadline(), self._repeat_time() if self.node.signals else math.inf]
         if self.requesting:
             times.append(min(ch.last_accepted for ch in self.input.channels.values()) + self.timeout)
         return self.anchor + min(times)
@@ -225,6 +226,14 @@ class EcuCore:
         if self.next_sample >= self.scenario.t_end - 1e-9 or any(s.index == needed for s in self.sets):
             return self.next_sample
         return self.next_sample + WAIT_CYCLES * self.cycle
+
+    def _repeat_time(self) -> float:
+        """When the held frames go out again: at their cycle; but a repeat due when a sample is
+        (whose new commands restart the cycle) waits for the sample, up to REPEAT_HOLD_CYCLES,
+        so that it does not delay the commands its set's arrival calls for."""
+        due = self.node.next_cyclic
+        held = due >= self.next_sample - 1e-9 and self.requesting
+        return due + REPEAT_HOLD_CYCLES * self.node.cycle if held else due
 
     def service(self, t: float) -> None:
         """Do what is due at ECU time t: request checks, the sample, cyclic frames."""
@@ -240,11 +249,12 @@ class EcuCore:
                 self.finished = True
                 return
             self._sample(tau, problem)
-        missed = math.floor((tau - self.node.next_cyclic) / self.node.cycle) if self.node.signals else 0
+        hold = self._repeat_time() - self.node.next_cyclic
+        missed = math.floor((tau - hold - self.node.next_cyclic) / self.node.cycle) if self.node.signals else 0
         if missed > 0:  # after a stall, the held frames go out once, not once per missed cycle
             self.node.next_cyclic += missed * self.node.cycle
             self.missed_cycles += missed
-        self.node.tick(tau)
+        self.node.tick(tau - hold)
 
     def _input_problem(self, tau: float) -> tuple[str, str] | None:
         stale = [name for name, ch in self.input.channels.items() if tau - ch.last_accepted > self.timeout]
@@ -296,6 +306,8 @@ class EcuCore:
             return
         self.node.send_commands(when, decision.delta, decision.beta)
         sent = self._clock_now() - self.anchor
+        # a sample decided a cycle or more late (its set was lost) is repeated a cycle after it, not at once
+        self.node.next_cyclic += math.floor((tau - when) / self.node.cycle + 1e-9) * self.node.cycle
         self._commanded(when, decision.delta, decision.beta)
         if not self.requesting:
             if self.sample > 0:
@@ -315,6 +327,7 @@ class EcuCore:
         self.trace.record_sample(when, self.sample, decision, min(decision.dt, self.scenario.t_end - when))
         self.sample += 1
         self.next_sample = when + decision.dt
+        self.controller.prepare()  # the next sample's work that needs no feedback, while none is due
 
     def _commanded(self, t: float, delta: float, beta: float) -> None:
         """Note a command given at bus time t, forgetting those no kept feedback set needs."""
@@ -402,6 +415,7 @@ def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
         elif math.isfinite(deadline):
             clock.wait_until(deadline)
         core.service(clock.now())
+        bus.write_log()
         if core.sample >= flushed + 64:
             flushed = core.sample
             bus.flush()

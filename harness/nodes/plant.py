@@ -83,6 +83,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
                 vehicle.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=options.step)
                 state = vehicle.get_reals(STATE_NAMES)
                 trace.record_step(t + options.step, 0, state, delta, beta)
+                bus.write_log()
                 if k % FLUSH_STEPS == 0:
                     bus.flush()
                     if progress is not None:

@@ -13,7 +13,6 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from harness.fmu_unit import FmuUnit
 from lkfmu._jit import cache_root, kernel_sources_key

@@ -14,7 +14,6 @@ bounds, samples up to 40 ms long): TOLERANCE. The two executions of each engine 
 must agree exactly.
 """
 
-import json
 import shutil
 
 import numpy as np

@@ -1,13 +1,19 @@
 """The DBC, E2E protection, the actuator's rules and the fault modes."""
 
+import math
+
 import can
+import cantools
 import pytest
+from cantools.autosar.end_to_end import (check_profile2_crc, check_profile5_crc, compute_profile2_crc,
+                                         compute_profile5_crc)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from e2e_reference import crc8_h2f, crc16_ccitt
 from harness.can.actuator import FALLBACK, ActuatorLimits, ActuatorNode
-from harness.can.codec import PROTECTION_SIGNALS, FrameCodec, load_database
+from harness.can.codec import PROTECTION_SIGNALS, DbcLayoutError, FrameCodec, SignalNamesError, load_database
+from harness.can.secoc import SecOcSender
 from harness.can.faults import FaultInjector, FaultSpecError, parse_fault
 from lkfmu.scenario import resolve_scenario
 
@@ -75,6 +81,166 @@ def test_checksums_match_the_reference_crcs(name):
             assert data[2] == counter % 256
             crc = crc16_ccitt(data[2:] + bytes([e2e.data_id & 0xFF, e2e.data_id >> 8]))
             assert data[0] | data[1] << 8 == crc
+
+
+REFERENCE = load_database()  # cantools' own, apart from the codec's
+
+
+def _reference_e2e(message) -> tuple[str, int]:
+    """(profile, data ID) from the DBC attributes (E2EProfile: 1 = P02, 2 = P05)."""
+    return {1: "P02", 2: "P05"}[message.dbc.attributes["E2EProfile"].value], message.dbc.attributes["E2EDataID"].value
+
+
+def _reference_frame(name: str, signals: dict, counter: int, sender=None) -> bytes:
+    """The frame built with cantools alone: each value clamped to its DBC range, the message
+    encoded strictly with the counter and the protection signals 0, SecOC, then cantools' CRC."""
+    message = REFERENCE.get_message_by_name(name)
+    profile, data_id = _reference_e2e(message)
+    values = {}
+    for key, value in signals.items():
+        signal = message.get_signal_by_name(key)
+        values[key] = min(max(float(value), signal.minimum), signal.maximum)
+    values["Counter"] = counter % (16 if profile == "P02" else 256)
+    values.update({s.name: 0 for s in message.signals if s.name in PROTECTION_SIGNALS})
+    payload = message.encode(values, strict=True)
+    if sender is not None:
+        payload = sender.secure(name, payload)
+    payload = bytearray(payload)
+    if profile == "P02":
+        payload[0] = compute_profile2_crc(bytes(payload), (data_id + (payload[1] & 0x0F)) & 0xFF)
+    else:
+        payload[0:2] = compute_profile5_crc(bytes(payload), data_id).to_bytes(2, "little")
+    return bytes(payload)
+
+
+def _reference_decoded(frame: can.Message):
+    """What the codec makes of a frame, from cantools alone: None for a frame of none of the DBC's
+    messages, else (name, signals with their types, counter, CRC verdict)."""
+    if frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame or frame.is_fd:
+        return None
+    try:
+        message = REFERENCE.get_message_by_frame_id(frame.arbitration_id)
+    except KeyError:
+        return None
+    if len(frame.data) != message.length:
+        return message.name, [], None, False
+    signals = message.decode(bytes(frame.data), decode_choices=False)
+    profile, data_id = _reference_e2e(message)
+    if profile == "P02":
+        ok = check_profile2_crc(bytes(frame.data), (data_id + signals["Counter"]) & 0xFF)
+    else:
+        ok = check_profile5_crc(bytes(frame.data), data_id)
+    return message.name, [(k, type(v), v) for k, v in signals.items()], signals["Counter"], ok
+
+
+def _as_reference(decoded):
+    if decoded is None:
+        return None
+    typed = [(k, type(v), v) for k, v in decoded.signals.items()]
+    return decoded.name, typed, decoded.counter, decoded.checksum_ok
+
+
+def _any_value(signal):
+    """Values in and far beyond the signal's range, its edges, infinities, ints and booleans."""
+    span = signal.maximum - signal.minimum
+    return st.one_of(st.floats(signal.minimum - span, signal.maximum + span),
+                     st.sampled_from([signal.minimum, signal.maximum, math.inf, -math.inf, -1e300, 1e300,
+                                      signal.minimum + signal.scale / 2, signal.maximum - signal.scale / 2]),
+                     st.integers(-10**6, 10**6), st.booleans())
+
+
+@pytest.mark.parametrize("name", [m.name for m in load_database().messages])
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@given(data=st.data())
+def test_frames_are_cantools_bytes_and_decode_to_cantools_values(name, data):
+    """Byte for byte the frame cantools makes (saturated values, any counter, SecOC on the
+    messages it secures), decoded to cantools' values and types."""
+    message = CODEC.message(name)
+    values = {s.name: data.draw(_any_value(s), label=s.name) for s in _payload_signals(message)}
+    counter = data.draw(st.integers(-1000, 10**6), label="counter")
+    secured = name in ("SteeringCommand", "BrakeCommand") and data.draw(st.booleans(), label="secoc")
+    key = bytes(range(16))
+    sender, reference_sender = (SecOcSender(key, CODEC), SecOcSender(key, CODEC)) if secured else (None, None)
+    frame = CODEC.encode(name, values, counter, sender)
+    assert bytes(frame.data) == _reference_frame(name, values, counter, reference_sender)
+    assert frame.arbitration_id == message.frame_id and not frame.is_extended_id and frame.dlc == 8
+    assert _as_reference(CODEC.decode(frame)) == _reference_decoded(frame)
+
+
+def _hostile_frame(draw):
+    identifier = draw(st.one_of(st.sampled_from([m.frame_id for m in REFERENCE.messages]),
+                                st.integers(0, 0x7FF), st.integers(0x800, 0x1FFFFFFF)))
+    data = bytearray(draw(st.binary(min_size=0, max_size=9)))
+    message = next((m for m in REFERENCE.messages if m.frame_id == identifier), None)
+    if message is not None and len(data) == 8 and draw(st.booleans()):  # a valid CRC
+        profile, data_id = _reference_e2e(message)
+        if profile == "P02":
+            data[0] = compute_profile2_crc(bytes(data), (data_id + (data[1] & 0x0F)) & 0xFF)
+        else:
+            data[0:2] = compute_profile5_crc(bytes(data), data_id).to_bytes(2, "little")
+    flag = draw(st.sampled_from([None, None, None, "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd"]))
+    flags = {"is_extended_id": False} | ({flag: True} if flag else {})
+    return can.Message(arbitration_id=identifier, data=data, **flags)
+
+
+@settings(max_examples=1500, deadline=None, derandomize=True, database=None)
+@given(data=st.data())
+def test_hostile_frames_get_the_verdicts_of_cantools(data):
+    frame = _hostile_frame(data.draw)
+    assert _as_reference(CODEC.decode(frame)) == _reference_decoded(frame)
+
+
+def test_a_nan_is_refused_naming_the_signal():
+    with pytest.raises(ValueError, match="SteeringAngle"):
+        CODEC.encode("SteeringCommand", {"SteeringAngle": math.nan, "SteerRequest": 1}, 0)
+    with pytest.raises(ValueError):  # as cantools refuses it
+        _reference_frame("SteeringCommand", {"SteeringAngle": math.nan, "SteerRequest": 1}, 0)
+    with pytest.raises(ValueError, match="BrakeRequest = 'yes'"):
+        CODEC.encode("BrakeCommand", {"BrakingRatio": 0.1, "BrakeRequest": "yes"}, 0)
+
+
+@pytest.mark.parametrize("signals, words", [
+    ({"SteeringAngle": 0.1, "SteerRequest": 1, "SteeringRate": 2}, "SteeringCommand: no signal SteeringRate in the DBC"),
+    ({"SteeringAngle": 0.1}, "SteeringCommand: signal SteerRequest missing"),
+    ({"SteerAngle": 0.1, "SteerRequest": 1}, "no signal SteerAngle in the DBC; signal SteeringAngle missing"),
+])
+def test_wrong_signal_names_are_named(signals, words):
+    with pytest.raises(SignalNamesError, match=words):
+        CODEC.encode("SteeringCommand", signals, 0)
+
+
+def test_counter_and_protection_signals_given_are_the_codecs_own():
+    given = {"SteeringAngle": 0.1, "SteerRequest": 1, "Counter": 9, "Checksum": 3, "Authenticator": 5}
+    assert bytes(CODEC.encode("SteeringCommand", given, 2).data) == _reference_frame(
+        "SteeringCommand", {"SteeringAngle": 0.1, "SteerRequest": 1}, 2)
+    with pytest.raises(TypeError, match="SteeringCommand: the E2E counter must be an integer, got 2.5"):
+        CODEC.encode("SteeringCommand", {"SteeringAngle": 0.1, "SteerRequest": 1}, 2.5)
+
+
+DBC_HEADER = """VERSION ""
+BS_:
+BU_: A
+BA_DEF_ BO_ "E2EProfile" ENUM "None","P02","P05";
+BA_DEF_ BO_ "E2EDataID" INT 0 65535;
+"""
+
+
+@pytest.mark.parametrize("message, words", [
+    (' SG_ Value : 23|16@0- (1,0) [-10|10] "" A', "signal Value: only Intel"),
+    (' SG_ Value : 16|8@1+ (1,0) [0|300] "" A', r"signal Value: the range \[0, 300\] is raw 0..300, beyond the 8-bit"),
+    (' SG_ Value : 16|8@1- (0.1,0) [-13|12.7] "" A', r"signal Value: the range \[-13, 12.7\] is raw -130..127, beyond the 8-bit raw range -128..127"),
+])
+def test_a_dbc_the_codec_cannot_pack_is_refused_naming_the_signal(message, words):
+    text = (DBC_HEADER + 'BO_ 16 Frame: 8 A\n SG_ Checksum : 0|8@1+ (1,0) [0|255] "" A\n'
+            ' SG_ Counter : 8|4@1+ (1,0) [0|15] "" A\n' + message + '\nBA_ "E2EProfile" BO_ 16 1;\nBA_ "E2EDataID" BO_ 16 7;\n')
+    with pytest.raises(DbcLayoutError, match=f"DBC message Frame {words}"):
+        FrameCodec(cantools.database.load_string(text, database_format="dbc"))
+
+
+def test_a_dbc_message_without_e2e_is_refused():
+    text = DBC_HEADER + 'BO_ 16 Plain: 8 A\n SG_ Value : 0|8@1+ (1,0) [0|255] "" A\nBA_ "E2EProfile" BO_ 16 0;\nBA_ "E2EDataID" BO_ 16 7;\n'
+    with pytest.raises(DbcLayoutError, match="DBC message Plain: needs an E2EProfile .P02 or P05. and a Counter"):
+        FrameCodec(cantools.database.load_string(text, database_format="dbc"))
 
 
 def test_encoding_saturates_to_the_dbc_range():

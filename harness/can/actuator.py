@@ -101,6 +101,7 @@ class ActuatorNode:
             raise ValueError(f"SecOC on, but the DBC does not secure {STEERING} and {BRAKE} "
                              "(attribute SecOCDataID, signals FreshnessValue and Authenticator)")
         self.cycle = {name: codec.cycle_time(name) for name in self.channels}
+        self.command_signals = {name: codec.message(name).get_signal_by_name(SIGNALS[name]) for name in self.channels}
         self.report = ActuatorReport()
         self.state = ACTIVE
         self.applied = {STEERING: 0.0, BRAKE: 0.0}
@@ -137,7 +138,7 @@ class ActuatorNode:
             reason, freshness = self.secoc.verify(decoded.name, bytes(frame.data))
             if reason is not None:
                 return reason, 0, 0.0
-        signal = self.codec.message(decoded.name).get_signal_by_name(SIGNALS[decoded.name])
+        signal = self.command_signals[decoded.name]
         value = float(decoded.signals[signal.name])
         if not signal.minimum <= value <= signal.maximum:
             return "out_of_range", 0, 0.0

@@ -3,24 +3,39 @@
 Encoding from the DBC fills neither: `FrameCodec.encode` takes the counter, encodes the signals
 with the checksum zero, lets a SecOC sender (harness/can/secoc.py) fill FreshnessValue and
 Authenticator where the message has them (else they stay 0), and then applies the E2E CRC, over
-the whole frame, with `cantools.autosar`:
+the whole frame (harness/can/e2e_crc.py):
 - profile 2 (CRC-8 in byte 0, 4-bit counter in byte 1): data ID list E2EDataID + counter;
 - profile 5 (CRC-16 in bytes 0-1, 8-bit counter in byte 2): data ID E2EDataID.
 Physical values are saturated to the signal's DBC range before encoding. `decode` knows only the
 DBC's frames: an extended, remote, error or CAN FD frame is none of them, whatever its ID.
+
+The codec is on the ECU's latency path, so each message's layout is read from the DBC once
+(`_Layout`) and a frame is packed and unpacked as one little-endian integer with cantools'
+conversions of the signals (raw = round((value - offset) / scale) and back): the bytes and values
+are cantools' own. That needs standard-ID messages of Intel integer signals, with an E2E profile
+and a Counter, whose DBC ranges fit their bits; `FrameCodec` refuses a DBC with any other.
 """
 
+import operator
 from dataclasses import dataclass
 
 import can
 import cantools
-from cantools.autosar.end_to_end import (check_profile2_crc, check_profile5_crc, compute_profile2_crc,
-                                         compute_profile5_crc)
 
 from can_dbc import LKFMU_DBC
+from harness.can.e2e_crc import profile2_crc, profile5_crc
+from lkfmu.errors import LkfmuError
 
 COUNTER_MODULUS = {"P02": 16, "P05": 256}
 PROTECTION_SIGNALS = ("Checksum", "FreshnessValue", "Authenticator")  # filled by the codec, not the caller
+
+
+class DbcLayoutError(LkfmuError, ValueError):
+    """A DBC message the codec cannot encode; the message names it, the signal and why."""
+
+
+class SignalNamesError(LkfmuError, ValueError):
+    """The signals given to encode a message are not its signals; the message names them."""
 
 
 @dataclass(frozen=True)
@@ -31,6 +46,20 @@ class E2E:
     def data_id_for(self, counter: int) -> int:
         """Profile 2 takes its data ID from a list indexed by the counter."""
         return (self.data_id + counter) & 0xFF if self.profile == "P02" else self.data_id
+
+    def with_crc(self, payload: bytes) -> bytearray:
+        """The payload with its CRC (profile 2: over the counter in byte 1's low nibble)."""
+        payload = bytearray(payload)
+        if self.profile == "P02":
+            payload[0] = profile2_crc(payload, self.data_id_for(payload[1] & 0x0F))
+        else:
+            payload[0:2] = profile5_crc(payload, self.data_id).to_bytes(2, "little")
+        return payload
+
+    def crc_ok(self, payload: bytes, counter: int) -> bool:
+        if self.profile == "P02":
+            return payload[0] == profile2_crc(payload, self.data_id_for(counter))
+        return payload[0] | payload[1] << 8 == profile5_crc(payload, self.data_id)
 
 
 @dataclass(frozen=True)
@@ -45,17 +74,100 @@ def load_database(path=LKFMU_DBC) -> cantools.database.can.Database:
     return cantools.database.load_file(str(path), strict=True)
 
 
+class _Layout:
+    """One message as the codec uses it: its cantools Message, E2E parameters and, per signal,
+    the bits it takes in the frame read as a little-endian integer, its range and conversion."""
+
+    def __init__(self, message, e2e: E2E):
+        self.message, self.name, self.length, self.e2e = message, message.name, message.length, e2e
+        self.modulus = COUNTER_MODULUS[e2e.profile]
+        signals = {s.name: s for s in message.signals}
+        inputs = [s for s in message.signals if s.name not in ("Counter", *PROTECTION_SIGNALS)]
+        self.inputs = frozenset(s.name for s in inputs)  # what the caller gives
+        self.known = frozenset(signals)  # what the caller may give (Counter and protection: ignored)
+        counter = signals["Counter"]
+        self.counter = (counter.start, counter.conversion.numeric_scaled_to_raw)
+        self.encoding = tuple((s.name, s.start, (1 << s.length) - 1, s.minimum, s.maximum,
+                               s.conversion.numeric_scaled_to_raw) for s in inputs)
+        self.decoding = tuple((s.name, s.start, (1 << s.length) - 1, 1 << (s.length - 1) if s.is_signed else 0,
+                               s.conversion.raw_to_scaled) for s in message.signals)
+
+    def pack(self, signals: dict, counter: int) -> bytes:
+        """The frame of `signals`, saturated to their ranges, with `counter` (modulo the profile's)
+        and the checksum and SecOC fields 0."""
+        if signals.keys() != self.inputs:
+            self._check_names(signals)
+        try:
+            counter = operator.index(counter) % self.modulus
+        except TypeError:
+            raise TypeError(f"{self.name}: the E2E counter must be an integer, got {counter!r}") from None
+        counter_start, counter_to_raw = self.counter
+        raw = counter_to_raw(counter) << counter_start
+        try:
+            for name, start, mask, minimum, maximum, to_raw in self.encoding:
+                raw |= (to_raw(min(max(float(signals[name]), minimum), maximum)) & mask) << start
+        except ValueError as error:  # NaN (round) or not a number (float)
+            raise ValueError(f"{self.name}: signal {name} = {signals[name]!r} cannot be encoded ({error})") from None
+        return raw.to_bytes(self.length, "little")
+
+    def unpack(self, data: bytes) -> dict:
+        """The physical values of a frame of the message's length, in the DBC's signal order."""
+        raw = int.from_bytes(data, "little")
+        signals = {}
+        for name, start, mask, sign, to_physical in self.decoding:
+            value = raw >> start & mask
+            if value & sign:
+                value -= mask + 1
+            signals[name] = to_physical(value, False)
+        return signals
+
+    def _check_names(self, signals: dict) -> None:
+        problems = []
+        if unknown := sorted(signals.keys() - self.known):
+            problems.append(f"no signal {', '.join(unknown)} in the DBC")
+        if missing := sorted(self.inputs - signals.keys()):
+            problems.append(f"signal {', '.join(missing)} missing")
+        if problems:
+            raise SignalNamesError(f"{self.name}: {'; '.join(problems)} (the caller gives "
+                                   f"{', '.join(sorted(self.inputs))})")
+
+
+def _check_layout(message, profile: str) -> None:
+    """Raise DbcLayoutError for a message the codec cannot pack (see the module docstring)."""
+    if message.is_extended_frame or message.is_multiplexed():
+        raise DbcLayoutError(f"DBC message {message.name}: extended and multiplexed messages are not supported")
+    if profile not in COUNTER_MODULUS or "Counter" not in {s.name for s in message.signals}:
+        raise DbcLayoutError(f"DBC message {message.name}: needs an E2EProfile ({' or '.join(COUNTER_MODULUS)}) "
+                             f"and a Counter signal; it has E2EProfile {profile}, signals "
+                             f"{', '.join(s.name for s in message.signals)}")
+    for signal in message.signals:
+        where = f"DBC message {message.name} signal {signal.name}"
+        if signal.byte_order != "little_endian" or signal.is_float:
+            raise DbcLayoutError(f"{where}: only Intel (little-endian) integer signals are supported")
+        if signal.minimum is None or signal.maximum is None:
+            raise DbcLayoutError(f"{where}: needs a range [minimum|maximum] to saturate to")
+        bits = signal.length
+        low, high = (-(1 << bits - 1), (1 << bits - 1) - 1) if signal.is_signed else (0, (1 << bits) - 1)
+        raws = sorted(signal.conversion.numeric_scaled_to_raw(v) for v in (signal.minimum, signal.maximum))
+        if raws[0] < low or raws[1] > high:
+            raise DbcLayoutError(f"{where}: the range [{signal.minimum}, {signal.maximum}] is raw "
+                                 f"{raws[0]}..{raws[1]}, beyond the {bits}-bit raw range {low}..{high}")
+
+
 class FrameCodec:
     """Encodes and decodes the DBC's messages with their E2E protection."""
 
     def __init__(self, database=None):
         self.db = database or load_database()
         profiles = self.db.dbc.attribute_definitions["E2EProfile"].choices
-        self.e2e: dict[str, E2E | None] = {}
+        self.e2e: dict[str, E2E] = {}
+        self._layouts: dict[str, _Layout] = {}
         for message in self.db.messages:
             profile = profiles[message.dbc.attributes["E2EProfile"].value]
-            self.e2e[message.name] = (E2E(profile, message.dbc.attributes["E2EDataID"].value)
-                                      if profile != "None" else None)
+            _check_layout(message, profile)
+            self.e2e[message.name] = E2E(profile, message.dbc.attributes["E2EDataID"].value)
+            self._layouts[message.name] = _Layout(message, self.e2e[message.name])
+        self._by_frame_id = {layout.message.frame_id: layout for layout in self._layouts.values()}
 
     def message(self, name: str):
         return self.db.get_message_by_name(name)
@@ -64,55 +176,31 @@ class FrameCodec:
         """GenMsgCycleTime in seconds."""
         return self.message(name).cycle_time / 1000.0
 
-    def saturate(self, name: str, signals: dict) -> dict:
-        """Physical values clamped to their signals' DBC ranges."""
-        message = self.message(name)
-        out = {}
-        for key, value in signals.items():
-            signal = message.get_signal_by_name(key)
-            out[key] = min(max(float(value), signal.minimum), signal.maximum)
-        return out
-
     def encode(self, name: str, signals: dict, counter: int, secoc=None) -> can.Message:
         """The frame of `signals` with E2E `counter`; `secoc` (a SecOcSender) authenticates the
         messages it secures."""
-        message = self.message(name)
-        e2e = self.e2e[name]
-        values = {**self.saturate(name, signals), "Counter": counter % COUNTER_MODULUS[e2e.profile]}
-        unset = {s.name: 0 for s in message.signals if s.name in PROTECTION_SIGNALS}
-        payload = message.encode({**values, **unset}, strict=True)
+        layout = self._layouts[name]
+        payload = layout.pack(signals, counter)
         if secoc is not None and secoc.secures(name):
             payload = secoc.secure(name, payload)
         return self.with_crc(name, payload)
 
     def with_crc(self, name: str, payload: bytes) -> can.Message:
         """The frame of `payload` with its E2E CRC computed (over the counter it carries)."""
-        message = self.message(name)
-        e2e = self.e2e[name]
-        payload = bytearray(payload)
-        if e2e.profile == "P02":
-            payload[0] = compute_profile2_crc(bytes(payload), e2e.data_id_for(payload[1] & 0x0F))
-        else:
-            crc = compute_profile5_crc(bytes(payload), e2e.data_id)
-            payload[0], payload[1] = crc & 0xFF, crc >> 8
-        return can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)
+        layout = self._layouts[name]
+        return can.Message(arbitration_id=layout.message.frame_id, data=layout.e2e.with_crc(payload),
+                           is_extended_id=False)
 
     def decode(self, frame: can.Message) -> Decoded | None:
         """The frame's message, or None for a frame that is none of the DBC's."""
         if frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame or frame.is_fd:
             return None
-        try:
-            message = self.db.get_message_by_frame_id(frame.arbitration_id)
-        except KeyError:
+        layout = self._by_frame_id.get(frame.arbitration_id)
+        if layout is None:
             return None
-        if len(frame.data) != message.length:
-            return Decoded(message.name, {}, None, False)
-        signals = message.decode(bytes(frame.data), decode_choices=False)
-        e2e = self.e2e[message.name]
-        counter = int(signals["Counter"])
+        if len(frame.data) != layout.length:
+            return Decoded(layout.name, {}, None, False)
         payload = bytes(frame.data)
-        if e2e.profile == "P02":
-            ok = check_profile2_crc(payload, e2e.data_id_for(counter))
-        else:
-            ok = check_profile5_crc(payload, e2e.data_id)
-        return Decoded(message.name, signals, counter, bool(ok))
+        signals = layout.unpack(payload)
+        counter = int(signals["Counter"])
+        return Decoded(layout.name, signals, counter, layout.e2e.crc_ok(payload, counter))

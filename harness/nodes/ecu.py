@@ -90,12 +90,12 @@ class FeedbackInput(ActuatorNode):
 
     def take(self, frame, t: float) -> str | None:
         """Check a frame: the feedback message it updated, or None (rejected or not feedback)."""
-        rejected = sum(self.report.rejected.values())
+        ignored = self.report.ignored
         if self.receive(frame, t):
             self.good_run[self.last_accepted] += 1
             self.bad_run = 0
             return self.last_accepted
-        if sum(self.report.rejected.values()) > rejected:
+        if self.report.ignored == ignored:  # not accepted and not ignored: rejected
             self.bad_run += 1
             self.good_run = dict.fromkeys(self.good_run, 0)
         return None

@@ -217,6 +217,11 @@ def test_counter_and_protection_signals_given_are_the_codecs_own():
         CODEC.encode("SteeringCommand", {"SteeringAngle": 0.1, "SteerRequest": 1}, 2.5)
 
 
+def test_a_payload_of_another_length_gets_no_crc():
+    with pytest.raises(ValueError, match="ControllerStatus: a payload of 3 bytes; the DBC's frame has 8"):
+        CODEC.with_crc("ControllerStatus", bytes(3))
+
+
 DBC_HEADER = """VERSION ""
 BS_:
 BU_: A

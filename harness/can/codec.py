@@ -188,6 +188,8 @@ class FrameCodec:
     def with_crc(self, name: str, payload: bytes) -> can.Message:
         """The frame of `payload` with its E2E CRC computed (over the counter it carries)."""
         layout = self._layouts[name]
+        if len(payload) != layout.length:
+            raise ValueError(f"{name}: a payload of {len(payload)} bytes; the DBC's frame has {layout.length}")
         return can.Message(arbitration_id=layout.message.frame_id, data=layout.e2e.with_crc(payload),
                            is_extended_id=False)
 

@@ -183,11 +183,12 @@ def test_two_runs_are_identical_and_the_warm_start_round_trips(table4):
 
 
 def test_preparing_between_samples_changes_nothing_but_when_the_work_is_done(table4):
-    """`prepare` as the ECU calls it while it waits, and a warm start restored after it, give
-    the commands of a controller that prepares inside `step`; gusts make the measurement differ
-    from the state the preparation assumed."""
+    """`prepare` as the ECU calls it while it waits (the first time around the expected initial
+    state), and a warm start restored after it, give the commands of a controller that prepares
+    inside `step`; gusts make the measurement differ from the state the preparation assumed."""
     inline, prepared = MpcController(table4.mpc, table4.road), MpcController(table4.mpc, table4.road)
     state = table4.initial_state.copy()
+    prepared.prepare(state)
     for k in range(30):
         a, b = inline.step(state), prepared.step(state)
         assert (a.delta, a.beta, a.cost, a.status) == (b.delta, b.beta, b.cost, b.status)
@@ -197,6 +198,19 @@ def test_preparing_between_samples_changes_nothing_but_when_the_work_is_done(tab
             prepared.restore_warm_start(memory)
         state = simulate_hold(state, a.delta, a.beta, a.dt, table4.vehicle)
         state[4] += 0.05 if k % 7 == 3 else 0.0  # a lateral gust [m/s]
+
+
+def test_a_first_state_far_from_the_expected_one_is_prepared_anew(table4):
+    """Prepared around the scenario's initial state, a first measurement 1 m aside is decided as
+    without the preparation; one within the tolerance only solves the moved QP."""
+    aside = table4.initial_state + np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    near = table4.initial_state + np.array([0.0, 0.01, 0.0, 0.0, 0.0, 0.0])
+    for state, same in ((aside, True), (near, False)):
+        inline, prepared = MpcController(table4.mpc, table4.road), MpcController(table4.mpc, table4.road)
+        prepared.prepare(table4.initial_state)
+        a, b = inline.step(state), prepared.step(state)
+        assert (a.delta == b.delta and a.cost == b.cost) is same
+        assert abs(a.delta - b.delta) < 1e-3
 
 
 def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(table4):

@@ -126,6 +126,7 @@ class EcuCore:
         self.network = network
         self.realtime = realtime
         self.controller = make_controller(scenario)
+        self.controller.prepare(scenario.initial_state)  # the first sample's work, around the expected start
         self.limits = limits
         self.input = FeedbackInput(self.codec, limits, trace.event, start=0.0)
         self.node = ControllerNode(self, self.codec, secoc)
@@ -162,6 +163,7 @@ class EcuCore:
         state = self.scenario.initial_state.copy()
         self.controller.step(state)
         self.controller.reset()
+        self.controller.prepare(state)
         simulate_hold(state, 0.0, 0.0, self.cycle, self.scenario.vehicle, self.scenario.step)
         Trace(self.scenario).record_step(0.0, 0, state, 0.0, 0.0)
 

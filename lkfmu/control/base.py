@@ -56,9 +56,11 @@ class Controller(Protocol):
     def from_scenario(cls, scenario) -> "Controller":
         """The controller a validated scenario describes."""
 
-    def prepare(self) -> None:
+    def prepare(self, expected_state=None) -> None:
         """Do the next sample's work that needs no measurement (a real-time loop calls it while
-        it waits; `step` does it itself when it was not called, with the same result)."""
+        it waits; `step` does it itself when it was not called, with the same result). Before
+        the first sample, `expected_state` (e.g. the scenario's initial state) is where it is
+        prepared around."""
 
     def step(self, state) -> Decision:
         """Decide the next sample from the measured state (raises ModelDomainError outside

@@ -243,7 +243,7 @@ class LaneKeepingController:
         self._z = np.array(memory["z"], dtype=float)
         self._u = memory["u"]
 
-    def prepare(self) -> None:
+    def prepare(self, expected_state=None) -> None:
         """Nothing to prepare: every step of Algorithm 1 starts from the measurement."""
 
     def step(self, state) -> Decision:

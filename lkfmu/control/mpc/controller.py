@@ -11,6 +11,7 @@ sent, status "fallback". Deterministic: no wall-clock limits inside, and the sam
 whether `prepare` was called between samples or `step` prepared for itself.
 """
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -19,7 +20,7 @@ import numpy as np
 from lkfmu.control.base import (COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision,
                                 check_state)
 from lkfmu.control.mpc.config import MpcConfig
-from lkfmu.control.mpc.frenet import (N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
+from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
                                       global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
                                       rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
@@ -29,6 +30,7 @@ from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, slip_angles
 
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
+EXPECTED_TOLERANCE = 0.05  # a first state further from the expected one (any component) is prepared anew
 
 
 class _Shift:
@@ -65,6 +67,13 @@ class _Condensed:
     cm: np.ndarray | None = None
     phi: np.ndarray | None = None
     finite: bool = False
+
+
+def _near(x, expected) -> bool:
+    """Within EXPECTED_TOLERANCE in every Frenet component (heading difference wrapped)."""
+    difference = x - expected
+    difference[EPSI] = math.remainder(difference[EPSI], 2.0 * math.pi)
+    return bool(np.all(np.abs(difference) <= EXPECTED_TOLERANCE))
 
 
 class MpcController:
@@ -149,20 +158,31 @@ class MpcController:
         self._prepared = None
 
     # -- the sample --------------------------------------------------------------------------
-    def prepare(self) -> None:
+    def prepare(self, expected_state=None) -> None:
         """The real-time iteration's preparation for the next sample: the plan shifted by one
-        period from the predicted state, linearised and condensed (call it between samples)."""
-        if self._prepared is None and self._us is not None:
+        period from the predicted state, linearised and condensed (call it between samples).
+        With no plan yet, around `expected_state` (global) if given: a first sample that starts
+        there then only solves the QP."""
+        if self._prepared is not None:
+            return
+        if self._us is not None:
             self._prepared = self._condensed(*self._shifted_plan(self._predicted))
+        elif expected_state is not None:
+            self._prepared = self._condensed(*self._shifted_plan(self._frenet(check_state(expected_state))))
+
+    def _frenet(self, state) -> np.ndarray:
+        """A global state on the centre line (projection warm-started from the last one)."""
+        u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
+        return global_to_frenet(state, self._centre, float(u_guess))
 
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
         state = check_state(state)
         started = time.perf_counter()
-        u_guess = self._line_u if self._line_u is not None else self.road.centre.project(state[0], state[1])[0]
-        x0 = global_to_frenet(state, self._centre, float(u_guess))
-        if self._us is None:  # no plan yet: prepared around the measurement itself
+        x0 = self._frenet(state)
+        if self._us is None and (self._prepared is None or not _near(x0, self._prepared.xs[0])):
+            # no plan yet and not started where expected: prepared around the measurement
             condensed = self._condensed(*self._shifted_plan(x0))
         else:
             self.prepare()

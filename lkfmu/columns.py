@@ -1,7 +1,9 @@
 """A table of fixed columns kept compactly, so that a run's memory stays flat however long it is.
 
-The latest rows wait in a short list; every `CHUNK_ROWS` rows go, as float64 column blocks, to an
-anonymous temporary file (deleted when the table is closed or collected). A column is read back
+The latest rows wait in a preallocated float64 block, column by column, written a row at a
+time (so that no append stalls a paced loop: turning 4,096 rows of a list into an array at once
+took 6-10 ms); every `CHUNK_ROWS` rows the block goes to an anonymous temporary file (deleted
+when the table is closed or collected). A column is read back
 block by block; rows are rebuilt as dicts on demand. Integers (below 2^53), booleans and
 strings (through a vocabulary) are stored as float64 codes and come back as their own types.
 """
@@ -25,7 +27,8 @@ class ColumnTable:
         self.kinds = {name: (kinds or {}).get(name, FLOAT) for name in self.columns}
         self._index = {name: j for j, name in enumerate(self.columns)}
         self._codes = {name: {} for name, kind in self.kinds.items() if kind is STR}
-        self._pending: list[list] = []
+        self._latest = np.empty((len(self.columns), CHUNK_ROWS))  # the rows not yet on disk, by column
+        self._count = 0  # rows in _latest
         self._chunks = 0
         self._file = None
 
@@ -34,17 +37,18 @@ class ColumnTable:
         for name, codes in self._codes.items():
             j = self._index[name]
             values[j] = codes.setdefault(values[j], len(codes))
-        self._pending.append(values)
-        if len(self._pending) == CHUNK_ROWS:
+        self._latest[:, self._count] = values
+        self._count += 1
+        if self._count == CHUNK_ROWS:
             self._spill()
 
     def _spill(self) -> None:
         if self._file is None:
             self._file = tempfile.TemporaryFile(prefix="lkfmu-trace-")
         self._file.seek(0, 2)
-        self._file.write(np.array(self._pending, dtype=float).T.tobytes())
+        self._file.write(self._latest.tobytes())
         self._chunks += 1
-        self._pending = []
+        self._count = 0
 
     def _block(self, k: int, j: int | None = None) -> np.ndarray:
         """Chunk k on disk: all columns (ncols, CHUNK_ROWS), or column j alone."""
@@ -55,13 +59,13 @@ class ColumnTable:
         return data.reshape(len(self.columns), CHUNK_ROWS) if j is None else data
 
     def __len__(self) -> int:
-        return self._chunks * CHUNK_ROWS + len(self._pending)
+        return self._chunks * CHUNK_ROWS + self._count
 
     def column(self, name: str) -> np.ndarray:
         """All values of one column, as an array of the column's kind."""
         j = self._index[name]
         parts = [self._block(k, j) for k in range(self._chunks)]
-        parts.append(np.array([values[j] for values in self._pending], dtype=float))
+        parts.append(self._latest[j, :self._count].copy())
         return self._typed(name, np.concatenate(parts))
 
     def _typed(self, name: str, values: np.ndarray) -> np.ndarray:
@@ -90,17 +94,17 @@ class ColumnTable:
             raise IndexError(f"row {index} of {n}")
         index %= n
         k, i = divmod(index, CHUNK_ROWS)
-        return self._row(self._pending[i] if k == self._chunks else self._block(k)[:, i], self._words())
+        return self._row((self._latest if k == self._chunks else self._block(k))[:, i], self._words())
 
     def __iter__(self) -> Iterator[dict]:
         words = self._words()
         for k in range(self._chunks):
             yield from (self._row(values, words) for values in self._block(k).T)
-        yield from (self._row(values, words) for values in list(self._pending))
+        yield from (self._row(values, words) for values in self._latest[:, :self._count].T.copy())
 
     def close(self) -> None:
         """Drop the rows on disk (the table is then empty)."""
         if self._file is not None:
             self._file.close()
             self._file = None
-        self._chunks, self._pending = 0, []
+        self._chunks, self._count = 0, 0

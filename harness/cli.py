@@ -66,7 +66,7 @@ def _execute(scenario, args, start) -> int:
         write_geometry(directory / "geometry.json", scenario)
         paced = getattr(args, "paced", False) or getattr(args, "realtime", False)  # a bus node or --realtime
         batch = REALTIME_BATCH_ROWS if paced else BATCH_ROWS
-        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text, batch)
+        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text, batch, paced)
         sinks += [recorder] if recorder else []
         result = start(sinks, progress)
     except BaseException as error:

@@ -9,11 +9,14 @@ row) when a batch has gathered and when the recording closes, which also happens
 and SIGTERM. Batches are large because rerun's file encoder (0.41) keeps an index entry of one
 to two KiB per chunk (a batch of one entity) until the file closes, the RRD footer's manifest: a
 10-minute run at 1 ms in 512-row batches grew by 30 MiB. A paced loop (a bus node, `run
---realtime`) sends smaller ones, since a batch stalls the loop about 2 us a row while it goes.
+--realtime`) sends smaller ones, from a thread of its own (`_Sender`), so that the loop does not
+wait the 7-15 ms a batch takes to build and encode (the footprints' line strips most of it).
 A closed recorder leaves nothing behind in a long-lived process (`close`).
 """
 
 import json
+import queue
+import threading
 import uuid
 from pathlib import Path
 
@@ -24,7 +27,7 @@ from lkfmu.scenario import Scenario
 
 APPLICATION_ID = "lkfmu"
 BATCH_ROWS = 16384  # rows a batch: a 10-minute run at 1 ms keeps about 0.7 MiB of index
-REALTIME_BATCH_ROWS = 4096  # in a paced loop: a stall of about 9 ms every 4 s at 1 ms
+REALTIME_BATCH_ROWS = 4096  # in a paced loop, sent from a thread: every 4 s at 1 ms
 ROAD_COLOUR, IDEAL_COLOUR, LANE_COLOUR = (150, 150, 150), (220, 40, 40), (20, 20, 20)
 OBSTACLE_COLOUR, VEHICLE_COLOUR = (250, 160, 0), (30, 110, 230)
 
@@ -131,10 +134,40 @@ class _Rows:
         return {name: rows[:, k].copy() for name, k in self.index.items()}
 
 
-class RerunRecorder:
-    """A trace sink writing one recording per run."""
+class _Sender:
+    """Runs the recorder's sends in a thread of its own, in order (rerun's encoder releases the
+    GIL); `close` waits for the last one and re-raises a send that failed."""
 
-    def __init__(self, path: Path, scenario: Scenario, scenario_text: str, batch_rows: int = BATCH_ROWS):
+    def __init__(self):
+        self._queue = queue.Queue(maxsize=2)  # a loop that outruns the thread waits for it: nothing is dropped
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="lkfmu-recording", daemon=True)
+        self._thread.start()
+
+    def put(self, send, *args) -> None:
+        self._queue.put((send, args))
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            send, args = item
+            if self._error is None:
+                try:
+                    send(*args)
+                except BaseException as error:  # handed to the caller by close()
+                    self._error = error
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+
+class RerunRecorder:
+    """A trace sink writing one recording per run; `paced`: batches are sent from a thread."""
+
+    def __init__(self, path: Path, scenario: Scenario, scenario_text: str, batch_rows: int = BATCH_ROWS,
+                 paced: bool = False):
         import rerun as rr
 
         self.rr = rr
@@ -148,6 +181,7 @@ class RerunRecorder:
         self.sample_rows = _Rows(SAMPLE_COLUMNS, batch_rows)  # with the index of the step they came at
         self.steps = 0  # step rows sent
         self.closed = False
+        self._sender = _Sender() if paced else None
         self._static_world(scenario)
         self.stream.log("scenario", rr.TextDocument(f"```toml\n{scenario_text}\n```", media_type="text/markdown"),
                         static=True)
@@ -196,11 +230,20 @@ class RerunRecorder:
         if self.sample_rows.count:
             self._send_samples()
 
+    def _dispatch(self, send, *args) -> None:
+        if self._sender is None:
+            send(*args)
+        else:
+            self._sender.put(send, *args)
+
     def _send_steps(self) -> None:
-        rr, rows = self.rr, self.step_rows.take()
-        times, count = rows["time"], len(rows["time"])
-        steps = np.arange(self.steps, self.steps + count)
+        rows = self.step_rows.take()
+        count = len(rows["time"])
+        self._dispatch(self._send_step_columns, rows, np.arange(self.steps, self.steps + count))
         self.steps += count
+
+    def _send_step_columns(self, rows: dict, steps: np.ndarray) -> None:
+        rr, times, count = self.rr, rows["time"], len(steps)
         for column, entity in STEP_SIGNALS.items():
             values = rows[column]
             values[~np.isfinite(values)] = np.nan  # a gap in the plot rather than inf
@@ -211,8 +254,10 @@ class RerunRecorder:
         self._send("world/vehicle/cog", times, steps, rr.Points2D.columns(positions=pose[:, :2]))
 
     def _send_samples(self) -> None:
-        rr, rows = self.rr, self.sample_rows.take()
-        times, steps = rows["time"], rows["step"].astype(np.int64)
+        self._dispatch(self._send_sample_columns, self.sample_rows.take())
+
+    def _send_sample_columns(self, rows: dict) -> None:
+        rr, times, steps = self.rr, rows["time"], rows["step"].astype(np.int64)
         for column, entity in SAMPLE_SIGNALS.items():
             self._send(entity, times, steps, rr.Scalars.columns(scalars=rows[column]))
         cost = self.scenario.controller.cost
@@ -240,10 +285,14 @@ class RerunRecorder:
     def close(self) -> None:
         """Send what is buffered and close the file; the SDK's stream is released entirely."""
         if not self.closed:
-            self.flush()
-            self.stream.disconnect()
-            self.stream = None
-            # rerun keeps every stream (its batcher and sink threads, about 0.35 MiB) until
-            # swept once it has no Python reference left
-            self.rr.bindings.flush_and_cleanup_orphaned_recordings()
             self.closed = True
+            self.flush()
+            try:
+                if self._sender is not None:
+                    self._sender.close()
+            finally:
+                self.stream.disconnect()
+                self.stream = None
+                # rerun keeps every stream (its batcher and sink threads, about 0.35 MiB) until
+                # swept once it has no Python reference left
+                self.rr.bindings.flush_and_cleanup_orphaned_recordings()

@@ -119,9 +119,11 @@ def test_timelines_and_values_equal_the_csv_files(run):
     assert len(footprints["sim_time"]) == len(steps)
 
 
-def test_rows_go_out_in_full_batches(tmp_path):
+@pytest.mark.parametrize("paced", [False, True])
+def test_rows_go_out_in_full_batches(tmp_path, paced):
     # rerun's file encoder keeps an index entry per chunk until the file closes: a long run's
-    # memory grows with the number of chunks, so every chunk but the last holds a full batch
+    # memory grows with the number of chunks, so every chunk but the last holds a full batch;
+    # a paced loop's recorder sends them from a thread of its own, the same rows
     from harness.recording import RerunRecorder
     from harness.rundir import RunFiles
     from lkfmu.simulation import run_closed_loop
@@ -129,7 +131,7 @@ def test_rows_go_out_in_full_batches(tmp_path):
     batch = 1000
     scenario = resolve_scenario("table4")
     files = RunFiles(tmp_path / "run", "")
-    recorder = RerunRecorder(tmp_path / "run.rrd", scenario, "", batch_rows=batch)
+    recorder = RerunRecorder(tmp_path / "run.rrd", scenario, "", batch_rows=batch, paced=paced)
     run_closed_loop(scenario, sinks=[files, recorder])
     files.close()
     recorder.close()
@@ -144,6 +146,24 @@ def test_rows_go_out_in_full_batches(tmp_path):
         for entity in entities:
             static = [1] if entity.startswith("world/") else []  # the vehicle's colours, logged once
             assert sorted(rrd["chunk_rows"][f"/{entity}"]) == sorted(static + expected), entity
+    deviation, times = _scalars(rrd["entities"]["/signals/errors/lateral_deviation"])
+    rows = read_csv(tmp_path / "run" / "timeseries.csv")
+    assert np.array_equal(deviation, [float(row["lateral_deviation"]) for row in rows])
+    assert np.allclose(times, [float(row["time"]) for row in rows], rtol=0, atol=1e-9)
+
+
+def test_a_paced_recorder_whose_send_failed_says_so_when_it_closes(tmp_path):
+    from harness.recording import RerunRecorder
+
+    def broken(*args):
+        raise OSError("disk full")
+    recorder = RerunRecorder(tmp_path / "run.rrd", resolve_scenario("straight_3"), "", batch_rows=10, paced=True)
+    recorder._send = broken
+    for k in range(25):
+        recorder.add_step({name: float(k) for name in recorder.step_rows.index})
+    with pytest.raises(OSError, match="disk full"):
+        recorder.close()
+    assert recorder.closed and recorder.stream is None
 
 
 def test_the_evaluation_names_the_recording_and_is_stored_in_it(run):
@@ -237,7 +257,7 @@ def test_recordings_in_one_process_each_carry_the_layout_and_leave_no_threads(ru
     recorder.finish({})
     before = threads()
     for k in range(3):
-        recorder = RerunRecorder(tmp_path / f"{k}.rrd", scenario, "")
+        recorder = RerunRecorder(tmp_path / f"{k}.rrd", scenario, "", paced=k == 1)  # a paced one's sender too
         recorder.finish({"run": k})
     assert threads() == before
     files = [read_rrd(tmp_path / f"{k}.rrd") for k in range(3)]

@@ -2,7 +2,7 @@
 namespace of its own (the script re-runs itself under `unshare -n`; root or user namespaces
 needed), numba on, real time.
 
-    python benchmarks/ecu_latency.py [--runs N] [--time-scale S]
+    python benchmarks/ecu_latency.py [--runs N] [--time-scale S] [--recording]
 
 Per run and ECU it prints p50, p99 and max of
 - the state-to-command latency: the feedback set complete at the ECU -> the command that used it
@@ -14,7 +14,8 @@ Scenarios: `table4` (the paper's controller, its own sample lengths 2..40 ms, 2 
 (the same controller held to a fixed 20 ms period: N_d = 100, dt_min_fraction = 1), and the MPC
 (period 20 ms) on `table4_mpc` (2 s, 100 samples) and `iso3888_15` (the double lane change at
 15 m/s, 10 s, 500 samples). Targets at 20 ms: p99 jitter <= 1 ms, latency <= 2 ms. Figures are
-in simulated ms (wall ms / time scale).
+in simulated ms (wall ms / time scale). Both nodes run with --no-recording unless --recording
+(each node then also writes its run.rrd, as `lkfmu run --nodes` does by default).
 """
 
 import argparse
@@ -54,8 +55,8 @@ def runs(args, folder: Path) -> None:
         for run in range(args.runs):
             out = folder / f"{name}-{run}"
             subprocess.run([sys.executable, "-m", "harness.cli", "run", scenario, "--nodes", "--can", BUS,
-                            "--out", str(out), "--quiet", "--no-recording", "--fmu-dir", str(folder / "fmu"),
-                            "--time-scale", str(args.time_scale)], cwd=REPO,
+                            "--out", str(out), "--quiet", *([] if args.recording else ["--no-recording"]),
+                            "--fmu-dir", str(folder / "fmu"), "--time-scale", str(args.time_scale)], cwd=REPO,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL)
             evaluation = json.loads((out / "evaluation.json").read_text())
             ecu = evaluation["ecu_evaluation"]["ecu"]
@@ -69,12 +70,13 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--time-scale", type=float, default=1.0)
+    parser.add_argument("--recording", action="store_true", help="the nodes write their run.rrd too")
     args = parser.parse_args()
     if os.environ.get("LKFMU_NAMESPACE") == "1":
         return inside(args)
     setup = "ip link set lo up && ip route add 224.0.0.0/4 dev lo"
     command = " ".join([sys.executable, str(Path(__file__).resolve()), "--runs", str(args.runs),
-                        "--time-scale", str(args.time_scale)])
+                        "--time-scale", str(args.time_scale), *(["--recording"] if args.recording else [])])
     subprocess.run(["unshare", "-n", "sh", "-c", f"{setup} && LKFMU_NAMESPACE=1 {command}"], check=True)
 
 

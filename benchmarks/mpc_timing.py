@@ -177,7 +177,7 @@ def idle_after(scenario, idle: float = 0.018) -> None:
         print(f"  {label + ', whole step':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}")
         preparations = []
         ms, prepared = run(scenario, pause, preparations)[0] * 1e3, np.array(preparations) * 1e3
-        print(f"  {label + ', feedback after prepare()':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
+        print(f"  {label + ', feedback (prepared)':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
               f"{ms.max():9.3f}")
         print(f"  {label + ', prepare()':39s}{np.median(prepared):9.3f}{np.percentile(prepared, 99):9.3f}"
               f"{prepared.max():9.3f}")

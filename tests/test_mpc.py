@@ -198,6 +198,12 @@ def test_preparing_between_samples_changes_nothing_but_when_the_work_is_done(tab
             prepared.restore_warm_start(memory)
         state = simulate_hold(state, a.delta, a.beta, a.dt, table4.vehicle)
         state[4] += 0.05 if k % 7 == 3 else 0.0  # a lateral gust [m/s]
+    memory = inline.warm_start()
+    del memory["predicted"]  # a state saved before the split: the next sample is prepared at its measurement
+    older = MpcController(table4.mpc, table4.road)
+    older.restore_warm_start(memory)
+    a, b = inline.step(state), older.step(state)
+    assert b.status == a.status and abs(a.delta - b.delta) < 1e-4
 
 
 def test_a_first_state_far_from_the_expected_one_is_prepared_anew(table4):

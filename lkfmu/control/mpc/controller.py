@@ -153,7 +153,8 @@ class MpcController:
         self._u_prev = np.array(memory["u_prev"])
         self._line_u = memory["line_u"]
         self._ideal_u = None if memory["ideal_u"] is None else np.array(memory["ideal_u"])
-        self._predicted = None if memory["predicted"] is None else np.array(memory["predicted"])
+        predicted = memory.get("predicted")  # None in a state saved before the preparation split
+        self._predicted = None if predicted is None else np.array(predicted)
         self._cost = dict(memory["cost"])
         self._prepared = None
 
@@ -165,9 +166,9 @@ class MpcController:
         there then only solves the QP."""
         if self._prepared is not None:
             return
-        if self._us is not None:
+        if self._us is not None and self._predicted is not None:
             self._prepared = self._condensed(*self._shifted_plan(self._predicted))
-        elif expected_state is not None:
+        elif self._us is None and expected_state is not None:
             self._prepared = self._condensed(*self._shifted_plan(self._frenet(check_state(expected_state))))
 
     def _frenet(self, state) -> np.ndarray:
@@ -181,13 +182,12 @@ class MpcController:
         state = check_state(state)
         started = time.perf_counter()
         x0 = self._frenet(state)
-        if self._us is None and (self._prepared is None or not _near(x0, self._prepared.xs[0])):
-            # no plan yet and not started where expected: prepared around the measurement
-            condensed = self._condensed(*self._shifted_plan(x0))
-        else:
+        if self._us is not None:
             self.prepare()
-            condensed = self._prepared
-        self._prepared = None
+        condensed, self._prepared = self._prepared, None
+        if condensed is None or (self._us is None and not _near(x0, condensed.xs[0])):
+            # no plan yet, and not started where expected: prepared around the measurement
+            condensed = self._condensed(*self._shifted_plan(x0))
         status, evaluations, cost = FALLBACK, 0, None
         for iterations in range(1, self.config.max_iterations + 1):
             solution = self._solved(condensed, x0)

@@ -9,6 +9,8 @@ Per run and ECU it prints p50, p99 and max of
   on the bus;
 - the command period jitter: (sent_k - sent_k-1) - (T_k - T_k-1), the sample period as realised
   against the one decided;
+- the part of that jitter the ECU adds: successive differences of its latency (the rest comes
+  with the feedback sets' arrival, the plant's timing and the bus);
 - the command lateness (sent_k - T_k) and the plant's step lateness.
 Scenarios: `table4` (the paper's controller, its own sample lengths 2..40 ms, 2 s), `table4_20ms`
 (the same controller held to a fixed 20 ms period: N_d = 100, dt_min_fraction = 1), and the MPC
@@ -29,6 +31,7 @@ from pathlib import Path
 REPO = Path(__file__).parents[1]
 BUS = "udp_multicast:239.74.163.2"
 FIGURES = (("state_to_command_latency_ms", "latency"), ("command_period_jitter_ms", "jitter"),
+           ("latency_jitter_ms", "ECU's jitter"),
            ("command_lateness_ms", "lateness"))
 
 

@@ -2,12 +2,13 @@
 a sample on the feedback grid starts as its set arrives, whatever the first set's delay; and a
 frame counts from its receive timestamp (harness/nodes/clock.py)."""
 
+import numpy as np
 import pytest
 
 from harness.can.codec import FrameCodec
 from harness.can.nodes import VehicleNode
 from harness.cosim import with_overrides
-from harness.nodes.ecu import REPEAT_HOLD_CYCLES, REPLAY_STEP, WAIT_CYCLES, EcuCore
+from harness.nodes.ecu import REPEAT_HOLD_CYCLES, REPLAY_STEP, WAIT_CYCLES, EcuCore, timing_figures
 from lkfmu.scenario import resolve_scenario
 from lkfmu.trace import Trace
 
@@ -39,12 +40,25 @@ def _serve_until(core, t: float) -> None:
         core.service(core.next_deadline() + REPLAY_STEP)
 
 
-def _fed(delays: dict, t_end: float = 0.2):
+class _Clock:
+    """The ECU's clock in a run with `realtime`: each sample k takes latencies[k] to decide."""
+
+    def __init__(self, wire, latencies):
+        self.wire, self.latencies = wire, latencies
+
+    def now(self) -> float:
+        core = self.wire.core
+        return core._now + self.latencies[min(core.sample, len(self.latencies) - 1)]
+
+
+def _fed(delays: dict, t_end: float = 0.2, latencies=None):
     """An MPC ECU (20 ms samples) fed sets n at n c + DELAY, or + delays[n] (None: lost on the
-    way)."""
+    way); with `latencies`, timed as in real time, sample k taking latencies[k]."""
     scenario = with_overrides(resolve_scenario("table4_mpc"), stop_time=t_end)
     wire = _Wire()
-    core = wire.core = EcuCore(scenario, wire, Trace(scenario), realtime=False)
+    if latencies is not None:
+        wire.clock = _Clock(wire, latencies)
+    core = wire.core = EcuCore(scenario, wire, Trace(scenario), realtime=latencies is not None)
     starts = []  # the ECU's clock when each sample's commands went out
     send = core.node.send_commands
     core.node.send_commands = lambda *args, **kwargs: (starts.append(core._now), send(*args, **kwargs))
@@ -98,3 +112,18 @@ def test_a_frame_arrived_at_its_receive_timestamp_on_the_node_clock():
     assert clock.arrival(time.time() - 0.02) == pytest.approx(clock.now() - 0.002, abs=2e-4)  # 20 wall ms
     for stamp in (None, 0.0, 12345.6, time.time() + 60.0):  # none, another time base, the future: now
         assert clock.arrival(stamp) == pytest.approx(clock.now(), abs=2e-4)
+
+
+def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
+    """Command period jitter: the feedback's arrival and the ECU's latency both move the command;
+    latency_jitter_ms is the ECU's part alone."""
+    latencies = [0.001, 0.0012, 0.0011, 0.0019, 0.0010, 0.0011, 0.0012, 0.0011, 0.0010, 0.0011]
+    core, _, _, _ = _fed({4: DELAY + 0.002}, latencies=latencies)  # sample 2's set 2 ms late
+    figures = timing_figures(core)
+    steps = np.abs(np.diff(latencies[:core.sample]))
+    assert figures["latency_jitter_ms"]["max"] == pytest.approx(1e3 * steps.max(), abs=1e-6)
+    assert figures["state_to_command_latency_ms"]["max"] == pytest.approx(1e3 * max(latencies), abs=1e-6)
+    # the late set: sample 2's command 2 ms later on top of its latency step, then as much earlier
+    lateness = np.array(latencies[:core.sample]) + np.where(np.arange(core.sample) == 2, 0.002, 0.0)
+    assert figures["command_period_jitter_ms"]["max"] == pytest.approx(1e3 * np.abs(np.diff(lateness)).max(),
+                                                                       abs=1e-6)

@@ -146,7 +146,8 @@ class EcuCore:
         self.latency = TimingFigures()  # feedback set complete -> the command that used it sent
         self.send_lateness = TimingFigures()  # command sent - sample time T_k
         self.jitter = TimingFigures()  # (sent_k - sent_k-1) - (T_k - T_k-1): successive lateness differences
-        self.last_lateness = math.nan
+        self.latency_jitter = TimingFigures()  # successive latency differences: the jitter the ECU adds
+        self.last_lateness = self.last_latency = math.nan
         self.missed_cycles = 0  # cyclic repetitions skipped after a stall
         self.finished = False
         self._now = 0.0
@@ -323,6 +324,8 @@ class EcuCore:
                                      "collision_warning": row["collision_warning"], "tlc": row["tlc"],
                                      "ttc": row["ttc"], "obstacle_clearance": row["obstacle_clearance"]})
         self.latency.add(sent - feedback.arrival)
+        self.latency_jitter.add((sent - feedback.arrival) - self.last_latency)
+        self.last_latency = sent - feedback.arrival
         self.send_lateness.add(sent - when)
         self.jitter.add((sent - when) - self.last_lateness)
         self.last_lateness = sent - when
@@ -366,12 +369,15 @@ class EcuCore:
 
 
 def timing_figures(core: EcuCore) -> dict:
-    """Latency (feedback set complete -> command out), command lateness and period jitter [ms]."""
+    """Latency (feedback set complete -> command out), command lateness and period jitter, and the
+    part of the jitter the ECU adds (successive latency differences; the rest comes with the
+    feedback's arrival) [ms]."""
     if not core.realtime:
         return {}
     return {"state_to_command_latency_ms": core.latency.figures(),
             "command_lateness_ms": core.send_lateness.figures(),
             "command_period_jitter_ms": core.jitter.figures(),
+            "latency_jitter_ms": core.latency_jitter.figures(),
             "cyclic_frame_lateness_ms": core.node.cyclic_lateness.figures()}
 
 def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lkfmu.columns import RowBlock
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.scenario import Scenario
 
@@ -114,24 +115,20 @@ def _closed(points: np.ndarray) -> np.ndarray:
     return np.vstack([points, points[:1]])
 
 
-class _Rows:
-    """Rows of named floats gathered in a preallocated array until they are sent as columns."""
+class _Rows(RowBlock):
+    """Rows of named floats (values in the order of the names) gathered until they are sent as
+    columns."""
 
     def __init__(self, names: tuple[str, ...], capacity: int):
+        super().__init__(len(names), capacity)
         self.index = {name: k for k, name in enumerate(names)}
-        self.values = np.empty((capacity, len(names)))
-        self.count = 0
-
-    def append(self, values: list) -> bool:
-        """Store one row (values in the order of the names); True once the array is full."""
-        self.values[self.count] = values
-        self.count += 1
-        return self.count == len(self.values)
 
     def take(self) -> dict[str, np.ndarray]:
-        """The stored rows as columns, leaving the array empty."""
-        rows, self.count = self.values[:self.count], 0
-        return {name: rows[:, k].copy() for name, k in self.index.items()}
+        """The stored rows as columns, leaving the block empty."""
+        rows = self.filled
+        columns = {name: rows[k].copy() for name, k in self.index.items()}
+        self.count = 0
+        return columns
 
 
 class _Sender:

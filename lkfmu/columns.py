@@ -1,9 +1,8 @@
 """A table of fixed columns kept compactly, so that a run's memory stays flat however long it is.
 
-The latest rows wait in a preallocated float64 block, column by column, written a row at a
-time (so that no append stalls a paced loop: turning 4,096 rows of a list into an array at once
-took 6-10 ms); every `CHUNK_ROWS` rows the block goes to an anonymous temporary file (deleted
-when the table is closed or collected). A column is read back
+The latest rows wait in a `RowBlock`, written a row at a time; every `CHUNK_ROWS` rows the
+block goes to an anonymous temporary file (deleted when the table is closed or collected). A
+column is read back
 block by block; rows are rebuilt as dicts on demand. Integers (below 2^53), booleans and
 strings (through a vocabulary) are stored as float64 codes and come back as their own types.
 """
@@ -17,6 +16,27 @@ CHUNK_ROWS = 4096  # rows per block on disk (about 0.7 MB of a 22-column table)
 FLOAT, INT, BOOL, STR = float, int, bool, str
 
 
+class RowBlock:
+    """Rows of floats written one at a time into a preallocated block, column by column, so that
+    no append stalls a paced loop (turning 4,096 rows of a list into an array at once took
+    6-10 ms in the plant's 1 ms loop)."""
+
+    def __init__(self, n_columns: int, capacity: int):
+        self.values = np.empty((n_columns, capacity))
+        self.count = 0
+
+    def append(self, values) -> bool:
+        """Store one row; True once the block is full."""
+        self.values[:, self.count] = values
+        self.count += 1
+        return self.count == self.values.shape[1]
+
+    @property
+    def filled(self) -> np.ndarray:
+        """The rows stored so far, by column (a view)."""
+        return self.values[:, :self.count]
+
+
 class ColumnTable:
     """Rows with the given columns; `kinds` maps a column to INT, BOOL or STR (default FLOAT).
 
@@ -27,8 +47,7 @@ class ColumnTable:
         self.kinds = {name: (kinds or {}).get(name, FLOAT) for name in self.columns}
         self._index = {name: j for j, name in enumerate(self.columns)}
         self._codes = {name: {} for name, kind in self.kinds.items() if kind is STR}
-        self._latest = np.empty((len(self.columns), CHUNK_ROWS))  # the rows not yet on disk, by column
-        self._count = 0  # rows in _latest
+        self._latest = RowBlock(len(self.columns), CHUNK_ROWS)  # the rows not yet on disk
         self._chunks = 0
         self._file = None
 
@@ -37,18 +56,16 @@ class ColumnTable:
         for name, codes in self._codes.items():
             j = self._index[name]
             values[j] = codes.setdefault(values[j], len(codes))
-        self._latest[:, self._count] = values
-        self._count += 1
-        if self._count == CHUNK_ROWS:
+        if self._latest.append(values):
             self._spill()
 
     def _spill(self) -> None:
         if self._file is None:
             self._file = tempfile.TemporaryFile(prefix="lkfmu-trace-")
         self._file.seek(0, 2)
-        self._file.write(self._latest.tobytes())
+        self._file.write(self._latest.values.tobytes())
         self._chunks += 1
-        self._count = 0
+        self._latest.count = 0
 
     def _block(self, k: int, j: int | None = None) -> np.ndarray:
         """Chunk k on disk: all columns (ncols, CHUNK_ROWS), or column j alone."""
@@ -59,13 +76,13 @@ class ColumnTable:
         return data.reshape(len(self.columns), CHUNK_ROWS) if j is None else data
 
     def __len__(self) -> int:
-        return self._chunks * CHUNK_ROWS + self._count
+        return self._chunks * CHUNK_ROWS + self._latest.count
 
     def column(self, name: str) -> np.ndarray:
         """All values of one column, as an array of the column's kind."""
         j = self._index[name]
         parts = [self._block(k, j) for k in range(self._chunks)]
-        parts.append(self._latest[j, :self._count].copy())
+        parts.append(self._latest.filled[j].copy())
         return self._typed(name, np.concatenate(parts))
 
     def _typed(self, name: str, values: np.ndarray) -> np.ndarray:
@@ -94,17 +111,17 @@ class ColumnTable:
             raise IndexError(f"row {index} of {n}")
         index %= n
         k, i = divmod(index, CHUNK_ROWS)
-        return self._row((self._latest if k == self._chunks else self._block(k))[:, i], self._words())
+        return self._row((self._latest.values if k == self._chunks else self._block(k))[:, i], self._words())
 
     def __iter__(self) -> Iterator[dict]:
         words = self._words()
         for k in range(self._chunks):
             yield from (self._row(values, words) for values in self._block(k).T)
-        yield from (self._row(values, words) for values in self._latest[:, :self._count].T.copy())
+        yield from (self._row(values, words) for values in self._latest.filled.T.copy())
 
     def close(self) -> None:
         """Drop the rows on disk (the table is then empty)."""
         if self._file is not None:
             self._file.close()
             self._file = None
-        self._chunks, self._count = 0, 0
+        self._chunks, self._latest.count = 0, 0

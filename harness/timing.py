@@ -53,3 +53,16 @@ class TimingFigures:
             return None
         return {"p50": self._quantile(0.5) * 1e3, "p99": self._quantile(0.99) * 1e3, "max": self.max * 1e3,
                 "count": self.count}
+
+
+class SuccessiveDifferences(TimingFigures):
+    """The magnitudes of the differences between successive values (`follow`): a period's jitter."""
+
+    def __init__(self):
+        super().__init__()
+        self._last = math.nan
+
+    def follow(self, seconds: float) -> None:
+        """Count this value's difference from the one before (the first has none)."""
+        self.add(seconds - self._last)
+        self._last = seconds

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from harness.timing import RESOLUTION, TimingFigures
+from harness.timing import RESOLUTION, SuccessiveDifferences, TimingFigures
 
 
 @pytest.mark.parametrize("scale", [2e-5, 1e-3, 0.5])
@@ -41,3 +41,14 @@ def test_magnitudes_below_a_microsecond_count_as_zero_and_huge_ones_keep_their_m
     assert out["p50"] == 0.0 and out["max"] == 1e9 and out["count"] == 4
     assert out["p99"] <= out["max"]
 
+
+
+def test_successive_differences_count_each_step_from_the_one_before(rng):
+    values = np.cumsum(rng.normal(0.0, 1e-3, 500))
+    jitter = SuccessiveDifferences()
+    for value in values:
+        jitter.follow(float(value))
+    steps = np.abs(np.diff(values)) * 1e3
+    assert jitter.count == len(values) - 1  # the first value has nothing before it
+    assert jitter.figures()["max"] == pytest.approx(steps.max(), rel=1e-12)
+    assert jitter.figures()["p50"] == pytest.approx(np.median(steps), rel=2 * RESOLUTION)

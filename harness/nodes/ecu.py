@@ -44,7 +44,7 @@ from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
-from harness.timing import TimingFigures
+from harness.timing import SuccessiveDifferences, TimingFigures
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
@@ -145,9 +145,8 @@ class EcuCore:
         self.resumes = 0
         self.latency = TimingFigures()  # feedback set complete -> the command that used it sent
         self.send_lateness = TimingFigures()  # command sent - sample time T_k
-        self.jitter = TimingFigures()  # (sent_k - sent_k-1) - (T_k - T_k-1): successive lateness differences
-        self.latency_jitter = TimingFigures()  # successive latency differences: the jitter the ECU adds
-        self.last_lateness = self.last_latency = math.nan
+        self.jitter = SuccessiveDifferences()  # of the lateness: (sent_k - sent_k-1) - (T_k - T_k-1)
+        self.latency_jitter = SuccessiveDifferences()  # of the latency: the jitter the ECU adds
         self.missed_cycles = 0  # cyclic repetitions skipped after a stall
         self.finished = False
         self._now = 0.0
@@ -323,12 +322,11 @@ class EcuCore:
                                      "lane_departure_warning": row["lane_departure_warning"],
                                      "collision_warning": row["collision_warning"], "tlc": row["tlc"],
                                      "ttc": row["ttc"], "obstacle_clearance": row["obstacle_clearance"]})
-        self.latency.add(sent - feedback.arrival)
-        self.latency_jitter.add((sent - feedback.arrival) - self.last_latency)
-        self.last_latency = sent - feedback.arrival
-        self.send_lateness.add(sent - when)
-        self.jitter.add((sent - when) - self.last_lateness)
-        self.last_lateness = sent - when
+        latency, lateness = sent - feedback.arrival, sent - when
+        self.latency.add(latency)
+        self.latency_jitter.follow(latency)
+        self.send_lateness.add(lateness)
+        self.jitter.follow(lateness)
         self.trace.record_sample(when, self.sample, decision, min(decision.dt, self.scenario.t_end - when))
         self.sample += 1
         self.next_sample = when + decision.dt

@@ -59,6 +59,7 @@ def _fed(delays: dict, t_end: float = 0.2, latencies=None):
     if latencies is not None:
         wire.clock = _Clock(wire, latencies)
     core = wire.core = EcuCore(scenario, wire, Trace(scenario), realtime=latencies is not None)
+    core.warm_up()  # as run_ecu starts it
     starts = []  # the ECU's clock when each sample's commands went out
     send = core.node.send_commands
     core.node.send_commands = lambda *args, **kwargs: (starts.append(core._now), send(*args, **kwargs))

@@ -126,7 +126,6 @@ class EcuCore:
         self.network = network
         self.realtime = realtime
         self.controller = make_controller(scenario)
-        self.controller.prepare(scenario.initial_state)  # the first sample's work, around the expected start
         self.limits = limits
         self.input = FeedbackInput(self.codec, limits, trace.event, start=0.0)
         self.node = ControllerNode(self, self.codec, secoc)
@@ -159,11 +158,12 @@ class EcuCore:
         return self._clock_now() - self.anchor
 
     def warm_up(self) -> None:
-        """Load the compiled kernels (controller, model, risk) before the clock matters."""
+        """Load the compiled kernels (controller, model, risk) before the clock matters, and have
+        the controller prepare its first sample."""
         state = self.scenario.initial_state.copy()
         self.controller.step(state)
         self.controller.reset()
-        self.controller.prepare(state)
+        self.controller.prepare(state)  # the first sample's work, around the expected start
         simulate_hold(state, 0.0, 0.0, self.cycle, self.scenario.vehicle, self.scenario.step)
         Trace(self.scenario).record_step(0.0, 0, state, 0.0, 0.0)
 
@@ -452,6 +452,7 @@ def replay(scenario, frames, sinks=(), time_scale: float = 1.0) -> tuple[EcuCore
     loop, without waiting: returns the ECU and the frames it sent, as (bus time, frame)."""
     recorder = _Recorder()
     core = EcuCore(scenario, recorder, Trace(scenario, sinks), realtime=False)
+    core.warm_up()  # as a live ECU starts: the same first sample
     start = None
     for frame in frames:
         start = frame.timestamp if start is None else start

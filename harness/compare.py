@@ -8,14 +8,11 @@ cone line, and the controller's time per sample.
 
 import csv
 import io
-import json
 import math
-import sys
 from pathlib import Path
 
-from lkfmu.errors import ScenarioError
 from lkfmu.evaluation import evaluate
-from lkfmu.scenario import load_scenario_tables, resolve_scenario_path, scenario_from_data, shipped_scenarios
+from lkfmu.scenario import load_scenario_tables, resolve_scenario_path, scenario_from_data
 from lkfmu.simulation import run_closed_loop
 
 COLUMNS = ("scenario", "kind", "verdict", "failed", "paper_table", "rms_deviation", "max_deviation",
@@ -111,39 +108,3 @@ def format_csv(rows: list[dict]) -> str:
     writer.writeheader()
     writer.writerows(rows)
     return out.getvalue()
-
-
-def cmd_compare(args) -> int:
-    from lkfmu.control import CONTROLLER_KINDS
-
-    kinds = [k for k in args.kinds.split(",") if k]
-    unknown = [k for k in kinds if k not in CONTROLLER_KINDS]
-    if unknown or not kinds:
-        raise ScenarioError(f"--kinds: unknown kind {unknown[0] if unknown else '(none)'!r} "
-                            f"(known: {', '.join(CONTROLLER_KINDS)})")
-    names = args.scenario or list(shipped_scenarios())
-    rows = compare(names, kinds, progress=None if args.quiet else lambda row: print(
-        f"{row['scenario']} ({row['kind']}): {row['verdict']}", flush=True, file=sys.stderr),
-        plot_dir=Path(args.plot) if args.plot else None)
-    text = {"json": lambda: json.dumps(rows, indent=2), "csv": lambda: format_csv(rows),
-            "markdown": lambda: format_table(rows, markdown=True), "text": lambda: format_table(rows)}[args.format]()
-    if args.output:
-        Path(args.output).write_text(text + ("" if text.endswith("\n") else "\n"))
-    else:
-        print(text)
-    return 0
-
-
-def add_parser(commands) -> None:
-    """Register `compare` on the CLI's subcommands."""
-    sub = commands.add_parser("compare", help="run the controller kinds on the same scenarios, one table")
-    sub.add_argument("scenario", nargs="*", help="shipped scenario names or .toml files (default: all shipped)")
-    sub.add_argument("--kinds", default="paper,mpc", help="comma-separated controller kinds (default paper,mpc)")
-    sub.add_argument("--format", choices=("text", "markdown", "json", "csv"), default="text")
-    sub.add_argument("--json", dest="format", action="store_const", const="json", help="same as --format json")
-    sub.add_argument("--csv", dest="format", action="store_const", const="csv", help="same as --format csv")
-    sub.add_argument("--output", help="write the table to this file instead of standard output")
-    sub.add_argument("--plot", metavar="DIR", help="also write each run's files under DIR and, per scenario, "
-                                                   "the kinds' paths and commands overlaid as PNG")
-    sub.add_argument("--quiet", action="store_true", help="no progress lines on standard error")
-    sub.set_defaults(func=cmd_compare)

@@ -76,7 +76,8 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
     """Co-simulate a scenario given as a file; same result object as the in-process run."""
     if not Path(scenario.source).is_file():
         raise HarnessError("the co-simulation needs a scenario file (the FMUs load it by path)")
-    scenario = with_overrides(scenario, options.step, options.stop_time)
+    if options.step is not None or options.stop_time is not None:
+        scenario = with_overrides(scenario, options.step, options.stop_time)
     parameters = {"scenario": str(Path(scenario.source).resolve()),
                   "simulation.step": scenario.step, "simulation.t_end": scenario.t_end}
     started = clock.perf_counter()

@@ -20,6 +20,9 @@ from lkfmu.scenario import NAME_PATTERN
 from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
 
 
+DEFAULT_ROOT = Path("runs")  # where runs and sweeps go when no --out names a folder
+
+
 def new_run_directory(root: Path, name: str) -> Path:
     """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`; NAME must be a plain name (no path)."""
     if not re.fullmatch(NAME_PATTERN[0], name):
@@ -33,6 +36,17 @@ def new_run_directory(root: Path, name: str) -> Path:
         except FileExistsError:
             continue
     raise FileExistsError(f"cannot create a new run directory under {root}")
+
+
+def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool]:
+    """The run directory, made here: `out`, or a new one NAME-... under `root` when `out` is
+    empty; and whether it is new (else `out` named an existing folder)."""
+    if not out:
+        return new_run_directory(root, name), True
+    directory = Path(out)
+    created = not directory.exists()
+    directory.mkdir(parents=True, exist_ok=True)
+    return directory, created
 
 
 def _cell(value):

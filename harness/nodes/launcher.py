@@ -55,10 +55,10 @@ def _wait(process: subprocess.Popen, timeout: float | None = None) -> int:
 def _directory(args) -> Path:
     if args.out:
         return Path(args.out)
-    from harness.cli import _run_directory
+    from harness.rundir import run_directory
     from lkfmu.scenario import resolve_scenario
 
-    return _run_directory(args, resolve_scenario(args.scenario))[0]
+    return run_directory(None, resolve_scenario(args.scenario).name)[0]
 
 
 def run_nodes(args) -> int:

@@ -1,0 +1,28 @@
+"""`lkfmu build`: the FMUs and, for FMI 2.0, the system files."""
+
+from pathlib import Path
+
+from harness.cli.common import DEFAULT_FMU_DIR, DEFAULT_SCENARIO
+
+
+def register(commands) -> None:
+    sub = commands.add_parser("build", help="build LaneKeepingController.fmu and VehicleDynamics.fmu "
+                                            "(and, for FMI 2.0, the system files LaneKeeping.ssp, OspSystemStructure.xml)")
+    sub.add_argument("--out", help=f"folder (default {DEFAULT_FMU_DIR}, for FMI 3.0 build/fmu3)")
+    sub.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
+    sub.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                     help=f"the system files' parameter values (default {DEFAULT_SCENARIO})")
+    sub.set_defaults(func=cmd_build)
+
+
+def cmd_build(args) -> int:
+    from lkfmu.fmu.build import build_fmus
+    from lkfmu.fmu.system import write_system_files
+
+    out = Path(args.out or (DEFAULT_FMU_DIR if args.fmi == 2 else DEFAULT_FMU_DIR.with_name("fmu3")))
+    files = build_fmus(out, force=True, fmi=args.fmi)
+    if args.fmi == 2:  # fmpy.ssp and libcosim's OSP loader take FMI 2.0 FMUs
+        files |= write_system_files(out, files, args.scenario)
+    for name, path in files.items():
+        print(f"{name}: {path}")
+    return 0

@@ -1,0 +1,132 @@
+"""What the subcommands share: option types, the output options, and `execute`, which runs a
+scenario into a run directory whose files are finished whatever happens."""
+
+import argparse
+import sys
+from pathlib import Path
+
+from lkfmu import interrupt
+from lkfmu.errors import LkfmuError
+
+DEFAULT_FMU_DIR = Path("build") / "fmu"
+DEFAULT_SCENARIO = "table4"
+UDP_EXAMPLE = "udp_multicast:239.74.163.2"  # a bus two processes share (inside a network namespace)
+
+
+def positive(text: str) -> float:
+    """An argparse type: a number > 0."""
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    if not (text.isdigit() and int(text) >= 1):
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
+    return int(text)
+
+
+def actuator_limits(text: str):
+    """An argparse type: `key=value,...` of harness.can.actuator.ActuatorLimits."""
+    import dataclasses
+
+    from harness.can.actuator import ActuatorLimits
+
+    fields = {f.name: f.type for f in dataclasses.fields(ActuatorLimits)}
+    values = {}
+    for item in filter(None, text.split(",")):
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise argparse.ArgumentTypeError(f"unknown actuator setting {key!r} (known: {', '.join(fields)})")
+        try:
+            values[key] = int(value) if fields[key] in (int, "int") else float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"actuator setting {key} needs a number, got {value!r}") from None
+    try:
+        return ActuatorLimits(**values)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def add_output_options(sub) -> None:
+    """--plot, --no-recording and --quiet of every command that records a run."""
+    sub.add_argument("--plot", action="store_true", help="also write the PNG figures (see `lkfmu plot`)")
+    sub.add_argument("--no-recording", action="store_true", help="write no run.rrd")
+    sub.add_argument("--quiet", action="store_true", help="print only the run directory")
+
+
+def _scenario_text(scenario) -> str:
+    path = Path(scenario.source)
+    return path.read_text() if path.is_file() else ""
+
+
+def _progress(enabled: bool):
+    """A progress bar that appears only on runs longer than a second or so."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=1000, delay=1.0, leave=False, file=sys.stderr, disable=not sys.stderr.isatty(),
+               bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+
+    def update(fraction):
+        bar.update(round(fraction * 1000) - bar.n)
+
+    return update, bar.close
+
+
+def execute(scenario, args, start) -> int:
+    """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
+    whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
+    (an LkfmuError) removes the directory again. The exit status: 0 completed or stopped,
+    1 failed, 130 interrupted."""
+    import shutil
+
+    from harness.recording import BATCH_ROWS, REALTIME_BATCH_ROWS, RerunRecorder
+    from harness.rundir import RunFiles, run_directory, write_geometry
+    from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
+    from lkfmu.simulation import COMPLETED, INTERRUPTED, STOPPED
+
+    if interrupt.pending():
+        raise KeyboardInterrupt(interrupt.pending())  # before the run: nothing written
+    directory, created = run_directory(args.out, scenario.name)
+    text = _scenario_text(scenario)
+    sinks = []
+    progress, close_progress = _progress(not args.quiet)
+    try:
+        files = RunFiles(directory, text)
+        sinks.append(files)
+        write_geometry(directory / "geometry.json", scenario)
+        paced = getattr(args, "paced", False) or getattr(args, "realtime", False)  # a bus node or --realtime
+        batch = REALTIME_BATCH_ROWS if paced else BATCH_ROWS
+        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text, batch, paced)
+        sinks += [recorder] if recorder else []
+        result = start(sinks, progress)
+    except BaseException as error:
+        for sink in sinks:
+            sink.close()
+        if isinstance(error, LkfmuError) and created:
+            shutil.rmtree(directory, ignore_errors=True)
+        raise
+    finally:
+        close_progress()
+    files.close()
+    evaluation = evaluate(result)
+    if recorder:
+        evaluation["recording"] = {"file": recorder.path.name, "application_id": "lkfmu",
+                                   "recording_id": recorder.recording_id}
+    write_evaluation(evaluation, directory / "evaluation.json")
+    if recorder:
+        recorder.finish(evaluation)
+    if args.plot:
+        from harness.plots import plot_run
+
+        plot_run(directory)
+    if not args.quiet:
+        print(format_evaluation(evaluation))
+    print(f"run directory: {directory}")
+    if result.status == INTERRUPTED:
+        return 130
+    return 0 if result.status in (COMPLETED, STOPPED) else 1

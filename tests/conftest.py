@@ -51,3 +51,87 @@ def fmi3_fmus(tmp_path_factory):
     from lkfmu.fmu.build import build_fmus
 
     return build_fmus(tmp_path_factory.mktemp("fmi3_fmus"), force=True, fmi=3)
+
+
+_VCAN_PARTS = {}  # name -> make(out, fmus) -> shell commands (see vcan_part)
+
+
+def vcan_part(name: str):
+    """Register a part of the SocketCAN tests: `make(out, fmus)` prepares the folder `out` on the
+    host and returns the shell commands to run on vcan0 (`fmus`: a folder of the built FMI 2.0
+    FMUs). All parts run one after the other in one `vcan_guest`."""
+    def register(make):
+        _VCAN_PARTS[name] = make
+        return make
+    return register
+
+
+def native_vcan() -> bool:
+    """Whether this host has a usable vcan0 (else the tests boot a guest kernel with one)."""
+    import socket
+    from pathlib import Path
+
+    if not Path("/sys/class/net/vcan0").exists():
+        return False
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+@pytest.fixture(scope="session")
+def vcan_guest(tmp_path_factory, fmi2_fmus):
+    """Every registered vcan part, run once on vcan0: natively where the host has it, else in one
+    virtme-ng guest (Debian's kernel under qemu without KVM: a boot costs 30-60 s, so one boot
+    serves all parts). Returns {part: its folder}; each part's exit status is in FOLDER/part.status
+    and its output in FOLDER/part.out. In the guest numba is hidden: it would compile for minutes
+    under emulation, and even disabled its import costs ~18 s a process there (lkfmu/_jit.py runs
+    the kernels as plain Python without it)."""
+    import subprocess
+    from pathlib import Path
+
+    require_tool("candump", "records the bus (can-utils)")
+    out = tmp_path_factory.mktemp("vcan")
+    fmus = Path(fmi2_fmus["LaneKeepingController"]).parent
+    folders = {name: out / name for name in _VCAN_PARTS}
+    lines = ["set -u"]
+    guest = not native_vcan()
+    if guest:
+        vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
+        require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
+        kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
+        hidden = out / "without_numba" / "numba"
+        hidden.mkdir(parents=True)
+        (hidden / "__init__.py").write_text('raise ImportError("numba is hidden in the guest")\n')
+        lines += ["modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0",
+                  f"export PYTHONPATH={hidden.parent}${{PYTHONPATH:+:$PYTHONPATH}}"]
+    for name, make in _VCAN_PARTS.items():
+        folders[name].mkdir()
+        (folders[name] / "part.sh").write_text(make(folders[name], fmus))
+        lines.append(f"sh {folders[name]}/part.sh > {folders[name]}/part.out 2>&1; "
+                     f"echo $? > {folders[name]}/part.status")
+    (out / "run.sh").write_text("\n".join(lines) + "\n")
+    command = ([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
+                "--exec", f"sh {out / 'run.sh'}"] if guest else ["sh", str(out / "run.sh")])
+    done = subprocess.run(command, capture_output=True, text=True, timeout=2400, cwd=Path(__file__).parents[1])
+    assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
+    return folders
+
+
+def vcan_part_folder(folders: dict, name: str):
+    """The folder of a vcan part that ran to exit status 0 (else the failure with its output)."""
+    folder = folders[name]
+    status = (folder / "part.status").read_text().strip() if (folder / "part.status").exists() else "missing"
+    assert status == "0", (f"vcan part {name}: exit status {status}", (folder / "part.out").read_text()[-3000:])
+    return folder
+
+
+def pytest_collection_modifyitems(items):
+    """The tests that share the vcan guest first, in one xdist group: the guest's minutes then run
+    beside the rest of the suite instead of after it."""
+    uses_guest = [item for item in items if "vcan_guest" in getattr(item, "fixturenames", ())]
+    for item in uses_guest:
+        item.add_marker(pytest.mark.xdist_group("vcan_guest"))
+    first = set(map(id, uses_guest))
+    items[:] = uses_guest + [item for item in items if id(item) not in first]

@@ -2,7 +2,8 @@
 candump records the bus and cansend injects frames. As in tests/test_socketcan.py, the guest boots
 Debian's kernel under qemu (no KVM here) and runs without numba, so the scenarios are short and
 the clock slowed (TIME_SCALE wall seconds per simulated second) to leave the plain-Python kernels
-time under emulation. One guest boot runs everything below, one node script after the other
+time under emulation. The guest boot of tests/conftest.py's vcan_guest (shared with
+tests/test_socketcan.py) runs everything below, one node script after the other
 (tests/test_nodes.py's node_script, as on the host route).
 
 Checked: table4 completes close to the in-process run; candump's capture of that run equals what
@@ -15,15 +16,13 @@ actuator fall back within its stale time with the vehicle in the domain, killing
 the ECU drop its request within its timeout.
 """
 
-import subprocess
 from collections import Counter
 from pathlib import Path
 
 import pytest
 
-from conftest import require_files, require_tool
+from conftest import vcan_part, vcan_part_folder
 from harness.can.codec import FrameCodec
-from lkfmu.fmu.build import build_fmus
 from test_nodes import (MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
                         check_plant_killed, frames, keys, node_script)
 
@@ -58,23 +57,10 @@ echo $STALE > {out}/stale.txt
 """
 
 
-@pytest.fixture(scope="module")
-def guest_run(tmp_path_factory):
-    require_tool("candump", "records the bus (can-utils)")
-    vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
-    require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
-    kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
-    out = tmp_path_factory.mktemp("nodes_vcan")
-    build_fmus(out / "fmu")
-    # numba would compile for minutes under emulation, and even disabled (NUMBA_DISABLE_JIT) its
-    # import costs ~18 s a process there and its wrappers slow the kernels: the guest runs them as
-    # where numba is not installed (lkfmu/_jit.py)
-    hidden = out / "without_numba" / "numba"
-    hidden.mkdir(parents=True)
-    (hidden / "__init__.py").write_text('raise ImportError("numba is hidden in the guest")\n')
-    setup = ("modprobe vcan\nip link add dev vcan0 type vcan\nip link set up vcan0\n"
-             f"export PYTHONPATH={hidden.parent}\n"
-             f"candump -L vcan0 > {out}/capture.log &\nDUMP=$!\nsleep 0.3\n")
+@vcan_part("nodes")
+def _node_commands(out: Path, fmus: Path) -> str:
+    """The node scripts on vcan0 under candump, the injection while table4 runs, the replay."""
+    setup = f"candump -L vcan0 > {out}/capture.log &\nDUMP=$!\nsleep 0.3\n"
     replay = f"""sleep 0.3
 kill $DUMP
 candump -L vcan0 > {out}/replayed.log &
@@ -86,15 +72,15 @@ canplayer -I {out}/plant_fast.log
 sleep 0.3
 kill $DUMP
 """
-    script = node_script(out, out / "fmu", "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
-                         run_extra=_injection(out), after_run=replay, also=str(MPC),
-                         options="--no-recording")  # rerun's import is slow there
-    (out / "run.sh").write_text(script)
-    done = subprocess.run([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
-                           "--exec", f"sh {out / 'run.sh'}"], capture_output=True, text=True, timeout=1500,
-                          cwd=Path(__file__).parents[1])
-    assert done.returncode == 0 and (out / "run.status").read_text().strip() == "0", (
-        done.stdout[-3000:], done.stderr[-3000:], (out / "run.out").read_text()[-2000:])
+    return node_script(out, fmus, "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
+                       run_extra=_injection(out), after_run=replay, also=str(MPC),
+                       options="--no-recording")  # rerun's import is slow there
+
+
+@pytest.fixture(scope="module")
+def guest_run(vcan_guest):
+    out = vcan_part_folder(vcan_guest, "nodes")
+    assert (out / "run.status").read_text().strip() == "0", (out / "run.out").read_text()[-2000:]
     return out
 
 

@@ -2,8 +2,8 @@
 puts foreign frames on it.
 
 Where the host has vcan0, the test runs natively; elsewhere (this project's machines: the
-kernel has no CAN) it boots a virtme-ng guest with Debian's kernel under qemu, loads vcan there
-and runs the same commands, two runs of table4:
+kernel has no CAN) in the virtme-ng guest of tests/conftest.py's vcan_guest (one boot for all
+SocketCAN tests), two runs of table4:
 - clean: candump's capture is decoded with the DBC and compared with the harness's own frame
   log, frame by frame: IDs, payloads, counters, checksums and order;
 - attacked, with --secoc-key: while it runs, cansend puts on the bus 30 bad-CRC steering frames,
@@ -14,17 +14,14 @@ and runs the same commands, two runs of table4:
 """
 
 import json
-import socket
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
 
-from conftest import require_files, require_tool
+from conftest import vcan_part, vcan_part_folder
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
-from lkfmu.fmu.build import build_fmus
 
 STOP_TIME = 0.3  # s of table4: a few dozen samples, over a hundred frames
 BAD_CRC_FRAMES = 30
@@ -46,29 +43,17 @@ def _forged(counter: int) -> str:
     return _cansend(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.069, "SteerRequest": 1}, counter))
 
 
-def _native_vcan() -> bool:
-    if not Path("/sys/class/net/vcan0").exists():
-        return False
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-        return True
-    except (AttributeError, OSError):
-        return False
-
-
-def _run_commands(out: Path, fmus: Path, guest: bool) -> str:
-    """Shell commands: vcan0 up (in a guest), the clean run under candump, then the attacked run
-    with cansend while it runs (`alive` marks it still going after the last frame)."""
-    setup = "modprobe vcan\nip link add dev vcan0 type vcan\nip link set up vcan0\n" if guest else ""
-    # in the emulated guest numba would compile for minutes: plain Python runs the short scenario
-    jit = "export NUMBA_DISABLE_JIT=1\n" if guest else ""
+@vcan_part("socketcan")
+def _run_commands(out: Path, fmus: Path) -> str:
+    """Shell commands on vcan0: the clean run under candump, then the attacked run with cansend
+    while it runs (`alive` marks it still going after the last frame)."""
     run = (f"{sys.executable} -m harness.cli run table4 --can socketcan:vcan0 --stop-time {STOP_TIME} "
            f"--fmu-dir {fmus} --quiet --no-recording --out {out}")
     bad_crc = "\n".join(f"cansend vcan0 {_bad_crc(k)}" for k in range(BAD_CRC_FRAMES))
     forged = "\n".join(f"cansend vcan0 {_forged(counter)}" for counter in (7, 8, 9))
     return textwrap.dedent(f"""\
         set -e
-        {setup}{jit}candump -L vcan0 > {out}/capture.log &
+        candump -L vcan0 > {out}/capture.log &
         DUMP=$!
         sleep 0.3
         {run}/run
@@ -89,25 +74,8 @@ wait $RUN
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
-    require_tool("candump", "records the bus (can-utils)")
-    out = tmp_path_factory.mktemp("socketcan")
-    fmus = out / "fmu"
-    build_fmus(fmus)
-    script = out / "run.sh"
-    if _native_vcan():
-        script.write_text(_run_commands(out, fmus, guest=False))
-        done = subprocess.run(["sh", str(script)], capture_output=True, text=True, timeout=900)
-    else:
-        vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
-        require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
-        kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
-        script.write_text(_run_commands(out, fmus, guest=True))
-        done = subprocess.run([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
-                               "--exec", f"sh {script}"], capture_output=True, text=True, timeout=1500,
-                              cwd=Path(__file__).parents[1])
-    assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
-    return out
+def capture(vcan_guest):
+    return vcan_part_folder(vcan_guest, "socketcan")
 
 
 def _frames(path: Path) -> list[tuple[int, bytes]]:

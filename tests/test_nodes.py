@@ -220,7 +220,8 @@ def check_ecu_killed(run: Path, scale: float) -> None:
     """The plant's actuator falls back within its stale time once the ECU's frames stop, and the
     vehicle stays in the model's domain (the plant completes)."""
     assert (run / "ecu.status").read_text().strip() == "130"  # SIGTERM: files finished
-    assert evaluation(run / "ecu" / "evaluation.json")["status"] == "interrupted"
+    ecu = evaluation(run / "ecu" / "evaluation.json")
+    assert ecu["status"] == "interrupted" and ecu["message"].startswith("interrupted by SIGTERM at t = ")
     plant = evaluation(run / "plant" / "evaluation.json")
     assert plant["status"] == "completed" and plant["can"]["fallbacks"] == 1
     log = run / "plant" / "frames.log"

@@ -48,7 +48,7 @@ from harness.timing import SuccessiveDifferences, TimingFigures
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
-from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
+from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult, interrupted_message
 from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES, simulate_hold
 
@@ -394,9 +394,10 @@ def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:
         with no_collector_pauses():
             clock.start()
             _serve(core, bus, clock, options, progress)
-    except KeyboardInterrupt:
-        status, message = INTERRUPTED, "interrupted"
-        trace.event(core.wall_time() if core.anchor is not None else 0.0, "warn", "ecu: interrupted")
+    except KeyboardInterrupt as signal:
+        t = core.wall_time() if core.anchor is not None else 0.0
+        status, message = INTERRUPTED, interrupted_message(signal, t)
+        trace.event(t, "warn", f"ecu: {message}")
     except CanError as error:
         status, message = CAN_ERROR, str(error)
         trace.event(0.0, "error", message)

@@ -24,7 +24,7 @@ from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
 from harness.timing import TimingFigures
 from lkfmu import interrupt
-from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
+from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult, interrupted_message
 from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES
 
@@ -89,9 +89,9 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
                     if progress is not None:
                         progress(t / scenario.t_end)
             t = steps * options.step
-    except KeyboardInterrupt:
-        status, message = INTERRUPTED, f"interrupted at t = {t:.3f} s"
-        trace.event(t, "warn", message)
+    except KeyboardInterrupt as signal:
+        status, message = INTERRUPTED, interrupted_message(signal, t)
+        trace.event(t, "warn", f"plant: {message}")
     except CanError as error:
         status, message = CAN_ERROR, str(error)
         trace.event(t, "error", message)

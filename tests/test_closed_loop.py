@@ -1,12 +1,12 @@
 """Every shipped scenario in closed loop, and the run directory the CLI leaves."""
 
-import csv
 import json
 import math
 
 import numpy as np
 import pytest
 
+from csvfiles import read_rows
 from harness.cli import main
 from lkfmu.evaluation import evaluate
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
@@ -93,10 +93,7 @@ def test_simulate_writes_a_run_directory_that_reads_back(tmp_path, capsys):
     assert main(["simulate", "table4", "--out", str(out)]) == 0
     assert "Vehicle Motion" in capsys.readouterr().out
     evaluation = json.loads((out / "evaluation.json").read_text())
-    with open(out / "timeseries.csv") as handle:
-        steps = list(csv.DictReader(handle))
-    with open(out / "samples.csv") as handle:
-        samples = list(csv.DictReader(handle))
+    steps, samples = read_rows(out / "timeseries.csv"), read_rows(out / "samples.csv")
     deviation = np.array([float(row["lateral_deviation"]) for row in steps])
     times = np.array([float(row["time"]) for row in steps])
     squares = 0.5 * (deviation[1:] ** 2 + deviation[:-1] ** 2) * np.diff(times)

@@ -1,17 +1,16 @@
 """`lkfmu compare`: both controller kinds on one scenario, the table against the runs' own files."""
 
-import csv
 import json
 
 import numpy as np
 import pytest
 
+from csvfiles import read_rows
 from harness.cli import main
 
 
 def _columns(path):
-    with open(path, newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = read_rows(path)
     return {key: np.array([float(row[key]) for row in rows]) for key in ("time", "lateral_deviation",
                                                                           "obstacle_clearance", "lane_clearance")}
 
@@ -20,8 +19,7 @@ def test_compare_runs_both_kinds_and_its_table_matches_the_run_files(tmp_path, c
     out, plots = tmp_path / "table.csv", tmp_path / "plots"
     assert main(["compare", "table4", "--kinds", "paper,mpc", "--csv", "--output", str(out),
                  "--plot", str(plots), "--quiet"]) == 0
-    with open(out, newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = read_rows(out)
     assert [(r["scenario"], r["kind"]) for r in rows] == [("table4", "paper"), ("table4", "mpc")]
     for row in rows:
         steps = _columns(plots / f"table4-{row['kind']}" / "timeseries.csv")

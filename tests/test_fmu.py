@@ -14,6 +14,7 @@ import pytest
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
+from csvfiles import read_rows
 from harness.cosim import CosimOptions, cosimulate
 from harness.fmu_unit import FmuUnit, HarnessError
 from lkfmu.control import make_controller
@@ -288,8 +289,6 @@ def test_the_fmu_runs_without_the_lkfmu_package_installed(fmus, tmp_path):
 
 
 def test_run_options_step_stop_time_and_an_external_vehicle_fmu(fmus, tmp_path):
-    import csv
-
     from harness.cli import main
 
     out = tmp_path / "run"
@@ -298,11 +297,9 @@ def test_run_options_step_stop_time_and_an_external_vehicle_fmu(fmus, tmp_path):
                  "--vehicle-fmu", str(fmus["VehicleDynamics"])]) == 0
     evaluation = json.loads((out / "evaluation.json").read_text())
     assert evaluation["metrics"]["simulated_time"] == pytest.approx(1.0)
-    with open(out / "samples.csv") as handle:
-        samples = list(csv.DictReader(handle))
+    samples = read_rows(out / "samples.csv")
     assert max(float(row["dt"]) for row in samples) <= 1.0 / 75 + 1e-12  # dt_max = t_end / N_d
-    with open(out / "timeseries.csv") as handle:
-        times = [float(row["time"]) for row in csv.DictReader(handle)]
+    times = [float(row["time"]) for row in read_rows(out / "timeseries.csv")]
     assert max(b - a for a, b in zip(times, times[1:])) <= 0.0005 + 1e-12
     assert main(["run", "straight_3", "--vehicle-fmu", str(tmp_path / "missing.fmu"),
                  "--fmu-dir", str(fmus["LaneKeepingController"].parent), "--out", str(tmp_path / "x")]) == 2

@@ -1,6 +1,5 @@
 """The Rerun recording read back, its durability under SIGINT and SIGTERM, and the PNG figures."""
 
-import csv
 import json
 import signal
 import subprocess
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import require_tool
+from csvfiles import read_rows
 from harness.cli import main
 from harness.recording import SAMPLE_SIGNALS, STEP_SIGNALS
 from lkfmu.scenario import resolve_scenario
@@ -42,11 +42,6 @@ def read_rrd(path: Path) -> dict:
 def texts(entity: dict, column: str) -> list[str]:
     """The strings of a text column (one list per row)."""
     return [value for row in entity[column] for value in row]
-
-
-def read_csv(path: Path) -> list[dict]:
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 def _scalars(entity: dict) -> np.ndarray:
@@ -101,7 +96,7 @@ def test_the_stored_layout_pairs_the_papers_figures(run):
 
 def test_timelines_and_values_equal_the_csv_files(run):
     out, rrd = run
-    steps, samples = read_csv(out / "timeseries.csv"), read_csv(out / "samples.csv")
+    steps, samples = read_rows(out / "timeseries.csv"), read_rows(out / "samples.csv")
     entities = rrd["entities"]
     for column, entity in STEP_SIGNALS.items():
         values, times = _scalars(entities[f"/{entity}"])
@@ -136,8 +131,8 @@ def test_rows_go_out_in_full_batches(tmp_path, paced):
     files.close()
     recorder.close()
     rrd = read_rrd(tmp_path / "run.rrd")
-    counts = {"step": len(read_csv(tmp_path / "run" / "timeseries.csv")),
-              "sample": len(read_csv(tmp_path / "run" / "samples.csv"))}
+    counts = {"step": len(read_rows(tmp_path / "run" / "timeseries.csv")),
+              "sample": len(read_rows(tmp_path / "run" / "samples.csv"))}
     assert counts["step"] > 2 * batch
     for kind, entities in (("step", [*STEP_SIGNALS.values(), "world/vehicle/footprint", "world/vehicle/cog"]),
                            ("sample", SAMPLE_SIGNALS.values())):
@@ -147,7 +142,7 @@ def test_rows_go_out_in_full_batches(tmp_path, paced):
             static = [1] if entity.startswith("world/") else []  # the vehicle's colours, logged once
             assert sorted(rrd["chunk_rows"][f"/{entity}"]) == sorted(static + expected), entity
     deviation, times = _scalars(rrd["entities"]["/signals/errors/lateral_deviation"])
-    rows = read_csv(tmp_path / "run" / "timeseries.csv")
+    rows = read_rows(tmp_path / "run" / "timeseries.csv")
     assert np.array_equal(deviation, [float(row["lateral_deviation"]) for row in rows])
     assert np.allclose(times, [float(row["time"]) for row in rows], rtol=0, atol=1e-9)
 
@@ -226,7 +221,7 @@ def test_an_interrupted_run_leaves_a_complete_recording(tmp_path, signum):
     assert done.returncode == 0, done.stdout + done.stderr
     evaluation = json.loads((out / "evaluation.json").read_text())
     assert evaluation["status"] == "interrupted"
-    steps = read_csv(out / "timeseries.csv")
+    steps = read_rows(out / "timeseries.csv")
     rrd = read_rrd(out / "run.rrd")
     assert len(rrd["entities"]["/signals/errors/lateral_deviation"]["step"]) == len(steps) > 1000
     assert float(steps[-1]["time"]) < 300.0

@@ -8,7 +8,6 @@ instants cover set-up (scenario, FMU build check and loading, bus), FMU code, re
 end of the run.
 """
 
-import csv
 import json
 import os
 import signal
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 
 from conftest import require_tool
+from csvfiles import read_rows
 from harness.cli import main
 from lkfmu.fmu.build import build_fmus
 
@@ -74,10 +74,7 @@ def _check_run_directory(out: Path, status: str, over_bus: bool, rerun: str) -> 
     assert evaluation["status"] == status
     events = (out / "events.log").read_text().splitlines()
     assert events[0].split()[2:4] == ["scenario", "table4"] and events[-1].endswith(f"ended: {status}")
-    with open(out / "timeseries.csv") as handle:
-        steps = list(csv.DictReader(handle))
-    with open(out / "samples.csv") as handle:
-        samples = list(csv.DictReader(handle))
+    steps, samples = read_rows(out / "timeseries.csv"), read_rows(out / "samples.csv")
     assert steps and all(len(row) == len(steps[0]) and None not in row.values() for row in steps)
     last_time = float(steps[-1]["time"])
     if evaluation["metrics"] is not None:

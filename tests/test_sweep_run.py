@@ -5,7 +5,6 @@ Every Dask process listens on 127.0.0.1 and is ended by the test that started it
 """
 
 import copy
-import csv
 import json
 import os
 import signal
@@ -27,6 +26,7 @@ from lkfmu.scenario import resolve_scenario_path, scenario_from_data
 from lkfmu.simulation import run_closed_loop
 
 from conftest import require_tool
+from csvfiles import read_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -64,10 +64,8 @@ def case_scenario(t_end: float, vx: float, epsilon: float) -> dict:
     return data
 
 
-def read_rows(directory: Path) -> tuple[list[dict], list[dict]]:
-    with open(directory / "results.csv") as handle:
-        journal = list(csv.DictReader(handle))
-    return journal, pq.read_table(directory / "results.parquet").to_pylist()
+def read_results(directory: Path) -> tuple[list[dict], list[dict]]:
+    return read_rows(directory / "results.csv"), pq.read_table(directory / "results.parquet").to_pylist()
 
 
 def by_values(rows: list[dict]) -> dict:
@@ -109,7 +107,7 @@ def test_local_cluster_sweep_equals_simulate_case_by_case(tmp_path, simulated):
     before = {p.pid for p in psutil.Process().children(recursive=True)}
     assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--workers", "2", "--quiet",
                  "--keep-runs"]) == 0
-    journal, table = read_rows(tmp_path / "out")
+    journal, table = read_results(tmp_path / "out")
     assert len(journal) == len(table) == 4 and len({r["case_id"] for r in journal}) == 4
     assert_same_figures(table, simulated)
     # the kept run of a case is the run `simulate` makes of it
@@ -195,7 +193,7 @@ def test_sweep_on_a_dask_scheduler_with_two_workers_gives_the_same_table(tmp_pat
     spec.write_text(spec_text(0.4))
     assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--scheduler", cluster.address,
                  "--workers", "2", "--quiet"]) == 0
-    journal, table = read_rows(tmp_path / "out")
+    journal, table = read_results(tmp_path / "out")
     assert len(journal) == len(table) == 4
     assert_same_figures(table, simulated)
     assert all(process.poll() is None for process in cluster.processes)  # the sweep leaves the cluster up
@@ -257,7 +255,7 @@ def test_a_worker_killed_mid_sweep_loses_no_case_and_writes_no_row_twice(tmp_pat
     assert sweep.returncode == 0, stderr
     assert [process.poll() is not None for process in cluster.processes].count(True) == 1
     assert victim.poll() is not None
-    journal, table = read_rows(out)
+    journal, table = read_results(out)
     ids = [row["case_id"] for row in journal]
     assert len(ids) == len(set(ids)) == 8 == len(table)
     assert all(row["status"] == "completed" for row in table)
@@ -282,12 +280,12 @@ def test_resume_after_an_interrupted_sweep_completes_it_without_duplicates(tmp_p
     assert "interrupted" in stdout
     gone, alive = psutil.wait_procs(workers, timeout=30)
     assert not alive, f"worker processes left running: {alive}"
-    journal, table = read_rows(out)
+    journal, table = read_results(out)
     assert 1 <= len(journal) < 8 and len(table) == len(journal)  # the parquet holds what the journal holds
     first = {row["case_id"] for row in journal}
 
     assert main(["sweep", str(spec), "--out", str(out), "--resume", "--workers", "2", "--quiet"]) == 0
-    journal, table = read_rows(out)
+    journal, table = read_results(out)
     ids = [row["case_id"] for row in journal]
     assert len(ids) == len(set(ids)) == 8 == len(table) and first <= set(ids)
     assert {case.case_id for case in load_spec(str(spec)).cases} == set(ids)
@@ -333,7 +331,7 @@ def test_a_case_that_raises_records_its_error_and_the_sweep_goes_on(tmp_path):
         summary = run_sweep(sweep, tmp_path / "out",
                             SweepOptions(scheduler=cluster.scheduler_address, progress=False))
     assert (summary.done, summary.failed, summary.interrupted) == (2, 1, False)
-    rows = {row["road.track"]: row for row in read_rows(tmp_path / "out")[1]}
+    rows = {row["road.track"]: row for row in read_results(tmp_path / "out")[1]}
     assert rows["a.csv"]["status"] == "completed" and rows["a.csv"]["error"] is None
     failed = rows["b.csv"]
     assert failed["status"] == "error" and failed["success"] is False and failed["rms_deviation"] is None

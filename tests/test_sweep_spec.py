@@ -1,12 +1,12 @@
 """Sweep SPECs: designs, dotted paths, validation before any run, the results writer."""
 
-import csv
 import itertools
 import tomllib
 
 import pyarrow.parquet as pq
 import pytest
 
+from csvfiles import read_rows
 from harness.cli import main
 from harness.sweep import run as sweep_run
 from harness.sweep.results import ResultsWriter, read_journal, results_schema
@@ -148,8 +148,7 @@ def test_writer_keeps_one_row_per_case_and_survives_a_torn_line(tmp_path):
     assert not writer.add(_row(sweep, first, rms_deviation=9.0))  # a retried task's second result
     assert writer.add(_row(sweep, second, min_clearance=None, samples=3))
     writer.close()
-    with open(tmp_path / "results.csv") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = read_rows(tmp_path / "results.csv")
     assert [r["case_id"] for r in rows] == [first.case_id, second.case_id]
     assert float(rows[0]["rms_deviation"]) == 0.1 + 0.2  # floats round-trip exactly
     table = pq.read_table(tmp_path / "results.parquet").to_pylist()

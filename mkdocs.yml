@@ -48,6 +48,9 @@ plugins:
             docstring_style: google
             show_source: false
             show_if_no_docstring: true
+            show_attribute_values: false
+            separate_signature: true
+            show_signature_annotations: true
             show_root_heading: true
             show_root_full_path: true
             members_order: source

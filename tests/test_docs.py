@@ -28,7 +28,7 @@ RUN_HERE = "run by tests/test_docs.py"  # a code block's title: this file runs t
 README_COMMANDS = ["pip install -e . && lkfmu run", "pip install -e '.[test]' && python -m pytest"]
 MKDOCS_WHY = "the site's build (mkdocs-material, mkdocstrings: pip install -e '.[test]')"
 COMMAND_LANGUAGES = {"bash", "sh", "console", "python"}
-REPO_PATH = re.compile(r"^(?:lkfmu|harness|tests|benchmarks|can_dbc|docs|\.ci)/[\w./*-]*$")
+REPO_PATH = re.compile(r"^(?:lkfmu|harness|tests|benchmarks|examples|can_dbc|docs|\.ci)/[\w./*-]*$")
 OPTION = re.compile(r"(?<![\w-])--[a-z][\w-]*")
 FENCE = re.compile(r"^```(\w*)([^\n]*)\n(.*?)^```", re.S | re.M)
 INDENTED = re.compile(r"(?:^|\n\n)((?: {4}[^\n]*\n?)+)")
@@ -147,7 +147,8 @@ def test_every_command_and_option_the_docs_name_exists(helps):
     unknown = []
     for page in pages():
         for line in code_texts(page.read_text()):
-            for match in re.finditer(r"(?<![\w/.-])lkfmu\s+([a-z][\w-]*)([^#;&]*)", line):
+            # a command and what follows it up to a comment or the next command ("lkfmu X:" opens a message)
+            for match in re.finditer(r"(?<![\w/.-])lkfmu\s+([a-z][\w-]*)(?![\w:-])([^#;&]*)", line):
                 command, rest = match.group(1), re.split(r"(?<![\w-])lkfmu\s", match.group(2))[0]
                 if command not in commands:
                     unknown.append(f"{page.name}: lkfmu {command}")
@@ -190,13 +191,15 @@ def test_every_benchmark_option_and_repository_path_the_docs_name_exists():
     assert not wrong, "named in the docs, not in the repository:\n" + "\n".join(wrong)
 
 
-def test_every_command_block_is_run_here_or_names_the_test_that_runs_it():
+def test_every_command_block_is_run_here_or_names_the_file_a_test_runs():
+    """A block a test does not run here names, in its title, the test (or the example or
+    benchmark a test runs) that runs the same: the reader sees which, and a stale name fails."""
     unmarked = []
     for page in pages():
         for language, title, body in fences(page.read_text()):
             if language not in COMMAND_LANGUAGES or title.startswith(RUN_HERE):
                 continue
-            named = re.findall(r"(tests/[\w/]+\.py|\.ci/run)", title)
+            named = re.findall(r"((?:tests|examples|benchmarks)/[\w/]+\.py|\.ci/run)", title)
             if not named or not all((ROOT / path).exists() for path in named):
                 unmarked.append(f"{page.name}: {title or body.splitlines()[0]}")
     assert not unmarked, "command blocks neither run here nor naming the test that runs them:\n" + "\n".join(unmarked)

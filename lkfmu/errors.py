@@ -15,3 +15,19 @@ class RoadError(LkfmuError, ValueError):
 
 class ScenarioError(LkfmuError, ValueError):
     """A scenario file is invalid; the message names the file, the field and the allowed range."""
+
+
+class MissingModuleError(LkfmuError, ImportError):
+    """An optional module a feature needs is not installed in the running Python."""
+
+
+def import_needed(module: str, needed_for: str):
+    """Import `module`, or raise MissingModuleError naming it and the feature that needs it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as error:
+        top = module.split(".")[0]
+        raise MissingModuleError(f"{top} is not installed in this Python: {needed_for} needs it "
+                                 f"(pip install {top})") from error

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from lkfmu._jit import kernel
-from lkfmu.errors import RoadError
+from lkfmu.errors import RoadError, import_needed
 from lkfmu.files import read_text_file
 
 DEFAULT_LANE_WIDTH = 3.5  # m
@@ -179,8 +179,7 @@ def parabolic_line(k: float, m: float = 0.0, length: float = DEFAULT_ROAD_LENGTH
 
 def waypoint_line(points) -> CentreLine:
     """A C2 cubic spline through waypoints (N, 2), parametrised by chord length."""
-    from scipy.interpolate import CubicSpline
-
+    CubicSpline = import_needed("scipy.interpolate", "a track road (road.type = \"track\")").CubicSpline
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
         raise RoadError(f"a track needs at least 2 waypoints of (X, Y), got shape {points.shape}")

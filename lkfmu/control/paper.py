@@ -24,11 +24,13 @@ from lkfmu._jit import kernel
 from lkfmu.control.base import (CONVERGED, MAX_ITERATIONS, NO_FEASIBLE_POINT, STALLED, STATUS_NAMES,
                                 Decision, check_state)
 from lkfmu.cost import N_RESIDUALS, CostParams, residuals, split_components
+from lkfmu.errors import import_needed
 from lkfmu.params import VehicleParams
 from lkfmu.road import CentreLine
 from lkfmu.vehicle import OK, R, VX, VY, X, Y, rk4_hold, slip_angles
 
 SOLVERS = ("lm", "lbfgsb")
+LBFGSB_NEEDS = 'the L-BFGS-B reference solver (controller.solver = "lbfgsb")'
 
 _FD_STEP = 1e-6  # forward-difference step in the scaled variables
 _INFEASIBLE_COST = 1e6  # stands in for C where the prediction leaves the model's domain
@@ -68,6 +70,8 @@ class ControllerConfig:
             raise ValueError(f"predict_step must be > 0 s, got {self.predict_step}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.solver == "lbfgsb":
+            import_needed("scipy.optimize", LBFGSB_NEEDS)  # said at set-up, not at the first sample
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations must be an integer >= 1, got {self.max_iterations!r}")
 
@@ -274,8 +278,7 @@ class LaneKeepingController:
                         wall_time=wall_time)
 
     def _solve_lbfgsb(self, args):
-        from scipy.optimize import minimize
-
+        minimize = import_needed("scipy.optimize", LBFGSB_NEEDS).minimize
         end_state = np.empty(6)
         r = np.empty(N_RESIDUALS)
 

@@ -67,11 +67,13 @@ def _mend_exit_order(binary: Path) -> None:
     """pythonfmu3's binary, like pythonfmu's, resets at exit a static that exit() has destroyed
     before (the heap is corrupted, the host aborts); a handler registered after the library was
     loaded runs first and resets it in time through the library's finalizePythonInterpreter().
-    The FMI 2.0 FMUs have this in their C shim (pyhost_shim.c); the FMI 3.0 ones register it here."""
+    The C-host shim (pyhost_shim.c) does this itself; an FMU built without it registers it here."""
     if not sys.platform.startswith("linux") or str(binary) in _MENDED or not binary.is_file():
         return
     library = ctypes.CDLL(str(binary))  # the host has loaded it: the same handle
-    ctypes.CDLL(None).__cxa_atexit(ctypes.cast(library.finalizePythonInterpreter, ctypes.c_void_p), None, None)
+    finalize = getattr(library, "finalizePythonInterpreter", None)  # None: the C-host shim mends it
+    if finalize is not None:
+        ctypes.CDLL(None).__cxa_atexit(ctypes.cast(finalize, ctypes.c_void_p), None, None)
     _MENDED.add(str(binary))
 
 

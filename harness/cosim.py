@@ -5,6 +5,15 @@ and reads the controller's outputs (Gauss-Seidel, controller first, no delay). W
 controller starts a sample, the master covers it in `plant_substeps(duration, step)` equal
 communication steps, as the in-process simulation does, so both runs agree to the bit; with a
 bus, steps are also split where a cyclic frame falls due.
+
+A vehicle FMU other than ours (one without the `scenario` parameter) must have the inputs delta
+and beta and the outputs X, Y, psi, vx, vy, r, by these names or others mapped to them
+(`parse_vehicle_map`), in the units of `VEHICLE_UNITS` or declared ones of the same dimension.
+Both controller kinds predict with the 3-DOF model from the whole state (CONTROLLER_NEEDS), so a
+vehicle without vy and r (a kinematic one) is refused naming that. It gets every `initial.*`,
+`vehicle.*` and `simulation.*` parameter it declares from the scenario; a warning names each
+`initial.*` and `vehicle.*` it lacks, and the run warns when its state at t = 0 differs from the
+scenario's.
 """
 
 import copy
@@ -24,9 +33,14 @@ from lkfmu.scenario import Scenario, scenario_from_data
 from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
                               interrupted_message)
 from lkfmu.trace import Trace
-from lkfmu.vehicle import STATE_NAMES, VX, plant_substeps
+from lkfmu.scenario import INITIAL_FIELDS, SCHEMA
+from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, VX, plant_substeps
 
 COMMAND = ("delta", "beta")
+VEHICLE_UNITS = {"delta": "rad", **dict(zip(STATE_NAMES, STATE_UNITS))}  # beta: a ratio, no unit
+# what each controller kind needs from the vehicle: both predict from the whole 3-DOF state (eqs. 1-3)
+CONTROLLER_NEEDS = {"paper": STATE_NAMES, "mpc": STATE_NAMES}
+VEHICLE_TABLES = ("initial", "vehicle", "simulation")  # the scenario tables of a vehicle FMU's parameters
 SAMPLE_REALS = ("delta", "beta", "dt", "cost", "cost_position", "cost_orientation",
                 "cost_speed", "cost_slip", "alpha_front_predicted", "alpha_rear_predicted",
                 "solve_time", *(f"predicted.{n}" for n in STATE_NAMES))
@@ -44,6 +58,7 @@ class CosimOptions:
     controller_fmu: Path
     vehicle_fmu: Path
     cache: Path  # where FMUs are extracted
+    vehicle_map: dict | None = None  # our name -> the vehicle FMU's (parse_vehicle_map)
     step: float | None = None  # largest communication step [s]; default: simulation.step
     stop_time: float | None = None  # default: simulation.t_end (also sets dt_max = t_end / N_d)
     can: "CanOptions | None" = None  # None: commands go straight to the vehicle
@@ -59,6 +74,68 @@ def with_overrides(scenario: Scenario, step=None, stop_time=None) -> Scenario:
         data["simulation"]["t_end"] = stop_time
     source = Path(scenario.source)
     return scenario_from_data(data, scenario.source, source.parent if source.is_file() else None)
+
+
+def vehicle_parameters(scenario: Scenario) -> dict:
+    """A vehicle FMU's parameters from the scenario, by our FMU's names: initial.*, vehicle.*
+    (the parameter set's values where the scenario does not override them) and simulation.*."""
+    values = {f"initial.{key}": float(v) for key, v in zip(INITIAL_FIELDS, scenario.initial_state)}
+    values |= {f"vehicle.{key}": float(getattr(scenario.vehicle, key))
+               for key in SCHEMA["vehicle"] if hasattr(scenario.vehicle, key)}
+    return values | {"simulation.step": scenario.step, "simulation.t_end": scenario.t_end}
+
+
+def vehicle_units() -> dict:
+    """Our units of the vehicle's signals and parameters (as their descriptions state them)."""
+    from lkfmu.fmu.binding import unit_of
+
+    units = {f"{table}.{key}": unit_of(spec.doc) for table in VEHICLE_TABLES for key, spec in SCHEMA[table].items()}
+    return {name: unit for name, unit in units.items() if unit} | VEHICLE_UNITS
+
+
+def parse_vehicle_map(text: str | None) -> dict:
+    """`NAME=OURS,...` (a foreign vehicle FMU's names for ours) as {ours: NAME}; HarnessError
+    naming a malformed item or a name of ours that the harness does not connect."""
+    known = (*COMMAND, *STATE_NAMES, *(f"{table}.{key}" for table in VEHICLE_TABLES for key in SCHEMA[table]))
+    mapping = {}
+    for item in filter(None, (part.strip() for part in (text or "").split(","))):
+        theirs, equal, ours = (part.strip() for part in item.partition("="))
+        if not equal or not theirs or not ours:
+            raise HarnessError(f"--vehicle-map: {item!r} is not NAME=OURS")
+        if ours not in known:
+            raise HarnessError(f"--vehicle-map: {ours!r} is none of ours (inputs {', '.join(COMMAND)}; outputs "
+                               f"{', '.join(STATE_NAMES)}; initial.*, vehicle.*, simulation.* parameters)")
+        if ours in mapping:
+            raise HarnessError(f"--vehicle-map: {ours} is mapped twice ({mapping[ours]}, {theirs})")
+        mapping[ours] = theirs
+    return mapping
+
+
+def start_vehicle(vehicle: FmuUnit, scenario: Scenario, kind: str, step: float, warn) -> None:
+    """Check a vehicle FMU against the harness and the controller `kind`, and start it at the
+    scenario's state (see the module docstring); `warn(text)` reports what it lacks."""
+    missing = vehicle.missing(inputs=COMMAND, outputs=STATE_NAMES)
+    if missing:
+        needed = [n for n in CONTROLLER_NEEDS[kind] if not vehicle.has(n, "output")]
+        why = (f"; controller kind {kind!r} predicts with the 3-DOF model from the whole state, it needs "
+               f"{', '.join(needed)} (so does every kind: {', '.join(CONTROLLER_NEEDS)})" if needed else "")
+        raise HarnessError(f"{vehicle.path.name} lacks what the harness connects: {', '.join(missing)}{why} "
+                           "(map other names with --vehicle-map NAME=OURS,...)")
+    if vehicle.has("scenario", "parameter"):  # ours: it reads the scenario itself
+        parameters = {"scenario": str(Path(scenario.source).resolve()), "simulation.step": step,
+                      "simulation.t_end": scenario.t_end}
+    else:
+        parameters = vehicle_parameters(scenario) | {"simulation.step": step}
+        for name in parameters:
+            if not vehicle.has(name, "parameter") and not name.startswith("simulation."):
+                warn(f"vehicle FMU {vehicle.path.name} has no parameter {vehicle.their(name)}: "
+                     f"the scenario's {name} = {parameters[name]:g} is not set")
+    vehicle.start(0.0, scenario.t_end, {n: v for n, v in parameters.items() if vehicle.has(n, "parameter")})
+    state = vehicle.get_reals(STATE_NAMES)
+    off = [f"{n} = {v:g} (scenario {w:g})" for n, v, w in zip(STATE_NAMES, state, scenario.initial_state)
+           if abs(v - w) > 1e-9 * max(1.0, abs(w))]
+    if off:
+        warn(f"vehicle FMU {vehicle.path.name} starts elsewhere than the scenario: {', '.join(off)}")
 
 
 def _decision(reals: dict, integers: dict) -> Decision:
@@ -84,12 +161,11 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
     trace = Trace(scenario, sinks)
     units = [FmuUnit(options.controller_fmu, "controller", options.cache)]
     try:
-        units.append(FmuUnit(options.vehicle_fmu, "vehicle", options.cache))
+        units.append(FmuUnit(options.vehicle_fmu, "vehicle", options.cache, options.vehicle_map, vehicle_units()))
         controller, vehicle = units
         controller.require(inputs=STATE_NAMES, outputs=SAMPLE_REALS + SAMPLE_INTEGERS + SAMPLE_FLAGS + RISK_REALS)
-        vehicle.require(inputs=COMMAND, outputs=STATE_NAMES)
-        for unit in units:
-            unit.start(0.0, scenario.t_end, parameters)
+        start_vehicle(vehicle, scenario, scenario.kind, scenario.step, lambda text: trace.event(0.0, "warn", text))
+        controller.start(0.0, scenario.t_end, parameters)
         bus = CanLoop(options.can, options.log_directory, trace.event) if options.can else None
         try:
             status, message = _step(scenario, controller, vehicle, trace, progress, bus)

@@ -2,7 +2,8 @@
 
 FMI 2.0 and FMI 3.0 co-simulation FMUs alike: the names of the typed calls differ (getReal /
 getFloat64, getInteger / getInt32), the rest is the same to the master. FMUs are extracted once
-into a cache folder keyed by their content.
+into a cache folder keyed by their content. A foreign FMU's own names can stand for the master's
+(`names`), its values converted where it declares a unit and the master states its own (`units`).
 """
 
 import hashlib
@@ -16,6 +17,7 @@ from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
 from lkfmu.errors import LkfmuError
+from lkfmu.fmu.binding import UNITS
 
 STATUS_NAMES = ("ok", "warning", "discard", "error", "fatal", "pending")
 
@@ -33,10 +35,23 @@ def _extract_once(path: Path, cache: Path) -> Path:
     return target
 
 
-class FmuUnit:
-    """An instantiated co-simulation FMU; `messages` collects what it logged."""
+def _base_unit(unit: str, definitions: dict) -> tuple[dict, float, float]:
+    """(SI exponents, factor, offset) of a unit: base = factor * value + offset."""
+    if unit in definitions and definitions[unit].baseUnit is not None:
+        base = definitions[unit].baseUnit
+        exponents = {k: getattr(base, k) for k in ("kg", "m", "s", "A", "K", "mol", "cd", "rad") if getattr(base, k)}
+        return exponents, base.factor, base.offset
+    if unit in UNITS:
+        return UNITS[unit][0], UNITS[unit][1], 0.0
+    raise HarnessError(f"unit {unit!r}: neither defined in the FMU's UnitDefinitions nor known to lkfmu")
 
-    def __init__(self, path, instance_name: str, cache: Path):
+
+class FmuUnit:
+    """An instantiated co-simulation FMU; `messages` collects what it logged. `names` maps the
+    master's variable names to the FMU's (the rest are the same), `units` the master's names to
+    its units (a Real the FMU declares in another unit of the same dimension is converted)."""
+
+    def __init__(self, path, instance_name: str, cache: Path, names: dict | None = None, units: dict | None = None):
         path = Path(path)
         if not path.is_file():
             raise HarnessError(f"no FMU at {path}")
@@ -49,6 +64,10 @@ class FmuUnit:
         self.path = path
         self.name = instance_name
         self.variables = {v.name: v for v in self.description.modelVariables}
+        self.names = dict(names or {})
+        self.units = dict(units or {})
+        self._scales: dict[str, tuple[float, float]] = {}
+        self._refs: dict[tuple, list] = {}
         self.messages: list[tuple[str, str]] = []
         self.fmi3 = self.description.fmiVersion.startswith("3.")
         arguments = dict(guid=self.description.guid, unzipDirectory=str(_extract_once(path, Path(cache))),
@@ -75,14 +94,44 @@ class FmuUnit:
         self.messages.append((STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
                               (message or b"").decode(errors="replace")))
 
+    def their(self, name: str) -> str:
+        """The FMU's name for the master's `name`."""
+        return self.names.get(name, name)
+
+    def has(self, name: str, causality: str | None = None) -> bool:
+        """The FMU has the master's `name` (of that causality, if given)."""
+        variable = self.variables.get(self.their(name))
+        return variable is not None and causality in (None, variable.causality)
+
+    def missing(self, inputs=(), outputs=()) -> list[str]:
+        """The named inputs and outputs the FMU lacks, as "input delta (steering_angle)"."""
+        def label(kind, n):
+            return f"{kind} {n}" + (f" ({self.their(n)})" if self.their(n) != n else "")
+        return ([label("input", n) for n in inputs if not self.has(n, "input")]
+                + [label("output", n) for n in outputs if not self.has(n, "output")])
+
     def require(self, inputs=(), outputs=()) -> None:
         """Raise HarnessError listing every named input or output the FMU lacks."""
-        missing = [f"input {n}" for n in inputs
-                   if n not in self.variables or self.variables[n].causality != "input"]
-        missing += [f"output {n}" for n in outputs
-                    if n not in self.variables or self.variables[n].causality != "output"]
+        missing = self.missing(inputs, outputs)
         if missing:
             raise HarnessError(f"{self.path.name} lacks what the harness connects: {', '.join(missing)}")
+
+    def scale(self, name: str) -> tuple[float, float]:
+        """(a, b) with the master's value = a * the FMU's + b: (1, 0) unless both state units."""
+        if name not in self._scales:
+            variable = self.variables[self.their(name)]
+            theirs = variable.unit or (variable.declaredType.unit if variable.declaredType is not None else None)
+            ours = self.units.get(name)
+            if not theirs or not ours or theirs == ours:
+                self._scales[name] = (1.0, 0.0)
+            else:
+                definitions = {u.name: u for u in self.description.unitDefinitions}
+                (their_base, tf, to), (our_base, of, oo) = _base_unit(theirs, definitions), _base_unit(ours, {})
+                if their_base != our_base:
+                    raise HarnessError(f"{self.path.name}: {variable.name} is in {theirs}, which cannot be "
+                                       f"converted to {name}'s {ours}")
+                self._scales[name] = (tf / of, (to - oo) / of)
+        return self._scales[name]
 
     def start(self, start_time: float, stop_time: float, parameters: dict) -> None:
         """Instantiate, set the parameters it has, and initialise (HarnessError on failure)."""
@@ -93,7 +142,7 @@ class FmuUnit:
             else:
                 self.fmu.setupExperiment(startTime=start_time, stopTime=stop_time)
                 self.fmu.enterInitializationMode()
-            self.set({name: value for name, value in parameters.items() if name in self.variables})
+            self.set({name: value for name, value in parameters.items() if self.has(name)})
             self.fmu.exitInitializationMode()
         except Exception as error:  # fmpy raises FMICallException or plain Exception
             raise HarnessError(f"{self.path.name} failed to initialise: {self.last_error()} ({error})") from error
@@ -107,10 +156,11 @@ class FmuUnit:
 
     def set(self, values: dict) -> None:
         for name, value in values.items():
-            variable = self.variables[name]
+            variable = self.variables[self.their(name)]
             vr = [variable.valueReference]
             if variable.type in ("Real", "Float64"):
-                (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [float(value)])
+                a, b = self.scale(name)
+                (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [(float(value) - b) / a])
             elif variable.type in ("Integer", "Enumeration", "Int32"):
                 (self.fmu.setInt32 if self.fmi3 else self.fmu.setInteger)(vr, [int(value)])
             elif variable.type == "Boolean":
@@ -118,16 +168,24 @@ class FmuUnit:
             else:
                 self.fmu.setString(vr, [str(value)])
 
+    def _references(self, names) -> list:
+        key = tuple(names)
+        if key not in self._refs:
+            self._refs[key] = [self.variables[self.their(n)].valueReference for n in key]
+        return self._refs[key]
+
     def get_reals(self, names) -> list[float]:
-        refs = [self.variables[n].valueReference for n in names]
-        return self.fmu.getFloat64(refs) if self.fmi3 else self.fmu.getReal(refs)
+        values = (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(self._references(names))
+        if self.names or self.units:
+            values = [a * v + b for v, (a, b) in zip(values, map(self.scale, names))]
+        return values
 
     def get_integers(self, names) -> list[int]:
-        refs = [self.variables[n].valueReference for n in names]
+        refs = self._references(names)
         return self.fmu.getInt32(refs) if self.fmi3 else self.fmu.getInteger(refs)
 
     def get_booleans(self, names) -> list[bool]:
-        return self.fmu.getBoolean([self.variables[n].valueReference for n in names])
+        return self.fmu.getBoolean(self._references(names))
 
     def last_error(self) -> str:
         """Why the FMU failed: its last error-level message (the model's own words), else its

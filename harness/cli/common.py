@@ -50,6 +50,13 @@ def actuator_limits(text: str):
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
+def add_vehicle_map_option(sub) -> None:
+    """--vehicle-map, for a foreign vehicle FMU's names (harness.cosim.parse_vehicle_map)."""
+    sub.add_argument("--vehicle-map", metavar="NAME=OURS,...",
+                     help="the --vehicle-fmu's names for ours, e.g. steering_angle=delta,yaw_rate=r; values are "
+                          "converted where the FMU declares units (docs/fmi-hosts.md)")
+
+
 def add_output_options(sub) -> None:
     """--plot, --no-recording and --quiet of every command that records a run."""
     sub.add_argument("--plot", action="store_true", help="also write the PNG figures (see `lkfmu plot`)")

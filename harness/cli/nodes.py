@@ -2,7 +2,8 @@
 
 from pathlib import Path
 
-from harness.cli.common import DEFAULT_FMU_DIR, UDP_EXAMPLE, actuator_limits, add_output_options, execute, positive
+from harness.cli.common import (DEFAULT_FMU_DIR, UDP_EXAMPLE, actuator_limits, add_output_options,
+                                add_vehicle_map_option, execute, positive)
 
 
 def register(commands) -> None:
@@ -14,6 +15,7 @@ def register(commands) -> None:
     sub = commands.add_parser("plant", help="the rig as a bus node: the vehicle FMU in real time behind the actuator")
     _common_options(sub, "plant")
     sub.add_argument("--vehicle-fmu", help="a vehicle FMU in place of VehicleDynamics.fmu")
+    add_vehicle_map_option(sub)
     sub.add_argument("--fmu-dir", default=str(DEFAULT_FMU_DIR),
                      help="where VehicleDynamics.fmu is built when missing or stale")
     sub.add_argument("--step", type=positive, default=1e-3, help="the vehicle's fixed step [s] (default 0.001)")
@@ -69,11 +71,15 @@ def cmd_node(args, node: str) -> int:
         def start(sinks, progress):
             return run_ecu(scenario, _options(args, sinks[0].directory, node, secoc_key), sinks, progress)
     else:
+        from harness.cosim import parse_vehicle_map
         from harness.nodes.plant import run_plant
         from lkfmu.fmu.build import build_fmus
 
-        fmu = Path(args.vehicle_fmu) if args.vehicle_fmu else build_fmus(Path(args.fmu_dir))["VehicleDynamics"]
+        vehicle_map = parse_vehicle_map(args.vehicle_map)
+        fmu = Path(args.vehicle_fmu) if args.vehicle_fmu else build_fmus(Path(args.fmu_dir),
+                                                                         names=("VehicleDynamics",))["VehicleDynamics"]
 
         def start(sinks, progress):
-            return run_plant(scenario, _options(args, sinks[0].directory, node, secoc_key), fmu, sinks, progress)
+            return run_plant(scenario, _options(args, sinks[0].directory, node, secoc_key), fmu, sinks, progress,
+                             vehicle_map)
     return execute(scenario, args, start)

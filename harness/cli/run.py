@@ -4,7 +4,7 @@
 from pathlib import Path
 
 from harness.cli.common import (DEFAULT_FMU_DIR, DEFAULT_SCENARIO, UDP_EXAMPLE, actuator_limits, add_output_options,
-                                execute, positive)
+                                add_vehicle_map_option, execute, positive)
 from lkfmu.errors import LkfmuError
 
 
@@ -18,6 +18,7 @@ def register(commands) -> None:
                      help="stop time [s] (default: the scenario's t_end; also sets dt_max = t_end / N_d)")
     sub.add_argument("--vehicle-fmu", help="an external vehicle FMU in place of VehicleDynamics.fmu "
                                            "(inputs delta, beta; outputs X, Y, psi, vx, vy, r)")
+    add_vehicle_map_option(sub)
     sub.add_argument("--fmu-dir", default=str(DEFAULT_FMU_DIR),
                      help=f"where the FMUs are built when missing or stale (default {DEFAULT_FMU_DIR})")
     sub.add_argument("--can", default="virtual",
@@ -51,7 +52,7 @@ def cmd_run(args) -> int:
     from harness.can.faults import parse_fault
     from harness.can.loop import CanOptions
     from harness.can.secoc import load_key
-    from harness.cosim import CosimOptions, cosimulate, with_overrides
+    from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map, with_overrides
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
@@ -63,8 +64,10 @@ def cmd_run(args) -> int:
         parse_fault(text, codec)
     scenario = with_overrides(scenario, args.step, args.stop_time)
     secoc_key = load_key(args.secoc_key) if args.secoc_key else None
+    vehicle_map = parse_vehicle_map(args.vehicle_map)
     fmu_dir = Path(args.fmu_dir)
-    fmus = build_fmus(fmu_dir)
+    fmus = build_fmus(fmu_dir, names=("LaneKeepingController",) if args.vehicle_fmu else
+                      ("LaneKeepingController", "VehicleDynamics"))
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
         limits=args.actuator or actuator_limits(""), realtime=args.realtime, secoc_key=secoc_key)
@@ -73,7 +76,7 @@ def cmd_run(args) -> int:
         options = CosimOptions(
             controller_fmu=fmus["LaneKeepingController"],
             vehicle_fmu=Path(args.vehicle_fmu) if args.vehicle_fmu else fmus["VehicleDynamics"],
-            cache=fmu_dir / ".extracted", can=can, log_directory=sinks[0].directory)
+            cache=fmu_dir / ".extracted", vehicle_map=vehicle_map, can=can, log_directory=sinks[0].directory)
         return cosimulate(scenario, options, sinks=sinks, progress=progress)
 
     return execute(scenario, args, start)

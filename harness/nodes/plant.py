@@ -18,7 +18,7 @@ from harness.can.codec import FrameCodec
 from harness.can.network import CanError
 from harness.can.nodes import VehicleNode
 from harness.can.secoc import SecOcReceiver
-from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR
+from harness.cosim import CAN_ERROR, FMU_ERROR, start_vehicle, vehicle_units
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
@@ -42,22 +42,21 @@ def _warm_up(scenario, vehicle: FmuUnit, step: float) -> None:
         vehicle.fmu.freeFMUstate(saved)
 
 
-def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunResult:
-    """Run the rig on `options.bus` with the vehicle FMU at `vehicle_fmu`."""
+def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None, vehicle_map=None) -> RunResult:
+    """Run the rig on `options.bus` with the vehicle FMU at `vehicle_fmu` (its names for ours
+    in `vehicle_map`, as harness.cosim.parse_vehicle_map gives them)."""
     started = time.perf_counter()
     codec = FrameCodec()
     trace = Trace(scenario, sinks)
     clock = NodeClock(options.time_scale)
-    vehicle = FmuUnit(vehicle_fmu, "vehicle", options.fmu_dir / ".extracted")
+    vehicle = FmuUnit(vehicle_fmu, "vehicle", options.fmu_dir / ".extracted", vehicle_map, vehicle_units())
     bus = None
     lateness = TimingFigures()
     actuator = ActuatorNode(codec, options.limits, trace.event,
                             SecOcReceiver(options.secoc_key, codec) if options.secoc_key else None)
     status, message, t = COMPLETED, f"ran {scenario.t_end} s", 0.0
     try:
-        vehicle.require(inputs=COMMAND, outputs=STATE_NAMES)
-        vehicle.start(0.0, scenario.t_end, {"scenario": str(scenario.source), "simulation.step": options.step,
-                                            "simulation.t_end": scenario.t_end})
+        start_vehicle(vehicle, scenario, scenario.kind, options.step, lambda text: trace.event(0.0, "warn", text))
         bus = NodeBus(options.bus, options.directory, clock)
         feedback = VehicleNode(bus, codec)
         every = round(codec.cycle_time("VehicleMotion") / options.step)

@@ -24,7 +24,8 @@ UNITS = {
     "m/s": ({"m": 1, "s": -1}, 1.0), "rad/s": ({"rad": 1, "s": -1}, 1.0), "1/m": ({"m": -1}, 1.0),
     "1/rad": ({"rad": -1}, 1.0), "N": ({"kg": 1, "m": 1, "s": -2}, 1.0),
     "N/rad": ({"kg": 1, "m": 1, "s": -2, "rad": -1}, 1.0), "kg m^2": ({"kg": 1, "m": 2}, 1.0),
-    "deg": ({"rad": 1}, math.pi / 180),
+    "deg": ({"rad": 1}, math.pi / 180), "deg/s": ({"rad": 1, "s": -1}, math.pi / 180),
+    "km/h": ({"m": 1, "s": -1}, 1 / 3.6),
 }
 DISPLAY_UNITS = {"rad": ("deg", 180 / math.pi)}  # unit: (display unit, factor from the unit)
 _UNIT = re.compile(r"\[([^\]]+)\]")

@@ -222,16 +222,16 @@ def validate(path: Path) -> None:
         raise FmuBuildError(f"{path.name} does not validate:\n  " + "\n  ".join(problems))
 
 
-def build_fmus(directory, force: bool = False, fmi: int = 2) -> dict[str, Path]:
-    """Build (when missing or stale, or always with `force`) and validate both FMUs, for FMI 2.0
-    (pythonfmu) or FMI 3.0 (pythonfmu3)."""
+def build_fmus(directory, force: bool = False, fmi: int = 2, names=tuple(FMUS)) -> dict[str, Path]:
+    """Build (when missing or stale, or always with `force`) and validate the FMUs `names` (both
+    by default), for FMI 2.0 (pythonfmu) or FMI 3.0 (pythonfmu3)."""
     if fmi not in (2, 3):
         raise FmuBuildError(f"FMI version {fmi}: only 2 and 3 are built")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     fingerprint = source_fingerprint()
     built = {}
-    for name in FMUS:
+    for name in names:
         path = fmu_path(directory, name)
         if force or is_stale(path, fmi):
             path = _build_one(name, directory, fingerprint, fmi)

@@ -13,6 +13,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from harness.fmu_unit import FmuUnit
 from lkfmu._jit import cache_root, kernel_sources_key
@@ -183,3 +184,144 @@ def test_compiled_kernels_outlive_the_unzip_folder(fmi2_fmus, tmp_path):
         runs.append({p: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()})
     assert any(p.suffix == ".nbi" and p.name.startswith("tire.") for p in runs[0])
     assert runs[1] == runs[0]
+
+
+RENAMED_VEHICLE = '''
+"""A vehicle FMU of another tool: lkfmu's 3-DOF model under other names, in deg, km/h and deg/s,
+with its own defaults (and no `scenario` parameter)."""
+import math
+
+from pythonfmu3 import Fmi3Causality, Fmi3Initial, Fmi3Slave, Fmi3Variability, Float64, Unit
+
+KMH, DEG = 1 / 3.6, math.pi / 180
+SIGNALS = {  # name: (causality, unit, factor to SI)
+    "steering_angle": ("input", "deg", DEG), "brake_ratio": ("input", None, 1.0),
+    "pos_x": ("output", "m", 1.0), "pos_y": ("output", "m", 1.0), "yaw": ("output", "deg", DEG),
+    "speed_x": ("output", "km/h", KMH), "speed_y": ("output", "km/h", KMH), "yaw_rate": ("output", "deg/s", DEG),
+}
+PARAMETERS = {"x0": ("m", 1.0, 0.0), "y0": ("m", 1.0, 0.0), "yaw0": ("deg", DEG, 0.0),
+              "vx0": ("km/h", KMH, 36.0), "vy0": ("km/h", KMH, 0.0), "r0": ("deg/s", DEG, 0.0),
+              "mass": ("kg", 1.0, 1000.0), "max_step": ("s", 1.0, 0.01)}
+STATE = ("pos_x", "pos_y", "yaw", "speed_x", "speed_y", "yaw_rate")
+
+
+class RenamedVehicle(Fmi3Slave):
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        import numpy as np
+        from lkfmu.scenario import resolve_scenario
+
+        self.np = np
+        self.params = resolve_scenario("iso3888_15").vehicle
+        self.values = {name: default for name, (_, _, default) in PARAMETERS.items()}
+        self.values |= {"steering_angle": 0.0, "brake_ratio": 0.0}
+        self.state = self.start_state()
+        self.register_units([Unit("m", m=1), Unit("s", s=1), Unit("kg", kg=1), Unit("deg", rad=1, factor=DEG),
+                             Unit("km/h", m=1, s=-1, factor=KMH), Unit("deg/s", rad=1, s=-1, factor=DEG)])
+        self.register_variable(Float64("time", causality=Fmi3Causality.independent,
+                                       variability=Fmi3Variability.continuous, unit="s"))
+        for name, (causality, unit, factor) in SIGNALS.items():
+            extra = {"unit": unit} if unit else {}
+            if causality == "input":
+                self.register_variable(Float64(name, causality=Fmi3Causality.input, variability=Fmi3Variability.continuous,
+                                               getter=lambda n=name: self.values[n],
+                                               setter=lambda v, n=name: self.values.__setitem__(n, v), **extra))
+            else:
+                i = STATE.index(name)
+                self.register_variable(Float64(name, causality=Fmi3Causality.output,
+                                               variability=Fmi3Variability.continuous, initial=Fmi3Initial.exact,
+                                               getter=lambda i=i, f=factor: float(self.state[i]) / f, **extra))
+        for name, (unit, factor, default) in PARAMETERS.items():
+            self.register_variable(Float64(name, causality=Fmi3Causality.parameter, variability=Fmi3Variability.fixed,
+                                           initial=Fmi3Initial.exact, unit=unit, getter=lambda n=name: self.values[n],
+                                           setter=lambda v, n=name: self.values.__setitem__(n, v)))
+
+    def start_state(self):
+        return self.np.array([self.values[n] * PARAMETERS[n][1] for n in ("x0", "y0", "yaw0", "vx0", "vy0", "r0")])
+
+    def exit_initialization_mode(self):
+        self.state = self.start_state()
+        self.params = self.params._replace(m=self.values["mass"])
+
+    def do_step(self, current_time, step_size):
+        from lkfmu.vehicle import plant_step, plant_substeps
+
+        n = plant_substeps(step_size, self.values["max_step"])
+        for _ in range(n):
+            self.state = plant_step(self.state, self.values["steering_angle"] * DEG, self.values["brake_ratio"],
+                                    step_size / n, self.params)
+        return True
+'''
+VEHICLE_MAP = ("steering_angle=delta,brake_ratio=beta,pos_x=X,pos_y=Y,yaw=psi,speed_x=vx,speed_y=vy,yaw_rate=r,"
+               "x0=initial.x,y0=initial.y,yaw0=initial.psi,vx0=initial.vx,vy0=initial.vy,r0=initial.r,"
+               "mass=vehicle.m,max_step=simulation.step")
+
+
+@pytest.fixture(scope="module")
+def renamed_vehicle(tmp_path_factory):
+    """The foreign vehicle FMU (FMI 3.0), with the C-host shim (which also mends pythonfmu3's exit)."""
+    from pythonfmu3 import FmuBuilder
+
+    import lkfmu
+    from lkfmu.fmu.build import _add_c_host_shim, c_compiler
+
+    folder = tmp_path_factory.mktemp("renamed")
+    script = folder / "renamed_vehicle.py"
+    script.write_text(RENAMED_VEHICLE)
+    FmuBuilder.build_FMU(script, dest=folder, project_files=[Path(lkfmu.__file__).parent], needsExecutionTool=False,
+                         canHandleVariableCommunicationStepSize=True)
+    fmu = folder / "RenamedVehicle.fmu"
+    if c_compiler():
+        _add_c_host_shim(fmu, "RenamedVehicle", 3)
+    return fmu
+
+
+def test_a_renamed_vehicle_fmu_in_other_units_runs_as_ours_from_the_scenarios_start(fmi2_fmus, renamed_vehicle,
+                                                                                    tmp_path):
+    from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map
+    from lkfmu.simulation import COMPLETED
+
+    scenario = resolve_scenario("iso3888_15")
+    runs = []
+    for vehicle, mapping in ((fmi2_fmus["VehicleDynamics"], None), (renamed_vehicle, parse_vehicle_map(VEHICLE_MAP))):
+        options = CosimOptions(fmi2_fmus["LaneKeepingController"], vehicle, tmp_path / "cache", vehicle_map=mapping,
+                               stop_time=0.6)
+        runs.append(cosimulate(scenario, options))
+    assert [run.status for run in runs] == [COMPLETED, COMPLETED]
+    ours, theirs = (np.array([[row[k] for k in STATE_NAMES] for row in run.trace.steps]) for run in runs)
+    assert list(theirs[0]) == pytest.approx(list(scenario.initial_state), abs=1e-12)  # x = -25, vx = 15 m/s (54 km/h)
+    assert ours.shape == theirs.shape and np.max(np.abs(ours - theirs)) < 1e-6  # deg, km/h back and forth
+    warnings = [text for _, level, text in runs[1].trace.events if level == "warn"]
+    lacking = {f"vehicle.{key}" for key in ("jz", "lf", "lr", "wt", "mu", "c_alpha", "fz_front", "fz_rear",
+                                            "front_overhang", "rear_overhang")}
+    assert {text.split("has no parameter ")[1].split(":")[0] for text in warnings} == lacking
+    assert not [text for _, level, text in runs[0].trace.events if level == "warn"]
+
+
+def test_a_vehicle_without_vy_and_r_is_refused_naming_what_the_kind_needs(fmi2_fmus, tmp_path):
+    from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map
+    from harness.fmu_unit import HarnessError
+
+    options = CosimOptions(fmi2_fmus["LaneKeepingController"], fmi2_fmus["VehicleDynamics"], tmp_path / "cache",
+                           vehicle_map=parse_vehicle_map("lateral_speed=vy,yaw_rate=r"), stop_time=0.1)
+    with pytest.raises(HarnessError) as raised:
+        cosimulate(resolve_scenario("table4"), options)
+    message = str(raised.value)
+    assert "lacks what the harness connects: output vy (lateral_speed), output r (yaw_rate)" in message
+    assert "controller kind 'paper' predicts with the 3-DOF model from the whole state, it needs vy, r" in message
+    with pytest.raises(HarnessError, match="'speed' is none of ours"):
+        parse_vehicle_map("v=speed")
+    with pytest.raises(HarnessError, match="is not NAME=OURS"):
+        parse_vehicle_map("steering_angle")
+
+
+def test_the_cli_maps_names_and_builds_no_vehicle_fmu_of_its_own(renamed_vehicle, tmp_path):
+    fmu_dir, out = tmp_path / "fmus", tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "harness.cli", "run", "iso3888_15", "--vehicle-fmu",
+                           str(renamed_vehicle), "--vehicle-map", VEHICLE_MAP, "--fmu-dir", str(fmu_dir), "--can",
+                           "none", "--stop-time", "0.6", "--out", str(out)], capture_output=True, text=True,
+                          timeout=900, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert sorted(p.name for p in fmu_dir.glob("*.fmu")) == ["LaneKeepingController.fmu"]
+    events = (out / "events.log").read_text()
+    assert "has no parameter vehicle.jz" in events and "starts elsewhere" not in events

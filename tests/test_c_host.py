@@ -249,7 +249,7 @@ def test_no_usable_python_is_one_line_naming_each_candidate(fmusim, orphan_fmus,
     assert f"LKFMU_PYTHONHOME {empty}: no standard library lib/python3.11-3.13 under {empty}" in line
     assert f"the Python that built the FMU {orphan_fmus[3].parent}" not in line  # its own path, not the FMU's
     assert "the Python that built the FMU" in line and ": not there" in line
-    assert "VIRTUAL_ENV : unset" in line and "python3 on PATH : unset" in line
+    assert "; VIRTUAL_ENV: unset; python3 on PATH: unset" in line
 
 
 def test_a_home_and_a_libpython_of_other_versions_are_refused(fmusim, orphan_fmus, tmp_path):

@@ -263,9 +263,9 @@ static int find_python(struct python *p)
             return 1;
         }
         if (used < sizeof load_error) {
-            used += (size_t)snprintf(load_error + used, sizeof load_error - used, "%s %s %s: %s", i ? ";" : "",
-                                     candidates[i].label, candidates[i].location ? candidates[i].location : "",
-                                     why);
+            const char *location = candidates[i].location ? candidates[i].location : "";
+            used += (size_t)snprintf(load_error + used, sizeof load_error - used, "%s %s%s%s: %s", i ? ";" : "",
+                                     candidates[i].label, location[0] ? " " : "", location, why);
         }
     }
     return 0;

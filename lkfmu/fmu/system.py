@@ -105,10 +105,11 @@ def _ssv(name: str, values) -> bytes:
     return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
 
 
-def write_ssp(directory: Path, fmus: dict[str, Path], scenario: str) -> Path:
-    """`LaneKeeping.ssp` in `directory`, with both FMUs and the scenario's parameter values."""
+def write_ssp(directory: Path, fmus: dict[str, Path], scenario: str, values=None) -> Path:
+    """`LaneKeeping.ssp` in `directory`, with both FMUs and the scenario's parameter values
+    (`values`: its parameter_values, when the caller has them)."""
     scenario = _portable(scenario)
-    values = parameter_values(scenario)
+    values = values or parameter_values(scenario)
     stop_time = dict((n, v) for n, _, v in values["vehicle"])["simulation.t_end"]
     target = Path(directory) / SSP_FILE
     with zipfile.ZipFile(target, "w", zipfile.ZIP_DEFLATED) as archive:
@@ -120,10 +121,10 @@ def write_ssp(directory: Path, fmus: dict[str, Path], scenario: str) -> Path:
     return target
 
 
-def write_osp(directory: Path, scenario: str) -> Path:
-    """`OspSystemStructure.xml` in `directory` (beside the FMUs), fixed step simulation.step."""
-    scenario = _portable(scenario)
-    values = parameter_values(scenario)
+def write_osp(directory: Path, scenario: str, values=None) -> Path:
+    """`OspSystemStructure.xml` in `directory` (beside the FMUs), fixed step simulation.step
+    (`values`: the scenario's parameter_values, when the caller has them)."""
+    values = values or parameter_values(_portable(scenario))
     step = dict((n, v) for n, _, v in values["vehicle"])["simulation.step"]
     ET.register_namespace("", OSP)
     root = ET.Element(f"{{{OSP}}}OspSystemStructure", version="0.1")
@@ -149,5 +150,7 @@ def write_osp(directory: Path, scenario: str) -> Path:
 
 
 def write_system_files(directory: Path, fmus: dict[str, Path], scenario: str) -> dict[str, Path]:
-    """Both system files for the scenario, beside the FMI 2.0 FMUs."""
-    return {"SSP": write_ssp(directory, fmus, scenario), "OSP system structure": write_osp(directory, scenario)}
+    """Both system files for the scenario, beside the FMI 2.0 FMUs (the scenario validated once)."""
+    values = parameter_values(_portable(scenario))
+    return {"SSP": write_ssp(directory, fmus, scenario, values),
+            "OSP system structure": write_osp(directory, scenario, values)}

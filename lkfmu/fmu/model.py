@@ -125,6 +125,7 @@ class ParameterStore:
         self.shipped_folder = shipped_folder
         self.scenario_name = ""
         self.explicit: dict[str, Any] = {}
+        self._validated: Scenario | None = None  # scenario() of the values as they are, once valid
         self._base_raw, self._base_dir = self._load_base("")
         self._base = scenario_from_data(copy.deepcopy(self._base_raw), owner, self._base_dir)
 
@@ -155,6 +156,7 @@ class ParameterStore:
         if parameter.kind == "Integer" and isinstance(value, float) and value.is_integer():
             value = int(value)
         self.explicit[name] = check_value(self.owner, name, parameter.spec, value)
+        self._validated = None
 
     def set_scenario(self, name: str) -> None:
         """Choose the base scenario (a shipped name or a .toml path; "" for the default)."""
@@ -166,9 +168,16 @@ class ParameterStore:
         self._base = scenario_from_data(copy.deepcopy(self._base_raw), f"{self.owner}: scenario {echo(name)}",
                                         self._base_dir)
         self.scenario_name = name
+        self._validated = None
 
     def scenario(self) -> Scenario:
-        """The scenario these values describe, validated as a whole."""
+        """The scenario these values describe, validated as a whole (once for each set of values:
+        the vehicle's tire outputs ask for it at every read in initialisation mode)."""
+        if self._validated is None:
+            self._validated = self._validate()
+        return self._validated
+
+    def _validate(self) -> Scenario:
         raw = copy.deepcopy(self._base_raw)
         obstacles = raw.setdefault("obstacles", [])
         for name, value in self.explicit.items():

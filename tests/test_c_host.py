@@ -323,3 +323,20 @@ def test_a_host_without_scipy_is_told_a_track_needs_it(fmusim, fmi2_fmus, fmi3_f
     assert done.returncode != 0
     said = 'scipy is not installed in this Python: a track road (road.type = "track") needs it (pip install scipy)'
     assert any(line.startswith("[Error]") and said in line for line in done.stdout.splitlines()), done.stdout
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_a_python_host_without_numpy_is_told_so_and_does_not_crash(orphan_fmus, tmp_path, fmi):
+    """The builder's Python as a bare venv (no numpy) loading the FMU: pythonfmu3 would crash on
+    the entry module's ImportError; the shim asks for numpy first."""
+    import platform
+
+    venv = _venv(tmp_path / "bare", sys.executable)
+    unzipped = tmp_path / "unzipped"
+    extract(str(orphan_fmus[fmi]), str(unzipped))
+    done = subprocess.run([str(venv / "bin" / "python"), str(HOST_SOURCE.with_name("ctypes_host.py")), str(unzipped),
+                           "VehicleDynamics", str(fmi)], capture_output=True, text=True, timeout=300,
+                          env={"PATH": os.environ["PATH"]})
+    assert done.returncode == 0, done.stderr[-2000:]
+    said = f"{NEED}; this host's Python {platform.python_version()} has no numpy (pip install numpy)"
+    assert json.loads(done.stdout.splitlines()[-1]) == {"instance": False, "messages": [[4, said]]}

@@ -6,10 +6,11 @@ runs, `requirements.txt` and `lkfmu_build.json` (the source fingerprint that tel
 FMU is stale, and whether it has the C-host shim). Every FMU built is checked with
 `fmpy.validation`.
 
-Non-Python hosts: where a C compiler and the Python headers are found, the Linux binary is
-`pyhost_shim.c`, which loads libpython and starts the building Python's interpreter for hosts
-that do not provide one, and forwards to pythonfmu's binary (kept beside it as
-`<model>_pythonfmu.so`).
+Non-Python hosts: where a C compiler is found, the Linux binary of both FMI versions is
+`pyhost_shim.c`, which finds a CPython 3.11-3.13 with numpy (the building one, or another: see
+the shim), starts it for hosts that do not provide one, and forwards to pythonfmu's binary (kept
+beside it as `<model>_pythonfmu.so`). The entry module refuses a Python without what lkfmu
+needs, naming it, where no shim asked first (Windows).
 """
 
 import hashlib

@@ -17,7 +17,8 @@
  * $LKFMU_LIBPYTHON, which must be of the same version) and numpy in its site-packages. When none
  * is, one line says what each candidate lacks. A venv is started through its own bin/python3
  * (its pyvenv.cfg names the base Python and adds its site-packages), a prefix as its home.
- * A host's own Python older than 3.11 is refused at instantiation, with the version named.
+ * A host's own Python older than 3.11, or one without numpy, is refused at instantiation, naming
+ * what is needed.
  *
  * Messages: the shim hands pythonfmu a logger of its own with logging always on and passes on
  * warnings and errors whatever the host's logging, the rest only while the host's logging is on.
@@ -337,6 +338,42 @@ static int host_python_is_new_enough(get_version_t *version)
     return 0;
 }
 
+typedef int gil_ensure_t(void);
+typedef void gil_release_t(int);
+typedef void *import_t(const char *);
+typedef void void_t(void);
+typedef void decref_t(void *);
+
+/* numpy imports in the process's Python; 0 and load_error naming the Python if not (pythonfmu3
+ * crashes when the entry module cannot be imported, so this is asked before it is loaded). */
+static int numpy_imports(void)
+{
+    gil_ensure_t *ensure = (gil_ensure_t *)dlsym(RTLD_DEFAULT, "PyGILState_Ensure");
+    gil_release_t *release = (gil_release_t *)dlsym(RTLD_DEFAULT, "PyGILState_Release");
+    import_t *import = (import_t *)dlsym(RTLD_DEFAULT, "PyImport_ImportModule");
+    void_t *clear = (void_t *)dlsym(RTLD_DEFAULT, "PyErr_Clear");
+    decref_t *decref = (decref_t *)dlsym(RTLD_DEFAULT, "Py_DecRef");
+    get_version_t *version = (get_version_t *)dlsym(RTLD_DEFAULT, "Py_GetVersion");
+    if (!ensure || !release || !import || !clear || !decref || !version) {
+        return 1; /* pythonfmu will say what is missing */
+    }
+    int gil = ensure();
+    void *numpy = import("numpy");
+    if (numpy != NULL) {
+        decref(numpy);
+    } else {
+        clear();
+    }
+    release(gil);
+    if (numpy == NULL) {
+        char number[32];
+        sscanf(version(), "%31s", number);
+        snprintf(load_error, sizeof load_error, NEED "; this host's Python %s has no numpy (pip install numpy)",
+                 number);
+    }
+    return numpy != NULL;
+}
+
 static void release_python_state(void)
 {
     void (*finalize)(void) = (void (*)(void))dlsym(inner, "finalizePythonInterpreter");
@@ -354,6 +391,7 @@ static void load(void)
         struct python p;
         if (!find_python(&p) || !start_python(&p)) return;
     }
+    if (!numpy_imports()) return;
     Dl_info self;
     if (dladdr((void *)&load, &self) == 0 || self.dli_fname == NULL) {
         snprintf(load_error, sizeof load_error, "lkfmu shim: cannot locate its own file");

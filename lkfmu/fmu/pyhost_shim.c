@@ -48,8 +48,14 @@
 
 #if FMI_MAJOR == 3
 #include "fmi3Functions.h"
+#define FMI_(NAME) fmi3##NAME
+#define FMI_PREFIX "fmi3"
+#define FMI_EXPORT FMI3_Export
 #else
 #include "fmi2Functions.h"
+#define FMI_(NAME) fmi2##NAME
+#define FMI_PREFIX "fmi2"
+#define FMI_EXPORT FMI2_Export
 #endif
 
 #define LOWEST_MINOR 11
@@ -553,6 +559,35 @@ static void *keep_instance(struct instance *self, void *component)
     return component;
 }
 
+/* -- what both FMI versions share ----------------------------------------------------------- */
+
+/* The host's switch is kept for the shim's logger; pythonfmu logs everything to it. */
+FMI_EXPORT FMI_(Status) FMI_(SetDebugLogging)(void *instance, FMI_(Boolean) loggingOn, size_t nCategories,
+                                              const FMI_(String) categories[])
+{
+    struct instance *self = find_instance(instance);
+    if (self != NULL) self->logging_on = loggingOn;
+    (void)nCategories;
+    (void)categories;
+    FMI_(SetDebugLoggingTYPE) *f = (FMI_(SetDebugLoggingTYPE) *)resolve(FMI_PREFIX "SetDebugLogging");
+    return f ? f(instance, FMI_(True), 0, NULL) : FMI_(Fatal);
+}
+
+FMI_EXPORT void FMI_(FreeInstance)(void *instance)
+{
+    FMI_(FreeInstanceTYPE) *f = (FMI_(FreeInstanceTYPE) *)resolve(FMI_PREFIX "FreeInstance");
+    if (f) f(instance);
+    forget_instance(instance);
+}
+
+/* FMI_PREFIX NAME, forwarded to pythonfmu's; fatal if it could not be loaded */
+#define STATUS_FORWARD(NAME, PARAMS, ARGS)                                      \
+    FMI_EXPORT FMI_(Status) FMI_(NAME) PARAMS                                   \
+    {                                                                           \
+        FMI_(NAME##TYPE) *f = (FMI_(NAME##TYPE) *)resolve(FMI_PREFIX #NAME);    \
+        return f ? f ARGS : FMI_(Fatal);                                        \
+    }
+
 /* -- FMI 3.0 ------------------------------------------------------------------------------- */
 #if FMI_MAJOR == 3
 
@@ -607,31 +642,6 @@ FMI3_Export fmi3Instance fmi3InstantiateScheduledExecution(
     INSTANTIATE(fmi3InstantiateScheduledExecution, instanceName, instantiationToken, resourcePath, visible,
                 fmi3True, self, logger3, clockUpdate, lockPreemption, unlockPreemption)
 }
-
-FMI3_Export void fmi3FreeInstance(fmi3Instance instance)
-{
-    fmi3FreeInstanceTYPE *f = (fmi3FreeInstanceTYPE *)resolve("fmi3FreeInstance");
-    if (f) f(instance);
-    forget_instance(instance);
-}
-
-FMI3_Export fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean loggingOn, size_t nCategories,
-                                           const fmi3String categories[])
-{
-    struct instance *self = find_instance(instance);
-    if (self != NULL) self->logging_on = loggingOn;
-    (void)nCategories;
-    (void)categories;
-    fmi3SetDebugLoggingTYPE *f = (fmi3SetDebugLoggingTYPE *)resolve("fmi3SetDebugLogging");
-    return f ? f(instance, fmi3True, 0, NULL) : fmi3Fatal;
-}
-
-#define STATUS_FORWARD(NAME, PARAMS, ARGS)                              \
-    FMI3_Export fmi3Status fmi3##NAME PARAMS                            \
-    {                                                                   \
-        fmi3##NAME##TYPE *f = (fmi3##NAME##TYPE *)resolve("fmi3" #NAME); \
-        return f ? f ARGS : fmi3Fatal;                                  \
-    }
 
 STATUS_FORWARD(EnterInitializationMode, (fmi3Instance instance, fmi3Boolean toleranceDefined, fmi3Float64 tolerance, fmi3Float64 startTime, fmi3Boolean stopTimeDefined, fmi3Float64 stopTime), (instance, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime))
 STATUS_FORWARD(ExitInitializationMode, (fmi3Instance instance), (instance))
@@ -746,30 +756,6 @@ FMI2_Export fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuT
     self->callbacks.componentEnvironment = self;
     return keep_instance(self, f(instanceName, fmuType, guid, resources, &self->callbacks, visible, fmi2True));
 }
-
-FMI2_Export void fmi2FreeInstance(fmi2Component c)
-{
-    fmi2FreeInstanceTYPE *f = (fmi2FreeInstanceTYPE *)resolve("fmi2FreeInstance");
-    if (f) f(c);
-    forget_instance(c);
-}
-
-FMI2_Export fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean on, size_t n, const fmi2String cats[])
-{
-    struct instance *self = find_instance(c);
-    if (self != NULL) self->logging_on = on;
-    (void)n;
-    (void)cats;
-    fmi2SetDebugLoggingTYPE *f = (fmi2SetDebugLoggingTYPE *)resolve("fmi2SetDebugLogging");
-    return f ? f(c, fmi2True, 0, NULL) : fmi2Fatal;
-}
-
-#define STATUS_FORWARD(NAME, PARAMS, ARGS)                              \
-    FMI2_Export fmi2Status fmi2##NAME PARAMS                            \
-    {                                                                   \
-        fmi2##NAME##TYPE *f = (fmi2##NAME##TYPE *)resolve("fmi2" #NAME); \
-        return f ? f ARGS : fmi2Fatal;                                  \
-    }
 
 STATUS_FORWARD(SetupExperiment, (fmi2Component c, fmi2Boolean td, fmi2Real tol, fmi2Real start, fmi2Boolean sd, fmi2Real stop), (c, td, tol, start, sd, stop))
 STATUS_FORWARD(EnterInitializationMode, (fmi2Component c), (c))

@@ -160,7 +160,8 @@ class FmuUnit:
             vr = [variable.valueReference]
             if variable.type in ("Real", "Float64"):
                 a, b = self.scale(name)
-                (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [(float(value) - b) / a])
+                value = float(value) if (a, b) == (1.0, 0.0) else (float(value) - b) / a
+                (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [value])
             elif variable.type in ("Integer", "Enumeration", "Int32"):
                 (self.fmu.setInt32 if self.fmi3 else self.fmu.setInteger)(vr, [int(value)])
             elif variable.type == "Boolean":
@@ -169,23 +170,27 @@ class FmuUnit:
                 self.fmu.setString(vr, [str(value)])
 
     def _references(self, names) -> list:
+        """The value references of the master's `names`, and (index, a, b) of each to convert."""
         key = tuple(names)
         if key not in self._refs:
-            self._refs[key] = [self.variables[self.their(n)].valueReference for n in key]
+            refs = [self.variables[self.their(n)].valueReference for n in key]
+            real = [k for k, n in enumerate(key) if self.variables[self.their(n)].type in ("Real", "Float64")]
+            self._refs[key] = refs, [(k, *self.scale(key[k])) for k in real if self.scale(key[k]) != (1.0, 0.0)]
         return self._refs[key]
 
     def get_reals(self, names) -> list[float]:
-        values = (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(self._references(names))
-        if self.names or self.units:
-            values = [a * v + b for v, (a, b) in zip(values, map(self.scale, names))]
+        refs, conversions = self._references(names)
+        values = (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(refs)
+        for k, a, b in conversions:  # none where the units agree: the values pass as they are
+            values[k] = a * values[k] + b
         return values
 
     def get_integers(self, names) -> list[int]:
-        refs = self._references(names)
+        refs = self._references(names)[0]
         return self.fmu.getInt32(refs) if self.fmi3 else self.fmu.getInteger(refs)
 
     def get_booleans(self, names) -> list[bool]:
-        return self.fmu.getBoolean(self._references(names))
+        return self.fmu.getBoolean(self._references(names)[0])
 
     def last_error(self) -> str:
         """Why the FMU failed: its last error-level message (the model's own words), else its

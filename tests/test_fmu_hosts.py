@@ -19,7 +19,7 @@ from harness.fmu_unit import FmuUnit
 from lkfmu._jit import cache_root, kernel_sources_key
 from lkfmu.control import make_controller
 from lkfmu.scenario import resolve_scenario
-from lkfmu.vehicle import STATE_NAMES
+from lkfmu.vehicle import STATE_NAMES, tire_state
 
 WITHOUT_LKFMU = """
 import sys
@@ -85,6 +85,11 @@ def test_outputs_read_in_initialisation_mode_follow_the_parameters(fmi2_fmus, tm
         state = vehicle.get_reals(STATE_NAMES)
         assert state == [0.01, -0.5, 0.0, 7.0, 1.0, 0.1]  # table4's x, psi, vy and the values set
         assert vehicle.get_reals(["speed"]) == [np.hypot(7.0, 1.0)]
+        for c_alpha in (60_000.0, 90_000.0):  # the tire outputs follow each parameter set in turn
+            vehicle.set({"vehicle.c_alpha": c_alpha})
+            table4 = resolve_scenario("table4")
+            expected = tire_state(np.array(state), 0.0, 0.0, table4.vehicle._replace(c_alpha=c_alpha))
+            assert vehicle.get_reals(["fy_front", "alpha_rear"]) == [expected.fy_front, expected.alpha_rear]
         controller.set(dict(zip(STATE_NAMES, state)))
         for unit in units:
             unit.fmu.exitInitializationMode()

@@ -24,7 +24,8 @@ UNITS = {
     "m/s": ({"m": 1, "s": -1}, 1.0), "rad/s": ({"rad": 1, "s": -1}, 1.0), "1/m": ({"m": -1}, 1.0),
     "1/rad": ({"rad": -1}, 1.0), "N": ({"kg": 1, "m": 1, "s": -2}, 1.0),
     "N/rad": ({"kg": 1, "m": 1, "s": -2, "rad": -1}, 1.0), "kg m^2": ({"kg": 1, "m": 2}, 1.0),
-    "deg": ({"rad": 1}, math.pi / 180),
+    "deg": ({"rad": 1}, math.pi / 180), "deg/s": ({"rad": 1, "s": -1}, math.pi / 180),
+    "km/h": ({"m": 1, "s": -1}, 1 / 3.6),
 }
 DISPLAY_UNITS = {"rad": ("deg", 180 / math.pi)}  # unit: (display unit, factor from the unit)
 _UNIT = re.compile(r"\[([^\]]+)\]")
@@ -67,11 +68,13 @@ def _mend_exit_order(binary: Path) -> None:
     """pythonfmu3's binary, like pythonfmu's, resets at exit a static that exit() has destroyed
     before (the heap is corrupted, the host aborts); a handler registered after the library was
     loaded runs first and resets it in time through the library's finalizePythonInterpreter().
-    The FMI 2.0 FMUs have this in their C shim (pyhost_shim.c); the FMI 3.0 ones register it here."""
+    The C-host shim (pyhost_shim.c) does this itself; an FMU built without it registers it here."""
     if not sys.platform.startswith("linux") or str(binary) in _MENDED or not binary.is_file():
         return
     library = ctypes.CDLL(str(binary))  # the host has loaded it: the same handle
-    ctypes.CDLL(None).__cxa_atexit(ctypes.cast(library.finalizePythonInterpreter, ctypes.c_void_p), None, None)
+    finalize = getattr(library, "finalizePythonInterpreter", None)  # None: the C-host shim mends it
+    if finalize is not None:
+        ctypes.CDLL(None).__cxa_atexit(ctypes.cast(finalize, ctypes.c_void_p), None, None)
     _MENDED.add(str(binary))
 
 

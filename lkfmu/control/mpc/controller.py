@@ -24,7 +24,7 @@ from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, frene
                                       global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
                                       rk4_steps, rollout)
 from lkfmu.control.mpc.obstacles import ObstacleSides
-from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
+from lkfmu.control.mpc.qp import N_SLACKS, PreparedQpSolver, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, slip_angles
@@ -83,7 +83,9 @@ class MpcController:
     def from_scenario(cls, scenario) -> "MpcController":
         return cls(scenario.mpc, scenario.road)
 
-    def __init__(self, config: MpcConfig, road: Road):
+    def __init__(self, config: MpcConfig, road: Road, reference: bool = False):
+        """`reference`: solve each QP with the reference solver (`QpSolver`: H factorised in the
+        feedback, the bounds as dense rows), for benchmarks and tests; the same decisions."""
         self.config = config
         self.road = road
         self._centre = road.centre.arrays
@@ -113,7 +115,8 @@ class MpcController:
         n_int = config.intervals
         self._n = N_INPUTS * n_int + N_SLACKS
         self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
-        self._qp = QpSolver()  # no memory between solves: a restored warm start continues exactly
+        # no memory between solves but the factor of the prepared QP's H: a restored warm start continues exactly
+        self._qp = QpSolver() if reference else PreparedQpSolver(self._n, self._m)
         self._arrays = dict(
             ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
             b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
@@ -276,6 +279,8 @@ class MpcController:
                                        self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
                                        arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
                                        arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"])
+        if finite:
+            self._qp.prepare(arr["h"])
         self.profile["linearisation"] += t1 - t0
         self.profile["condensing"] += time.perf_counter() - t1
         return _Condensed(xs, us, ideal_u, gm, cm, phi, finite)

@@ -119,66 +119,116 @@ def inequality_rows(c, upper_rows, lower, upper, infinite):
 
 
 @kernel
-def solve_qp(h, g, nm, b, max_steps):
-    """Solve min 1/2 x'Hx + g'x s.t. nm x >= b. Returns (x, multipliers (m,), status, steps)."""
-    n, m = h.shape[0], nm.shape[0]
-    x = np.zeros(n)
-    lam = np.zeros(m)
-    # J = L^-T from the Cholesky factor H = L L'
+def factor(h, jm):
+    """J = L^-T into jm, from the Cholesky factor H = L L' (so that H^-1 = J J'). Returns
+    False where H is not positive definite."""
+    n = h.shape[0]
     lm = np.zeros((n, n))
     for j in range(n):
         acc = h[j, j]
         for k in range(j):
             acc -= lm[j, k] * lm[j, k]
         if not acc > 0.0:
-            return x, lam, NOT_POSITIVE_DEFINITE, 0
+            return False
         lm[j, j] = math.sqrt(acc)
         for i in range(j + 1, n):
             acc = h[i, j]
             for k in range(j):
                 acc -= lm[i, k] * lm[j, k]
             lm[i, j] = acc / lm[j, j]
-    linv = np.zeros((n, n))  # L^-1, lower triangular
+    jm[:] = 0.0  # jm[k, j] = (L^-1)[j, k], L^-1 lower triangular
     for j in range(n):
-        linv[j, j] = 1.0 / lm[j, j]
+        jm[j, j] = 1.0 / lm[j, j]
         for i in range(j + 1, n):
             acc = 0.0
             for k in range(j, i):
-                acc -= lm[i, k] * linv[k, j]
-            linv[i, j] = acc / lm[i, i]
-    jm = linv.T.copy()
+                acc -= lm[i, k] * jm[j, k]
+            jm[j, i] = acc / lm[i, i]
+    return True
+
+
+@kernel
+def _violation(c, b, lower, upper, x, i):
+    """How far constraint i is met (negative: violated): a row of C x <= b (i < m), else
+    lower (i = m + 2j) or upper (m + 2j + 1) bound j."""
+    m = c.shape[0]
+    if i < m:
+        acc = b[i]
+        for j in range(x.shape[0]):
+            acc -= c[i, j] * x[j]
+        return acc
+    j = (i - m) // 2
+    return x[j] - lower[j] if (i - m) % 2 == 0 else upper[j] - x[j]
+
+
+@kernel
+def dual_active_set(jm, g, c, b, lower, upper, infinite, max_steps, work, x, lam):
+    """Solve min 1/2 x'Hx + g'x s.t. C x <= b, lower <= x <= upper, given J = L^-T of H
+    (`factor`, which `jm` is left as) and leaving out bounds at or beyond `infinite`.
+
+    Constraint i is row i of C (i < m) or bound m + 2j (lower) / m + 2j + 1 (upper) of x_j, the
+    order of `inequality_rows`; a bound's normal is a unit vector, so it costs O(1) where a row
+    costs O(n). `work` is scratch (n + 4, n). x receives the solution, lam (m + 2n) the
+    multipliers. Returns (status, steps)."""
+    m, n = c.shape
+    jw = work[:n]  # J, updated with the active set
     rm = np.zeros((n, n))
-    x = -np.dot(jm, np.dot(jm.T, g))  # unconstrained minimum -H^-1 g
+    d, z, r, u = work[n], work[n + 1], work[n + 2], work[n + 3]
+    for i in range(n):
+        for j in range(n):
+            jw[i, j] = jm[i, j]
+    for j in range(n):  # unconstrained minimum -J J' g
+        acc = 0.0
+        for k in range(n):
+            acc += jm[k, j] * g[k]
+        d[j] = acc
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc -= jm[i, j] * d[j]
+        x[i] = acc
+    n_all = m + 2 * n
+    lam[:] = 0.0
     active = np.zeros(n, dtype=np.int64)
-    is_active = np.zeros(m, dtype=np.bool_)
-    u = np.zeros(n + 1)
+    is_active = np.zeros(n_all, dtype=np.bool_)
+    for i in range(m):  # rows and bounds left out count as active: never added
+        is_active[i] = not b[i] < infinite
+    for j in range(n):
+        is_active[m + 2 * j] = not lower[j] > -infinite
+        is_active[m + 2 * j + 1] = not upper[j] < infinite
     q = 0
     steps = 0
-    d = np.empty(n)
-    z = np.empty(n)
-    r = np.empty(n)
     while True:
-        # the most violated constraint
-        p, worst = -1, -_VIOLATION
-        for i in range(m):
+        p, worst = -1, -_VIOLATION  # the most violated constraint
+        for i in range(n_all):
             if not is_active[i]:
-                slack = np.dot(nm[i], x) - b[i]
+                slack = _violation(c, b, lower, upper, x, i)
                 if slack < worst:
                     p, worst = i, slack
         if p < 0:
             for k in range(q):
                 lam[active[k]] = u[k]
-            return x, lam, SOLVED, steps
+            return SOLVED, steps
+        bound = p - m
+        sign = 1.0 if bound % 2 == 0 else -1.0  # a bound's normal: +e_j (lower), -e_j (upper)
+        column = bound // 2
         u_plus = 0.0
         while True:
             steps += 1
             if steps > max_steps:
-                return x, lam, ITERATION_LIMIT, steps
-            d[:] = np.dot(jm.T, nm[p])
+                return ITERATION_LIMIT, steps
+            for j in range(n):  # d = J' n_p
+                if bound >= 0:
+                    d[j] = sign * jw[column, j]
+                else:
+                    acc = 0.0
+                    for k in range(n):
+                        acc -= jw[k, j] * c[p, k]
+                    d[j] = acc
             for i in range(n):  # primal step direction z = J[:, q:] d[q:]
                 acc = 0.0
                 for j in range(q, n):
-                    acc += jm[i, j] * d[j]
+                    acc += jw[i, j] * d[j]
                 z[i] = acc
             for k in range(q - 1, -1, -1):  # dual step direction: R r = d[:q]
                 acc = d[k]
@@ -189,24 +239,44 @@ def solve_qp(h, g, nm, b, max_steps):
             for k in range(q):
                 if r[k] > 0.0 and u[k] / r[k] < t1:
                     t1, drop = u[k] / r[k], k
-            zn = np.dot(z, nm[p])
-            slack = np.dot(nm[p], x) - b[p]
+            if bound >= 0:  # z . n_p
+                zn = sign * z[column]
+            else:
+                zn = 0.0
+                for k in range(n):
+                    zn -= z[k] * c[p, k]
+            slack = _violation(c, b, lower, upper, x, p)
             t2 = -slack / zn if abs(zn) > _TINY else math.inf  # full step: p becomes tight
             t = min(t1, t2)
             if t == math.inf:
-                return x, lam, INFEASIBLE, steps
+                return INFEASIBLE, steps
             if t2 < math.inf:
-                x += t * z
+                for i in range(n):
+                    x[i] += t * z[i]
             for k in range(q):
                 u[k] -= t * r[k]
             u_plus += t
             if t2 <= t1:  # full step: p joins the active set
-                if not _add_constraint(jm, rm, d, q):
-                    return x, lam, INFEASIBLE, steps
+                if not _add_constraint(jw, rm, d, q):
+                    return INFEASIBLE, steps
                 active[q] = p
                 u[q] = u_plus
                 is_active[p] = True
                 q += 1
                 break
             is_active[active[drop]] = False  # partial step: drop the blocking constraint
-            q = _drop_constraint(jm, rm, active, u, q, drop)
+            q = _drop_constraint(jw, rm, active, u, q, drop)
+
+
+@kernel
+def solve_qp(h, g, nm, b, max_steps):
+    """Solve min 1/2 x'Hx + g'x s.t. nm x >= b. Returns (x, multipliers (m,), status, steps)."""
+    n, m = h.shape[0], nm.shape[0]
+    x = np.zeros(n)
+    jm = np.empty((n, n))
+    if not factor(h, jm):
+        return x, np.zeros(m), NOT_POSITIVE_DEFINITE, 0
+    lam = np.zeros(m + 2 * n)
+    box = np.full(n, math.inf)
+    status, steps = dual_active_set(jm, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((n + 4, n)), x, lam)
+    return x, lam[:m], status, steps

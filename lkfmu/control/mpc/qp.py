@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from lkfmu._jit import kernel
-from lkfmu.control.mpc.dense_qp import SOLVED, inequality_rows, solve_qp
+from lkfmu.control.mpc.dense_qp import SOLVED, dual_active_set, factor, inequality_rows, solve_qp
 from lkfmu.control.mpc.frenet import EPSI, EY, R, VX, VY, wrap_angle
 
 N_SLACKS = 3
@@ -303,14 +303,45 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
 
 
 class QpSolver:
-    """The condensed QP's solver: Goldfarb-Idnani's dual active-set method (`dense_qp`)."""
+    """The reference solver of the condensed QP: Goldfarb-Idnani's dual active-set method
+    (`dense_qp.solve_qp`) on the bounds and rows as one dense set, H factorised in each solve."""
 
     def __init__(self, max_steps: int = 2000):
         self._max_steps = max_steps
+
+    def prepare(self, h) -> None:
+        """Nothing ahead of the solve."""
 
     def solve(self, h, g, c, b, lower, upper):
         """(z, solved, steps): z is None when the QP is infeasible or ill-posed."""
         nm, rhs = inequality_rows(c, b, lower, upper, INFINITE / 2)
         z, _, status, steps = solve_qp(h, g, nm, rhs, self._max_steps)
+        solved = status == SOLVED and bool(np.all(np.isfinite(z)))
+        return (z if solved else None), solved, int(steps)
+
+
+class PreparedQpSolver:
+    """The same method with the work split as the real-time iteration's: H (which the feedback
+    leaves as it is) factorised in the preparation (`prepare`), the bounds kept as bounds, so
+    the feedback's solve is only the active-set steps (`dense_qp.dual_active_set`)."""
+
+    def __init__(self, n: int, m: int, max_steps: int = 2000):
+        self._max_steps = max_steps
+        self._jm = np.empty((n, n))
+        self._work = np.empty((n + 4, n))
+        self._lam = np.empty(m + 2 * n)
+        self._factored = False
+
+    def prepare(self, h) -> None:
+        """Factorise H (H^-1 = J J')."""
+        self._factored = factor(h, self._jm)
+
+    def solve(self, h, g, c, b, lower, upper):
+        """(z, solved, steps) as `QpSolver.solve`, with the H of the last `prepare`."""
+        if not self._factored:
+            return None, False, 0
+        z = np.empty(len(g))
+        status, steps = dual_active_set(self._jm, g, c, b, lower, upper, INFINITE / 2, self._max_steps, self._work,
+                                        z, self._lam)
         solved = status == SOLVED and bool(np.all(np.isfinite(z)))
         return (z if solved else None), solved, int(steps)

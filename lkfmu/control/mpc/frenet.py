@@ -47,6 +47,13 @@ def centre_frame(line, u):
 @kernel
 def frenet_derivatives(x, delta, beta, line, p, body, rates, out):
     """Write d(x)/dt into `out`; returns OK or OUT_OF_DOMAIN. `body`, `rates`: scratch of 6."""
+    _, _, _, g, kappa = centre_frame(line, x[U])
+    return _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, out)
+
+
+@kernel
+def _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, out):
+    """`frenet_derivatives` with the centre line's g and kappa at x[U] given."""
     for i in range(6):
         if not math.isfinite(x[i]):
             return OUT_OF_DOMAIN
@@ -59,7 +66,6 @@ def frenet_derivatives(x, delta, beta, line, p, body, rates, out):
     body[4] = x[VY]
     body[5] = x[R]
     _derivatives_into(body, delta, beta, p, rates)
-    _, _, _, g, kappa = centre_frame(line, x[U])
     shrink = 1.0 - kappa * x[EY]
     if shrink <= 0.0:  # beyond the centre of curvature: the frame is not defined
         return OUT_OF_DOMAIN
@@ -128,7 +134,8 @@ def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
 
     Analytic (eqs. 1-3, 6-9 differentiated), except d/du of the centre line's g and kappa, by a
     forward difference. Returns OK or OUT_OF_DOMAIN."""
-    if frenet_derivatives(x, delta, beta, line, p, body, rates, f) != OK:
+    _, _, _, g, kappa = centre_frame(line, x[U])
+    if _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, f) != OK:
         return OUT_OF_DOMAIN
     vx, vy, r = x[VX], x[VY], x[R]
     eta = math.sqrt(1.0 - beta * beta)
@@ -161,7 +168,6 @@ def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
         jac[VX, col] = 2.0 * (dfx1 + dfxr) / p.m + (r if w == 1 else 0.0) + (vy if w == 2 else 0.0)
         jac[VY, col] = 2.0 * (dfy1 + dfyr) / p.m - (r if w == 0 else 0.0) - (vx if w == 2 else 0.0)
         jac[R, col] = 2.0 * (p.lf * dfy1 - p.lr * dfyr) / p.jz
-    _, _, _, g, kappa = centre_frame(line, x[U])
     shrink = 1.0 - kappa * x[EY]
     ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
     along = (vx * ce - vy * se) / shrink

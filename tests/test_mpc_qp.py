@@ -1,9 +1,11 @@
-"""The MPC's dense QP solver (Goldfarb-Idnani dual active set) against the KKT conditions."""
+"""The MPC's dense QP solver (Goldfarb-Idnani dual active set) against the KKT conditions, and
+its prepared form (H factorised ahead, bounds as bounds) against the reference form."""
 
 import numpy as np
 import pytest
 
-from lkfmu.control.mpc.dense_qp import INFEASIBLE, NOT_POSITIVE_DEFINITE, SOLVED, inequality_rows, solve_qp
+from lkfmu.control.mpc.dense_qp import INFEASIBLE, NOT_POSITIVE_DEFINITE, SOLVED, factor, inequality_rows, solve_qp
+from lkfmu.control.mpc.qp import INFINITE, PreparedQpSolver, QpSolver
 
 
 def test_a_qp_solved_by_hand():
@@ -39,3 +41,63 @@ def test_rows_and_boxes_become_inequalities_and_infinite_bounds_are_left_out():
     nm, b = inequality_rows(np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([5.0, 1e20]),
                             np.array([-1.0, -1e20]), np.array([1e20, 2.0]), 1e19)
     assert nm.tolist() == [[-1.0, -2.0], [1.0, 0.0], [0.0, -1.0]] and b.tolist() == [-5.0, -1.0, -2.0]
+
+
+def _mpc_like_qp(rng, n, m):
+    """A QP in the condensed MPC's form: H = 2 R'R + reg, rows C z <= b (some left out at
+    1e20), box bounds (some infinite), feasible at a random point inside the box."""
+    r = rng.standard_normal((n + 10, n))
+    h, g = 2 * r.T @ r + 1e-6 * np.eye(n), 3 * rng.standard_normal(n)
+    c = rng.standard_normal((m, n)) * (rng.random((m, n)) < 0.5)
+    inside = rng.uniform(-0.5, 0.5, n)
+    b = c @ inside + np.abs(rng.standard_normal(m)) * (rng.random(m) < 0.7)
+    b[rng.random(m) < 0.2] = INFINITE
+    lower, upper = inside - rng.uniform(0, 2, n), inside + rng.uniform(0, 2, n)
+    lower[rng.random(n) < 0.2], upper[rng.random(n) < 0.2] = -INFINITE, INFINITE
+    return h, g, np.asfortranarray(c), b, lower, upper
+
+
+def test_the_factor_inverts_the_cholesky_factor(rng):
+    for n in (1, 5, 43):
+        a = rng.standard_normal((n, n))
+        h = a @ a.T + 0.1 * np.eye(n)
+        linv = np.empty((n, n))
+        assert factor(h, linv)
+        assert np.allclose(linv, np.tril(linv), rtol=0, atol=0)  # lower triangular
+        assert np.max(np.abs(linv @ h @ linv.T - np.eye(n))) <= 1e-9
+    assert not factor(-np.eye(3), np.empty((3, 3)))
+
+
+def test_the_prepared_solver_meets_the_kkt_conditions_and_agrees_with_the_reference(rng):
+    """The bounds as bounds with H factorised ahead (the MPC's feedback) against the reference
+    (every bound a dense row, H factorised in the solve): the same minimiser, and the KKT
+    conditions of the QP min 1/2 z'Hz + g'z, C z <= b, lower <= z <= upper."""
+    for _ in range(100):
+        n, m = int(rng.integers(2, 45)), int(rng.integers(1, 150))
+        h, g, c, b, lower, upper = _mpc_like_qp(rng, n, m)
+        prepared = PreparedQpSolver(n, m)
+        prepared.prepare(h)
+        z, solved, _ = prepared.solve(h, g, c, b, lower, upper)
+        reference, reference_solved, _ = QpSolver().solve(h, g, c, b, lower, upper)
+        assert solved and reference_solved
+        assert np.max(np.abs(z - reference)) <= 1e-9 * (1 + np.max(np.abs(z)))
+        lam = prepared._lam  # rows, then lower and upper bound of each variable
+        rows, low, high = lam[:m], lam[m::2], lam[m + 1::2]
+        assert np.min(lam) >= 0.0
+        assert np.max(np.abs(h @ z + g + c.T @ rows - low + high)) <= 1e-8 * (1 + np.max(np.abs(g)))
+        kept = b < INFINITE / 2
+        row_slack = b - c @ z
+        assert np.min(row_slack[kept]) >= -1e-9 and np.all(rows[~kept] == 0.0)
+        assert np.min(z - lower) >= -1e-9 and np.min(upper - z) >= -1e-9
+        assert np.max(np.abs(rows[kept] * row_slack[kept])) <= 1e-8
+        finite_low, finite_high = lower > -INFINITE / 2, upper < INFINITE / 2
+        assert np.max(np.abs(low * (z - lower))[finite_low], initial=0.0) <= 1e-8
+        assert np.max(np.abs(high * (upper - z))[finite_high], initial=0.0) <= 1e-8
+
+
+def test_the_prepared_solver_reports_infeasible_and_indefinite_qps():
+    prepared = PreparedQpSolver(1, 1)
+    prepared.prepare(np.eye(1))  # z <= -1 and z >= 0
+    assert prepared.solve(None, np.zeros(1), np.ones((1, 1)), np.array([-1.0]), np.zeros(1), np.ones(1))[1] is False
+    prepared.prepare(-np.eye(1))
+    assert prepared.solve(None, np.zeros(1), np.ones((1, 1)), np.array([1.0]), np.zeros(1), np.ones(1))[:2] == (None, False)

@@ -32,20 +32,26 @@ def _givens(a, b):
 
 
 @kernel
-def _add_constraint(jm, rm, d, q):
-    """Rotate d[q:] onto d[q] (applying the rotations to J's columns); R's new column is d[:q+1].
-    Returns False if the constraint depends linearly on the active ones."""
-    n = jm.shape[0]
+def _rotate_rows(jt, i, j, c, s):
+    """Rows i, j of J' (columns of J) rotated by [c s; -s c]."""
+    for col in range(jt.shape[1]):
+        a, b = jt[i, col], jt[j, col]
+        jt[i, col] = c * a + s * b
+        jt[j, col] = -s * a + c * b
+
+
+@kernel
+def _add_constraint(jt, rm, d, q):
+    """Rotate d[q:] onto d[q] (applying the rotations to J, kept as its transpose jt); R's new
+    column is d[:q+1]. Returns False if the constraint depends linearly on the active ones."""
+    n = jt.shape[0]
     for j in range(n - 1, q, -1):
         c, s, h = _givens(d[j - 1], d[j])
         if s == 0.0:
             continue
         d[j - 1] = h
         d[j] = 0.0
-        for i in range(n):
-            a, b = jm[i, j - 1], jm[i, j]
-            jm[i, j - 1] = c * a + s * b
-            jm[i, j] = -s * a + c * b
+        _rotate_rows(jt, j - 1, j, c, s)
     if abs(d[q]) <= _TINY:
         return False
     for i in range(q + 1):
@@ -54,10 +60,10 @@ def _add_constraint(jm, rm, d, q):
 
 
 @kernel
-def _drop_constraint(jm, rm, active, u, q, k):
+def _drop_constraint(jt, rm, active, u, q, k):
     """Remove the k-th active constraint: shift R's columns, restore its triangle with Givens
-    rotations (applied to J's columns too). Returns the new q."""
-    n = jm.shape[0]
+    rotations (applied to J too, kept as its transpose jt). Returns the new q."""
+    n = jt.shape[0]
     for col in range(k, q - 1):
         active[col] = active[col + 1]
         u[col] = u[col + 1]
@@ -76,10 +82,7 @@ def _drop_constraint(jm, rm, active, u, q, k):
             a, b = rm[j, col], rm[j + 1, col]
             rm[j, col] = c * a + s * b
             rm[j + 1, col] = -s * a + c * b
-        for i in range(n):
-            a, b = jm[i, j], jm[i, j + 1]
-            jm[i, j] = c * a + s * b
-            jm[i, j + 1] = -s * a + c * b
+        _rotate_rows(jt, j, j + 1, c, s)
     return q
 
 
@@ -119,78 +122,78 @@ def inequality_rows(c, upper_rows, lower, upper, infinite):
 
 
 @kernel
-def factor(h, jm):
-    """J = L^-T into jm, from the Cholesky factor H = L L' (so that H^-1 = J J'). Returns
-    False where H is not positive definite."""
+def factor(h, linv):
+    """L^-1 into linv, L the Cholesky factor H = L L' (so H^-1 = J J' with J = L^-T, which the
+    active-set method keeps as its transpose). Returns False where H is not positive definite.
+
+    Column-oriented: each update is a vector operation over contiguous memory, subtracting in
+    the order of the textbook inner products (so to the same bits); here and in
+    `dual_active_set` that is most of the speed."""
     n = h.shape[0]
-    lm = np.zeros((n, n))
+    lt = np.empty((n, n))  # lt[j, i] = L[i, j], i >= j: column j of L, contiguous
     for j in range(n):
-        acc = h[j, j]
-        for k in range(j):
-            acc -= lm[j, k] * lm[j, k]
-        if not acc > 0.0:
+        for i in range(j, n):
+            lt[j, i] = h[i, j]
+    for j in range(n):
+        for k in range(j):  # column j less L[j, k] times column k, k in order
+            ljk = lt[k, j]
+            for i in range(j, n):
+                lt[j, i] -= lt[k, i] * ljk
+        if not lt[j, j] > 0.0:
             return False
-        lm[j, j] = math.sqrt(acc)
+        pivot = math.sqrt(lt[j, j])
+        lt[j, j] = pivot
         for i in range(j + 1, n):
-            acc = h[i, j]
-            for k in range(j):
-                acc -= lm[i, k] * lm[j, k]
-            lm[i, j] = acc / lm[j, j]
-    jm[:] = 0.0  # jm[k, j] = (L^-1)[j, k], L^-1 lower triangular
-    for j in range(n):
-        jm[j, j] = 1.0 / lm[j, j]
-        for i in range(j + 1, n):
-            acc = 0.0
-            for k in range(j, i):
-                acc -= lm[i, k] * jm[j, k]
-            jm[j, i] = acc / lm[i, i]
+            lt[j, i] /= pivot
+    linv[:] = 0.0  # L^-1, row i: (e_i - sum_k<i L[i, k] row k) / L[i, i]
+    for i in range(n):
+        for k in range(i):
+            lik = lt[k, i]
+            for j in range(k + 1):
+                linv[i, j] -= lik * linv[k, j]
+        for j in range(i):
+            linv[i, j] /= lt[i, i]
+        linv[i, i] = 1.0 / lt[i, i]
     return True
 
 
 @kernel
-def _violation(c, b, lower, upper, x, i):
-    """How far constraint i is met (negative: violated): a row of C x <= b (i < m), else
-    lower (i = m + 2j) or upper (m + 2j + 1) bound j."""
-    m = c.shape[0]
-    if i < m:
-        acc = b[i]
-        for j in range(x.shape[0]):
-            acc -= c[i, j] * x[j]
-        return acc
-    j = (i - m) // 2
-    return x[j] - lower[j] if (i - m) % 2 == 0 else upper[j] - x[j]
+def _row_slack(c, b, x, p):
+    """b_p - C_p x: how far row p is met (negative: violated)."""
+    acc = b[p]
+    for j in range(x.shape[0]):
+        acc -= c[p, j] * x[j]
+    return acc
 
 
 @kernel
-def dual_active_set(jm, g, c, b, lower, upper, infinite, max_steps, work, x, lam):
-    """Solve min 1/2 x'Hx + g'x s.t. C x <= b, lower <= x <= upper, given J = L^-T of H
-    (`factor`, which `jm` is left as) and leaving out bounds at or beyond `infinite`.
+def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, lam):
+    """Solve min 1/2 x'Hx + g'x s.t. C x <= b, lower <= x <= upper, given L^-1 of H = L L'
+    (`factor`), leaving out bounds at or beyond `infinite`.
 
     Constraint i is row i of C (i < m) or bound m + 2j (lower) / m + 2j + 1 (upper) of x_j, the
     order of `inequality_rows`; a bound's normal is a unit vector, so it costs O(1) where a row
-    costs O(n). `work` is scratch (n + 4, n). x receives the solution, lam (m + 2n) the
+    costs O(n). The rows' slacks are computed column by column (fastest with C in Fortran
+    order). `work` is scratch (n + 4, n); x receives the solution, lam (m + 2n) the
     multipliers. Returns (status, steps)."""
     m, n = c.shape
-    jw = work[:n]  # J, updated with the active set
-    rm = np.zeros((n, n))
+    jt = work[:n]  # J' (J = L^-T), updated with the active set
     d, z, r, u = work[n], work[n + 1], work[n + 2], work[n + 3]
     for i in range(n):
         for j in range(n):
-            jw[i, j] = jm[i, j]
+            jt[i, j] = linv[i, j]
+    x[:] = 0.0
     for j in range(n):  # unconstrained minimum -J J' g
         acc = 0.0
         for k in range(n):
-            acc += jm[k, j] * g[k]
-        d[j] = acc
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc -= jm[i, j] * d[j]
-        x[i] = acc
-    n_all = m + 2 * n
+            acc += jt[j, k] * g[k]
+        for i in range(n):
+            x[i] -= jt[j, i] * acc
+    rm = np.zeros((n, n))
+    slack = np.empty(m)
     lam[:] = 0.0
     active = np.zeros(n, dtype=np.int64)
-    is_active = np.zeros(n_all, dtype=np.bool_)
+    is_active = np.zeros(m + 2 * n, dtype=np.bool_)
     for i in range(m):  # rows and bounds left out count as active: never added
         is_active[i] = not b[i] < infinite
     for j in range(n):
@@ -199,37 +202,46 @@ def dual_active_set(jm, g, c, b, lower, upper, infinite, max_steps, work, x, lam
     q = 0
     steps = 0
     while True:
-        p, worst = -1, -_VIOLATION  # the most violated constraint
-        for i in range(n_all):
-            if not is_active[i]:
-                slack = _violation(c, b, lower, upper, x, i)
-                if slack < worst:
-                    p, worst = i, slack
+        for i in range(m):  # the most violated constraint
+            slack[i] = b[i]
+        for j in range(n):
+            xj = x[j]
+            for i in range(m):
+                slack[i] -= c[i, j] * xj
+        p, worst = -1, -_VIOLATION
+        for i in range(m):
+            if not is_active[i] and slack[i] < worst:
+                p, worst = i, slack[i]
+        for j in range(n):
+            below, above = x[j] - lower[j], upper[j] - x[j]
+            if not is_active[m + 2 * j] and below < worst:
+                p, worst = m + 2 * j, below
+            if not is_active[m + 2 * j + 1] and above < worst:
+                p, worst = m + 2 * j + 1, above
         if p < 0:
             for k in range(q):
                 lam[active[k]] = u[k]
             return SOLVED, steps
-        bound = p - m
-        sign = 1.0 if bound % 2 == 0 else -1.0  # a bound's normal: +e_j (lower), -e_j (upper)
-        column = bound // 2
+        column = (p - m) // 2 if p >= m else -1
+        sign = 1.0 if (p - m) % 2 == 0 else -1.0  # a bound's normal: +e_j (lower), -e_j (upper)
         u_plus = 0.0
         while True:
             steps += 1
             if steps > max_steps:
                 return ITERATION_LIMIT, steps
             for j in range(n):  # d = J' n_p
-                if bound >= 0:
-                    d[j] = sign * jw[column, j]
+                if column >= 0:
+                    d[j] = sign * jt[j, column]
                 else:
                     acc = 0.0
                     for k in range(n):
-                        acc -= jw[k, j] * c[p, k]
+                        acc -= jt[j, k] * c[p, k]
                     d[j] = acc
-            for i in range(n):  # primal step direction z = J[:, q:] d[q:]
-                acc = 0.0
-                for j in range(q, n):
-                    acc += jw[i, j] * d[j]
-                z[i] = acc
+            z[:] = 0.0  # primal step direction z = J[:, q:] d[q:]
+            for j in range(q, n):
+                dj = d[j]
+                for i in range(n):
+                    z[i] += jt[j, i] * dj
             for k in range(q - 1, -1, -1):  # dual step direction: R r = d[:q]
                 acc = d[k]
                 for j in range(k + 1, q):
@@ -239,14 +251,15 @@ def dual_active_set(jm, g, c, b, lower, upper, infinite, max_steps, work, x, lam
             for k in range(q):
                 if r[k] > 0.0 and u[k] / r[k] < t1:
                     t1, drop = u[k] / r[k], k
-            if bound >= 0:  # z . n_p
+            if column >= 0:  # z . n_p, and p's slack
                 zn = sign * z[column]
+                slack_p = x[column] - lower[column] if sign > 0.0 else upper[column] - x[column]
             else:
                 zn = 0.0
                 for k in range(n):
                     zn -= z[k] * c[p, k]
-            slack = _violation(c, b, lower, upper, x, p)
-            t2 = -slack / zn if abs(zn) > _TINY else math.inf  # full step: p becomes tight
+                slack_p = _row_slack(c, b, x, p)
+            t2 = -slack_p / zn if abs(zn) > _TINY else math.inf  # full step: p becomes tight
             t = min(t1, t2)
             if t == math.inf:
                 return INFEASIBLE, steps
@@ -257,7 +270,7 @@ def dual_active_set(jm, g, c, b, lower, upper, infinite, max_steps, work, x, lam
                 u[k] -= t * r[k]
             u_plus += t
             if t2 <= t1:  # full step: p joins the active set
-                if not _add_constraint(jw, rm, d, q):
+                if not _add_constraint(jt, rm, d, q):
                     return INFEASIBLE, steps
                 active[q] = p
                 u[q] = u_plus
@@ -265,7 +278,7 @@ def dual_active_set(jm, g, c, b, lower, upper, infinite, max_steps, work, x, lam
                 q += 1
                 break
             is_active[active[drop]] = False  # partial step: drop the blocking constraint
-            q = _drop_constraint(jw, rm, active, u, q, drop)
+            q = _drop_constraint(jt, rm, active, u, q, drop)
 
 
 @kernel
@@ -273,10 +286,10 @@ def solve_qp(h, g, nm, b, max_steps):
     """Solve min 1/2 x'Hx + g'x s.t. nm x >= b. Returns (x, multipliers (m,), status, steps)."""
     n, m = h.shape[0], nm.shape[0]
     x = np.zeros(n)
-    jm = np.empty((n, n))
-    if not factor(h, jm):
+    linv = np.empty((n, n))
+    if not factor(h, linv):
         return x, np.zeros(m), NOT_POSITIVE_DEFINITE, 0
     lam = np.zeros(m + 2 * n)
     box = np.full(n, math.inf)
-    status, steps = dual_active_set(jm, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((n + 4, n)), x, lam)
+    status, steps = dual_active_set(linv, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((n + 4, n)), x, lam)
     return x, lam[:m], status, steps

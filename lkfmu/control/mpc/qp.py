@@ -62,13 +62,15 @@ def footprint_lateral(ey, epsi, front, rear, half_width, upper):
 @kernel
 def _state_row(coef, node, gm, phi, cm, scale, row_du, row_dx0):
     """A quantity linear in the state deviation at a node, coef . dx_node, through the
-    condensed states dx_node = G du + Phi dx_0 + c: scale times its row in du (into row_du)
-    and in dx_0 (row_dx0); returns coef . c, its value from the shooting gaps alone."""
-    for i in range(row_du.shape[0]):
-        acc = 0.0
-        for s in range(6):
-            acc += coef[s] * gm[node, s, i]
-        row_du[i] = scale * acc
+    condensed states dx_node = G du + Phi dx_0 + c: scale times its row in du added into
+    row_du (zero on entry; G's columns from the node's interval on are zero) and in dx_0 into
+    row_dx0; returns coef . c, its value from the shooting gaps alone."""
+    for s in range(6):
+        if coef[s] != 0.0:
+            for i in range(2 * node):
+                row_du[i] += coef[s] * gm[node, s, i]
+    for i in range(2 * node):
+        row_du[i] *= scale
     for i in range(6):
         acc = 0.0
         for s in range(6):
@@ -105,12 +107,23 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
     phi = np.zeros((n_int + 1, 6, 6))
     for i in range(6):
         phi[0, i, i] = 1.0
-    for k in range(n_int):
-        gm[k + 1] = np.dot(a[k], gm[k])
-        gm[k + 1, :, 2 * k] += b[k, :, 0]
-        gm[k + 1, :, 2 * k + 1] += b[k, :, 1]
-        cm[k + 1] = np.dot(a[k], cm[k]) + ends[k] - xs[k + 1]
-        phi[k + 1] = np.dot(a[k], phi[k])
+    for k in range(n_int):  # G's columns from interval k on are zero at node k
+        for i in range(6):
+            for s in range(6):
+                ais = a[k, i, s]
+                for col in range(2 * k):
+                    gm[k + 1, i, col] += ais * gm[k, s, col]
+            gm[k + 1, i, 2 * k] = b[k, i, 0]
+            gm[k + 1, i, 2 * k + 1] = b[k, i, 1]
+            acc = 0.0
+            for s in range(6):
+                acc += a[k, i, s] * cm[k, s]
+            cm[k + 1, i] = acc + ends[k, i] - xs[k + 1, i]
+            for col in range(6):
+                acc = 0.0
+                for s in range(6):
+                    acc += a[k, i, s] * phi[k, s, col]
+                phi[k + 1, i, col] = acc
     coef = np.zeros(6)
     w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad = weights
     rj[:] = 0.0
@@ -215,19 +228,8 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             c_out[row, 2 * (k - 1) + j] = -sign
             b_out[row] = limit - sign * change
             row += 1
-    finite = True  # every entry of the QP's data (a NaN or inf anywhere: the solve is not tried)
-    for value in h_out.ravel():
-        finite = finite and math.isfinite(value)
-    for value in c_out.ravel():
-        finite = finite and math.isfinite(value)
-    for value in c_dx0.ravel():
-        finite = finite and math.isfinite(value)
-    for value in r_dx0.ravel():
-        finite = finite and math.isfinite(value)
-    for i in range(g_out.shape[0]):
-        finite = finite and math.isfinite(g_out[i])
-    for i in range(b_out.shape[0]):
-        finite = finite and math.isfinite(b_out[i])
+    finite = (np.all(np.isfinite(h_out)) and np.all(np.isfinite(g_out)) and np.all(np.isfinite(c_out))
+              and np.all(np.isfinite(b_out)) and np.all(np.isfinite(c_dx0)) and np.all(np.isfinite(r_dx0)))
     return gm, cm, phi, finite
 
 
@@ -327,21 +329,21 @@ class PreparedQpSolver:
 
     def __init__(self, n: int, m: int, max_steps: int = 2000):
         self._max_steps = max_steps
-        self._jm = np.empty((n, n))
+        self._linv = np.empty((n, n))
         self._work = np.empty((n + 4, n))
         self._lam = np.empty(m + 2 * n)
         self._factored = False
 
     def prepare(self, h) -> None:
-        """Factorise H (H^-1 = J J')."""
-        self._factored = factor(h, self._jm)
+        """Factorise H (L^-1 of H = L L')."""
+        self._factored = factor(h, self._linv)
 
     def solve(self, h, g, c, b, lower, upper):
         """(z, solved, steps) as `QpSolver.solve`, with the H of the last `prepare`."""
         if not self._factored:
             return None, False, 0
         z = np.empty(len(g))
-        status, steps = dual_active_set(self._jm, g, c, b, lower, upper, INFINITE / 2, self._max_steps, self._work,
+        status, steps = dual_active_set(self._linv, g, c, b, lower, upper, INFINITE / 2, self._max_steps, self._work,
                                         z, self._lam)
         solved = status == SOLVED and bool(np.all(np.isfinite(z)))
         return (z if solved else None), solved, int(steps)

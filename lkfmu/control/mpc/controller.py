@@ -20,9 +20,8 @@ import numpy as np
 from lkfmu.control.base import (COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision,
                                 check_state)
 from lkfmu.control.mpc.config import MpcConfig
-from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
-                                      global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
-                                      rk4_steps, rollout)
+from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, global_to_frenet, held_rollout,
+                                      ideal_errors_along, linearise_plan)
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, PreparedQpSolver, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
 from lkfmu.control.mpc.speed_profile import SpeedProfile
@@ -97,6 +96,8 @@ class MpcController:
         (d_min, d_max), (b_min, b_max) = config.delta_bounds, config.beta_bounds
         self._limits = np.array([d_min, d_max, b_min, b_max, config.steering_rate_limit,
                                  config.braking_rate_limit, config.slip_limit])
+        self._command_bounds = self._limits[[[0, 2], [1, 3]]]  # (delta, beta): lower, upper
+        self._slew = config.period * self._limits[4:6]  # largest change of the held command
         self._weights = np.array([config.w_lateral, config.w_heading, config.w_speed,
                                   config.w_steering_rate, config.w_braking_rate,
                                   config.w_terminal_lateral, config.w_terminal_heading,
@@ -121,7 +122,7 @@ class MpcController:
             ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
             b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
             error_jac=np.zeros((n_int + 1, 2, 3)), h=np.empty((self._n, self._n)),
-            g=np.empty(self._n), c=np.empty((self._m, self._n)), rhs=np.empty(self._m),
+            g=np.empty(self._n), c=np.empty((self._m, self._n), order="F"), rhs=np.empty(self._m),
             lower=np.empty(self._n), upper=np.empty(self._n),
             r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)),
             r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)))
@@ -210,10 +211,9 @@ class MpcController:
         command = self._within_bounds(us[0])
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
-        status_end, predicted = rollout(x0, command[0], command[1], self.config.period,
-                                        int(self._steps_at(0, x0[VX])), self._centre, self.config.vehicle)
-        self._predicted = predicted if status_end == OK else x0
-        predicted_global = frenet_to_global(self._predicted, self._centre)
+        _, self._predicted, predicted_global = held_rollout(x0, command[0], command[1], self.config.period,
+                                                            self.config.predict_step, self._centre,
+                                                            self.config.vehicle)
         alpha_front, alpha_rear = slip_angles(self._predicted[VX], self._predicted[VY], self._predicted[R],
                                               command[0], self.config.vehicle)
         return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
@@ -226,9 +226,8 @@ class MpcController:
     def _within_bounds(self, u) -> np.ndarray:
         """`u` clipped exactly into the bounds and the slew limits from the held command (the
         QP meets them only to its tolerance)."""
-        slew = self.config.period * self._limits[4:6]
-        lower = np.maximum(self._limits[[0, 2]], self._u_prev - slew)
-        upper = np.minimum(self._limits[[1, 3]], self._u_prev + slew)
+        lower = np.maximum(self._command_bounds[0], self._u_prev - self._slew)
+        upper = np.minimum(self._command_bounds[1], self._u_prev + self._slew)
         return np.minimum(np.maximum(u, lower), upper)
 
     def _shifted_plan(self, x0):
@@ -239,34 +238,26 @@ class MpcController:
         xs[0] = x0
         return xs, us
 
-    def _steps_at(self, k: int, speed: float) -> int:
-        """RK4 steps of interval k at a speed."""
-        return rk4_step_count(self.lengths[k], speed, self.config.predict_step, self.config.vehicle)
-
     def _rolled_out(self, x0, us):
         """The plan of inputs `us` with the states of the model rolled out from x0."""
         xs = np.empty((self.config.intervals + 1, N_STATES))
         xs[0] = x0
         for k in range(self.config.intervals):
-            status, end = rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k],
-                                  self._steps_at(k, xs[k, VX]), self._centre, self.config.vehicle)
-            xs[k + 1] = end if status == OK else xs[k]
+            xs[k + 1] = held_rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k], self.config.predict_step,
+                                     self._centre, self.config.vehicle)[1]
         return xs, us
 
     def _condensed(self, xs, us) -> _Condensed:
         """The QP of one Gauss-Newton iteration condensed around the plan (xs, us)."""
         cfg, arr = self.config, self._arrays
         t0 = time.perf_counter()
-        steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step, cfg.vehicle)
-        if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
-                               arr["ends"], arr["a"], arr["b"]) != OK:
+        if linearise_plan(xs, us, self.lengths, cfg.predict_step, self._centre, cfg.vehicle,
+                          arr["ends"], arr["a"], arr["b"]) != OK:
             # the plan leaves the model's domain (it brakes to a stop within the horizon, vx <= 0):
             # start again from its steering without braking, rolled out
             xs, us = self._rolled_out(xs[0], np.column_stack([us[:, 0], np.maximum(us[:, 1], 0.0)]))
-            steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step,
-                              cfg.vehicle)
-            if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
-                                   arr["ends"], arr["a"], arr["b"]) != OK:
+            if linearise_plan(xs, us, self.lengths, cfg.predict_step, self._centre, cfg.vehicle,
+                              arr["ends"], arr["a"], arr["b"]) != OK:
                 return _Condensed(xs, us)
         ideal_u = self._ideal_u.copy() if self._ideal_u is not None else xs[:, U].copy()
         ideal_errors_along(xs, self._centre, self._ideal, ideal_u, arr["errors"], arr["error_jac"])

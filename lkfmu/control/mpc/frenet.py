@@ -116,10 +116,22 @@ def rollout(x, delta, beta, duration, n_steps, line, p):
 
 
 @kernel
-def _tire_derivatives(alpha, eta, mu, fz, c_alpha):
-    """d/d alpha and d/d eta of the modified Fiala lateral force (eq. 7, `lkfmu.tire`)."""
+def held_rollout(x, delta, beta, duration, predict_step, line, p):
+    """(status, end state, its global state) of holding (delta, beta) for `duration` from x, in
+    the RK4 steps `rk4_step_count` gives at x's speed; the end is x itself where the model's
+    domain is left."""
+    status, end = rollout(x, delta, beta, duration, rk4_step_count(duration, x[VX], predict_step, p), line, p)
+    if status != OK:
+        end[:] = x
+    return status, end, frenet_to_global(end, line)
+
+
+@kernel
+def _tire_derivatives(alpha, eta, limit, mu, fz, c_alpha):
+    """d/d alpha and d/d eta of the modified Fiala lateral force (eq. 7, `lkfmu.tire`); limit:
+    its slip limit angle (eq. 11) at eta."""
     saturation = eta * mu * fz
-    if abs(alpha) >= slip_limit_angle(eta, mu, fz, c_alpha):
+    if abs(alpha) >= limit:
         return 0.0, -mu * fz * math.copysign(1.0, alpha)  # (7b): -eta mu F_z sign(alpha)
     t = math.tan(alpha)
     d_t = -c_alpha + 2.0 * c_alpha ** 2 / (3.0 * saturation) * abs(t) - c_alpha ** 3 / (9.0 * saturation ** 2) * t * t
@@ -129,8 +141,24 @@ def _tire_derivatives(alpha, eta, mu, fz, c_alpha):
 
 
 @kernel
-def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
-    """f = d(x)/dt (as `frenet_derivatives`) and its Jacobian jac (6, 8) in (x, delta, beta).
+def held_input_terms(delta, beta, p, terms):
+    """What `frenet_jacobian` needs of a held input, once per interval, into terms (7,): eta
+    (eq. 13), d eta / d beta, cos and sin of delta, the front longitudinal force and the slip
+    limit angles of the front and rear tires (eq. 11)."""
+    eta = math.sqrt(1.0 - beta * beta)
+    terms[0] = eta
+    terms[1] = -beta / eta
+    terms[2] = math.cos(delta)
+    terms[3] = math.sin(delta)
+    terms[4] = beta * p.mu * p.fz_front
+    terms[5] = slip_limit_angle(eta, p.mu, p.fz_front, p.c_alpha)
+    terms[6] = slip_limit_angle(eta, p.mu, p.fz_rear, p.c_alpha)
+
+
+@kernel
+def frenet_jacobian(x, delta, beta, terms, line, p, body, rates, f, jac):
+    """f = d(x)/dt (as `frenet_derivatives`) and its Jacobian jac (6, 8) in (x, delta, beta);
+    terms: `held_input_terms` of (delta, beta).
 
     Analytic (eqs. 1-3, 6-9 differentiated), except d/du of the centre line's g and kappa, by a
     forward difference. Returns OK or OUT_OF_DOMAIN."""
@@ -138,23 +166,22 @@ def frenet_jacobian(x, delta, beta, line, p, body, rates, f, jac):
     if _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, f) != OK:
         return OUT_OF_DOMAIN
     vx, vy, r = x[VX], x[VY], x[R]
-    eta = math.sqrt(1.0 - beta * beta)
+    eta, d_eta, cd, sd, fx_f = terms[0], terms[1], terms[2], terms[3], terms[4]
     alpha_f = (vy + p.lf * r) / vx - delta
     alpha_r = (vy - p.lr * r) / vx
-    fx_f = beta * p.mu * p.fz_front
     fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
-    fyf_a, fyf_e = _tire_derivatives(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
-    fyr_a, fyr_e = _tire_derivatives(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha)
-    cd, sd = math.cos(delta), math.sin(delta)
-    d_eta = -beta / eta
+    fyf_a, fyf_e = _tire_derivatives(alpha_f, eta, terms[5], p.mu, p.fz_front, p.c_alpha)
+    fyr_a, fyr_e = _tire_derivatives(alpha_r, eta, terms[6], p.mu, p.fz_rear, p.c_alpha)
     for i in range(6):
         for j in range(8):
             jac[i, j] = 0.0
     # w = vx, vy, r, delta, beta: columns 3, 4, 5, 6, 7
+    d_alpha_f = (-(vy + p.lf * r) / (vx * vx), 1.0 / vx, p.lf / vx, -1.0, 0.0)
+    d_alpha_r = (-(vy - p.lr * r) / (vx * vx), 1.0 / vx, -p.lr / vx, 0.0, 0.0)
     for w in range(5):
         col = 3 + w
-        daf = (-(vy + p.lf * r) / (vx * vx), 1.0 / vx, p.lf / vx, -1.0, 0.0)[w]
-        dar = (-(vy - p.lr * r) / (vx * vx), 1.0 / vx, -p.lr / vx, 0.0, 0.0)[w]
+        daf = d_alpha_f[w]
+        dar = d_alpha_r[w]
         de = d_eta if w == 4 else 0.0
         dfxf = p.mu * p.fz_front if w == 4 else 0.0
         dfxr = p.mu * p.fz_rear if w == 4 else 0.0
@@ -197,6 +224,7 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
     derivatives of what `rollout` computes. Returns OK or OUT_OF_DOMAIN.
     """
     y = np.empty(6)
+    terms = np.empty(7)
     stage = np.empty(6)
     body = np.empty(6)
     rates = np.empty(6)
@@ -207,6 +235,9 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
     dk = np.empty((4, 6, 8))
     for k in range(us.shape[0]):
         delta, beta = us[k, 0], us[k, 1]
+        if not abs(beta) < 1.0:  # outside the model's domain (eta undefined)
+            return OUT_OF_DOMAIN
+        held_input_terms(delta, beta, p, terms)
         h = lengths[k] / steps[k]
         for i in range(6):
             y[i] = xs[k, i]
@@ -219,7 +250,7 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
                     stage[i] = y[i] + fraction * f[s - 1, i] if s > 0 else y[i]
                     for j in range(8):
                         stage_sens[i, j] = sens[i, j] + fraction * dk[s - 1, i, j] if s > 0 else sens[i, j]
-                if frenet_jacobian(stage, delta, beta, line, p, body, rates, f[s], jac) != OK:
+                if frenet_jacobian(stage, delta, beta, terms, line, p, body, rates, f[s], jac) != OK:
                     return OUT_OF_DOMAIN
                 for i in range(6):
                     for j in range(8):
@@ -240,6 +271,16 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
             b[k, i, 0] = sens[i, 6]
             b[k, i, 1] = sens[i, 7]
     return OK
+
+
+@kernel
+def linearise_plan(xs, us, lengths, predict_step, line, p, ends, a, b):
+    """`linearise_intervals` with each interval's RK4 steps (`rk4_steps`) at the lower speed
+    of its two nodes."""
+    speeds = np.empty(us.shape[0])
+    for k in range(us.shape[0]):
+        speeds[k] = min(xs[k, VX], xs[k + 1, VX])
+    return linearise_intervals(xs, us, lengths, rk4_steps(lengths, speeds, predict_step, p), line, p, ends, a, b)
 
 
 RK4_STABLE = 2.5  # h lambda kept below RK4's stability limit on the real axis (2.785)

@@ -19,7 +19,7 @@ from lkfmu.params import GRAVITY
 from lkfmu.protocols import line_curvature
 from lkfmu.scenario import load_scenario, resolve_scenario, scenario_from_data, shipped_scenarios
 from lkfmu.simulation import COMPLETED, run_closed_loop
-from lkfmu.vehicle import simulate_hold
+from lkfmu.vehicle import at_rest, simulate_hold
 
 DATA = Path(__file__).parent / "data"
 
@@ -248,6 +248,42 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
     assert 5 < unmoved[1e-3] / unmoved[1e-4] < 20  # first order
     assert 30 < moved[1e-3] / moved[1e-4] < 300  # second order
     assert moved[1e-3] < 0.05 * unmoved[1e-3]
+
+
+def test_the_condensed_states_follow_the_linearised_shooting_recursion(table4, rng):
+    """build_qp's G, Phi and c (dx_k = G_k du + Phi_k dx_0 + c_k) against the recursion they
+    condense, dx_k+1 = A_k dx_k + B_k du_k + F(x_k, u_k) - x_k+1, run with numpy."""
+    controller = MpcController(table4.mpc, table4.road)
+    controller.step(table4.initial_state)
+    xs, us = controller._shifted_plan(controller._predicted)
+    xs[1:] += rng.normal(scale=[0.1, 0.05, 0.01, 0.1, 0.05, 0.01], size=xs[1:].shape)  # shooting gaps
+    condensed = controller._condensed(xs, us)
+    arrays = controller._arrays
+    for _ in range(5):
+        du, dx = rng.normal(scale=0.01, size=us.shape), rng.normal(scale=0.1, size=6)
+        dx0 = dx.copy()
+        for k in range(len(us)):
+            dx = arrays["a"][k] @ dx + arrays["b"][k] @ du[k] + arrays["ends"][k] - xs[k + 1]
+            condensed_dx = condensed.gm[k + 1] @ du.ravel() + condensed.phi[k + 1] @ dx0 + condensed.cm[k + 1]
+            assert np.allclose(condensed_dx, dx, rtol=1e-12, atol=1e-12), k
+
+
+@pytest.mark.parametrize("name", [n for n in shipped_scenarios() if resolve_scenario(n).kind == "mpc"])
+def test_the_commands_equal_those_of_the_reference_solver(name):
+    """The MPC's QP solver (H factorised in the preparation, bounds as bounds) and the reference
+    (H factorised in the feedback, every bound a dense row) decide the same commands, to 1e-6,
+    in every sample of each shipped MPC scenario (the plant driven by the reference's)."""
+    scenario = resolve_scenario(name)
+    reference = MpcController(scenario.mpc, scenario.road, reference=True)
+    controller = MpcController(scenario.mpc, scenario.road)
+    state, t, worst, samples = scenario.initial_state.copy(), 0.0, 0.0, 0
+    while t < scenario.t_end - 1e-9 and not at_rest(state):
+        a, b = reference.step(state), controller.step(state)
+        assert a.status == b.status
+        worst = max(worst, abs(a.delta - b.delta), abs(a.beta - b.beta))
+        state = simulate_hold(state, a.delta, a.beta, a.dt, scenario.vehicle, scenario.step)
+        t, samples = t + a.dt, samples + 1
+    assert samples >= 100 and worst <= 1e-6
 
 
 def _peaks(values):

@@ -1,19 +1,21 @@
-"""NMPC time per sample, with a profile, and its QP solver against proxsuite and OSQP.
+"""NMPC time per sample, the reference QP solver beside the one the MPC uses, with a profile,
+and the QP solvers against proxsuite and OSQP.
 
-    python benchmarks/mpc_timing.py [--repeat N] [--core C]
+    python benchmarks/mpc_timing.py [--repeat N] [--core C] [--scenarios NAME ...]
 
-Pinned to one core (default: core 1). Runs straight roads at 10, 20 and 33 m/s (1 m off the
-line), the paper's scenarios with controller.kind = "mpc" and the 80 m bend beyond the friction
-limit (curve_r80_30: the speed reference brakes, the slip bounds are active), at the default
-horizon (1.5 s, 20 intervals); prints per scenario the controller's wall time per sample
-(median, p99, max) and where it goes (linearisation: the RK4 intervals' forward-difference
-Jacobians and the errors to the ideal line; condensing: building the dense QP; QP: moving it to
-the measurement and the dual active-set solve; other: the Python glue, shift, projection of the
-measurement, the Decision).
-Then iso3888_15 back to back against 18 ms asleep before each sample (as in the ECU's loop), the
-whole step and its feedback phase alone (the ECU calls `prepare()` after each sample), and
-the QPs of the 20 m/s run solved again by proxsuite (dense ProxQP) and OSQP where installed, for
-the solver choice.
+Pinned to one core (default: core 1). Runs every shipped scenario with controller.kind = "mpc"
+(the paper's with the MPC, the protocols', the 80 m bends beyond the friction limit, the
+straights at 10, 20 and 33 m/s) in the closed loop, each with the reference solver
+(`MpcController(reference=True)`: H factorised in the feedback, the bounds as dense rows, as
+before the preparation split) and with the MPC's own (H factorised in the preparation, bounds as
+bounds), the two runs taking turns; prints per scenario the controller's wall time per sample
+(median, p99) of both, the commands' largest difference, and where the MPC's time goes
+(linearisation: the RK4 intervals' sensitivities and the errors to the ideal line; condensing:
+building the dense QP and factorising its H; QP: moving it to the measurement and the dual
+active-set solve; other: the Python glue, shift, projection of the measurement, the Decision).
+Then every scenario with 18 ms asleep before each sample and `prepare()` called after it, as the
+ECU's loop does: the feedback phase alone after idle, both solvers. Then the QPs of the 20 m/s
+run solved again by both and by proxsuite (dense ProxQP) and OSQP where installed.
 The first run of each scenario is a warm-up (numba loads its cache).
 """
 
@@ -24,31 +26,29 @@ import time
 import numpy as np
 
 import lkfmu.simulation as simulation
-from harness.compare import scenario_as
-from lkfmu.control import make_controller
-from lkfmu.control.mpc.qp import INFINITE
-from lkfmu.scenario import scenario_from_data
-from lkfmu.vehicle import simulate_hold
+from lkfmu.control.mpc import MpcController
+from lkfmu.control.mpc.qp import INFINITE, PreparedQpSolver, QpSolver
+from lkfmu.scenario import resolve_scenario, shipped_scenarios
+from lkfmu.vehicle import at_rest, simulate_hold
 
-SHIPPED = ("table4", "table3", "table3_rough", "rough_obstacle", "inclined_12", "curve_r80_30")
-
-
-def straight(speed):
-    return scenario_from_data({
-        "name": f"straight_{speed:g}_m_s", "vehicle": {"parameters": "static"},
-        "road": {"type": "straight", "length": 400.0}, "initial": {"y": -1.0, "vx": speed},
-        "controller": {"kind": "mpc", "vmax": speed}, "simulation": {"t_end": 6.0}})
+PATHS = (("reference", True), ("MPC", False))
 
 
-def run(scenario, idle: float = 0.0, prepared: list | None = None):
-    """The closed loop (as lkfmu.simulation runs it); per-sample wall and CPU times [s] and the
-    controller (for its profile). CPU time (this thread's) leaves out the time the loaded
-    machine gives to other processes. `idle`: seconds slept before each sample, as a paced loop
-    waits for its next period. `prepared`: a list that receives the wall time of `prepare()`,
-    called after each sample as the ECU does (the step then times only the feedback phase)."""
-    controller = make_controller(scenario)
+def mpc_scenarios():
+    """The shipped scenarios with controller.kind = "mpc"."""
+    return [name for name in shipped_scenarios() if resolve_scenario(name).kind == "mpc"]
+
+
+def run(scenario, idle: float = 0.0, prepared: list | None = None, reference: bool = False):
+    """The closed loop (as lkfmu.simulation runs it, the plant by `simulate_hold`); per-sample
+    wall and CPU times [s], the commands and the controller (for its profile). CPU time (this
+    thread's) leaves out the time the loaded machine gives to other processes. `idle`: seconds
+    slept before each sample, as a paced loop waits for its next period. `prepared`: a list that
+    receives the wall time of `prepare()`, called after each sample as the ECU does (the step
+    then times only the feedback phase). `reference`: the reference QP solver."""
+    controller = MpcController(scenario.mpc, scenario.road, reference=reference)
     state, t = scenario.initial_state.copy(), 0.0
-    wall, cpu = [], []
+    wall, cpu, commands = [], [], []
     while t < scenario.t_end - simulation.END_TOLERANCE:
         if idle:
             time.sleep(idle)
@@ -56,6 +56,7 @@ def run(scenario, idle: float = 0.0, prepared: list | None = None):
         decision = controller.step(state)
         cpu.append(time.thread_time() - started_cpu)
         wall.append(time.perf_counter() - started)
+        commands.append((decision.delta, decision.beta))
         if prepared is not None:
             started = time.perf_counter()
             controller.prepare()
@@ -64,12 +65,14 @@ def run(scenario, idle: float = 0.0, prepared: list | None = None):
         state = simulate_hold(state, decision.delta, decision.beta, duration, scenario.vehicle,
                               scenario.step)
         t += duration
-    return np.array(wall), np.array(cpu), controller
+        if at_rest(state):  # braked to rest: the run ends
+            break
+    return np.array(wall), np.array(cpu), np.array(commands), controller
 
 
 def compare_qp_solvers(scenario, limit=150):
-    """Solve the QPs of a run again with proxsuite and OSQP (where installed)."""
-    controller = make_controller(scenario)
+    """Solve the QPs of a run again with both of ours, proxsuite and OSQP (where installed)."""
+    controller = MpcController(scenario.mpc, scenario.road, reference=True)
     captured = []
     solve = controller._qp.solve
 
@@ -81,8 +84,10 @@ def compare_qp_solvers(scenario, limit=150):
     for _ in range(limit):
         decision = controller.step(state)
         state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
-    controller._qp.solve = solve
-    solvers = {"dual active set (ours)": lambda h, g, c, b, lo, up: solve(h, g, c, b, lo, up)[0]}
+    reference = QpSolver()
+    prepared = PreparedQpSolver(len(captured[0][1]), len(captured[0][3]))
+    solvers = {"reference (dense rows)": lambda h, g, c, b, lo, up: reference.solve(h, g, c, b, lo, up)[0],
+               "MPC's (H prepared)": lambda h, g, c, b, lo, up: prepared.solve(h, g, c, b, lo, up)[0]}
     try:
         import proxsuite
 
@@ -110,20 +115,21 @@ def compare_qp_solvers(scenario, limit=150):
         solvers["OSQP (1e-6, polished)"] = osqp_solve
     except ImportError:
         pass
-    reference = [solvers["dual active set (ours)"](*qp) for qp in captured]
+    ours = [reference.solve(*qp)[0] for qp in captured]
     print(f"\nthe {len(captured)} QPs of {scenario.name} ({len(captured[0][1])} variables, "
-          f"{len(captured[0][3])} rows + box), solved again:")
+          f"{len(captured[0][3])} rows + box), solved again (the MPC's: H factorised before the clock starts):")
     print(f"{'solver':26s}{'median ms':>11s}{'p99 ms':>9s}{'failed':>8s}{'max |dz - ours|':>17s}")
     for name, solver in solvers.items():
         times, failed, worst = [], 0, 0.0
-        for qp, ours in zip(captured, reference):
+        for qp, z_ref in zip(captured, ours):
+            prepared.prepare(qp[0])
             started = time.perf_counter()
             z = solver(*qp)
             times.append(time.perf_counter() - started)
             if z is None:
                 failed += 1
-            elif ours is not None:
-                worst = max(worst, float(np.max(np.abs(z[:len(ours)] - ours))))
+            elif z_ref is not None:
+                worst = max(worst, float(np.max(np.abs(z[:len(z_ref)] - z_ref))))
         times = np.array(times) * 1e3
         print(f"{name:26s}{np.median(times):11.3f}{np.percentile(times, 99):9.3f}{failed:8d}{worst:17.2e}")
 
@@ -132,55 +138,67 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--core", type=int, default=1)
+    parser.add_argument("--scenarios", nargs="+", help="shipped MPC scenarios (default: all)")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         cores = os.sched_getaffinity(0)
         os.sched_setaffinity(0, {args.core if args.core in cores else min(cores)})
-    print(f"NMPC, default horizon; one core; {args.repeat} timed runs per scenario; "
+    names = args.scenarios or mpc_scenarios()
+    print(f"NMPC; one core; {args.repeat} timed runs per scenario and solver; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'':26s}{'wall time per sample [ms]':^27s}{'CPU time [ms]':^18s}{'share of wall time [%]':^30s}")
-    print(f"{'scenario':18s}{'samples':>8s}{'median':>9s}{'p99':>9s}{'max':>9s}{'median':>9s}{'p99':>9s}"
+    print(f"{'':28s}{'wall time per sample [ms]':^36s}{'':10s}{'MPC: share of wall time [%]':^30s}")
+    print(f"{'':28s}{'reference':^18s}{'MPC':^18s}{'max |d':>10s}")
+    print(f"{'scenario':20s}{'samples':>8s}" + f"{'median':>9s}{'p99':>9s}" * 2 + f"{'command|':>10s}"
           f"{'lin':>7s}{'cond':>7s}{'QP':>7s}{'other':>9s}")
-    every, every_cpu = [], []
-    for scenario in [straight(10.0), straight(20.0), straight(33.0)] + [scenario_as(n, "mpc") for n in SHIPPED]:
+    every = {label: [] for label, _ in PATHS}
+    for name in names:
+        scenario = resolve_scenario(name)
         run(scenario)  # warm-up
-        wall, cpu, profile = [], [], {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+        wall = {label: [] for label, _ in PATHS}
+        commands, profile = {}, {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
         for _ in range(args.repeat):
-            w, c, controller = run(scenario)
-            wall.append(w)
-            cpu.append(c)
-            for key in profile:
-                profile[key] += controller.profile[key]
-        wall, cpu = np.concatenate(wall), np.concatenate(cpu)
-        every.append(wall)
-        every_cpu.append(cpu)
-        shares = [100 * profile[k] / wall.sum() for k in ("linearisation", "condensing", "qp")]
-        ms, cms = wall * 1e3, cpu * 1e3
-        print(f"{scenario.name:18s}{len(ms) // args.repeat:8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
-              f"{ms.max():9.3f}{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}"
-              f"{shares[0]:7.0f}{shares[1]:7.0f}{shares[2]:7.0f}{100 - sum(shares):9.0f}")
-    ms, cms = np.concatenate(every) * 1e3, np.concatenate(every_cpu) * 1e3
-    print(f"{'all':18s}{len(ms):8d}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}"
-          f"{np.median(cms):9.3f}{np.percentile(cms, 99):9.3f}")
-    print("target: median 1 ms, p99 3 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
-    idle_after(scenario_as("iso3888_15", "mpc"))
-    compare_qp_solvers(straight(20.0))
+            for label, reference in PATHS:
+                w, _, commands[label], controller = run(scenario, reference=reference)
+                wall[label].append(w)
+                if not reference:
+                    for key in profile:
+                        profile[key] += controller.profile[key]
+        ms = {label: np.concatenate(w) * 1e3 for label, w in wall.items()}
+        for label in ms:
+            every[label].append(ms[label])
+        shares = [100 * profile[k] / ms["MPC"].sum() * 1e3 for k in ("linearisation", "condensing", "qp")]
+        difference = np.max(np.abs(commands["MPC"] - commands["reference"]))
+        print(f"{name:20s}{len(ms['MPC']) // args.repeat:8d}"
+              + "".join(f"{np.median(ms[label]):9.3f}{np.percentile(ms[label], 99):9.3f}" for label, _ in PATHS)
+              + f"{difference:10.1e}{shares[0]:7.0f}{shares[1]:7.0f}{shares[2]:7.0f}{100 - sum(shares):9.0f}")
+    every = {label: np.concatenate(ms) for label, ms in every.items()}
+    print(f"{'all':20s}{len(every['MPC']):8d}"
+          + "".join(f"{np.median(every[label]):9.3f}{np.percentile(every[label], 99):9.3f}" for label, _ in PATHS))
+    print("target (issue 21): median 0.2 ms, p99 0.6 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
+    idle_after(names)
+    compare_qp_solvers(resolve_scenario("straight_highway_20"))
 
 
-def idle_after(scenario, idle: float = 0.018) -> None:
-    """The samples back to back against each after `idle` s asleep, as in the ECU's 20 ms loop
-    (a sample that starts on a cold core, caches and predictors, takes longer); the whole step,
-    and the feedback phase alone with `prepare()` called after each sample, as the ECU does."""
-    print(f"\n{scenario.name}, wall time per sample [ms]:{'median':>9s}{'p99':>9s}{'max':>9s}")
-    for label, pause in (("back to back", 0.0), (f"after {idle * 1e3:g} ms idle", idle)):
-        ms = run(scenario, pause)[0] * 1e3
-        print(f"  {label + ', whole step':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}{ms.max():9.3f}")
-        preparations = []
-        ms, prepared = run(scenario, pause, preparations)[0] * 1e3, np.array(preparations) * 1e3
-        print(f"  {label + ', feedback (prepared)':39s}{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
-              f"{ms.max():9.3f}")
-        print(f"  {label + ', prepare()':39s}{np.median(prepared):9.3f}{np.percentile(prepared, 99):9.3f}"
-              f"{prepared.max():9.3f}")
+def idle_after(names, idle: float = 0.018) -> None:
+    """Each scenario with `idle` s asleep before each sample, as in the ECU's 20 ms loop (a
+    sample that starts on a cold core, caches and predictors, takes longer), and `prepare()`
+    called after each sample as the ECU does: the feedback phase's wall time, both solvers."""
+    print(f"\nafter {idle * 1e3:g} ms idle, prepared: wall time per sample [ms]; target: feedback median 0.1 ms")
+    print(f"{'':20s}" + "".join(f"{label + ' feedback':^18s}" for label, _ in PATHS) + f"{'MPC prepare()':^18s}")
+    print(f"{'scenario':20s}" + f"{'median':>9s}{'p99':>9s}" * 3)
+    every = {label: [] for label, _ in PATHS}
+    for name in names:
+        scenario = resolve_scenario(name)
+        row = ""
+        for label, reference in PATHS:
+            preparations = []
+            ms = run(scenario, idle, preparations, reference)[0] * 1e3
+            every[label].append(ms)
+            row += f"{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
+        prepared = np.array(preparations) * 1e3
+        print(f"{name:20s}{row}{np.median(prepared):9.3f}{np.percentile(prepared, 99):9.3f}")
+    print(f"{'all':20s}" + "".join(f"{np.median(np.concatenate(every[label])):9.3f}"
+                                   f"{np.percentile(np.concatenate(every[label]), 99):9.3f}" for label, _ in PATHS))
 
 
 if __name__ == "__main__":

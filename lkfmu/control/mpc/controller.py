@@ -3,9 +3,9 @@
 Each sample (every `period`) is a real-time iteration in two phases (Diehl, Bock, Schloeder
 2005). The preparation (`prepare`, between samples) shifts the last plan by one period (the
 warm start), starts it at the state the held command predicts, linearises the shooting
-intervals around it and condenses the QP. The feedback (`step`) maps the measured state onto
-the centre line, moves the QP to it (`feedback_qp`: affine in the difference) and solves it;
-the first interval's command is held for the period. A QP that fails (not solved, non-finite
+intervals around it, condenses the QP and factorises its Hessian. The feedback (`step`) maps
+the measured state onto the centre line, moves the QP to it (`feedback_qp`: affine in the
+difference) and solves it; the first interval's command is held for the period. A QP that fails (not solved, non-finite
 data) or a plan that leaves the model's domain keeps the shifted plan: its first command is
 sent, status "fallback". Deterministic: no wall-clock limits inside, and the same commands
 whether `prepare` was called between samples or `step` prepared for itself.
@@ -23,7 +23,8 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, global_to_frenet, held_rollout,
                                       ideal_errors_along, linearise_plan)
 from lkfmu.control.mpc.obstacles import ObstacleSides
-from lkfmu.control.mpc.qp import N_SLACKS, PreparedQpSolver, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
+from lkfmu.control.mpc.qp import (N_SLACKS, PreparedQpSolver, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts,
+                                  step_plan)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, slip_angles

@@ -3,9 +3,9 @@
 Each sample (every `period`) is a real-time iteration in two phases (Diehl, Bock, Schloeder
 2005). The preparation (`prepare`, between samples) shifts the last plan by one period (the
 warm start), starts it at the state the held command predicts, linearises the shooting
-intervals around it and condenses the QP. The feedback (`step`) maps the measured state onto
-the centre line, moves the QP to it (`feedback_qp`: affine in the difference) and solves it;
-the first interval's command is held for the period. A QP that fails (not solved, non-finite
+intervals around it, condenses the QP and factorises its Hessian. The feedback (`step`) maps
+the measured state onto the centre line, moves the QP to it (`feedback_qp`: affine in the
+difference) and solves it; the first interval's command is held for the period. A QP that fails (not solved, non-finite
 data) or a plan that leaves the model's domain keeps the shifted plan: its first command is
 sent, status "fallback". Deterministic: no wall-clock limits inside, and the same commands
 whether `prepare` was called between samples or `step` prepared for itself.
@@ -20,11 +20,11 @@ import numpy as np
 from lkfmu.control.base import (COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision,
                                 check_state)
 from lkfmu.control.mpc.config import MpcConfig
-from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
-                                      global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
-                                      rk4_steps, rollout)
+from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, global_to_frenet, held_rollout,
+                                      ideal_errors_along, linearise_plan)
 from lkfmu.control.mpc.obstacles import ObstacleSides
-from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
+from lkfmu.control.mpc.qp import (N_SLACKS, PreparedQpSolver, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts,
+                                  step_plan)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, slip_angles
@@ -83,7 +83,9 @@ class MpcController:
     def from_scenario(cls, scenario) -> "MpcController":
         return cls(scenario.mpc, scenario.road)
 
-    def __init__(self, config: MpcConfig, road: Road):
+    def __init__(self, config: MpcConfig, road: Road, reference: bool = False):
+        """`reference`: solve each QP with the reference solver (`QpSolver`: H factorised in the
+        feedback, the bounds as dense rows), for benchmarks and tests; the same decisions."""
         self.config = config
         self.road = road
         self._centre = road.centre.arrays
@@ -95,6 +97,8 @@ class MpcController:
         (d_min, d_max), (b_min, b_max) = config.delta_bounds, config.beta_bounds
         self._limits = np.array([d_min, d_max, b_min, b_max, config.steering_rate_limit,
                                  config.braking_rate_limit, config.slip_limit])
+        self._command_bounds = self._limits[[[0, 2], [1, 3]]]  # (delta, beta): lower, upper
+        self._slew = config.period * self._limits[4:6]  # largest change of the held command
         self._weights = np.array([config.w_lateral, config.w_heading, config.w_speed,
                                   config.w_steering_rate, config.w_braking_rate,
                                   config.w_terminal_lateral, config.w_terminal_heading,
@@ -113,12 +117,13 @@ class MpcController:
         n_int = config.intervals
         self._n = N_INPUTS * n_int + N_SLACKS
         self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
-        self._qp = QpSolver()  # no memory between solves: a restored warm start continues exactly
+        # no memory between solves but the factor of the prepared QP's H: a restored warm start continues exactly
+        self._qp = QpSolver() if reference else PreparedQpSolver(self._n, self._m)
         self._arrays = dict(
             ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
             b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
             error_jac=np.zeros((n_int + 1, 2, 3)), h=np.empty((self._n, self._n)),
-            g=np.empty(self._n), c=np.empty((self._m, self._n)), rhs=np.empty(self._m),
+            g=np.empty(self._n), c=np.empty((self._m, self._n), order="F"), rhs=np.empty(self._m),
             lower=np.empty(self._n), upper=np.empty(self._n),
             r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)),
             r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)))
@@ -207,10 +212,9 @@ class MpcController:
         command = self._within_bounds(us[0])
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
-        status_end, predicted = rollout(x0, command[0], command[1], self.config.period,
-                                        int(self._steps_at(0, x0[VX])), self._centre, self.config.vehicle)
-        self._predicted = predicted if status_end == OK else x0
-        predicted_global = frenet_to_global(self._predicted, self._centre)
+        _, self._predicted, predicted_global = held_rollout(x0, command[0], command[1], self.config.period,
+                                                            self.config.predict_step, self._centre,
+                                                            self.config.vehicle)
         alpha_front, alpha_rear = slip_angles(self._predicted[VX], self._predicted[VY], self._predicted[R],
                                               command[0], self.config.vehicle)
         return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
@@ -223,9 +227,8 @@ class MpcController:
     def _within_bounds(self, u) -> np.ndarray:
         """`u` clipped exactly into the bounds and the slew limits from the held command (the
         QP meets them only to its tolerance)."""
-        slew = self.config.period * self._limits[4:6]
-        lower = np.maximum(self._limits[[0, 2]], self._u_prev - slew)
-        upper = np.minimum(self._limits[[1, 3]], self._u_prev + slew)
+        lower = np.maximum(self._command_bounds[0], self._u_prev - self._slew)
+        upper = np.minimum(self._command_bounds[1], self._u_prev + self._slew)
         return np.minimum(np.maximum(u, lower), upper)
 
     def _shifted_plan(self, x0):
@@ -236,34 +239,26 @@ class MpcController:
         xs[0] = x0
         return xs, us
 
-    def _steps_at(self, k: int, speed: float) -> int:
-        """RK4 steps of interval k at a speed."""
-        return rk4_step_count(self.lengths[k], speed, self.config.predict_step, self.config.vehicle)
-
     def _rolled_out(self, x0, us):
         """The plan of inputs `us` with the states of the model rolled out from x0."""
         xs = np.empty((self.config.intervals + 1, N_STATES))
         xs[0] = x0
         for k in range(self.config.intervals):
-            status, end = rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k],
-                                  self._steps_at(k, xs[k, VX]), self._centre, self.config.vehicle)
-            xs[k + 1] = end if status == OK else xs[k]
+            xs[k + 1] = held_rollout(xs[k], us[k, 0], us[k, 1], self.lengths[k], self.config.predict_step,
+                                     self._centre, self.config.vehicle)[1]
         return xs, us
 
     def _condensed(self, xs, us) -> _Condensed:
         """The QP of one Gauss-Newton iteration condensed around the plan (xs, us)."""
         cfg, arr = self.config, self._arrays
         t0 = time.perf_counter()
-        steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step, cfg.vehicle)
-        if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
-                               arr["ends"], arr["a"], arr["b"]) != OK:
+        if linearise_plan(xs, us, self.lengths, cfg.predict_step, self._centre, cfg.vehicle,
+                          arr["ends"], arr["a"], arr["b"]) != OK:
             # the plan leaves the model's domain (it brakes to a stop within the horizon, vx <= 0):
             # start again from its steering without braking, rolled out
             xs, us = self._rolled_out(xs[0], np.column_stack([us[:, 0], np.maximum(us[:, 1], 0.0)]))
-            steps = rk4_steps(self.lengths, np.minimum(xs[:-1, VX], xs[1:, VX]), cfg.predict_step,
-                              cfg.vehicle)
-            if linearise_intervals(xs, us, self.lengths, steps, self._centre, cfg.vehicle,
-                                   arr["ends"], arr["a"], arr["b"]) != OK:
+            if linearise_plan(xs, us, self.lengths, cfg.predict_step, self._centre, cfg.vehicle,
+                              arr["ends"], arr["a"], arr["b"]) != OK:
                 return _Condensed(xs, us)
         ideal_u = self._ideal_u.copy() if self._ideal_u is not None else xs[:, U].copy()
         ideal_errors_along(xs, self._centre, self._ideal, ideal_u, arr["errors"], arr["error_jac"])
@@ -276,6 +271,8 @@ class MpcController:
                                        self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
                                        arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
                                        arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"])
+        if finite:
+            self._qp.prepare(arr["h"])
         self.profile["linearisation"] += t1 - t0
         self.profile["condensing"] += time.perf_counter() - t1
         return _Condensed(xs, us, ideal_u, gm, cm, phi, finite)

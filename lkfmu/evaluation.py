@@ -26,6 +26,7 @@ from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
 COMFORT_WINDOW = 0.1  # s: jerk is the change of lateral acceleration over this window
+INHERITED_TOLERANCE = 1e-9  # m: a lane exceedance that grows by less than this does not grow
 STEP_NAMES = ("time", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta", "alpha_front",
               "alpha_rear", "lateral_deviation", "heading_error", "tlc", "ttc", "obstacle_clearance",
               "lane_clearance", "cog_offset", "lane_departure_warning")
@@ -118,6 +119,20 @@ def _check(name: str, value, limit, success: bool) -> dict:
     return {"check": name, "value": value, "limit": limit, "success": bool(success)}
 
 
+def lane_check(lane_clearance: np.ndarray, limit: float) -> dict:
+    """The lane criterion: the footprint at most `limit` beyond the lane edge over the run. An
+    exceedance the start state already had, and that only shrinks (never grows, ends smaller), is
+    the scenario's, not the controller's: reported (value and note), not failed."""
+    beyond = np.maximum(0.0, -lane_clearance)
+    exceedance = float(beyond.max())
+    check = _check("lane", exceedance, limit, exceedance <= limit)
+    shrinking = np.all(np.diff(beyond) <= INHERITED_TOLERANCE) and beyond[-1] < beyond[0] - INHERITED_TOLERANCE
+    if not check["success"] and shrinking:
+        check.update(success=True, note=f"reported, not failed: the start state's footprint is {beyond[0]:.3f} m "
+                                        f"beyond the edge and the run only brought it in")
+    return check
+
+
 def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
     """The engineering verdict on a run (see the module's docstring) and the figures it rests on."""
     settings = scenario.data["evaluation"]
@@ -137,7 +152,7 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
         checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
     else:
         limit = NCAP_LSS_MARGIN if criterion == "ncap_lss" else settings["lane_tolerance"]
-        checks.append(_check("lane", exceedance, limit, exceedance <= limit))
+        checks.append(lane_check(steps["lane_clearance"], limit))
     if clearances:
         checks.append(_check("obstacles", clearances, 0.0, min(clearances) > 0))
     eps = 1e-12
@@ -295,16 +310,28 @@ def format_verdict(judged: dict) -> list[str]:
              f"{'Check':<32}{'Value':<28}{'Limit':<18}Evaluation"]
     for check in judged["checks"]:
         lines.append(f"{check['check']:<32}{_figure(check['value']):<28}{_figure(check['limit']):<18}"
-                     f"{'Success' if check['success'] else 'Failure'}")
+                     f"{'Success' if check['success'] else 'Failure'}"
+                     + (f" ({check['note']})" if "note" in check else ""))
     comfort, physics = judged["comfort"], judged["physics"]
     lines += [f"comfort             peak lateral acceleration {comfort['peak_lateral_acceleration']:.2f} m/s^2, "
               f"jerk {_figure(comfort['peak_lateral_jerk'])} m/s^3, steering rate "
               f"{comfort['peak_steering_rate']:.2f} rad/s",
-              f"physics             path curvature up to {physics['max_curvature']:.4f} 1/m (steering bound "
-              f"{physics['curvature_limit']:.4f}), needs {physics['lateral_acceleration_needed']:.2f} m/s^2 "
-              f"(mu g {physics['lateral_acceleration_limit']:.2f}): "
-              + (f"forbidden by {' and '.join(physics['forbidden'])}" if physics["forbidden"] else "allowed")]
+              format_physics(physics)]
     return lines
+
+
+def format_physics(physics: dict) -> str:
+    """What the ideal line asks of a car (`lkfmu.protocols.feasibility`): information about the
+    road, which a controller may leave (e.g. to cut a corner), not a check of the run."""
+    asks = (f"ideal line          curvature up to {physics['max_curvature']:.4f} 1/m (the steering bound "
+            f"turns {physics['curvature_limit']:.4f} 1/m at most), lateral acceleration "
+            f"{physics['lateral_acceleration_needed']:.2f} m/s^2 at speed (mu g "
+            f"{physics['lateral_acceleration_limit']:.2f})")
+    if not physics["forbidden"]:
+        return asks + ": a car within the bounds can follow it exactly"
+    beyond = " and ".join({"curvature": "the steering bound", "friction": "the tyres' grip"}[name]
+                          for name in physics["forbidden"])
+    return asks + f": no car within the bounds follows it exactly (beyond {beyond}); information, not a check"
 
 
 def write_evaluation(evaluation: dict, path) -> None:

@@ -196,3 +196,40 @@ def test_format_prints_both_the_papers_table_and_the_verdict():
     text = format_evaluation(evaluation)
     assert "The paper's table: Success" in text and "Verdict: Failure (criterion ncap_lss)" in text
     assert "lane" in text and "0.310" in text
+
+
+def test_a_lane_exceedance_the_start_state_had_and_that_only_shrinks_is_reported_not_failed():
+    """18.11: table4's start footprint is 0.095 m over the edge and only comes in: the verdict
+    said Failure (criterion lane) for the paper's own start state."""
+    edge = 1.75 - HALF_WIDTH  # the footprint's left edge on the left marking
+    coming_in = [[0.4 * k, edge + 0.1 - 0.005 * k, 0.0, 20.0, 0.0, 0.0] for k in range(40)]
+    evaluation = evaluate(_run(_scenario(), coming_in))
+    lane = _check(evaluation, "lane")
+    assert lane["value"] == pytest.approx(0.1, abs=1e-9) and lane["success"] is True
+    assert "start state" in lane["note"] and evaluation["success"] is True
+    assert "reported, not failed" in format_evaluation(evaluation)
+    # out again later, though less far than at the start: the controller's exceedance
+    out_again = coming_in[:30] + [[0.4 * k, edge + 0.05, 0.0, 20.0, 0.0, 0.0] for k in range(30, 40)]
+    lane = _check(evaluate(_run(_scenario(), out_again)), "lane")
+    assert lane["success"] is False and "note" not in lane
+    # further out than at the start: failed
+    going_out = [[0.4 * k, edge + 0.1 + 0.001 * k, 0.0, 20.0, 0.0, 0.0] for k in range(40)]
+    assert _check(evaluate(_run(_scenario(), going_out)), "lane")["success"] is False
+
+
+def test_table4_in_process_passes_its_verdict_with_the_start_state_reported():
+    from lkfmu.scenario import resolve_scenario
+    from lkfmu.simulation import run_closed_loop
+
+    evaluation = evaluate(run_closed_loop(resolve_scenario("table4")))
+    lane = _check(evaluation, "lane")
+    assert lane["value"] > 0.09 and lane["success"] is True and "note" in lane
+    assert evaluation["success"] is True
+
+
+def test_the_physics_line_is_information_about_the_ideal_line_not_a_verdict():
+    """18.11: "forbidden by curvature" read as a verdict on the paper's own road."""
+    evaluation = evaluate(_run(_scenario(road='type = "parabolic"\nk = 0.0125'), _straight(0.0)))
+    assert evaluation["verdict"]["physics"]["forbidden"]  # the line bends sharper than steering allows
+    line = next(line for line in format_evaluation(evaluation).splitlines() if line.startswith("ideal line"))
+    assert "information, not a check" in line and "forbidden" not in line

@@ -15,3 +15,20 @@ class RoadError(LkfmuError, ValueError):
 
 class ScenarioError(LkfmuError, ValueError):
     """A scenario file is invalid; the message names the file, the field and the allowed range."""
+
+
+def clip(message: str, limit: int = 160) -> str:
+    """A message cut to about `limit` characters, keeping its start: a list in it (items joined
+    by ", ") loses its last items to a "..." and keeps its closing bracket."""
+    if len(message) <= limit:
+        return message
+    cut = message.rfind(", ", 0, limit)
+    head = message[:cut] if cut > 0 else message[:limit]
+    closing = {"(": ")", "[": "]", "{": "}"}
+    opened = []
+    for char in head:
+        if char in closing:
+            opened.append(closing[char])
+        elif opened and char == opened[-1]:
+            opened.pop()
+    return head + (", ..." if cut > 0 else "...") + "".join(reversed(opened))

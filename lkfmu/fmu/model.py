@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from lkfmu.errors import LkfmuError, ScenarioError
+from lkfmu.errors import LkfmuError, ScenarioError, clip
 from lkfmu.files import read_text_file
 from lkfmu.scenario import (BOX, MAX_FILE_BYTES, OBSTACLE, SCHEMA, SHIPPED_DIR, Field, Scenario,
                             check_value, echo,
@@ -161,7 +161,7 @@ class ParameterStore:
         try:
             self._base_raw, self._base_dir = self._load_base(name)
         except (tomllib.TOMLDecodeError, RecursionError, ScenarioError) as error:
-            reason = "not valid TOML" if not isinstance(error, ScenarioError) else str(error)[-120:]
+            reason = "not valid TOML" if not isinstance(error, ScenarioError) else clip(str(error))
             raise ScenarioError(f"{self.owner}: scenario: cannot load {echo(name)}: {reason}") from error
         self._base = scenario_from_data(copy.deepcopy(self._base_raw), f"{self.owner}: scenario {echo(name)}",
                                         self._base_dir)

@@ -6,6 +6,9 @@ into a cache folder keyed by their content.
 """
 
 import hashlib
+import os
+import re
+import tempfile
 from ctypes import byref
 from pathlib import Path
 
@@ -24,9 +27,31 @@ class HarnessError(LkfmuError):
     """The co-simulation cannot be set up or an FMU call failed; the message says which."""
 
 
+def _uri_safe(path: Path) -> bool:
+    """Whether the file URI of `path` is the path itself (nothing percent-encoded): pythonfmu's
+    FMUs decode only %20 of the resource URI a host passes, so a `+`, `%`, `#` or non-ASCII letter
+    in it made fmi2Instantiate import from a folder that does not exist and crash (SIGSEGV)."""
+    return path.as_uri() == "file://" + str(path)
+
+
+def extraction_folder(cache: Path) -> Path:
+    """Where FMUs are extracted: `cache`, or where its file URI would be percent-encoded, a
+    folder of this user's under the temporary directory (HarnessError if that is no better)."""
+    cache = Path(cache).resolve()
+    if _uri_safe(cache):
+        return cache
+    fallback = Path(tempfile.gettempdir()).resolve() / f"lkfmu-fmus-{os.getuid()}"
+    if not _uri_safe(fallback):
+        raise HarnessError(f"cannot extract FMUs to {cache} or {fallback}: FMUs read their resources from "
+                           f"a file URI, and these paths need percent-encoding (set TMPDIR to a path of "
+                           f"ASCII letters, digits and -_./)")
+    return fallback
+
+
 def _extract_once(path: Path, cache: Path) -> Path:
     digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    target = (cache / f"{path.stem}-{digest}").resolve()
+    stem = re.sub(r"[^A-Za-z0-9._-]", "_", path.stem)  # the FMU file's name may have any letter
+    target = extraction_folder(cache) / f"{stem}-{digest}"
     if not (target / "modelDescription.xml").exists():
         target.mkdir(parents=True, exist_ok=True)
         extract(str(path), str(target))

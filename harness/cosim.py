@@ -8,6 +8,7 @@ bus, steps are also split where a cyclic frame falls due.
 """
 
 import copy
+import math
 import time as clock
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from harness.can.network import CanError
 from harness.fmu_unit import FmuUnit, HarnessError
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, Decision
+from lkfmu.fmu.controller import NO_SAMPLE
 from lkfmu.scenario import Scenario, scenario_from_data
 from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
                               interrupted_message)
@@ -102,6 +104,22 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
     return RunResult(scenario, trace, status, message, clock.perf_counter() - started, extra)
 
 
+class NonFiniteState(Exception):
+    """The vehicle FMU returned a state that is not a number: the run ends at `time`."""
+
+    def __init__(self, message: str, time: float):
+        super().__init__(message)
+        self.time = time
+
+
+def _check_state(vehicle: FmuUnit, state, time: float) -> None:
+    """Raise NonFiniteState naming the first output of the vehicle FMU that is NaN or infinite."""
+    for name, value in zip(STATE_NAMES, state):
+        if not math.isfinite(value):
+            raise NonFiniteState(f"{vehicle.name} FMU: output {name} = {value} at t = {time:.3f} s "
+                                 f"is not a finite number", time)
+
+
 def _steps(t: float, duration: float, n: int, bus) -> list[tuple[float, float]]:
     """(start, length) of a sample's communication steps: n equal steps of duration / n, as
     run_closed_loop takes them, split where a cyclic frame falls due in between."""
@@ -122,16 +140,24 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                               f"{', commands over CAN' if bus else ''})")
     try:
         state = vehicle.get_reals(STATE_NAMES)
+        _check_state(vehicle, state, 0.0)
         trace.record_step(0.0, 0, state, 0.0, 0.0)
-        while t < scenario.t_end - END_TOLERANCE:
+        if state[VX] <= 0.0:  # a vehicle FMU that starts at rest (or backwards): nothing to steer
+            status, message = STOPPED, (f"the vehicle FMU starts at rest (vx = {state[VX]:.3f} m/s at t = 0): "
+                                        f"no sample taken")
+            trace.event(0.0, "warn", message)
+        while status == COMPLETED and t < scenario.t_end - END_TOLERANCE:
             seen = bus.controller_state(t, state) if bus else state
             controller.set(dict(zip(STATE_NAMES, seen)))
             reals = dict(zip(SAMPLE_REALS, controller.get_reals(SAMPLE_REALS)))
             integers = dict(zip(SAMPLE_INTEGERS, controller.get_integers(SAMPLE_INTEGERS)))
             sample = integers["sample"]
-            duration = min(reals["dt"], scenario.t_end - t)  # as run_closed_loop, to the bit
+            # as run_closed_loop, to the bit; no sample yet (a state outside the model's domain):
+            # the controller holds delta = beta = 0 and the vehicle moves on by the base step
+            duration = min(reals["dt"] if sample != NO_SAMPLE else scenario.step, scenario.t_end - t)
             n = plant_substeps(duration, scenario.step)
-            trace.record_sample(t, sample, _decision(reals, integers), duration)
+            if sample != NO_SAMPLE:
+                trace.record_sample(t, sample, _decision(reals, integers), duration)
             if bus:
                 flags = dict(zip(SAMPLE_FLAGS, controller.get_booleans(SAMPLE_FLAGS)))
                 risk = dict(zip(RISK_REALS, controller.get_reals(RISK_REALS)))
@@ -147,6 +173,7 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                     unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=h)
                 state = vehicle.get_reals(STATE_NAMES)
                 end = steps[k + 1][0] if k + 1 < len(steps) else t + duration
+                _check_state(vehicle, state, end)
                 trace.record_step(end, sample, state, delta, beta)
                 if state[VX] <= 0.0:  # at rest (our vehicle's stopped regime), or an external one's
                     raise VehicleAtRest(end)
@@ -154,8 +181,12 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
             if progress is not None:
                 progress(t / scenario.t_end)
     except VehicleAtRest as stop:
-        status, message, t = STOPPED, str(stop), stop.time
+        status, t = STOPPED, stop.time
+        message = f"the vehicle came to rest at t = {t:.3f} s (the vehicle FMU's vx = {state[VX]:.3f} m/s)"
         trace.event(t, "info", message)
+    except NonFiniteState as error:
+        status, message, t = FMU_ERROR, str(error), error.time
+        trace.event(t, "error", message)
     except KeyboardInterrupt as signal:
         status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)

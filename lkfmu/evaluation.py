@@ -98,9 +98,10 @@ def lateral_acceleration(steps: dict) -> np.ndarray:
 
 def peak_jerk(time: np.ndarray, ay: np.ndarray, window: float = COMFORT_WINDOW) -> float:
     """Largest change of lateral acceleration over `window`, per second [m/s^3]."""
-    if time[-1] - time[0] < window:
+    span = time[-1] - time[0]
+    if span < window:
         return math.nan
-    t = np.arange(time[0], time[-1] - window, window / 10)
+    t = time[0] + np.arange(math.floor((span - window) / (window / 10) + 1e-9) + 1) * (window / 10)
     return float(np.abs(np.interp(t + window, time, ay) - np.interp(t, time, ay)).max() / window)
 
 
@@ -169,6 +170,8 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
         worst_after = float(after.max()) if len(after) else math.nan
         checks.append(_check(f"settled after {settings['settling_time']} s", worst_after,
                              settings["settled_deviation"], worst_after <= settings["settled_deviation"]))
+        if not len(after):
+            checks[-1]["note"] = f"the run ended at {steps['time'][-1]:.3f} s, before the settling time"
     if physics["forbidden"] == ["friction"]:  # graceful degradation: slow to what the bend allows
         checks.append(_check("brakes", float(steps["speed"].min()), physics["allowed_speed"],
                              steps["speed"].min() <= physics["allowed_speed"]))
@@ -252,10 +255,32 @@ def evaluate(result: RunResult) -> dict:
         "real_time_factor": float(steps["time"][-1] / result.wall_time) if result.wall_time > 0 else None,
     }
     judged = verdict(scenario, result.status, steps, samples)
-    return {"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
-            "message": result.message, "paper_success": scenario.paper_success,
-            "success": judged["success"], "paper_table_success": all(row["success"] for row in table),
-            "verdict": judged, "paper_table": table, "metrics": metrics, **result.extra}
+    return finite_figures({"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
+                           "message": result.message, "paper_success": scenario.paper_success,
+                           "success": judged["success"], "paper_table_success": all(row["success"] for row in table),
+                           "verdict": judged, "paper_table": table, "metrics": metrics, **result.extra})
+
+
+def finite_figures(evaluation: dict) -> dict:
+    """The evaluation with every NaN or infinite figure written as None (JSON has neither), and
+    `not_finite` naming each with what it was: a figure a run is too short to define (a range of
+    no commands, a settling time never reached) or one of a state that was not a number."""
+    nulled = {}
+
+    def clean(value, path):
+        if isinstance(value, float) and not math.isfinite(value):
+            nulled[path] = f"{value} (not a finite number: too few steps to define it, or a state that was not one)"
+            return None
+        if isinstance(value, dict):
+            return {key: clean(item, f"{path}.{key}" if path else key) for key, item in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [clean(item, f"{path}[{i}]") for i, item in enumerate(value)]
+        return value
+
+    cleaned = clean(evaluation, "")
+    if nulled:
+        cleaned["not_finite"] = nulled
+    return cleaned
 
 
 def format_evaluation(evaluation: dict) -> str:
@@ -265,27 +290,27 @@ def format_evaluation(evaluation: dict) -> str:
              f"The paper's table: {'Success' if evaluation['paper_table_success'] else 'Failure'}",
              f"{'Test':<18}{'Value':<26}Evaluation"]
     for row in evaluation["paper_table"]:
-        value = "-" if row["value"] is None else f"in [{row['value'][0]:.3f}, {row['value'][1]:.3f}]"
+        value = "-" if row["value"] is None else f"in {_figure(row['value'])}"
         lines.append(f"{row['test']:<18}{value:<26}{'Success' if row['success'] else 'Failure'}")
     m = evaluation["metrics"]
     if m is None:
         return "\n".join(lines + ["", "Verdict: Failure (the run ended before its first sample)"])
     lines += ["", *format_verdict(evaluation["verdict"])]
-    timing = m["controller_time_ms"] or {"median": math.nan, "p99": math.nan, "max": math.nan}
+    timing = m["controller_time_ms"] or {"median": None, "p99": None, "max": None}
     clearance = m["min_obstacle_clearance"]
     lines += [
         "",
-        f"lateral deviation   RMS {m['rms_lateral_deviation']:.3f} m, max {m['max_lateral_deviation']:.3f} m, "
-        f"final {m['final_lateral_deviation']:.3f} m",
-        f"max heading error   {m['max_heading_error']:.4f} rad",
-        f"obstacle clearance  {'no obstacles' if clearance is None else f'min {clearance:.3f} m'}",
-        f"lane                max CoG offset {m['max_cog_offset']:.3f} m, "
-        f"max footprint exceedance {m['max_lane_exceedance']:.3f} m",
-        f"speed               final {m['final_speed']:.3f} m/s (vmax {m['vmax']} m/s)",
+        f"lateral deviation   RMS {_figure(m['rms_lateral_deviation'])} m, max {_figure(m['max_lateral_deviation'])} m, "
+        f"final {_figure(m['final_lateral_deviation'])} m",
+        f"max heading error   {_figure(m['max_heading_error'], 4)} rad",
+        f"obstacle clearance  {'no obstacles' if clearance is None else f'min {_figure(clearance)} m'}",
+        f"lane                max CoG offset {_figure(m['max_cog_offset'])} m, "
+        f"max footprint exceedance {_figure(m['max_lane_exceedance'])} m",
+        f"speed               final {_figure(m['final_speed'])} m/s (vmax {m['vmax']} m/s)",
         f"violations          {m['constraint_violations']}",
-        f"controller          {m['samples']} samples, time per sample median {timing['median']:.3f} ms, "
-        f"p99 {timing['p99']:.3f} ms, max {timing['max']:.3f} ms",
-        f"run                 {m['simulated_time']:.3f} s simulated in {m['wall_time']:.2f} s",
+        f"controller          {m['samples']} samples, time per sample median {_figure(timing['median'])} ms, "
+        f"p99 {_figure(timing['p99'])} ms, max {_figure(timing['max'])} ms",
+        f"run                 {_figure(m['simulated_time'])} s simulated in {_figure(m['wall_time'], 2)} s",
     ]
     if "can" in evaluation:
         bus = evaluation["can"]
@@ -296,11 +321,11 @@ def format_evaluation(evaluation: dict) -> str:
     return "\n".join(lines)
 
 
-def _figure(value) -> str:
+def _figure(value, digits: int = 3) -> str:
     if isinstance(value, list):
-        return "[" + ", ".join(_figure(v) for v in value) + "]"
+        return "[" + ", ".join(_figure(v, digits) for v in value) + "]"
     if isinstance(value, float):
-        return f"{value:.3f}"
+        return f"{value:.{digits}f}"
     return "-" if value is None else str(value)
 
 
@@ -313,9 +338,9 @@ def format_verdict(judged: dict) -> list[str]:
                      f"{'Success' if check['success'] else 'Failure'}"
                      + (f" ({check['note']})" if "note" in check else ""))
     comfort, physics = judged["comfort"], judged["physics"]
-    lines += [f"comfort             peak lateral acceleration {comfort['peak_lateral_acceleration']:.2f} m/s^2, "
+    lines += [f"comfort             peak lateral acceleration {_figure(comfort['peak_lateral_acceleration'], 2)} m/s^2, "
               f"jerk {_figure(comfort['peak_lateral_jerk'])} m/s^3, steering rate "
-              f"{comfort['peak_steering_rate']:.2f} rad/s",
+              f"{_figure(comfort['peak_steering_rate'], 2)} rad/s",
               format_physics(physics)]
     return lines
 

@@ -1,9 +1,21 @@
 """The reproductions of issue 18, one named test each: paths, short runs, vehicles at rest,
 messages, verdicts. Each failed before its fix."""
 
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
+from foreign_fmu import build_vehicle_fmu
+from harness.cosim import CosimOptions, cosimulate
 from lkfmu.errors import ScenarioError, clip
+from lkfmu.evaluation import evaluate, write_evaluation
+from lkfmu.scenario import resolve_scenario
+from lkfmu.simulation import COMPLETED, STOPPED
 from lkfmu.fmu.vehicle import VehicleModel
 from lkfmu.scenario import shipped_scenarios
 
@@ -37,3 +49,58 @@ def test_clip_keeps_the_start_and_closes_what_it_opened(text):
     clipped = clip(text, 100)
     assert len(clipped) <= 110 and _balanced(clipped.replace("[", "(").replace("]", ")"))
     assert text.startswith(clipped.split("...")[0].rstrip(", ")) if "..." in clipped else clipped == text
+
+
+# every letter a path may have that a file URI percent-encodes, and those a shell or a URI treats apart
+AWKWARD = "d+ %#éß"
+
+
+def _cosimulate(fmus, tmp_path, name="table4", vehicle=None, stop_time=None):
+    options = CosimOptions(controller_fmu=fmus["LaneKeepingController"],
+                           vehicle_fmu=vehicle or fmus["VehicleDynamics"], cache=tmp_path / "cache",
+                           stop_time=stop_time)
+    result = cosimulate(resolve_scenario(name), options)
+    evaluation = evaluate(result)
+    write_evaluation(evaluation, tmp_path / "evaluation.json")
+    return result, json.loads((tmp_path / "evaluation.json").read_text())
+
+
+def test_paths_with_plus_space_percent_hash_and_non_ascii_letters_run(fmi2_fmus, tmp_path):
+    """18.1: a `+` in --fmu-dir or --vehicle-fmu killed the process (SIGSEGV in fmi2Instantiate:
+    pythonfmu decodes only %20 of the resource URI fmpy passes)."""
+    folder = tmp_path / AWKWARD
+    fmu_dir = folder / "fmu"
+    fmu_dir.mkdir(parents=True)
+    for path in fmi2_fmus.values():
+        shutil.copy(path, fmu_dir / path.name)
+    vehicle = shutil.copy(fmi2_fmus["VehicleDynamics"], folder / "mass+20 %41#é.fmu")
+    out = folder / "run +%#é"
+    done = subprocess.run([sys.executable, "-m", "harness.cli", "run", "table4", "--fmu-dir", str(fmu_dir),
+                           "--vehicle-fmu", str(vehicle), "--out", str(out), "--stop-time", "0.05",
+                           "--can", "none", "--quiet"], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert done.returncode == 0, done.stderr
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["status"] == COMPLETED and evaluation["metrics"]["simulated_time"] == pytest.approx(0.05)
+    assert (out / "run.rrd").stat().st_size > 0
+
+
+@pytest.mark.parametrize("stop_time", [0.05, 0.1, 0.105])
+def test_any_stop_time_the_cli_accepts_gives_a_run(fmi2_fmus, tmp_path, stop_time):
+    """18.2: `--stop-time 0.1` raised a zero-size reduction in the jerk (a run exactly one window long)."""
+    result, evaluation = _cosimulate(fmi2_fmus, tmp_path, "table4_mpc", stop_time=stop_time)
+    assert result.status == COMPLETED
+    assert evaluation["metrics"]["simulated_time"] == pytest.approx(stop_time)
+    jerk = evaluation["verdict"]["comfort"]["peak_lateral_jerk"]
+    assert (jerk is None) == (stop_time < 0.1)  # defined from one 0.1 s window on
+
+
+def test_a_vehicle_fmu_that_starts_at_rest_gives_valid_json_and_true_words(fmi2_fmus, tmp_path):
+    """18.3: NaN in evaluation.json (a traceback, a truncated file) and "braked below 0.3 m/s"
+    in events.log, though nothing braked."""
+    vehicle = build_vehicle_fmu(tmp_path / "foreign", "AtRest", vx=0.0)
+    result, evaluation = _cosimulate(fmi2_fmus, tmp_path, vehicle=vehicle)
+    assert result.status == STOPPED and evaluation["status"] == STOPPED
+    words = " ".join(text for _, _, text in result.trace.events)
+    assert "starts at rest" in words and "braked" not in words
+    assert result.trace.n_samples == 0 and evaluation["success"] is False

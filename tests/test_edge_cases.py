@@ -104,3 +104,18 @@ def test_a_vehicle_fmu_that_starts_at_rest_gives_valid_json_and_true_words(fmi2_
     words = " ".join(text for _, _, text in result.trace.events)
     assert "starts at rest" in words and "braked" not in words
     assert result.trace.n_samples == 0 and evaluation["success"] is False
+
+
+def test_a_delay_fault_from_the_first_frame_leaves_the_start_state_to_the_controller(fmi2_fmus, tmp_path):
+    """18.4: the first VehicleMotion delayed 20 ms, the controller's first set lacked vx (KeyError)."""
+    from harness.can.loop import CanOptions
+
+    options = CosimOptions(controller_fmu=fmi2_fmus["LaneKeepingController"], vehicle_fmu=fmi2_fmus["VehicleDynamics"],
+                           cache=tmp_path / "cache", stop_time=0.2, log_directory=tmp_path,
+                           can=CanOptions(state_over_can=True, faults=("delay:message=VehicleMotion,delay=0.02",)))
+    scenario = resolve_scenario("table4_mpc")
+    result = cosimulate(scenario, options)
+    assert result.status == COMPLETED
+    assert result.trace.n_samples > 1 and result.trace.column("time", "steps")[-1] == pytest.approx(0.2)
+    write_evaluation(evaluate(result), tmp_path / "evaluation.json")
+    assert json.loads((tmp_path / "evaluation.json").read_text())["status"] == COMPLETED

@@ -42,6 +42,7 @@ class CanLoop:
         self.actuator = ActuatorNode(self.codec, options.limits, events,
                                      SecOcReceiver(key, self.codec) if key else None)
         self.state_over_can = options.state_over_can
+        self._start_state = None
         self.cycle = self.controller.cycle
         self.network.realtime = options.realtime
         self._clock_started = False
@@ -69,7 +70,9 @@ class CanLoop:
         if not self.state_over_can:
             return list(state)
         self.vehicle.send_state(t, state)
-        decoded = self.controller.read_feedback()
+        if self._start_state is None:  # what the controller expects before the first frames
+            self._start_state = dict(zip(STATE_NAMES, map(float, state)))
+        decoded = self.controller.read_feedback(self._start_state)
         return [decoded[name] for name in STATE_NAMES]
 
     def new_sample(self, t: float, outputs: dict) -> None:

@@ -30,8 +30,11 @@ def test_compare_runs_both_kinds_and_its_table_matches_the_run_files(tmp_path, c
         assert float(row["rms_deviation"]) == pytest.approx(rms, rel=1e-9)
         assert float(row["box_clearance"]) == pytest.approx(steps["obstacle_clearance"].min(), abs=1e-9)
         assert float(row["lane_exceedance"]) == pytest.approx(max(0.0, -steps["lane_clearance"].min()), abs=1e-9)
-        # table4 starts with the footprint 0.095 m beyond the lane: the lane criterion fails either way
-        assert row["verdict"] == "FAIL" and row["failed"] == "lane" and row["paper_table"] == "Success"
+        # table4 starts with the footprint 0.095 m beyond the lane: reported, not failed, where it only shrinks
+        beyond = np.maximum(0.0, -steps["lane_clearance"])
+        shrinking = np.all(np.diff(beyond) <= 1e-9) and beyond[-1] < beyond[0]
+        assert ("lane" in row["failed"].split(",")) is not shrinking and row["paper_table"] == "Success"
+    assert rows[0]["verdict"] == "pass"  # the paper's controller on its own start state
     for name in ("table4_path.png", "table4_commands.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -2,8 +2,8 @@
 finish.
 
 `results.csv` is the journal: each row is appended and flushed as its case finishes, so a sweep
-that is stopped or crashes keeps every finished case (a crash mid-line leaves a partial last
-line, which `--resume` drops). `results.parquet` is rewritten from all rows into a temporary
+that is stopped or crashes keeps every finished case (a crash mid-line leaves a torn line, which
+`--resume` leaves out and runs again; it never shortens the file). `results.parquet` is rewritten from all rows into a temporary
 file and renamed over the old one (atomic on POSIX), at most every few seconds and when the
 sweep ends, so it is always a complete file, never more than those seconds behind the journal.
 Rows are keyed by case id: a case already written is never written again (Dask may run a task
@@ -108,13 +108,18 @@ def _cell(value):
         return ""
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, str):
+        return " ".join(value.splitlines())  # a row is one line: a torn one is found by its line
     return repr(value) if isinstance(value, float) else value
 
 
 def _parse(kind: pa.DataType, text: str):
+    """A cell's value; ValueError for a cell that is not one of its type (torn by a crash)."""
     if text == "":
         return None
     if kind == pa.bool_():
+        if text not in ("true", "false"):
+            raise ValueError(f"not a boolean: {text!r}")
         return text == "true"
     if kind == pa.int64():
         return int(text)
@@ -134,6 +139,8 @@ class ResultsWriter:
         self.rows = read_journal(self.directory / CSV_NAME, schema) if resume else []
         self.written = {row["case_id"] for row in self.rows}
         self._handle = open(self.directory / CSV_NAME, "a" if resume else "w", newline="")
+        if resume and self._handle.tell() and not _ends_a_line(self.directory / CSV_NAME):
+            self._handle.write("\n")  # after a torn last line: the next row starts a line of its own
         self._csv = csv.writer(self._handle)
         if not self.rows and self._handle.tell() == 0:
             self._csv.writerow(self.columns)
@@ -164,25 +171,33 @@ class ResultsWriter:
         self.write_parquet()
 
 
+def _ends_a_line(path: Path) -> bool:
+    with open(path, "rb") as handle:
+        handle.seek(-1, os.SEEK_END)
+        return handle.read(1) == b"\n"
+
+
 def read_journal(path: Path, schema: pa.Schema) -> list[dict]:
-    """The complete rows of a results.csv (a partial last line, from a crash, is cut off the file)."""
-    if not path.is_file():
+    """The whole rows of a results.csv, the first per case. A line that is not a whole row (torn
+    by a crash: too few cells, a number or word cut mid-way) is left out, so that its case runs
+    again; the file is never shortened, and a torn header is refused with the file as it was."""
+    if not path.is_file() or path.stat().st_size == 0:
         return []
-    with open(path, "rb+") as handle:
-        content = handle.read()
-        complete = content.rfind(b"\n") + 1
-        if complete < len(content):
-            handle.truncate(complete)
-    lines = content[:complete].decode().splitlines(keepends=True)
-    reader = csv.reader(lines)
-    header = next(reader, None)
+    lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
+    header = next(csv.reader(lines[:1]), None)
     if header != schema.names:
         raise LkfmuError(f"{path}: its columns {header} are not this sweep's {schema.names}: "
                          f"resume only the sweep that wrote it")
     rows, seen = [], set()
-    for cells in reader:
-        row = {field.name: _parse(field.type, cell) for field, cell in zip(schema, cells)}
-        if row["case_id"] not in seen:
+    for line in lines[1:]:
+        cells = next(csv.reader([line]), [])
+        if len(cells) != len(schema.names):
+            continue
+        try:
+            row = {field.name: _parse(field.type, cell) for field, cell in zip(schema, cells)}
+        except ValueError:
+            continue
+        if row["case_id"] and row["case_id"] not in seen:
             seen.add(row["case_id"])
             rows.append(row)
     return rows

@@ -34,6 +34,7 @@ class SweepOptions:
     resume: bool = False  # run only the cases without a row in the folder's results
     keep_runs: bool = False  # a run directory per case under runs/CASE_ID
     progress: bool = True
+    timeout: float = 30.0  # s: for --scheduler to answer, and for its workers to join
 
 
 @dataclass(frozen=True)
@@ -101,17 +102,19 @@ def connect(options: SweepOptions):
     from distributed import Client, LocalCluster
 
     if options.scheduler:
+        _probe(options.scheduler, options.timeout)
         try:
-            client = Client(options.scheduler, timeout="30s")
+            client = Client(options.scheduler, timeout=f"{options.timeout}s")
         except (OSError, TimeoutError, ValueError) as error:
             raise LkfmuError(f"--scheduler {options.scheduler}: cannot connect: {error}") from error
-        if options.workers:
-            try:
-                client.wait_for_workers(options.workers, timeout=120)
-            except TimeoutError as error:
-                client.close()
-                raise LkfmuError(f"--scheduler {options.scheduler}: fewer than {options.workers} workers "
-                                 f"after 120 s") from error
+        workers = options.workers or 1  # a scheduler without workers would hold the cases forever
+        try:
+            client.wait_for_workers(workers, timeout=options.timeout)
+        except TimeoutError as error:
+            client.close()
+            raise LkfmuError(f"--scheduler {options.scheduler}: fewer than {workers} worker"
+                             f"{'s' if workers > 1 else ''} after {options.timeout:g} s (start `dask worker "
+                             f"{options.scheduler}`, or allow longer)") from error
         return client, None
     cluster = LocalCluster(n_workers=options.workers or os.cpu_count(), threads_per_worker=1,
                            processes=True, host="127.0.0.1", scheduler_port=0, silence_logs=logging.ERROR,
@@ -120,6 +123,30 @@ def connect(options: SweepOptions):
     client = Client(cluster)
     client.run(_ignore_ctrl_c)
     return client, cluster
+
+
+def _probe(address: str, timeout: float) -> None:
+    """LkfmuError unless a Dask scheduler answers at `address` within `timeout` seconds: a port
+    that accepts TCP and never answers held distributed.Client past its own connect timeout."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def identity():
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        answer = asyncio.run(asyncio.wait_for(identity(), timeout))
+    except (OSError, TimeoutError, ValueError) as error:
+        raise LkfmuError(f"--scheduler {address}: no Dask scheduler answered within {timeout:g} s "
+                         f"({type(error).__name__}{': ' + str(error) if str(error) else ''})") from error
+    if not (isinstance(answer, dict) and answer.get("type") == "Scheduler"):
+        raise LkfmuError(f"--scheduler {address}: answered, but not as a Dask scheduler")
 
 
 def _ignore_ctrl_c() -> None:
@@ -143,21 +170,27 @@ def _collect(client, sweep, todo, directory: Path, writer: ResultsWriter, option
         submitted.append(client.submit(run_case, case.data, base_dir, run_dir, where, pure=False,
                                        key=f"lkfmu-case-{case.case_id}-{token}"))
         cases[submitted[-1].key] = case
-    failed = 0
+    raised = failed = 0
     with tqdm(total=len(todo), unit="case", desc=sweep.name, file=sys.stderr, disable=not options.progress,
-              dynamic_ncols=True, postfix="failed 0") as bar:
+              dynamic_ncols=True, postfix=_tally(0, 0)) as bar:
         for future in as_completed(submitted):
             case = cases[future.key]
             if future.status == "finished":
                 figures = future.result()
             else:
-                failed += 1
+                raised += 1
                 figures = error_row(future.exception() if future.status == "error"
                                     else LkfmuError(f"the task was {future.status}"))
+            failed += figures["success"] is not True
             writer.add({"case_id": case.case_id, **case.values, **figures})
             future.release()
             bar.update(1)
-            bar.set_postfix_str(f"failed {failed}")
+            bar.set_postfix_str(_tally(failed, raised))
+
+
+def _tally(failed: int, raised: int) -> str:
+    """The progress bar's count: cases whose verdict failed, of which those that raised."""
+    return f"failed {failed} (raised {raised})"
 
 
 def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
@@ -171,7 +204,12 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
     interrupted = False
     try:
         if todo:  # connected before anything is written: an unreachable scheduler leaves no folder
-            client, cluster = connect(options)
+            try:
+                client, cluster = connect(options)
+            except LkfmuError:
+                if not options.resume and directory.is_dir() and not any(directory.iterdir()):
+                    directory.rmdir()  # the command made it for this sweep
+                raise
         _describe_folder(sweep, directory)
         writer = ResultsWriter(directory, schema, options.resume)
         if todo:

@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from lkfmu.errors import ScenarioError
-from lkfmu.scenario import (BOX, OBSTACLE, SCHEMA, Field, load_scenario_tables, resolve_scenario_path,
+from lkfmu.files import read_text_file
+from lkfmu.scenario import (BOX, MAX_FILE_BYTES, OBSTACLE, SCHEMA, Field, load_scenario_tables, resolve_scenario_path,
                             scenario_from_data)
 
 DESIGNS = ("grid", "random")
@@ -173,9 +174,9 @@ def _field_values(where: str, spec, design: str, default_seed: int):
                 raise SpecError(f"{where}.samples: in a random design the SPEC's `samples` counts the cases")
             return ("uniform", float(bounds[0]), float(bounds[1]))
         samples, seed = spec.get("samples"), spec.get("seed", default_seed)
-        if not (isinstance(samples, int) and not isinstance(samples, bool) and samples >= 1):
-            raise SpecError(f"{where}.samples: a grid design needs the number of random samples (>= 1), "
-                            f"got {samples!r}")
+        if not (isinstance(samples, int) and not isinstance(samples, bool) and 1 <= samples <= MAX_CASES):
+            raise SpecError(f"{where}.samples: a grid design needs the number of random samples "
+                            f"(1..{MAX_CASES}), got {samples!r}")
         if not (isinstance(seed, int) and not isinstance(seed, bool)):
             raise SpecError(f"{where}.seed: expected an integer, got {seed!r}")
         return [float(v) for v in np.random.default_rng(seed).uniform(bounds[0], bounds[1], samples)]
@@ -251,6 +252,8 @@ def parse_spec(text: str, where: str, base: Path | None = None) -> Sweep:
     samples = None
     if design == "random":
         samples = _integer(f"{where}: samples", raw.get("samples"), 1)
+        if samples > MAX_CASES:
+            raise SpecError(f"{where}: samples: {samples} cases, more than {MAX_CASES}")
     elif "samples" in raw:
         raise SpecError(f"{where}: samples: only a random design has it (this one is {design})")
     scenario_path = _scenario_path(where, raw["scenario"], base)
@@ -336,9 +339,6 @@ def shipped_specs() -> dict[str, Path]:
 def load_spec(name_or_path: str) -> Sweep:
     """A shipped SPEC by name, or a SPEC file, validated with all its cases."""
     path = shipped_specs().get(name_or_path, Path(name_or_path))
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise SpecError(f"{path}: cannot read: {error.strerror} (shipped SPECs: "
-                        f"{', '.join(shipped_specs())})") from error
-    return parse_spec(text, str(path), path.parent)
+    if not path.is_file():
+        raise SpecError(f"{path}: no such SPEC file (shipped SPECs: {', '.join(shipped_specs())})")
+    return parse_spec(read_text_file(path, MAX_FILE_BYTES, SpecError), str(path), path.parent)

@@ -86,7 +86,7 @@ def test_a_scheduler_without_workers_is_given_up_after_the_bound():
 def _journal(tmp_path):
     sweep = parse_spec(HEAD + '[vary]\n"initial.vx" = [8.0, 10.0, 12.0]\n', "s.toml")
     schema = results_schema(sweep)
-    writer = ResultsWriter(tmp_path, schema, resume=False)
+    writer = ResultsWriter(tmp_path, schema)
     for case in sweep.cases[:2]:
         writer.add({"case_id": case.case_id, **case.values, "status": "completed", "success": True,
                     "rms_deviation": 0.25, "error": "a message\nover two lines"})

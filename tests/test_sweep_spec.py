@@ -143,7 +143,7 @@ def test_writer_keeps_one_row_per_case_and_survives_a_torn_line(tmp_path):
     sweep = parse_spec(spec('[vary]\n"initial.vx" = [8.0, 10.0, 12.0]\n'), "s.toml")
     schema = results_schema(sweep)
     first, second, third = sweep.cases
-    writer = ResultsWriter(tmp_path, schema, resume=False)
+    writer = ResultsWriter(tmp_path, schema)
     assert writer.add(_row(sweep, first, rms_deviation=0.1 + 0.2))
     assert not writer.add(_row(sweep, first, rms_deviation=9.0))  # a retried task's second result
     assert writer.add(_row(sweep, second, min_clearance=None, samples=3))
@@ -159,7 +159,7 @@ def test_writer_keeps_one_row_per_case_and_survives_a_torn_line(tmp_path):
 
     with open(tmp_path / "results.csv", "a") as handle:  # a crash in the middle of a row
         handle.write(f"{third.case_id},12.0,comp")
-    resumed = ResultsWriter(tmp_path, schema, resume=True)
+    resumed = ResultsWriter(tmp_path, schema, read_journal(tmp_path / "results.csv", schema))
     assert resumed.written == {first.case_id, second.case_id}
     assert resumed.add(_row(sweep, third))
     resumed.close()
@@ -176,7 +176,7 @@ def test_sweep_plot_draws_a_map_per_panel_value(tmp_path):
 
     sweep = parse_spec(spec('[vary]\n"obstacles.1.epsilon" = [0.1, 0.3]\n"initial.vx" = [8.0, 10.0, 12.0]\n'
                             '"controller.solver" = ["lm", "lbfgsb"]\n'), "s.toml")
-    writer = ResultsWriter(tmp_path, results_schema(sweep), resume=False)
+    writer = ResultsWriter(tmp_path, results_schema(sweep))
     written = {}
     for k, case in enumerate(sweep.cases):
         written[tuple(case.values.values())] = (k % 3 != 0, 0.1 * k)

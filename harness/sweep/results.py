@@ -131,12 +131,16 @@ def _parse(kind: pa.DataType, text: str):
 class ResultsWriter:
     """Appends rows to results.csv as they come, keeps results.parquet complete; one row per case."""
 
-    def __init__(self, directory: Path, schema: pa.Schema, resume: bool, parquet_interval: float = 5.0):
+    def __init__(self, directory: Path, schema: pa.Schema, rows: list[dict] | None = None,
+                 parquet_interval: float = 5.0):
+        """`rows`: those a resume read from the folder's results.csv (`read_journal`), appended
+        to; None: a new results.csv."""
+        resume = rows is not None
         self.directory = Path(directory)
         self.schema = schema
         self.columns = schema.names
         self.parquet_interval = parquet_interval
-        self.rows = read_journal(self.directory / CSV_NAME, schema) if resume else []
+        self.rows = list(rows or [])
         self.written = {row["case_id"] for row in self.rows}
         self._handle = open(self.directory / CSV_NAME, "a" if resume else "w", newline="")
         if resume and self._handle.tell() and not _ends_a_line(self.directory / CSV_NAME):

@@ -198,7 +198,8 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
     directory = Path(directory)
     _check_folder(sweep, directory, options.resume)
     schema = results_schema(sweep)
-    finished = {row["case_id"] for row in read_journal(directory / CSV_NAME, schema)} if options.resume else set()
+    before = read_journal(directory / CSV_NAME, schema) if options.resume else None
+    finished = {row["case_id"] for row in before or []}
     todo = [case for case in sweep.cases if case.case_id not in finished]
     client = cluster = writer = None
     interrupted = False
@@ -211,7 +212,7 @@ def run_sweep(sweep, directory: Path, options: SweepOptions) -> SweepSummary:
                     directory.rmdir()  # the command made it for this sweep
                 raise
         _describe_folder(sweep, directory)
-        writer = ResultsWriter(directory, schema, options.resume)
+        writer = ResultsWriter(directory, schema, before)
         if todo:
             _collect(client, sweep, todo, directory, writer, options)
     except KeyboardInterrupt:

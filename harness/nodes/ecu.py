@@ -57,6 +57,7 @@ MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
 WAIT_CYCLES = 1.0  # how long past T_k a sample waits for its feedback set [cycles]
 REPEAT_HOLD_CYCLES = 0.25  # a repeat of the held frames due when a sample is waits this long for it [cycles]
 HISTORY = 8  # feedback sets kept
+MAX_QUEUED_FRAMES = 256  # frames read in one go before the ECU services what is due
 REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
 NO_SOLVER_STATUS = 7  # the DBC's SolverStatus "none"
 REPLAY_STEP = 1e-9  # s: a replay serves a deadline this much after it (a real clock is always past it)
@@ -134,6 +135,7 @@ class EcuCore:
         self.anchor = None  # ECU time of bus time 0
         self.counter_origin = 0  # the E2E counter of set 0
         self.pending: dict[int, dict] = {}  # set index: {message: signals}
+        self.refused_sets = 0  # complete sets whose messages' E2E counters differ
         self.sets: list[FeedbackSet] = []
         self.next_sample = 0.0  # bus time
         self.sample = 0
@@ -180,6 +182,8 @@ class EcuCore:
         if len(parts) < len(FEEDBACK):
             return
         self.pending = {k: v for k, v in self.pending.items() if k > index}
+        if self._counters_apart(tau, parts):
+            return
         if self.anchor is None:
             self.anchor = t
             self.counter_origin = int(self.input.signals[name]["Counter"])
@@ -190,6 +194,20 @@ class EcuCore:
         values = {state_name: float(parts[message][signal])
                   for message, signals in FEEDBACK.items() for signal, state_name in signals.items()}
         self.sets = (self.sets + [FeedbackSet(index, np.array([values[n] for n in STATE_NAMES]), tau)])[-HISTORY:]
+
+    def _counters_apart(self, tau: float, parts: dict) -> bool:
+        """Refuse (and count) a set whose messages carry different E2E counters: the three are
+        sent at one instant with one counter, so such a set mixes states of different instants.
+        Before bus time starts every frame goes to the first set, which this checks; after it, a
+        frame's counter chooses its set, so the messages of a set share their counter."""
+        counters = {message: int(signals["Counter"]) for message, signals in parts.items()}
+        if len(set(counters.values())) == 1:
+            return False
+        self.refused_sets += 1
+        if self.refused_sets == 1:
+            self.trace.event(tau, "error", "ecu: feedback set refused: the E2E counters do not advance together ("
+                                           + ", ".join(f"{m} {c}" for m, c in counters.items()) + ")")
+        return True
 
     def _move_anchor(self, earlier: float) -> float:
         """Bus time 0 moved `earlier` ECU seconds back, since a set came sooner after its bus time
@@ -314,7 +332,7 @@ class EcuCore:
         if not self.requesting:
             if self.sample > 0:
                 self.resumes += 1
-                self.trace.event(when, "info", "ecu: request resumed, feedback valid again")
+                self.trace.event(tau, "info", "ecu: request resumed, feedback valid again")  # events in time order
             self.requesting = True
         row = self.trace.record_step(when, self.sample, state, decision.delta, decision.beta)
         self.node.send_status(when, {"cost": decision.cost["total"], "dt": decision.dt,
@@ -361,6 +379,7 @@ class EcuCore:
                 "frames_sent": self.network.sent, "frames_received": self.network.received,
                 "feedback_accepted": feedback.accepted, "feedback_lost": feedback.lost_frames,
                 "feedback_rejected": dict(feedback.rejected), "ignored": feedback.ignored,
+                "feedback_sets_refused": self.refused_sets,
                 "request_drops": dict(self.drops), "request_resumes": self.resumes,
                 "missed_cycles": self.missed_cycles,
                 "samples": self.sample, **timing_figures(self)}
@@ -413,12 +432,11 @@ def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
         interrupt.check()
         deadline = core.next_deadline()
         if core.anchor is None and time.perf_counter() - waited_from > options.feedback_wait:
-            raise CanError(f"no complete feedback set on {options.bus} within {options.feedback_wait:g} s")
+            refused = f" ({core.refused_sets} refused: E2E counters apart)" if core.refused_sets else ""
+            raise CanError(f"no complete feedback set on {options.bus} within {options.feedback_wait:g} s{refused}")
         timeout = min(clock.remaining(deadline) - SPIN, 0.1) if math.isfinite(deadline) else 0.1
-        frame = bus.recv(max(0.0, timeout))
-        if frame is not None:  # taken at its arrival: the stale timers and the latency count from there
-            core.take(frame, clock.arrival(frame.timestamp))
-        elif math.isfinite(deadline):
+        taken = _take_queued(core, bus, clock, bus.recv(max(0.0, timeout)))
+        if not taken and math.isfinite(deadline):
             clock.wait_until(deadline)
         core.service(clock.now())
         bus.write_log()
@@ -427,6 +445,18 @@ def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
             bus.flush()
             if progress is not None:
                 progress(min(core.next_sample / core.scenario.t_end, 1.0))
+
+
+def _take_queued(core: EcuCore, bus, clock: NodeClock, frame) -> int:
+    """Take `frame` and every frame queued behind it (up to MAX_QUEUED_FRAMES), each at its
+    arrival (the stale timers and the latency count from there), before `service` judges the
+    feedback: an ECU stalled 150 ms took one frame, then judged the others' messages stale."""
+    taken = 0
+    while frame is not None:
+        core.take(frame, clock.arrival(frame.timestamp))
+        taken += 1
+        frame = bus.recv(0.0) if taken < MAX_QUEUED_FRAMES else None
+    return taken
 
 
 class _Recorder:

@@ -69,6 +69,10 @@ def test_foreign_frames_are_counted_and_delay_no_command(tmp_path, state_over_ca
 
 
 def test_a_frame_is_logged_whenever_it_is_counted_even_if_a_signal_comes_between(tmp_path, monkeypatch):
+    # Ctrl-C as Python's default handler turns it into KeyboardInterrupt: a process started with
+    # SIGINT ignored (a background job of a non-interactive shell, as some CI runners start
+    # pytest) has no such handler, so the test installs it
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     network = CanNetwork("virtual:signals", CODEC, log=FrameLog(tmp_path, "signals"))
     frame = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.01, "SteerRequest": 1}, 0)
     send = network.buses["controller"].send
@@ -95,6 +99,7 @@ def test_a_frame_is_logged_whenever_it_is_counted_even_if_a_signal_comes_between
         assert len(network.receive("actuator")) == 2
     finally:
         network.close()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        restored = signal.signal(signal.SIGINT, previous)
+    assert restored is signal.default_int_handler  # transmit put back the handler it found
     assert len(list(can.LogReader(str(tmp_path / "frames.log")))) == 2
     assert len(list(can.LogReader(str(tmp_path / "frames.asc")))) == 2

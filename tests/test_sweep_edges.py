@@ -117,3 +117,15 @@ def test_a_refused_resume_leaves_a_torn_header_as_it_was(tmp_path):
     with pytest.raises(LkfmuError, match="not this sweep's"):
         read_journal(path, schema)
     assert path.read_text() == "case_id,initial.v"
+
+
+def test_the_cli_gives_up_on_a_refused_scheduler_after_its_bound_and_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    """A refused port took 39-52 s to say so and left an empty runs/sweep-* folder."""
+    spec = tmp_path / "s.toml"
+    spec.write_text(HEAD + '[vary]\n"initial.vx" = [8.0]\n')
+    monkeypatch.chdir(tmp_path)
+    assert main(["sweep", str(spec), "--scheduler", f"tcp://127.0.0.1:{_refused_port()}",
+                 "--scheduler-timeout", "2", "--quiet"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "within 2 s" in error
+    assert not list(tmp_path.glob("runs/sweep-*"))

@@ -4,7 +4,7 @@ import signal
 from contextlib import contextmanager
 from pathlib import Path
 
-from harness.cli.common import positive_int
+from harness.cli.common import positive, positive_int
 from lkfmu.errors import LkfmuError
 
 
@@ -15,6 +15,8 @@ def register(commands) -> None:
                      help="an existing Dask scheduler (default: a local cluster on 127.0.0.1)")
     sub.add_argument("--workers", type=positive_int,
                      help="local worker processes (default: one per core); with --scheduler: wait for N workers")
+    sub.add_argument("--scheduler-timeout", type=positive, default=30.0, metavar="SECONDS",
+                     help="how long --scheduler may take to answer, and its workers to join (default 30)")
     sub.add_argument("--out", help="sweep folder (default: a new folder under runs/)")
     sub.add_argument("--resume", action="store_true", help="run only the cases --out has no row for")
     sub.add_argument("--keep-runs", action="store_true", help="a run directory per case under OUT/runs/")
@@ -45,7 +47,7 @@ def cmd_sweep(args) -> int:
         raise LkfmuError("--resume needs --out, the folder of the sweep to complete")
     directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, f"sweep-{sweep.name}")
     options = SweepOptions(scheduler=args.scheduler, workers=args.workers, resume=args.resume,
-                           keep_runs=args.keep_runs, progress=not args.quiet)
+                           keep_runs=args.keep_runs, progress=not args.quiet, timeout=args.scheduler_timeout)
     with _sigterm_as_ctrl_c():
         summary = run_sweep(sweep, directory, options)
     print(f"{sweep.name}: {summary.cases} cases, {summary.skipped} done before, {summary.done} run now, "

@@ -129,4 +129,7 @@ def execute(scenario, args, start) -> int:
     print(f"run directory: {directory}")
     if result.status == INTERRUPTED:
         return 130
-    return 0 if result.status in (COMPLETED, STOPPED) else 1
+    if result.status in (COMPLETED, STOPPED):
+        return 0
+    print(f"lkfmu: run ended {result.status}: {' '.join(result.message.splitlines())}", file=sys.stderr)
+    return 1

@@ -17,6 +17,7 @@ after this time), `message` (a DBC message name or `commands`, the default: both
   channel over; with SecOC every one is a `bad_mac`.
 """
 
+import math
 import random
 from dataclasses import dataclass, field
 
@@ -73,6 +74,8 @@ def parse_fault(text: str, codec: FrameCodec) -> Fault:
         try:
             if key in ("rate", "start", "end", "at", "delay"):
                 number = float(value)
+                if math.isnan(number) or (math.isinf(number) and key != "end"):
+                    raise ValueError("a finite number")
                 if key == "rate" and not 0 <= number <= 1:
                     raise ValueError("a probability in [0, 1]")
                 if key != "rate" and number < 0:

@@ -183,8 +183,10 @@ def _ends_a_line(path: Path) -> bool:
 
 def read_journal(path: Path, schema: pa.Schema) -> list[dict]:
     """The whole rows of a results.csv, the first per case. A line that is not a whole row (torn
-    by a crash: too few cells, a number or word cut mid-way) is left out, so that its case runs
-    again; the file is never shortened, and a torn header is refused with the file as it was."""
+    by a crash: too few cells, a number or word cut mid-way, a case that raised without its error)
+    is left out, so that its case runs again; the file is never shortened, and a torn header is
+    refused with the file as it was. An error text cut inside is kept as far as it goes (it is
+    the last cell: nothing after it tells)."""
     if not path.is_file() or path.stat().st_size == 0:
         return []
     lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
@@ -200,6 +202,8 @@ def read_journal(path: Path, schema: pa.Schema) -> list[dict]:
         try:
             row = {field.name: _parse(field.type, cell) for field, cell in zip(schema, cells)}
         except ValueError:
+            continue
+        if (row["status"] == "error") != bool(row["error"]):  # a case that raised has its error: cut off
             continue
         if row["case_id"] and row["case_id"] not in seen:
             seen.add(row["case_id"])

@@ -1,0 +1,259 @@
+"""Fuzzing the CLI as new users drive it (issue 18, the classes behind its items): arguments and
+paths, sweep SPECs and results files, foreign vehicle FMUs of every variable set, fault
+combinations. Every case ends with exit 0, 1 with a one-line reason, 2 for bad input, or 130;
+never a traceback, a signal death or a hang; a run directory always holds a valid
+evaluation.json, and what events.log states about the vehicle holds in its timeseries.csv.
+
+Derandomised (the same examples every run) and bounded (max_examples), so that CI takes about
+a minute for the whole module on a 2-core host."""
+
+import csv
+import json
+import math
+import re
+import shutil
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from foreign_fmu import STATE, build_vehicle_fmu
+from harness.can.codec import FrameCodec
+from harness.can.faults import KINDS, parse_fault
+from harness.cli import main
+from harness.sweep.results import ResultsWriter, read_journal, results_schema
+from harness.sweep.spec import load_spec, parse_spec
+from lkfmu.errors import LkfmuError
+from lkfmu.scenario import resolve_scenario_path
+
+
+
+def fuzz(examples: int):
+    """Hypothesis settings of this module: derandomised, no deadline, `examples` at most."""
+    return settings(derandomize=True, deadline=None, database=None, max_examples=examples,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+EXITS = {0, 1, 2, 130}
+# letters a path may hold that shells, URIs or encodings treat apart
+PATH_LETTERS = st.text(alphabet=st.sampled_from(list("ab+ %#&'=~@!,;é߀中")), min_size=1, max_size=12)
+
+
+def _cli(argv, capsys) -> tuple[int, str]:
+    """Exit code and stderr of `lkfmu argv` in this process (argparse's SystemExit counts as exit)."""
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code
+    error = capsys.readouterr().err
+    assert code in EXITS, (argv, code, error)
+    assert "Traceback" not in error, (argv, error)
+    if code in (1, 2):  # the reason, on one line (argparse prints its usage before it)
+        assert error.strip() and re.match(r"^(lkfmu|usage)", error.strip().splitlines()[-1].split(":")[0] or "lkfmu")
+        assert "error" in error.strip().splitlines()[-1] or code == 1, error
+    return code, error
+
+
+def _check_run_directory(directory) -> None:
+    """A valid evaluation.json, and events.log's statements about rest held by the trace."""
+    evaluation = json.loads((directory / "evaluation.json").read_text())  # strict JSON: no NaN
+    json.dumps(evaluation, allow_nan=False)
+    with open(directory / "timeseries.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    events = (directory / "events.log").read_text()
+    for time in re.findall(r"came to rest at t = ([0-9.]+) s", events):
+        last = next(r for r in reversed(rows) if float(r["time"]) <= float(time) + 1e-3)
+        assert float(last["vx"]) <= 0.3, (time, last["vx"])
+    if "starts at rest" in events:
+        assert float(rows[0]["vx"]) <= 0.0
+    if "braked below" in events:
+        assert any(float(r["beta"]) < 0 for r in rows)
+
+
+@pytest.fixture(scope="module")
+def short_scenario(tmp_path_factory):
+    """straight_3 cut to 0.2 s: a scenario file to copy under awkward names."""
+    text = resolve_scenario_path("straight_3").read_text()
+    return re.sub(r"(?m)^t_end\s*=.*$", "t_end = 0.2", text)
+
+
+@fuzz(40)
+@given(argv=st.lists(st.one_of(st.sampled_from(["run", "simulate", "sweep", "scenarios", "plot", "view", "compare",
+                                                "--stop-time", "--step", "--fault", "--out", "--can", "table4",
+                                                "-1", "0", "nan", "inf", "1e400", "--resume", "--actuator",
+                                                "drop:rate=2", "delay:delay=nan", "max_steering_rate=x"]),
+                                st.text(max_size=8)), min_size=1, max_size=5))
+def test_any_arguments_end_with_a_known_exit_and_a_one_line_reason(argv, tmp_path_factory, capsys, monkeypatch):
+    """Arguments that would start a long run are cut to refusals: a run needs a scenario that
+    exists, which these random words rarely name; where they do, --stop-time keeps it short."""
+    monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))
+    if argv[0] in ("run", "simulate", "compare") and any(a in argv for a in ("table4", "")):
+        argv = argv + ["--stop-time", "0.05"] if argv[0] == "run" else argv[:1] + ["no_such_scenario"]
+    if argv[0] == "run":
+        argv = argv + ["--fmu-dir", str(tmp_path_factory.getbasetemp() / "no fmus here"), "--can", "none"]
+        if not any(a in argv for a in ("table4",)):
+            argv = argv[:1] + ["no_such_scenario"] + argv[1:]
+    if argv[0] == "sweep":
+        argv = argv[:1] + ["no_such_spec.toml"] + argv[1:]
+    _cli(argv, capsys)
+
+
+@fuzz(6)
+@given(folder=PATH_LETTERS, name=PATH_LETTERS, out=PATH_LETTERS)
+def test_a_scenario_file_and_run_directory_under_any_name_run(folder, name, out, short_scenario, tmp_path_factory,
+                                                               capsys):
+    base = tmp_path_factory.mktemp("paths")
+    path = base / folder / f"{name}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(short_scenario)
+    directory = base / f"out {out}"
+    code, error = _cli(["simulate", str(path), "--out", str(directory), "--quiet"], capsys)
+    assert code == 0, error
+    _check_run_directory(directory)
+
+
+SPEC_VALUES = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12),
+                                     st.floats(allow_nan=True), st.text(max_size=6)),
+                           lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner,
+                                                                                         max_size=3), max_leaves=6)
+
+
+@fuzz(60)
+@given(design=st.sampled_from(["grid", "random", "latin", 3]), samples=st.one_of(st.none(), st.integers(-3, 10**9)),
+       field=st.sampled_from(["initial.vx", "obstacles.1.epsilon", "vehicle.mu", "controller.weights.2", "nope.x",
+                              "initial"]),
+       values=st.one_of(SPEC_VALUES, st.fixed_dictionaries({"uniform": st.lists(st.floats(0, 2), max_size=3),
+                                                           "samples": st.integers(-1, 10**9)}),
+                        st.fixed_dictionaries({"start": st.floats(-1, 20), "stop": st.floats(-1, 20),
+                                               "step": st.floats(-1, 5)})))
+def test_a_sweep_spec_is_a_sweep_or_a_spec_error(design, samples, field, values):
+    import tomli_w
+
+    raw = {"name": "f", "scenario": "table4", "design": design, "vary": {field: values}}
+    if samples is not None:
+        raw["samples"] = samples
+    try:
+        text = tomli_w.dumps(raw)
+    except (TypeError, ValueError):  # None and the like have no TOML form
+        return
+    try:
+        sweep = parse_spec(text, "fuzz.toml")
+    except LkfmuError as error:
+        assert "\n" not in str(error) and str(error).startswith("fuzz.toml")
+        return
+    assert 1 <= len(sweep.cases) <= 100_000
+
+
+@fuzz(20)
+@given(data=st.binary(max_size=300))
+def test_a_spec_file_of_any_bytes_is_a_sweep_or_a_one_line_error(data, tmp_path_factory):
+    path = tmp_path_factory.mktemp("spec") / "spec.toml"
+    path.write_bytes(data)
+    try:
+        load_spec(str(path))
+    except LkfmuError as error:
+        assert "\n" not in str(error)
+
+
+@fuzz(40)
+@given(cut=st.integers(0, 10**6), insert=st.binary(max_size=40), at=st.integers(0, 10**6))
+def test_a_damaged_results_file_loses_no_whole_row_and_invents_none(cut, insert, at, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("journal")
+    sweep = parse_spec('name = "s"\nscenario = "table4"\n[vary]\n"initial.vx" = [6.0, 8.0, 10.0, 12.0]\n', "s.toml")
+    schema = results_schema(sweep)
+    writer = ResultsWriter(folder, schema)
+    for k, case in enumerate(sweep.cases):
+        writer.add({"case_id": case.case_id, **case.values, "status": "completed" if k else "error",
+                    "success": k % 2 == 0, "rms_deviation": 0.1 * k, "samples": k,
+                    "error": None if k else "Boom, twice\nover lines"})
+    writer.close()
+    path = folder / "results.csv"
+    content = path.read_bytes()
+    written = read_journal(path, schema)
+    damaged = content[:cut % (len(content) + 1)]
+    position = at % (len(damaged) + 1)
+    damaged = damaged[:position] + insert + damaged[position:]
+    path.write_bytes(damaged)
+    try:
+        rows = read_journal(path, schema)
+    except LkfmuError:  # the header itself is damaged: refused
+        assert path.read_bytes() == damaged
+        return
+    assert path.read_bytes() == damaged  # read, never shortened
+    def without_error(row):
+        return {key: value for key, value in row.items() if key != "error"}
+
+    for row in rows:  # every row read is a row that was written (an error text may be cut: the last cell)
+        original = next(w for w in written if w["case_id"] == row["case_id"])
+        assert without_error(row) == without_error(original)
+        assert (original["error"] or "").startswith(row["error"] or "")
+    whole_lines = damaged.split(b"\n")[:-1]
+    for row, line in zip(written, content.split(b"\n")[1:]):
+        if line and any(line == other for other in whole_lines):
+            assert row in rows  # a row whose line survived whole is kept
+
+
+@fuzz(60)
+@given(kind=st.one_of(st.sampled_from(KINDS), st.text(max_size=5)),
+       items=st.lists(st.tuples(st.sampled_from(["rate", "start", "end", "at", "delay", "seed", "message", "x"]),
+                                st.one_of(st.sampled_from(["nan", "inf", "-1", "0", "0.5", "2", "1e308",
+                                                           "VehicleMotion", "commands", "Nope"]),
+                                          st.text(max_size=4))), max_size=4))
+def test_a_fault_text_is_a_fault_or_a_one_line_error(kind, items):
+    text = kind + (":" + ",".join(f"{k}={v}" for k, v in items) if items else "")
+    try:
+        fault = parse_fault(text, FrameCodec())
+    except LkfmuError as error:
+        assert "\n" not in str(error)
+        return
+    for key in ("rate", "start", "end", "at", "delay"):
+        value = getattr(fault, key, None)
+        assert value is None or math.isfinite(value) or (key == "end" and value == math.inf), (key, value)
+
+
+@pytest.fixture(scope="module")
+def fmu_dir(fmi2_fmus, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("fmus")
+    for path in fmi2_fmus.values():
+        shutil.copy(path, folder / path.name)
+    return folder
+
+
+FOREIGN = {  # name: build_vehicle_fmu's keywords, the exit codes the run may end with
+    "extra_outputs": (dict(outputs=STATE + ("ax", "ay")), {0}),
+    "missing_vy": (dict(outputs=tuple(n for n in STATE if n != "vy")), {2}),
+    "renamed_delta": (dict(inputs=("steer", "beta")), {2}),
+    "at_rest": (dict(vx=0.0), {0}),
+    "backwards": (dict(vx=-2.0), {0}),
+    "raises_in_do_step": (dict(raise_at=0.04), {1}),
+}
+
+
+@pytest.mark.parametrize("case", list(FOREIGN))
+def test_a_foreign_vehicle_fmu_of_any_variable_set_ends_cleanly(case, fmu_dir, tmp_path, capsys):
+    keywords, exits = FOREIGN[case]
+    vehicle = build_vehicle_fmu(tmp_path / "foreign", "Foreign" + case.title().replace("_", ""), **keywords)
+    out = tmp_path / "run"
+    code, error = _cli(["run", "table4", "--fmu-dir", str(fmu_dir), "--vehicle-fmu", str(vehicle), "--out", str(out),
+                        "--stop-time", "0.1", "--can", "none", "--quiet", "--no-recording"], capsys)
+    assert code in exits, error
+    if code == 2:
+        assert not out.exists() and "lacks what the harness connects" in error
+        return
+    _check_run_directory(out)
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    if case == "raises_in_do_step":
+        assert evaluation["status"] == "fmu_error" and "the foreign model broke" in evaluation["message"]
+
+
+@fuzz(4)
+@given(faults=st.lists(st.sampled_from(["drop:rate=0.3,seed=1", "delay:message=VehicleMotion,delay=0.02",
+                                        "corrupt:rate=0.2,seed=2", "replay:at=0.03", "spoof:at=0.05",
+                                        "forge:at=0.04", "drop:message=commands,start=0.02,end=0.06"]),
+                       min_size=1, max_size=3, unique=True), state_over_can=st.booleans())
+def test_fault_combinations_end_with_a_run_and_true_words(faults, state_over_can, fmu_dir, tmp_path_factory, capsys):
+    out = tmp_path_factory.mktemp("faults") / "run"
+    argv = ["run", "table4_mpc", "--fmu-dir", str(fmu_dir), "--out", str(out), "--stop-time", "0.1", "--quiet",
+            "--no-recording"] + [f"--fault={fault}" for fault in faults]
+    code, error = _cli(argv + (["--state-over-can"] if state_over_can else []), capsys)
+    assert code in (0, 1), error
+    _check_run_directory(out)

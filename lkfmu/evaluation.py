@@ -26,6 +26,7 @@ from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
 COMFORT_WINDOW = 0.1  # s: jerk is the change of lateral acceleration over this window
+BOUND_SLACK = 1e-12  # a command this close beyond its bound is within it (float noise)
 INHERITED_TOLERANCE = 1e-9  # m: a lane exceedance that grows by less than this does not grow
 STEP_NAMES = ("time", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta", "alpha_front",
               "alpha_rear", "lateral_deviation", "heading_error", "tlc", "ttc", "obstacle_clearance",
@@ -120,6 +121,19 @@ def _check(name: str, value, limit, success: bool) -> dict:
     return {"check": name, "value": value, "limit": limit, "success": bool(success)}
 
 
+def command_bounds(steps: dict, config) -> dict:
+    """The commands applied after t = 0 against the controller's bounds: steering and braking ->
+    (range, bounds, within them to BOUND_SLACK). The one judgement both the paper table's Steering
+    Angle and Braking Ratio rows and the verdict's steering and braking checks show."""
+    judged = {}
+    for name, column, (low, high) in (("steering", "delta", config.delta_bounds),
+                                      ("braking", "beta", config.beta_bounds)):
+        values = steps[column][1:]
+        judged[name] = (_range(values), [low, high],
+                        bool(np.all((values >= low - BOUND_SLACK) & (values <= high + BOUND_SLACK))))
+    return judged
+
+
 def lane_check(lane_clearance: np.ndarray, limit: float) -> dict:
     """The lane criterion: the footprint at most `limit` beyond the lane edge over the run. An
     exceedance the start state already had, and that only shrinks (never grows, ends smaller), is
@@ -156,12 +170,8 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
         checks.append(lane_check(steps["lane_clearance"], limit))
     if clearances:
         checks.append(_check("obstacles", clearances, 0.0, min(clearances) > 0))
-    eps = 1e-12
-    delta, beta = steps["delta"][1:], steps["beta"][1:]
-    (d_lo, d_hi), (b_lo, b_hi) = config.delta_bounds, config.beta_bounds
-    checks.append(_check("steering", _range(delta), [d_lo, d_hi],
-                         np.all((delta >= d_lo - eps) & (delta <= d_hi + eps))))
-    checks.append(_check("braking", _range(beta), [b_lo, b_hi], np.all((beta >= b_lo - eps) & (beta <= b_hi + eps))))
+    for name, (value, bounds, within) in command_bounds(steps, config).items():
+        checks.append(_check(name, value, bounds, within))
     if "max_deviation" in settings:
         checks.append(_check("max_deviation", float(deviation.max()), settings["max_deviation"],
                              deviation.max() <= settings["max_deviation"]))
@@ -202,19 +212,16 @@ def evaluate(result: RunResult) -> dict:
     config = scenario.controller
     half = scenario.road.lane_width / 2
     slip = scenario.slip_limit
-    delta, beta = steps["delta"][1:], steps["beta"][1:]
     alpha_f, alpha_r = steps["alpha_front"][1:], steps["alpha_rear"][1:]
     clearance = float(steps["obstacle_clearance"].min())
     cog_inside = bool(np.all(np.abs(steps["cog_offset"]) <= half))
     no_collision = clearance > 0
-    eps = 1e-12
+    commands = command_bounds(steps, config)
     table = [
         {"test": PAPER_TESTS[0], "value": None,
          "success": result.status in (COMPLETED, STOPPED) and cog_inside and no_collision},
-        {"test": PAPER_TESTS[1], "value": _range(delta),
-         "success": bool(np.all((delta >= config.delta_bounds[0] - eps) & (delta <= config.delta_bounds[1] + eps)))},
-        {"test": PAPER_TESTS[2], "value": _range(beta),
-         "success": bool(np.all((beta >= config.beta_bounds[0] - eps) & (beta <= config.beta_bounds[1] + eps)))},
+        {"test": PAPER_TESTS[1], "value": commands["steering"][0], "success": commands["steering"][2]},
+        {"test": PAPER_TESTS[2], "value": commands["braking"][0], "success": commands["braking"][2]},
         {"test": PAPER_TESTS[3], "value": _range(alpha_f), "success": bool(np.all(np.abs(alpha_f) <= slip))},
         {"test": PAPER_TESTS[4], "value": _range(alpha_r), "success": bool(np.all(np.abs(alpha_r) <= slip))},
     ]
@@ -238,7 +245,7 @@ def evaluate(result: RunResult) -> dict:
         "final_speed": float(steps["speed"][-1]),
         "vmax": config.cost.vmax,
         "constraint_violations": {
-            "bounds": int(np.sum(np.any((sample_commands < lower - eps) | (sample_commands > upper + eps), axis=1))),
+            "bounds": int(np.sum(np.any((sample_commands < lower - BOUND_SLACK) | (sample_commands > upper + BOUND_SLACK), axis=1))),
             "front_slip_beyond_limit": int(np.sum(np.abs(alpha_f) > slip)),
             "rear_slip_beyond_limit": int(np.sum(np.abs(alpha_r) > slip)),
             "front_slip_beyond_penalty": int(np.sum(np.abs(alpha_f) > config.cost.slip_limit)),

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from lkfmu.geometry import corner_distance, vehicle_footprint
+from lkfmu.geometry import vehicle_footprint
 from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
 from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
@@ -86,12 +86,6 @@ def gate_exceedance(corners: np.ndarray, gate) -> float:
     return float(max(np.nanmax(ys) - gate.high, gate.low - np.nanmin(ys)))
 
 
-def box_clearances(corners: np.ndarray, road) -> list[float]:
-    """Smallest distance [m] from the footprint to each obstacle box over the run (< 0: overlap)."""
-    return [float(min(corner_distance(c, obstacle.box.corners()) for c in corners))
-            for obstacle in road.obstacles]
-
-
 def lateral_acceleration(steps: dict) -> np.ndarray:
     """a_y = vy' + vx r in the body frame [m/s^2] (vy' by central differences)."""
     return np.gradient(steps["vy"], steps["time"]) + steps["vx"] * steps["r"]
@@ -148,21 +142,21 @@ def lane_check(lane_clearance: np.ndarray, limit: float) -> dict:
     return check
 
 
-def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
-    """The engineering verdict on a run (see the module's docstring) and the figures it rests on."""
+def verdict(scenario, status: str, steps: dict, samples: dict, clearances: list[float]) -> dict:
+    """The engineering verdict on a run (see the module's docstring) and the figures it rests on;
+    `clearances`: the least to each obstacle box, as the trace's risk monitor found them."""
     settings = scenario.data["evaluation"]
     criterion = settings["criterion"]
     config = scenario.controller
-    corners = footprint_corners(steps, scenario.vehicle)
     exceedance = float(max(0.0, -steps["lane_clearance"].min()))
     deviation = np.abs(steps["lateral_deviation"])
     ay = lateral_acceleration(steps)
     rates = np.abs(np.diff(samples["delta"])) / np.maximum(np.diff(samples["time"]), 1e-12)
-    clearances = box_clearances(corners, scenario.road)
     speed = max(float(scenario.initial_state[3]), config.cost.vmax)
     physics = feasibility(scenario.road.ideal_line, scenario.vehicle, max(map(abs, config.delta_bounds)), speed)
     checks = [_check("completed", status, COMPLETED, status == COMPLETED)]
     if criterion == "iso3888":
+        corners = footprint_corners(steps, scenario.vehicle)
         worst = [gate_exceedance(corners, gate) for gate in scenario_gates(scenario)]
         checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
     else:
@@ -261,7 +255,7 @@ def evaluate(result: RunResult) -> dict:
         "wall_time": result.wall_time,
         "real_time_factor": float(steps["time"][-1] / result.wall_time) if result.wall_time > 0 else None,
     }
-    judged = verdict(scenario, result.status, steps, samples)
+    judged = verdict(scenario, result.status, steps, samples, result.trace.box_clearances)
     return finite_figures({"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
                            "message": result.message, "paper_success": scenario.paper_success,
                            "success": judged["success"], "paper_table_success": all(row["success"] for row in table),

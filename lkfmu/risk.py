@@ -32,7 +32,8 @@ class Risk:
 
 class RiskMonitor:
     """Computes `Risk` for successive states on one road (the closest point of the centre line
-    is searched from the previous state's; `reset` forgets it)."""
+    is searched from the previous state's; `reset` forgets it), and keeps the least clearance
+    to each obstacle box over the states assessed (`box_clearances`)."""
 
     def __init__(self, road: Road, vehicle: VehicleParams, tlc_warning: float, ttc_warning: float):
         self.road = road
@@ -40,6 +41,7 @@ class RiskMonitor:
         self.tlc_warning = tlc_warning
         self.ttc_warning = ttc_warning
         self._obstacle_corners = [obstacle.box.corners() for obstacle in road.obstacles]
+        self.box_clearances = [math.inf] * len(self._obstacle_corners)  # m, the least to each box so far
         self._u = None
 
     def reset(self) -> None:
@@ -64,8 +66,10 @@ class RiskMonitor:
         else:
             tlc = math.inf
         clearance, ttc = math.inf, math.inf
-        for obstacle in self._obstacle_corners:
-            clearance = min(clearance, float(corner_distance(corners, obstacle)))
+        for k, obstacle in enumerate(self._obstacle_corners):
+            distance = float(corner_distance(corners, obstacle))
+            self.box_clearances[k] = min(self.box_clearances[k], distance)
+            clearance = min(clearance, distance)
             ttc = min(ttc, float(corner_contact_time(corners, velocity[0], velocity[1], obstacle)))
         return Risk(tlc=tlc, ttc=ttc, obstacle_clearance=clearance, lane_clearance=lane_clearance,
                     cog_offset=cog_offset,

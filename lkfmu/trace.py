@@ -123,6 +123,11 @@ class Trace:
         self._was = now
 
     @property
+    def box_clearances(self) -> list[float]:
+        """The least clearance [m] from the footprint to each obstacle box over the steps (< 0: overlap)."""
+        return list(self._risk.box_clearances)
+
+    @property
     def n_steps(self) -> int:
         return len(self.steps)
 

@@ -75,7 +75,8 @@ def test_paths_with_plus_space_percent_hash_and_non_ascii_letters_run(fmi2_fmus,
         shutil.copy(path, fmu_dir / path.name)
     vehicle = shutil.copy(fmi2_fmus["VehicleDynamics"], folder / "mass+20 %41#é.fmu")
     out = folder / "run +%#é"
-    done = subprocess.run([sys.executable, "-m", "harness.cli", "run", "table4", "--fmu-dir", str(fmu_dir),
+    scenario = shutil.copy(resolve_scenario("table4").source, folder / "table4 +%#é.toml")
+    done = subprocess.run([sys.executable, "-m", "harness.cli", "run", str(scenario), "--fmu-dir", str(fmu_dir),
                            "--vehicle-fmu", str(vehicle), "--out", str(out), "--stop-time", "0.05",
                            "--can", "none", "--quiet"], capture_output=True, text=True, timeout=600,
                           env={**os.environ, "TMPDIR": str(tmp_path)})

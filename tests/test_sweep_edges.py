@@ -88,8 +88,8 @@ def _journal(tmp_path):
     schema = results_schema(sweep)
     writer = ResultsWriter(tmp_path, schema)
     for case in sweep.cases[:2]:
-        writer.add({"case_id": case.case_id, **case.values, "status": "completed", "success": True,
-                    "rms_deviation": 0.25, "error": "a message\nover two lines"})
+        writer.add({"case_id": case.case_id, **case.values, "status": "error", "success": False,
+                    "error": "ValueError: a message\nover two lines"})
     writer.close()
     return sweep, schema, tmp_path / CSV_NAME
 
@@ -106,7 +106,7 @@ def test_a_torn_row_ending_in_a_newline_is_run_again_and_no_row_is_lost(tmp_path
         handle.write(line)
     rows = read_journal(path, schema)
     assert [row["case_id"] for row in rows] == [case.case_id for case in sweep.cases[:2]]
-    assert rows[0]["error"] == "a message over two lines"  # a row is one line
+    assert rows[0]["error"] == "ValueError: a message over two lines"  # a row is one line
     assert line in path.read_text()  # nothing cut from the file
 
 

@@ -8,6 +8,8 @@ from pathlib import Path
 STATE = ("X", "Y", "psi", "vx", "vy", "r")
 
 TEMPLATE = '''
+import math
+
 from pythonfmu import Fmi2Causality, Fmi2Slave, Real
 
 
@@ -31,7 +33,7 @@ class {name}(Fmi2Slave):
             self.register_variable(Real(name, causality=Fmi2Causality.output))
 
     def do_step(self, current_time, step_size):
-        if {raise_at!r} is not None and current_time >= {raise_at!r}:
+        if current_time >= {raise_at}:
             raise RuntimeError("the foreign model broke at t = %.3f s" % current_time)
         self.X += self.vx * step_size
         self.time = current_time + step_size
@@ -48,5 +50,6 @@ def build_vehicle_fmu(directory: Path, name: str = "ForeignVehicle", vx: float =
     directory.mkdir(parents=True, exist_ok=True)
     script = directory / f"{name}.py"
     script.write_text(textwrap.dedent(TEMPLATE.format(name=name, vx=float(vx), inputs=tuple(inputs),
-                                                      outputs=tuple(outputs), raise_at=raise_at)))
+                                                      outputs=tuple(outputs),
+                                                      raise_at="math.inf" if raise_at is None else repr(float(raise_at)))))
     return Path(FmuBuilder.build_FMU(script, dest=directory, needsExecutionTool=False))

@@ -31,3 +31,20 @@ def import_needed(module: str, needed_for: str):
         top = module.split(".")[0]
         raise MissingModuleError(f"{top} is not installed in this Python: {needed_for} needs it "
                                  f"(pip install {top})") from error
+
+
+def clip(message: str, limit: int = 160) -> str:
+    """A message cut to about `limit` characters, keeping its start: a list in it (items joined
+    by ", ") loses its last items to a "..." and keeps its closing bracket."""
+    if len(message) <= limit:
+        return message
+    cut = message.rfind(", ", 0, limit)
+    head = message[:cut] if cut > 0 else message[:limit]
+    closing = {"(": ")", "[": "]", "{": "}"}
+    opened = []
+    for char in head:
+        if char in closing:
+            opened.append(closing[char])
+        elif opened and char == opened[-1]:
+            opened.pop()
+    return head + (", ..." if cut > 0 else "...") + "".join(reversed(opened))

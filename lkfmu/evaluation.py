@@ -20,12 +20,14 @@ import math
 
 import numpy as np
 
-from lkfmu.geometry import corner_distance, vehicle_footprint
+from lkfmu.geometry import vehicle_footprint
 from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
 from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
 COMFORT_WINDOW = 0.1  # s: jerk is the change of lateral acceleration over this window
+BOUND_SLACK = 1e-12  # a command this close beyond its bound is within it (float noise)
+INHERITED_TOLERANCE = 1e-9  # m: a lane exceedance that grows by less than this does not grow
 STEP_NAMES = ("time", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta", "alpha_front",
               "alpha_rear", "lateral_deviation", "heading_error", "tlc", "ttc", "obstacle_clearance",
               "lane_clearance", "cog_offset", "lane_departure_warning")
@@ -84,12 +86,6 @@ def gate_exceedance(corners: np.ndarray, gate) -> float:
     return float(max(np.nanmax(ys) - gate.high, gate.low - np.nanmin(ys)))
 
 
-def box_clearances(corners: np.ndarray, road) -> list[float]:
-    """Smallest distance [m] from the footprint to each obstacle box over the run (< 0: overlap)."""
-    return [float(min(corner_distance(c, obstacle.box.corners()) for c in corners))
-            for obstacle in road.obstacles]
-
-
 def lateral_acceleration(steps: dict) -> np.ndarray:
     """a_y = vy' + vx r in the body frame [m/s^2] (vy' by central differences)."""
     return np.gradient(steps["vy"], steps["time"]) + steps["vx"] * steps["r"]
@@ -97,9 +93,10 @@ def lateral_acceleration(steps: dict) -> np.ndarray:
 
 def peak_jerk(time: np.ndarray, ay: np.ndarray, window: float = COMFORT_WINDOW) -> float:
     """Largest change of lateral acceleration over `window`, per second [m/s^3]."""
-    if time[-1] - time[0] < window:
+    span = time[-1] - time[0]
+    if span < window:
         return math.nan
-    t = np.arange(time[0], time[-1] - window, window / 10)
+    t = time[0] + np.arange(math.floor((span - window) / (window / 10) + 1e-9) + 1) * (window / 10)
     return float(np.abs(np.interp(t + window, time, ay) - np.interp(t, time, ay)).max() / window)
 
 
@@ -118,34 +115,57 @@ def _check(name: str, value, limit, success: bool) -> dict:
     return {"check": name, "value": value, "limit": limit, "success": bool(success)}
 
 
-def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
-    """The engineering verdict on a run (see the module's docstring) and the figures it rests on."""
+def command_bounds(steps: dict, config) -> dict:
+    """The commands applied after t = 0 against the controller's bounds: steering and braking ->
+    (range, bounds, within them to BOUND_SLACK). The one judgement both the paper table's Steering
+    Angle and Braking Ratio rows and the verdict's steering and braking checks show."""
+    judged = {}
+    for name, column, (low, high) in (("steering", "delta", config.delta_bounds),
+                                      ("braking", "beta", config.beta_bounds)):
+        values = steps[column][1:]
+        judged[name] = (_range(values), [low, high],
+                        bool(np.all((values >= low - BOUND_SLACK) & (values <= high + BOUND_SLACK))))
+    return judged
+
+
+def lane_check(lane_clearance: np.ndarray, limit: float) -> dict:
+    """The lane criterion: the footprint at most `limit` beyond the lane edge over the run. An
+    exceedance the start state already had, and that only shrinks (never grows, ends smaller), is
+    the scenario's, not the controller's: reported (value and note), not failed."""
+    beyond = np.maximum(0.0, -lane_clearance)
+    exceedance = float(beyond.max())
+    check = _check("lane", exceedance, limit, exceedance <= limit)
+    shrinking = np.all(np.diff(beyond) <= INHERITED_TOLERANCE) and beyond[-1] < beyond[0] - INHERITED_TOLERANCE
+    if not check["success"] and shrinking:
+        check.update(success=True, note=f"reported, not failed: the start state's footprint is {beyond[0]:.3f} m "
+                                        f"beyond the edge and the run only brought it in")
+    return check
+
+
+def verdict(scenario, status: str, steps: dict, samples: dict, clearances: list[float]) -> dict:
+    """The engineering verdict on a run (see the module's docstring) and the figures it rests on;
+    `clearances`: the least to each obstacle box, as the trace's risk monitor found them."""
     settings = scenario.data["evaluation"]
     criterion = settings["criterion"]
     config = scenario.controller
-    corners = footprint_corners(steps, scenario.vehicle)
     exceedance = float(max(0.0, -steps["lane_clearance"].min()))
     deviation = np.abs(steps["lateral_deviation"])
     ay = lateral_acceleration(steps)
     rates = np.abs(np.diff(samples["delta"])) / np.maximum(np.diff(samples["time"]), 1e-12)
-    clearances = box_clearances(corners, scenario.road)
     speed = max(float(scenario.initial_state[3]), config.cost.vmax)
     physics = feasibility(scenario.road.ideal_line, scenario.vehicle, max(map(abs, config.delta_bounds)), speed)
     checks = [_check("completed", status, COMPLETED, status == COMPLETED)]
     if criterion == "iso3888":
+        corners = footprint_corners(steps, scenario.vehicle)
         worst = [gate_exceedance(corners, gate) for gate in scenario_gates(scenario)]
         checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
     else:
         limit = NCAP_LSS_MARGIN if criterion == "ncap_lss" else settings["lane_tolerance"]
-        checks.append(_check("lane", exceedance, limit, exceedance <= limit))
+        checks.append(lane_check(steps["lane_clearance"], limit))
     if clearances:
         checks.append(_check("obstacles", clearances, 0.0, min(clearances) > 0))
-    eps = 1e-12
-    delta, beta = steps["delta"][1:], steps["beta"][1:]
-    (d_lo, d_hi), (b_lo, b_hi) = config.delta_bounds, config.beta_bounds
-    checks.append(_check("steering", _range(delta), [d_lo, d_hi],
-                         np.all((delta >= d_lo - eps) & (delta <= d_hi + eps))))
-    checks.append(_check("braking", _range(beta), [b_lo, b_hi], np.all((beta >= b_lo - eps) & (beta <= b_hi + eps))))
+    for name, (value, bounds, within) in command_bounds(steps, config).items():
+        checks.append(_check(name, value, bounds, within))
     if "max_deviation" in settings:
         checks.append(_check("max_deviation", float(deviation.max()), settings["max_deviation"],
                              deviation.max() <= settings["max_deviation"]))
@@ -154,6 +174,8 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
         worst_after = float(after.max()) if len(after) else math.nan
         checks.append(_check(f"settled after {settings['settling_time']} s", worst_after,
                              settings["settled_deviation"], worst_after <= settings["settled_deviation"]))
+        if not len(after):
+            checks[-1]["note"] = f"the run ended at {steps['time'][-1]:.3f} s, before the settling time"
     if physics["forbidden"] == ["friction"]:  # graceful degradation: slow to what the bend allows
         checks.append(_check("brakes", float(steps["speed"].min()), physics["allowed_speed"],
                              steps["speed"].min() <= physics["allowed_speed"]))
@@ -184,19 +206,16 @@ def evaluate(result: RunResult) -> dict:
     config = scenario.controller
     half = scenario.road.lane_width / 2
     slip = scenario.slip_limit
-    delta, beta = steps["delta"][1:], steps["beta"][1:]
     alpha_f, alpha_r = steps["alpha_front"][1:], steps["alpha_rear"][1:]
     clearance = float(steps["obstacle_clearance"].min())
     cog_inside = bool(np.all(np.abs(steps["cog_offset"]) <= half))
     no_collision = clearance > 0
-    eps = 1e-12
+    commands = command_bounds(steps, config)
     table = [
         {"test": PAPER_TESTS[0], "value": None,
          "success": result.status in (COMPLETED, STOPPED) and cog_inside and no_collision},
-        {"test": PAPER_TESTS[1], "value": _range(delta),
-         "success": bool(np.all((delta >= config.delta_bounds[0] - eps) & (delta <= config.delta_bounds[1] + eps)))},
-        {"test": PAPER_TESTS[2], "value": _range(beta),
-         "success": bool(np.all((beta >= config.beta_bounds[0] - eps) & (beta <= config.beta_bounds[1] + eps)))},
+        {"test": PAPER_TESTS[1], "value": commands["steering"][0], "success": commands["steering"][2]},
+        {"test": PAPER_TESTS[2], "value": commands["braking"][0], "success": commands["braking"][2]},
         {"test": PAPER_TESTS[3], "value": _range(alpha_f), "success": bool(np.all(np.abs(alpha_f) <= slip))},
         {"test": PAPER_TESTS[4], "value": _range(alpha_r), "success": bool(np.all(np.abs(alpha_r) <= slip))},
     ]
@@ -220,7 +239,7 @@ def evaluate(result: RunResult) -> dict:
         "final_speed": float(steps["speed"][-1]),
         "vmax": config.cost.vmax,
         "constraint_violations": {
-            "bounds": int(np.sum(np.any((sample_commands < lower - eps) | (sample_commands > upper + eps), axis=1))),
+            "bounds": int(np.sum(np.any((sample_commands < lower - BOUND_SLACK) | (sample_commands > upper + BOUND_SLACK), axis=1))),
             "front_slip_beyond_limit": int(np.sum(np.abs(alpha_f) > slip)),
             "rear_slip_beyond_limit": int(np.sum(np.abs(alpha_r) > slip)),
             "front_slip_beyond_penalty": int(np.sum(np.abs(alpha_f) > config.cost.slip_limit)),
@@ -236,11 +255,33 @@ def evaluate(result: RunResult) -> dict:
         "wall_time": result.wall_time,
         "real_time_factor": float(steps["time"][-1] / result.wall_time) if result.wall_time > 0 else None,
     }
-    judged = verdict(scenario, result.status, steps, samples)
-    return {"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
-            "message": result.message, "paper_success": scenario.paper_success,
-            "success": judged["success"], "paper_table_success": all(row["success"] for row in table),
-            "verdict": judged, "paper_table": table, "metrics": metrics, **result.extra}
+    judged = verdict(scenario, result.status, steps, samples, result.trace.box_clearances)
+    return finite_figures({"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
+                           "message": result.message, "paper_success": scenario.paper_success,
+                           "success": judged["success"], "paper_table_success": all(row["success"] for row in table),
+                           "verdict": judged, "paper_table": table, "metrics": metrics, **result.extra})
+
+
+def finite_figures(evaluation: dict) -> dict:
+    """The evaluation with every NaN or infinite figure written as None (JSON has neither), and
+    `not_finite` naming each with what it was: a figure a run is too short to define (a range of
+    no commands, a settling time never reached) or one of a state that was not a number."""
+    nulled = {}
+
+    def clean(value, path):
+        if isinstance(value, float) and not math.isfinite(value):
+            nulled[path] = f"{value} (not a finite number: too few steps to define it, or a state that was not one)"
+            return None
+        if isinstance(value, dict):
+            return {key: clean(item, f"{path}.{key}" if path else key) for key, item in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [clean(item, f"{path}[{i}]") for i, item in enumerate(value)]
+        return value
+
+    cleaned = clean(evaluation, "")
+    if nulled:
+        cleaned["not_finite"] = nulled
+    return cleaned
 
 
 def format_evaluation(evaluation: dict) -> str:
@@ -250,27 +291,27 @@ def format_evaluation(evaluation: dict) -> str:
              f"The paper's table: {'Success' if evaluation['paper_table_success'] else 'Failure'}",
              f"{'Test':<18}{'Value':<26}Evaluation"]
     for row in evaluation["paper_table"]:
-        value = "-" if row["value"] is None else f"in [{row['value'][0]:.3f}, {row['value'][1]:.3f}]"
+        value = "-" if row["value"] is None else f"in {_figure(row['value'])}"
         lines.append(f"{row['test']:<18}{value:<26}{'Success' if row['success'] else 'Failure'}")
     m = evaluation["metrics"]
     if m is None:
         return "\n".join(lines + ["", "Verdict: Failure (the run ended before its first sample)"])
     lines += ["", *format_verdict(evaluation["verdict"])]
-    timing = m["controller_time_ms"] or {"median": math.nan, "p99": math.nan, "max": math.nan}
+    timing = m["controller_time_ms"] or {"median": None, "p99": None, "max": None}
     clearance = m["min_obstacle_clearance"]
     lines += [
         "",
-        f"lateral deviation   RMS {m['rms_lateral_deviation']:.3f} m, max {m['max_lateral_deviation']:.3f} m, "
-        f"final {m['final_lateral_deviation']:.3f} m",
-        f"max heading error   {m['max_heading_error']:.4f} rad",
-        f"obstacle clearance  {'no obstacles' if clearance is None else f'min {clearance:.3f} m'}",
-        f"lane                max CoG offset {m['max_cog_offset']:.3f} m, "
-        f"max footprint exceedance {m['max_lane_exceedance']:.3f} m",
-        f"speed               final {m['final_speed']:.3f} m/s (vmax {m['vmax']} m/s)",
+        f"lateral deviation   RMS {_figure(m['rms_lateral_deviation'])} m, max {_figure(m['max_lateral_deviation'])} m, "
+        f"final {_figure(m['final_lateral_deviation'])} m",
+        f"max heading error   {_figure(m['max_heading_error'], 4)} rad",
+        f"obstacle clearance  {'no obstacles' if clearance is None else f'min {_figure(clearance)} m'}",
+        f"lane                max CoG offset {_figure(m['max_cog_offset'])} m, "
+        f"max footprint exceedance {_figure(m['max_lane_exceedance'])} m",
+        f"speed               final {_figure(m['final_speed'])} m/s (vmax {m['vmax']} m/s)",
         f"violations          {m['constraint_violations']}",
-        f"controller          {m['samples']} samples, time per sample median {timing['median']:.3f} ms, "
-        f"p99 {timing['p99']:.3f} ms, max {timing['max']:.3f} ms",
-        f"run                 {m['simulated_time']:.3f} s simulated in {m['wall_time']:.2f} s",
+        f"controller          {m['samples']} samples, time per sample median {_figure(timing['median'])} ms, "
+        f"p99 {_figure(timing['p99'])} ms, max {_figure(timing['max'])} ms",
+        f"run                 {_figure(m['simulated_time'])} s simulated in {_figure(m['wall_time'], 2)} s",
     ]
     if "can" in evaluation:
         bus = evaluation["can"]
@@ -281,11 +322,11 @@ def format_evaluation(evaluation: dict) -> str:
     return "\n".join(lines)
 
 
-def _figure(value) -> str:
+def _figure(value, digits: int = 3) -> str:
     if isinstance(value, list):
-        return "[" + ", ".join(_figure(v) for v in value) + "]"
+        return "[" + ", ".join(_figure(v, digits) for v in value) + "]"
     if isinstance(value, float):
-        return f"{value:.3f}"
+        return f"{value:.{digits}f}"
     return "-" if value is None else str(value)
 
 
@@ -295,16 +336,28 @@ def format_verdict(judged: dict) -> list[str]:
              f"{'Check':<32}{'Value':<28}{'Limit':<18}Evaluation"]
     for check in judged["checks"]:
         lines.append(f"{check['check']:<32}{_figure(check['value']):<28}{_figure(check['limit']):<18}"
-                     f"{'Success' if check['success'] else 'Failure'}")
+                     f"{'Success' if check['success'] else 'Failure'}"
+                     + (f" ({check['note']})" if "note" in check else ""))
     comfort, physics = judged["comfort"], judged["physics"]
-    lines += [f"comfort             peak lateral acceleration {comfort['peak_lateral_acceleration']:.2f} m/s^2, "
+    lines += [f"comfort             peak lateral acceleration {_figure(comfort['peak_lateral_acceleration'], 2)} m/s^2, "
               f"jerk {_figure(comfort['peak_lateral_jerk'])} m/s^3, steering rate "
-              f"{comfort['peak_steering_rate']:.2f} rad/s",
-              f"physics             path curvature up to {physics['max_curvature']:.4f} 1/m (steering bound "
-              f"{physics['curvature_limit']:.4f}), needs {physics['lateral_acceleration_needed']:.2f} m/s^2 "
-              f"(mu g {physics['lateral_acceleration_limit']:.2f}): "
-              + (f"forbidden by {' and '.join(physics['forbidden'])}" if physics["forbidden"] else "allowed")]
+              f"{_figure(comfort['peak_steering_rate'], 2)} rad/s",
+              format_physics(physics)]
     return lines
+
+
+def format_physics(physics: dict) -> str:
+    """What the ideal line asks of a car (`lkfmu.protocols.feasibility`): information about the
+    road, which a controller may leave (e.g. to cut a corner), not a check of the run."""
+    asks = (f"ideal line          curvature up to {physics['max_curvature']:.4f} 1/m (the steering bound "
+            f"turns {physics['curvature_limit']:.4f} 1/m at most), lateral acceleration "
+            f"{physics['lateral_acceleration_needed']:.2f} m/s^2 at speed (mu g "
+            f"{physics['lateral_acceleration_limit']:.2f})")
+    if not physics["forbidden"]:
+        return asks + ": a car within the bounds can follow it exactly"
+    beyond = " and ".join({"curvature": "the steering bound", "friction": "the tyres' grip"}[name]
+                          for name in physics["forbidden"])
+    return asks + f": no car within the bounds follows it exactly (beyond {beyond}); information, not a check"
 
 
 def write_evaluation(evaluation: dict, path) -> None:

@@ -36,8 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harness.can.actuator import ActuatorLimits, ActuatorNode, _Channel
+from harness.can.actuator import ActuatorLimits
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
+from harness.can.feedback import FEEDBACK_TIMEOUT_CYCLES, REQUEST_DROPS, FeedbackInput
 from harness.can.network import CanError
 from harness.can.nodes import FEEDBACK, NONE_TIME, ControllerNode
 from harness.can.secoc import SecOcSender
@@ -52,59 +53,11 @@ from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult
 from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES, simulate_hold
 
-FEEDBACK_TIMEOUT_CYCLES = 10  # no valid frame of a feedback message for this many cycles: stale
-MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
 WAIT_CYCLES = 1.0  # how long past T_k a sample waits for its feedback set [cycles]
 REPEAT_HOLD_CYCLES = 0.25  # a repeat of the held frames due when a sample is waits this long for it [cycles]
 HISTORY = 8  # feedback sets kept
-REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
 NO_SOLVER_STATUS = 7  # the DBC's SolverStatus "none"
 REPLAY_STEP = 1e-9  # s: a replay serves a deadline this much after it (a real clock is always past it)
-
-
-class FeedbackInput(ActuatorNode):
-    """The actuator's frame checks applied to the feedback messages: length, E2E CRC, counter.
-
-    `receive(frame, t)` is the actuator's; what differs is the set of messages and that a
-    feedback frame has no command value to range-check (every raw value is in its DBC range)."""
-
-    def __init__(self, codec: FrameCodec, limits: ActuatorLimits, events, start: float):
-        super().__init__(codec, limits, lambda t, level, text: events(t, level, _as_ecu(text)), start=start)
-        self.channels = {name: _Channel(start) for name in FEEDBACK}
-        self.cycle = {name: codec.cycle_time(name) for name in FEEDBACK}
-        self.good_run = {name: 0 for name in FEEDBACK}  # accepted frames in a row
-        self.bad_run = 0  # rejected frames in a row, any feedback message
-        self.signals: dict[str, dict] = {}  # the last accepted frame's signals per message
-        self.last_accepted: str | None = None  # the message of the frame accepted last
-
-    def _check(self, frame, decoded):
-        if decoded.counter is None:
-            return "bad_length", 0, 0.0
-        if not decoded.checksum_ok:
-            return "bad_checksum", 0, 0.0
-        return None, 0, 0.0
-
-    def _accept(self, decoded, channel, freshness, value, t) -> None:
-        super()._accept(decoded, channel, freshness, value, t)
-        self.signals[decoded.name] = decoded.signals
-        self.last_accepted = decoded.name
-
-    def take(self, frame, t: float) -> str | None:
-        """Check a frame: the feedback message it updated, or None (rejected or not feedback)."""
-        ignored = self.report.ignored
-        if self.receive(frame, t):
-            self.good_run[self.last_accepted] += 1
-            self.bad_run = 0
-            return self.last_accepted
-        if self.report.ignored == ignored:  # not accepted and not ignored: rejected
-            self.bad_run += 1
-            self.good_run = dict.fromkeys(self.good_run, 0)
-        return None
-
-
-def _as_ecu(text: str) -> str:
-    """The actuator's event texts, worded for the ECU's feedback input."""
-    return text.replace("actuator", "ecu", 1).replace("not commands", "not feedback")
 
 
 @dataclass
@@ -259,15 +212,10 @@ class EcuCore:
         self.node.tick(tau - hold)
 
     def _input_problem(self, tau: float) -> tuple[str, str] | None:
-        stale = [name for name, ch in self.input.channels.items() if tau - ch.last_accepted > self.timeout]
-        if stale:
-            return "stale_feedback", f"no valid {' or '.join(stale)} for {FEEDBACK_TIMEOUT_CYCLES} cycles"
-        if self.input.bad_run >= MAX_BAD_FRAMES:
-            return "bad_frames", f"{self.input.bad_run} rejected feedback frames in a row"
-        if self.recovering and min(self.input.good_run.values()) < self.limits.recovery_frames:
-            return "recovering", ""
-        self.recovering = False
-        return None
+        problem = self.input.problem(tau, self.timeout, self.recovering)
+        if problem is None:
+            self.recovering = False
+        return problem
 
     def _drop(self, tau: float, reason: str, why: str) -> None:
         self.requesting = False

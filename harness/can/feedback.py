@@ -1,0 +1,77 @@
+"""The controller's feedback rules, shared by `lkfmu ecu` and the in-process controller node.
+
+Each feedback frame (VehicleMotion, VehiclePose, VehicleYaw) is checked with the actuator's
+rules (harness/can/actuator.py): length, E2E CRC and the E2E counter state machine. The inputs
+are not valid (`FeedbackInput.problem`) when a feedback message has had no valid frame for
+FEEDBACK_TIMEOUT_CYCLES cycle times (10, as opendbc's CANParser: `stale_feedback`), after
+MAX_BAD_FRAMES rejected feedback frames in a row (`bad_frames`), and, after either, until every
+feedback message has had `recovery_frames` valid frames in a row (`recovering`). A controller
+whose inputs are not valid drops its request (REQUEST_DROPS names why).
+"""
+
+from harness.can.actuator import ActuatorLimits, ActuatorNode, _Channel
+from harness.can.codec import FrameCodec
+from harness.can.nodes import FEEDBACK
+
+FEEDBACK_TIMEOUT_CYCLES = 10  # no valid frame of a feedback message for this many cycles: stale
+MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
+REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
+
+
+class FeedbackInput(ActuatorNode):
+    """The actuator's frame checks applied to the feedback messages: length, E2E CRC, counter.
+
+    `receive(frame, t)` is the actuator's; what differs is the set of messages and that a
+    feedback frame has no command value to range-check (every raw value is in its DBC range).
+    `node` names the receiver in the events ("ecu", "controller")."""
+
+    def __init__(self, codec: FrameCodec, limits: ActuatorLimits, events, start: float, node: str = "ecu"):
+        super().__init__(codec, limits, lambda t, level, text: events(t, level, _worded(text, node)), start=start)
+        self.channels = {name: _Channel(start) for name in FEEDBACK}
+        self.cycle = {name: codec.cycle_time(name) for name in FEEDBACK}
+        self.good_run = {name: 0 for name in FEEDBACK}  # accepted frames in a row
+        self.bad_run = 0  # rejected frames in a row, any feedback message
+        self.signals: dict[str, dict] = {}  # the last accepted frame's signals per message
+        self.last_accepted: str | None = None  # the message of the frame accepted last
+
+    def _check(self, frame, decoded):
+        if decoded.counter is None:
+            return "bad_length", 0, 0.0
+        if not decoded.checksum_ok:
+            return "bad_checksum", 0, 0.0
+        return None, 0, 0.0
+
+    def _accept(self, decoded, channel, freshness, value, t) -> None:
+        super()._accept(decoded, channel, freshness, value, t)
+        self.signals[decoded.name] = decoded.signals
+        self.last_accepted = decoded.name
+
+    def take(self, frame, t: float) -> str | None:
+        """Check a frame: the feedback message it updated, or None (rejected or not feedback)."""
+        ignored = self.report.ignored
+        if self.receive(frame, t):
+            self.good_run[self.last_accepted] += 1
+            self.bad_run = 0
+            return self.last_accepted
+        if self.report.ignored == ignored:  # not accepted and not ignored: rejected
+            self.bad_run += 1
+            self.good_run = dict.fromkeys(self.good_run, 0)
+        return None
+
+    def problem(self, t: float, timeout: float, recovering: bool) -> tuple[str, str] | None:
+        """Why the inputs are not valid at time t, as (reason, words), or None: a message without
+        a valid frame for `timeout` seconds, a run of rejected frames, or (`recovering`, after a
+        drop) fewer than recovery_frames valid frames in a row of some message."""
+        stale = [name for name, ch in self.channels.items() if t - ch.last_accepted > timeout]
+        if stale:
+            return "stale_feedback", f"no valid {' or '.join(stale)} for {FEEDBACK_TIMEOUT_CYCLES} cycles"
+        if self.bad_run >= MAX_BAD_FRAMES:
+            return "bad_frames", f"{self.bad_run} rejected feedback frames in a row"
+        if recovering and min(self.good_run.values()) < self.limits.recovery_frames:
+            return "recovering", ""
+        return None
+
+
+def _worded(text: str, node: str) -> str:
+    """The actuator's event texts, worded for a controller's feedback input."""
+    return text.replace("actuator", node, 1).replace("not commands", "not feedback")

@@ -24,6 +24,7 @@ from lkfmu.cost import cost_params
 from lkfmu.errors import LkfmuError, RoadError, ScenarioError
 from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
 from lkfmu.files import read_text_file
+from lkfmu.offnominal import SENSED, plant_vehicle
 from lkfmu.protocols import CRITERIA, check_gates
 from lkfmu.road import (MAX_ROAD_LENGTH, OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line,
                         parabolic_line, read_track_csv, straight_line, waypoint_line)
@@ -125,6 +126,8 @@ VEHICLE_RANGES = {  # physical ranges of a road car, so that the model stays mea
     "front_overhang": (0, 5), "rear_overhang": (0, 5),
 }
 
+SENSOR_NOISE = {"x": 10.0, "y": 10.0, "psi": 1.0, "vx": 10.0, "vy": 10.0, "r": 1.0}  # bounds of noise and bias
+
 SCHEMA = {
     "name": Field(str, doc="scenario name (also the run folder's)", max_length=64, pattern=NAME_PATTERN),
     "description": Field(str, default="", doc="what the scenario is", max_length=10_000),
@@ -133,6 +136,28 @@ SCHEMA = {
                             doc="parameter set: paper (Table 1 as printed) or static loads"),
         **{name: _number(*VEHICLE_RANGES[name], default=OPTIONAL, doc=f"{doc}; overrides the parameter set")
            for name, doc in VEHICLE_DOCS.items()},
+    },
+    "plant": {  # the simulated car where it differs from [vehicle], the controller's model (lkfmu/offnominal.py)
+        **{name: _number(*VEHICLE_RANGES[name], default=OPTIONAL, doc=f"simulated car: {doc}; default [vehicle]'s")
+           for name, doc in VEHICLE_DOCS.items()},
+        "patch": Field(list, -STATION, STATION, default=OPTIONAL, items=("patch_start", "patch_end", "patch_mu"),
+                       doc="road friction mu between two stations [m, m, -]"),
+        "split": Field(list, -STATION, STATION, default=OPTIONAL, items=("split_station", "split_mu"),
+                       doc="road friction mu from a station to the road's end [m, -]"),
+    },
+    "sensors": {  # what the controller sees of the state (lkfmu/offnominal.py)
+        "seed": Field(int, 0, 2**63 - 1, default=0, doc="seed of the sensor noise"),
+        "delay": _number(0, 1, default=0.0, doc="dead time added to every state's [s]"),
+        **{name: {"noise": _number(0, SENSOR_NOISE[name], default=0.0, doc=f"standard deviation of {name}'s noise"),
+                  "bias": _number(-SENSOR_NOISE[name], SENSOR_NOISE[name], default=0.0, doc=f"bias of {name}"),
+                  "delay": _number(0, 1, default=0.0, doc=f"dead time of {name} [s]"),
+                  "rate": _number(0, 1e4, default=0.0, doc=f"sample rate of {name} [Hz]; 0: continuous")}
+           for name in SENSED},
+    },
+    "actuators": {  # the car's actuators behind the command it gets (lkfmu/offnominal.py)
+        "steering_lag": _number(0, 5, default=0.0, doc="time constant of the steering's first-order lag [s]"),
+        "steering_dead_time": _number(0, 1, default=0.0, doc="dead time of the steering [s]"),
+        "braking_lag": _number(0, 5, default=0.0, doc="time constant of the braking ratio's first-order lag [s]"),
     },
     "road": {
         "type": Field(str, choices=("straight", "inclined", "parabolic", "track"), doc="centre line"),
@@ -389,6 +414,15 @@ def _check_work(where: str, ctl: dict, sim: dict) -> None:
             f"{dt_max / MAX_PREDICT_SUBSTEPS:.3g} s (or more n_divisions)")
 
 
+def _check_friction(where: str, plant: dict) -> None:
+    """The friction zones' mu in (0, 1] and a patch's end above its start."""
+    for key, mu in (("patch", 2), ("split", 1)):
+        if key in plant and not 0 < plant[key][mu] <= 1:
+            raise ScenarioError(f"{where}: plant.{key}[{mu}]: mu {plant[key][mu]} is out of range, expected (0, 1]")
+    if "patch" in plant and not plant["patch"][1] > plant["patch"][0]:
+        raise ScenarioError(f"{where}: plant.patch: end {plant['patch'][1]} must be above start {plant['patch'][0]}")
+
+
 def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None = None) -> Scenario:
     """Validate a scenario given as data (a parsed TOML file); `base` resolves track paths."""
     data = _validate_table(where, "", SCHEMA, raw)
@@ -410,9 +444,12 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
     params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
     params.update({k: v for k, v in vehicle_table.items() if k != "parameters"})
     data["vehicle"] = {"parameters": vehicle_table["parameters"], **params}
+    _check_friction(where, data["plant"])
+    data["plant"] = {**params, **data["plant"]}  # the simulated car: [vehicle] where [plant] is silent
     sim = data["simulation"]
     try:
         vehicle = vehicle_parameters(**params)
+        vehicle_parameters(**plant_vehicle(data)._asdict())
         road = _build_road(where, base, data["road"], data["obstacles"])
         cost = cost_params(*ctl["weights"], vmax=ctl["vmax"],
                            slip_limit=math.radians(ctl["slip_limit_deg"]), kappa=ctl["kappa"],

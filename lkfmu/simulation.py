@@ -3,6 +3,9 @@
 Each sample's command is held for exactly the chosen dt (the last one ends at t_end), the plant
 integrating it in `plant_substeps(dt, step)` equal RK4 steps no longer than the scenario's base
 step; one trace row per substep. The co-simulation harness steps its FMUs to the same instants.
+The plant is the scenario's simulated car and the controller sees it through its sensors
+(lkfmu/offnominal.py: [plant], [sensors], [actuators]); without those tables, the car is the
+controller's model and the controller sees the state itself.
 """
 
 import time as clock
@@ -11,9 +14,10 @@ from dataclasses import dataclass, field
 from lkfmu import interrupt
 from lkfmu.control import make_controller
 from lkfmu.errors import ModelDomainError
+from lkfmu.offnominal import PlantModel, SensorModel
 from lkfmu.scenario import Scenario
 from lkfmu.trace import Trace
-from lkfmu.vehicle import V_STOP, at_rest, plant_step, plant_substeps
+from lkfmu.vehicle import V_STOP, at_rest, plant_substeps
 
 COMPLETED, DOMAIN_ERROR, INTERRUPTED = "completed", "model_domain_error", "interrupted"
 STOPPED = "stopped"  # the vehicle came to rest (the plant's stopped regime): a run that ended well
@@ -54,21 +58,26 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     started = clock.perf_counter()
     trace = Trace(scenario, sinks)
     controller = make_controller(scenario)
+    plant, sensors = PlantModel(scenario), SensorModel(scenario.data)
     state = scenario.initial_state.copy()
     t, sample = 0.0, 0
     status, message = COMPLETED, f"simulated {scenario.t_end} s"
     trace.event(0.0, "info", f"scenario {scenario.name} started")
     try:
         trace.record_step(0.0, 0, state, 0.0, 0.0)
+        sensors.observe(0.0, state)
         while t < scenario.t_end - END_TOLERANCE:
-            decision = controller.step(state)
+            decision = controller.step(state if sensors.nominal else sensors.measure(t))
             duration = min(decision.dt, scenario.t_end - t)
             n = plant_substeps(duration, scenario.step)
             trace.record_sample(t, sample, decision, duration)
             for i in range(1, n + 1):
                 interrupt.check()
-                state = plant_step(state, decision.delta, decision.beta, duration / n, scenario.vehicle)
-                trace.record_step(t + duration * i / n, sample, state, decision.delta, decision.beta)
+                start = t + duration * (i - 1) / n
+                state = plant.step(start, state, decision.delta, decision.beta, duration / n)
+                now = t + duration * i / n
+                trace.record_step(now, sample, state, *plant.applied)
+                sensors.observe(now, state)
                 if at_rest(state):
                     raise VehicleAtRest(t + duration * i / n)
             t += duration

@@ -376,7 +376,8 @@ def _stream(faults, frames=12):
     delivered = []
     for k in range(frames):
         t = k * CYCLE
-        for frame in injector.apply("SteeringCommand", _steer(0.001 * k, k), t) + injector.due(t):
+        sent = injector.apply("SteeringCommand", _steer(0.001 * k, k), t)
+        for frame in sent + [frame for _, frame in injector.due(t)]:
             delivered.append((t, frame))
             actuator.receive(frame, t)
         actuator.receive(_brake(0.0, k), t)  # the brake channel stays fresh

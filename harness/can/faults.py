@@ -6,7 +6,7 @@ A fault is given as `KIND[:key=value,...]`, e.g. `drop:rate=0.2,start=0.5,end=1.
 after this time), `message` (a DBC message name or `commands`, the default: both commands),
 `delay` [s] (for delay, default 0.02), `seed` (default 0). Effects:
 - drop: the frame never reaches the bus;
-- delay: it reaches the bus `delay` seconds later;
+- delay: it reaches the bus `delay` seconds later, from the node that sent it;
 - corrupt: one payload bit is flipped after the CRC was computed (bad checksum);
 - replay: the previous frame of that ID is sent again in its place (stale counter);
 - spoof: a forged frame is sent in addition: the same ID, a full-left command, a valid CRC but a
@@ -99,18 +99,18 @@ def parse_fault(text: str, codec: FrameCodec) -> Fault:
 
 
 class FaultInjector:
-    """Applies the faults to frames on their way to the bus; holds delayed frames."""
+    """Applies the faults to frames on their way to the bus; holds delayed frames with their sender."""
 
     def __init__(self, faults, codec: FrameCodec):
         self.faults = list(faults)
         self.codec = codec
-        self.pending: list[tuple[float, can.Message]] = []
+        self.pending: list[tuple[float, str, can.Message]] = []  # (release time, sender, frame)
         self.previous: dict[int, can.Message] = {}
         self.injected: dict[str, int] = {kind: 0 for kind in KINDS}
         self.layouts = secured_layouts(codec)
 
-    def apply(self, name: str, frame: can.Message, t: float) -> list[can.Message]:
-        """The frames to put on the bus now in place of `frame` (delayed ones come later)."""
+    def apply(self, name: str, frame: can.Message, t: float, sender: str = "controller") -> list[can.Message]:
+        """The frames to put on the bus now in place of `sender`'s `frame` (delayed ones come later)."""
         out = [frame]
         for fault in self.faults:
             if not out or not fault.matches(name, t):
@@ -120,7 +120,7 @@ class FaultInjector:
             if fault.kind == "drop":
                 out = []
             elif fault.kind == "delay":
-                self.pending.append((t + fault.delay, out.pop()))
+                self.pending.append((t + fault.delay, sender, out.pop()))
             elif fault.kind == "corrupt":
                 bad = bytearray(out[-1].data)
                 bad[-1] ^= 0x01
@@ -144,10 +144,10 @@ class FaultInjector:
             payload = layout.with_fields(bytes(payload), freshness + 1, rng.getrandbits(layout.mac_bits))
         return self.codec.with_crc(name, payload)
 
-    def due(self, t: float) -> list[can.Message]:
-        """Delayed frames whose time has come."""
-        ready = [frame for release, frame in self.pending if release <= t]
-        self.pending = [(release, frame) for release, frame in self.pending if release > t]
+    def due(self, t: float) -> list[tuple[str, can.Message]]:
+        """Delayed frames whose time has come, as (sender, frame)."""
+        ready = [(sender, frame) for release, sender, frame in self.pending if release <= t]
+        self.pending = [held for held in self.pending if held[0] > t]
         return ready
 
 

@@ -10,9 +10,14 @@ whose inputs are not valid drops its request (REQUEST_DROPS names why).
 """
 
 from harness.can.actuator import ActuatorLimits, ActuatorNode, _Channel
-from harness.can.codec import FrameCodec
-from harness.can.nodes import FEEDBACK
+from harness.can.codec import COUNTER_MODULUS, FrameCodec
+from lkfmu.vehicle import STATE_NAMES
 
+FEEDBACK = {  # message: {signal: state name}
+    "VehicleMotion": {"LongitudinalVelocity": "vx", "LateralVelocity": "vy", "YawRate": "r"},
+    "VehiclePose": {"PositionX": "X", "PositionY": "Y"},
+    "VehicleYaw": {"YawAngle": "psi"},
+}
 FEEDBACK_TIMEOUT_CYCLES = 10  # no valid frame of a feedback message for this many cycles: stale
 MAX_BAD_FRAMES = 3  # rejected feedback frames in a row that drop the request
 REQUEST_DROPS = ("stale_feedback", "bad_frames", "model_domain_error")
@@ -70,6 +75,67 @@ class FeedbackInput(ActuatorNode):
         if recovering and min(self.good_run.values()) < self.limits.recovery_frames:
             return "recovering", ""
         return None
+
+
+class ControllerFeedback:
+    """The in-process controller node's state input (`lkfmu run --state-over-can`): the ECU's
+    rules on every frame, and the newest complete set, the three messages of one instant (the
+    same E2E counter: the vehicle node sends them together).
+
+    `take(frames, t)` reads the frames that arrived by t; `state()` is the newest set's state
+    (None before the first); `check(t)` applies the rule at a sample and returns why the request
+    is dropped (None: requesting), with an event when the request drops or resumes; `drops`
+    counts the drops by reason."""
+
+    def __init__(self, codec: FrameCodec, events, limits: ActuatorLimits = ActuatorLimits()):
+        self.events = events
+        self.input = FeedbackInput(codec, limits, events, start=0.0, node="controller")
+        self.timeout = FEEDBACK_TIMEOUT_CYCLES * codec.cycle_time("VehicleMotion")
+        self.pending: dict[int, dict] = {}  # E2E counter: {message: signals}
+        self.values: dict[str, float] | None = None
+        self.requesting, self.recovering = True, False
+        self.drops = dict.fromkeys(REQUEST_DROPS, 0)
+        self.resumes = 0
+
+    def take(self, frames, t: float) -> None:
+        modulus = COUNTER_MODULUS["P02"]
+        for frame in frames:
+            name = self.input.take(frame, t)
+            if name is None:
+                continue
+            counter = int(self.input.signals[name]["Counter"])
+            parts = self.pending.setdefault(counter, {})
+            parts[name] = self.input.signals[name]
+            if len(parts) == len(FEEDBACK):  # complete: older sets can no longer be newest
+                self.pending = {c: v for c, v in self.pending.items() if 0 < (c - counter) % modulus < modulus // 2}
+                self.values = {state: float(parts[message][signal])
+                               for message, signals in FEEDBACK.items() for signal, state in signals.items()}
+
+    def state(self) -> list[float] | None:
+        return None if self.values is None else [self.values[name] for name in STATE_NAMES]
+
+    def check(self, t: float) -> str | None:
+        problem = self.input.problem(t, self.timeout, self.recovering)
+        if problem is None and self.values is None:
+            problem = "stale_feedback", "no complete feedback set yet"
+        if problem is None:
+            self.recovering = False
+            if not self.requesting:
+                self.requesting = True
+                self.resumes += 1
+                self.events(t, "info", "controller: request resumed, feedback valid again")
+            return None
+        reason, why = problem
+        if self.requesting:
+            self.requesting, self.recovering = False, True
+            self.drops[reason] += 1
+            self.events(t, "error", f"controller: request dropped ({reason}): {why}")
+        return reason
+
+    def report(self) -> dict:
+        return {"feedback_accepted": self.input.report.accepted, "feedback_lost": self.input.report.lost_frames,
+                "feedback_rejected": dict(self.input.report.rejected), "request_drops": dict(self.drops),
+                "request_resumes": self.resumes}
 
 
 def _worded(text: str, node: str) -> str:

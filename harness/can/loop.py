@@ -2,8 +2,11 @@
 
 The master asks `CanLoop` for the command the vehicle gets over each communication step; with
 `state_over_can` the controller also takes its state from the vehicle's frames (quantised by
-the DBC); with `secoc_key` the command messages are authenticated (harness/can/secoc.py).
-Actuator events (rejections, fallback, recovery) go to the run's events.
+the DBC) under the ECU's feedback rules (harness/can/feedback.py): it decides from the newest
+complete feedback set and, while the feedback is stale or bad, sends its commands with the
+request bits clear (an event says why; the report counts the drops); with `secoc_key` the
+command messages are authenticated (harness/can/secoc.py). Actuator events (rejections,
+fallback, recovery) go to the run's events.
 """
 
 import gc
@@ -13,10 +16,10 @@ from dataclasses import dataclass, field
 from harness.can.actuator import ActuatorLimits, ActuatorNode
 from harness.can.codec import FrameCodec
 from harness.can.faults import parse_fault
+from harness.can.feedback import ControllerFeedback
 from harness.can.network import CanNetwork, FrameLog, parse_bus
-from harness.can.nodes import ControllerNode, VehicleNode
+from harness.can.nodes import NONE_TIME, ControllerNode, VehicleNode
 from harness.can.secoc import PROFILE, SecOcReceiver, SecOcSender
-from lkfmu.vehicle import STATE_NAMES
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,8 @@ class CanLoop:
         self.actuator = ActuatorNode(self.codec, options.limits, events,
                                      SecOcReceiver(key, self.codec) if key else None)
         self.state_over_can = options.state_over_can
+        self.feedback = ControllerFeedback(self.codec, events) if options.state_over_can else None
+        self.initial_state = None  # what the controller is given before its first feedback set
         self.cycle = self.controller.cycle
         self.network.realtime = options.realtime
         self._clock_started = False
@@ -65,14 +70,25 @@ class CanLoop:
             pass
 
     def controller_state(self, t: float, state) -> list[float]:
-        """The state the controller sees: the plant's, or as decoded from the vehicle's frames."""
+        """The state the controller sees: the plant's, or the newest complete feedback set decoded
+        from the vehicle's frames (before the first: the first state it was given)."""
+        if self.initial_state is None:
+            self.initial_state = list(state)
         if not self.state_over_can:
             return list(state)
         self.vehicle.send_state(t, state)
-        decoded = self.controller.read_feedback()
-        return [decoded[name] for name in STATE_NAMES]
+        self.network.release(t)  # delayed frames due now, before the controller reads
+        self.feedback.take(self.network.receive("controller"), t)
+        return self.feedback.state() or self.initial_state
 
     def new_sample(self, t: float, outputs: dict) -> None:
+        """The sample's frames; with the feedback not valid (`ControllerFeedback.check`) its
+        commands go out as 0 with the request bits clear, as `lkfmu ecu` sends them."""
+        if self.feedback is not None and self.feedback.check(t) is not None:
+            outputs = {**outputs, "delta": 0.0, "beta": 0.0, "tlc": NONE_TIME, "ttc": NONE_TIME}
+            self.controller.send_commands(t, 0.0, 0.0, request=False)
+            self.controller.send_status(t, outputs)
+            return
         self.controller.new_sample(t, outputs)
 
     def command(self, t: float, h: float) -> tuple[float, float]:
@@ -95,6 +111,7 @@ class CanLoop:
                 "rejected": dict(actuator.rejected), "fallbacks": actuator.fallbacks,
                 "recoveries": actuator.recoveries, "faults_injected": dict(self.network.injector.injected),
                 "feedback_rejected": dict(self.controller.feedback_rejected),
+                **(self.feedback.report() if self.feedback else {}),
                 "foreign_frames": dict(self.network.foreign),
                 "ignored": {"actuator": actuator.ignored, "controller": self.controller.ignored,
                             "vehicle": self.vehicle.ignored}, **self._timing()}

@@ -105,13 +105,13 @@ class CanNetwork:
 
     def transmit(self, node: str, name: str, frame: can.Message, t: float) -> None:
         """Send a node's frame through the fault injector (delayed frames go out later)."""
-        for out in self.injector.apply(name, frame, t):
+        for out in self.injector.apply(name, frame, t, node):
             self._put(node, out, t)
 
     def release(self, t: float) -> None:
-        """Put delayed frames whose time has come on the bus (sent as the controller's)."""
-        for frame in self.injector.due(t):
-            self._put("controller", frame, t)
+        """Put delayed frames whose time has come on the bus, each from the node that sent it."""
+        for node, frame in self.injector.due(t):
+            self._put(node, frame, t)
 
     def _put(self, node: str, frame: can.Message, t: float) -> None:
         self._hold.depth += 1

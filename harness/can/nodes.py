@@ -14,16 +14,12 @@ of no DBC message) as ignored. The vehicle node reads nothing and ignores every 
 import math
 
 from harness.can.codec import FrameCodec
+from harness.can.feedback import FEEDBACK
 from harness.can.network import CanNetwork
 from harness.timing import TimingFigures
 from lkfmu.vehicle import STATE_NAMES
 
 COMMAND_MESSAGES = ("SteeringCommand", "BrakeCommand", "ControllerStatus", "ControllerRisk")
-FEEDBACK = {  # message: {signal: state name}
-    "VehicleMotion": {"LongitudinalVelocity": "vx", "LateralVelocity": "vy", "YawRate": "r"},
-    "VehiclePose": {"PositionX": "X", "PositionY": "Y"},
-    "VehicleYaw": {"YawAngle": "psi"},
-}
 NONE_TIME = 655.35  # the DBC's "none" for TLC and TTC
 FEEDBACK_REASONS = ("bad_length", "bad_checksum")  # every raw value is in its signal's DBC range
 

@@ -3,28 +3,68 @@
 Each scenario runs once per kind (its file with `controller.kind` replaced), is evaluated, and
 gives one row: the verdict and the check that failed, the paper table's flag, the deviation from
 the ideal line, the largest lane exceedance, the smallest clearance to a box and to a gate's
-cone line, and the controller's time per sample.
+cone line, and the controller's time per sample. Runs go through the sweep's runner
+(harness/sweep/run.py `run_scenario`), as a sweep case would.
+
+`envelope` runs them under the robustness envelope, ENVELOPE: the car, its sensors and its
+actuators off the controller's model one condition at a time (lkfmu/offnominal.py), and the
+first four together; docs/robustness.md shows the map.
 """
 
+import copy
 import csv
 import io
 import math
+import re
 from pathlib import Path
 
-from lkfmu.evaluation import evaluate
+from harness.sweep.run import run_scenario
+from harness.sweep.spec import apply_override
 from lkfmu.scenario import load_scenario_tables, resolve_scenario_path, scenario_from_data
-from lkfmu.simulation import run_closed_loop
 
-COLUMNS = ("scenario", "kind", "verdict", "failed", "paper_table", "rms_deviation", "max_deviation",
+COLUMNS = ("scenario", "condition", "kind", "verdict", "failed", "paper_table", "rms_deviation", "max_deviation",
            "lane_exceedance", "box_clearance", "gate_margin", "final_speed", "median_ms", "p99_ms")
+
+
+def _mass(factor):
+    return lambda vehicle: {"plant.m": factor * vehicle.m}
+
+
+# condition: the overrides it makes, from the model's [vehicle] (dotted paths, as in sweep SPECs)
+ENVELOPE = {
+    "nominal": lambda vehicle: {},
+    "mass +20 %": _mass(1.2),
+    "mass -20 %": _mass(0.8),
+    "yaw inertia +30 %": lambda vehicle: {"plant.jz": 1.3 * vehicle.jz},
+    "road mu 0.7": lambda vehicle: {"plant.mu": 0.7 * vehicle.mu},
+    "cornering stiffness -20 %": lambda vehicle: {"plant.c_alpha": 0.8 * vehicle.c_alpha},
+    "feedback delay 20 ms": lambda vehicle: {"sensors.delay": 0.02},
+    "feedback delay 40 ms": lambda vehicle: {"sensors.delay": 0.04},
+    "noise x, y 0.05 m, psi 0.005 rad": lambda vehicle: {"sensors.x.noise": 0.05, "sensors.y.noise": 0.05,
+                                                          "sensors.psi.noise": 0.005},
+    "steering lag 50 ms": lambda vehicle: {"actuators.steering_lag": 0.05},
+    "mass +20 %, jz +30 %, mu 0.7, c_alpha -20 %": lambda vehicle: {
+        "plant.m": 1.2 * vehicle.m, "plant.jz": 1.3 * vehicle.jz, "plant.mu": 0.7 * vehicle.mu,
+        "plant.c_alpha": 0.8 * vehicle.c_alpha},
+}
+
+
+def scenario_data(name_or_path: str, kind: str, condition: str = "nominal") -> tuple[dict, Path, str]:
+    """The scenario's tables with its controller kind replaced and an ENVELOPE condition's
+    overrides applied, its folder and its file."""
+    path = resolve_scenario_path(name_or_path)
+    raw = load_scenario_tables(path)
+    raw.setdefault("controller", {})["kind"] = kind
+    vehicle = scenario_from_data(copy.deepcopy(raw), str(path), path.parent).vehicle
+    for field, value in ENVELOPE[condition](vehicle).items():
+        apply_override(raw, field, value)
+    return raw, path.parent, str(path)
 
 
 def scenario_as(name_or_path: str, kind: str):
     """The scenario with its controller kind replaced."""
-    path = resolve_scenario_path(name_or_path)
-    raw = load_scenario_tables(path)
-    raw.setdefault("controller", {})["kind"] = kind
-    return scenario_from_data(raw, str(path), path.parent)
+    raw, base, where = scenario_data(name_or_path, kind)
+    return scenario_from_data(raw, where, base)
 
 
 def comparison_row(evaluation: dict) -> dict:
@@ -48,40 +88,40 @@ def comparison_row(evaluation: dict) -> dict:
     return row
 
 
-def _run(scenario, directory: Path | None):
-    """The scenario in closed loop; with a directory, its run files there too."""
-    if directory is None:
-        return run_closed_loop(scenario)
-    from harness.rundir import RunFiles, write_geometry
-
-    files = RunFiles(directory, Path(scenario.source).read_text())
-    write_geometry(directory / "geometry.json", scenario)
-    try:
-        return run_closed_loop(scenario, sinks=[files])
-    finally:
-        files.close()
-
-
-def compare(scenarios, kinds, progress=None, plot_dir: Path | None = None) -> list[dict]:
-    """One row per scenario and kind, in that order; `progress(row)` after each run. With
-    `plot_dir`, each run's files go to PLOT_DIR/SCENARIO-KIND/ and the overlays of the kinds
+def compare(scenarios, kinds, progress=None, plot_dir: Path | None = None, conditions=("nominal",)) -> list[dict]:
+    """One row per scenario, condition (of ENVELOPE) and kind, in that order; `progress(row)`
+    after each run. With `plot_dir`, each run's files go to PLOT_DIR/SCENARIO-KIND/ (with a
+    condition but the nominal, PLOT_DIR/SCENARIO-CONDITION-KIND/) and the overlays of the kinds
     to PLOT_DIR/SCENARIO_path.png and SCENARIO_commands.png."""
     rows = []
     for name in scenarios:
-        directories = {}
-        for kind in kinds:
-            scenario = scenario_as(name, kind)
-            directory = None if plot_dir is None else Path(plot_dir) / f"{scenario.name}-{kind}"
-            row = comparison_row(evaluate(_run(scenario, directory)))
-            rows.append(row)
-            directories[kind] = directory
-            if progress is not None:
-                progress(row)
-        if plot_dir is not None:
-            from harness.plots import plot_comparison
+        for condition in conditions:
+            directories = {}
+            for kind in kinds:
+                data, base, where = scenario_data(name, kind, condition)
+                label = data["name"] if condition == "nominal" else f"{data['name']}-{_slug(condition)}"
+                directory = None if plot_dir is None else Path(plot_dir) / f"{label}-{kind}"
+                evaluation = run_scenario(data, str(base), None if directory is None else str(directory), where)
+                row = {**comparison_row(evaluation), "condition": condition}
+                rows.append(row)
+                directories[kind] = directory
+                if progress is not None:
+                    progress(row)
+            if plot_dir is not None:
+                from harness.plots import plot_comparison
 
-            plot_comparison(directories, Path(plot_dir), f"{scenario.name}_")
+                plot_comparison(directories, Path(plot_dir), f"{label}_")
     return rows
+
+
+def envelope(scenarios, kinds, progress=None, plot_dir: Path | None = None) -> list[dict]:
+    """`compare` under every condition of the robustness envelope (ENVELOPE)."""
+    return compare(scenarios, kinds, progress, plot_dir, tuple(ENVELOPE))
+
+
+def _slug(condition: str) -> str:
+    """A condition's name as a folder name."""
+    return re.sub(r"[^A-Za-z0-9]+", "_", condition).strip("_")
 
 
 def _cell(value) -> str:

@@ -32,6 +32,7 @@ SAMPLE_REALS = ("delta", "beta", "dt", "cost", "cost_position", "cost_orientatio
                 "solve_time", *(f"predicted.{n}" for n in STATE_NAMES))
 SAMPLE_INTEGERS = ("sample", "solver_status", "iterations", "evaluations")
 SAMPLE_FLAGS = ("lane_departure_warning", "collision_warning")
+SENSED_NAMES = tuple(f"sensed.{n}" for n in STATE_NAMES)  # the vehicle FMU's state through its sensors
 RISK_REALS = ("tlc", "ttc", "obstacle_clearance")
 FMU_ERROR = "fmu_error"  # run status: an FMU call failed while stepping (the FMU's message says why)
 CAN_ERROR = "can_error"  # run status: the bus failed (frames did not arrive, a send failed)
@@ -121,11 +122,13 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
     status, message = COMPLETED, f"co-simulated {scenario.t_end} s"
     trace.event(0.0, "info", f"scenario {scenario.name} started (FMU co-simulation"
                               f"{', commands over CAN' if bus else ''})")
+    sensed = SENSED_NAMES if all(n in vehicle.variables for n in SENSED_NAMES) else STATE_NAMES
     try:
         state = vehicle.get_reals(STATE_NAMES)
         trace.record_step(0.0, 0, state, 0.0, 0.0)
         while t < scenario.t_end - END_TOLERANCE:
-            seen = bus.controller_state(t, state) if bus else state
+            measured = vehicle.get_reals(sensed) if sensed is SENSED_NAMES else state
+            seen = bus.controller_state(t, measured) if bus else measured
             controller.set(dict(zip(STATE_NAMES, seen)))
             reals = dict(zip(SAMPLE_REALS, controller.get_reals(SAMPLE_REALS)))
             integers = dict(zip(SAMPLE_INTEGERS, controller.get_integers(SAMPLE_INTEGERS)))

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from lkfmu.offnominal import tested_under
 from lkfmu.geometry import corner_distance, vehicle_footprint
 from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
 from lkfmu.simulation import COMPLETED, STOPPED, RunResult
@@ -180,7 +181,7 @@ def evaluate(result: RunResult) -> dict:
                 "message": result.message, "paper_success": scenario.paper_success, "success": False,
                 "paper_table_success": False, "verdict": None,
                 "paper_table": [{"test": test, "value": None, "success": False} for test in PAPER_TESTS],
-                "metrics": None, **result.extra}
+                "metrics": None, "tested_under": tested_under(scenario.data), **result.extra}
     config = scenario.controller
     half = scenario.road.lane_width / 2
     slip = scenario.slip_limit
@@ -240,7 +241,8 @@ def evaluate(result: RunResult) -> dict:
     return {"scenario": scenario.name, "kind": scenario.kind, "status": result.status,
             "message": result.message, "paper_success": scenario.paper_success,
             "success": judged["success"], "paper_table_success": all(row["success"] for row in table),
-            "verdict": judged, "paper_table": table, "metrics": metrics, **result.extra}
+            "verdict": judged, "paper_table": table, "metrics": metrics,
+            "tested_under": tested_under(scenario.data), **result.extra}
 
 
 def format_evaluation(evaluation: dict) -> str:

@@ -19,7 +19,8 @@ it is tested on (SCHEMA in lkfmu/scenario.py):
 - [actuators]: the steering follows its command after `steering_dead_time` through a first-order
   lag of time constant `steering_lag`; the braking ratio through a lag `braking_lag`. Both act on
   the command the car gets (on the bus: after the actuator node's checks and rate limits) and
-  are held over each plant step at their value at its end (exact for the lag's own solution).
+  are held over each plant step at their value at its end (the lag's exact solution over the step,
+  driven by the command in force a dead time before the step starts).
 
 A scenario without them (or with every value nominal) runs exactly the nominal path: the plant
 steps with [vehicle], the controller sees the state itself.
@@ -78,7 +79,7 @@ class ActuatorModel:
         """The (delta, beta) the car has over [t, t + h] when commanded (delta, beta) from t."""
         if delta != self.commands[-1][1]:
             self.commands.append((t, delta))
-        due = t + h - self.dead_time
+        due = t - self.dead_time  # the command in force a dead time before the step starts
         while len(self.commands) > 1 and self.commands[1][0] <= due + TIME_EPS:
             self.commands.popleft()
         self.delta = _lag(self.delta, self.commands[0][1], h, self.steering_lag)

@@ -76,7 +76,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
                 start = t + duration * (i - 1) / n
                 state = plant.step(start, state, decision.delta, decision.beta, duration / n)
                 now = t + duration * i / n
-                trace.record_step(now, sample, state, *plant.applied)
+                trace.record_step(now, sample, state, decision.delta, decision.beta)
                 sensors.observe(now, state)
                 if at_rest(state):
                     raise VehicleAtRest(t + duration * i / n)

@@ -5,7 +5,8 @@ out first when their DBC cycle is due (the state at the start of the step; first
 timing does not depend on how many frames are waiting), the frames that arrived go to the
 actuator node (harness/can/actuator.py: its checks, slew limits and fallback, unchanged), the
 actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
-controller on the bus; it runs for the scenario's time or until stopped. How late each step began
+controller on the bus; it runs for the scenario's time or until stopped. The feedback carries
+the state through the vehicle FMU's sensors (its `sensed.*` outputs, the scenario's [sensors]). How late each step began
 is measured (`step_lateness_ms` in the evaluation).
 """
 
@@ -18,7 +19,7 @@ from harness.can.codec import FrameCodec
 from harness.can.network import CanError
 from harness.can.nodes import VehicleNode
 from harness.can.secoc import SecOcReceiver
-from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR
+from harness.cosim import CAN_ERROR, COMMAND, FMU_ERROR, SENSED_NAMES
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
@@ -61,6 +62,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
         bus = NodeBus(options.bus, options.directory, clock)
         feedback = VehicleNode(bus, codec)
         every = round(codec.cycle_time("VehicleMotion") / options.step)
+        sensed = SENSED_NAMES if all(n in vehicle.variables for n in SENSED_NAMES) else None
         steps = round(scenario.t_end / options.step)
         state = vehicle.get_reals(STATE_NAMES)
         trace.record_step(0.0, 0, state, 0.0, 0.0)
@@ -75,7 +77,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
                 interrupt.check()
                 lateness.add(clock.wait_until(t))
                 if k % every == 0:
-                    feedback.send_state(t, state)
+                    feedback.send_state(t, vehicle.get_reals(sensed) if sensed else state)
                 while (frame := bus.recv(0.0)) is not None:
                     actuator.receive(frame, t)
                 delta, beta = actuator.command(t, options.step)

@@ -47,12 +47,19 @@ class SweepSummary:
 
 def run_case(data: dict, base_dir: str, run_dir: str | None = None, where: str = "sweep case") -> dict:
     """One case on a worker: validate, simulate and evaluate its scenario; its row's figures."""
+    started = time.perf_counter()
+    evaluation = run_scenario(data, base_dir, run_dir, where)
+    return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
+
+
+def run_scenario(data: dict, base_dir: str, run_dir: str | None = None, where: str = "sweep case") -> dict:
+    """Validate scenario data, simulate it in-process and return its evaluation; with `run_dir`,
+    the run's files (and evaluation.json) there."""
     from harness.rundir import RunFiles, write_geometry
     from lkfmu.evaluation import evaluate, write_evaluation
     from lkfmu.scenario import scenario_from_data
     from lkfmu.simulation import run_closed_loop
 
-    started = time.perf_counter()
     scenario = scenario_from_data(copy.deepcopy(data), where, Path(base_dir))
     files = None
     if run_dir is not None:
@@ -68,7 +75,7 @@ def run_case(data: dict, base_dir: str, run_dir: str | None = None, where: str =
     evaluation = evaluate(result)
     if files is not None:
         write_evaluation(evaluation, Path(run_dir) / "evaluation.json")
-    return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
+    return evaluation
 
 
 def _check_folder(sweep, directory: Path, resume: bool) -> None:

@@ -61,16 +61,24 @@ class Parameter:
 
 
 def schema_parameters(tables) -> list[Parameter]:
-    """The parameters of the given scenario tables, list fields expanded into their items."""
+    """The parameters of the given scenario tables, list fields expanded into their items,
+    tables within them (`sensors.y`) into their fields (`sensors.y.noise`)."""
     found = []
-    for table in tables:
-        for key, spec in SCHEMA[table].items():
-            if spec.items:
+
+    def add(prefix: tuple, schema: dict) -> None:
+        for key, spec in schema.items():
+            path, name = prefix + (key,), ".".join(prefix + (key,))
+            if isinstance(spec, dict):
+                add(path, spec)
+            elif spec.items:
                 item = Field(float, spec.low, spec.high, doc=spec.doc)
-                found += [Parameter(f"{table}.{name}", (table, key, i), item)
-                          for i, name in enumerate(spec.items)]
+                found.extend(Parameter(".".join(prefix + (item_name,)), path + (i,), item)
+                             for i, item_name in enumerate(spec.items))
             else:
-                found.append(Parameter(f"{table}.{key}", (table, key), spec))
+                found.append(Parameter(name, path, spec))
+
+    for table in tables:
+        add((table,), SCHEMA[table])
     return found
 
 
@@ -108,7 +116,7 @@ def _fmu_names(message: str) -> str:
     for table, fields in SCHEMA.items():
         if isinstance(fields, dict):
             for key, spec in fields.items():
-                for i, item in enumerate(spec.items):
+                for i, item in enumerate(() if isinstance(spec, dict) else spec.items):
                     message = message.replace(f"{table}.{key}[{i}]", f"{table}.{item}")
     for slot in range(OBSTACLE_SLOTS):
         message = message.replace(f"obstacles[{slot}].box.", f"obstacle[{slot + 1}].box_")
@@ -181,11 +189,18 @@ class ParameterStore:
                 for key in path[2:-1]:
                     target = target.setdefault(key, {})
                 target[path[-1]] = value
-            elif len(path) == 3:
-                items = raw.setdefault(path[0], {}).setdefault(path[1], list(_lookup(self._base.data, path[:2])))
-                items[path[2]] = value
+            elif isinstance(path[-1], int):  # a list item
+                table = raw
+                for key in path[:-2]:
+                    table = table.setdefault(key, {})
+                size = sum(p.path[:-1] == path[:-1] for p in self.parameters.values())
+                default = _lookup(self._base.data, path[:-1]) or [0.0] * size
+                table.setdefault(path[-2], list(default))[path[-1]] = value
             else:
-                raw.setdefault(path[0], {})[path[1]] = value
+                table = raw
+                for key in path[:-1]:
+                    table = table.setdefault(key, {})
+                table[path[-1]] = value
         kept = []
         for obstacle in obstacles:
             if obstacle.get("shape") == NO_OBSTACLE:

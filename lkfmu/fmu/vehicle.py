@@ -9,6 +9,9 @@ comes to rest and stays there (`lkfmu.vehicle.plant_step`: vx = vy = r = 0, posi
 tire outputs 0).
 Leaving the model's domain otherwise (|beta| >= 1, a non-finite input) is logged as an error
 naming the quantity and the step returns fmi2Discard, the state kept at the last valid value.
+The car is the scenario's simulated one (lkfmu/offnominal.py): the `plant.*` and `actuators.*`
+parameters set how it differs from the controller's [vehicle], and the `sensed.*` outputs are
+the state through its `sensors.*` (what a controller should be given).
 """
 
 import math
@@ -17,6 +20,7 @@ import numpy as np
 
 from lkfmu.errors import LkfmuError, ModelDomainError
 from lkfmu.fmu.model import FmuModel, Variable
+from lkfmu.offnominal import PlantModel, SensorModel
 from lkfmu.scenario import INITIAL_FIELDS
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, at_rest, plant_step, plant_substeps, tire_state
 
@@ -34,13 +38,14 @@ class VehicleModel(FmuModel):
     model_name = "VehicleDynamics"
     description = ("3-DOF four-wheel vehicle with a modified Fiala tire model and braking ratio "
                    "(Fahmy et al., eqs. 1-13; Falcone et al. 2007)")
-    parameter_tables = ("vehicle", "initial", "simulation")
+    parameter_tables = ("vehicle", "initial", "simulation", "plant", "sensors", "actuators")
 
     def __init__(self, log, resources=None):
         super().__init__(log, resources)
         self.delta = 0.0
         self.beta = 0.0
         self.state = self.scenario.initial_state.copy()
+        self.plant, self.sensors = PlantModel(self.scenario), SensorModel(self.scenario.data)
 
     def signals(self) -> list[Variable]:
         inputs = [
@@ -52,7 +57,10 @@ class VehicleModel(FmuModel):
         states = [Variable(name, "Real", "output", f"vehicle state {name} [{unit}]",
                            lambda i=i: float(self.output_state()[i]))
                   for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS))]
-        derived = [Variable("speed", "Real", "output", "speed sqrt(vx^2 + vy^2) [m/s]",
+        sensed = [Variable(f"sensed.{name}", "Real", "output", f"{name} as the sensors give it [{unit}]",
+                           lambda i=i: float(self.sensed_state()[i]))
+                  for i, (name, unit) in enumerate(zip(STATE_NAMES, STATE_UNITS))]
+        derived = sensed + [Variable("speed", "Real", "output", "speed sqrt(vx^2 + vy^2) [m/s]",
                             lambda: math.hypot(*self.output_state()[3:5]))]
         derived += [Variable(name, "Real", "output", description, lambda n=name: self._tires(n))
                     for name, description in TIRE_OUTPUTS.items()]
@@ -64,17 +72,28 @@ class VehicleModel(FmuModel):
             return np.array([float(self.store.value(f"initial.{key}")) for key in INITIAL_FIELDS])
         return self.state
 
+    def sensed_state(self) -> np.ndarray:
+        """The state through the sensors (in initialisation mode, and without sensors, the state)."""
+        if self.initializing or self.sensors.nominal:
+            return self.output_state()
+        return self.sensors.measure(self.time)
+
     def _tires(self, name: str) -> float:
         if at_rest(self.state):
             return 0.0  # no slip, no force: the car stands
         try:
-            vehicle = self.store.scenario().vehicle if self.initializing else self.scenario.vehicle
-            return float(getattr(tire_state(self.output_state(), self.delta, self.beta, vehicle), name))
+            if self.initializing:
+                return float(getattr(tire_state(self.output_state(), self.delta, self.beta,
+                                                self.store.scenario().vehicle), name))
+            car = self.plant.params_at(self.state)  # the simulated car, with what its actuators apply
+            return float(getattr(tire_state(self.state, *self.plant.applied, car), name))
         except LkfmuError:
             return math.nan  # inputs outside the domain (|beta| >= 1), parameters that do not validate
 
     def start(self) -> None:
         self.state = self.scenario.initial_state.copy()
+        self.plant, self.sensors = PlantModel(self.scenario), SensorModel(self.scenario.data)
+        self.sensors.observe(self.time, self.state)
 
     def load_kernels(self) -> None:
         plant_step(self.state, 0.0, 0.0, self.scenario.step, self.scenario.vehicle)
@@ -86,8 +105,9 @@ class VehicleModel(FmuModel):
         n = plant_substeps(step_size, self.scenario.step)
         state = self.state
         try:
-            for _ in range(n):
-                state = plant_step(state, self.delta, self.beta, step_size / n, self.scenario.vehicle)
+            for i in range(n):
+                state = self.plant.step(current_time + step_size * i / n, state, self.delta, self.beta, step_size / n)
+                self.sensors.observe(current_time + step_size * (i + 1) / n, state)
         except ModelDomainError as error:
             return self.fail(f"{self.model_name} at t = {current_time:.6f} s: {error}")
         self.state = state
@@ -95,8 +115,11 @@ class VehicleModel(FmuModel):
         return True
 
     def dynamic_state(self) -> dict:
-        return {"state": [float(v) for v in self.state], "delta": self.delta, "beta": self.beta}
+        return {"state": [float(v) for v in self.state], "delta": self.delta, "beta": self.beta,
+                "actuators": self.plant.actuators.saved(), "sensors": self.sensors.saved()}
 
     def restore_dynamic_state(self, state: dict) -> None:
         self.state = np.array(state["state"], dtype=float)
         self.delta, self.beta = state["delta"], state["beta"]
+        self.plant.actuators.restore(state["actuators"])
+        self.sensors.restore(state["sensors"])

@@ -18,6 +18,8 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
+
 from harness.sweep.run import run_scenario
 from harness.sweep.spec import apply_override
 from lkfmu.scenario import load_scenario_tables, resolve_scenario_path, scenario_from_data
@@ -26,15 +28,17 @@ COLUMNS = ("scenario", "condition", "kind", "verdict", "failed", "paper_table", 
            "lane_exceedance", "box_clearance", "gate_margin", "final_speed", "median_ms", "p99_ms")
 
 
-def _mass(factor):
-    return lambda vehicle: {"plant.m": factor * vehicle.m}
+def _mass(factor: float, vehicle) -> dict:
+    """A car `factor` times as heavy: its mass and the vertical loads its wheels carry."""
+    return {"plant.m": factor * vehicle.m, "plant.fz_front": factor * vehicle.fz_front,
+            "plant.fz_rear": factor * vehicle.fz_rear}
 
 
 # condition: the overrides it makes, from the model's [vehicle] (dotted paths, as in sweep SPECs)
 ENVELOPE = {
     "nominal": lambda vehicle: {},
-    "mass +20 %": _mass(1.2),
-    "mass -20 %": _mass(0.8),
+    "mass +20 %": lambda vehicle: _mass(1.2, vehicle),
+    "mass -20 %": lambda vehicle: _mass(0.8, vehicle),
     "yaw inertia +30 %": lambda vehicle: {"plant.jz": 1.3 * vehicle.jz},
     "road mu 0.7": lambda vehicle: {"plant.mu": 0.7 * vehicle.mu},
     "cornering stiffness -20 %": lambda vehicle: {"plant.c_alpha": 0.8 * vehicle.c_alpha},
@@ -44,7 +48,7 @@ ENVELOPE = {
                                                           "sensors.psi.noise": 0.005},
     "steering lag 50 ms": lambda vehicle: {"actuators.steering_lag": 0.05},
     "mass +20 %, jz +30 %, mu 0.7, c_alpha -20 %": lambda vehicle: {
-        "plant.m": 1.2 * vehicle.m, "plant.jz": 1.3 * vehicle.jz, "plant.mu": 0.7 * vehicle.mu,
+        **_mass(1.2, vehicle), "plant.jz": 1.3 * vehicle.jz, "plant.mu": 0.7 * vehicle.mu,
         "plant.c_alpha": 0.8 * vehicle.c_alpha},
 }
 
@@ -117,6 +121,38 @@ def compare(scenarios, kinds, progress=None, plot_dir: Path | None = None, condi
 def envelope(scenarios, kinds, progress=None, plot_dir: Path | None = None) -> list[dict]:
     """`compare` under every condition of the robustness envelope (ENVELOPE)."""
     return compare(scenarios, kinds, progress, plot_dir, tuple(ENVELOPE))
+
+
+def plot_envelope(rows: list[dict], path: Path, kind: str) -> Path:
+    """The envelope map of one kind's rows as a PNG: scenarios down, conditions across, green
+    where the verdict passes, red where it fails, each cell naming the failed checks."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [row for row in rows if row["kind"] == kind]
+    scenarios = list(dict.fromkeys(row["scenario"] for row in rows))
+    conditions = [c for c in ENVELOPE if any(row["condition"] == c for row in rows)]
+    cell = {(row["scenario"], row["condition"]): row for row in rows}
+    grid = np.full((len(scenarios), len(conditions)), np.nan)
+    fig, ax = plt.subplots(figsize=(1.0 * len(conditions) + 3, 0.42 * len(scenarios) + 2.2))
+    for i, scenario in enumerate(scenarios):
+        for j, condition in enumerate(conditions):
+            row = cell.get((scenario, condition))
+            if row is None:
+                continue
+            grid[i, j] = row["verdict"] == "pass"
+            if row["verdict"] != "pass":
+                ax.text(j, i, (row["failed"] or "").replace(" ", "\n"), ha="center", va="center", fontsize=6)
+    ax.imshow(grid, cmap=matplotlib.colors.ListedColormap(["#e06666", "#93c47d"]), vmin=0, vmax=1, aspect="auto")
+    ax.set_xticks(range(len(conditions)), conditions, rotation=35, ha="right", fontsize=7)
+    ax.set_yticks(range(len(scenarios)), scenarios, fontsize=7)
+    ax.set_title(f"robustness envelope, controller {kind}: green pass, red fail (failed checks)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
 
 
 def _slug(condition: str) -> str:

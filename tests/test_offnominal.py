@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harness.can.actuator import ActuatorLimits
 from harness.can.loop import CanOptions
 from harness.compare import ENVELOPE, scenario_data
 from harness.cosim import CosimOptions, cosimulate
@@ -19,6 +20,7 @@ from lkfmu.scenario import load_scenario, resolve_scenario, scenario_from_data
 from lkfmu.simulation import COMPLETED, run_closed_loop
 from lkfmu.vehicle import STATE_NAMES, plant_substeps, simulate_hold
 
+NO_SLEW = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)  # only the DBC acts
 OFF = Path(__file__).parent / "data" / "offnominal_table4.toml"  # every table, on table4's road
 
 
@@ -120,9 +122,13 @@ def test_the_vehicle_fmu_is_the_same_car_as_the_in_process_plant(fmi2_fmus, tmp_
     assert cosim.status == COMPLETED
     assert np.abs(_states(direct) - _states(cosim)).max() < 1e-9  # same car, same sensors, same samples
     bus = cosimulate(scenario, CosimOptions(fmi2_fmus["LaneKeepingController"], fmi2_fmus["VehicleDynamics"],
-                                            tmp_path, can=CanOptions(state_over_can=True)))
-    assert bus.status == COMPLETED  # the feedback frames carry the sensed state, quantised
-    assert np.abs(_states(direct) - _states(bus))[:, 1].max() < 0.05
+                                            tmp_path, can=CanOptions(state_over_can=True, limits=NO_SLEW)))
+    assert bus.status == COMPLETED  # the feedback frames carry the sensed state, quantised by the DBC
+    direct_figures, bus_figures = evaluate(direct)["metrics"], evaluate(bus)["metrics"]
+    for key in ("rms_lateral_deviation", "max_lateral_deviation"):
+        assert bus_figures[key] == pytest.approx(direct_figures[key], abs=0.02), key
+    # Algorithm 1's braking is a flat direction of its cost (p3 = 0.1): the quantised state moves it
+    assert bus_figures["final_speed"] == pytest.approx(direct_figures["final_speed"], abs=0.5)
 
 
 def test_the_fmu_parameters_name_the_tables():
@@ -187,3 +193,14 @@ def test_a_delayed_feedback_message_reaches_the_controller_and_a_lost_one_drops_
     assert report["request_drops"]["stale_feedback"] == 1
     drops = [(t, text) for t, _, text in lost.trace.events if "request dropped (stale_feedback)" in text]
     assert len(drops) == 1 and 1.1 <= drops[0][0] <= 1.2 and "VehiclePose" in drops[0][1]
+
+
+def test_compare_runs_each_condition_and_maps_them(tmp_path):
+    from harness.compare import compare, plot_envelope
+
+    rows = compare(["straight_3"], ["paper"], conditions=("nominal", "feedback delay 40 ms"))
+    assert [(r["scenario"], r["condition"], r["kind"]) for r in rows] == [
+        ("straight_3", "nominal", "paper"), ("straight_3", "feedback delay 40 ms", "paper")]
+    assert rows[0]["verdict"] == "pass" and rows[0]["rms_deviation"] != rows[1]["rms_deviation"]
+    png = plot_envelope(rows, tmp_path / "map.png", "paper")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

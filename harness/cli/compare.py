@@ -14,6 +14,11 @@ def register(commands) -> None:
     sub.add_argument("--output", help="write the table to this file instead of standard output")
     sub.add_argument("--plot", metavar="DIR", help="also write each run's files under DIR and, per scenario, "
                                                    "the kinds' paths and commands overlaid as PNG")
+    sub.add_argument("--envelope", action="store_true",
+                     help="under each condition of the robustness envelope too (harness.compare.ENVELOPE: mass, "
+                          "inertia, friction, cornering stiffness, feedback delay, sensor noise, steering lag; "
+                          "docs/robustness.md)")
+    sub.add_argument("--map", metavar="PREFIX", help="with --envelope: the map of each kind as PREFIX_KIND.png")
     sub.add_argument("--quiet", action="store_true", help="no progress lines on standard error")
     sub.set_defaults(func=cmd_compare)
 
@@ -21,7 +26,7 @@ def register(commands) -> None:
 def cmd_compare(args) -> int:
     import json
 
-    from harness.compare import compare, format_csv, format_table
+    from harness.compare import ENVELOPE, compare, format_csv, format_table, plot_envelope
     from lkfmu.control import CONTROLLER_KINDS
     from lkfmu.errors import ScenarioError
     from lkfmu.scenario import shipped_scenarios
@@ -31,10 +36,14 @@ def cmd_compare(args) -> int:
     if unknown or not kinds:
         raise ScenarioError(f"--kinds: unknown kind {unknown[0] if unknown else '(none)'!r} "
                             f"(known: {', '.join(CONTROLLER_KINDS)})")
+    if args.map and not args.envelope:
+        raise ScenarioError("--map: draws the envelope, give --envelope too")
     names = args.scenario or list(shipped_scenarios())
     rows = compare(names, kinds, progress=None if args.quiet else lambda row: print(
-        f"{row['scenario']} ({row['kind']}): {row['verdict']}", flush=True, file=sys.stderr),
-        plot_dir=Path(args.plot) if args.plot else None)
+        f"{row['scenario']} ({row['kind']}, {row['condition']}): {row['verdict']}", flush=True, file=sys.stderr),
+        plot_dir=Path(args.plot) if args.plot else None, conditions=tuple(ENVELOPE) if args.envelope else ("nominal",))
+    for kind in kinds if args.map else ():
+        plot_envelope(rows, Path(f"{args.map}_{kind}.png"), kind)
     text = {"json": lambda: json.dumps(rows, indent=2), "csv": lambda: format_csv(rows),
             "markdown": lambda: format_table(rows, markdown=True), "text": lambda: format_table(rows)}[args.format]()
     if args.output:

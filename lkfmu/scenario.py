@@ -25,6 +25,7 @@ from lkfmu.errors import LkfmuError, RoadError, ScenarioError
 from lkfmu.params import PARAMETER_SETS, VEHICLE_DOCS, VehicleParams, vehicle_parameters
 from lkfmu.files import read_text_file
 from lkfmu.offnominal import SENSED, plant_vehicle
+from lkfmu.vehicle import STATE_UNITS
 from lkfmu.protocols import CRITERIA, check_gates
 from lkfmu.road import (MAX_ROAD_LENGTH, OBSTACLE_SHAPES, Box, Obstacle, Road, inclined_line,
                         parabolic_line, read_track_csv, straight_line, waypoint_line)
@@ -146,13 +147,14 @@ SCHEMA = {
                        doc="road friction mu from a station to the road's end [m, -]"),
     },
     "sensors": {  # what the controller sees of the state (lkfmu/offnominal.py)
-        "seed": Field(int, 0, 2**63 - 1, default=0, doc="seed of the sensor noise"),
+        "seed": Field(int, 0, 2**63 - 1, default=0, doc="seed of the sensor noise [-]"),
         "delay": _number(0, 1, default=0.0, doc="dead time added to every state's [s]"),
-        **{name: {"noise": _number(0, SENSOR_NOISE[name], default=0.0, doc=f"standard deviation of {name}'s noise"),
-                  "bias": _number(-SENSOR_NOISE[name], SENSOR_NOISE[name], default=0.0, doc=f"bias of {name}"),
+        **{name: {"noise": _number(0, SENSOR_NOISE[name], default=0.0,
+                                   doc=f"standard deviation of {name}'s noise [{unit}]"),
+                  "bias": _number(-SENSOR_NOISE[name], SENSOR_NOISE[name], default=0.0, doc=f"bias of {name} [{unit}]"),
                   "delay": _number(0, 1, default=0.0, doc=f"dead time of {name} [s]"),
                   "rate": _number(0, 1e4, default=0.0, doc=f"sample rate of {name} [Hz]; 0: continuous")}
-           for name in SENSED},
+           for name, unit in zip(SENSED, STATE_UNITS)},
     },
     "actuators": {  # the car's actuators behind the command it gets (lkfmu/offnominal.py)
         "steering_lag": _number(0, 5, default=0.0, doc="time constant of the steering's first-order lag [s]"),

@@ -204,3 +204,38 @@ def test_compare_runs_each_condition_and_maps_them(tmp_path):
     assert rows[0]["verdict"] == "pass" and rows[0]["rms_deviation"] != rows[1]["rms_deviation"]
     png = plot_envelope(rows, tmp_path / "map.png", "paper")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_nodes_plant_is_the_same_car(tmp_path):
+    """`lkfmu run --nodes` (ECU and plant processes on udp_multicast in a namespace of the
+    test's own, on a 10x slowed clock): the plant steps the [plant] car and its feedback frames
+    carry the sensed state; the evaluation agrees with the in-process run within what the bus
+    explains (tests/test_nodes.py check_close_to_in_process), and says what it was tested under."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import require_tool
+    from harness.cosim import with_overrides
+
+    require_tool("unshare", "a network namespace of the test's own for udp_multicast (util-linux)")
+    require_tool("ip", "the namespace's loopback and multicast route (iproute2)")
+    repo = Path(__file__).parents[1]
+    script = tmp_path / "run.sh"
+    script.write_text(f"""set -u
+ip link set lo up
+ip route add 224.0.0.0/4 dev lo
+cd {repo}
+export PYTHONPATH={repo}${{PYTHONPATH:+:$PYTHONPATH}}
+{sys.executable} -m harness.cli run {OFF} --nodes --can udp_multicast:239.74.163.3 --stop-time 1.0 --time-scale 10 \\
+    --quiet --out {tmp_path}/run --fmu-dir {tmp_path}/fmu > {tmp_path}/run.out 2>&1
+""")
+    done = subprocess.run(["unshare", "-n", "sh", str(script)], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, ((tmp_path / "run.out").read_text()[-3000:], done.stderr[-2000:])
+    plant = json.loads((tmp_path / "run" / "plant" / "evaluation.json").read_text())
+    reference = evaluate(run_closed_loop(with_overrides(load_scenario(OFF), stop_time=1.0)))
+    assert plant["status"] == "completed" and plant["tested_under"] == reference["tested_under"]
+    assert plant["tested_under"]["plant"]["m"] == 2400.0
+    for key, tolerance in (("rms_lateral_deviation", 0.03), ("max_lateral_deviation", 0.03),
+                           ("max_heading_error", 0.03), ("min_obstacle_clearance", 0.05)):
+        assert plant["metrics"][key] == pytest.approx(reference["metrics"][key], abs=tolerance), key

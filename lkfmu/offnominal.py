@@ -114,8 +114,6 @@ class PlantModel:
         self.actuators = ActuatorModel(*(data["actuators"][name] for name in ACTUATOR_FIELDS))
         self.centre = scenario.road.centre
         self._station = None
-        self.nominal = (self.params == scenario.vehicle and self.friction == Friction(None, None)
-                        and self.actuators.nominal)
         self.applied = (0.0, 0.0)
 
     def step(self, t: float, state, delta: float, beta: float, h: float) -> np.ndarray:

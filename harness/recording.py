@@ -1,9 +1,13 @@
-"""Every run recorded to Rerun (`run.rrd`), opening on a layout that pairs signals as the
-paper's figures do.
+"""Every run recorded to Rerun (`run.rrd`), opening on a layout a reviewer reads without touching
+anything (docs/recordings.md shows it).
 
-Entities: `world/...` (static road: centre line, ideal line, lane margins, obstacle boxes; per
-step: the vehicle's footprint and CoG), `signals/...` on the `sim_time` (duration) and `step`
-(sequence) timelines, `events` (text log), `scenario` and `evaluation` (static text). Rows are
+Entities: `world` (static: a flip, so that Y points up as in the paper's figures, and a lateral
+stretch for long thin paths; under it the road's centre line, ideal line and lane margins, the
+obstacle boxes with their labels beside them, ISO 3888's gates and cones; per step the vehicle's
+footprint and CoG, every FOOTPRINT_PERIOD a footprint kept in the path, and `world/follow`, the
+frame of the view that follows the car), `signals/<plot>/<series>` on the `sim_time` (duration)
+and `step` (sequence) timelines, each series named with its unit, bounds drawn as series of
+their own, `events/<source>` (text log), `scenario` and `evaluation` (markdown). Rows are
 buffered in preallocated arrays and sent as columns (about 20 times cheaper than a call per
 row) when a batch has gathered and when the recording closes, which also happens after Ctrl-C
 and SIGTERM. Batches are large because rerun's file encoder (0.41) keeps an index entry of one
@@ -11,13 +15,19 @@ to two KiB per chunk (a batch of one entity) until the file closes, the RRD foot
 10-minute run at 1 ms in 512-row batches grew by 30 MiB. A paced loop (a bus node, `run
 --realtime`) sends smaller ones, from a thread of its own (`_Sender`), so that the loop does not
 wait the 7-15 ms a batch takes to build and encode (the footprints' line strips most of it).
+The layout is stored when the recording closes (also after Ctrl-C and SIGTERM; a killed process
+leaves the viewer's default), framed on the region travelled, with y ranges that hold the bounds
+and the data: rerun 0.41's reader does not tell which of two stored layouts came last.
 A closed recorder leaves nothing behind in a long-lived process (`close`).
 """
 
 import json
+import math
 import queue
+import re
 import threading
 import uuid
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,21 +39,44 @@ from lkfmu.scenario import Scenario
 APPLICATION_ID = "lkfmu"
 BATCH_ROWS = 16384  # rows a batch: a 10-minute run at 1 ms keeps about 0.7 MiB of index
 REALTIME_BATCH_ROWS = 4096  # in a paced loop, sent from a thread: every 4 s at 1 ms
-ROAD_COLOUR, IDEAL_COLOUR, LANE_COLOUR = (150, 150, 150), (220, 40, 40), (20, 20, 20)
-OBSTACLE_COLOUR, VEHICLE_COLOUR = (250, 160, 0), (30, 110, 230)
+FOOTPRINT_PERIOD = 0.25  # s between the footprints the path keeps
+RISK_TIME_CLIP = 10.0  # s: longer (and infinite) times to lane crossing or collision plot as this
+FOLLOW_SPAN = (24.0, 9.0)  # m: what the view that follows the car shows around it (X, Y)
+MAX_STRETCH = 6  # the path view stretches Y by up to this to show a long, thin path
+LEGEND_BAND = 0.1  # of a plot's height, per legend entry: the band at the top kept free of data
+
+# colours on the viewer's dark background
+MARGIN_COLOUR, CENTRE_COLOUR, IDEAL_COLOUR = (235, 235, 235), (130, 130, 130), (255, 90, 90)
+VEHICLE_COLOUR, HISTORY_COLOUR, TRAIL_COLOUR = (80, 180, 255), (110, 140, 255, 120), (0, 235, 200)
+OBSTACLE_COLOUR, GATE_COLOUR = (255, 170, 0), (255, 120, 40)
+BOUND_COLOUR, PENALTY_COLOUR = (255, 90, 90), (255, 190, 60)
+COMMANDED_COLOUR, APPLIED_COLOUR = (255, 215, 0), (80, 180, 255)
+SECOND_COLOUR = (200, 120, 255)  # a plot's second series
+COST_COLOURS = {"total": (240, 240, 240), "position": (80, 180, 255), "orientation": (255, 150, 50),
+                "speed": (90, 210, 90), "slip": (230, 90, 200)}
+
+
+@dataclass(frozen=True)
+class Series:
+    """A plotted series: its name with the unit, colour and whether it is held between samples."""
+
+    name: str
+    colour: tuple
+    held: bool = False
+
 
 STEP_SIGNALS = {  # trace column: entity
-    "lateral_deviation": "signals/errors/lateral_deviation",
-    "heading_error": "signals/errors/orientation_error",
-    "delta": "signals/commands/steering/applied",
-    "beta": "signals/commands/braking/applied",
+    "lateral_deviation": "signals/deviation/lateral_deviation",
+    "heading_error": "signals/orientation/orientation_error",
+    "delta": "signals/steering/applied",
+    "beta": "signals/braking/applied",
     "alpha_front": "signals/slip/front",
     "alpha_rear": "signals/slip/rear",
     "speed": "signals/speed/speed",
-    "tlc": "signals/risk/time_to_lane_crossing",
-    "ttc": "signals/risk/time_to_collision",
-    "obstacle_clearance": "signals/risk/obstacle_clearance",
-    "lane_clearance": "signals/risk/lane_clearance",
+    "tlc": "signals/risk_time/time_to_lane_crossing",
+    "ttc": "signals/risk_time/time_to_collision",
+    "obstacle_clearance": "signals/risk_distance/obstacle_clearance",
+    "lane_clearance": "signals/risk_distance/lane_clearance",
 }
 SAMPLE_SIGNALS = {
     "cost": "signals/cost/total",
@@ -51,68 +84,286 @@ SAMPLE_SIGNALS = {
     "cost_orientation": "signals/cost/orientation",
     "cost_speed": "signals/cost/speed",
     "cost_slip": "signals/cost/slip",
-    "delta": "signals/commands/steering/commanded",
-    "beta": "signals/commands/braking/commanded",
+    "delta": "signals/steering/commanded",
+    "beta": "signals/braking/commanded",
     "dt": "signals/sample_length/dt",
 }
+RISK_TIMES = ("tlc", "ttc")
+OBSTACLE_SIGNALS = ("ttc", "obstacle_clearance")  # recorded on roads with obstacles only
+SERIES = {
+    "signals/deviation/lateral_deviation": Series("deviation from the ideal line [m]", APPLIED_COLOUR),
+    "signals/orientation/orientation_error": Series("orientation error [rad]", APPLIED_COLOUR),
+    "signals/steering/applied": Series("applied δ [rad]", APPLIED_COLOUR),
+    "signals/steering/commanded": Series("commanded δ [rad] (held)", COMMANDED_COLOUR, True),
+    "signals/braking/applied": Series("applied β [-]", APPLIED_COLOUR),
+    "signals/braking/commanded": Series("commanded β [-] (held)", COMMANDED_COLOUR, True),
+    "signals/slip/front": Series("front α_f [rad]", APPLIED_COLOUR),
+    "signals/slip/rear": Series("rear α_r [rad]", SECOND_COLOUR),
+    "signals/speed/speed": Series("speed [m/s]", APPLIED_COLOUR),
+    "signals/risk_time/time_to_lane_crossing": Series(f"time to lane crossing [s] (≤ {RISK_TIME_CLIP:g})",
+                                                      APPLIED_COLOUR),
+    "signals/risk_time/time_to_collision": Series(f"time to collision [s] (≤ {RISK_TIME_CLIP:g})", SECOND_COLOUR),
+    "signals/risk_distance/obstacle_clearance": Series("obstacle clearance [m]", OBSTACLE_COLOUR),
+    "signals/risk_distance/lane_clearance": Series("lane clearance [m]", APPLIED_COLOUR),
+    "signals/sample_length/dt": Series("dt [s] (held)", APPLIED_COLOUR, True),
+    **{f"signals/cost/{part}": Series(f"{part} [-] (held)" if part != "total" else "C [-] (held)", colour, True)
+       for part, colour in COST_COLOURS.items()},
+}
+PLOTS = (  # title, origin
+    ("Cost C (eq. 25) [-]", "signals/cost"),
+    ("Deviation from the ideal line [m]", "signals/deviation"),
+    ("Steering angle δ [rad]", "signals/steering"),
+    ("Orientation error [rad]", "signals/orientation"),
+    ("Braking ratio β [-]", "signals/braking"),
+    ("Slip angles α [rad]", "signals/slip"),
+    ("Speed [m/s]", "signals/speed"),
+    ("Sample length dt [s]", "signals/sample_length"),
+    (f"Risk: times [s], clipped at {RISK_TIME_CLIP:g} s", "signals/risk_time"),
+    ("Risk: clearances [m]", "signals/risk_distance"),
+)
+TITLED = ("signals/deviation", "signals/orientation")  # one series, named by the plot's title: no legend
 TEXT_LEVELS = {"info": "INFO", "warn": "WARN", "error": "ERROR"}
 STEP_COLUMNS = ("time", *STEP_SIGNALS, "X", "Y", "psi")
 SAMPLE_COLUMNS = ("time", "step", *SAMPLE_SIGNALS)
+SIDES = (("lower", -1), ("upper", 1))
 
 
-def blueprint():
-    """The layout stored in every recording."""
+@dataclass(frozen=True)
+class Bound:
+    """A bound the verdict judges, drawn as a constant series from `start` [s] on."""
+
+    entity: str
+    name: str
+    value: float
+    colour: tuple = BOUND_COLOUR
+    start: float = 0.0
+    frames: bool = True  # the plot's y range holds it (else the title says it is off scale)
+
+
+def judged_bounds(scenario: Scenario) -> list[Bound]:
+    """The bounds of the plotted quantities: those the verdict and the paper's table judge, the
+    slip penalty limit and vmax of the cost."""
+    config, settings = scenario.controller, scenario.data["evaluation"]
+    slip, penalty = scenario.slip_limit, config.cost.slip_limit
+    bounds = [Bound(f"signals/steering/bound_{side}", "bounds [rad]", value)
+              for side, value in zip(("lower", "upper"), config.delta_bounds)]
+    bounds += [Bound(f"signals/braking/bound_{side}", "bounds [-]", value)
+               for side, value in zip(("lower", "upper"), config.beta_bounds)]
+    bounds += [Bound(f"signals/slip/limit_{side}", "limit ±ξ (Tables 5-6) [rad]", sign * slip, frames=False)
+               for side, sign in SIDES]
+    bounds += [Bound(f"signals/slip/penalty_{side}", "penalty limit ξ_t [rad]", sign * penalty, PENALTY_COLOUR)
+               for side, sign in SIDES]
+    bounds += [Bound("signals/speed/vmax", "vmax [m/s]", config.cost.vmax, PENALTY_COLOUR),
+               Bound("signals/sample_length/dt_max", "dt_max [s]", config.dt_max, PENALTY_COLOUR)]
+    criterion = settings["criterion"]
+    if criterion != "iso3888":  # iso3888 judges the gates, drawn on the road
+        tolerance = 0.3 if criterion == "ncap_lss" else settings["lane_tolerance"]
+        bounds.append(Bound("signals/risk_distance/lane_limit", "lane limit [m]", -tolerance))
+    if scenario.road.obstacles:
+        bounds.append(Bound("signals/risk_distance/contact", "contact [m]", 0.0, OBSTACLE_COLOUR))
+    if "max_deviation" in settings:
+        bounds += [Bound(f"signals/deviation/max_{side}", "max deviation [m]", sign * settings["max_deviation"])
+                   for side, sign in SIDES]
+    if "settling_time" in settings:
+        settled, start = settings["settled_deviation"], settings["settling_time"]
+        bounds += [Bound(f"signals/deviation/settled_{side}", f"settled after {start:g} s [m]", sign * settled,
+                         PENALTY_COLOUR, start) for side, sign in SIDES]
+    return bounds
+
+
+@dataclass
+class Extents:
+    """What the layout frames: the travelled region and the plotted ranges (min, max)."""
+
+    ranges: dict = field(default_factory=dict)
+
+    def add(self, name: str, values: np.ndarray) -> None:
+        values = values[np.isfinite(values)]
+        if len(values):
+            low, high = self.ranges.get(name, (math.inf, -math.inf))
+            self.ranges[name] = (min(low, float(values.min())), max(high, float(values.max())))
+
+
+def _padded(low: float, high: float, fraction: float = 0.1, least: float = 1e-3) -> tuple[float, float]:
+    pad = max((high - low) * fraction, least)
+    return low - pad, high + pad
+
+
+def _path_frame(scenario: Scenario, extents: Extents) -> tuple[tuple, tuple, int]:
+    """X and Y range of the path view and the stretch of Y: the region travelled (or, before the
+    first step, the road ahead at the initial speed) with the lane around it."""
+    x0, y0, _, vx = scenario.initial_state[:4]
+    x = extents.ranges.get("X", (x0, x0 + max(vx, 1.0) * scenario.t_end))
+    y = extents.ranges.get("Y", (y0, y0))
+    half = scenario.road.lane_width / 2
+    gates = _gates(scenario)
+    low_y = min([y[0] - half] + [g.y - g.width for g in gates if g.x_end >= x[0] and g.x_start <= x[1]])
+    high_y = max([y[1] + half] + [g.y + g.width for g in gates if g.x_end >= x[0] and g.x_start <= x[1]])
+    x_range, y_range = _padded(*x, 0.05, 2.0), _padded(low_y, high_y, 0.1, 0.5)
+    stretch = int(min(MAX_STRETCH, max(1, (x_range[1] - x_range[0]) / (4 * (y_range[1] - y_range[0])))))
+    return x_range, y_range, stretch
+
+
+def _gates(scenario: Scenario) -> list:
+    from lkfmu.evaluation import scenario_gates
+
+    return scenario_gates(scenario)
+
+
+def step_signals(scenario: Scenario) -> dict:
+    """The step signals recorded for a scenario (trace column: entity)."""
+    return {column: entity for column, entity in STEP_SIGNALS.items()
+            if scenario.road.obstacles or column not in OBSTACLE_SIGNALS}
+
+
+def recorded_series(scenario: Scenario) -> dict:
+    """The series recorded for a scenario (entity: Series), bounds apart."""
+    recorded = {*step_signals(scenario).values(), *SAMPLE_SIGNALS.values()}
+    return {entity: series for entity, series in SERIES.items() if entity in recorded}
+
+
+def _legend(origin: str, scenario: Scenario, bounds: list[Bound]) -> int:
+    """How many entries the legend of a plot has (one per series name)."""
+    names = {series.name for entity, series in recorded_series(scenario).items() if entity.startswith(origin + "/")}
+    limits = {b.name for b in bounds if b.entity.startswith(origin + "/")}
+    return 0 if origin in TITLED and not limits else len(names | limits)
+
+
+def _plot_range(origin: str, extents: Extents, bounds: list[Bound], entries: int) -> tuple | None:
+    """The y range of a plot: its series' extents and bounds with some room, and at the top a band
+    for the legend (none without data yet)."""
+    spans = [span for entity, span in extents.ranges.items() if entity.startswith(origin + "/")]
+    spans += [(b.value, b.value) for b in bounds if b.entity.startswith(origin + "/") and b.frames]
+    if origin == "signals/risk_time":
+        spans.append((0.0, RISK_TIME_CLIP))
+    if not spans:
+        return None
+    low, high = min(s[0] for s in spans), max(s[1] for s in spans)
+    low, high = _padded(low, high, 0.06, 1e-3 * max(1.0, abs(high), abs(low)))
+    band = min(0.5, LEGEND_BAND * entries)
+    return low, low + (high - low) / (1.0 - band)
+
+
+def blueprint(scenario: Scenario, extents: Extents | None = None):
+    """The layout stored in every recording: framed on `extents` (the run so far) or, without
+    them, on the road ahead and the bounds."""
     import rerun.blueprint as rrb
 
-    trail = rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
-                                 end=rrb.TimeRangeBoundary.cursor_relative())
-    plots = [
-        ("Cost (eq. 25)", "signals/cost"),
-        ("Orientation error and deviation", "signals/errors"),
-        ("Steering angle", "signals/commands/steering"),
-        ("Braking ratio", "signals/commands/braking"),
-        ("Front and rear slip angles", "signals/slip"),
-        ("Sample length dt", "signals/sample_length"),
-        ("Speed and vmax", "signals/speed"),
-        ("Risk", "signals/risk"),
-    ]
+    extents = extents or Extents()
+    bounds = judged_bounds(scenario)
+    trail = [rrb.VisibleTimeRange(timeline, start=rrb.TimeRangeBoundary.infinite(),
+                                  end=rrb.TimeRangeBoundary.cursor_relative()) for timeline in ("sim_time", "step")]
+    whole_run = rrb.TimeAxis(link="LinkToGlobal", view_range=rrb.TimeRange(
+        start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()))
+    plots = []
+    for title, origin in PLOTS:
+        entries = _legend(origin, scenario, bounds)
+        y = _plot_range(origin, extents, bounds, entries)
+        off_scale = {abs(b.value) for b in bounds if b.entity.startswith(origin + "/") and y
+                     and not y[0] <= b.value <= y[1]}
+        title += "".join(f", limit ±{value:.3g} off scale" for value in sorted(off_scale))
+        plots.append(rrb.TimeSeriesView(
+            name=title, origin=origin, axis_x=whole_run,
+            plot_legend=rrb.PlotLegend(corner="LeftTop", visible=bool(entries)),
+            axis_y=rrb.ScalarAxis(range=y, zoom_lock=False) if y else None))
+    # the world is drawn under `world`, which flips Y (the viewer's 2D Y points down) and
+    # stretches it: the path view's bounds are in that frame
+    x_range, y_range, stretch = _path_frame(scenario, extents)
+    path_y = (-y_range[1] * stretch, -y_range[0] * stretch)
+    path_name = "X-Y path" + (f" (Y stretched ×{stretch})" if stretch > 1 else "")
+    half_x, half_y = FOLLOW_SPAN[0] / 2, FOLLOW_SPAN[1] / 2
+    columns = rrb.TextLogColumns(
+        timeline_columns=[rrb.encodings.TimelineColumn("sim_time"), rrb.encodings.TimelineColumn("step", visible=False)],
+        text_log_columns=["LogLevel", "EntityPath", "Body"])
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="X-Y path", origin="world", time_ranges=trail,
-                                  contents=["+ $origin/**", "- /world/vehicle/footprint"]),
-                rrb.Spatial2DView(name="Vehicle", origin="world"),
-                rrb.TextLogView(name="Events", origin="events"),
-                row_shares=[3, 2, 1],
+                rrb.Spatial2DView(name=path_name, origin="/", time_ranges=trail,
+                                  contents=["+ /world/**", "- /world/vehicle/footprint"],
+                                  visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=path_y)),
+                rrb.Spatial2DView(name="Following the car", origin="world/follow", contents=["+ /world/**"],
+                                  visual_bounds=rrb.VisualBounds2D(x_range=(-half_x, half_x), y_range=(-half_y, half_y))),
+                row_shares=[5, 3],
             ),
-            rrb.Grid(*(rrb.TimeSeriesView(name=name, origin=origin) for name, origin in plots),
-                     grid_columns=2),
-            rrb.Tabs(rrb.TextDocumentView(name="Scenario", origin="scenario"),
-                     rrb.TextDocumentView(name="Evaluation", origin="evaluation")),
-            column_shares=[3, 4, 1],
+            rrb.Vertical(rrb.Grid(*plots, grid_columns=2),
+                         rrb.TextLogView(name="Events", origin="events", columns=columns), row_shares=[6, 1]),
+            rrb.Vertical(rrb.TextDocumentView(name="Evaluation", origin="evaluation"),
+                         rrb.TextDocumentView(name="Scenario", origin="scenario"), row_shares=[3, 2]),
+            column_shares=[3.6, 6.4, 3],
         ),
+        rrb.TimePanel(timeline="sim_time", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
 
 
-def _send_blueprint(rr, stream) -> None:
-    """Store the layout in the recording, as `stream.send_blueprint(blueprint())` does, but
+def _send_blueprint(rr, stream, layout) -> None:
+    """Store the layout in the recording, as `stream.send_blueprint(layout)` does, but
     releasing the blueprint's own stream afterwards: rerun's (0.41) in-memory blueprint stream
     and its storage refer to each other, so that stream and its two threads (about 1 MiB) would
     stay for the life of the process. Disconnecting it breaks the cycle."""
     from rerun.recording_stream import RecordingStream
 
-    layout = RecordingStream._from_native(rr.bindings.new_blueprint(
+    stream_of_layout = RecordingStream._from_native(rr.bindings.new_blueprint(
         application_id=APPLICATION_ID, make_default=False, make_thread_default=False, default_enabled=True))
-    layout.set_time("blueprint", sequence=0)
-    blueprint()._log_to_stream(layout)
-    memory = layout.memory_recording()
+    stream_of_layout.set_time("blueprint", sequence=0)
+    layout._log_to_stream(stream_of_layout)
+    memory = stream_of_layout.memory_recording()
     rr.bindings.send_blueprint(memory.storage, True, True, recording=stream.to_native())
-    layout.disconnect()
+    stream_of_layout.disconnect()
 
 
 def _closed(points: np.ndarray) -> np.ndarray:
     return np.vstack([points, points[:1]])
+
+
+def event_source(text: str) -> str:
+    """The part of the run an event comes from: the word(s) before its first colon (`ecu`, `lane
+    departure`, `constraint`), else `run`."""
+    match = re.match(r"([a-z][a-z ]{0,24}):", text)
+    return match.group(1).replace(" ", "_") if match else "run"
+
+
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_cell(v) for v in value) + "]"
+    return "-" if value is None else str(value)
+
+
+def evaluation_markdown(evaluation: dict) -> str:
+    """The evaluation as a panel: the verdict and its checks, the paper's table, the figures,
+    then the whole evaluation.json."""
+    def mark(success):
+        return "pass" if success else "**FAIL**"
+
+    verdict = evaluation.get("verdict")
+    lines = [f"# Verdict: {'Success' if evaluation.get('success') else 'Failure'}",
+             f"**{evaluation.get('scenario')}** ({evaluation.get('kind')}): {evaluation.get('status')}, "
+             f"{evaluation.get('message')}", ""]
+    if verdict:
+        lines += [f"## Checks (criterion {verdict['criterion']})", "", "| check | value | limit | |",
+                  "|---|---|---|---|"]
+        lines += [f"| {c['check']} | {_cell(c['value'])} | {_cell(c['limit'])} | {mark(c['success'])} |"
+                  for c in verdict["checks"]]
+    lines += ["", f"## The paper's table: {'Success' if evaluation.get('paper_table_success') else 'Failure'}", "",
+              "| test | range | |", "|---|---|---|"]
+    lines += [f"| {row['test']} | {_cell(row['value'])} | {mark(row['success'])} |"
+              for row in evaluation.get("paper_table", [])]
+    metrics = evaluation.get("metrics")
+    if metrics:
+        timing = metrics["controller_time_ms"] or {}
+        lines += ["", "## Figures", "",
+                  f"- lateral deviation: RMS {_cell(metrics['rms_lateral_deviation'])} m, "
+                  f"max {_cell(metrics['max_lateral_deviation'])} m, final {_cell(metrics['final_lateral_deviation'])} m",
+                  f"- lane: max footprint exceedance {_cell(metrics['max_lane_exceedance'])} m",
+                  f"- obstacle clearance: {_cell(metrics['min_obstacle_clearance'])} m",
+                  f"- final speed {_cell(metrics['final_speed'])} m/s (vmax {_cell(metrics['vmax'])} m/s)",
+                  f"- {metrics['samples']} samples, controller time median {_cell(timing.get('median'))} ms, "
+                  f"p99 {_cell(timing.get('p99'))} ms",
+                  f"- {_cell(metrics['simulated_time'])} s simulated in {_cell(metrics['wall_time'])} s"]
+    text = json.dumps(evaluation, indent=2, allow_nan=False)
+    return "\n".join(lines + ["", "## evaluation.json", "", f"```json\n{text}\n```"])
 
 
 class _Rows(RowBlock):
@@ -173,13 +424,18 @@ class RerunRecorder:
         self.scenario = scenario
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         self.stream.save(str(self.path))
-        _send_blueprint(rr, self.stream)
         self.step_rows = _Rows(STEP_COLUMNS, batch_rows)  # rows not yet sent
         self.sample_rows = _Rows(SAMPLE_COLUMNS, batch_rows)  # with the index of the step they came at
         self.steps = 0  # step rows sent
+        self.extents = Extents()  # of the rows sent, for the layout stored at the end
+        self.bounds = judged_bounds(scenario)
+        self.step_signals = step_signals(scenario)
+        self._last_period = -1  # the FOOTPRINT_PERIOD of the last footprint kept
+        self._events = set()  # event sources seen
         self.closed = False
         self._sender = _Sender() if paced else None
         self._static_world(scenario)
+        self._static_styles()
         self.stream.log("scenario", rr.TextDocument(f"```toml\n{scenario_text}\n```", media_type="text/markdown"),
                         static=True)
 
@@ -188,16 +444,51 @@ class RerunRecorder:
         _, centre = road.centre.sample(0.25)
         _, ideal = road.ideal_line.sample(0.25)
         left, right = road.lane_edges(0.25)
-        log = self.stream.log
-        log("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR), static=True)
-        log("world/vehicle/cog", rr.Points2D.from_fields(colors=VEHICLE_COLOUR, radii=0.05), static=True)
-        log("world/road/centre", rr.LineStrips2D([centre], colors=ROAD_COLOUR), static=True)
-        log("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR), static=True)
-        log("world/road/lane_margins", rr.LineStrips2D([left, right], colors=LANE_COLOUR), static=True)
+        log, points = self.stream.log, rr.Radius.ui_points
+        self._static_world_transform(1)
+        log("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
+                                                                  draw_order=40), static=True)
+        log("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
+                                                                   draw_order=35), static=True)
+        log("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50),
+            static=True)
+        log("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75), draw_order=10),
+            static=True)
+        log("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
+                                                      draw_order=20), static=True)
+        log("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0), draw_order=30),
+            static=True)
         if road.obstacles:
-            log("world/obstacles", rr.LineStrips2D([_closed(o.box.corners()) for o in road.obstacles],
-                                                   colors=OBSTACLE_COLOUR,
-                                                   labels=[o.name for o in road.obstacles]), static=True)
+            boxes = [_closed(o.box.corners()) for o in road.obstacles]
+            log("world/obstacles", rr.LineStrips2D(boxes, colors=OBSTACLE_COLOUR, radii=points(1.5), draw_order=25),
+                static=True)
+            # labels beside the boxes, not over the path: 1 m beyond the box's far side from the ideal line
+            anchors = [[box[:, 0].mean(), box[:, 1].max() + 1.0] for box in boxes]
+            log("world/obstacles/labels", rr.Points2D(anchors, radii=points(0.1), colors=OBSTACLE_COLOUR,
+                                                      labels=[o.name for o in road.obstacles], show_labels=True),
+                static=True)
+        gates = _gates(scenario)
+        if gates:
+            lines = [[[g.x_start, g.y + side * g.width / 2], [g.x_end, g.y + side * g.width / 2]]
+                     for g in gates for side in (-1, 1)]
+            log("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0), draw_order=26),
+                static=True)
+            cones = [point for line in lines for point in _cones(*line)]
+            log("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27),
+                static=True)
+            log("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
+                                                  radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
+                                                  labels=[f"gate {k + 1}" for k in range(len(gates))]), static=True)
+
+    def _static_styles(self) -> None:
+        rr = self.rr
+        for entity, series in recorded_series(self.scenario).items():
+            self.stream.log(entity, rr.SeriesLines(names=series.name, colors=series.colour, widths=1.25 if series.held else 2.0,
+                                                   interpolation_mode="StepAfter" if series.held else "Linear"),
+                            static=True)
+        for bound in self.bounds:
+            self.stream.log(bound.entity, rr.SeriesLines(names=bound.name, colors=bound.colour, widths=1.0),
+                            static=True)
 
     def add_step(self, row: dict) -> None:
         if self.step_rows.append([row[name] for name in STEP_COLUMNS]):
@@ -213,7 +504,7 @@ class RerunRecorder:
     def event(self, time: float, level: str, text: str) -> None:
         self.stream.set_time("sim_time", duration=time)
         self.stream.set_time("step", sequence=self._current_step())
-        self.stream.log("events", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
+        self.stream.log(f"events/{event_source(text)}", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
 
     def _send(self, entity: str, times, steps, columns) -> None:
         rr = self.rr
@@ -236,31 +527,52 @@ class RerunRecorder:
     def _send_steps(self) -> None:
         rows = self.step_rows.take()
         count = len(rows["time"])
-        self._dispatch(self._send_step_columns, rows, np.arange(self.steps, self.steps + count))
+        for name in ("X", "Y"):
+            self.extents.add(name, rows[name])
+        for column, entity in self.step_signals.items():
+            self.extents.add(entity, np.minimum(rows[column], RISK_TIME_CLIP) if column in RISK_TIMES else rows[column])
+        periods = np.floor(rows["time"] / FOOTPRINT_PERIOD + 1e-9).astype(np.int64)
+        kept = np.flatnonzero(periods != np.concatenate([[self._last_period], periods[:-1]]))
+        self._last_period = int(periods[-1])
+        self._dispatch(self._send_step_columns, rows, np.arange(self.steps, self.steps + count), kept)
         self.steps += count
 
-    def _send_step_columns(self, rows: dict, steps: np.ndarray) -> None:
+    def _send_step_columns(self, rows: dict, steps: np.ndarray, kept: np.ndarray) -> None:
         rr, times, count = self.rr, rows["time"], len(steps)
-        for column, entity in STEP_SIGNALS.items():
+        for column, entity in self.step_signals.items():
             values = rows[column]
+            if column in RISK_TIMES:
+                values = np.minimum(values, RISK_TIME_CLIP)  # inf (no crossing ahead) too
             values[~np.isfinite(values)] = np.nan  # a gap in the plot rather than inf
             self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
         pose = np.column_stack([rows["X"], rows["Y"], rows["psi"]])
+        footprints = self._footprints(pose)
         self._send("world/vehicle/footprint", times, steps,
-                   rr.LineStrips2D.columns(strips=self._footprints(pose)).partition([1] * count))
+                   rr.LineStrips2D.columns(strips=footprints).partition([1] * count))
+        if len(kept):
+            self._send("world/vehicle/footprints", times[kept], steps[kept],
+                       rr.LineStrips2D.columns(strips=footprints[kept]).partition([1] * len(kept)))
         self._send("world/vehicle/cog", times, steps, rr.Points2D.columns(positions=pose[:, :2]))
+        translation = np.column_stack([pose[:, :2], np.zeros(count)])
+        self._send("world/follow", times, steps, rr.Transform3D.columns(  # the car's frame, Y up
+            translation=translation, scale=np.tile([1.0, -1.0, 1.0], (count, 1))))
 
     def _send_samples(self) -> None:
-        self._dispatch(self._send_sample_columns, self.sample_rows.take())
+        rows = self.sample_rows.take()
+        for column, entity in SAMPLE_SIGNALS.items():
+            self.extents.add(entity, rows[column])
+        self._dispatch(self._send_sample_columns, rows)
 
     def _send_sample_columns(self, rows: dict) -> None:
         rr, times, steps = self.rr, rows["time"], rows["step"].astype(np.int64)
         for column, entity in SAMPLE_SIGNALS.items():
             self._send(entity, times, steps, rr.Scalars.columns(scalars=rows[column]))
-        cost = self.scenario.controller.cost
-        for entity, value in (("signals/speed/vmax", cost.vmax), ("signals/slip/limit_upper", cost.slip_limit),
-                              ("signals/slip/limit_lower", -cost.slip_limit)):
-            self._send(entity, times, steps, rr.Scalars.columns(scalars=np.full(len(times), value)))
+        for bound in self.bounds:  # a line over the batch: its first and last sample
+            at = np.flatnonzero(times >= bound.start)
+            if len(at):
+                ends = at[[0, -1]]
+                span = np.array([max(times[ends[0]], bound.start), times[ends[1]]])
+                self._send(bound.entity, span, steps[ends], rr.Scalars.columns(scalars=np.full(2, bound.value)))
 
     def _footprints(self, pose: np.ndarray) -> np.ndarray:
         """Closed footprint outlines (N, 5, 2) for poses (N, 3), as geometry.vehicle_footprint."""
@@ -274,13 +586,13 @@ class RerunRecorder:
     def finish(self, evaluation: dict) -> None:
         """Store the evaluation and close the file."""
         self.flush()
-        text = json.dumps(evaluation, indent=2, allow_nan=False)
-        self.stream.log("evaluation", self.rr.TextDocument(f"```json\n{text}\n```", media_type="text/markdown"),
-                        static=True)
+        self.stream.log("evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
+                                                           media_type="text/markdown"), static=True)
         self.close()
 
     def close(self) -> None:
-        """Send what is buffered and close the file; the SDK's stream is released entirely."""
+        """Send what is buffered, store the layout framed on the run and close the file; the
+        SDK's stream is released entirely."""
         if not self.closed:
             self.closed = True
             self.flush()
@@ -288,8 +600,74 @@ class RerunRecorder:
                 if self._sender is not None:
                     self._sender.close()
             finally:
-                self.stream.disconnect()
-                self.stream = None
-                # rerun keeps every stream (its batcher and sink threads, about 0.35 MiB) until
-                # swept once it has no Python reference left
-                self.rr.bindings.flush_and_cleanup_orphaned_recordings()
+                try:
+                    stretch = _path_frame(self.scenario, self.extents)[2]
+                    self._static_world_transform(stretch)
+                    _send_blueprint(self.rr, self.stream, blueprint(self.scenario, self.extents))
+                finally:
+                    self.stream.disconnect()
+                    self.stream = None
+                    # rerun keeps every stream (its batcher and sink threads, about 0.35 MiB) until
+                    # swept once it has no Python reference left
+                    self.rr.bindings.flush_and_cleanup_orphaned_recordings()
+
+    def _static_world_transform(self, stretch: int) -> None:
+        self.stream.log("world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]), static=True)
+
+
+def _cones(start, end, spacing: float = 5.0) -> list:
+    """Cone positions along a cone line: its ends and about every `spacing` metres between."""
+    n = max(1, round(abs(end[0] - start[0]) / spacing))
+    return [[start[0] + (end[0] - start[0]) * k / n, start[1]] for k in range(n + 1)]
+
+
+def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: float = 8.0) -> dict[str, Path]:
+    """Render a recording in rerun's headless viewer (software Vulkan, e.g. Mesa's lavapipe, is
+    enough) as it opens, listening on loopback only: the whole viewer to `out` and each view
+    named in `views` to OUT_STEM-VIEW.png; returns {name: path} (the whole viewer under "")."""
+    import shutil
+    import socket
+    import subprocess
+    import time
+
+    from rerun.experimental import ViewerClient
+
+    from lkfmu.errors import LkfmuError
+
+    rerun = shutil.which("rerun")
+    if rerun is None:
+        raise LkfmuError("rerun not found: the rerun-sdk package brings it")
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    viewer = subprocess.Popen([rerun, "--headless", "--bind", "127.0.0.1", "--port", str(port),
+                               "--hide-welcome-screen"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+                client.get_state()
+                break
+            except Exception as error:  # not listening yet
+                if viewer.poll() is not None or time.monotonic() > deadline:
+                    raise LkfmuError(f"the headless viewer did not start: {viewer.stderr.read()[-500:]!r}") from error
+                time.sleep(0.5)
+        client.open(str(Path(recording).resolve()))
+        time.sleep(settle)  # loaded, laid out, and its start-up notices gone
+        ids = {view.name: view.view_id for view in client.get_state().views}
+        written = {"": Path(out)}
+        written[""].write_bytes(client.take_screenshot())
+        for name in views:
+            if name not in ids:
+                raise LkfmuError(f"{recording}: no view named {name!r} (views: {', '.join(sorted(ids))})")
+            written[name] = Path(out).with_name(f"{Path(out).stem}-{re.sub(r'[^a-z0-9]+', '_', name.lower())}.png")
+            written[name].write_bytes(client.take_screenshot(ids[name]))
+        return written
+    finally:
+        viewer.terminate()
+        try:
+            viewer.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait()

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import require_tool
+from conftest import require_files, require_tool
 from harness.cli import main
-from harness.recording import SAMPLE_SIGNALS, STEP_SIGNALS
+from harness.recording import RISK_TIME_CLIP, SAMPLE_SIGNALS, STEP_SIGNALS
 from lkfmu.scenario import resolve_scenario
 
 
@@ -44,6 +44,16 @@ def texts(entity: dict, column: str) -> list[str]:
     return [value for row in entity[column] for value in row]
 
 
+def events(rrd: dict) -> list[tuple[float, str, str, str]]:
+    """(time, source, level, text) of every event, in time order (stable)."""
+    rows = []
+    for path, entity in rrd["entities"].items():
+        if path.startswith("/events/"):
+            rows += [(time * 1e-9, path.removeprefix("/events/"), level[0], text[0])
+                     for time, level, text in zip(entity["sim_time"], entity["TextLog:level"], entity["TextLog:text"])]
+    return sorted(rows, key=lambda row: row[0])
+
+
 def read_csv(path: Path) -> list[dict]:
     with open(path, newline="") as handle:
         return list(csv.DictReader(handle))
@@ -64,39 +74,101 @@ def run(tmp_path_factory):
 def test_the_recording_holds_the_world_signals_events_and_texts(run):
     _, rrd = run
     entities = set(rrd["entities"])
-    expected = {"/world/road/centre", "/world/road/ideal_line", "/world/road/lane_margins", "/world/obstacles",
-                "/world/vehicle/footprint", "/world/vehicle/cog", "/events", "/scenario", "/evaluation",
-                "/signals/speed/vmax", "/signals/slip/limit_upper", "/signals/slip/limit_lower"}
+    expected = {"/world", "/world/road/centre", "/world/road/ideal_line", "/world/road/lane_margins",
+                "/world/obstacles", "/world/obstacles/labels", "/world/vehicle/footprint", "/world/vehicle/footprints",
+                "/world/vehicle/cog", "/world/follow", "/events/run", "/events/lane_departure", "/scenario",
+                "/evaluation", "/signals/speed/vmax", "/signals/slip/limit_upper", "/signals/slip/limit_lower",
+                "/signals/steering/bound_lower", "/signals/steering/bound_upper", "/signals/braking/bound_lower",
+                "/signals/braking/bound_upper", "/signals/risk_distance/lane_limit", "/signals/risk_distance/contact"}
     expected |= {f"/{e}" for e in STEP_SIGNALS.values()} | {f"/{e}" for e in SAMPLE_SIGNALS.values()}
     assert expected <= entities, expected - entities
     assert [r.application_id for r in rrd["recordings"]] == ["lkfmu"]
     assert rrd["blueprints"], "the layout is stored in the file"
 
 
-def _blueprint_views(path: Path) -> dict:
-    """View name -> contents queries, from the blueprint stored in a recording."""
+def stored_layout(path: Path) -> dict:
+    """The layout stored in a recording, read back from its blueprint store: view name -> {the
+    view's fields and properties, "Archetype:field" -> value}, and the panels under their paths."""
     from rerun.chunk import RrdReader
 
     reader = RrdReader(path)
-    names, queries = {}, {}
-    for chunk in reader.stream(store=reader.blueprints()[0]):
+    (store,) = reader.blueprints()  # one layout, stored when the recording closed
+    fields: dict[str, dict] = {}
+    for chunk in reader.stream(store=store):
         table = chunk.to_record_batch()
-        view = str(chunk.entity_path).split("/")[2] if str(chunk.entity_path).startswith("/view/") else None
-        if "ViewBlueprint:display_name" in table.schema.names:
-            names[view] = table.column("ViewBlueprint:display_name").to_pylist()[0][0]
-        if "ViewContents:query" in table.schema.names:
-            queries[view] = table.column("ViewContents:query").to_pylist()[0]
-    return {names[view]: queries.get(view) for view in names}
+        entry = fields.setdefault(str(chunk.entity_path), {})
+        for name in table.schema.names:
+            if ":" in name:
+                value = table.column(name).to_pylist()[-1]
+                entry[name] = value[0] if isinstance(value, list) and len(value) == 1 else value
+    layout = {path: entry for path, entry in fields.items() if not path.startswith("/view/")}
+    for path, entry in fields.items():
+        if path.startswith("/view/") and "ViewBlueprint:display_name" in entry:
+            properties = {key: value for other, more in fields.items() if other.startswith(path + "/")
+                          for key, value in more.items()}
+            layout[entry["ViewBlueprint:display_name"]] = {**entry, **properties}
+    return layout
 
 
-def test_the_stored_layout_pairs_the_papers_figures(run):
-    out, _ = run
-    views = _blueprint_views(out / "run.rrd")
-    assert {"X-Y path", "Vehicle", "Events", "Cost (eq. 25)", "Orientation error and deviation",
-            "Steering angle", "Braking ratio", "Front and rear slip angles", "Sample length dt",
-            "Speed and vmax", "Risk", "Scenario", "Evaluation"} <= set(views)
-    # the trail view shows the CoG history but not every past footprint
-    assert views["X-Y path"] == ["+ $origin/**", "- /world/vehicle/footprint"]
+def view(layout: dict, prefix: str) -> dict:
+    """The one view whose name starts with `prefix`."""
+    (name,) = [name for name in layout if name.startswith(prefix)]
+    return layout[name]
+
+
+def test_the_stored_layout_opens_on_the_whole_run_framed_on_the_path(run):
+    out, rrd = run
+    layout = stored_layout(out / "run.rrd")
+    steps = read_csv(out / "timeseries.csv")
+    assert layout["/time_panel"]["TimePanelBlueprint:timeline"] == "sim_time"
+    assert layout["/time_panel"]["TimePanelBlueprint:play_state"] == 3  # following: the cursor at the end
+    path = view(layout, "X-Y path")
+    assert path["ViewContents:query"] == ["+ /world/**", "- /world/vehicle/footprint"]
+    # the trail: everything up to the cursor, on both timelines
+    assert path["VisibleTimeRanges:ranges"] == [{"timeline": timeline, "range": {"start": None, "end": 0}}
+                                                for timeline in ("sim_time", "step")]
+    # framed on the region travelled (in the world's frame: Y flipped, so that it points up)
+    bounds = path["VisualBounds2D:range"]
+    x, y = np.array([float(r["X"]) for r in steps]), np.array([float(r["Y"]) for r in steps])
+    assert bounds["x_range"][0] <= x.min() < x.max() <= bounds["x_range"][1]
+    assert bounds["x_range"][1] - bounds["x_range"][0] < 1.5 * (x.max() - x.min()) + 10  # not the whole road
+    scale = rrd["entities"]["/world"]["Transform3D:scale"][-1][0]
+    assert scale[0] == 1 and scale[1] < 0
+    assert bounds["y_range"][0] <= scale[1] * y.max() < scale[1] * y.min() <= bounds["y_range"][1]
+    follow = layout["Following the car"]
+    assert follow["ViewBlueprint:space_origin"] == "world/follow"
+    assert follow["VisualBounds2D:range"]["x_range"] == [-12.0, 12.0]
+    events = layout["Events"]["TextLogColumns:text_log_columns"]
+    assert [column["kind"] for column in events if column["visible"]] == [2, 1, 3]  # level, source, message
+    scenario = resolve_scenario("table4")
+    plots = {name: fields for name, fields in layout.items() if fields.get("ViewBlueprint:class_identifier") == "TimeSeries"}
+    assert len(plots) == 10 and all("[" in name for name in plots)  # every plot names its unit
+    for fields in plots.values():  # the whole run on every time axis, linked
+        assert fields["TimeAxis:link"] == 2 and fields["TimeAxis:view_range"] == {"start": None, "end": None}
+    steering = view(layout, "Steering angle")["ScalarAxis:range"]
+    assert steering[0] < scenario.controller.delta_bounds[0] < scenario.controller.delta_bounds[1] < steering[1]
+    speed = view(layout, "Speed")["ScalarAxis:range"]
+    speeds = [float(r["speed"]) for r in steps]
+    assert speed[0] < min(speeds) < max(speeds) < speed[1]
+    risk = view(layout, "Risk: times")["ScalarAxis:range"]
+    assert risk[0] <= 0 and RISK_TIME_CLIP < risk[1]
+
+
+def test_series_carry_units_styles_and_bounds(run):
+    _, rrd = run
+    entities = rrd["entities"]
+    style = {path: entity for path, entity in entities.items() if "SeriesLines:names" in entity}
+    assert all("[" in texts(entity, "SeriesLines:names")[0] for entity in style.values())
+    held = {path for path, entity in style.items() if entity.get("SeriesLines:interpolation_mode") == [[2]]}
+    assert {"/signals/steering/commanded", "/signals/braking/commanded", "/signals/sample_length/dt"} <= held
+    assert "/signals/steering/applied" not in held
+    colours = {path: entity["SeriesLines:colors"][0][0] for path, entity in style.items()}
+    assert colours["/signals/steering/commanded"] != colours["/signals/steering/applied"]
+    assert len({colours[f"/signals/cost/{part}"] for part in ("total", "position", "orientation", "speed", "slip")}) == 5
+    scenario = resolve_scenario("table4")
+    for side, value in zip(("lower", "upper"), scenario.controller.delta_bounds):
+        bound, times = _scalars(entities[f"/signals/steering/bound_{side}"])
+        assert set(bound) == {value} and times.min() == 0 and times.max() > 1.9
 
 
 def test_timelines_and_values_equal_the_csv_files(run):
@@ -107,10 +179,12 @@ def test_timelines_and_values_equal_the_csv_files(run):
         values, times = _scalars(entities[f"/{entity}"])
         assert len(values) == len(steps)
         expected = np.array([float(row[column]) for row in steps])
+        if column in ("tlc", "ttc"):
+            expected = np.minimum(expected, RISK_TIME_CLIP)
         expected[~np.isfinite(expected)] = np.nan
         np.testing.assert_array_equal(values, expected)
         np.testing.assert_allclose(times, [float(row["time"]) for row in steps], atol=1e-9)
-    assert sorted(entities["/signals/errors/lateral_deviation"]["step"]) == list(range(len(steps)))
+    assert sorted(entities["/signals/deviation/lateral_deviation"]["step"]) == list(range(len(steps)))
     for column, entity in SAMPLE_SIGNALS.items():
         values, times = _scalars(entities[f"/{entity}"])
         assert len(values) == len(samples)
@@ -144,9 +218,9 @@ def test_rows_go_out_in_full_batches(tmp_path, paced):
         full, last = divmod(counts[kind], batch)
         expected = [batch] * full + ([last] if last else [])
         for entity in entities:
-            static = [1] if entity.startswith("world/") else []  # the vehicle's colours, logged once
-            assert sorted(rrd["chunk_rows"][f"/{entity}"]) == sorted(static + expected), entity
-    deviation, times = _scalars(rrd["entities"]["/signals/errors/lateral_deviation"])
+            # and its style (colours, name, radii), logged once
+            assert sorted(rrd["chunk_rows"][f"/{entity}"]) == sorted([1] + expected), entity
+    deviation, times = _scalars(rrd["entities"]["/signals/deviation/lateral_deviation"])
     rows = read_csv(tmp_path / "run" / "timeseries.csv")
     assert np.array_equal(deviation, [float(row["lateral_deviation"]) for row in rows])
     assert np.allclose(times, [float(row["time"]) for row in rows], rtol=0, atol=1e-9)
@@ -173,9 +247,11 @@ def test_the_evaluation_names_the_recording_and_is_stored_in_it(run):
     text = texts(rrd["entities"]["/evaluation"], "TextDocument:text")[0]
     assert f'"rms_lateral_deviation": {evaluation["metrics"]["rms_lateral_deviation"]}' in text
     assert "table4" in texts(rrd["entities"]["/scenario"], "TextDocument:text")[0]
-    events = texts(rrd["entities"]["/events"], "TextLog:text")
-    assert "scenario table4 started" in events[0] and "ended: completed" in events[-1]
-    assert any("lane departure" in e for e in events)
+    log = events(rrd)
+    assert log[0][1:] == ("run", "INFO", "scenario table4 started") and log[-1][1:] == (
+        "run", "INFO", "scenario table4 ended: completed")
+    assert any(source == "lane_departure" and level == "WARN" and text.startswith("lane departure: footprint")
+               for _, source, level, text in log)
 
 
 def test_the_figures_exist_decode_and_are_not_blank(run):
@@ -228,9 +304,9 @@ def test_an_interrupted_run_leaves_a_complete_recording(tmp_path, signum):
     assert evaluation["status"] == "interrupted"
     steps = read_csv(out / "timeseries.csv")
     rrd = read_rrd(out / "run.rrd")
-    assert len(rrd["entities"]["/signals/errors/lateral_deviation"]["step"]) == len(steps) > 1000
+    assert len(rrd["entities"]["/signals/deviation/lateral_deviation"]["step"]) == len(steps) > 1000
     assert float(steps[-1]["time"]) < 300.0
-    assert any("interrupted" in e for e in texts(rrd["entities"]["/events"], "TextLog:text"))
+    assert any("interrupted" in text for *_, text in events(rrd))
 
 
 def test_view_without_a_display_says_what_to_run(run, capsys, monkeypatch):
@@ -263,4 +339,50 @@ def test_recordings_in_one_process_each_carry_the_layout_and_leave_no_threads(ru
     files = [read_rrd(tmp_path / f"{k}.rrd") for k in range(3)]
     assert all(len(rrd["recordings"]) == 1 and rrd["blueprints"] for rrd in files)
     assert len({str(rrd["recordings"][0]) for rrd in files}) == 3
-    assert _blueprint_views(tmp_path / "2.rrd") == _blueprint_views(run[0] / "run.rrd")
+    def kinds(layout):
+        return sorted(fields["ViewBlueprint:class_identifier"] for name, fields in layout.items() if name[0] != "/")
+    assert kinds(stored_layout(tmp_path / "2.rrd")) == kinds(stored_layout(run[0] / "run.rrd"))
+
+
+def _like(image: np.ndarray, colour, tolerance: float) -> np.ndarray:
+    """Pixels of about the colour's hue (shading darkens it): RGB (H, W, 3) in 0-255."""
+    colour = np.array(colour[:3], float)
+    brightness = image.sum(-1, keepdims=True) / max(colour.sum(), 1)
+    return (np.abs(image - colour * brightness).max(-1) < tolerance) & (brightness[..., 0] > 0.4)
+
+
+def test_the_viewer_draws_the_trail_where_the_run_went_with_y_up(run, tmp_path):
+    """Rendered by rerun's own viewer, headless (software Vulkan will do), as it opens: along
+    the CoG path, mapped into the path view by the stored framing, lie the trail's pixels; the
+    mirror image (Y down) misses them. The steering plot shows its commanded series."""
+    from matplotlib.image import imread
+
+    from harness.recording import COMMANDED_COLOUR, TRAIL_COLOUR, screenshot
+
+    require_tool("rerun", "the viewer (rerun-sdk's CLI)")
+    require_files("/usr/share/vulkan/icd.d/*.json", "a Vulkan driver for the viewer (Debian: mesa-vulkan-drivers)")
+    out, rrd = run
+    layout = stored_layout(out / "run.rrd")
+    path = next(name for name in layout if name.startswith("X-Y path"))
+    steering = next(name for name in layout if name.startswith("Steering angle"))
+    shots = screenshot(out / "run.rrd", tmp_path / "viewer.png", views=(path, steering))
+    image = imread(shots[path])[..., :3] * 255
+    height, width = image.shape[:2]
+    bounds = layout[path]["VisualBounds2D:range"]
+    (x0, x1), (y0, y1) = bounds["x_range"], bounds["y_range"]
+    scale = min(width / (x1 - x0), height / (y1 - y0))  # the bounds fit the view, aspect kept, centred
+    flip = rrd["entities"]["/world"]["Transform3D:scale"][-1][0][1]
+    steps = read_csv(out / "timeseries.csv")[::40]
+    x, y = np.array([float(r["X"]) for r in steps]), np.array([float(r["Y"]) for r in steps])
+    trail = _like(image, TRAIL_COLOUR, 45)
+
+    def hits(world_y):
+        columns = np.round(width / 2 + (x - (x0 + x1) / 2) * scale).astype(int)
+        rows = np.round(height / 2 + (world_y - (y0 + y1) / 2) * scale).astype(int)
+        return np.mean([trail[max(r - 3, 0):r + 4, max(c - 3, 0):c + 4].any() for r, c in zip(rows, columns)])
+
+    assert hits(flip * y) > 0.9, "the trail is not where the run went"
+    assert hits(-flip * y) < 0.5, "the mirror image matches as well: Y is not told apart"
+    assert trail.sum() > 5 * len(steps)
+    plot = imread(shots[steering])[..., :3] * 255
+    assert _like(plot, COMMANDED_COLOUR, 45).sum() > 200, "no commanded steering drawn"

@@ -1,6 +1,6 @@
 """What recording costs: real-time factors of in-process runs with and without run.rrd.
 
-    python benchmarks/recording_overhead.py [--repeat N]
+    python benchmarks/recording_overhead.py [--repeat N] [SCENARIO ...]   (default: every shipped one)
 
 Pinned to one core. Both variants write the CSV files (RunFiles); the difference is the Rerun
 recorder alone (medians of N interleaved pairs). The target is a recording cost of at most 20 % of a
@@ -34,13 +34,14 @@ def timed(scenario, folder: Path, record: bool) -> float:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("scenario", nargs="*", help="shipped scenario names (default: all)")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     root = Path(tempfile.mkdtemp(prefix="lkfmu_recording_"))
     print(f"{'scenario':16s}{'RTF plain':>11s}{'RTF recorded':>14s}{'recording cost':>16s}")
     plain_total = recorded_total = 0.0
-    for name in shipped_scenarios():
+    for name in args.scenario or shipped_scenarios():
         scenario = resolve_scenario(name)
         timed(scenario, root / f"{name}-warm", True)  # warm-up
         pairs = [(timed(scenario, root / f"{name}-p{k}", False), timed(scenario, root / f"{name}-r{k}", True))

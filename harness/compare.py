@@ -48,23 +48,33 @@ def comparison_row(evaluation: dict) -> dict:
     return row
 
 
-def _run(scenario, directory: Path | None):
-    """The scenario in closed loop; with a directory, its run files there too."""
+def _run(scenario, directory: Path | None) -> dict:
+    """The scenario's evaluation in closed loop; with a directory, its run files and run.rrd there too."""
     if directory is None:
-        return run_closed_loop(scenario)
+        return evaluate(run_closed_loop(scenario))
+    from harness.recording import RerunRecorder
     from harness.rundir import RunFiles, write_geometry
 
-    files = RunFiles(directory, Path(scenario.source).read_text())
+    text = Path(scenario.source).read_text()
+    files = RunFiles(directory, text)
     write_geometry(directory / "geometry.json", scenario)
+    recorder = RerunRecorder(directory / "run.rrd", scenario, text)
     try:
-        return run_closed_loop(scenario, sinks=[files])
+        result = run_closed_loop(scenario, sinks=[files, recorder])
+    except BaseException:
+        recorder.close()
+        raise
     finally:
         files.close()
+    evaluation = evaluate(result)
+    recorder.finish(evaluation)
+    return evaluation
 
 
 def compare(scenarios, kinds, progress=None, plot_dir: Path | None = None) -> list[dict]:
     """One row per scenario and kind, in that order; `progress(row)` after each run. With
-    `plot_dir`, each run's files go to PLOT_DIR/SCENARIO-KIND/ and the overlays of the kinds
+    `plot_dir`, each run's files (run.rrd too, one recording per kind with the same layout) go to
+    PLOT_DIR/SCENARIO-KIND/ and the overlays of the kinds
     to PLOT_DIR/SCENARIO_path.png and SCENARIO_commands.png."""
     rows = []
     for name in scenarios:
@@ -72,7 +82,7 @@ def compare(scenarios, kinds, progress=None, plot_dir: Path | None = None) -> li
         for kind in kinds:
             scenario = scenario_as(name, kind)
             directory = None if plot_dir is None else Path(plot_dir) / f"{scenario.name}-{kind}"
-            row = comparison_row(evaluate(_run(scenario, directory)))
+            row = comparison_row(_run(scenario, directory))
             rows.append(row)
             directories[kind] = directory
             if progress is not None:

@@ -121,6 +121,7 @@ PLOTS = (  # title, origin
     (f"Risk: times [s], clipped at {RISK_TIME_CLIP:g} s", "signals/risk_time"),
     ("Risk: clearances [m]", "signals/risk_distance"),
 )
+DECAYING = ("signals/cost",)  # the cost falls as the controller settles: its legend goes top right
 TITLED = ("signals/deviation", "signals/orientation")  # one series, named by the plot's title: no legend
 TEXT_LEVELS = {"info": "INFO", "warn": "WARN", "error": "ERROR"}
 STEP_COLUMNS = ("time", *STEP_SIGNALS, "X", "Y", "psi")
@@ -240,7 +241,7 @@ def _plot_range(origin: str, extents: Extents, bounds: list[Bound], entries: int
         return None
     low, high = min(s[0] for s in spans), max(s[1] for s in spans)
     low, high = _padded(low, high, 0.06, 1e-3 * max(1.0, abs(high), abs(low)))
-    band = min(0.5, LEGEND_BAND * entries)
+    band = min(0.25 if origin in DECAYING else 0.5, LEGEND_BAND * entries)
     return low, low + (high - low) / (1.0 - band)
 
 
@@ -264,7 +265,7 @@ def blueprint(scenario: Scenario, extents: Extents | None = None):
         title += "".join(f", limit ±{value:.3g} off scale" for value in sorted(off_scale))
         plots.append(rrb.TimeSeriesView(
             name=title, origin=origin, axis_x=whole_run,
-            plot_legend=rrb.PlotLegend(corner="LeftTop", visible=bool(entries)),
+            plot_legend=rrb.PlotLegend(corner="RightTop" if origin in DECAYING else "LeftTop", visible=bool(entries)),
             axis_y=rrb.ScalarAxis(range=y, zoom_lock=False) if y else None))
     # the world is drawn under `world`, which flips Y (the viewer's 2D Y points down) and
     # stretches it: the path view's bounds are in that frame
@@ -623,8 +624,9 @@ def _cones(start, end, spacing: float = 5.0) -> list:
 
 def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: float = 8.0) -> dict[str, Path]:
     """Render a recording in rerun's headless viewer (software Vulkan, e.g. Mesa's lavapipe, is
-    enough) as it opens, listening on loopback only: the whole viewer to `out` and each view
-    named in `views` to OUT_STEM-VIEW.png; returns {name: path} (the whole viewer under "")."""
+    enough) as it opens, listening on loopback only: the whole viewer to `out` and the view whose
+    name starts with each of `views` to OUT_STEM-VIEW.png; returns {name: path} (the whole viewer
+    under "")."""
     import shutil
     import socket
     import subprocess
@@ -656,13 +658,22 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
         client.open(str(Path(recording).resolve()))
         time.sleep(settle)  # loaded, laid out, and its start-up notices gone
         ids = {view.name: view.view_id for view in client.get_state().views}
+        def take(view_id=None) -> bytes:
+            for attempt in range(4):  # a frame of software rendering on a busy host can take longer than 15 s
+                try:
+                    return client.take_screenshot(view_id)
+                except TimeoutError:
+                    if attempt == 3:
+                        raise
+
         written = {"": Path(out)}
-        written[""].write_bytes(client.take_screenshot())
+        written[""].write_bytes(take())
         for name in views:
-            if name not in ids:
-                raise LkfmuError(f"{recording}: no view named {name!r} (views: {', '.join(sorted(ids))})")
-            written[name] = Path(out).with_name(f"{Path(out).stem}-{re.sub(r'[^a-z0-9]+', '_', name.lower())}.png")
-            written[name].write_bytes(client.take_screenshot(ids[name]))
+            found = [view for view in sorted(ids) if view.startswith(name)]
+            if not found:
+                raise LkfmuError(f"{recording}: no view named {name!r}... (views: {', '.join(sorted(ids))})")
+            written[name] = Path(out).with_name(f"{Path(out).stem}-{re.sub(r'[^a-z0-9]+', '-', name.lower())}.png")
+            written[name].write_bytes(take(ids[found[0]]))
         return written
     finally:
         viewer.terminate()

@@ -8,6 +8,8 @@ import pytest
 
 from harness.cli import main
 
+from test_recording import stored_evaluation
+
 
 def _columns(path):
     with open(path, newline="") as handle:
@@ -32,6 +34,9 @@ def test_compare_runs_both_kinds_and_its_table_matches_the_run_files(tmp_path, c
         assert float(row["lane_exceedance"]) == pytest.approx(max(0.0, -steps["lane_clearance"].min()), abs=1e-9)
         # table4 starts with the footprint 0.095 m beyond the lane: the lane criterion fails either way
         assert row["verdict"] == "FAIL" and row["failed"] == "lane" and row["paper_table"] == "Success"
+        # one recording per kind, with the layout of every run's and the kind's evaluation
+        assert stored_evaluation(plots / f"table4-{row['kind']}" / "run.rrd").startswith(
+            f"# Verdict: Failure\n**table4** ({row['kind']})")
     for name in ("table4_path.png", "table4_commands.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -54,6 +54,17 @@ def events(rrd: dict) -> list[tuple[float, str, str, str]]:
     return sorted(rows, key=lambda row: row[0])
 
 
+def stored_evaluation(path) -> str:
+    """The evaluation panel's text of a recording that stores one layout."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    assert len(reader.blueprints()) == 1
+    (text,) = [chunk.to_record_batch().column("TextDocument:text").to_pylist()[0][0]
+               for chunk in reader.stream() if str(chunk.entity_path) == "/evaluation"]
+    return text
+
+
 def read_csv(path: Path) -> list[dict]:
     with open(path, newline="") as handle:
         return list(csv.DictReader(handle))
@@ -386,3 +397,28 @@ def test_the_viewer_draws_the_trail_where_the_run_went_with_y_up(run, tmp_path):
     assert trail.sum() > 5 * len(steps)
     plot = imread(shots[steering])[..., :3] * 255
     assert _like(plot, COMMANDED_COLOUR, 45).sum() > 200, "no commanded steering drawn"
+
+
+def test_a_plant_nodes_recording_has_the_layout_its_steps_and_its_source(tmp_path):
+    """A bus node records from a paced loop: the plant has steps but no samples; its events
+    come from `plant`. The layout frames what it has."""
+    from harness.recording import RerunRecorder
+    from lkfmu.simulation import run_closed_loop
+    from lkfmu.trace import Trace
+
+    scenario = resolve_scenario("straight_3")
+    steps = [row for _, row in zip(range(500), run_closed_loop(scenario).trace.steps)]
+    recorder = RerunRecorder(tmp_path / "run.rrd", scenario, "", batch_rows=128, paced=True)
+    trace = Trace(scenario, [recorder])
+    trace.event(0.0, "info", "plant: scenario straight_3, vehicle vehicle.fmu")
+    for row in steps:
+        recorder.add_step(row)
+    recorder.finish({"scenario": "straight_3", "status": "completed", "success": True})
+    rrd, layout = read_rrd(tmp_path / "run.rrd"), stored_layout(tmp_path / "run.rrd")
+    assert events(rrd) == [(0.0, "plant", "INFO", "plant: scenario straight_3, vehicle vehicle.fmu")]
+    assert len(rrd["entities"]["/signals/speed/speed"]["step"]) == len(steps)
+    x = [row["X"] for row in steps]
+    bounds = view(layout, "X-Y path")["VisualBounds2D:range"]["x_range"]
+    assert bounds[0] <= min(x) < max(x) <= bounds[1]
+    assert "ScalarAxis:range" not in view(layout, "Cost")  # no samples: the viewer's own range
+    assert texts(rrd["entities"]["/evaluation"], "TextDocument:text")[0].startswith("# Verdict: Success")

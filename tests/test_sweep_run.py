@@ -27,6 +27,7 @@ from lkfmu.scenario import resolve_scenario_path, scenario_from_data
 from lkfmu.simulation import run_closed_loop
 
 from conftest import require_tool
+from test_recording import stored_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -119,6 +120,7 @@ def test_local_cluster_sweep_equals_simulate_case_by_case(tmp_path, simulated):
             k: v for k, v in row.items() if k in simulated[(row["initial.vx"], row["obstacles.1.epsilon"])]}
         scenario = tomllib.loads((kept / "scenario.toml").read_text())
         assert scenario == case_scenario(0.4, row["initial.vx"], row["obstacles.1.epsilon"])
+        assert stored_evaluation(kept / "run.rrd").startswith("# Verdict: ")  # and its recording
     # the cluster's processes are gone with the sweep
     left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before]
     alive = [p for p in left if p.is_running() and p.status() != psutil.STATUS_ZOMBIE

@@ -54,20 +54,29 @@ def run_case(data: dict, base_dir: str, run_dir: str | None = None, where: str =
 
     started = time.perf_counter()
     scenario = scenario_from_data(copy.deepcopy(data), where, Path(base_dir))
-    files = None
-    if run_dir is not None:
+    files = recorder = None
+    if run_dir is not None:  # a kept run: its files and run.rrd
         import tomli_w
 
-        files = RunFiles(Path(run_dir), tomli_w.dumps(data))
+        from harness.recording import RerunRecorder
+
+        text = tomli_w.dumps(data)
+        files = RunFiles(Path(run_dir), text)
         write_geometry(Path(run_dir) / "geometry.json", scenario)
+        recorder = RerunRecorder(Path(run_dir) / "run.rrd", scenario, text)
     try:
-        result = run_closed_loop(scenario, sinks=[files] if files else [])
+        result = run_closed_loop(scenario, sinks=[files, recorder] if files else [])
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        raise
     finally:
         if files is not None:
             files.close()
     evaluation = evaluate(result)
     if files is not None:
         write_evaluation(evaluation, Path(run_dir) / "evaluation.json")
+        recorder.finish(evaluation)
     return {**row_from_evaluation(evaluation), "wall_time": time.perf_counter() - started, "error": None}
 
 

@@ -43,6 +43,7 @@ FOOTPRINT_PERIOD = 0.25  # s between the footprints the path keeps
 RISK_TIME_CLIP = 10.0  # s: longer (and infinite) times to lane crossing or collision plot as this
 FOLLOW_SPAN = (24.0, 9.0)  # m: what the view that follows the car shows around it (X, Y)
 MAX_STRETCH = 6  # the path view stretches Y by up to this to show a long, thin path
+SCREENSHOT_TRIES = 8  # of the viewer's 15 s each
 LEGEND_BAND = 0.1  # of a plot's height, per legend entry: the band at the top kept free of data
 
 # colours on the viewer's dark background
@@ -52,7 +53,7 @@ OBSTACLE_COLOUR, GATE_COLOUR = (255, 170, 0), (255, 120, 40)
 BOUND_COLOUR, PENALTY_COLOUR = (255, 90, 90), (255, 190, 60)
 COMMANDED_COLOUR, APPLIED_COLOUR = (255, 215, 0), (80, 180, 255)
 SECOND_COLOUR = (200, 120, 255)  # a plot's second series
-COST_COLOURS = {"total": (240, 240, 240), "position": (80, 180, 255), "orientation": (255, 150, 50),
+COST_COLOURS = {"C": (240, 240, 240), "position": (80, 180, 255), "orientation": (255, 150, 50),
                 "speed": (90, 210, 90), "slip": (230, 90, 200)}
 
 
@@ -79,7 +80,7 @@ STEP_SIGNALS = {  # trace column: entity
     "lane_clearance": "signals/risk_distance/lane_clearance",
 }
 SAMPLE_SIGNALS = {
-    "cost": "signals/cost/total",
+    "cost": "signals/cost/C",  # first in the legend, which lists the series by name
     "cost_position": "signals/cost/position",
     "cost_orientation": "signals/cost/orientation",
     "cost_speed": "signals/cost/speed",
@@ -106,7 +107,7 @@ SERIES = {
     "signals/risk_distance/obstacle_clearance": Series("obstacle clearance [m]", OBSTACLE_COLOUR),
     "signals/risk_distance/lane_clearance": Series("lane clearance [m]", APPLIED_COLOUR),
     "signals/sample_length/dt": Series("dt [s] (held)", APPLIED_COLOUR, True),
-    **{f"signals/cost/{part}": Series(f"{part} [-] (held)" if part != "total" else "C [-] (held)", colour, True)
+    **{f"signals/cost/{part}": Series(f"{part} [-] (held)", colour, True)
        for part, colour in COST_COLOURS.items()},
 }
 PLOTS = (  # title, origin
@@ -463,8 +464,12 @@ class RerunRecorder:
             boxes = [_closed(o.box.corners()) for o in road.obstacles]
             log("world/obstacles", rr.LineStrips2D(boxes, colors=OBSTACLE_COLOUR, radii=points(1.5), draw_order=25),
                 static=True)
-            # labels beside the boxes, not over the path: 1 m beyond the box's far side from the ideal line
-            anchors = [[box[:, 0].mean(), box[:, 1].max() + 1.0] for box in boxes]
+            # labels beside the boxes, not over the path: 1 m beyond the box's side away from the centre line
+            anchors = []
+            for box in boxes:
+                x, y = box[:-1].mean(axis=0)
+                outward = y >= centre[np.argmin(np.abs(centre[:, 0] - x)), 1]
+                anchors.append([x, box[:, 1].max() + 1.0 if outward else box[:, 1].min() - 1.0])
             log("world/obstacles/labels", rr.Points2D(anchors, radii=points(0.1), colors=OBSTACLE_COLOUR,
                                                       labels=[o.name for o in road.obstacles], show_labels=True),
                 static=True)
@@ -659,11 +664,11 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
         time.sleep(settle)  # loaded, laid out, and its start-up notices gone
         ids = {view.name: view.view_id for view in client.get_state().views}
         def take(view_id=None) -> bytes:
-            for attempt in range(4):  # a frame of software rendering on a busy host can take longer than 15 s
+            for attempt in range(SCREENSHOT_TRIES):  # software rendering on a busy host can take over 15 s
                 try:
                     return client.take_screenshot(view_id)
                 except TimeoutError:
-                    if attempt == 3:
+                    if attempt == SCREENSHOT_TRIES - 1:
                         raise
 
         written = {"": Path(out)}

@@ -175,7 +175,7 @@ def test_series_carry_units_styles_and_bounds(run):
     assert "/signals/steering/applied" not in held
     colours = {path: entity["SeriesLines:colors"][0][0] for path, entity in style.items()}
     assert colours["/signals/steering/commanded"] != colours["/signals/steering/applied"]
-    assert len({colours[f"/signals/cost/{part}"] for part in ("total", "position", "orientation", "speed", "slip")}) == 5
+    assert len({colours[f"/signals/cost/{part}"] for part in ("C", "position", "orientation", "speed", "slip")}) == 5
     scenario = resolve_scenario("table4")
     for side, value in zip(("lower", "upper"), scenario.controller.delta_bounds):
         bound, times = _scalars(entities[f"/signals/steering/bound_{side}"])

@@ -632,7 +632,9 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
     enough) as it opens, listening on loopback only: the whole viewer to `out` and the view whose
     name starts with each of `views` to OUT_STEM-VIEW.png; returns {name: path} (the whole viewer
     under "")."""
+    import os
     import shutil
+    import signal
     import socket
     import subprocess
     import time
@@ -647,8 +649,11 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
+    # a session of its own: `rerun` may be a launcher (a pyenv shim, rerun-sdk's wrapper) whose
+    # child is the viewer, and the whole group goes at the end
     viewer = subprocess.Popen([rerun, "--headless", "--bind", "127.0.0.1", "--port", str(port),
-                               "--hide-welcome-screen"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                               "--hide-welcome-screen"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              start_new_session=True)
     try:
         deadline = time.monotonic() + 60
         while True:
@@ -681,9 +686,9 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
             written[name].write_bytes(take(ids[found[0]]))
         return written
     finally:
-        viewer.terminate()
+        os.killpg(viewer.pid, signal.SIGTERM)
         try:
             viewer.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            viewer.kill()
+            os.killpg(viewer.pid, signal.SIGKILL)
             viewer.wait()

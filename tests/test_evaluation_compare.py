@@ -8,6 +8,8 @@ import pytest
 from csvfiles import read_rows
 from harness.cli import main
 
+from test_recording import stored_evaluation
+
 
 def _columns(path):
     rows = read_rows(path)
@@ -32,6 +34,10 @@ def test_compare_runs_both_kinds_and_its_table_matches_the_run_files(tmp_path, c
         beyond = np.maximum(0.0, -steps["lane_clearance"])
         shrinking = np.all(np.diff(beyond) <= 1e-9) and beyond[-1] < beyond[0]
         assert ("lane" in row["failed"].split(",")) is not shrinking and row["paper_table"] == "Success"
+        # one recording per kind, with the layout of every run's and the kind's evaluation
+        word = "Success" if row["verdict"] == "pass" else "Failure"
+        assert stored_evaluation(plots / f"table4-{row['kind']}" / "run.rrd").startswith(
+            f"# Verdict: {word}\n**table4** ({row['kind']})")
     assert rows[0]["verdict"] == "pass"  # the paper's controller on its own start state
     for name in ("table4_path.png", "table4_commands.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

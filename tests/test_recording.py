@@ -125,7 +125,7 @@ def view(layout: dict, prefix: str) -> dict:
 def test_the_stored_layout_opens_on_the_whole_run_framed_on_the_path(run):
     out, rrd = run
     layout = stored_layout(out / "run.rrd")
-    steps = read_csv(out / "timeseries.csv")
+    steps = read_rows(out / "timeseries.csv")
     assert layout["/time_panel"]["TimePanelBlueprint:timeline"] == "sim_time"
     assert layout["/time_panel"]["TimePanelBlueprint:play_state"] == 3  # following: the cursor at the end
     path = view(layout, "X-Y path")
@@ -378,7 +378,7 @@ def test_the_viewer_draws_the_trail_where_the_run_went_with_y_up(run, tmp_path):
     (x0, x1), (y0, y1) = bounds["x_range"], bounds["y_range"]
     scale = min(width / (x1 - x0), height / (y1 - y0))  # the bounds fit the view, aspect kept, centred
     flip = rrd["entities"]["/world"]["Transform3D:scale"][-1][0][1]
-    steps = read_csv(out / "timeseries.csv")[::40]
+    steps = read_rows(out / "timeseries.csv")[::40]
     x, y = np.array([float(r["X"]) for r in steps]), np.array([float(r["Y"]) for r in steps])
     trail = _like(image, TRAIL_COLOUR, 45)
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from e2e_reference import crc8_h2f, crc16_ccitt
-from harness.can.actuator import FALLBACK, ActuatorLimits, ActuatorNode
+from harness.can.actuator import ACTIVE, FALLBACK, UNARMED, ActuatorLimits, ActuatorNode
 from harness.can.codec import PROTECTION_SIGNALS, DbcLayoutError, FrameCodec, SignalNamesError, load_database
 from harness.can.secoc import SecOcSender
 from harness.can.faults import FaultInjector, FaultSpecError, parse_fault
@@ -28,10 +28,11 @@ def test_reference_crcs_meet_the_autosar_check_values():
 
 def test_dbc_loads_strict_with_cycle_times_comments_and_e2e():
     db = load_database()
-    assert {m.name for m in db.messages} == {"SteeringCommand", "BrakeCommand", "ControllerStatus",
-                                              "ControllerRisk", "VehicleMotion", "VehiclePose", "VehicleYaw"}
+    assert {m.name for m in db.messages} == {"SteeringCommand", "BrakeCommand", "ActuatorStatus", "ControllerStatus",
+                                              "ControllerRisk", "VehicleMotion", "VehiclePose", "VehicleYaw",
+                                              "LaneGeometry", "LanePreview", "ObstacleAhead"}
     for message in db.messages:
-        assert message.cycle_time == 10 and message.comment
+        assert message.cycle_time == (50 if message.senders == ["Camera"] else 10) and message.comment
         assert all(signal.comment for signal in message.signals)
         assert CODEC.e2e[message.name] is not None
         assert {"Counter", "Checksum"} <= {s.name for s in message.signals}
@@ -39,12 +40,16 @@ def test_dbc_loads_strict_with_cycle_times_comments_and_e2e():
     assert len(set(data_ids)) == len(data_ids)
 
 
-def test_controller_bounds_fit_the_dbc_with_margin():
+def test_the_command_ranges_are_the_actuators_limits_and_the_papers_bounds():
+    """Table 2 (delta within +/-0.06 rad) and Sec. II-C (|beta| <= 1 - 0.01): the DBC's ranges,
+    the actuator's default limits and the controller's default bounds are one."""
     config = resolve_scenario("table4").controller
     steering = CODEC.message("SteeringCommand").get_signal_by_name("SteeringAngle")
     braking = CODEC.message("BrakeCommand").get_signal_by_name("BrakingRatio")
-    assert steering.minimum <= 2 * config.delta_bounds[0] and 2 * config.delta_bounds[1] <= steering.maximum
-    assert braking.minimum <= config.beta_bounds[0] and config.beta_bounds[1] <= braking.maximum
+    limits = ActuatorLimits()
+    assert (steering.minimum, steering.maximum) == (-0.06, 0.06) == tuple(config.delta_bounds)
+    assert (braking.minimum, braking.maximum) == (-0.99, 0.99) == tuple(config.beta_bounds)
+    assert limits.max_steering == steering.maximum and limits.max_braking == braking.maximum
     assert steering.scale <= 1e-4 * (config.delta_bounds[1] - config.delta_bounds[0])
     assert braking.scale <= 1e-4 * (config.beta_bounds[1] - config.beta_bounds[0])
 
@@ -87,8 +92,9 @@ REFERENCE = load_database()  # cantools' own, apart from the codec's
 
 
 def _reference_e2e(message) -> tuple[str, int]:
-    """(profile, data ID) from the DBC attributes (E2EProfile: 1 = P02, 2 = P05)."""
-    return {1: "P02", 2: "P05"}[message.dbc.attributes["E2EProfile"].value], message.dbc.attributes["E2EDataID"].value
+    """(profile, data ID) from the DBC attributes (E2EProfile "P02" or "P05"; P02's data ID list
+    E2EDataIDList is E2EDataID + counter, checked in test_the_dbc_alone_gives_cantools_our_crcs)."""
+    return message.dbc.attributes["E2EProfile"].value, message.dbc.attributes["E2EDataID"].value
 
 
 def _reference_frame(name: str, signals: dict, counter: int, sender=None) -> bytes:
@@ -274,13 +280,17 @@ def _primed(limits=FREE):
     return actuator
 
 
-def _raw_steer(raw: int, counter: int) -> can.Message:
-    """A steering frame with a raw angle beyond the DBC range but a valid E2E CRC."""
+def _raw_steer(raw: int, counter: int, name: str = "SteeringCommand") -> can.Message:
+    """A command frame with a raw value (e.g. beyond the DBC range), its request bit set and a valid
+    E2E CRC (the encoder would saturate the value)."""
     payload = bytearray(8)
-    payload[1] = counter | 0x10
+    payload[1] = counter % 16 | 0x10
     payload[2:4] = raw.to_bytes(2, "little", signed=True)
-    payload[0] = crc8_h2f(bytes(payload[1:]) + bytes([CODEC.e2e["SteeringCommand"].data_id_for(counter)]))
-    return can.Message(arbitration_id=0x110, data=payload, is_extended_id=False)
+    payload[0] = crc8_h2f(bytes(payload[1:]) + bytes([CODEC.e2e[name].data_id_for(counter % 16)]))
+    return can.Message(arbitration_id=CODEC.message(name).frame_id, data=payload, is_extended_id=False)
+
+
+BLOCKED_STEER = 25000  # raw: 0.25 rad, beyond the DBC's 0.06 rad
 
 
 @pytest.mark.parametrize("frame, reason", [
@@ -289,11 +299,11 @@ def _raw_steer(raw: int, counter: int) -> can.Message:
      "bad_checksum"),
     (_steer(0.05, 0), "repeated_counter"),
     (_steer(0.05, 5), "wrong_sequence"),
-    (_raw_steer(31000, 1), "out_of_range"),
-    (_steer(0.08, 1), "magnitude"),
+    (_raw_steer(6001, 1), "out_of_range"),  # 0.06001 rad: beyond the DBC's (the actuator's) 0.06
+    (_steer(0.055, 1), "magnitude"),  # beyond a rig's tighter 0.05 rad
 ])
 def test_every_rejection_is_counted_and_never_applied(frame, reason):
-    actuator = _primed()
+    actuator = _primed(ActuatorLimits(max_steering=0.05, max_steering_rate=1e6, max_braking_rate=1e6))
     actuator.receive(frame, 0.001)
     assert actuator.report.rejected[reason] == 1
     assert sum(actuator.report.rejected.values()) == 1
@@ -440,20 +450,20 @@ def _genuine_with_intruder(actuator, frames, intruder, start=0.0, first_counter=
 
 def test_blocked_frames_leave_the_counter_state_untouched():
     actuator = _primed()  # counter 0 accepted
-    for value in (0.25, -0.25):  # blocked (magnitude), with the counters the valid sender needs next
-        assert not actuator.receive(_steer(value, 1), 0.005)
-        assert not actuator.receive(_steer(value, 2), 0.005)
+    for raw in (BLOCKED_STEER, -BLOCKED_STEER):  # blocked, with the counters the valid sender needs next
+        assert not actuator.receive(_raw_steer(raw, 1), 0.005)
+        assert not actuator.receive(_raw_steer(raw, 2), 0.005)
     assert actuator.receive(_steer(0.03, 1), 0.01)  # a valid frame after blocked ones is accepted
-    assert actuator.report.rejected["magnitude"] == 4 and actuator.report.rejected["repeated_counter"] == 0
+    assert actuator.report.rejected["out_of_range"] == 4 and actuator.report.rejected["repeated_counter"] == 0
     assert actuator.command(0.01, 0.001)[0] == pytest.approx(0.03)
 
 
 def test_35_blocked_frames_interleaved_do_not_lock_out_the_valid_sender():
     """The issue's case: 35 blocked 0.25 rad frames with counters continuing the valid sender's."""
-    blocked = lambda k, counter: [_steer(0.25, counter + 1)] if k < 35 else []  # noqa: E731
+    blocked = lambda k, counter: [_raw_steer(BLOCKED_STEER, counter + 1)] if k < 35 else []  # noqa: E731
     actuator = ActuatorNode(CODEC, FREE)
     applied = _genuine_with_intruder(actuator, 40, blocked)
-    assert actuator.report.rejected["magnitude"] == 35 and actuator.report.fallbacks == 0
+    assert actuator.report.rejected["out_of_range"] == 35 and actuator.report.fallbacks == 0
     assert sum(actuator.report.rejected.values()) == 35 and actuator.report.accepted == 80
     assert applied == pytest.approx([0.03] * len(applied))
 
@@ -462,18 +472,23 @@ def test_after_a_fallback_the_valid_sender_recovers_through_blocked_frames():
     actuator = _primed()
     actuator.command(0.05, 0.001)  # 5 cycles of silence: fallback
     assert actuator.state == FALLBACK
-    blocked = lambda k, counter: [_steer(0.25, counter + 1), _brake(1.0, counter + 1)]  # noqa: E731
+    blocked = lambda k, counter: [_raw_steer(BLOCKED_STEER, counter + 1),  # noqa: E731
+                                  _raw_steer(20000, counter + 1, "BrakeCommand")]  # beta 1.0
     applied = _genuine_with_intruder(actuator, 8, blocked, start=0.06, first_counter=1)
     assert actuator.report.recoveries == 1 and actuator.state != FALLBACK
     assert applied[:40] == pytest.approx([0.0] * 40)  # 4 valid frames of each: still in fallback
     assert applied[40:] == pytest.approx([0.03] * 40)  # the 5th ends it
-    assert actuator.report.rejected["magnitude"] == 16 and actuator.report.rejected["out_of_range"] == 0
+    assert actuator.report.rejected["out_of_range"] == 16 and sum(actuator.report.rejected.values()) == 16
 
 
-def test_the_first_frame_lost_falls_back_only_after_the_stale_time():
-    actuator = ActuatorNode(CODEC, FREE)  # the run starts at 0; the frames of t = 0 were lost
-    assert actuator.command(0.0, 0.001) == (0.0, 0.0) and actuator.state != FALLBACK
-    assert actuator.command(0.03, 0.001) == (0.0, 0.0) and actuator.state != FALLBACK
-    actuator.receive(_steer(0.02, 1), 0.01)  # only steering arrives
-    assert actuator.command(0.031, 0.001) == pytest.approx((0.0, -0.2))  # no brake for 3 cycles
-    assert actuator.state == FALLBACK
+def test_the_actuator_is_unarmed_until_its_first_valid_command_then_falls_back_after_the_stale_time():
+    actuator = ActuatorNode(CODEC, FREE)  # the plant starts at 0; no controller yet
+    for t in (0.0, 0.03, 2.0):  # long past the stale time: no intervention, no fallback
+        assert actuator.command(t, 0.001) == (0.0, 0.0) and actuator.state == UNARMED
+    assert not actuator.receive(_raw_steer(BLOCKED_STEER, 0), 2.0)  # a rejected frame does not arm it
+    assert actuator.command(2.001, 0.001) == (0.0, 0.0) and actuator.state == UNARMED
+    actuator.receive(_steer(0.02, 1), 2.01)  # only steering arrives: armed, the brake's timer from here
+    assert actuator.command(2.011, 0.001) == pytest.approx((0.02, 0.0)) and actuator.state == ACTIVE
+    assert actuator.command(2.039, 0.001) == pytest.approx((0.02, 0.0))  # within 3 cycles: not stale
+    assert actuator.command(2.041, 0.001) == pytest.approx((0.0, -0.2))  # no brake for 3 cycles
+    assert actuator.state == FALLBACK and actuator.report.fallbacks == 1

@@ -19,9 +19,9 @@ CODEC = FrameCodec()
 KEY = bytes(range(16))
 LIMITS = ActuatorLimits()
 BUDGET = settings(derandomize=True, max_examples=150, deadline=None, database=None)
-# from the README's table: ID, E2E data ID, signal scale, DBC range, the actuator's limit
-COMMANDS = {0x110: ("SteeringCommand", 0x10, 1e-5, 0.3, LIMITS.max_steering),
-            0x111: ("BrakeCommand", 0x30, 5e-5, 1.0, LIMITS.max_braking)}
+# from docs/bus.md: ID, E2E data ID, signal scale, DBC range, the actuator's limit
+COMMANDS = {0x110: ("SteeringCommand", 0x10, 1e-5, 0.06, LIMITS.max_steering),
+            0x111: ("BrakeCommand", 0x30, 5e-5, 0.99, LIMITS.max_braking)}
 FEEDBACK = {0x300: 0x50, 0x301: 0x70, 0x302: 0x90}
 KNOWN_IDS = [0x110, 0x111, 0x200, 0x201, 0x300, 0x301, 0x302]
 TRIED = {"actuator": 0, "actuator_secoc": 0, "feedback": 0}  # frames fed, for the closing figures
@@ -51,7 +51,7 @@ class ReferenceActuator:
         if data[0] != crc8_h2f(data[1:] + bytes([(e2e_id + counter) & 0xFF])):
             return "bad_checksum"
         value = int.from_bytes(data[2:4], "little", signed=True) * scale
-        if abs(value) > dbc_range:
+        if abs(value) > dbc_range + scale / 2:  # the range's ends decode a rounding beyond it
             return "out_of_range"
         if abs(value) > limit + 1e-9:
             return "magnitude"

@@ -37,12 +37,14 @@ def _cansend_text(message) -> str:
 
 
 def injected_frames():
-    """A steering command with its CRC spoilt and a forged one (valid E2E, 0.2 rad: within the
-    DBC's range, beyond the actuator's 0.07 rad limit)."""
+    """A steering command with its CRC spoilt and a forged one (valid E2E, raw 0.2 rad: beyond the
+    DBC's range, the actuator's 0.06 rad limit; the encoder would saturate it)."""
     good = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.01, "SteerRequest": 1}, 3)
     bad = bytearray(good.data)
     bad[0] ^= 0xFF
-    forged = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.2, "SteerRequest": 1}, 7)
+    raw = bytearray(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.0, "SteerRequest": 1}, 7).data)
+    raw[2:4] = (20000).to_bytes(2, "little", signed=True)
+    forged = CODEC.with_crc("SteeringCommand", bytes(raw))
     return [f"{good.arbitration_id:03X}#{bytes(bad).hex().upper()}", _cansend_text(forged)]
 
 
@@ -135,7 +137,7 @@ def test_injected_frames_are_rejected_by_the_node_they_target_and_counted(guest_
     import json
 
     plant = json.loads((guest_run / "run" / "plant" / "evaluation.json").read_text())["can"]
-    assert plant["rejected"]["bad_checksum"] == 1 and plant["rejected"]["magnitude"] == 1
+    assert plant["rejected"]["bad_checksum"] == 1 and plant["rejected"]["out_of_range"] == 1
     ecu = json.loads((guest_run / "run" / "ecu" / "evaluation.json").read_text())["ecu"]
     assert ecu["feedback_rejected"]["repeated_counter"] + ecu["feedback_rejected"]["wrong_sequence"] == 1
     assert sum(ecu["feedback_rejected"].values()) == 1 and ecu["request_drops"]["bad_frames"] == 0

@@ -92,7 +92,7 @@ def _secured_run(actuator, sender, frames, attack, start_counter=0):
 def _forged(steer: can.Message, counter_step: int, freshness_step: int, mac: int) -> can.Message:
     """The attacker's best frame without the key: its command, a valid CRC, the counter and the
     freshness value it wants, a guessed MAC."""
-    data = bytearray(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.069, "SteerRequest": 1},
+    data = bytearray(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.059, "SteerRequest": 1},
                                   (steer.data[1] & 0x0F) + counter_step).data)
     data[4] = (steer.data[4] + freshness_step) % 256
     data[5:8] = mac.to_bytes(3, "little")
@@ -120,7 +120,7 @@ def test_without_secoc_the_same_forgery_takes_the_channel_over():
     assert actuator.receive(steer, 0.0)
     for k in range(3):  # three forged frames in a new sequence: followed (the resync rule)
         actuator.receive(_forged(steer, 8 + k, 0, 0), 0.001 * (k + 1))
-    assert actuator.channels["SteeringCommand"].value == pytest.approx(0.069)
+    assert actuator.channels["SteeringCommand"].value == pytest.approx(0.059)
 
 
 def test_replays_of_older_frames_are_rejected():

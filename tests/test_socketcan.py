@@ -43,7 +43,7 @@ def _bad_crc(k: int) -> str:
 
 def _forged(counter: int) -> str:
     """A steering frame with a valid E2E CRC, no key: its authenticator is a guess (0)."""
-    return _cansend(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.069, "SteerRequest": 1}, counter))
+    return _cansend(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.059, "SteerRequest": 1}, counter))
 
 
 def _native_vcan() -> bool:

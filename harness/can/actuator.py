@@ -6,8 +6,10 @@ Each command frame is checked in this order, and the first failed check rejects 
 1. the length (`bad_length`) and the E2E CRC (`bad_checksum`): faults;
 2. with SecOC on (harness/can/secoc.py), the MAC over the data ID, the frame and the freshness
    value: `bad_mac` (forged, or a replay older than 256 frames) or `replayed`;
-3. the range of the DBC signal (`out_of_range`) and the actuator's magnitude limit (`magnitude`),
-   blocked as openpilot's panda safety blocks violations;
+3. the range of the DBC signal (`out_of_range`: the DBC's ranges are the actuator's limits, the
+   paper's bounds of Table 2, +/-0.06 rad and +/-0.99) and the magnitude limit set here
+   (`magnitude`, the same by default; a rig may set it tighter), blocked as openpilot's panda
+   safety blocks violations;
 4. the counter (AUTOSAR E2E state machine): the same counter again is `repeated_counter`; a step
    of 1..max_counter_delta is accepted (steps above 1 count `lost_frames`); a larger step is
    `wrong_sequence`, unless `resync_frames` frames in a row continue that new sequence, after
@@ -20,11 +22,15 @@ a valid sender's run, and with SecOC a forger without the key, or a replay, cann
 An accepted command is applied through a slew (rate) limit, while its request bit
 (SteerRequest, BrakeRequest) is set; an accepted frame with the bit clear is the controller
 handing back: that command goes to 0 (no intervention) through the same limit, and the frames
-still count as valid for the stale timer and recovery. When a command message has had no
-accepted frame for `stale_cycles` cycle times (counted from `start` before its first frame), the
-actuator falls back: steering to 0 and the braking ratio to `fallback_beta` (a gentle brake),
-both through the rate limits. It resumes after `recovery_frames` accepted frames of each command
-message since the fallback began (a new sequence followed starts that count again).
+still count as valid for the stale timer and recovery. The actuator is unarmed until its first
+accepted command frame: it applies nothing and never falls back, so a plant may start long before
+its controller. Armed, when a command message has had no accepted frame for `stale_cycles` cycle
+times (counted from the arming for a message not received yet), the actuator falls back:
+steering to 0 and the braking ratio to `fallback_beta` (-0.2: with the "paper" loads a hard
+brake, 9.4 m/s^2 = 0.2 x 46.8 m/s^2 per unit, eq. 6; 2 m/s^2 with the static loads), both through
+the rate limits. It resumes after `recovery_frames` accepted frames of each command message
+since the fallback began (a new sequence followed starts that count again). `status()` gives the
+ActuatorStatus frame's signals (the state: unarmed, active or fallback).
 """
 
 from dataclasses import dataclass, field
@@ -36,12 +42,13 @@ SIGNALS = {STEERING: "SteeringAngle", BRAKE: "BrakingRatio"}
 REQUESTS = {STEERING: "SteerRequest", BRAKE: "BrakeRequest"}
 REASONS = ("bad_length", "bad_checksum", "bad_mac", "replayed", "out_of_range", "magnitude",
            "repeated_counter", "wrong_sequence")
-ACTIVE, FALLBACK = "active", "fallback"
+UNARMED, ACTIVE, FALLBACK = "unarmed", "active", "fallback"
+STATES = (UNARMED, ACTIVE, FALLBACK)  # ActuatorStatus.ActuatorState's values, in order
 
 
 @dataclass(frozen=True)
 class ActuatorLimits:
-    max_steering: float = 0.07  # |delta| [rad] above which a frame is blocked
+    max_steering: float = 0.06  # |delta| [rad] above which a frame is blocked (Table 2, the DBC's range)
     max_steering_rate: float = 10.0  # slew limit [rad/s]
     max_braking: float = 0.99  # |beta| above which a frame is blocked
     max_braking_rate: float = 100.0  # slew limit [1/s]
@@ -49,7 +56,7 @@ class ActuatorLimits:
     recovery_frames: int = 5  # accepted frames in a row that end a fallback
     max_counter_delta: int = 2  # counter steps accepted (2: one frame may be lost)
     resync_frames: int = 3  # frames in a row of a new sequence that the receiver follows
-    fallback_beta: float = -0.2
+    fallback_beta: float = -0.2  # braking ratio of the fallback (9.4 m/s^2 with the paper's loads)
 
     def __post_init__(self):
         for name in ("max_steering", "max_steering_rate", "max_braking", "max_braking_rate", "stale_cycles"):
@@ -88,7 +95,8 @@ class ActuatorNode:
 
     `receive(frame, t)` takes every frame from the bus; `command(t, h)` gives the command over
     [t, t + h]. `secoc` (a SecOcReceiver) turns authentication on; `start` is when the run begins
-    (the stale timer's origin); `events(t, level, text)` receives rejections, fallback, recovery."""
+    (the origin of a subclass's timers; the actuator's start when it is armed); `events(t, level,
+    text)` receives rejections, fallback, recovery."""
 
     def __init__(self, codec: FrameCodec, limits: ActuatorLimits = ActuatorLimits(), events=None,
                  secoc=None, start: float = 0.0):
@@ -103,7 +111,7 @@ class ActuatorNode:
         self.cycle = {name: codec.cycle_time(name) for name in self.channels}
         self.command_signals = {name: codec.message(name).get_signal_by_name(SIGNALS[name]) for name in self.channels}
         self.report = ActuatorReport()
-        self.state = ACTIVE
+        self.state = UNARMED
         self.applied = {STEERING: 0.0, BRAKE: 0.0}
 
     def receive(self, frame, t: float) -> bool:
@@ -140,7 +148,8 @@ class ActuatorNode:
                 return reason, 0, 0.0
         signal = self.command_signals[decoded.name]
         value = float(decoded.signals[signal.name])
-        if not signal.minimum <= value <= signal.maximum:
+        slack = signal.scale / 2  # the range's ends decode a rounding away from their DBC values
+        if not signal.minimum - slack <= value <= signal.maximum + slack:
             return "out_of_range", 0, 0.0
         limit = self.limits.max_steering if decoded.name == STEERING else self.limits.max_braking
         if abs(value) > limit + 1e-9:
@@ -185,9 +194,11 @@ class ActuatorNode:
         return False
 
     def command(self, t: float, h: float) -> tuple[float, float]:
-        """The (delta, beta) applied over [t, t + h]: fallback logic, then the rate limits."""
+        """The (delta, beta) applied over [t, t + h]: arming, fallback logic, then the rate limits."""
+        if self.state == UNARMED:
+            self._arm(t)
         stale = [name for name, ch in self.channels.items()
-                 if t - ch.last_accepted > self.limits.stale_cycles * self.cycle[name]]
+                 if t - ch.last_accepted > self.limits.stale_cycles * self.cycle[name]] if self.state != UNARMED else []
         if self.state == ACTIVE and stale:
             self.state = FALLBACK
             self.report.fallbacks += 1
@@ -201,7 +212,7 @@ class ActuatorNode:
             self.state = ACTIVE
             self.report.recoveries += 1
             self.events(t, "info", f"actuator recovered after {self.limits.recovery_frames} valid frames")
-        if self.state == ACTIVE:
+        if self.state != FALLBACK:
             target = {name: ch.value for name, ch in self.channels.items()}
         else:
             target = {STEERING: 0.0, BRAKE: self.limits.fallback_beta}
@@ -210,3 +221,20 @@ class ActuatorNode:
             step = rates[name] * h
             self.applied[name] += min(max(goal - self.applied[name], -step), step)
         return self.applied[STEERING], self.applied[BRAKE]
+
+    def _arm(self, t: float) -> None:
+        """Armed once a command frame was accepted: the stale timer of a command message not
+        received yet starts at the first accepted frame."""
+        received = [ch.last_accepted for ch in self.channels.values() if ch.last_counter is not None]
+        if received:
+            self.state = ACTIVE
+            for channel in self.channels.values():
+                if channel.last_counter is None:
+                    channel.last_accepted = min(received)
+            self.events(t, "info", "actuator armed by its first valid command frame")
+
+    def status(self, acceleration_per_ratio: float) -> dict:
+        """The ActuatorStatus frame's signals; `acceleration_per_ratio`: the vehicle's a_x per unit
+        beta (`acceleration_per_ratio` of lkfmu.params' parameters, eq. 6)."""
+        return {"ActuatorState": STATES.index(self.state), "SteeringAngleApplied": self.applied[STEERING],
+                "BrakingRatioApplied": self.applied[BRAKE], "AccelerationPerRatio": acceleration_per_ratio}

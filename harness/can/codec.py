@@ -3,9 +3,10 @@
 Encoding from the DBC fills neither: `FrameCodec.encode` takes the counter, encodes the signals
 with the checksum zero, lets a SecOC sender (harness/can/secoc.py) fill FreshnessValue and
 Authenticator where the message has them (else they stay 0), and then applies the E2E CRC, over
-the whole frame (harness/can/e2e_crc.py):
-- profile 2 (CRC-8 in byte 0, 4-bit counter in byte 1): data ID list E2EDataID + counter;
-- profile 5 (CRC-16 in bytes 0-1, 8-bit counter in byte 2): data ID E2EDataID.
+the whole frame (harness/can/e2e_crc.py), as the message attributes say (`e2e_of`):
+- E2EProfile "P02" (CRC-8 in byte 0, 4-bit counter in byte 1): data ID E2EDataIDList[counter]
+  (16 IDs; a DBC without the list, as lkfmu 0.1's: E2EDataID + counter);
+- E2EProfile "P05" (CRC-16 in bytes 0-1, 8-bit counter in byte 2): data ID E2EDataID.
 Physical values are saturated to the signal's DBC range before encoding. `decode` knows only the
 DBC's frames: an extended, remote, error or CAN FD frame is none of them, whatever its ID.
 
@@ -41,11 +42,12 @@ class SignalNamesError(LkfmuError, ValueError):
 @dataclass(frozen=True)
 class E2E:
     profile: str  # "P02" or "P05"
-    data_id: int
+    data_id: int  # E2EDataID: profile 5's data ID, the first of profile 2's list
+    data_ids: tuple[int, ...] = ()  # profile 2: the data ID of each counter value
 
     def data_id_for(self, counter: int) -> int:
         """Profile 2 takes its data ID from a list indexed by the counter."""
-        return (self.data_id + counter) & 0xFF if self.profile == "P02" else self.data_id
+        return self.data_ids[counter] if self.profile == "P02" else self.data_id
 
     def with_crc(self, payload: bytes) -> bytearray:
         """The payload with its CRC (profile 2: over the counter in byte 1's low nibble)."""
@@ -72,6 +74,33 @@ class Decoded:
 
 def load_database(path=LKFMU_DBC) -> cantools.database.can.Database:
     return cantools.database.load_file(str(path), strict=True)
+
+
+def attribute(database, owner, name: str):
+    """A DBC attribute of a message or node: its value, else the definition's default (cantools
+    leaves defaults out of `.dbc.attributes`), else None. An ENUM reads as its choice's name."""
+    definition = database.dbc.attribute_definitions.get(name)
+    found = owner.dbc.attributes.get(name) if owner.dbc is not None else None
+    value = found.value if found is not None else (definition.default_value if definition else None)
+    if definition is not None and definition.type_name == "ENUM" and isinstance(value, int):
+        value = definition.choices[value]
+    return value
+
+
+def e2e_of(database, message) -> E2E:
+    """The E2E parameters the message's attributes give (E2EProfile, E2EDataID, E2EDataIDList)."""
+    profile, data_id = attribute(database, message, "E2EProfile"), attribute(database, message, "E2EDataID") or 0
+    if profile != "P02":
+        return E2E(profile, data_id)
+    listed = attribute(database, message, "E2EDataIDList")
+    try:
+        data_ids = tuple(int(v) for v in listed.split(",")) if listed else tuple((data_id + c) & 0xFF for c in range(16))
+    except ValueError:
+        data_ids = ()
+    if len(data_ids) != 16 or not all(0 <= v <= 255 for v in data_ids):
+        raise DbcLayoutError(f"DBC message {message.name}: E2EDataIDList must be 16 comma-separated data IDs "
+                             f"0..255, got {listed!r}")
+    return E2E(profile, data_id, data_ids)
 
 
 class _Layout:
@@ -159,13 +188,11 @@ class FrameCodec:
 
     def __init__(self, database=None):
         self.db = database or load_database()
-        profiles = self.db.dbc.attribute_definitions["E2EProfile"].choices
         self.e2e: dict[str, E2E] = {}
         self._layouts: dict[str, _Layout] = {}
         for message in self.db.messages:
-            profile = profiles[message.dbc.attributes["E2EProfile"].value]
-            _check_layout(message, profile)
-            self.e2e[message.name] = E2E(profile, message.dbc.attributes["E2EDataID"].value)
+            _check_layout(message, attribute(self.db, message, "E2EProfile"))
+            self.e2e[message.name] = e2e_of(self.db, message)
             self._layouts[message.name] = _Layout(message, self.e2e[message.name])
         self._by_frame_id = {layout.message.frame_id: layout for layout in self._layouts.values()}
 
@@ -175,6 +202,14 @@ class FrameCodec:
     def cycle_time(self, name: str) -> float:
         """GenMsgCycleTime in seconds."""
         return self.message(name).cycle_time / 1000.0
+
+    def timeout(self, name: str) -> float:
+        """GenMsgTimeoutTime in seconds: how long its receiver waits for an accepted frame."""
+        return attribute(self.db, self.message(name), "GenMsgTimeoutTime") / 1000.0
+
+    def node_rule(self, node: str, name: str):
+        """A receiving node's rule (a node attribute: E2EMaxDeltaCounter, RecoveryFrames, ...)."""
+        return attribute(self.db, self.db.get_node_by_name(node), name)
 
     def encode(self, name: str, signals: dict, counter: int, secoc=None) -> can.Message:
         """The frame of `signals` with E2E `counter`; `secoc` (a SecOcSender) authenticates the

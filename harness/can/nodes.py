@@ -25,6 +25,7 @@ FEEDBACK = {  # message: {signal: state name}
     "VehicleYaw": {"YawAngle": "psi"},
 }
 NONE_TIME = 655.35  # the DBC's "none" for TLC and TTC
+ECU_STATES = ("not_reported", "waiting_for_feedback", "active", "request_dropped")  # ControllerStatus.EcuState
 FEEDBACK_REASONS = ("bad_length", "bad_checksum")  # every raw value is in its signal's DBC range
 
 
@@ -72,7 +73,8 @@ class ControllerNode:
         self.signals["ControllerStatus"] = {"Cost": outputs["cost"], "SampleLength": outputs["dt"],
                                             "SolverStatus": outputs["solver_status"],
                                             "LaneDepartureWarning": outputs["lane_departure_warning"],
-                                            "CollisionWarning": outputs["collision_warning"]}
+                                            "CollisionWarning": outputs["collision_warning"],
+                                            "EcuState": ECU_STATES.index(outputs.get("ecu_state", "active"))}
         self.signals["ControllerRisk"] = {"TimeToLaneCrossing": min(outputs["tlc"], NONE_TIME),
                                           "TimeToCollision": min(outputs["ttc"], NONE_TIME),
                                           "ObstacleClearance": outputs["obstacle_clearance"]}

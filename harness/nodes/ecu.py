@@ -278,7 +278,7 @@ class EcuCore:
         self.node.new_sample(tau, {"delta": 0.0, "beta": 0.0, "cost": 0.0, "dt": 0.0,
                                    "solver_status": NO_SOLVER_STATUS, "lane_departure_warning": False,
                                    "collision_warning": False, "tlc": NONE_TIME, "ttc": NONE_TIME,
-                                   "obstacle_clearance": 0.0}, request=False)
+                                   "obstacle_clearance": 0.0, "ecu_state": "request_dropped"}, request=False)
 
     def _feedback_for(self, when: float, tau: float) -> FeedbackSet | None:
         """The newest set at or before `when`, once it has arrived or the wait is over."""

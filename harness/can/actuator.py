@@ -46,6 +46,12 @@ UNARMED, ACTIVE, FALLBACK = "unarmed", "active", "fallback"
 STATES = (UNARMED, ACTIVE, FALLBACK)  # ActuatorStatus.ActuatorState's values, in order
 
 
+def acceleration_per_ratio(vehicle) -> float:
+    """The longitudinal acceleration per unit braking ratio, 2 mu (F_z,front + F_z,rear) / m: eq. 6's
+    f_x = beta mu F_z on the four wheels, straight ahead at zero slip [m/s^2]."""
+    return 2.0 * vehicle.mu * (vehicle.fz_front + vehicle.fz_rear) / vehicle.m
+
+
 @dataclass(frozen=True)
 class ActuatorLimits:
     max_steering: float = 0.06  # |delta| [rad] above which a frame is blocked (Table 2, the DBC's range)

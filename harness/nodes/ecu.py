@@ -21,6 +21,10 @@ answers with the same commands (`replay`). The commands go out at once, status a
 after them (the risk is computed while the commands travel), and all four again every cycle
 while the sample holds (harness/can/nodes.py ControllerNode).
 
+Start-up. Until the first complete feedback set the ECU sends no commands (the actuator stays
+unarmed: no fallback however long the plant ran before) and ControllerStatus every cycle with
+EcuState waiting_for_feedback; with its samples it reports active, after a drop request_dropped.
+
 Request. SteerRequest and BrakeRequest are set only while the inputs are valid. The ECU drops
 them (commands 0 with the request bits clear) and logs why when a feedback message has had no
 valid frame for FEEDBACK_TIMEOUT_CYCLES cycle times (10, as opendbc's CANParser), after
@@ -39,7 +43,7 @@ import numpy as np
 from harness.can.actuator import ActuatorLimits, ActuatorNode, _Channel
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
 from harness.can.network import CanError
-from harness.can.nodes import FEEDBACK, NONE_TIME, ControllerNode
+from harness.can.nodes import ECU_STATES, FEEDBACK, NONE_TIME, ControllerNode
 from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
@@ -147,6 +151,7 @@ class EcuCore:
         self.jitter = SuccessiveDifferences()  # of the lateness: (sent_k - sent_k-1) - (T_k - T_k-1)
         self.latency_jitter = SuccessiveDifferences()  # of the latency: the jitter the ECU adds
         self.missed_cycles = 0  # cyclic repetitions skipped after a stall
+        self.next_waiting = 0.0  # ECU time of the next "waiting for feedback" status
         self.finished = False
         self._now = 0.0
 
@@ -213,9 +218,11 @@ class EcuCore:
         return estimate + (step - COUNTER_MODULUS["P02"] if step >= COUNTER_MODULUS["P02"] // 2 else step)
 
     def next_deadline(self) -> float:
-        """ECU time of the next thing due (inf before the first feedback set)."""
-        if self.anchor is None or self.finished:
+        """ECU time of the next thing due (before the first feedback set: the waiting status)."""
+        if self.finished:
             return math.inf
+        if self.anchor is None:
+            return self.next_waiting
         times = [self._sample_deadline(), self._repeat_time() if self.node.signals else math.inf]
         if self.requesting:
             times.append(min(ch.last_accepted for ch in self.input.channels.values()) + self.timeout)
@@ -240,6 +247,8 @@ class EcuCore:
     def service(self, t: float) -> None:
         """Do what is due at ECU time t: request checks, the sample, cyclic frames."""
         self._now = t
+        if self.anchor is None and not self.finished:
+            self._report_waiting(t)
         if self.anchor is None or self.finished:
             return
         tau = t - self.anchor
@@ -257,6 +266,17 @@ class EcuCore:
             self.node.next_cyclic += missed * self.node.cycle
             self.missed_cycles += missed
         self.node.tick(tau - hold)
+
+    def _report_waiting(self, t: float) -> None:
+        """ControllerStatus with EcuState waiting_for_feedback, every cycle until the first set
+        (no commands: the actuator stays unarmed)."""
+        if t < self.next_waiting - 1e-12:
+            return
+        signals = {"Cost": 0.0, "SampleLength": 0.0, "SolverStatus": NO_SOLVER_STATUS, "LaneDepartureWarning": 0,
+                   "CollisionWarning": 0, "EcuState": ECU_STATES.index("waiting_for_feedback")}
+        frame = self.codec.encode("ControllerStatus", signals, self.node.counters.next("ControllerStatus"))
+        self.network.transmit("controller", "ControllerStatus", frame, t)
+        self.next_waiting = t + self.cycle
 
     def _input_problem(self, tau: float) -> tuple[str, str] | None:
         stale = [name for name, ch in self.input.channels.items() if tau - ch.last_accepted > self.timeout]
@@ -462,6 +482,6 @@ def replay(scenario, frames, sinks=(), time_scale: float = 1.0) -> tuple[EcuCore
         recorder.received += 1
         core.take(frame, t)
         core.service(t)
-    while math.isfinite(core.next_deadline()) and not core.finished:
+    while core.anchor is not None and math.isfinite(core.next_deadline()) and not core.finished:
         core.service(core.next_deadline() + REPLAY_STEP)
     return core, recorder.frames

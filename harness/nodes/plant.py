@@ -2,7 +2,9 @@
 
 Every `step` (1 ms) of simulated time, on absolute deadlines: the vehicle's feedback frames go
 out first when their DBC cycle is due (the state at the start of the step; first, so that their
-timing does not depend on how many frames are waiting), the frames that arrived go to the
+timing does not depend on how many frames are waiting), then the actuator's ActuatorStatus and,
+at the camera's cycle (50 ms), the lane set of harness/can/camera.py (the road of the scenario
+as a camera sees it, for an ECU without the scenario file); the frames that arrived go to the
 actuator node (harness/can/actuator.py: its checks, slew limits and fallback, unchanged), the
 actuator's command is set on the vehicle FMU and the FMU steps. The plant works with any
 controller on the bus; it runs for the scenario's time or until stopped. How late each step began
@@ -13,7 +15,8 @@ import time
 
 from fmpy.fmi1 import FMICallException
 
-from harness.can.actuator import ActuatorNode
+from harness.can.actuator import ActuatorNode, acceleration_per_ratio
+from harness.can.camera import CameraNode
 from harness.can.codec import FrameCodec
 from harness.can.network import CanError
 from harness.can.nodes import VehicleNode
@@ -60,7 +63,10 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
                                             "simulation.t_end": scenario.t_end})
         bus = NodeBus(options.bus, options.directory, clock)
         feedback = VehicleNode(bus, codec)
+        camera = CameraNode(bus, codec, scenario.road)
+        status_counter, gain = 0, acceleration_per_ratio(scenario.vehicle)
         every = round(codec.cycle_time("VehicleMotion") / options.step)
+        camera_every = round(camera.cycle / options.step)
         steps = round(scenario.t_end / options.step)
         state = vehicle.get_reals(STATE_NAMES)
         trace.record_step(0.0, 0, state, 0.0, 0.0)
@@ -76,6 +82,11 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
                 lateness.add(clock.wait_until(t))
                 if k % every == 0:
                     feedback.send_state(t, state)
+                    bus.transmit("actuator", "ActuatorStatus",
+                                 codec.encode("ActuatorStatus", actuator.status(gain), status_counter), t)
+                    status_counter += 1
+                if k % camera_every == 0:
+                    camera.send_lane(t, state)
                 while (frame := bus.recv(0.0)) is not None:
                     actuator.receive(frame, t)
                 delta, beta = actuator.command(t, options.step)

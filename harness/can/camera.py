@@ -1,0 +1,88 @@
+"""The lane camera on the bus: what a camera ECU tells a lane-keeping controller about the lane.
+
+`lane_signals(road, state)` gives the signals of the DBC's lane set (LaneGeometry, LanePreview,
+ObstacleAhead) from the scenario's road, measured at the CoG's closest point of the centre line:
+the lateral offset (left positive), the heading error (yaw minus the tangent direction), the
+curvature there and `PREVIEW_DISTANCE` further along the line, the lane width, and the nearest
+obstacle box ahead (the arc length to its near end, 0 once the CoG is alongside it, and its left
+and right edges as offsets from the centre line). `CameraNode` sends the set every cycle of the
+DBC (50 ms), the three frames together, their counters advancing together.
+"""
+
+import math
+
+import numpy as np
+
+from lkfmu.road import line_point
+from lkfmu.vehicle import STATE_NAMES
+
+LANE_SET = ("LaneGeometry", "LanePreview", "ObstacleAhead")
+PREVIEW_DISTANCE = 20.0  # m along the centre line: about 1-2 s ahead at the shipped speeds
+NO_OBSTACLE = 655.35  # the DBC's ObstacleDistance "none"
+ARC_POINTS = 17  # points of Simpson's rule for an arc length (odd)
+_SIMPSON = np.array([1.0] + [4.0, 2.0] * ((ARC_POINTS - 3) // 2) + [4.0, 1.0]) / 3.0
+
+
+def curvature(line, u: float) -> float:
+    """Signed curvature of the line at parameter u, left turns positive [1/m]."""
+    _, _, dx, dy, ddx, ddy = line_point(line.arrays, float(u))
+    return (dx * ddy - dy * ddx) / (dx * dx + dy * dy) ** 1.5
+
+
+def arc_length(line, u0: float, u1: float) -> float:
+    """Length of the line from u0 to u1 (negative when u1 < u0) [m]."""
+    u = np.linspace(u0, u1, ARC_POINTS)
+    speed = np.array([math.hypot(*line_point(line.arrays, float(v))[2:4]) for v in u])
+    return float(_SIMPSON @ speed) * (u1 - u0) / (ARC_POINTS - 1)
+
+
+def advance(line, u: float, distance: float) -> float:
+    """The parameter `distance` further along the line from u (Newton on the arc length)."""
+    target = u
+    for _ in range(4):
+        _, _, dx, dy, _, _ = line_point(line.arrays, float(target))
+        target += (distance - arc_length(line, u, target)) / math.hypot(dx, dy)
+    return target
+
+
+def _nearest_obstacle(road, u: float) -> tuple[float, float, float]:
+    """(distance, left edge, right edge) of the nearest box not yet passed, or NO_OBSTACLE."""
+    best = (NO_OBSTACLE, 0.0, 0.0)
+    for obstacle in road.obstacles:
+        projected = [road.centre.project(x, y, u) for x, y in obstacle.box.corners()]
+        near, far = min(p[0] for p in projected), max(p[0] for p in projected)
+        if far < u:
+            continue  # passed
+        distance = max(0.0, arc_length(road.centre, u, near))
+        if distance < best[0]:
+            best = (distance, max(p[1] for p in projected), min(p[1] for p in projected))
+    return best
+
+
+def lane_signals(road, state, u_guess: float | None = None) -> tuple[dict[str, dict], float]:
+    """The lane set's signals (message: {signal: value}) for the vehicle state, and the closest
+    point's parameter (the next call's `u_guess`)."""
+    x, y, psi = (float(state[STATE_NAMES.index(n)]) for n in ("X", "Y", "psi"))
+    u, offset, heading = road.centre.project(x, y, u_guess)
+    distance, left, right = _nearest_obstacle(road, u)
+    return {"LaneGeometry": {"LateralOffset": offset, "HeadingError": math.remainder(psi - heading, 2 * math.pi),
+                             "Curvature": curvature(road.centre, u)},
+            "LanePreview": {"CurvaturePreview": curvature(road.centre, advance(road.centre, u, PREVIEW_DISTANCE)),
+                            "PreviewDistance": PREVIEW_DISTANCE, "LaneWidth": road.lane_width},
+            "ObstacleAhead": {"ObstacleDistance": distance, "ObstacleLeft": left, "ObstacleRight": right}}, u
+
+
+class CameraNode:
+    """Sends the lane set of the vehicle's state on `network` (a NodeBus or CanNetwork)."""
+
+    def __init__(self, network, codec, road):
+        self.network, self.codec, self.road = network, codec, road
+        self.cycle = codec.cycle_time(LANE_SET[0])
+        self.counter = 0
+        self.u = None  # the last closest point: the next projection's start
+
+    def send_lane(self, t: float, state) -> None:
+        signals, self.u = lane_signals(self.road, state, self.u)
+        for name in LANE_SET:
+            self.network.transmit("camera", name, self.codec.encode(name, signals[name], self.counter), t)
+        self.counter += 1

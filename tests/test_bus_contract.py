@@ -221,12 +221,14 @@ ip route add 224.0.0.0/4 dev lo
 cd {REPO}
 export PYTHONPATH={REPO}${{PYTHONPATH:+:$PYTHONPATH}}
 mkdir -p {out}/late
-{lkfmu} plant {LATE_SCENARIO} {common} --stop-time 6 --out {out}/late/plant --fmu-dir {fmus} > {out}/late/plant.out 2>&1 &
+{lkfmu} plant {LATE_SCENARIO} {common} --stop-time 15 --out {out}/late/plant --fmu-dir {fmus} > {out}/late/plant.out 2>&1 &
 A=$!
 wait_for listening {out}/late/plant.out $A || exit 3
 sleep {LATE}
 {lkfmu} ecu {LATE_SCENARIO} {common} --stop-time 1 --out {out}/late/ecu > {out}/late/ecu.out 2>&1
 echo $? > {out}/late/ecu.status
+sleep 1  # the plant runs on: its actuator falls back
+kill -TERM $A
 wait $A; echo $? > {out}/late/plant.status
 {pair("tp_ecu", f"{tp}/third_party_ecu.py --can {UDP} --speed 9.5 --report {out}/tp_ecu/report.json",
       f"{lkfmu} plant table4 {common} --stop-time 2 --out {out}/tp_ecu/plant --fmu-dir {fmus}")}
@@ -267,7 +269,7 @@ def _decoded(path: Path, rx: bool, name: str) -> list:
 
 def test_an_ecu_started_after_the_plant_gets_no_fallback_before_its_first_frame(runs):
     late = runs / "late"
-    assert (late / "ecu.status").read_text().strip() == "0" and (late / "plant.status").read_text().strip() == "0"
+    assert (late / "ecu.status").read_text().strip() == "0" and (late / "plant.status").read_text().strip() == "130"
     log = late / "plant" / "frames.log"
     first_command = _decoded(log, True, "SteeringCommand")[0][0]
     states = _decoded(log, False, "ActuatorStatus")
@@ -278,7 +280,7 @@ def test_an_ecu_started_after_the_plant_gets_no_fallback_before_its_first_frame(
     last_command = _decoded(log, True, "SteeringCommand")[-1][0]
     assert all(s == 1 for t, s in ((t, s["ActuatorState"]) for t, s in states) if first_command + 0.1 < t < last_command)
     plant = _json(late / "plant" / "evaluation.json")
-    assert plant["can"]["fallbacks"] == 1 and plant["status"] == "completed"
+    assert plant["can"]["fallbacks"] == 1 and plant["status"] == "interrupted"  # stopped by the test
     steps = np.genfromtxt(late / "plant" / "timeseries.csv", delimiter=",", names=True)
     origin = frames(log, rx=False)[0].timestamp
     unarmed = steps["time"] < (first_command - origin) / SCALE - 0.02

@@ -81,6 +81,12 @@ class CameraNode:
         self.counter = 0
         self.u = None  # the last closest point: the next projection's start
 
+    def warm_up(self, state) -> None:
+        """Compile the kernels of a lane set from no start guess and from one, before the clock runs
+        (about 0.1 s each on first use)."""
+        _, u = lane_signals(self.road, state)
+        lane_signals(self.road, state, u)
+
     def send_lane(self, t: float, state) -> None:
         signals, self.u = lane_signals(self.road, state, self.u)
         for name in LANE_SET:

@@ -6,11 +6,11 @@ import argparse
 import sys
 from contextlib import nullcontext
 
-from harness.cli import build, compare, nodes, plot, run, scenarios, simulate, sweep, view
+from harness.cli import build, compare, dbc, nodes, plot, run, scenarios, simulate, sweep, view
 from lkfmu import interrupt
 from lkfmu.errors import LkfmuError
 
-SUBCOMMANDS = (scenarios, simulate, build, run, nodes, plot, view, sweep, compare)  # in the order of --help
+SUBCOMMANDS = (scenarios, simulate, build, run, nodes, plot, view, sweep, compare, dbc)  # in the order of --help
 
 
 def build_parser() -> argparse.ArgumentParser:

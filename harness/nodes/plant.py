@@ -73,6 +73,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None) -> RunRes
         trace.event(0.0, "info", f"plant: scenario {scenario.name}, vehicle {vehicle.path.name}, "
                                  f"step {options.step * 1e3:g} ms on {options.bus}")
         _warm_up(scenario, vehicle, options.step)
+        camera.warm_up(state)
         options.ready()
         with no_collector_pauses():
             clock.start()

@@ -1,0 +1,22 @@
+"""`lkfmu dbc --doc`: the bus's interface document (docs/bus.md), generated from the DBC."""
+
+from pathlib import Path
+
+DEFAULT_DOC = Path("docs") / "bus.md"
+
+
+def register(commands) -> None:
+    sub = commands.add_parser("dbc", help="the bus's interface document, generated from can_dbc/lkfmu.dbc")
+    sub.add_argument("--doc", nargs="?", const=str(DEFAULT_DOC), metavar="PATH", required=True,
+                     help=f"write the Markdown document to PATH (default {DEFAULT_DOC})")
+    sub.set_defaults(func=cmd_dbc)
+
+
+def cmd_dbc(args) -> int:
+    from harness.can.interface_doc import interface_document
+
+    path = Path(args.doc)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(interface_document())
+    print(f"wrote {path}")
+    return 0

@@ -156,10 +156,19 @@ def test_the_mpc_as_the_ecu_completes_close_to_the_in_process_run_at_its_fixed_p
     check_mpc_close_to_in_process(runs / "also", STOP_TIME)
 
 
+def since_joined(received: list, others: list) -> list:
+    """The frames of `others` from the first one a node received on: the ECU reports that it is
+    waiting for feedback (ControllerStatus) before the plant is on the bus."""
+    return others[others.index(received[0]):] if received and received[0] in others else others
+
+
 def test_each_node_received_exactly_what_the_other_sent(runs):
     ecu, plant = runs / "run" / "ecu" / "frames.log", runs / "run" / "plant" / "frames.log"
     assert keys(frames(ecu, rx=True)) == keys(frames(plant, rx=False))
-    assert keys(frames(plant, rx=True)) == keys(frames(ecu, rx=False))
+    received, sent = keys(frames(plant, rx=True)), keys(frames(ecu, rx=False))
+    assert received == since_joined(received, sent)
+    before = [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in sent[:len(sent) - len(received)]]
+    assert all(CODEC.decode(f).name == "ControllerStatus" and CODEC.decode(f).signals["EcuState"] == 1 for f in before)
     assert len(frames(ecu, rx=False)) > 100
     for message in frames(ecu, rx=False) + frames(plant, rx=False):
         assert CODEC.decode(message).checksum_ok

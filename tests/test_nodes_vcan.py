@@ -25,7 +25,7 @@ from conftest import require_files, require_tool
 from harness.can.codec import FrameCodec
 from lkfmu.fmu.build import build_fmus
 from test_nodes import (MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
-                        check_plant_killed, frames, keys, node_script)
+                        check_plant_killed, frames, keys, node_script, since_joined)
 
 STOP_TIME = 0.3  # s of table4
 TIME_SCALE = 150.0
@@ -129,6 +129,7 @@ def test_candump_capture_equals_the_union_of_both_nodes_logs(guest_run):
     assert Counter(capture) == Counter(ecu_sent + plant_sent + injected)
     for log, sent in ((ecu, ecu_sent), (plant, plant_sent)):  # everything else, in bus order,
         received, others = keys(frames(log, rx=True)), _without(capture, sent)  # until the node stopped
+        others = since_joined(received, others)  # from when it joined the bus
         assert received == others[:len(received)] and len(others) - len(received) <= 4
     assert len(ecu_sent) > 50 and len(plant_sent) > 50
 

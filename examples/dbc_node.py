@@ -9,9 +9,13 @@ reference for integrators, shared by third_party_ecu.py and third_party_plant.py
 - `Receiver`: the DBC's receive rules (length, CRC, range, counter), bad frames counted by reason.
 - `NodeBus`: a python-can bus; udp_multicast delivers a node's own frames back to it (and
   python-can drops the sender's address), so frames this node sent are recognised and dropped.
+- `arguments` and `finish`: the options and the JSON report both programs share.
 """
 
+import argparse
+import json
 from collections import Counter
+from pathlib import Path
 
 import can
 import cantools
@@ -21,6 +25,20 @@ from cantools.database.can.formats.arxml.message_specifics import AutosarMessage
 
 MODULUS = {"P02": 16, "P05": 256}
 PROTECTION = ("Checksum", "Counter", "FreshnessValue", "Authenticator")
+
+
+def arguments(description: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--can", required=True, help="python-can INTERFACE:CHANNEL")
+    parser.add_argument("--report", help="write the JSON report here too")
+    return parser
+
+
+def finish(report: dict, path) -> None:
+    """Print the report as JSON (and write it to `path`)."""
+    print(json.dumps(report), flush=True)
+    if path:
+        Path(path).write_text(json.dumps(report))
 
 
 def attribute(db, owner, name):

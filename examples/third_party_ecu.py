@@ -13,13 +13,11 @@ the DBC defines it. It runs until the feedback stops for --idle seconds and prin
     python examples/third_party_ecu.py --can udp_multicast:239.74.163.2 --speed 9.5
 """
 
-import argparse
-import json
 import math
 import time
 from pathlib import Path
 
-from dbc_node import NodeBus, Receiver, Sender, load
+from dbc_node import NodeBus, Receiver, Sender, arguments, finish, load
 
 DBC = Path(__file__).resolve().parents[1] / "can_dbc" / "lkfmu.dbc"
 FEEDBACK = ("VehicleMotion", "VehiclePose", "VehicleYaw")
@@ -36,11 +34,9 @@ def steering(lane: dict, motion: dict, limit: float) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--can", required=True, help="python-can INTERFACE:CHANNEL")
+    parser = arguments(__doc__.splitlines()[0])
     parser.add_argument("--speed", type=float, required=True, help="set speed [m/s]")
     parser.add_argument("--idle", type=float, default=3.0, help="wall seconds without feedback that end the run")
-    parser.add_argument("--report", help="write the report here too")
     args = parser.parse_args()
     db = load(DBC)
     steer_limit = db.get_message_by_name("SteeringCommand").get_signal_by_name("SteeringAngle").maximum
@@ -80,9 +76,7 @@ def main() -> None:
     finally:
         bus.close()
     report = {"feedback_sets": sets, "frames_sent": sent, **receiver.report()}
-    print(json.dumps(report), flush=True)
-    if args.report:
-        Path(args.report).write_text(json.dumps(report))
+    finish(report, args.report)
 
 
 if __name__ == "__main__":

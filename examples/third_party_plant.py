@@ -13,15 +13,13 @@ Every 10 ms it sends the feedback set and ActuatorStatus. At the end it writes i
     python examples/third_party_plant.py --can udp_multicast:239.74.163.2 --state 0.01,-1,0,10,1,0 --stop-time 2
 """
 
-import argparse
-import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from dbc_node import NodeBus, Receiver, Sender, attribute, load
+from dbc_node import NodeBus, Receiver, Sender, arguments, attribute, finish, load
 
 DBC = Path(__file__).resolve().parents[1] / "can_dbc" / "lkfmu.dbc"
 COMMANDS = {"SteeringCommand": ("SteeringAngle", "SteerRequest"), "BrakeCommand": ("BrakingRatio", "BrakeRequest")}
@@ -40,12 +38,10 @@ def derivatives(s: np.ndarray, delta: float, beta: float) -> np.ndarray:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--can", required=True, help="python-can INTERFACE:CHANNEL")
+    parser = arguments(__doc__.splitlines()[0])
     parser.add_argument("--state", required=True, help="X,Y,psi,vx,vy,r at the start")
     parser.add_argument("--stop-time", type=float, required=True, help="simulated seconds")
     parser.add_argument("--time-scale", type=float, default=1.0, help="wall seconds per simulated second")
-    parser.add_argument("--report", help="write the report here too")
     args = parser.parse_args()
     db = load(DBC)
     actuator = db.get_node_by_name("Actuator")
@@ -99,9 +95,7 @@ def main() -> None:
     finally:
         bus.close()
     report = {"fallback_times": fallbacks, "mode": mode, "final_state": state.tolist(), **receiver.report()}
-    print(json.dumps(report), flush=True)
-    if args.report:
-        Path(args.report).write_text(json.dumps(report))
+    finish(report, args.report)
 
 
 if __name__ == "__main__":

@@ -122,9 +122,12 @@ def test_frames_of_lkfmu_0_1_decode_as_before():
         assert CODEC.decode(can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)).checksum_ok
 
 
-def test_the_interface_document_is_the_dbcs():
+def test_the_interface_document_is_the_dbcs(tmp_path):
     """docs/bus.md is what `lkfmu dbc --doc` makes of the DBC (regenerate it after editing the DBC)."""
     assert (REPO / "docs" / "bus.md").read_text() == interface_document()
+    done = subprocess.run([sys.executable, "-m", "harness.cli", "dbc", "--doc", str(tmp_path / "bus.md")],
+                          capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert done.returncode == 0 and (tmp_path / "bus.md").read_text() == interface_document(), done.stderr
 
 
 def test_the_lane_set_on_a_straight_road_with_a_box():

@@ -29,7 +29,8 @@ OMEGA, ZETA, SPEED_GAIN = 1.5, 0.8, 1.0  # lateral error dynamics [rad/s, -], sp
 def steering(lane: dict, motion: dict, limit: float) -> float:
     vx = max(motion["LongitudinalVelocity"], 1.0)
     course = lane["HeadingError"] + math.atan2(motion["LateralVelocity"], vx)
-    delta = WHEELBASE * (lane["Curvature"] - 2 * ZETA * OMEGA * course / vx - OMEGA ** 2 * lane["LateralOffset"] / vx ** 2)
+    feedback = 2 * ZETA * OMEGA * course / vx + OMEGA ** 2 * lane["LateralOffset"] / vx ** 2
+    delta = WHEELBASE * (lane["Curvature"] - feedback)
     return min(max(delta, -limit), limit)
 
 

@@ -94,7 +94,8 @@ def e2e_of(database, message) -> E2E:
         return E2E(profile, data_id)
     listed = attribute(database, message, "E2EDataIDList")
     try:
-        data_ids = tuple(int(v) for v in listed.split(",")) if listed else tuple((data_id + c) & 0xFF for c in range(16))
+        data_ids = (tuple(int(v) for v in listed.split(",")) if listed
+                    else tuple((data_id + c) & 0xFF for c in range(16)))
     except ValueError:
         data_ids = ()
     if len(data_ids) != 16 or not all(0 <= v <= 255 for v in data_ids):

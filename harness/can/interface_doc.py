@@ -13,7 +13,7 @@ from harness.can.codec import attribute, e2e_of, load_database
 
 NODE_RULES = (("E2EMaxDeltaCounter", "counter steps accepted (1 = none lost)"),
               ("E2ESyncFrames", "frames in a row of a new counter sequence that it follows"),
-              ("RecoveryFrames", "accepted frames (of every message it needs) that end a fallback or a dropped request"),
+              ("RecoveryFrames", "accepted frames of every message it needs that end a fallback or a dropped request"),
               ("MaxBadFrames", "rejected frames in a row that drop the request (0: no such rule)"),
               ("MaxSteeringRate", "steering slew limit [rad/s]"),
               ("MaxBrakingRate", "braking ratio slew limit [1/s]"),

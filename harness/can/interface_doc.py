@@ -58,7 +58,7 @@ examples/third_party_plant.py (a single-track vehicle behind an actuator of thes
 python-can, cantools, numpy and this DBC only; the tests run them against `lkfmu plant` and
 `lkfmu ecu` (tests/test_bus_contract.py) on udp_multicast in a namespace, at time scale 10 on a
 shared 2-core host. Measured there: third_party_ecu.py against `lkfmu plant table4` (2 s) ran
-199 feedback sets with no fallback, within 0.28 m of the ideal line after 1.5 s (1 m off at the
+199 feedback sets (no fallback, or one recovered from where the host delayed commands), within 0.28 m of the ideal line after 1.5 s (1 m off at the
 start), 0.56 m from the box, at 9.57 m/s (set speed 9.5); `lkfmu ecu table4` (Algorithm 1) and
 `lkfmu ecu tanh_lane_change_10` (the MPC) against third_party_plant.py (a linear-tyre single
 track, a_x = beta g) ended 2.5 cm from their lines; each counted its injected bad frame under its

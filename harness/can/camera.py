@@ -39,32 +39,39 @@ def arc_length(line, u0: float, u1: float) -> float:
 def advance(line, u: float, distance: float) -> float:
     """The parameter `distance` further along the line from u (Newton on the arc length)."""
     target = u
-    for _ in range(4):
+    for _ in range(3):  # Newton: quadratic convergence from the tangent's step
         _, _, dx, dy, _, _ = line_point(line.arrays, float(target))
         target += (distance - arc_length(line, u, target)) / math.hypot(dx, dy)
     return target
 
 
-def _nearest_obstacle(road, u: float) -> tuple[float, float, float]:
+def obstacle_extents(road) -> list[tuple[float, float, float, float]]:
+    """Each box's (near, far) parameters on the centre line and (left, right) offsets from it."""
+    extents = []
+    for obstacle in road.obstacles:
+        projected = [road.centre.project(x, y) for x, y in obstacle.box.corners()]
+        extents.append((min(p[0] for p in projected), max(p[0] for p in projected),
+                        max(p[1] for p in projected), min(p[1] for p in projected)))
+    return extents
+
+
+def _nearest_obstacle(road, u: float, extents) -> tuple[float, float, float]:
     """(distance, left edge, right edge) of the nearest box not yet passed, or NO_OBSTACLE."""
     best = (NO_OBSTACLE, 0.0, 0.0)
-    for obstacle in road.obstacles:
-        projected = [road.centre.project(x, y, u) for x, y in obstacle.box.corners()]
-        near, far = min(p[0] for p in projected), max(p[0] for p in projected)
-        if far < u:
-            continue  # passed
-        distance = max(0.0, arc_length(road.centre, u, near))
-        if distance < best[0]:
-            best = (distance, max(p[1] for p in projected), min(p[1] for p in projected))
+    for near, far, left, right in extents:
+        if far >= u:  # not passed
+            distance = max(0.0, arc_length(road.centre, u, near))
+            if distance < best[0]:
+                best = (distance, left, right)
     return best
 
 
-def lane_signals(road, state, u_guess: float | None = None) -> tuple[dict[str, dict], float]:
+def lane_signals(road, state, u_guess: float | None = None, extents=None) -> tuple[dict[str, dict], float]:
     """The lane set's signals (message: {signal: value}) for the vehicle state, and the closest
-    point's parameter (the next call's `u_guess`)."""
+    point's parameter (the next call's `u_guess`); `extents`: `obstacle_extents(road)`, if known."""
     x, y, psi = (float(state[STATE_NAMES.index(n)]) for n in ("X", "Y", "psi"))
     u, offset, heading = road.centre.project(x, y, u_guess)
-    distance, left, right = _nearest_obstacle(road, u)
+    distance, left, right = _nearest_obstacle(road, u, obstacle_extents(road) if extents is None else extents)
     return {"LaneGeometry": {"LateralOffset": offset, "HeadingError": math.remainder(psi - heading, 2 * math.pi),
                              "Curvature": curvature(road.centre, u)},
             "LanePreview": {"CurvaturePreview": curvature(road.centre, advance(road.centre, u, PREVIEW_DISTANCE)),
@@ -80,15 +87,16 @@ class CameraNode:
         self.cycle = codec.cycle_time(LANE_SET[0])
         self.counter = 0
         self.u = None  # the last closest point: the next projection's start
+        self.extents = obstacle_extents(road)  # the boxes stand still
 
     def warm_up(self, state) -> None:
         """Compile the kernels of a lane set from no start guess and from one, before the clock runs
         (about 0.1 s each on first use)."""
-        _, u = lane_signals(self.road, state)
-        lane_signals(self.road, state, u)
+        _, u = lane_signals(self.road, state, None, self.extents)
+        lane_signals(self.road, state, u, self.extents)
 
     def send_lane(self, t: float, state) -> None:
-        signals, self.u = lane_signals(self.road, state, self.u)
+        signals, self.u = lane_signals(self.road, state, self.u, self.extents)
         for name in LANE_SET:
             self.network.transmit("camera", name, self.codec.encode(name, signals[name], self.counter), t)
         self.counter += 1

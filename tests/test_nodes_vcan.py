@@ -130,7 +130,8 @@ def test_candump_capture_equals_the_union_of_both_nodes_logs(guest_run):
     for log, sent in ((ecu, ecu_sent), (plant, plant_sent)):  # everything else, in bus order,
         received, others = keys(frames(log, rx=True)), _without(capture, sent)  # until the node stopped
         others = since_joined(received, others)  # from when it joined the bus
-        assert received == others[:len(received)] and len(others) - len(received) <= 4
+        # what came after it stopped: at most a cycle's frames (the plant's: 3 feedback, ActuatorStatus, a lane set)
+        assert received == others[:len(received)] and len(others) - len(received) <= 7
     assert len(ecu_sent) > 50 and len(plant_sent) > 50
 
 

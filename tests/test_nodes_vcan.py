@@ -24,7 +24,7 @@ import pytest
 from conftest import vcan_part, vcan_part_folder
 from harness.can.codec import FrameCodec
 from test_nodes import (MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
-                        check_plant_killed, frames, keys, node_script)
+                        check_plant_killed, frames, keys, node_script, since_joined)
 
 STOP_TIME = 0.3  # s of table4
 TIME_SCALE = 150.0
@@ -36,12 +36,14 @@ def _cansend_text(message) -> str:
 
 
 def injected_frames():
-    """A steering command with its CRC spoilt and a forged one (valid E2E, 0.2 rad: within the
-    DBC's range, beyond the actuator's 0.07 rad limit)."""
+    """A steering command with its CRC spoilt and a forged one (valid E2E, raw 0.2 rad: beyond the
+    DBC's range, the actuator's 0.06 rad limit; the encoder would saturate it)."""
     good = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.01, "SteerRequest": 1}, 3)
     bad = bytearray(good.data)
     bad[0] ^= 0xFF
-    forged = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.2, "SteerRequest": 1}, 7)
+    raw = bytearray(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.0, "SteerRequest": 1}, 7).data)
+    raw[2:4] = (20000).to_bytes(2, "little", signed=True)
+    forged = CODEC.with_crc("SteeringCommand", bytes(raw))
     return [f"{good.arbitration_id:03X}#{bytes(bad).hex().upper()}", _cansend_text(forged)]
 
 
@@ -113,7 +115,9 @@ def test_candump_capture_equals_the_union_of_both_nodes_logs(guest_run):
     assert Counter(capture) == Counter(ecu_sent + plant_sent + injected)
     for log, sent in ((ecu, ecu_sent), (plant, plant_sent)):  # everything else, in bus order,
         received, others = keys(frames(log, rx=True)), _without(capture, sent)  # until the node stopped
-        assert received == others[:len(received)] and len(others) - len(received) <= 4
+        others = since_joined(received, others)  # from when it joined the bus
+        # what came after it stopped: at most a cycle's frames (the plant's: 3 feedback, ActuatorStatus, a lane set)
+        assert received == others[:len(received)] and len(others) - len(received) <= 7
     assert len(ecu_sent) > 50 and len(plant_sent) > 50
 
 
@@ -121,7 +125,7 @@ def test_injected_frames_are_rejected_by_the_node_they_target_and_counted(guest_
     import json
 
     plant = json.loads((guest_run / "run" / "plant" / "evaluation.json").read_text())["can"]
-    assert plant["rejected"]["bad_checksum"] == 1 and plant["rejected"]["magnitude"] == 1
+    assert plant["rejected"]["bad_checksum"] == 1 and plant["rejected"]["out_of_range"] == 1
     ecu = json.loads((guest_run / "run" / "ecu" / "evaluation.json").read_text())["ecu"]
     assert ecu["feedback_rejected"]["repeated_counter"] + ecu["feedback_rejected"]["wrong_sequence"] == 1
     assert sum(ecu["feedback_rejected"].values()) == 1 and ecu["request_drops"]["bad_frames"] == 0

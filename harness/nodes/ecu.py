@@ -21,6 +21,10 @@ answers with the same commands (`replay`). The commands go out at once, status a
 after them (the risk is computed while the commands travel), and all four again every cycle
 while the sample holds (harness/can/nodes.py ControllerNode).
 
+Start-up. Until the first complete feedback set the ECU sends no commands (the actuator stays
+unarmed: no fallback however long the plant ran before) and ControllerStatus every cycle with
+EcuState waiting_for_feedback; with its samples it reports active, after a drop request_dropped.
+
 Request. SteerRequest and BrakeRequest are set only while the inputs are valid. The ECU drops
 them (commands 0 with the request bits clear) and logs why when a feedback message has had no
 valid frame for FEEDBACK_TIMEOUT_CYCLES cycle times (10, as opendbc's CANParser), after
@@ -40,7 +44,7 @@ from harness.can.actuator import ActuatorLimits
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
 from harness.can.feedback import FEEDBACK_TIMEOUT_CYCLES, REQUEST_DROPS, FeedbackInput
 from harness.can.network import CanError
-from harness.can.nodes import FEEDBACK, NONE_TIME, ControllerNode
+from harness.can.nodes import ECU_STATES, FEEDBACK, NONE_TIME, ControllerNode
 from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
@@ -102,6 +106,7 @@ class EcuCore:
         self.jitter = SuccessiveDifferences()  # of the lateness: (sent_k - sent_k-1) - (T_k - T_k-1)
         self.latency_jitter = SuccessiveDifferences()  # of the latency: the jitter the ECU adds
         self.missed_cycles = 0  # cyclic repetitions skipped after a stall
+        self.next_waiting = 0.0  # ECU time of the next "waiting for feedback" status
         self.finished = False
         self._now = 0.0
 
@@ -184,9 +189,11 @@ class EcuCore:
         return estimate + (step - COUNTER_MODULUS["P02"] if step >= COUNTER_MODULUS["P02"] // 2 else step)
 
     def next_deadline(self) -> float:
-        """ECU time of the next thing due (inf before the first feedback set)."""
-        if self.anchor is None or self.finished:
+        """ECU time of the next thing due (before the first feedback set: the waiting status)."""
+        if self.finished:
             return math.inf
+        if self.anchor is None:
+            return self.next_waiting
         times = [self._sample_deadline(), self._repeat_time() if self.node.signals else math.inf]
         if self.requesting:
             times.append(min(ch.last_accepted for ch in self.input.channels.values()) + self.timeout)
@@ -211,6 +218,8 @@ class EcuCore:
     def service(self, t: float) -> None:
         """Do what is due at ECU time t: request checks, the sample, cyclic frames."""
         self._now = t
+        if self.anchor is None and not self.finished:
+            self._report_waiting(t)
         if self.anchor is None or self.finished:
             return
         tau = t - self.anchor
@@ -229,6 +238,17 @@ class EcuCore:
             self.missed_cycles += missed
         self.node.tick(tau - hold)
 
+    def _report_waiting(self, t: float) -> None:
+        """ControllerStatus with EcuState waiting_for_feedback, every cycle until the first set
+        (no commands: the actuator stays unarmed)."""
+        if t < self.next_waiting - 1e-12:
+            return
+        signals = {"Cost": 0.0, "SampleLength": 0.0, "SolverStatus": NO_SOLVER_STATUS, "LaneDepartureWarning": 0,
+                   "CollisionWarning": 0, "EcuState": ECU_STATES.index("waiting_for_feedback")}
+        frame = self.codec.encode("ControllerStatus", signals, self.node.counters.next("ControllerStatus"))
+        self.network.transmit("controller", "ControllerStatus", frame, t)
+        self.next_waiting = t + self.cycle
+
     def _input_problem(self, tau: float) -> tuple[str, str] | None:
         problem = self.input.problem(tau, self.timeout, self.recovering)
         if problem is None:
@@ -244,7 +264,7 @@ class EcuCore:
         self.node.new_sample(tau, {"delta": 0.0, "beta": 0.0, "cost": 0.0, "dt": 0.0,
                                    "solver_status": NO_SOLVER_STATUS, "lane_departure_warning": False,
                                    "collision_warning": False, "tlc": NONE_TIME, "ttc": NONE_TIME,
-                                   "obstacle_clearance": 0.0}, request=False)
+                                   "obstacle_clearance": 0.0, "ecu_state": "request_dropped"}, request=False)
 
     def _feedback_for(self, when: float, tau: float) -> FeedbackSet | None:
         """The newest set at or before `when`, once it has arrived or the wait is over."""
@@ -441,6 +461,6 @@ def replay(scenario, frames, sinks=(), time_scale: float = 1.0) -> tuple[EcuCore
         recorder.received += 1
         core.take(frame, t)
         core.service(t)
-    while math.isfinite(core.next_deadline()) and not core.finished:
+    while core.anchor is not None and math.isfinite(core.next_deadline()) and not core.finished:
         core.service(core.next_deadline() + REPLAY_STEP)
     return core, recorder.frames

@@ -5,7 +5,6 @@ them into its SCHEMA's `[mpc]` table, so the FMU exposes them as `mpc.*` paramet
 vmax and the slip limit are the scenario's `[controller]` fields, shared with Algorithm 1.
 """
 
-import math
 from dataclasses import dataclass
 
 from lkfmu.params import VehicleParams
@@ -35,45 +34,30 @@ MPC_FIELDS = {
 }
 
 
-@dataclass(frozen=True)
+def _with_mpc_fields(cls):
+    """`cls` with one field per MPC_FIELDS entry (its type and default), after its own: the
+    table is the one source of the settings, their defaults and (checked when a scenario is
+    loaded) their ranges."""
+    cls.__annotations__.update({name: kind for name, (kind, *_) in MPC_FIELDS.items()})
+    for name, (_, _, _, default, _) in MPC_FIELDS.items():
+        setattr(cls, name, default)
+    return dataclass(frozen=True)(cls)
+
+
+@_with_mpc_fields
 class MpcConfig:
-    """Everything the MPC needs besides the road."""
+    """Everything the MPC needs besides the road: the shared [controller] fields below, then the
+    MPC_FIELDS (validated by `lkfmu.scenario`)."""
 
     vehicle: VehicleParams
     vmax: float  # m/s
     slip_limit: float  # soft bound on |alpha| [rad] (the 4 deg penalty limit)
     delta_bounds: tuple[float, float]  # rad (Table 2)
     beta_bounds: tuple[float, float]  # (Sec. II-C)
-    period: float = 0.02
-    horizon: float = 1.5
-    intervals: int = 20
-    predict_step: float = 0.08
-    max_iterations: int = 1
-    w_lateral: float = 1.0
-    w_heading: float = 1.0
-    w_speed: float = 0.05
-    w_steering_rate: float = 0.05
-    w_braking_rate: float = 0.01
-    w_terminal_lateral: float = 2.0
-    w_terminal_heading: float = 2.0
-    lateral_acceleration_fraction: float = 0.85
-    braking_fraction: float = 0.3
-    slack_linear: float = 10.0
-    slack_quadratic: float = 1e3
-    lane_margin: float = 0.05
-    obstacle_margin: float = 0.2
-    steering_rate_limit: float = 10.0
-    braking_rate_limit: float = 100.0
 
-    def __post_init__(self):
+    def __post_init__(self):  # the one check across fields (each field's range is the scenario's)
         if not self.horizon > self.period:
             raise ValueError(f"mpc.horizon ({self.horizon} s) must exceed mpc.period ({self.period} s)")
-        lo, hi = self.delta_bounds
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ValueError(f"delta_bounds must be finite with lower < upper, got {self.delta_bounds}")
-        lo, hi = self.beta_bounds
-        if not -1 < lo < hi < 1:
-            raise ValueError(f"beta_bounds must lie inside (-1, 1), got {self.beta_bounds}")
 
     @property
     def interval_lengths(self) -> tuple[float, ...]:

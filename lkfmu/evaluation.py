@@ -20,8 +20,10 @@ import math
 
 import numpy as np
 
+from lkfmu.control.base import BRAKING_TO_STOP, STATUS_NAMES
 from lkfmu.geometry import corner_distance, vehicle_footprint
-from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
+from lkfmu.passage import collision_unavoidable, lane_allowance
+from lkfmu.protocols import check_gates, feasibility, iso3888_gates
 from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
@@ -131,12 +133,15 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
     clearances = box_clearances(corners, scenario.road)
     speed = max(float(scenario.initial_state[3]), config.cost.vmax)
     physics = feasibility(scenario.road.ideal_line, scenario.vehicle, max(map(abs, config.delta_bounds)), speed)
-    checks = [_check("completed", status, COMPLETED, status == COMPLETED)]
+    # a deliberate stop (the controller braked for a box it could not pass) completes the run
+    stopped = status == STOPPED and STATUS_NAMES[BRAKING_TO_STOP] in set(map(str, samples["status"]))
+    checks = [_check("completed", "stopped (no passage)" if stopped else status, COMPLETED,
+                     status == COMPLETED or stopped)]
     if criterion == "iso3888":
         worst = [gate_exceedance(corners, gate) for gate in scenario_gates(scenario)]
         checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
     else:
-        limit = NCAP_LSS_MARGIN if criterion == "ncap_lss" else settings["lane_tolerance"]
+        limit = lane_allowance(settings)
         checks.append(_check("lane", exceedance, limit, exceedance <= limit))
     if clearances:
         checks.append(_check("obstacles", clearances, 0.0, min(clearances) > 0))
@@ -168,7 +173,9 @@ def verdict(scenario, status: str, steps: dict, samples: dict) -> dict:
     return {"criterion": criterion, "success": all(c["success"] for c in checks), "checks": checks,
             "rms_deviation": _time_rms(steps["time"], steps["lateral_deviation"]),
             "max_deviation": float(deviation.max()), "max_lane_exceedance": exceedance,
-            "box_clearances": clearances, "comfort": comfort, "physics": physics}
+            "box_clearances": clearances, "comfort": comfort, "physics": physics,
+            "collision_unavoidable": collision_unavoidable(scenario.road, scenario.vehicle, scenario.initial_state,
+                                                           config.beta_bounds[0], lane_allowance(settings))}
 
 
 def evaluate(result: RunResult) -> dict:
@@ -304,6 +311,13 @@ def format_verdict(judged: dict) -> list[str]:
               f"{physics['curvature_limit']:.4f}), needs {physics['lateral_acceleration_needed']:.2f} m/s^2 "
               f"(mu g {physics['lateral_acceleration_limit']:.2f}): "
               + (f"forbidden by {' and '.join(physics['forbidden'])}" if physics["forbidden"] else "allowed")]
+    crash = judged.get("collision_unavoidable")
+    if crash:
+        lines.append(f"collision unavoidable from the start state: {crash['box']} {crash['distance']:.2f} m ahead at "
+                     f"{crash['speed']:.2f} m/s, stopping distance {crash['stopping_distance']:.2f} m at "
+                     f"{crash['deceleration']:.2f} m/s^2; "
+                     + ("no room beside it in the lane" if crash["shift_needed"] is None else
+                        f"sideways reach {crash['lateral_reach']:.2f} m of the {crash['shift_needed']:.2f} m needed"))
     return lines
 
 

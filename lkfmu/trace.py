@@ -99,6 +99,8 @@ class Trace:
         self.samples.append(row)
         for sink in self.sinks:
             sink.add_sample(row)
+        for level, text in decision.events:
+            self.event(time, level, text)
         return row
 
     def event(self, time: float, level: str, text: str) -> None:

@@ -15,9 +15,10 @@ from lkfmu.errors import ModelDomainError
 from lkfmu.vehicle import VX, check_domain
 
 MIN_SPEED = 0.01  # m/s: the slowest car a controller steers (its predictions divide by vx, eqs. 8-9)
-CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT, FALLBACK = range(5)
-# "fallback": the solve failed and the controller sent its previous plan's next command
-STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point", "fallback")
+CONVERGED, MAX_ITERATIONS, STALLED, NO_FEASIBLE_POINT, FALLBACK, BRAKING_TO_STOP = range(6)
+# "fallback": the solve failed and the controller sent its previous plan's next command;
+# "braking_to_stop": no path passes a box ahead, the controller brakes to stop short of it
+STATUS_NAMES = ("converged", "max_iterations", "stalled", "no_feasible_point", "fallback", "braking_to_stop")
 COST_COMPONENTS = ("position", "orientation", "speed", "slip")
 
 
@@ -36,6 +37,7 @@ class Decision:
     evaluations: int
     status: str  # one of STATUS_NAMES
     wall_time: float  # s
+    events: tuple = ()  # (level, text) of what the controller decided this sample, for the run's events
 
 
 def check_state(state) -> np.ndarray:

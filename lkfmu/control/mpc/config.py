@@ -31,6 +31,7 @@ MPC_FIELDS = {
     "obstacle_margin": (float, 0.0, 5.0, 0.2, "footprint margin kept to obstacle boxes [m]"),
     "steering_rate_limit": (float, 1e-3, 1e4, 10.0, "hard bound on the steering rate [rad/s] (the actuator's slew limit)"),
     "braking_rate_limit": (float, 1e-3, 1e5, 100.0, "hard bound on the braking-ratio rate [1/s] (the actuator's slew limit)"),
+    "stop_trigger": (float, 0.05, 1.0, 0.5, "no passage: braking to a stop begins when it needs this fraction of the largest deceleration [-]"),
 }
 
 

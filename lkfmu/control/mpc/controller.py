@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lkfmu.control.base import (COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES, Decision,
-                                check_state)
+from lkfmu.control.base import (BRAKING_TO_STOP, COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES,
+                                Decision, check_state)
 from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, frenet_to_global,
                                       global_to_frenet, ideal_errors_along, linearise_intervals, rk4_step_count,
@@ -26,6 +26,8 @@ from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, frene
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts, step_plan
 from lkfmu.control.mpc.speed_profile import SpeedProfile
+from lkfmu.control.mpc.stopping import NoPassageBrake
+from lkfmu.passage import lane_allowance
 from lkfmu.road import Road
 from lkfmu.vehicle import R, VY, slip_angles
 
@@ -81,9 +83,11 @@ class MpcController:
 
     @classmethod
     def from_scenario(cls, scenario) -> "MpcController":
-        return cls(scenario.mpc, scenario.road)
+        return cls(scenario.mpc, scenario.road, lane_allowance(scenario.data["evaluation"]))
 
-    def __init__(self, config: MpcConfig, road: Road):
+    def __init__(self, config: MpcConfig, road: Road, lane_allowance: float = 0.0):
+        """`lane_allowance`: how far the footprint may leave the lane (the scenario's criterion)
+        when the MPC judges whether a box leaves room to pass."""
         self.config = config
         self.road = road
         self._centre = road.centre.arrays
@@ -109,7 +113,8 @@ class MpcController:
         # slew rows only where the limit can bind inside the bounds
         self._rate_pairs = np.array([(k, j) for k in range(1, config.intervals) for j in range(2)
                                      if rates[j] * self._taus[k] < spans[j]], dtype=np.int64).reshape(-1, 2)
-        self._obstacles = ObstacleSides(road, p, config.obstacle_margin)
+        self._stop = NoPassageBrake(road, config, lane_allowance)  # hooks: _condensed, step
+        self._obstacles = ObstacleSides(self._stop.rooms, p, config.obstacle_margin)
         n_int = config.intervals
         self._n = N_INPUTS * n_int + N_SLACKS
         self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
@@ -137,6 +142,7 @@ class MpcController:
         self._predicted = None  # the state the held command leads to, in the Frenet frame
         self._cost = dict.fromkeys(COST_COMPONENTS + ("total",), 0.0)  # of the plan being followed
         self._prepared = None  # the next sample's _Condensed, once `prepare` has run
+        self._stop.reset()
 
     def warm_start(self) -> dict:
         """The plan and the held command as plain data."""
@@ -145,7 +151,7 @@ class MpcController:
                 "u_prev": self._u_prev.tolist(), "line_u": self._line_u,
                 "ideal_u": None if self._ideal_u is None else self._ideal_u.tolist(),
                 "predicted": None if self._predicted is None else self._predicted.tolist(),
-                "cost": dict(self._cost)}
+                "cost": dict(self._cost), "stop": self._stop.memory()}
 
     def restore_warm_start(self, memory: dict) -> None:
         self._xs = None if memory["xs"] is None else np.array(memory["xs"])
@@ -156,6 +162,7 @@ class MpcController:
         predicted = memory.get("predicted")  # None in a state saved before the preparation split
         self._predicted = None if predicted is None else np.array(predicted)
         self._cost = dict(memory["cost"])
+        self._stop.restore(memory.get("stop"))  # absent in a state saved before the brake
         self._prepared = None
 
     # -- the sample --------------------------------------------------------------------------
@@ -204,6 +211,10 @@ class MpcController:
             xs, us = self._shifted_plan(x0)
             cost = self._cost
         self._cost = cost
+        events = self._stop.update(x0, self._obstacles.contact(xs))  # no passage: brake to a stop
+        if self._stop.active is not None:
+            us = np.column_stack([us[:, 0], np.full(len(us), self._stop.beta(x0))])
+            status = BRAKING_TO_STOP
         command = self._within_bounds(us[0])
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
@@ -218,7 +229,7 @@ class MpcController:
                         alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
                         predicted_state=predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],
-                        wall_time=time.perf_counter() - started)
+                        wall_time=time.perf_counter() - started, events=tuple(events))
 
     def _within_bounds(self, u) -> np.ndarray:
         """`u` clipped exactly into the bounds and the slew limits from the held command (the
@@ -269,13 +280,15 @@ class MpcController:
         ideal_errors_along(xs, self._centre, self._ideal, ideal_u, arr["errors"], arr["error_jac"])
         sides, bounds = self._obstacles.sides(xs)
         self._geometry[5:] = lane_bounds(xs[0], self._geometry, self._lane_bound)
+        speed_ref = self._speed_profile.at(xs[:, U])
         t1 = time.perf_counter()
         gm, cm, phi, finite = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
                                        self.lengths, self._taus, self._u_prev, self._weights,
-                                       self._speed_profile.at(xs[:, U]), self._limits,
+                                       speed_ref, self._limits,
                                        self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
                                        arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
                                        arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"])
+        self._stop.bound(xs, us, speed_ref, arr["lower"], arr["upper"])  # no traction past vref; a stop's braking
         self.profile["linearisation"] += t1 - t0
         self.profile["condensing"] += time.perf_counter() - t1
         return _Condensed(xs, us, ideal_u, gm, cm, phi, finite)

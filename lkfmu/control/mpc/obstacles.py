@@ -1,46 +1,61 @@
 """Obstacle boxes as the MPC sees them: a side to pass on, per prediction node.
 
-Each box is taken into the centre line's frame: a range of the line parameter u (its length
-along the road) and a range of lateral offsets (its width). A prediction node whose footprint
-overlaps the box's u-range (plus the margin) must keep its footprint on one side of the box: on
-the side the ideal line detours to (left if the ideal line passes the box's centre on its left),
-fixed for the whole solve.
+Each box is taken into the centre line's frame (`lkfmu.passage.box_room`): a range of the line
+parameter u (its length along the road) and a range of lateral offsets (its width). A prediction
+node whose footprint overlaps the box's u-range (plus the margin) must keep its footprint on one
+side of the box: on the side the ideal line detours to (left if the ideal line passes the box's
+centre on its left) when the lane leaves room for the footprint on both, else on the side that
+has room, fixed for the whole solve. A box that leaves room on neither side blocks the lane: it
+has no side rows (steering cannot help; `stopping` brakes for it).
 """
 
 import numpy as np
 
-from lkfmu.control.mpc.frenet import U, centre_frame
+from lkfmu.control.mpc.frenet import EPSI, EY, U
 
 
 class ObstacleSides:
-    """The boxes of a road in the centre line's frame, and the side rule for each node."""
+    """The passable boxes of a road in the centre line's frame (`rooms`: the `BoxRoom` of every
+    box), and the side rule for each node."""
 
-    def __init__(self, road, vehicle, margin: float):
-        centre = road.centre
+    def __init__(self, rooms, vehicle, margin: float):
         self.front = vehicle.lf + vehicle.front_overhang
         self.rear = vehicle.lr + vehicle.rear_overhang
+        self.half_width = 0.5 * vehicle.wt
+        self.margin = margin
         rows = []
-        for obstacle in road.obstacles:
-            box = obstacle.box
-            u_box, offset, _ = centre.project(box.x, box.y)
-            g = centre_frame(centre.arrays, u_box)[3]
-            ideal_x, ideal_y = road.ideal_line.position(u_box)[0]
-            ideal_offset = centre.project(ideal_x, ideal_y, u_box)[1]
-            half_u = (0.5 * box.length + margin) / g
-            if ideal_offset >= offset:  # pass on the left: the footprint above the box
-                side, bound = 1, offset + 0.5 * box.width + margin
-            else:
-                side, bound = -1, offset - 0.5 * box.width - margin
-            rows.append((u_box - half_u, u_box + half_u, side, bound, g))
+        for index, room in enumerate(rooms):
+            if room.side == 0:
+                continue
+            half_u = (room.half_length + margin) / room.g
+            bound = room.high + margin if room.side > 0 else room.low - margin
+            rows.append((room.u - half_u, room.u + half_u, room.side, bound, room.g, index))
         self.boxes = rows
         self.any = bool(rows)
+
+    def _near(self, xs, u_lo, u_hi, g):
+        return (xs[:, U] + self.front / g >= u_lo) & (xs[:, U] - self.rear / g <= u_hi)
 
     def sides(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per node: the side (+1 keep above `bound`, -1 below, 0 free) and the bound [m]."""
         sides = np.zeros(len(xs), dtype=np.int64)
         bounds = np.zeros(len(xs))
-        for u_lo, u_hi, side, bound, g in reversed(self.boxes):
-            near = (xs[:, U] + self.front / g >= u_lo) & (xs[:, U] - self.rear / g <= u_hi)
+        for u_lo, u_hi, side, bound, g, _ in reversed(self.boxes):
+            near = self._near(xs, u_lo, u_hi, g)
             sides[near] = side
             bounds[near] = bound
         return sides, bounds
+
+    def contact(self, xs: np.ndarray) -> int | None:
+        """The index (in `rooms`) of the first box the plan's footprint runs into: a node beside
+        it whose footprint crosses its side bound by more than the margin, into the box itself."""
+        ce, se = np.cos(xs[:, EPSI]), np.sin(xs[:, EPSI])
+        corners = [xs[:, EY] + a * se + b * ce for a in (self.front, -self.rear)
+                   for b in (self.half_width, -self.half_width)]
+        lowest, highest = np.min(corners, axis=0), np.max(corners, axis=0)
+        for u_lo, u_hi, side, bound, g, index in self.boxes:
+            near = self._near(xs, u_lo + self.margin / g, u_hi - self.margin / g, g)
+            crossing = (bound - lowest) if side > 0 else (highest - bound)
+            if np.any(near & (crossing > self.margin)):
+                return index
+        return None

@@ -1,0 +1,108 @@
+"""What the MPC does when it cannot pass: no traction above the speed reference, and a brake to
+a stop short of a box it cannot get past.
+
+Speed: an interval whose plan starts at or above the speed reference gets no traction (beta <= 0
+in the QP's box), so the MPC never buys room, or time past a box, by speeding up.
+
+No passage (see `lkfmu.passage`): a box whose room in the lane (the lane bound of the MPC, its
+edge widened by the scenario's allowance) holds the footprint on neither side blocks the lane; a
+passable box is one the plan runs into (`ObstacleSides.contact`: its footprint predicted into
+the box) when steering alone no longer clears it, as on low friction. Ahead of either, the MPC
+brakes to stop its footprint `obstacle_margin` short of the box: from the sample at which a
+blocked box asks `stop_trigger` of the largest deceleration a_brake (as an emergency brake
+would, late), or at once for a box the plan runs into. The braking asks, with 20 % in hand,
+the deceleration a = v^2 / (2 d) that stops in the distance d left (eq. 6: a = -beta mu
+sum(F_z) / m), at most the braking bound: where a stop is beyond the brakes, full braking
+lowers the impact speed. The QP keeps steering with that braking held over its horizon
+(eta = sqrt(1 - beta^2) of eq. 13 in its model: braking and steering share the grip), still
+bound to the sides of the passable boxes. Status "braking_to_stop", and an event when it begins.
+A car that has passed the box drives on.
+"""
+
+import numpy as np
+
+from lkfmu.control.mpc.frenet import U, VX
+from lkfmu.passage import box_room, stopping_distance, tire_acceleration
+
+HEADROOM = 1.2  # the braking asks this much more than the deceleration that stops in the distance left
+CONFIRM = 3  # samples in a row the plan must run into a passable box (a first plan from rest is rough)
+
+
+class NoPassageBrake:
+    """The braking supervisor of one controller: `update` each sample, `beta` while `active`."""
+
+    def __init__(self, road, config, allowance: float):
+        p = config.vehicle
+        edge = 0.5 * road.lane_width - config.lane_margin + allowance
+        self.rooms = [box_room(road, obstacle, p.wt, config.obstacle_margin, edge) for obstacle in road.obstacles]
+        self.front = p.lf + p.front_overhang
+        self.gap = config.obstacle_margin
+        self.trigger = config.stop_trigger
+        self.beta_min = config.beta_bounds[0]
+        self.per_beta = tire_acceleration(p)  # deceleration per unit of -beta (eq. 6)
+        self.a_brake = -self.beta_min * self.per_beta
+        self.reset()
+
+    def reset(self) -> None:
+        self.active = None  # index of the box being stopped for
+        self.contacts = (None, 0)  # the box the plan runs into, and in how many samples in a row
+
+    def memory(self) -> list:
+        """The supervisor's state as plain data (the controller's warm start)."""
+        return [self.active, *self.contacts]
+
+    def restore(self, memory) -> None:
+        """Resume from `memory()`'s data (None: a state saved before the supervisor, reset)."""
+        if memory is None:
+            self.reset()
+        else:
+            self.active, self.contacts = memory[0], (memory[1], memory[2])
+
+    def _distance(self, x, index: int) -> float:
+        """Metres left to stop in: to the box's near face, less the margin."""
+        return self.rooms[index].distance(float(x[U]), self.front) - self.gap
+
+    def update(self, x, contact: int | None) -> list[tuple[str, str]]:
+        """Decide from the measurement x (Frenet) and the box the plan runs into, if any; the
+        events of a stop begun or given up."""
+        if self.active is not None and self.rooms[self.active].distance(float(x[U]), self.front) < \
+                -2 * self.rooms[self.active].half_length - self.front:
+            self.active = None  # passed it (a detour that worked while braking)
+        if self.active is not None:
+            return []
+        box, count = self.contacts
+        self.contacts = (contact, count + 1 if contact == box else 1)
+        confirmed = contact if contact is not None and self.contacts[1] >= CONFIRM else None
+        speed = float(x[VX])
+        for index, room in enumerate(self.rooms):
+            distance = self._distance(x, index)
+            if room.distance(float(x[U]), self.front) < 0:
+                continue  # beside or behind the car
+            late = speed ** 2 >= 2 * self.trigger * self.a_brake * max(distance, 0.0)
+            if late and (room.side == 0 or index == confirmed):
+                self.active = index
+                stop = stopping_distance(speed, self.a_brake)
+                return [("warn", f"no passage: braking to stop before {room.name} ({max(distance, 0.0):.2f} m "
+                                 f"left at {speed:.2f} m/s, stopping distance {stop:.2f} m at "
+                                 f"{self.a_brake:.2f} m/s^2)")]
+        return []
+
+    def beta(self, x) -> float:
+        """The braking ratio while active: HEADROOM times what stops in the distance left."""
+        distance = self._distance(x, self.active)
+        needed = float(x[VX]) ** 2 / (2.0 * max(distance, 1e-3))
+        return max(self.beta_min, -HEADROOM * needed / self.per_beta)
+
+    def bound(self, xs, us, speed_ref, lower, upper) -> None:
+        """The QP's box for the braking steps (after `build_qp`): no traction from a node at or
+        above the speed reference; the braking held at `beta` while active."""
+        n = len(us)
+        rows = 2 * np.arange(n) + 1
+        if self.active is not None:
+            fixed = self.beta(xs[0]) - us[:, 1]
+            lower[rows] = fixed
+            upper[rows] = fixed
+            return
+        fast = xs[:-1, VX] >= speed_ref[:-1]
+        upper[rows[fast]] = np.minimum(upper[rows[fast]], -us[fast, 1])
+        lower[rows] = np.minimum(lower[rows], upper[rows])

@@ -1,8 +1,9 @@
 """What the MPC does when it cannot pass: no traction above the speed reference, and a brake to
 a stop short of a box it cannot get past.
 
-Speed: an interval whose plan starts at or above the speed reference gets no traction (beta <= 0
-in the QP's box), so the MPC never buys room, or time past a box, by speeding up.
+Speed: an interval gets at most the traction that takes the speed its plan starts with to the
+speed reference by the interval's end, none at or above the reference (beta <= 0 in the QP's
+box), so the MPC never buys room, or time past a box, by speeding up.
 
 No passage (see `lkfmu.passage`): a box whose room in the lane (the lane bound of the MPC, its
 edge widened by the scenario's allowance) holds the footprint on neither side blocks the lane; a
@@ -93,9 +94,10 @@ class NoPassageBrake:
         needed = float(x[VX]) ** 2 / (2.0 * max(distance, 1e-3))
         return max(self.beta_min, -HEADROOM * needed / self.per_beta)
 
-    def bound(self, xs, us, speed_ref, lower, upper) -> None:
-        """The QP's box for the braking steps (after `build_qp`): no traction from a node at or
-        above the speed reference; the braking held at `beta` while active."""
+    def bound(self, xs, us, lengths, speed_ref, lower, upper) -> None:
+        """The QP's box for the braking steps (after `build_qp`): no more traction in an interval
+        than takes its first node's speed to the reference by its end (none at or above it,
+        eq. 6: beta mu sum(F_z) / m); the braking held at `beta` while active."""
         n = len(us)
         rows = 2 * np.arange(n) + 1
         if self.active is not None:
@@ -103,6 +105,6 @@ class NoPassageBrake:
             lower[rows] = fixed
             upper[rows] = fixed
             return
-        fast = xs[:-1, VX] >= speed_ref[:-1]
-        upper[rows[fast]] = np.minimum(upper[rows[fast]], -us[fast, 1])
+        traction = np.maximum(0.0, (speed_ref[:-1] - xs[:-1, VX]) / (self.per_beta * lengths))
+        upper[rows] = np.minimum(upper[rows], traction - us[:, 1])
         lower[rows] = np.minimum(lower[rows], upper[rows])

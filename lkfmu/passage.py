@@ -94,8 +94,8 @@ def collision_unavoidable(road, vehicle, state, beta_min: float, allowance: floa
         if distance < 0 or offset - half >= room.high or offset + half <= room.low:
             continue  # beside or behind the car, or not in its way
         stop = stopping_distance(speed, brake)
-        if stop <= distance:
-            return None
+        if stop <= distance or speed * speed <= 2 * tire * distance:
+            return None  # a stop in time, or no bound on the arrival to prove the contrary
         arrival = (speed - math.sqrt(speed * speed - 2 * tire * distance)) / tire
         reach = 0.5 * tire * arrival * arrival
         shifts = {"left": room.high - (offset - half) if room.left >= vehicle.wt else math.inf,

@@ -149,3 +149,25 @@ def test_a_box_too_close_to_stop_for_is_hit_as_slowly_as_the_brakes_allow():
     # braking fully from the start: v^2 = v0^2 - 2 a d at the box; without braking it stays v0
     assert impact == pytest.approx(math.sqrt(v0**2 - 2 * deceleration * distance), abs=0.3)
     assert impact < 0.6 * v0
+
+
+@pytest.mark.parametrize("ahead, unavoidable", [(1.0, True), (12.0, False)])
+def test_a_box_with_room_beside_it_is_unavoidable_only_when_too_close_to_steer_round(ahead, unavoidable):
+    """The paper's box at the right lane edge (0.5 m deep, room on its left), the car 0.8 m right of
+    the centre at 20 m/s: it must move 0.8 + 0.815 - 1.25 = 0.365 m left. 1 m ahead it arrives in
+    about 0.05 s and can move 0.5 mu g t^2 ~ 0.01 m: unavoidable; 12 m ahead (0.6 s, 1.8 m) it is not."""
+    scenario = load_scenario(DATA / "mpc_blocked_lane.toml")
+    p = scenario.vehicle
+    station = 2.33 + ahead + 3.0  # the car's front at 2.33 m, the box 6 m long
+    data = {**scenario.data, "vehicle": {"parameters": "static"},
+            "obstacles": [{"name": "edge box", "x0": station - 3.0, "xe": station + 3.0, "epsilon": 0.0,
+                           "box": {"station": station, "offset": -1.5, "length": 6.0, "width": 0.5}}],
+            "initial": {"x": 0.0, "y": -0.8, "vx": 20.0}}
+    edge = scenario_from_data(data)
+    crash = collision_unavoidable(edge.road, p, edge.initial_state, -0.99, 0.0)
+    if not unavoidable:
+        assert crash is None
+        return
+    assert crash["distance"] == pytest.approx(ahead) and crash["stopping_distance"] > ahead
+    assert crash["shift_needed"] == pytest.approx(-1.25 - (-0.8 - p.wt / 2))
+    assert crash["lateral_reach"] < crash["shift_needed"]

@@ -288,7 +288,7 @@ class MpcController:
                                        self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
                                        arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
                                        arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"])
-        self._stop.bound(xs, us, self.lengths, speed_ref, arr["lower"], arr["upper"])  # no traction past vref; a stop's braking
+        self._stop.bound(xs, us, self.lengths, speed_ref, arr["lower"], arr["upper"])  # traction, a stop
         self.profile["linearisation"] += t1 - t0
         self.profile["condensing"] += time.perf_counter() - t1
         return _Condensed(xs, us, ideal_u, gm, cm, phi, finite)

@@ -49,6 +49,8 @@ class ObstacleSides:
     def contact(self, xs: np.ndarray) -> int | None:
         """The index (in `rooms`) of the first box the plan's footprint runs into: a node beside
         it whose footprint crosses its side bound by more than the margin, into the box itself."""
+        if not self.boxes:
+            return None
         ce, se = np.cos(xs[:, EPSI]), np.sin(xs[:, EPSI])
         corners = [xs[:, EY] + a * se + b * ce for a in (self.front, -self.rear)
                    for b in (self.half_width, -self.half_width)]

@@ -211,7 +211,7 @@ class MpcController:
             xs, us = self._shifted_plan(x0)
             cost = self._cost
         self._cost = cost
-        events = self._stop.update(x0, self._obstacles.contact(xs))  # no passage: brake to a stop
+        events = self._stop.update(x0, xs, self._obstacles)  # no passage: brake to a stop
         if self._stop.active is not None:
             us = np.column_stack([us[:, 0], np.full(len(us), self._stop.beta(x0))])
             status = BRAKING_TO_STOP

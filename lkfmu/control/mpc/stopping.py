@@ -20,8 +20,7 @@ bound to the sides of the passable boxes. Status "braking_to_stop", and an event
 A car that has passed the box drives on.
 """
 
-import numpy as np
-
+from lkfmu._jit import kernel
 from lkfmu.control.mpc.frenet import U, VX
 from lkfmu.passage import box_room, stopping_distance, tire_acceleration
 
@@ -63,27 +62,26 @@ class NoPassageBrake:
         """Metres left to stop in: to the box's near face, less the margin."""
         return self.rooms[index].distance(float(x[U]), self.front) - self.gap
 
-    def update(self, x, contact: int | None) -> list[tuple[str, str]]:
-        """Decide from the measurement x (Frenet) and the box the plan runs into, if any; the
-        events of a stop begun or given up."""
-        if self.active is not None and self.rooms[self.active].distance(float(x[U]), self.front) < \
+    def update(self, x, plan, obstacles) -> list[tuple[str, str]]:
+        """Decide from the measurement x (Frenet) and the plan (checked against `obstacles`, an
+        `ObstacleSides`, only when a stop is due); the event of a stop begun."""
+        u, speed = float(x[U]), float(x[VX])
+        if self.active is not None and self.rooms[self.active].distance(u, self.front) < \
                 -2 * self.rooms[self.active].half_length - self.front:
             self.active = None  # passed it (a detour that worked while braking)
         if self.active is not None:
             return []
+        due = [index for index, room in enumerate(self.rooms) if room.distance(u, self.front) >= 0
+               and speed ** 2 >= 2 * self.trigger * self.a_brake * max(self._distance(x, index), 0.0)]
+        contact = obstacles.contact(plan) if any(self.rooms[i].side != 0 for i in due) else None
         box, count = self.contacts
-        self.contacts = (contact, count + 1 if contact == box else 1)
-        confirmed = contact if contact is not None and self.contacts[1] >= CONFIRM else None
-        speed = float(x[VX])
-        for index, room in enumerate(self.rooms):
-            distance = self._distance(x, index)
-            if room.distance(float(x[U]), self.front) < 0:
-                continue  # beside or behind the car
-            late = speed ** 2 >= 2 * self.trigger * self.a_brake * max(distance, 0.0)
-            if late and (room.side == 0 or index == confirmed):
+        self.contacts = (contact, count + 1 if contact == box else 1) if contact is not None else (None, 0)
+        for index in due:
+            room = self.rooms[index]
+            if room.side == 0 or (index == contact and self.contacts[1] >= CONFIRM):
                 self.active = index
-                stop = stopping_distance(speed, self.a_brake)
-                return [("warn", f"no passage: braking to stop before {room.name} ({max(distance, 0.0):.2f} m "
+                distance, stop = max(self._distance(x, index), 0.0), stopping_distance(speed, self.a_brake)
+                return [("warn", f"no passage: braking to stop before {room.name} ({distance:.2f} m "
                                  f"left at {speed:.2f} m/s, stopping distance {stop:.2f} m at "
                                  f"{self.a_brake:.2f} m/s^2)")]
         return []
@@ -98,13 +96,20 @@ class NoPassageBrake:
         """The QP's box for the braking steps (after `build_qp`): no more traction in an interval
         than takes its first node's speed to the reference by its end (none at or above it,
         eq. 6: beta mu sum(F_z) / m); the braking held at `beta` while active."""
-        n = len(us)
-        rows = 2 * np.arange(n) + 1
-        if self.active is not None:
-            fixed = self.beta(xs[0]) - us[:, 1]
-            lower[rows] = fixed
-            upper[rows] = fixed
-            return
-        traction = np.maximum(0.0, (speed_ref[:-1] - xs[:-1, VX]) / (self.per_beta * lengths))
-        upper[rows] = np.minimum(upper[rows], traction - us[:, 1])
-        lower[rows] = np.minimum(lower[rows], upper[rows])
+        held = self.active is not None
+        _braking_box(xs, us, lengths, speed_ref, self.per_beta, held, self.beta(xs[0]) if held else 0.0,
+                     lower, upper)
+
+
+@kernel
+def _braking_box(xs, us, lengths, speed_ref, per_beta, held, beta, lower, upper):
+    """`NoPassageBrake.bound` on the QP's box rows of beta (2 k + 1: steps from the plan's us)."""
+    for k in range(us.shape[0]):
+        row = 2 * k + 1
+        if held:
+            lower[row] = beta - us[k, 1]
+            upper[row] = lower[row]
+        else:
+            traction = max(0.0, (speed_ref[k] - xs[k, VX]) / (per_beta * lengths[k]))
+            upper[row] = min(upper[row], traction - us[k, 1])
+            lower[row] = min(lower[row], upper[row])

@@ -215,6 +215,8 @@ class MpcController:
         if self._stop.active is not None:
             us = np.column_stack([us[:, 0], np.full(len(us), self._stop.beta(x0))])
             status = BRAKING_TO_STOP
+        elif status != FALLBACK:  # no traction planned past the speed reference
+            self._stop.limit_plan(xs, us, self.lengths, self._speed_profile.at(xs[:, U]))
         command = self._within_bounds(us[0])
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])

@@ -2,8 +2,9 @@
 a stop short of a box it cannot get past.
 
 Speed: an interval gets at most the traction that takes the speed its plan starts with to the
-speed reference by the interval's end, none at or above the reference (beta <= 0 in the QP's
-box), so the MPC never buys room, or time past a box, by speeding up.
+speed reference by the interval's end, none at or above the reference: a bound in the QP's box
+for the first interval (the command), a cut of the solved plan for the others. So the MPC never
+buys room, or time past a box, by speeding up.
 
 No passage (see `lkfmu.passage`): a box whose room in the lane (the lane bound of the MPC, its
 edge widened by the scenario's allowance) holds the footprint on neither side blocks the lane; a
@@ -93,23 +94,40 @@ class NoPassageBrake:
         return max(self.beta_min, -HEADROOM * needed / self.per_beta)
 
     def bound(self, xs, us, lengths, speed_ref, lower, upper) -> None:
-        """The QP's box for the braking steps (after `build_qp`): no more traction in an interval
-        than takes its first node's speed to the reference by its end (none at or above it,
-        eq. 6: beta mu sum(F_z) / m); the braking held at `beta` while active."""
+        """The QP's box for the braking steps (after `build_qp`): the first interval's traction
+        limited (`_traction_caps`); the braking held at `beta` in every interval while active.
+        The later intervals' traction is cut from the plan after the solve (`limit_plan`): a bound
+        on each would cost the dual active-set solver a step per interval wherever the plan sits
+        at zero traction."""
         held = self.active is not None
         _braking_box(xs, us, lengths, speed_ref, self.per_beta, held, self.beta(xs[0]) if held else 0.0,
                      lower, upper)
+
+    def limit_plan(self, xs, us, lengths, speed_ref) -> None:
+        """The plan's traction cut, in place, to what takes each interval's speed to the reference
+        by its end, and none at or above it (eq. 6: acceleration beta mu sum(F_z) / m)."""
+        _cut_traction(xs, us, lengths, speed_ref, self.per_beta)
+
+
+@kernel
+def _traction_cap(vx, reference, length, per_beta):
+    """The largest beta that takes vx to the reference within `length` (0 at or above it)."""
+    return max(0.0, (reference - vx) / (per_beta * length))
 
 
 @kernel
 def _braking_box(xs, us, lengths, speed_ref, per_beta, held, beta, lower, upper):
     """`NoPassageBrake.bound` on the QP's box rows of beta (2 k + 1: steps from the plan's us)."""
+    if not held:
+        upper[1] = min(upper[1], _traction_cap(xs[0, VX], speed_ref[0], lengths[0], per_beta) - us[0, 1])
+        lower[1] = min(lower[1], upper[1])
+        return
     for k in range(us.shape[0]):
-        row = 2 * k + 1
-        if held:
-            lower[row] = beta - us[k, 1]
-            upper[row] = lower[row]
-        else:
-            traction = max(0.0, (speed_ref[k] - xs[k, VX]) / (per_beta * lengths[k]))
-            upper[row] = min(upper[row], traction - us[k, 1])
-            lower[row] = min(lower[row], upper[row])
+        lower[2 * k + 1] = beta - us[k, 1]
+        upper[2 * k + 1] = beta - us[k, 1]
+
+
+@kernel
+def _cut_traction(xs, us, lengths, speed_ref, per_beta):
+    for k in range(us.shape[0]):
+        us[k, 1] = min(us[k, 1], _traction_cap(xs[k, VX], speed_ref[k], lengths[k], per_beta))

@@ -79,25 +79,25 @@ def test_a_stop_counts_as_completed_only_when_the_controller_braked_for_a_box(bl
 
 
 def test_no_traction_beyond_what_reaches_the_speed_reference():
-    """The QP's box after the hook: beta <= 0 in the intervals whose plan starts at or above
-    v_ref; below it, at most the beta whose acceleration (eq. 6) reaches v_ref in the interval."""
+    """At most the beta whose acceleration (eq. 6) takes an interval's starting speed to v_ref
+    by its end, none at or above v_ref: the first interval's bound in the QP's box, the later
+    intervals' traction cut from the solved plan."""
     scenario = load_scenario(DATA / "mpc_blocked_lane.toml")
     brake = NoPassageBrake(scenario.road, scenario.mpc, 0.0)
     n = 4
     xs = np.zeros((n + 1, 6))
     xs[:, VX] = [14.0, 15.0, 16.0, 14.9, 15.5]
     speed_ref = np.full(n + 1, 15.0)
-    us = np.array([[0.0, 0.3], [0.0, 0.2], [0.0, -0.1], [0.0, 0.5]])
-    lower, upper = np.full(2 * n, -2.0), np.full(2 * n, 2.0)
+    us = np.array([[0.0, 1.5], [0.0, 0.2], [0.0, -0.1], [0.0, 0.5]])
     lengths = np.full(n, 0.1)
-    brake.bound(xs, us, lengths, speed_ref, lower, upper)
-    beta_upper = us[:, 1] + upper[1::2]
     p = scenario.vehicle
     per_beta = p.mu * 2 * (p.fz_front + p.fz_rear) / p.m  # acceleration per unit beta, eq. 6
-    assert beta_upper[0] == pytest.approx(1.0 / (per_beta * 0.1))  # 1 m/s short of v_ref
-    assert beta_upper[3] == pytest.approx(0.1 / (per_beta * 0.1))
-    assert beta_upper[1] == pytest.approx(0.0) and beta_upper[2] == pytest.approx(0.0)
-    assert np.all(lower <= upper) and np.all(upper[::2] == 2.0)
+    lower, upper = np.full(2 * n, -2.0), np.full(2 * n, 2.0)
+    brake.bound(xs, us, lengths, speed_ref, lower, upper)
+    assert us[0, 1] + upper[1] == pytest.approx(1.0 / (per_beta * 0.1))  # 1 m/s short of v_ref
+    assert np.all(upper[3::2] == 2.0) and np.all(upper[::2] == 2.0) and np.all(lower <= upper)
+    brake.limit_plan(xs, us, lengths, speed_ref)
+    assert us[:, 1] == pytest.approx([1.0 / (per_beta * 0.1), 0.0, -0.1, 0.1 / (per_beta * 0.1)])
 
 
 def _table4(mu: float, kind: str):

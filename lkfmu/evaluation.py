@@ -20,9 +20,11 @@ import math
 
 import numpy as np
 
+from lkfmu.control.base import BRAKING_TO_STOP, STATUS_NAMES
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.offnominal import tested_under
-from lkfmu.protocols import NCAP_LSS_MARGIN, check_gates, feasibility, iso3888_gates
+from lkfmu.passage import collision_unavoidable, lane_allowance
+from lkfmu.protocols import check_gates, feasibility, iso3888_gates
 from lkfmu.simulation import COMPLETED, STOPPED, RunResult
 
 
@@ -155,14 +157,16 @@ def verdict(scenario, status: str, steps: dict, samples: dict, clearances: list[
     rates = np.abs(np.diff(samples["delta"])) / np.maximum(np.diff(samples["time"]), 1e-12)
     speed = max(float(scenario.initial_state[3]), config.cost.vmax)
     physics = feasibility(scenario.road.ideal_line, scenario.vehicle, max(map(abs, config.delta_bounds)), speed)
-    checks = [_check("completed", status, COMPLETED, status == COMPLETED)]
+    # a deliberate stop (the controller braked for a box it could not pass) completes the run
+    stopped = status == STOPPED and STATUS_NAMES[BRAKING_TO_STOP] in set(map(str, samples["status"]))
+    checks = [_check("completed", "stopped (no passage)" if stopped else status, COMPLETED,
+                     status == COMPLETED or stopped)]
     if criterion == "iso3888":
         corners = footprint_corners(steps, scenario.vehicle)
         worst = [gate_exceedance(corners, gate) for gate in scenario_gates(scenario)]
         checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
     else:
-        limit = NCAP_LSS_MARGIN if criterion == "ncap_lss" else settings["lane_tolerance"]
-        checks.append(lane_check(steps["lane_clearance"], limit))
+        checks.append(lane_check(steps["lane_clearance"], lane_allowance(settings)))
     if clearances:
         checks.append(_check("obstacles", clearances, 0.0, min(clearances) > 0))
     for name, (value, bounds, within) in command_bounds(steps, config).items():
@@ -191,7 +195,9 @@ def verdict(scenario, status: str, steps: dict, samples: dict, clearances: list[
     return {"criterion": criterion, "success": all(c["success"] for c in checks), "checks": checks,
             "rms_deviation": _time_rms(steps["time"], steps["lateral_deviation"]),
             "max_deviation": float(deviation.max()), "max_lane_exceedance": exceedance,
-            "box_clearances": clearances, "comfort": comfort, "physics": physics}
+            "box_clearances": clearances, "comfort": comfort, "physics": physics,
+            "collision_unavoidable": collision_unavoidable(scenario.road, scenario.vehicle, scenario.initial_state,
+                                                           config.beta_bounds[0], lane_allowance(settings))}
 
 
 def evaluate(result: RunResult) -> dict:
@@ -345,6 +351,13 @@ def format_verdict(judged: dict) -> list[str]:
               f"jerk {_figure(comfort['peak_lateral_jerk'])} m/s^3, steering rate "
               f"{_figure(comfort['peak_steering_rate'], 2)} rad/s",
               format_physics(physics)]
+    crash = judged.get("collision_unavoidable")
+    if crash:
+        lines.append(f"collision unavoidable from the start state: {crash['box']} {crash['distance']:.2f} m ahead at "
+                     f"{crash['speed']:.2f} m/s, stopping distance {crash['stopping_distance']:.2f} m at "
+                     f"{crash['deceleration']:.2f} m/s^2; "
+                     + ("no room beside it in the lane" if crash["shift_needed"] is None else
+                        f"sideways reach {crash['lateral_reach']:.2f} m of the {crash['shift_needed']:.2f} m needed"))
     return lines
 
 

@@ -73,9 +73,9 @@ def test_a_stop_counts_as_completed_only_when_the_controller_braked_for_a_box(bl
     steps = {name: result.trace.column(name) for name in STEP_NAMES}
     samples = {name: result.trace.column(name, "samples") for name in SAMPLE_NAMES}
     undeliberate = dict(samples, status=np.array(["converged"] * len(samples["status"])))
-    assert not verdict(scenario, STOPPED, steps, undeliberate)["checks"][0]["success"]
-    assert verdict(scenario, STOPPED, steps, samples)["checks"][0]["success"]
-    assert verdict(scenario, COMPLETED, steps, undeliberate)["checks"][0]["success"]
+    assert not verdict(scenario, STOPPED, steps, undeliberate, result.trace.box_clearances)["checks"][0]["success"]
+    assert verdict(scenario, STOPPED, steps, samples, result.trace.box_clearances)["checks"][0]["success"]
+    assert verdict(scenario, COMPLETED, steps, undeliberate, result.trace.box_clearances)["checks"][0]["success"]
 
 
 def test_no_traction_beyond_what_reaches_the_speed_reference():

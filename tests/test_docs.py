@@ -5,7 +5,6 @@ with its two commands first."""
 import os
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,12 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 README = ROOT / "README.md"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "NO_MKDOCS_2_WARNING": "1"}
-IN_CI = os.environ.get("CI") == "true"
 
 # Pages other branches write this round: outside CI the site builds without them (placeholders
 # stand in); in CI every one must exist.
-PENDING_PAGES = ("robustness.md", "mpc-safety.md", "bus.md", "fmi-hosts.md", "recordings.md",
-                 "reliability.md", "performance-mpc.md")
 RUN_HERE = "run by tests/test_docs.py"  # a code block's title: this file runs the block
 README_COMMANDS = ["pip install -e . && lkfmu run", "pip install -e '.[test]' && python -m pytest"]
 MKDOCS_WHY = "the site's build (mkdocs-material, mkdocstrings: pip install -e '.[test]')"
@@ -37,10 +33,6 @@ CODE_SPAN = re.compile(r"`([^`\n]+)`")
 
 def pages() -> list[Path]:
     return [README, *sorted(DOCS.rglob("*.md"))]
-
-
-def missing_pages() -> list[str]:
-    return [name for name in PENDING_PAGES if not (DOCS / name).exists()]
 
 
 def fences(text: str) -> list[tuple[str, str, str]]:
@@ -89,37 +81,13 @@ def options_of(help_text: str) -> set[str]:
     return set(OPTION.findall(help_text)) - {"--help"}
 
 
-def test_every_pending_page_is_in_the_nav_and_exists_in_ci():
-    require_tool("mkdocs", MKDOCS_WHY)
-    from mkdocs.config import load_config
-
-    config = load_config(str(ROOT / "mkdocs.yml"))
-    flat = []
-
-    def walk(items):
-        for item in items:
-            value = next(iter(item.values())) if isinstance(item, dict) else item
-            walk(value) if isinstance(value, list) else flat.append(value)
-
-    walk(config["nav"])
-    assert set(PENDING_PAGES) <= set(flat)
-    if IN_CI:
-        assert not missing_pages(), f"pages named in mkdocs.yml's nav are missing: {missing_pages()}"
-
-
 def test_the_site_builds_with_warnings_as_errors(tmp_path, caplog):
     require_tool("mkdocs", MKDOCS_WHY)
     from mkdocs.commands.build import build
     from mkdocs.config import load_config
     from mkdocs.exceptions import Abort
 
-    docs_dir = DOCS
-    if missing_pages():  # outside CI only (the test above fails in CI): placeholders stand in
-        docs_dir = tmp_path / "docs"
-        shutil.copytree(DOCS, docs_dir)
-        for name in missing_pages():
-            (docs_dir / name).write_text(f"# {name}\n\nWritten in another branch.\n")
-    config = load_config(str(ROOT / "mkdocs.yml"), docs_dir=str(docs_dir), site_dir=str(tmp_path / "site"),
+    config = load_config(str(ROOT / "mkdocs.yml"), site_dir=str(tmp_path / "site"),
                          strict=True)
     try:
         build(config)
@@ -137,8 +105,7 @@ def test_the_readme_is_a_front_page_with_its_two_commands_first():
     assert blocks[:2] == README_COMMANDS
     assert all(text.index(command) < first_fence for command in README_COMMANDS)
     links = re.findall(r"\]\(([^)#\s]+)", text)
-    broken = [link for link in links if "://" not in link and not (ROOT / link).exists()
-              and Path(link).name not in missing_pages()]
+    broken = [link for link in links if "://" not in link and not (ROOT / link).exists()]
     assert links and not broken, f"the README links to missing files: {broken}"
 
 
@@ -186,8 +153,7 @@ def test_every_benchmark_option_and_repository_path_the_docs_name_exists():
         for span in spans:
             path = span.strip("(),")
             if REPO_PATH.match(path) and not list(ROOT.glob(path.rstrip("/"))):
-                if Path(path).name not in missing_pages():
-                    wrong.append(f"{page.name}: {path}")
+                wrong.append(f"{page.name}: {path}")
     assert not wrong, "named in the docs, not in the repository:\n" + "\n".join(wrong)
 
 

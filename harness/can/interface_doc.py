@@ -27,7 +27,7 @@ USAGE = """\
 Set them from the attributes once after loading, then cantools' own `compute_*`, `check_*` and
 `apply_profile2_crc` / `apply_profile5_crc` take the message alone (examples/dbc_node.py):
 
-```python
+```python title="as examples/dbc_node.py does (tests/test_bus_contract.py runs it)"
 from cantools.database.can.formats.arxml.end_to_end_properties import AutosarEnd2EndProperties
 from cantools.database.can.formats.arxml.message_specifics import AutosarMessageSpecifics
 

@@ -27,7 +27,7 @@ from harness.can.actuator import ActuatorLimits, acceleration_per_ratio
 from harness.can.camera import NO_OBSTACLE, PREVIEW_DISTANCE, lane_signals
 from harness.can.codec import PROTECTION_SIGNALS, FrameCodec
 from harness.can.interface_doc import interface_document
-from harness.nodes.ecu import FEEDBACK_TIMEOUT_CYCLES, MAX_BAD_FRAMES
+from harness.can.feedback import FEEDBACK_TIMEOUT_CYCLES, MAX_BAD_FRAMES
 from lkfmu.params import paper_parameters, static_parameters
 from lkfmu.road import Box, Obstacle, Road, parabolic_line, straight_line
 from lkfmu.scenario import resolve_scenario

@@ -30,12 +30,12 @@ from harness.can.network import CanError
 from harness.fmu_unit import FmuUnit, HarnessError
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, Decision
+from lkfmu.errors import ScenarioError
 from lkfmu.fmu.controller import NO_SAMPLE
-from lkfmu.scenario import Scenario, scenario_from_data
+from lkfmu.scenario import INITIAL_FIELDS, SCHEMA, Scenario, scenario_from_data
 from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
                               interrupted_message)
 from lkfmu.trace import Trace
-from lkfmu.scenario import INITIAL_FIELDS, SCHEMA
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, VX, plant_substeps
 
 COMMAND = ("delta", "beta")
@@ -76,7 +76,14 @@ def with_overrides(scenario: Scenario, step=None, stop_time=None) -> Scenario:
     if stop_time is not None:
         data["simulation"]["t_end"] = stop_time
     source = Path(scenario.source)
-    return scenario_from_data(data, scenario.source, source.parent if source.is_file() else None)
+    try:
+        return scenario_from_data(data, scenario.source, source.parent if source.is_file() else None)
+    except ScenarioError as error:  # the override, not the file, made it invalid: say so first
+        given = ", ".join(f"{name} {value:g} s" for name, value in (("step", step), ("stop time", stop_time))
+                          if value is not None)
+        if not given:
+            raise
+        raise ScenarioError(f"with {given}: {error}") from None
 
 
 def vehicle_parameters(scenario: Scenario) -> dict:
@@ -110,6 +117,9 @@ def parse_vehicle_map(text: str | None) -> dict:
                                f"{', '.join(STATE_NAMES)}; initial.*, vehicle.*, simulation.* parameters)")
         if ours in mapping:
             raise HarnessError(f"--vehicle-map: {ours} is mapped twice ({mapping[ours]}, {theirs})")
+        if theirs in mapping.values():
+            other = next(o for o, t in mapping.items() if t == theirs)
+            raise HarnessError(f"--vehicle-map: {theirs} is mapped to two of ours ({other}, {ours})")
         mapping[ours] = theirs
     return mapping
 

@@ -96,6 +96,19 @@ def test_any_stop_time_the_cli_accepts_gives_a_run(fmi2_fmus, tmp_path, stop_tim
     assert (jerk is None) == (stop_time < 0.1)  # defined from one 0.1 s window on
 
 
+
+def test_a_stop_time_too_short_for_the_scenario_is_named_as_the_cause(tmp_path, capsys):
+    """A stop time below what the scenario's n_divisions allow (dt_max = t_end / N_d under the
+    base step) is refused before any run directory, the message naming the stop time first: the
+    user changed that, not the file."""
+    from harness.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "iso3888_15", "--stop-time", "0.05", "--out", str(out), "--quiet"]) == 2
+    message = capsys.readouterr().err
+    assert message.startswith("lkfmu: error: with stop time 0.05 s: ") and "n_divisions" in message
+    assert len(message.strip().splitlines()) == 1 and not out.exists()
+
 def test_a_vehicle_fmu_that_starts_at_rest_gives_valid_json_and_true_words(fmi2_fmus, tmp_path):
     """18.3: NaN in evaluation.json (a traceback, a truncated file) and "braked below 0.3 m/s"
     in events.log, though nothing braked."""

@@ -318,6 +318,10 @@ def test_a_vehicle_without_vy_and_r_is_refused_naming_what_the_kind_needs(fmi2_f
         parse_vehicle_map("v=speed")
     with pytest.raises(HarnessError, match="is not NAME=OURS"):
         parse_vehicle_map("steering_angle")
+    with pytest.raises(HarnessError, match="delta is mapped twice"):
+        parse_vehicle_map("a=delta,b=delta")
+    with pytest.raises(HarnessError, match=r"steering_angle is mapped to two of ours \(delta, beta\)"):
+        parse_vehicle_map("steering_angle=delta,steering_angle=beta")
 
 
 def test_the_cli_maps_names_and_builds_no_vehicle_fmu_of_its_own(renamed_vehicle, tmp_path):

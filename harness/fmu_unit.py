@@ -83,7 +83,9 @@ class FmuUnit:
         try:
             self.description = read_model_description(str(path))
         except Exception as error:  # fmpy raises plain Exceptions for unreadable files
-            raise HarnessError(f"{path}: not a readable FMU: {error}") from error
+            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+            first = " ".join(lines[:2]) + (f" (and {len(lines) - 2} more)" if len(lines) > 2 else "")
+            raise HarnessError(f"{path}: not a readable FMU: {first}") from error
         if self.description.coSimulation is None:
             raise HarnessError(f"{path}: not a co-simulation FMU")
         self.path = path

@@ -288,11 +288,21 @@ def test_an_ecu_started_after_the_plant_gets_no_fallback_before_its_first_frame(
     origin = frames(log, rx=False)[0].timestamp
     unarmed = steps["time"] < (first_command - origin) / SCALE - 0.02
     assert unarmed.sum() > 100 and np.all(steps["delta"][unarmed] == 0) and np.all(steps["beta"][unarmed] == 0)
-    # the ECU said it was waiting until its first set, and sent no command before
+    # started into running feedback, the ECU reads the queued frames first: its first set may be
+    # complete before its first status, but whatever it said before its first command was "waiting"
     ecu_log = late / "ecu" / "frames.log"
     first_sent = _decoded(ecu_log, False, "SteeringCommand")[0][0]
+    assert {s["EcuState"] for t, s in _decoded(ecu_log, False, "ControllerStatus") if t < first_sent} <= {1}
+    assert 2 in {s["EcuState"] for _, s in _decoded(ecu_log, False, "ControllerStatus")}
+
+
+def test_an_ecu_started_before_the_plant_says_it_waits_and_sends_no_command_until_its_first_set(runs):
+    ecu_log = runs / "tp_plant" / "ecu" / "frames.log"  # our ECU listened before the plant started
+    first_sent = _decoded(ecu_log, False, "SteeringCommand")[0][0]
+    first_feedback = _decoded(ecu_log, True, "VehicleMotion")[0][0]
     waiting = [s["EcuState"] for t, s in _decoded(ecu_log, False, "ControllerStatus") if t < first_sent]
-    assert waiting and set(waiting) == {1}
+    assert len(waiting) >= 2 and set(waiting) == {1}  # every cycle, until its first set
+    assert first_sent > first_feedback
     assert {s["EcuState"] for _, s in _decoded(ecu_log, False, "ControllerStatus")} >= {1, 2}
 
 

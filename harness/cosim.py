@@ -32,6 +32,7 @@ from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, Decision
 from lkfmu.errors import ScenarioError
 from lkfmu.fmu.controller import NO_SAMPLE
+from lkfmu.offnominal import tested_under
 from lkfmu.scenario import INITIAL_FIELDS, SCHEMA, Scenario, scenario_from_data
 from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
                               interrupted_message)
@@ -138,6 +139,12 @@ def start_vehicle(vehicle: FmuUnit, scenario: Scenario, kind: str, step: float, 
         parameters = {"scenario": str(Path(scenario.source).resolve()), "simulation.step": step,
                       "simulation.t_end": scenario.t_end}
     else:
+        offnominal = [f"[{table}]" for table, differs in tested_under(scenario.data).items()
+                      if table != "nominal" and differs]
+        if offnominal:  # only our vehicle FMU models them: the run would not be what it says
+            raise HarnessError(f"{vehicle.path.name} is not our vehicle FMU: it cannot apply the scenario's "
+                               f"{', '.join(offnominal)} (the car's differences, sensors and actuators are "
+                               f"VehicleDynamics.fmu's parameters); drop them or use VehicleDynamics.fmu")
         parameters = vehicle_parameters(scenario) | {"simulation.step": step}
         for name in parameters:
             if not vehicle.has(name, "parameter") and not name.startswith("simulation."):

@@ -303,6 +303,23 @@ def test_a_renamed_vehicle_fmu_in_other_units_runs_as_ours_from_the_scenarios_st
     assert not [text for _, level, text in runs[0].trace.events if level == "warn"]
 
 
+
+def test_a_foreign_vehicle_fmu_is_refused_where_the_scenario_asks_for_another_car_or_sensors(
+        fmi2_fmus, renamed_vehicle, tmp_path):
+    """[plant], [sensors] and [actuators] are parameters of our vehicle FMU: a foreign one cannot
+    apply them, and a run that ignored them would claim conditions it was not tested under."""
+    from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map
+    from harness.fmu_unit import HarnessError
+    from lkfmu.scenario import resolve_scenario_path
+
+    source = resolve_scenario_path("table4").read_text()
+    scenario_file = tmp_path / "noisy.toml"
+    scenario_file.write_text(source + '\n[sensors.y]\nnoise = 0.05\n\n[plant]\nmu = 0.7\n')
+    options = CosimOptions(fmi2_fmus["LaneKeepingController"], renamed_vehicle, tmp_path / "cache",
+                           vehicle_map=parse_vehicle_map(VEHICLE_MAP), stop_time=0.2)
+    with pytest.raises(HarnessError, match=r"cannot apply the scenario's \[plant\], \[sensors\]"):
+        cosimulate(resolve_scenario(str(scenario_file)), options)
+
 def test_a_vehicle_without_vy_and_r_is_refused_naming_what_the_kind_needs(fmi2_fmus, tmp_path):
     from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map
     from harness.fmu_unit import HarnessError

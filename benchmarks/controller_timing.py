@@ -1,25 +1,91 @@
-"""Controller time per sample, and real-time factors in-process and in FMU co-simulation.
+"""Controller time per sample, real-time factors and the controller's share of the wall time,
+in-process and in FMU co-simulation.
 
     python benchmarks/controller_timing.py [--solver lm|lbfgsb] [--repeat N] [--no-cosim]
+                                           [--only NAME ...] [--reference TREE]
 
 Pinned to one core. Per scenario and over all samples: controller wall time per sample
-(median, p99, max), the in-process run's real-time factor (simulated / wall time) and the
-co-simulation's (both FMUs through the fmpy master), so the FMU and master overhead shows.
+(median, p99), then real-time factors (simulated / wall time) and the controller's share of the
+wall time (its solve times over the run's wall time) of
+- `trace`: run_closed_loop alone (the trace kept in memory),
+- `simulate`: as `lkfmu simulate` runs it, with the run files (CSV) and the recording (run.rrd),
+- `FMU`: the co-simulation of both FMUs through the fmpy master with the same sinks, as
+  `lkfmu run --can none` does.
 The first run of each kind is a warm-up (numba loads its cache, FMUs are extracted).
+`--reference TREE` runs the same measurement on another checkout (e.g. main's) in a subprocess,
+scenario by scenario in turn with this one, and prints both rows one above the other.
 """
 
 import argparse
 import dataclasses
+import json
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from harness.cosim import CosimOptions, cosimulate
-from lkfmu.fmu.build import build_fmus
-from lkfmu.scenario import resolve_scenario, shipped_scenarios
-from lkfmu.simulation import run_closed_loop
+COLUMNS = ("RTF trace", "share", "RTF sim", "share", "RTF FMU", "share")
+
+
+def _with_files(folder: Path, scenario):
+    from harness.recording import RerunRecorder
+    from harness.rundir import RunFiles
+
+    folder.mkdir(parents=True, exist_ok=True)
+    return [RunFiles(folder, ""), RerunRecorder(folder / "run.rrd", scenario, "")]
+
+
+def _timed(run, scenario, repeat: int, folder: Path | None):
+    """Median real-time factor and controller share of `repeat` runs after a warm-up."""
+    rtf, share, solve = [], [], None
+    for k in range(repeat + 1):
+        sinks = _with_files(folder / str(k), scenario) if folder else []
+        result = run(scenario, sinks)
+        for sink in sinks:
+            sink.close()
+        if k:
+            times = result.trace.column("solve_time", "samples")
+            solve = times if solve is None else np.concatenate([solve, times])
+            rtf.append(scenario.t_end / result.wall_time)
+            share.append(times.sum() / result.wall_time)
+    return float(np.median(rtf)), float(np.median(share)), solve
+
+
+def measure(name: str, solver: str, repeat: int, cosim: bool) -> dict:
+    """The figures of one scenario, in this process."""
+    from lkfmu.scenario import resolve_scenario
+    from lkfmu.simulation import run_closed_loop
+
+    scenario = resolve_scenario(name)
+    if solver != "lm":
+        scenario = dataclasses.replace(scenario, controller=dataclasses.replace(scenario.controller, solver=solver))
+    folder = Path(tempfile.mkdtemp(prefix="lkfmu_bench_"))
+
+    def in_process(s, sinks):
+        return run_closed_loop(s, sinks=sinks)
+
+    trace = _timed(in_process, scenario, repeat, None)
+    files = _timed(in_process, scenario, repeat, folder / "sim")
+    figures = {"samples": len(trace[2]) // repeat, "median": float(np.median(trace[2]) * 1e3),
+               "p99": float(np.percentile(trace[2], 99) * 1e3),
+               "values": [trace[0], trace[1], files[0], files[1], float("nan"), float("nan")]}
+    if cosim and solver == "lm":  # the FMUs run the scenario's own solver
+        from harness.cosim import CosimOptions, cosimulate
+        from lkfmu.fmu.build import build_fmus
+
+        fmus = build_fmus(folder / "fmu")
+        options = CosimOptions(fmus["LaneKeepingController"], fmus["VehicleDynamics"], folder / "cache")
+        fmu = _timed(lambda s, sinks: cosimulate(s, options, sinks=sinks), scenario, repeat, folder / "fmu_run")
+        figures["values"][4:] = fmu[:2]
+    return figures
+
+
+def _row(label: str, figures: dict) -> str:
+    values = "".join(f"{v:10.2f}" if k % 2 == 0 else f"{v:7.0%}" for k, v in enumerate(figures["values"]))
+    return f"{label:22s}{figures['samples']:8d}{figures['median']:8.3f}{figures['p99']:8.3f}{values}"
 
 
 def main():
@@ -27,41 +93,30 @@ def main():
     parser.add_argument("--solver", default="lm", choices=("lm", "lbfgsb"))
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--no-cosim", action="store_true", help="skip the FMU co-simulation")
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="these shipped scenarios only")
+    parser.add_argument("--reference", metavar="TREE", help="also measure this checkout (rows marked ref)")
+    parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one scenario's figures
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    folder = Path(tempfile.mkdtemp(prefix="lkfmu_bench_"))
-    options = None
-    if not args.no_cosim:
-        fmus = build_fmus(folder)
-        options = CosimOptions(fmus["LaneKeepingController"], fmus["VehicleDynamics"], folder / "cache")
-    print(f"solver {args.solver}, one core, {args.repeat} timed runs per scenario")
-    print(f"{'scenario':16s}{'samples':>9s}{'median ms':>11s}{'p99 ms':>9s}{'max ms':>9s}"
-          f"{'RTF':>8s}{'RTF FMU':>9s}")
-    every = []
-    for name in shipped_scenarios():
-        scenario = resolve_scenario(name)
-        if args.solver != "lm":
-            scenario = dataclasses.replace(
-                scenario, controller=dataclasses.replace(scenario.controller, solver=args.solver))
-        run_closed_loop(scenario)  # warm-up
-        solve, rtf = [], []
-        for _ in range(args.repeat):
-            result = run_closed_loop(scenario)
-            solve.append(result.trace.column("solve_time", "samples"))
-            rtf.append(scenario.t_end / result.wall_time)
-        cosim_rtf = float("nan")
-        if options is not None and args.solver == "lm":  # the FMUs run the scenario's own solver
-            cosimulate(scenario, options)  # warm-up
-            cosim_rtf = np.median([scenario.t_end / cosimulate(scenario, options).wall_time
-                                   for _ in range(args.repeat)])
-        solve = np.concatenate(solve) * 1e3
-        every.append(solve)
-        print(f"{name:16s}{len(solve) // args.repeat:9d}{np.median(solve):11.3f}"
-              f"{np.percentile(solve, 99):9.3f}{solve.max():9.3f}{np.median(rtf):8.2f}{cosim_rtf:9.2f}")
-    every = np.concatenate(every)
-    print(f"{'all':16s}{len(every):9d}{np.median(every):11.3f}{np.percentile(every, 99):9.3f}"
-          f"{every.max():9.3f}")
+    from lkfmu.scenario import shipped_scenarios
+
+    names = args.only or list(shipped_scenarios())
+    if args.json:
+        print(json.dumps(measure(names[0], args.solver, args.repeat, not args.no_cosim)))
+        return
+    print(f"solver {args.solver}, one core, medians of {args.repeat} timed runs per scenario; "
+          f"share = the controller's solve time / wall time")
+    print(f"{'scenario':22s}{'samples':>8s}{'med ms':>8s}{'p99 ms':>8s}"
+          + "".join(f"{c:>10s}" if k % 2 == 0 else f"{c:>7s}" for k, c in enumerate(COLUMNS)))
+    for name in names:
+        if args.reference:
+            command = [sys.executable, __file__, "--json", "--only", name, "--solver", args.solver,
+                       "--repeat", str(args.repeat)] + (["--no-cosim"] if args.no_cosim else [])
+            env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
+            output = subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout
+            print(_row(f"{name} (ref)", json.loads(output.splitlines()[-1])), flush=True)
+        print(_row(name, measure(name, args.solver, args.repeat, not args.no_cosim)), flush=True)
 
 
 if __name__ == "__main__":

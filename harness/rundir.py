@@ -10,7 +10,6 @@ Rows are flushed after every controller sample, so a run cut short leaves readab
 """
 
 import csv
-import math
 import re
 from datetime import datetime
 from pathlib import Path
@@ -49,16 +48,14 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
     return directory, created
 
 
-def _cell(value):
-    if isinstance(value, float) and math.isinf(value):
-        return "inf" if value > 0 else "-inf"
-    if isinstance(value, bool):
-        return int(value)
-    return value
+def _cells(row: dict, columns: tuple) -> list:
+    """A row's cells in column order: booleans as 0/1 (floats print as repr does, inf as inf)."""
+    return [int(value) if isinstance(value := row[name], bool) else value for name in columns]
 
 
 class RunFiles:
-    """A trace sink that streams the run's rows into its directory."""
+    """A trace sink that streams the run's rows into its directory (the step rows of a sample
+    are written together, when the next sample comes or the files are flushed)."""
 
     def __init__(self, directory: Path, scenario_text: str):
         self.directory = Path(directory)
@@ -69,30 +66,37 @@ class RunFiles:
         self._samples = self._writer("samples.csv", SAMPLE_COLUMNS)
         self._events = open(self.directory / "events.log", "w")
         self._files.append(self._events)
+        self._step_rows = []  # not yet written
 
     def _writer(self, name, columns):
         handle = open(self.directory / name, "w", newline="")
         self._files.append(handle)
-        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
-        writer.writeheader()
+        writer = csv.writer(handle)
+        writer.writerow(columns)
         return writer
 
     def add_step(self, row: dict) -> None:
-        self._steps.writerow({k: _cell(v) for k, v in row.items()})
+        self._step_rows.append(_cells(row, STEP_COLUMNS))
 
     def add_sample(self, row: dict) -> None:
-        self._samples.writerow({k: _cell(v) for k, v in row.items()})
+        self._samples.writerow(_cells(row, SAMPLE_COLUMNS))
         self.flush()
 
     def event(self, time: float, level: str, text: str) -> None:
         self._events.write(f"{time:10.6f} {level.upper():5s} {text}\n")
         self._events.flush()
 
+    def _write_steps(self) -> None:
+        self._steps.writerows(self._step_rows)
+        self._step_rows.clear()
+
     def flush(self) -> None:
+        self._write_steps()
         for handle in self._files:
             handle.flush()
 
     def close(self) -> None:
+        self._write_steps()
         for handle in self._files:
             handle.close()
 

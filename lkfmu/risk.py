@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lkfmu._jit import kernel
 from lkfmu.geometry import corner_contact_time, corner_distance, vehicle_footprint
 from lkfmu.params import VehicleParams
-from lkfmu.road import Road
+from lkfmu.road import Road, project_point
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,7 @@ class RiskMonitor:
         self.vehicle = vehicle
         self.tlc_warning = tlc_warning
         self.ttc_warning = ttc_warning
-        self._obstacle_corners = [obstacle.box.corners() for obstacle in road.obstacles]
+        self._obstacle_corners = np.array([obstacle.box.corners() for obstacle in road.obstacles]).reshape(-1, 4, 2)
         self._u = None
 
     def reset(self) -> None:
@@ -47,27 +48,41 @@ class RiskMonitor:
         self._u = None
 
     def assess(self, state) -> Risk:
-        x, y, psi, vx, vy, _ = (float(v) for v in state)
+        x, y, psi, vx, vy, _ = map(float, state)
         centre = self.road.centre
-        half = self.road.lane_width / 2
-        self._u, cog_offset, heading = centre.project(x, y, self._u)
+        guess = centre.nearest_sample(x, y) if self._u is None else self._u
         corners = vehicle_footprint(x, y, psi, self.vehicle).corners()
-        offsets = [centre.project(cx, cy, self._u)[1] for cx, cy in corners]
-        lane_clearance = half - max(max(offsets), -min(offsets))
-        velocity = np.array([vx * math.cos(psi) - vy * math.sin(psi),
-                             vx * math.sin(psi) + vy * math.cos(psi)])
-        lateral_speed = float(velocity @ (-math.sin(heading), math.cos(heading)))
-        if lateral_speed > 1e-9:
-            tlc = max(0.0, (half - max(offsets)) / lateral_speed)
-        elif lateral_speed < -1e-9:
-            tlc = max(0.0, (half + min(offsets)) / -lateral_speed)
-        else:
-            tlc = math.inf
-        clearance, ttc = math.inf, math.inf
-        for obstacle in self._obstacle_corners:
-            clearance = min(clearance, float(corner_distance(corners, obstacle)))
-            ttc = min(ttc, float(corner_contact_time(corners, velocity[0], velocity[1], obstacle)))
+        self._u, cog_offset, lane_clearance, tlc, clearance, ttc = _figures(
+            centre.arrays, self.road.lane_width / 2, x, y, psi, vx, vy, guess, corners, self._obstacle_corners)
         return Risk(tlc=tlc, ttc=ttc, obstacle_clearance=clearance, lane_clearance=lane_clearance,
                     cog_offset=cog_offset,
                     lane_departure_warning=bool(tlc < self.tlc_warning or lane_clearance < 0),
                     collision_warning=bool(ttc < self.ttc_warning))
+
+
+@kernel
+def _figures(line, half, x, y, psi, vx, vy, u, corners, obstacles):
+    """(u, cog offset, lane clearance, TLC, obstacle clearance, TTC) of the footprint `corners`
+    (4, 2) of a vehicle at (x, y, psi) moving at (vx, vy) in its body frame; the centre line's
+    closest point is searched from u, the corners' from the CoG's; obstacles (k, 4, 2)."""
+    u, cog_offset, tx, ty = project_point(line, x, y, u)
+    heading = math.atan2(ty, tx)
+    low, high = math.inf, -math.inf
+    for i in range(4):
+        offset = project_point(line, corners[i, 0], corners[i, 1], u)[1]
+        low, high = min(low, offset), max(high, offset)
+    lane_clearance = half - max(high, -low)
+    gx = vx * math.cos(psi) - vy * math.sin(psi)
+    gy = vx * math.sin(psi) + vy * math.cos(psi)
+    lateral_speed = gx * -math.sin(heading) + gy * math.cos(heading)
+    if lateral_speed > 1e-9:
+        tlc = max(0.0, (half - high) / lateral_speed)
+    elif lateral_speed < -1e-9:
+        tlc = max(0.0, (half + low) / -lateral_speed)
+    else:
+        tlc = math.inf
+    clearance, ttc = math.inf, math.inf
+    for k in range(obstacles.shape[0]):
+        clearance = min(clearance, corner_distance(corners, obstacles[k]))
+        ttc = min(ttc, corner_contact_time(corners, gx, gy, obstacles[k]))
+    return u, cog_offset, lane_clearance, tlc, clearance, ttc

@@ -134,11 +134,16 @@ class CentreLine:
     def _search_grid(self):
         return self.sample(0.5)
 
+    def nearest_sample(self, x: float, y: float) -> float:
+        """The parameter of the line's sample (every 0.5 m) nearest (x, y): where `project`
+        starts without a guess."""
+        u_grid, points = self._search_grid
+        return float(u_grid[np.argmin(np.sum((points - (x, y)) ** 2, axis=1))])
+
     def project(self, x: float, y: float, u_guess: float | None = None) -> tuple[float, float, float]:
         """Closest point to (x, y): (u, lateral offset left-positive, tangent heading)."""
         if u_guess is None:
-            u_grid, points = self._search_grid
-            u_guess = float(u_grid[np.argmin(np.sum((points - (x, y)) ** 2, axis=1))])
+            u_guess = self.nearest_sample(x, y)
         u, offset, tx, ty = project_point(self.arrays, float(x), float(y), float(u_guess))
         return u, offset, math.atan2(ty, tx)
 

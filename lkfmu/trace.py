@@ -16,7 +16,7 @@ from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
 from lkfmu.risk import RiskMonitor
 from lkfmu.scenario import Scenario
-from lkfmu.vehicle import PSI, VX, VY, X, Y, slip_angles
+from lkfmu.vehicle import slip_angles
 
 STEP_COLUMNS = (
     "time", "sample", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta",
@@ -64,15 +64,12 @@ class Trace:
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""
-        p = self.scenario.vehicle
-        line = self.scenario.road.ideal_line
-        self._u, deviation, heading = line.project(state[X], state[Y], self._u)
-        vx, vy, psi = state[VX], state[VY], state[PSI]
+        x, y, psi, vx, vy, r = map(float, state)
+        self._u, deviation, heading = self.scenario.road.ideal_line.project(x, y, self._u)
         course = psi + math.atan2(vy, vx)
-        alpha_front, alpha_rear = slip_angles(vx, vy, state[5], delta, p) if vx != 0 else (0.0, 0.0)  # at rest
-        risk = self._risk.assess(state)
-        row = {"time": time, "sample": sample, **dict(zip(("X", "Y", "psi", "vx", "vy", "r"),
-                                                           map(float, state))),
+        alpha_front, alpha_rear = slip_angles(vx, vy, r, delta, self.scenario.vehicle) if vx != 0 else (0.0, 0.0)  # at rest
+        risk = self._risk.assess((x, y, psi, vx, vy, r))
+        row = {"time": time, "sample": sample, "X": x, "Y": y, "psi": psi, "vx": vx, "vy": vy, "r": r,
                "speed": math.hypot(vx, vy), "delta": delta, "beta": beta,
                "alpha_front": alpha_front, "alpha_rear": alpha_rear,
                "lateral_deviation": deviation,

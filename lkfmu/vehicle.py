@@ -34,6 +34,7 @@ STATE_BOUNDS = (1e6, 1e6, 1e4, 1e3, 1e3, 1e3)
 
 OK = 0
 OUT_OF_DOMAIN = 1  # vx <= 0 (Assumption 4), |beta| >= 1 (eq. 13) or a non-finite value
+_AT_REST, _CHECK = 2, 3  # further outcomes of the plant's kernel: come to rest; input for check_domain
 V_STOP = 0.3  # m/s: braked (beta <= 0) below this speed, the plant comes to rest (`plant_step`)
 
 
@@ -192,15 +193,38 @@ def plant_step(state, delta: float, beta: float, h: float, p: VehicleParams) -> 
     rest whatever the command (driving off from rest is outside the model). The controller's
     predictions do not use this regime (there such a state is infeasible, Algorithm 1 as is).
     """
-    if at_rest(state) or (state[VX] < V_STOP and beta <= 0.0):
-        return rest(state)
-    state = check_domain(state, delta, beta)
+    state = np.asarray(state, dtype=float)
     out = np.empty(6)
-    if rk4_hold(state, float(delta), float(beta), float(h), 1, p, out) == OK:
-        return out
+    if state.shape == (6,):
+        outcome = _plant_kernel(state, float(delta), float(beta), float(h), p, out)
+        if outcome == OK:
+            return out
+        if outcome == _AT_REST:
+            return rest(out)
+        if outcome == OUT_OF_DOMAIN:
+            raise _left_domain(delta, beta, out)
+    check_domain(state, delta, beta)  # raises, naming what is outside
+    raise AssertionError("unreachable: the plant kernel and check_domain disagree")  # pragma: no cover
+
+
+@kernel
+def _plant_kernel(state, delta, beta, h, p, out):
+    """plant_step in compiled code: OK with the RK4 step in `out`; _AT_REST with `out` the state
+    to come to rest at; OUT_OF_DOMAIN with `out` the last valid state; _CHECK where
+    `check_domain` rejects the input."""
+    out[:] = state
+    if (state[VX] == 0.0 and state[VY] == 0.0 and state[R] == 0.0) or (state[VX] < V_STOP and beta <= 0.0):
+        return _AT_REST
+    for k in range(6):
+        if not math.isfinite(state[k]) or abs(state[k]) > STATE_BOUNDS[k]:
+            return _CHECK
+    if not (math.isfinite(delta) and math.isfinite(beta) and abs(beta) < 1.0 and state[VX] > 0.0):
+        return _CHECK
+    if rk4_hold(state, delta, beta, h, 1, p, out) == OK:
+        return OK
     if beta < 0.0 and in_domain(out, beta):  # braked through vx = 0 within the step
-        return rest(out)
-    raise _left_domain(delta, beta, out)
+        return _AT_REST
+    return OUT_OF_DOMAIN
 
 
 def rest(state) -> np.ndarray:

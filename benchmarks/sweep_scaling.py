@@ -8,6 +8,9 @@ itself runs exactly as `lkfmu sweep --scheduler ADDRESS` does (run_sweep: submit
 write the CSV and Parquet rows).
 
     python benchmarks/sweep_scaling.py [--cases 24] [--workers 1 2] [--t-end 2.0]
+    python benchmarks/sweep_scaling.py --spec table4_obstacle [--cases N] [--workers 2]
+
+`--spec` takes a shipped SPEC (or a SPEC file) instead, its first N cases when --cases is given.
 
 Overhead per case = (elapsed x workers - the cases' own wall times) / cases: everything a
 worker-slot spends outside a case (scheduling, transfer, the client's writing, idle at the end).
@@ -18,13 +21,14 @@ with N workers / with 1), i.e. what the scheduling alone leaves of the ideal N.
 
 import argparse
 import statistics
+import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from harness.sweep.run import SweepOptions, run_case, run_sweep
-from harness.sweep.spec import parse_spec
+from harness.sweep.spec import load_spec, parse_spec
 from harness.sweep.results import read_results
 
 
@@ -78,15 +82,23 @@ def main() -> None:
     parser.add_argument("--cases", type=int, default=24)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--t-end", type=float, default=2.0)
+    parser.add_argument("--spec", help="a shipped SPEC or a SPEC file in place of the generated one")
     args = parser.parse_args()
-    sweep = parse_spec(sweep_text(args.cases, args.t_end), "<benchmark>")
+    if args.spec:
+        import dataclasses
+
+        sweep = load_spec(args.spec)
+        cases = sweep.cases[:args.cases] if "--cases" in sys.argv else sweep.cases
+        sweep = dataclasses.replace(sweep, cases=cases)
+    else:
+        sweep = parse_spec(sweep_text(args.cases, args.t_end), "<benchmark>")
     base = str(sweep.scenario_path.parent)
     run_case(sweep.cases[0].data, base)
     started = time.perf_counter()
     for case in sweep.cases:
         run_case(case.data, base)
     serial = time.perf_counter() - started
-    print(f"{len(sweep.cases)} cases of Table 4, t_end {args.t_end} s")
+    print(f"{len(sweep.cases)} cases of " + (f"SPEC {sweep.name}" if args.spec else f"Table 4, t_end {args.t_end} s"))
     print(f"in-process, one after another: {len(sweep.cases) / serial:.2f} cases/s "
           f"({serial / len(sweep.cases) * 1e3:.0f} ms per case)")
     print(f"{'workers':>7} {'elapsed s':>9} {'cases/s':>8} {'speed-up':>8} {'case ms':>8} "

@@ -8,7 +8,7 @@ import pytest
 from lkfmu.errors import ModelDomainError
 from lkfmu.params import GRAVITY, paper_parameters, static_parameters, vehicle_parameters
 from lkfmu.tire import lateral_force
-from lkfmu.vehicle import derivatives, simulate_hold, tire_state
+from lkfmu.vehicle import derivatives, plant_step, simulate_hold, tire_state
 
 
 def test_static_loads_carry_the_weight_and_paper_loads_do_not():
@@ -95,6 +95,30 @@ def test_mirrored_inputs_give_mirrored_paths(params):
 def test_outside_the_domain_raises_a_named_error(params, state, delta, beta, words):
     with pytest.raises(ModelDomainError, match=words):
         derivatives(state, delta, beta, params)
+
+
+@pytest.mark.parametrize("state, delta, beta, words", [
+    ([0, 0, 0, 5.0, math.nan, 0], 0.0, 0.0, "vy"),
+    ([0, 0, 0, 5.0, 0, math.inf], 0.0, 0.0, "r"),
+    ([2e6, 0, 0, 5.0, 0, 0], 0.0, 0.0, "X=2e\\+06 beyond"),
+    ([0, 0, 0, 5.0, 0, 0], math.nan, 0.0, "delta"),
+    ([0, 0, 0, 5.0, 0, 0], 0.0, 1.0, "beta"),
+    ([0, 0, 0, 5.0, 0, 0], 0.0, math.nan, "beta"),
+    ([0, 0, 5.0, 0], 0.0, 0.0, "6 entries"),
+])
+def test_the_plant_rejects_a_moving_state_outside_the_domain_by_name(params, state, delta, beta, words):
+    with pytest.raises(ModelDomainError, match=words):
+        plant_step(state, delta, beta, 1e-3, params)
+
+
+def test_a_plant_step_is_one_classical_rk4_step_of_the_derivatives(params):
+    state, delta, beta, h = np.array([1.0, 2.0, 0.3, 12.0, 0.4, 0.1]), 0.03, -0.2, 1e-3
+    k1 = derivatives(state, delta, beta, params)
+    k2 = derivatives(state + h / 2 * k1, delta, beta, params)
+    k3 = derivatives(state + h / 2 * k2, delta, beta, params)
+    k4 = derivatives(state + h * k3, delta, beta, params)
+    expected = state + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    np.testing.assert_allclose(plant_step(state, delta, beta, h, params), expected, rtol=1e-14, atol=1e-14)
 
 
 def test_leaving_the_domain_while_integrating_raises():

@@ -11,7 +11,8 @@ wall time (its solve times over the run's wall time) of
 - `simulate`: as `lkfmu simulate` runs it, with the run files (CSV) and the recording (run.rrd),
 - `FMU`: the co-simulation of both FMUs through the fmpy master with the same sinks, as
   `lkfmu run --can none` does.
-The first run of each kind is a warm-up (numba loads its cache, FMUs are extracted).
+`cpu`: the real-time factor over the process's CPU time, which a host busy with other jobs
+inflates less than the wall time. The first run of each kind is a warm-up (numba loads its cache, FMUs are extracted).
 `--reference TREE` runs the same measurement on another checkout (e.g. main's) in a subprocess,
 scenario by scenario in turn with this one, and prints both rows one above the other.
 """
@@ -23,11 +24,12 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
-COLUMNS = ("RTF trace", "share", "RTF sim", "share", "RTF FMU", "share")
+COLUMNS = ("RTF trace", "cpu", "share", "RTF sim", "cpu", "share", "RTF FMU", "cpu", "share")
 
 
 def _with_files(folder: Path, scenario):
@@ -39,19 +41,23 @@ def _with_files(folder: Path, scenario):
 
 
 def _timed(run, scenario, repeat: int, folder: Path | None):
-    """Median real-time factor and controller share of `repeat` runs after a warm-up."""
-    rtf, share, solve = [], [], None
+    """Median real-time factors (over wall and over CPU time) and controller share of `repeat`
+    runs after a warm-up."""
+    rtf, cpu, share, solve = [], [], [], None
     for k in range(repeat + 1):
         sinks = _with_files(folder / str(k), scenario) if folder else []
+        started = time.process_time()
         result = run(scenario, sinks)
+        used = time.process_time() - started
         for sink in sinks:
             sink.close()
         if k:
             times = result.trace.column("solve_time", "samples")
             solve = times if solve is None else np.concatenate([solve, times])
             rtf.append(scenario.t_end / result.wall_time)
+            cpu.append(scenario.t_end / used)
             share.append(times.sum() / result.wall_time)
-    return float(np.median(rtf)), float(np.median(share)), solve
+    return float(np.median(rtf)), float(np.median(cpu)), float(np.median(share)), solve
 
 
 def measure(name: str, solver: str, repeat: int, cosim: bool) -> dict:
@@ -69,9 +75,9 @@ def measure(name: str, solver: str, repeat: int, cosim: bool) -> dict:
 
     trace = _timed(in_process, scenario, repeat, None)
     files = _timed(in_process, scenario, repeat, folder / "sim")
-    figures = {"samples": len(trace[2]) // repeat, "median": float(np.median(trace[2]) * 1e3),
-               "p99": float(np.percentile(trace[2], 99) * 1e3),
-               "values": [trace[0], trace[1], files[0], files[1], float("nan"), float("nan")]}
+    figures = {"samples": len(trace[3]) // repeat, "median": float(np.median(trace[3]) * 1e3),
+               "p99": float(np.percentile(trace[3], 99) * 1e3),
+               "values": [*trace[:3], *files[:3], *[float("nan")] * 3]}
     if cosim and solver == "lm":  # the FMUs run the scenario's own solver
         from harness.cosim import CosimOptions, cosimulate
         from lkfmu.fmu.build import build_fmus
@@ -79,12 +85,13 @@ def measure(name: str, solver: str, repeat: int, cosim: bool) -> dict:
         fmus = build_fmus(folder / "fmu")
         options = CosimOptions(fmus["LaneKeepingController"], fmus["VehicleDynamics"], folder / "cache")
         fmu = _timed(lambda s, sinks: cosimulate(s, options, sinks=sinks), scenario, repeat, folder / "fmu_run")
-        figures["values"][4:] = fmu[:2]
+        figures["values"][6:] = fmu[:3]
     return figures
 
 
 def _row(label: str, figures: dict) -> str:
-    values = "".join(f"{v:10.2f}" if k % 2 == 0 else f"{v:7.0%}" for k, v in enumerate(figures["values"]))
+    values = "".join(f"{v:10.2f}" if k % 3 == 0 else f"{v:6.2f}" if k % 3 == 1 else f"{v:7.0%}"
+                     for k, v in enumerate(figures["values"]))
     return f"{label:22s}{figures['samples']:8d}{figures['median']:8.3f}{figures['p99']:8.3f}{values}"
 
 
@@ -108,7 +115,8 @@ def main():
     print(f"solver {args.solver}, one core, medians of {args.repeat} timed runs per scenario; "
           f"share = the controller's solve time / wall time")
     print(f"{'scenario':22s}{'samples':>8s}{'med ms':>8s}{'p99 ms':>8s}"
-          + "".join(f"{c:>10s}" if k % 2 == 0 else f"{c:>7s}" for k, c in enumerate(COLUMNS)))
+          + "".join(f"{c:>10s}" if k % 3 == 0 else f"{c:>6s}" if k % 3 == 1 else f"{c:>7s}"
+                    for k, c in enumerate(COLUMNS)))
     for name in names:
         if args.reference:
             command = [sys.executable, __file__, "--json", "--only", name, "--solver", args.solver,

@@ -226,6 +226,9 @@ def read_track_csv(path) -> np.ndarray:
     return np.array(points).reshape(-1, 2)
 
 
+_UNIT_CORNERS = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]])  # a box's corners in half-sizes, counter-clockwise
+
+
 @dataclass(frozen=True)
 class Box:
     """A rectangle: centre, length along its heading, width across it [m, rad]."""
@@ -243,7 +246,7 @@ class Box:
     def corners(self) -> np.ndarray:
         """The four corners (4, 2), counter-clockwise."""
         c, s = math.cos(self.heading), math.sin(self.heading)
-        half = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * (self.length / 2, self.width / 2)
+        half = _UNIT_CORNERS * (self.length / 2, self.width / 2)
         return (self.x, self.y) + half @ np.array([[c, s], [-s, c]])
 
 

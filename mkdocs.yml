@@ -63,8 +63,6 @@ validation:
   unrecognized_links: warn
   anchors: warn
 
-# The pages marked (*) are written in other branches this round; tests/test_docs.py tolerates
-# exactly those being absent outside CI (PENDING_PAGES there).
 nav:
   - Home: index.md
   - Getting started: getting-started.md
@@ -72,24 +70,25 @@ nav:
   - The model and the paper: model.md
   - Controllers:
       - Algorithm 1 and the NMPC: controllers.md
-      - When the MPC cannot pass: mpc-safety.md  # (*)
+      - When the MPC cannot pass: mpc-safety.md
   - FMI users:
       - FMUs and system files: fmi.md
-      - Hosts and foreign FMUs: fmi-hosts.md  # (*)
+      - Hosts and foreign FMUs: fmi-hosts.md
   - HIL users:
       - Bus, nodes and replay: hil.md
-      - The bus contract: bus.md  # (*)
-      - Plant, sensors and actuators: robustness.md  # (*)
+      - The bus contract: bus.md
+      - Plant, sensors and actuators: robustness.md
   - Reviewers:
       - Recordings and figures: reviewers.md
-      - The recording: recordings.md  # (*)
+      - The recording: recordings.md
   - Sweeps and clusters: sweeps.md
   - Performance:
       - The figures and how they are measured: performance.md
-      - NMPC step time: performance-mpc.md  # (*)
+      - NMPC step time: performance-mpc.md
+      - Runs around the controller: performance-runs.md
   - Reliability and security:
       - What is checked: security.md
-      - Edge cases: reliability.md  # (*)
+      - Edge cases: reliability.md
   - Command line: cli.md
   - API reference:
       - Library: api/library.md

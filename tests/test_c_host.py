@@ -252,6 +252,19 @@ def test_no_usable_python_is_one_line_naming_each_candidate(fmusim, orphan_fmus,
     assert "; VIRTUAL_ENV: unset; python3 on PATH: unset" in line
 
 
+
+def test_an_unusable_pythonhome_is_named_before_another_python_serves(fmusim, fmi2_fmus, tmp_path):
+    """LKFMU_PYTHONHOME asks for one Python by name: where it cannot serve, the shim says why on
+    stderr before the builder's runs the FMU (a user testing a receiver's Python is not misled)."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    done, rows = _fmusim(fmusim, fmi2_fmus["VehicleDynamics"], tmp_path / "out.csv",
+                         {**CLEAN, "LKFMU_PYTHONHOME": empty}, *_start_values("VehicleDynamics"))
+    assert done.returncode == 0 and len(rows) == STEPS + 1, done.stderr[-2000:]
+    said = [line for line in done.stderr.splitlines() if "is not usable" in line]
+    assert said == [f"lkfmu shim: LKFMU_PYTHONHOME {empty} is not usable (no standard library lib/python3.11-3.13 "
+                    f"under {empty}); trying the other Pythons"]
+
 def test_a_home_and_a_libpython_of_other_versions_are_refused(fmusim, orphan_fmus, tmp_path):
     other = _other_python(12) or _other_python(13)
     if other is None:

@@ -268,6 +268,11 @@ static int find_python(struct python *p)
             snprintf(why, sizeof why, "unset");
         } else if (describe(candidates[i].location, candidates[i].folder, p, why, sizeof why)) {
             return 1;
+        } else if (i == 0) { /* asked for by name: say so before another Python serves */
+            static int warned;
+            if (!warned++)
+                fprintf(stderr, "lkfmu shim: LKFMU_PYTHONHOME %s is not usable (%s); trying the other Pythons\n",
+                        candidates[i].location, why);
         }
         if (used < sizeof load_error) {
             const char *location = candidates[i].location ? candidates[i].location : "";

@@ -113,8 +113,13 @@ class CanLoop:
                 "feedback_rejected": dict(self.controller.feedback_rejected),
                 **(self.feedback.report() if self.feedback else {}),
                 "foreign_frames": dict(self.network.foreign),
-                "ignored": {"actuator": actuator.ignored, "controller": self.controller.ignored,
+                "ignored": {"actuator": actuator.ignored, "controller": self._controller_ignored(),
                             "vehicle": self.vehicle.ignored}, **self._timing()}
+
+    def _controller_ignored(self) -> int:
+        """Frames of no feedback message the controller's input passed over (with the state over the
+        bus its feedback rule reads them, else the controller node)."""
+        return self.feedback.input.report.ignored if self.feedback else self.controller.ignored
 
     def _timing(self) -> dict:
         late = self.controller.cyclic_lateness.figures()  # counted in real-time runs only

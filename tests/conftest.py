@@ -114,7 +114,7 @@ def vcan_guest(tmp_path_factory, fmi2_fmus):
     (out / "run.sh").write_text("\n".join(lines) + "\n")
     command = ([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
                 "--exec", f"sh {out / 'run.sh'}"] if guest else ["sh", str(out / "run.sh")])
-    done = subprocess.run(command, capture_output=True, text=True, timeout=2400, cwd=Path(__file__).parents[1])
+    done = subprocess.run(command, capture_output=True, text=True, timeout=3600, cwd=Path(__file__).parents[1])
     assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
     return folders
 

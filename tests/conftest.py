@@ -126,12 +126,3 @@ def vcan_part_folder(folders: dict, name: str):
     assert status == "0", (f"vcan part {name}: exit status {status}", (folder / "part.out").read_text()[-3000:])
     return folder
 
-
-def pytest_collection_modifyitems(items):
-    """The tests that share the vcan guest first, in one xdist group: the guest's minutes then run
-    beside the rest of the suite instead of after it."""
-    uses_guest = [item for item in items if "vcan_guest" in getattr(item, "fixturenames", ())]
-    for item in uses_guest:
-        item.add_marker(pytest.mark.xdist_group("vcan_guest"))
-    first = set(map(id, uses_guest))
-    items[:] = uses_guest + [item for item in items if id(item) not in first]

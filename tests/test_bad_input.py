@@ -148,3 +148,16 @@ def test_run_directories_stay_under_the_root(tmp_path):
         with pytest.raises(LkfmuError, match="run name"):
             new_run_directory(tmp_path / "runs", name)
     assert new_run_directory(tmp_path / "runs", "ok_name-1.2").parent == tmp_path / "runs"
+
+
+def test_a_reader_that_goes_away_ends_a_listing_quietly():
+    """`lkfmu scenarios | head`: the pipe closed before the listing ended is no error (exit 0, no
+    traceback), as for any shell tool."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    done = subprocess.run(["bash", "-c", f"{sys.executable} -m harness.cli scenarios | (exec 0<&-; sleep 0.2); "
+                                         "exit ${PIPESTATUS[0]}"], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr

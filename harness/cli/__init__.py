@@ -34,3 +34,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("lkfmu: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (`lkfmu scenarios | head`): nothing more to say
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 0

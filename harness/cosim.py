@@ -125,11 +125,12 @@ def parse_vehicle_map(text: str | None) -> dict:
     return mapping
 
 
-def start_vehicle(vehicle: FmuUnit, scenario: Scenario, kind: str, step: float, warn) -> None:
-    """Check a vehicle FMU against the harness and the controller `kind`, and start it at the
-    scenario's state (see the module docstring); `warn(text)` reports what it lacks."""
+def start_vehicle(vehicle: FmuUnit, scenario: Scenario, step: float, warn) -> None:
+    """Check a vehicle FMU against the harness and the scenario's controller kind, and start it
+    at the scenario's state (see the module docstring); `warn(text)` reports what it lacks."""
     missing = vehicle.missing(inputs=COMMAND, outputs=STATE_NAMES)
     if missing:
+        kind = scenario.kind
         needed = [n for n in CONTROLLER_NEEDS[kind] if not vehicle.has(n, "output")]
         why = (f"; controller kind {kind!r} predicts with the 3-DOF model from the whole state, it needs "
                f"{', '.join(needed)} (so does every kind: {', '.join(CONTROLLER_NEEDS)})" if needed else "")
@@ -184,7 +185,7 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
         units.append(FmuUnit(options.vehicle_fmu, "vehicle", options.cache, options.vehicle_map, vehicle_units()))
         controller, vehicle = units
         controller.require(inputs=STATE_NAMES, outputs=SAMPLE_REALS + SAMPLE_INTEGERS + SAMPLE_FLAGS + RISK_REALS)
-        start_vehicle(vehicle, scenario, scenario.kind, scenario.step, lambda text: trace.event(0.0, "warn", text))
+        start_vehicle(vehicle, scenario, scenario.step, lambda text: trace.event(0.0, "warn", text))
         controller.start(0.0, scenario.t_end, parameters)
         bus = CanLoop(options.can, options.log_directory, trace.event) if options.can else None
         try:

@@ -79,7 +79,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
                 trace.record_step(now, sample, state, decision.delta, decision.beta)
                 sensors.observe(now, state)
                 if at_rest(state):
-                    raise VehicleAtRest(t + duration * i / n)
+                    raise VehicleAtRest(now)
             t += duration
             sample += 1
             if progress is not None:

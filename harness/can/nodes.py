@@ -94,13 +94,10 @@ class ControllerNode:
             frame = self.codec.encode(name, self.signals[name], self.counters.next(name), self.secoc)
             self.network.transmit("controller", name, frame, t)
 
-    def read_feedback(self, expected: dict | None = None) -> dict[str, float]:
-        """The latest state from the bus, after taking every frame that has arrived; a state no
-        frame has brought yet (a first frame delayed or lost) is `expected`'s, the start state."""
+    def read_feedback(self) -> dict[str, float]:
+        """The latest state from the bus, after taking every frame that has arrived."""
         for frame in self.network.receive("controller"):
             self.receive(frame)
-        for name, value in (expected or {}).items():
-            self.state.setdefault(name, value)
         return self.state
 
     def receive(self, frame) -> bool:

@@ -60,7 +60,7 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None, vehicle_m
                             SecOcReceiver(options.secoc_key, codec) if options.secoc_key else None)
     status, message, t = COMPLETED, f"ran {scenario.t_end} s", 0.0
     try:
-        start_vehicle(vehicle, scenario, scenario.kind, options.step, lambda text: trace.event(0.0, "warn", text))
+        start_vehicle(vehicle, scenario, options.step, lambda text: trace.event(0.0, "warn", text))
         bus = NodeBus(options.bus, options.directory, clock)
         feedback = VehicleNode(bus, codec)
         camera = CameraNode(bus, codec, scenario.road)

@@ -7,8 +7,8 @@ chord-length cubic spline through waypoints. Following HighwayEnv's lane interfa
 else (closest point, lateral offset, heading) is built once on `position` and `project`.
 
 Obstacle detours shift the ideal line by epsilon between x0 and xe with the peak at the middle:
-on graph roads in +y, as in the paper; on waypoint tracks along the left normal, with x0 and xe
-read as stations (chord length) along the track.
+on graph roads in +y, as in the paper; on other lines along the left normal, with x0 and xe
+read as stations (the line's parameter: chord length along a track).
 """
 
 import csv
@@ -86,6 +86,12 @@ def project_point(line, px, py, u):
     norm = math.sqrt(dx * dx + dy * dy)
     tx, ty = dx / norm, dy / norm
     return u, tx * (py - y) - ty * (px - x), tx, ty
+
+
+def curvature(line, u: float) -> float:
+    """Signed curvature of a line (a `CentreLine`) at parameter u, left turns positive [1/m]."""
+    _, _, dx, dy, ddx, ddy = line_point(line.arrays, float(u))
+    return (dx * ddy - dy * ddx) / (dx * dx + dy * dy) ** 1.5
 
 
 def _shift(coeffs: np.ndarray, c: float) -> np.ndarray:
@@ -325,13 +331,15 @@ def _with_graph_detours(line: CentreLine, obstacles) -> CentreLine:
 
 def _with_normal_detours(line: CentreLine, obstacles) -> CentreLine:
     """A waypoint track shifted along its normal by the detours, re-splined densely."""
-    u, points = line.sample(0.2)
-    u = np.union1d(u, [x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
+    u, _ = line.sample(0.2)
+    marks = np.array([x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
+    u = np.union1d(u[np.abs(u[:, None] - marks).min(axis=1) > 1e-3], marks)  # no two waypoints at one place
     points = line.position(u)
     headings = np.array([line.heading(v) for v in u])
     offset = sum(o.detour(u) for o in obstacles)
     shifted = points + offset[:, None] * np.column_stack([-np.sin(headings), np.cos(headings)])
-    return waypoint_line(shifted)
+    ideal = waypoint_line(shifted)  # its parameter from the centre line's start, as the detours' stations
+    return CentreLine(ideal.arrays._replace(breaks=ideal.arrays.breaks + line.start), is_graph=False)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ still leaves everything logged up to then, and kept in compact column tables
 """
 
 import math
+from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
@@ -61,6 +62,13 @@ class Trace:
                                  scenario.ttc_warning)
         self._u = None
         self._was = {"lane": False, "collision": False, "alpha_front": False, "alpha_rear": False}
+
+    def use_road(self, road) -> None:
+        """Measure the rows from now on against `road` (an ECU that rebuilds its road from the
+        camera's lane set, lkfmu.lane_road); the box clearances start again with its boxes."""
+        self.scenario = replace(self.scenario, road=road)
+        self._risk = RiskMonitor(road, self.scenario.vehicle, self.scenario.tlc_warning, self.scenario.ttc_warning)
+        self._u = None
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""

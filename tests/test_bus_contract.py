@@ -25,7 +25,7 @@ from scipy.optimize import brentq
 from conftest import require_tool
 from harness.can.actuator import ActuatorLimits, acceleration_per_ratio
 from harness.can.camera import NO_OBSTACLE, PREVIEW_DISTANCE, lane_signals
-from harness.can.codec import PROTECTION_SIGNALS, FrameCodec
+from harness.can.codec import PROTECTION_SIGNALS, FrameCodec, load_database
 from harness.can.interface_doc import interface_document
 from harness.can.feedback import FEEDBACK_TIMEOUT_CYCLES, MAX_BAD_FRAMES
 from lkfmu.params import paper_parameters, static_parameters
@@ -41,6 +41,7 @@ UDP = "udp_multicast:239.74.163.2"
 CODEC = FrameCodec()
 DB = load(REPO / "can_dbc" / "lkfmu.dbc")
 OLD_DBC = REPO / "tests" / "data" / "lkfmu_0.1.dbc"  # the DBC before the contract, for old logs
+DBC_0_2 = REPO / "tests" / "data" / "lkfmu_0.2.dbc"  # the DBC before the lane set's detour and profile
 
 
 def _payload_signals(message):
@@ -120,6 +121,23 @@ def test_frames_of_lkfmu_0_1_decode_as_before():
         else:
             payload[0:2] = compute_profile5_crc(bytes(payload), data_id).to_bytes(2, "little")
         assert CODEC.decode(can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)).checksum_ok
+
+
+def test_frames_of_lkfmu_0_2_decode_as_before():
+    """0.3 adds messages only: every 0.2 message keeps its ID, layout, E2E data IDs and ranges, so
+    random frames of it decode to the same values and pass the same CRC checks with both DBCs."""
+    old_codec = FrameCodec(load_database(DBC_0_2))
+    rng = np.random.default_rng(5)
+    for message in old_codec.db.messages:
+        new = DB.get_message_by_frame_id(message.frame_id)
+        assert new.name == message.name and CODEC.e2e[new.name] == old_codec.e2e[message.name]
+        assert [(s.name, s.start, s.length, s.scale, s.minimum, s.maximum) for s in new.signals] == [
+            (s.name, s.start, s.length, s.scale, s.minimum, s.maximum) for s in message.signals]
+        for counter in range(16):
+            values = {s.name: rng.uniform(s.minimum, s.maximum) for s in _payload_signals(message)}
+            frame = old_codec.encode(message.name, values, counter)
+            before, after = old_codec.decode(frame), CODEC.decode(frame)
+            assert after.checksum_ok and after.signals == before.signals
 
 
 def test_the_interface_document_is_the_dbcs(tmp_path):

@@ -30,7 +30,8 @@ def test_dbc_loads_strict_with_cycle_times_comments_and_e2e():
     db = load_database()
     assert {m.name for m in db.messages} == {"SteeringCommand", "BrakeCommand", "ActuatorStatus", "ControllerStatus",
                                               "ControllerRisk", "VehicleMotion", "VehiclePose", "VehicleYaw",
-                                              "LaneGeometry", "LanePreview", "ObstacleAhead"}
+                                              "LaneGeometry", "LanePreview", "ObstacleAhead", "DetourAhead",
+                                              "ObstacleExtent", "CurvatureNear", "CurvatureFar"}
     for message in db.messages:
         assert message.cycle_time == (50 if message.senders == ["Camera"] else 10) and message.comment
         assert all(signal.comment for signal in message.signals)

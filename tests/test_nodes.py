@@ -133,14 +133,21 @@ def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4", 
     times the largest rate of the figure's column, which the tolerances add to their own. `lag`
     is the ECU's largest command lateness, as it measured it, and one plant step."""
     result = run_closed_loop(with_overrides(resolve_scenario(scenario), stop_time=stop))
-    reference = evaluate(result)
     plant = evaluation(run / "plant" / "evaluation.json")
     assert plant["status"] == "completed" and evaluation(run / "evaluation.json")["exit_status"] == {"ecu": 0,
                                                                                                      "plant": 0}
-    assert [r["success"] for r in plant["paper_table"]] == [r["success"] for r in reference["paper_table"]]
     ecu = evaluation(run / "ecu" / "evaluation.json")["ecu"]
     lateness = (ecu.get("command_lateness_ms") or {"max": 0.0})["max"] / 1e3
-    lag = lateness + result.scenario.step
+    check_close(plant, result, lateness + result.scenario.step, speed_tolerance)
+    assert ecu["samples"] > 0.5 * evaluate(result)["metrics"]["samples"]
+
+
+def check_close(plant: dict, result, lag: float, speed_tolerance: float = 0.1) -> None:
+    """A plant's evaluation against the reference run `result` (check_close_to_in_process's
+    tolerances: 0.02 m and rad, 0.05 m of clearance, `speed_tolerance` m/s, each widened by `lag`
+    times the largest rate of its column in the reference); the paper's table alike, no fallback."""
+    reference = evaluate(result)
+    assert [r["success"] for r in plant["paper_table"]] == [r["success"] for r in reference["paper_table"]]
 
     def allowance(column: str) -> float:
         time, values = result.trace.column("time", "steps"), result.trace.column(column, "steps")
@@ -155,7 +162,6 @@ def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4", 
                            ("final_speed", speed_tolerance)):
         assert plant["metrics"][key] == pytest.approx(reference["metrics"][key], abs=tolerance), (key, lag)
     assert plant["can"]["fallbacks"] == 0
-    assert ecu["samples"] > 0.5 * reference["metrics"]["samples"]
 
 
 def test_two_processes_complete_table4_close_to_the_in_process_run(runs):

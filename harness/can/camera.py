@@ -1,32 +1,35 @@
 """The lane camera on the bus: what a camera ECU tells a lane-keeping controller about the lane.
 
 `lane_signals(road, state)` gives the signals of the DBC's lane set (LaneGeometry, LanePreview,
-ObstacleAhead) from the scenario's road, measured at the CoG's closest point of the centre line:
-the lateral offset (left positive), the heading error (yaw minus the tangent direction), the
-curvature there and `PREVIEW_DISTANCE` further along the line, the lane width, and the nearest
-obstacle box ahead (the arc length to its near end, 0 once the CoG is alongside it, and its left
-and right edges as offsets from the centre line). `CameraNode` sends the set every cycle of the
-DBC (50 ms), the three frames together, their counters advancing together.
+ObstacleAhead, DetourAhead, ObstacleExtent) from the scenario's road, measured at the CoG's
+closest point of the centre line: the lateral offset (left positive), the heading error (yaw
+minus the tangent direction), the curvature there and `PREVIEW_DISTANCE` further along the line,
+the lane width, the curvature profile (5 to 60 m ahead: CurvatureNear, CurvatureFar), the nearest
+obstacle box ahead (the arc length to its near end, 0 once the CoG is
+alongside it, its left and right edges as offsets from the centre line, its length along the
+line from there), and what a path planner states: the detour of the ideal line not yet ended nearest ahead
+(eq. 15: the arc lengths to its start and end, its amplitude epsilon, its shape). `CameraNode`
+sends the set every cycle of the DBC (50 ms), the seven frames together, their counters advancing
+together.
 """
 
 import math
 
 import numpy as np
 
-from lkfmu.road import line_point
+from lkfmu.lane_road import LaneSet
+from lkfmu.road import curvature, line_point
 from lkfmu.vehicle import STATE_NAMES
 
-LANE_SET = ("LaneGeometry", "LanePreview", "ObstacleAhead")
+LANE_SET = ("LaneGeometry", "LanePreview", "ObstacleAhead", "DetourAhead", "ObstacleExtent", "CurvatureNear",
+            "CurvatureFar")
+PROFILE = {"CurvatureNear": {"Curvature5": 5.0, "Curvature10": 10.0, "Curvature15": 15.0},  # signal: distance [m]
+           "CurvatureFar": {"Curvature30": 30.0, "Curvature40": 40.0, "Curvature60": 60.0}}
+DETOUR_SHAPES = ("none", "smooth", "rough")  # the DBC's DetourShape
 PREVIEW_DISTANCE = 20.0  # m along the centre line: about 1-2 s ahead at the shipped speeds
 NO_OBSTACLE = 655.35  # the DBC's ObstacleDistance "none"
 ARC_POINTS = 17  # points of Simpson's rule for an arc length (odd)
 _SIMPSON = np.array([1.0] + [4.0, 2.0] * ((ARC_POINTS - 3) // 2) + [4.0, 1.0]) / 3.0
-
-
-def curvature(line, u: float) -> float:
-    """Signed curvature of the line at parameter u, left turns positive [1/m]."""
-    _, _, dx, dy, ddx, ddy = line_point(line.arrays, float(u))
-    return (dx * ddy - dy * ddx) / (dx * dx + dy * dy) ** 1.5
 
 
 def arc_length(line, u0: float, u1: float) -> float:
@@ -46,24 +49,41 @@ def advance(line, u: float, distance: float) -> float:
 
 
 def obstacle_extents(road) -> list[tuple[float, float, float, float]]:
-    """Each box's (near, far) parameters on the centre line and (left, right) offsets from it."""
+    """Each box's (near, far) parameters on the centre line and (left, right) offsets from it,
+    over its outline (every edge at ARC_POINTS points: on a bend a straight box's sides bow away
+    from the line between its corners)."""
     extents = []
+    weights = np.linspace(0.0, 1.0, ARC_POINTS)[:, None]
     for obstacle in road.obstacles:
-        projected = [road.centre.project(x, y) for x, y in obstacle.box.corners()]
+        corners = obstacle.box.corners()
+        outline = np.vstack([a + weights * (b - a) for a, b in zip(corners, np.roll(corners, -1, axis=0))])
+        projected = [road.centre.project(x, y) for x, y in outline]
         extents.append((min(p[0] for p in projected), max(p[0] for p in projected),
                         max(p[1] for p in projected), min(p[1] for p in projected)))
     return extents
 
 
-def _nearest_obstacle(road, u: float, extents) -> tuple[float, float, float]:
-    """(distance, left edge, right edge) of the nearest box not yet passed, or NO_OBSTACLE."""
-    best = (NO_OBSTACLE, 0.0, 0.0)
+def _nearest_obstacle(road, u: float, extents) -> tuple[float, float, float, float]:
+    """(distance, left edge, right edge, length ahead: from the near end or, alongside, the closest
+    point to the far end) of the nearest box not yet passed, or NO_OBSTACLE."""
+    best = (NO_OBSTACLE, 0.0, 0.0, 0.0)
     for near, far, left, right in extents:
         if far >= u:  # not passed
             distance = max(0.0, arc_length(road.centre, u, near))
             if distance < best[0]:
-                best = (distance, left, right)
+                best = (distance, left, right, arc_length(road.centre, max(near, u), far))
     return best
+
+
+def _nearest_detour(road, u: float) -> dict:
+    """DetourAhead's signals: the detour not yet ended that starts first (x0 and xe are the centre
+    line's parameters on every road: X on a graph, the station on a track), or none."""
+    ahead = [o for o in road.obstacles if o.xe >= u and o.epsilon != 0]
+    if not ahead:
+        return {"DetourShape": 0, "DetourStart": 0.0, "DetourEnd": 0.0, "DetourAmplitude": 0.0}
+    nearest = min(ahead, key=lambda o: o.x0)
+    return {"DetourShape": DETOUR_SHAPES.index(nearest.shape), "DetourStart": arc_length(road.centre, u, nearest.x0),
+            "DetourEnd": arc_length(road.centre, u, nearest.xe), "DetourAmplitude": nearest.epsilon}
 
 
 def lane_signals(road, state, u_guess: float | None = None, extents=None) -> tuple[dict[str, dict], float]:
@@ -71,12 +91,31 @@ def lane_signals(road, state, u_guess: float | None = None, extents=None) -> tup
     point's parameter (the next call's `u_guess`); `extents`: `obstacle_extents(road)`, if known."""
     x, y, psi = (float(state[STATE_NAMES.index(n)]) for n in ("X", "Y", "psi"))
     u, offset, heading = road.centre.project(x, y, u_guess)
-    distance, left, right = _nearest_obstacle(road, u, obstacle_extents(road) if extents is None else extents)
+    distance, left, right, length = _nearest_obstacle(road, u, obstacle_extents(road) if extents is None else extents)
     return {"LaneGeometry": {"LateralOffset": offset, "HeadingError": math.remainder(psi - heading, 2 * math.pi),
                              "Curvature": curvature(road.centre, u)},
             "LanePreview": {"CurvaturePreview": curvature(road.centre, advance(road.centre, u, PREVIEW_DISTANCE)),
                             "PreviewDistance": PREVIEW_DISTANCE, "LaneWidth": road.lane_width},
-            "ObstacleAhead": {"ObstacleDistance": distance, "ObstacleLeft": left, "ObstacleRight": right}}, u
+            "ObstacleAhead": {"ObstacleDistance": distance, "ObstacleLeft": left, "ObstacleRight": right},
+            "DetourAhead": _nearest_detour(road, u), "ObstacleExtent": {"ObstacleLength": length},
+            **{name: {signal: curvature(road.centre, advance(road.centre, u, distance))
+                      for signal, distance in signals.items()} for name, signals in PROFILE.items()}}, u
+
+
+def lane_set(signals: dict[str, dict]) -> LaneSet:
+    """The lane set's content from its decoded signals (message: {signal: value}): the inverse of
+    `lane_signals`, for a controller that steers from it."""
+    geometry, preview, box, detour = (signals[name] for name in LANE_SET[:4])
+    shape = DETOUR_SHAPES[int(detour["DetourShape"])] if int(detour["DetourShape"]) < len(DETOUR_SHAPES) else "none"
+    return LaneSet(float(geometry["LateralOffset"]), float(geometry["HeadingError"]), float(geometry["Curvature"]),
+                   float(preview["CurvaturePreview"]), float(preview["PreviewDistance"]), float(preview["LaneWidth"]),
+                   None if float(box["ObstacleDistance"]) >= NO_OBSTACLE - 1e-9 else
+                   (float(box["ObstacleDistance"]), float(box["ObstacleLeft"]), float(box["ObstacleRight"]),
+                    float(signals["ObstacleExtent"]["ObstacleLength"])),
+                   None if shape == "none" else (float(detour["DetourStart"]), float(detour["DetourEnd"]),
+                                                 float(detour["DetourAmplitude"]), shape),
+                   tuple((distance, float(signals[name][signal])) for name, profile in PROFILE.items()
+                         for signal, distance in profile.items()))
 
 
 class CameraNode:

@@ -28,13 +28,18 @@ class FeedbackInput(ActuatorNode):
 
     `receive(frame, t)` is the actuator's; what differs is the set of messages and that a
     feedback frame has no command value to range-check (every raw value is in its DBC range).
-    `node` names the receiver in the events ("ecu", "controller")."""
+    `node` names the receiver in the events ("ecu", "controller"); `messages` are the ones it
+    checks (the feedback; the camera's lane set for an ECU that steers from it), `what` their name
+    in the events."""
 
-    def __init__(self, codec: FrameCodec, limits: ActuatorLimits, events, start: float, node: str = "ecu"):
-        super().__init__(codec, limits, lambda t, level, text: events(t, level, _worded(text, node)), start=start)
-        self.channels = {name: _Channel(start) for name in FEEDBACK}
-        self.cycle = {name: codec.cycle_time(name) for name in FEEDBACK}
-        self.good_run = {name: 0 for name in FEEDBACK}  # accepted frames in a row
+    def __init__(self, codec: FrameCodec, limits: ActuatorLimits, events, start: float, node: str = "ecu",
+                 messages=tuple(FEEDBACK), what: str = "feedback"):
+        super().__init__(codec, limits, lambda t, level, text: events(t, level, _worded(text, node, what)),
+                         start=start)
+        self.what = what
+        self.channels = {name: _Channel(start) for name in messages}
+        self.cycle = {name: codec.cycle_time(name) for name in messages}
+        self.good_run = {name: 0 for name in messages}  # accepted frames in a row
         self.bad_run = 0  # rejected frames in a row, any feedback message
         self.signals: dict[str, dict] = {}  # the last accepted frame's signals per message
         self.last_accepted: str | None = None  # the message of the frame accepted last
@@ -71,7 +76,7 @@ class FeedbackInput(ActuatorNode):
         if stale:
             return "stale_feedback", f"no valid {' or '.join(stale)} for {FEEDBACK_TIMEOUT_CYCLES} cycles"
         if self.bad_run >= MAX_BAD_FRAMES:
-            return "bad_frames", f"{self.bad_run} rejected feedback frames in a row"
+            return "bad_frames", f"{self.bad_run} rejected {self.what} frames in a row"
         if recovering and min(self.good_run.values()) < self.limits.recovery_frames:
             return "recovering", ""
         return None
@@ -138,6 +143,6 @@ class ControllerFeedback:
                 "request_resumes": self.resumes}
 
 
-def _worded(text: str, node: str) -> str:
-    """The actuator's event texts, worded for a controller's feedback input."""
-    return text.replace("actuator", node, 1).replace("not commands", "not feedback")
+def _worded(text: str, node: str, what: str = "feedback") -> str:
+    """The actuator's event texts, worded for a controller's feedback (or lane set) input."""
+    return text.replace("actuator", node, 1).replace("not commands", f"not {what}")

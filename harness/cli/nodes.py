@@ -10,7 +10,10 @@ def register(commands) -> None:
     sub = commands.add_parser("ecu", help="the controller as a bus node in real time (feedback in, commands out)")
     _common_options(sub, "ecu")
     sub.add_argument("--feedback-wait", type=positive, default=60.0, metavar="S",
-                     help="wall seconds to wait for the first feedback set (default 60)")
+                     help="wall seconds to wait for the first feedback set (and lane set) (default 60)")
+    sub.add_argument("--lane-from", choices=("scenario", "bus"), default="scenario",
+                     help="the road to steer on: the scenario file's (default), or rebuilt from the camera's "
+                          "lane set on the bus (the scenario then gives only the controller's settings)")
 
     sub = commands.add_parser("plant", help="the rig as a bus node: the vehicle FMU in real time behind the actuator")
     _common_options(sub, "plant")
@@ -47,7 +50,7 @@ def _options(args, directory: Path, node: str, secoc_key):
     if node == "plant":
         extra.update(step=args.step, fmu_dir=Path(args.fmu_dir))
     else:
-        extra["feedback_wait"] = args.feedback_wait
+        extra.update(feedback_wait=args.feedback_wait, lane_from=args.lane_from)
 
     def ready():
         print(f"lkfmu {args.command}: listening on {args.can}", flush=True)

@@ -25,6 +25,16 @@ Start-up. Until the first complete feedback set the ECU sends no commands (the a
 unarmed: no fallback however long the plant ran before) and ControllerStatus every cycle with
 EcuState waiting_for_feedback; with its samples it reports active, after a drop request_dropped.
 
+Lane. With `lane_from` "scenario" the controller steers on the scenario file's road; with "bus"
+(`lkfmu ecu --lane-from bus`) on the road rebuilt from the camera's lane set alone
+(harness/nodes/lane.py, lkfmu/lane_road.py), which is then feedback too: the ECU waits (EcuState
+waiting_for_feedback, no commands) until its first lane set is matched to its feedback set, a
+sample due when a new lane set is waits for it as for its feedback set (at most `WAIT_CYCLES`),
+and the lane messages' timeouts and bad frames drop the request as the feedback's do. At each new
+road the controller is made anew on it with its warm start carried over (the road's stations go
+on), and the ECU's rows (its risk frames, timeseries.csv) are measured on it; the scenario file
+gives the settings (weights, vmax, bounds, the vehicle) and never the road.
+
 Request. SteerRequest and BrakeRequest are set only while the inputs are valid. The ECU drops
 them (commands 0 with the request bits clear) and logs why when a feedback message has had no
 valid frame for FEEDBACK_TIMEOUT_CYCLES cycle times (10, as opendbc's CANParser), after
@@ -36,7 +46,7 @@ row (a domain error: at the next sample that succeeds).
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -49,19 +59,23 @@ from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
+from harness.nodes.lane import LaneInput
 from harness.timing import SuccessiveDifferences, TimingFigures
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
 from lkfmu.errors import ModelDomainError
+from lkfmu.lane_road import LaneMap, LaneSet
+from lkfmu.road import DEFAULT_LANE_WIDTH
 from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult, interrupted_message
 from lkfmu.trace import Trace
-from lkfmu.vehicle import STATE_NAMES, simulate_hold
+from lkfmu.vehicle import PSI, STATE_NAMES, X, Y, simulate_hold
 
 WAIT_CYCLES = 1.0  # how long past T_k a sample waits for its feedback set [cycles]
 REPEAT_HOLD_CYCLES = 0.25  # a repeat of the held frames due when a sample is waits this long for it [cycles]
 HISTORY = 8  # feedback sets kept
 MAX_QUEUED_FRAMES = 256  # frames read in one go before the ECU services what is due
 NO_SOLVER_STATUS = 7  # the DBC's SolverStatus "none"
+LANE_SOURCES = ("scenario", "bus")  # where the ECU's road comes from (`lkfmu ecu --lane-from`)
 REPLAY_STEP = 1e-9  # s: a replay serves a deadline this much after it (a real clock is always past it)
 
 
@@ -77,17 +91,23 @@ class EcuCore:
     simulated seconds); `network` sends (a NodeBus, or a recorder in a replay)."""
 
     def __init__(self, scenario, network, trace, limits: ActuatorLimits = ActuatorLimits(), secoc=None,
-                 realtime: bool = True):
+                 realtime: bool = True, lane_from: str = "scenario"):
+        if lane_from not in LANE_SOURCES:
+            raise ValueError(f"lane_from must be one of {LANE_SOURCES}, got {lane_from!r}")
         self.scenario = scenario
         self.trace = trace
         self.codec = FrameCodec()
         self.network = network
         self.realtime = realtime
-        self.controller = make_controller(scenario)
         self.limits = limits
         self.input = FeedbackInput(self.codec, limits, trace.event, start=0.0)
         self.node = ControllerNode(self, self.codec, secoc)
         self.cycle = self.codec.cycle_time("VehicleMotion")
+        self.lanes = LaneInput(self.codec, limits, trace.event, self.cycle) if lane_from == "bus" else None
+        self.road = scenario.road if self.lanes is None else _warm_up_road(scenario)  # the controller's
+        if self.lanes is not None:
+            trace.use_road(self.road)
+        self.controller = make_controller(replace(scenario, road=self.road))
         self.timeout = FEEDBACK_TIMEOUT_CYCLES * self.cycle
         self.anchor = None  # ECU time of bus time 0
         self.counter_origin = 0  # the E2E counter of set 0
@@ -125,12 +145,21 @@ class EcuCore:
         self.controller.reset()
         self.controller.prepare(state)  # the first sample's work, around the expected start
         simulate_hold(state, 0.0, 0.0, self.cycle, self.scenario.vehicle, self.scenario.step)
-        Trace(self.scenario).record_step(0.0, 0, state, 0.0, 0.0)
+        Trace(replace(self.scenario, road=self.road)).record_step(0.0, 0, state, 0.0, 0.0)
+
+    @property
+    def waiting(self) -> bool:
+        """No commands yet: no feedback set so far (or, steering from the bus, no lane set)."""
+        return self.anchor is None or (self.lanes is not None and self.lanes.road is None)
 
     def take(self, frame, t: float) -> None:
         """A frame received at ECU time t."""
         self._now = t
         tau = t - self.anchor if self.anchor is not None else 0.0
+        if self.lanes is not None and self.lanes.takes(frame):
+            self.lanes.take(frame, tau if self.anchor is not None else None)
+            self._match_lanes()
+            return
         name = self.input.take(frame, tau)
         if name is None:
             return
@@ -152,6 +181,15 @@ class EcuCore:
         values = {state_name: float(parts[message][signal])
                   for message, signals in FEEDBACK.items() for signal, state_name in signals.items()}
         self.sets = (self.sets + [FeedbackSet(index, np.array([values[n] for n in STATE_NAMES]), tau)])[-HISTORY:]
+        if self.lanes is not None:
+            self._match_lanes()
+
+    def _match_lanes(self) -> None:
+        """Rebuild the road from a lane set whose feedback set is in; the first one starts the
+        samples at its instant (an ECU that joined a running plant)."""
+        first = self.lanes.road is None
+        if self.lanes.match(self.sets) and first and self.sample == 0:
+            self.next_sample = max(self.next_sample, self.lanes.instant)
 
     def _counters_apart(self, tau: float, parts: dict) -> bool:
         """Refuse (and count) a set whose messages carry different E2E counters: the three are
@@ -172,7 +210,7 @@ class EcuCore:
         than the first one did (the first set's own delay, not the bus's, set the anchor): the
         bus times noted so far move on by as much. Returns the current bus time."""
         self.anchor -= earlier
-        for channel in self.input.channels.values():
+        for channel in self._channels():
             channel.last_accepted += earlier
         for kept in self.sets:
             kept.arrival += earlier
@@ -188,22 +226,31 @@ class EcuCore:
         step = (counter - self.counter_origin - estimate) % COUNTER_MODULUS["P02"]
         return estimate + (step - COUNTER_MODULUS["P02"] if step >= COUNTER_MODULUS["P02"] // 2 else step)
 
+    def _channels(self):
+        """The E2E channels of every message the ECU needs (feedback, and lane set from the bus)."""
+        yield from self.input.channels.values()
+        if self.lanes is not None:
+            yield from self.lanes.input.channels.values()
+
     def next_deadline(self) -> float:
         """ECU time of the next thing due (before the first feedback set: the waiting status)."""
         if self.finished:
             return math.inf
-        if self.anchor is None:
+        if self.waiting:
             return self.next_waiting
         times = [self._sample_deadline(), self._repeat_time() if self.node.signals else math.inf]
         if self.requesting:
             times.append(min(ch.last_accepted for ch in self.input.channels.values()) + self.timeout)
+            if self.lanes is not None:
+                times.append(min(ch.last_accepted for ch in self.lanes.input.channels.values()) + self.lanes.timeout)
         return self.anchor + min(times)
 
     def _sample_deadline(self) -> float:
         """The next sample's time, or the end of its wait while its feedback set is missing (the
         set's arrival calls `service` anyway)."""
         needed = math.floor(self.next_sample / self.cycle + 1e-9)
-        if self.next_sample >= self.scenario.t_end - 1e-9 or any(s.index == needed for s in self.sets):
+        ready = any(s.index == needed for s in self.sets) and (self.lanes is None or self.lanes.ready(self.next_sample))
+        if self.next_sample >= self.scenario.t_end - 1e-9 or ready:
             return self.next_sample
         return self.next_sample + WAIT_CYCLES * self.cycle
 
@@ -218,9 +265,12 @@ class EcuCore:
     def service(self, t: float) -> None:
         """Do what is due at ECU time t: request checks, the sample, cyclic frames."""
         self._now = t
-        if self.anchor is None and not self.finished:
+        if self.waiting and not self.finished:
             self._report_waiting(t)
-        if self.anchor is None or self.finished:
+            if self.anchor is not None and t - self.anchor >= self.scenario.t_end:
+                self.finished = True
+                self.trace.event(t - self.anchor, "error", "ecu: no complete lane set by the scenario's end")
+        if self.waiting or self.finished:
             return
         tau = t - self.anchor
         problem = self._input_problem(tau)
@@ -251,6 +301,8 @@ class EcuCore:
 
     def _input_problem(self, tau: float) -> tuple[str, str] | None:
         problem = self.input.problem(tau, self.timeout, self.recovering)
+        if problem is None and self.lanes is not None:
+            problem = self.lanes.problem(tau, self.recovering)
         if problem is None:
             self.recovering = False
         return problem
@@ -284,6 +336,11 @@ class EcuCore:
         feedback = self._feedback_for(when, tau)
         if feedback is None:
             return  # waiting for the set
+        if self.lanes is not None:
+            if not self.lanes.ready(when) and tau < when + WAIT_CYCLES * self.cycle:
+                return  # waiting for the lane set due
+            if self.lanes.road is not self.road:
+                self._follow(self.lanes.road)
         try:
             state = self._predict(feedback, when)
             decision = self.controller.step(state)
@@ -318,6 +375,15 @@ class EcuCore:
         self.next_sample = when + decision.dt
         self.controller.prepare()  # the next sample's work that needs no feedback, while none is due
 
+    def _follow(self, road) -> None:
+        """Steer on a new road: the controller made anew on it with its warm start, the rows
+        measured on it."""
+        memory = self.controller.warm_start()
+        self.controller = make_controller(replace(self.scenario, road=road))
+        self.controller.restore_warm_start(memory)
+        self.trace.use_road(road)
+        self.road = road
+
     def _commanded(self, t: float, delta: float, beta: float) -> None:
         """Note a command given at bus time t, forgetting those no kept feedback set needs."""
         self.commands.append((t, delta, beta))
@@ -349,8 +415,17 @@ class EcuCore:
                 "feedback_rejected": dict(feedback.rejected), "ignored": feedback.ignored,
                 "feedback_sets_refused": self.refused_sets,
                 "request_drops": dict(self.drops), "request_resumes": self.resumes,
-                "missed_cycles": self.missed_cycles,
+                "missed_cycles": self.missed_cycles, "lane_from": "scenario" if self.lanes is None else "bus",
+                **(self.lanes.report() if self.lanes is not None else {}),
                 "samples": self.sample, **timing_figures(self)}
+
+
+def _warm_up_road(scenario):
+    """A straight lane at the scenario's start, for the controller before the first lane set (it
+    loads the kernels; the file's road is not read)."""
+    state = scenario.initial_state
+    lane = LaneSet(0.0, 0.0, 0.0, 0.0, 0.0, DEFAULT_LANE_WIDTH)
+    return LaneMap().update(lane, (state[X], state[Y], state[PSI]))
 
 
 def timing_figures(core: EcuCore) -> dict:
@@ -372,11 +447,12 @@ def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:
     clock = NodeClock(options.time_scale)
     bus = NodeBus(options.bus, options.directory, clock)
     secoc = SecOcSender(options.secoc_key, FrameCodec()) if options.secoc_key else None
-    core = EcuCore(scenario, bus, trace, options.limits, secoc)
+    core = EcuCore(scenario, bus, trace, options.limits, secoc, lane_from=options.lane_from)
     status, message = COMPLETED, f"ran {scenario.t_end} s of bus time"
     try:
         core.warm_up()
-        trace.event(0.0, "info", f"ecu: scenario {scenario.name} ({scenario.kind}), listening on {options.bus}")
+        trace.event(0.0, "info", f"ecu: scenario {scenario.name} ({scenario.kind}), road from the "
+                             f"{options.lane_from}, listening on {options.bus}")
         options.ready()
         with no_collector_pauses():
             clock.start()
@@ -391,7 +467,8 @@ def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:
     finally:
         bus.close()
     trace.event(core.next_sample, "info", f"ecu: scenario {scenario.name} ended: {status}")
-    return RunResult(scenario, trace, status, message, time.perf_counter() - started, {"ecu": core.report()})
+    return RunResult(replace(scenario, road=core.road), trace, status, message, time.perf_counter() - started,
+                     {"ecu": core.report()})
 
 
 def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
@@ -400,9 +477,10 @@ def _serve(core: EcuCore, bus, clock: NodeClock, options, progress) -> None:
     while not core.finished:
         interrupt.check()
         deadline = core.next_deadline()
-        if core.anchor is None and time.perf_counter() - waited_from > options.feedback_wait:
+        if core.waiting and time.perf_counter() - waited_from > options.feedback_wait:
             refused = f" ({core.refused_sets} refused: E2E counters apart)" if core.refused_sets else ""
-            raise CanError(f"no complete feedback set on {options.bus} within {options.feedback_wait:g} s{refused}")
+            what = "feedback set" if core.anchor is None else "lane set (--lane-from bus)"
+            raise CanError(f"no complete {what} on {options.bus} within {options.feedback_wait:g} s{refused}")
         timeout = min(clock.remaining(deadline) - SPIN, 0.1) if math.isfinite(deadline) else 0.1
         taken = _take_queued(core, bus, clock, bus.recv(max(0.0, timeout)))
         if not taken and math.isfinite(deadline):
@@ -445,12 +523,12 @@ class _Recorder:
         self.frames.append((t, frame))
 
 
-def replay(scenario, frames, sinks=(), time_scale: float = 1.0) -> tuple[EcuCore, list]:
+def replay(scenario, frames, sinks=(), time_scale: float = 1.0, lane_from: str = "scenario") -> tuple[EcuCore, list]:
     """Feed an ECU recorded frames (an iterable of can.Message with timestamps, e.g. a plant's
     frames.log through can.LogReader; recorded with `time_scale`) at their recorded times, open
     loop, without waiting: returns the ECU and the frames it sent, as (bus time, frame)."""
     recorder = _Recorder()
-    core = EcuCore(scenario, recorder, Trace(scenario, sinks), realtime=False)
+    core = EcuCore(scenario, recorder, Trace(scenario, sinks), realtime=False, lane_from=lane_from)
     core.warm_up()  # as a live ECU starts: the same first sample
     start = None
     for frame in frames:
@@ -461,6 +539,6 @@ def replay(scenario, frames, sinks=(), time_scale: float = 1.0) -> tuple[EcuCore
         recorder.received += 1
         core.take(frame, t)
         core.service(t)
-    while core.anchor is not None and math.isfinite(core.next_deadline()) and not core.finished:
+    while not core.waiting and math.isfinite(core.next_deadline()) and not core.finished:
         core.service(core.next_deadline() + REPLAY_STEP)
     return core, recorder.frames

@@ -1,0 +1,158 @@
+"""The road rebuilt from a lane set: what a controller steers on without the scenario's map
+(`lkfmu ecu --lane-from bus`).
+
+A lane set (the DBC's LaneGeometry, LanePreview, ObstacleAhead, DetourAhead, ObstacleExtent,
+CurvatureNear, CurvatureFar) describes the lane in the frame of the car at its instant: the CoG's
+lateral offset e from the centre line and its heading error, the curvature at the closest point
+and at distances s_k along the line ahead (the preview distance, 5 to 60 m), the lane width, the
+nearest box and the detour ahead (eq. 15). `LaneMap.update` rebuilds from it, at each lane set,
+the centre line around the car:
+
+    kappa(s) linear between the s_k (s_0 = 0), constant beyond the last and behind the car,
+    theta(s) = theta0 + integral of kappa,  c(s) = foot point + integral of (cos theta, sin theta),
+
+with s the arc length from the closest point (BEHIND metres behind it to AHEAD ahead), as cubic
+Hermite pieces SEGMENT long (positions by Simpson's rule per piece, tangents exact). It is placed
+with the pose of the lane set's instant (the feedback set of the same instant): the foot point is
+that position moved e to the right of the line, theta0 that yaw minus the heading error. A later
+sample's pose then places the car in it by the motion since that instant alone: the pose serves as
+odometry, never as a position on a map (the same road placed anywhere else steers the same).
+
+The line's parameter is a station that goes on across lane sets (the new closest point's station
+on the previous road), so that a controller's warm start (Algorithm 1's closest point, the MPC's
+plan in the line's frame) carries over to the next road. Boxes and detours are kept while they lie
+on the rebuilt stretch (a box stands still; ObstacleAhead reports only the nearest not yet passed,
+a detour may go on past its box): a box in the odometry frame, a detour in stations. Each box
+becomes an `Obstacle` with the detour that overlaps it (epsilon 0 without one); a detour without
+a box is not followed (the scenario format has none).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lkfmu.road import Box, CentreLine, LineArrays, Obstacle, Road, curvature
+
+BEHIND = 20.0  # m of centre line behind the closest point
+AHEAD = 120.0  # m ahead: the MPC's horizon (about 1.5 s) at up to 80 m/s; Algorithm 1's samples a few metres
+SEGMENT = 1.0  # m: the length of a Hermite piece
+
+
+@dataclass(frozen=True)
+class LaneSet:
+    """One lane set's content (the DBC's signals, in SI units)."""
+
+    offset: float  # CoG's lateral offset from the centre line, left + [m]
+    heading_error: float  # yaw minus the centre line's direction [rad]
+    curvature: float  # at the closest point, left + [1/m]
+    curvature_preview: float  # preview_distance further along the line [1/m]
+    preview_distance: float  # m
+    lane_width: float  # m
+    box: tuple[float, float, float, float] | None = None  # near end's distance, left and right edges, length on [m]
+    detour: tuple[float, float, float, str] | None = None  # start, end distances, amplitude [m], shape
+    profile: tuple[tuple[float, float], ...] = ()  # further (distance [m], curvature [1/m]) ahead
+
+    def knots(self) -> tuple[np.ndarray, np.ndarray]:
+        """The distances ahead (from 0, ascending) and the curvature at each."""
+        known = {0.0: self.curvature, **dict(self.profile)}
+        if self.preview_distance > 0:
+            known[self.preview_distance] = self.curvature_preview
+        distances = np.array(sorted(known))
+        return distances, np.array([known[d] for d in distances])
+
+
+def lane_heading(s, theta0: float, distances: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+    """theta(s) of the rebuilt line: the curvature linear between the knots (distances, kappa),
+    constant beyond the last and behind the first (0)."""
+    s = np.asarray(s, dtype=float)
+    inside = np.clip(s, distances[0], distances[-1])
+    lengths = np.diff(distances)
+    turned = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * lengths)])  # theta at the knots
+    k = np.clip(np.searchsorted(distances, inside, side="right") - 1, 0, max(len(distances) - 2, 0))
+    into = inside - distances[k]
+    slope = np.diff(kappa)[k] / lengths[k] if len(distances) > 1 else 0.0
+    return (theta0 + turned[k] + kappa[k] * into + 0.5 * slope * into**2
+            + np.where(s > distances[-1], kappa[-1], kappa[0]) * (s - inside))
+
+
+def centre_from_lane(x: float, y: float, theta0: float, lane: LaneSet, station: float) -> CentreLine:
+    """The centre line through (x, y) with direction theta0 there (parameter `station`), with the
+    lane set's curvatures; BEHIND to AHEAD metres, Hermite pieces SEGMENT long."""
+    nodes = np.arange(-BEHIND, AHEAD + SEGMENT / 2, SEGMENT)
+    distances, kappa = lane.knots()
+    heading = lambda s: lane_heading(s, theta0, distances, kappa)  # noqa: E731
+    theta, middle = heading(nodes), heading(nodes[:-1] + SEGMENT / 2)
+    steps = SEGMENT / 6 * np.column_stack([np.cos(theta[:-1]) + 4 * np.cos(middle) + np.cos(theta[1:]),
+                                           np.sin(theta[:-1]) + 4 * np.sin(middle) + np.sin(theta[1:])])
+    points = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
+    points += np.array([x, y]) - points[int(round(BEHIND / SEGMENT))]
+    tangents = np.column_stack([np.cos(theta), np.sin(theta)])
+    chord = (points[1:] - points[:-1]) / SEGMENT
+    m0, m1 = tangents[:-1], tangents[1:]
+    a2 = (3 * chord - 2 * m0 - m1) / SEGMENT
+    a3 = (m0 + m1 - 2 * chord) / SEGMENT**2
+    coefficients = [np.column_stack([points[:-1, k], m0[:, k], a2[:, k], a3[:, k]]) for k in range(2)]
+    return CentreLine(LineArrays(station + nodes, *coefficients), is_graph=False)
+
+
+class LaneMap:
+    """The controller's road, rebuilt at each lane set (`update`); `road` is the latest."""
+
+    def __init__(self):
+        self.road: Road | None = None
+        self.station = 0.0  # the closest point's station at the last lane set
+        self.boxes: list[Box] = []  # in the odometry frame
+        self.detours: list[tuple[float, float, float, str]] = []  # (x0, xe, epsilon, shape) in stations
+
+    def update(self, lane: LaneSet, pose) -> Road:
+        """The road of a lane set, placed by the pose (X, Y, psi) of its instant."""
+        px, py, psi = (float(v) for v in pose)
+        theta0 = psi - lane.heading_error
+        fx, fy = px + lane.offset * math.sin(theta0), py - lane.offset * math.cos(theta0)
+        if self.road is not None:
+            self.station = self.road.centre.project(fx, fy, self.station)[0]
+        centre = centre_from_lane(fx, fy, theta0, lane, self.station)
+        start = self.station - BEHIND
+        self.boxes = [b for b in self.boxes if centre.project(b.x, b.y, self.station)[0] + b.length / 2 >= start]
+        self.detours = [d for d in self.detours if d[1] >= start]
+        if lane.box is not None:
+            self._keep_box(centre, lane.box)
+        if lane.detour is not None:
+            begin, end, epsilon, shape = lane.detour
+            x0, xe = self.station + begin, self.station + end
+            self.detours = [d for d in self.detours if d[1] < x0 or d[0] > xe] + [(x0, xe, epsilon, shape)]
+        self.road = Road(centre, lane.lane_width, tuple(self._obstacles(centre)))
+        return self.road
+
+    def _keep_box(self, centre: CentreLine, box) -> None:
+        """The reported box, replacing any kept one it overlaps along the line; alongside
+        (distance 0: its near end not told), a kept one stays; an empty one is none."""
+        distance, left, right, along = box
+        if not (along > 0 and left > right):  # nothing left ahead (at its far end), or no box
+            return
+        middle = self.station + distance + along / 2
+        x, y = centre.position(middle)[0]
+        heading = centre.heading(middle)
+        offset = (left + right) / 2
+        length = along * (1 - curvature(centre, middle) * offset)  # the arc beside the line, at the box
+        new = Box(x - math.sin(heading) * offset, y + math.cos(heading) * offset, length, left - right, heading)
+
+        def apart(kept: Box) -> bool:
+            u = centre.project(kept.x, kept.y, middle)[0]
+            return abs(u - middle) > (kept.length + along) / 2
+
+        others = [b for b in self.boxes if apart(b)]
+        if distance > 0 or len(others) == len(self.boxes):
+            self.boxes = others + [new]
+
+    def _obstacles(self, centre: CentreLine):
+        """Each kept box with the detour that overlaps it along the line."""
+        for box in self.boxes:
+            u = centre.project(box.x, box.y, self.station)[0]
+            near, far = u - box.length / 2, u + box.length / 2
+            detour = next((d for d in self.detours if d[0] <= far and d[1] >= near), None)
+            if detour is None:
+                yield Obstacle(near, far, 0.0, box)
+            else:
+                yield Obstacle(detour[0], detour[1], detour[2], box, detour[3])

@@ -24,7 +24,8 @@ plan in the line's frame) carries over to the next road. Boxes and detours are k
 on the rebuilt stretch (a box stands still; ObstacleAhead reports only the nearest not yet passed,
 a detour may go on past its box): a box in the odometry frame, a detour in stations. Each box
 becomes an `Obstacle` with the detour that overlaps it (epsilon 0 without one); a detour without
-a box is not followed (the scenario format has none).
+a box is not followed (the scenario format has none). The ideal line (`ideal_from_lane`) is the
+centre line shifted along its normal by the detours, on the centre line's stations.
 """
 
 import math
@@ -88,12 +89,62 @@ def centre_from_lane(x: float, y: float, theta0: float, lane: LaneSet, station: 
     points = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
     points += np.array([x, y]) - points[int(round(BEHIND / SEGMENT))]
     tangents = np.column_stack([np.cos(theta), np.sin(theta)])
-    chord = (points[1:] - points[:-1]) / SEGMENT
-    m0, m1 = tangents[:-1], tangents[1:]
-    a2 = (3 * chord - 2 * m0 - m1) / SEGMENT
-    a3 = (m0 + m1 - 2 * chord) / SEGMENT**2
-    coefficients = [np.column_stack([points[:-1, k], m0[:, k], a2[:, k], a3[:, k]]) for k in range(2)]
-    return CentreLine(LineArrays(station + nodes, *coefficients), is_graph=False)
+    return _hermite(station + nodes, points[:-1], points[1:], tangents[:-1], tangents[1:])
+
+
+def _hermite(breaks, starts, ends, start_slopes, end_slopes) -> CentreLine:
+    """Cubic Hermite pieces between `breaks`: each from its start to its end point (n, 2) with the
+    derivatives in u given at either end (one-sided where the line kinks)."""
+    h = np.diff(breaks)[:, None]
+    chord = (ends - starts) / h
+    a2 = (3 * chord - 2 * start_slopes - end_slopes) / h
+    a3 = (start_slopes + end_slopes - 2 * chord) / h**2
+    coefficients = [np.column_stack([starts[:, k], start_slopes[:, k], a2[:, k], a3[:, k]]) for k in range(2)]
+    return CentreLine(LineArrays(np.asarray(breaks, dtype=float), *coefficients), is_graph=False)
+
+
+def _evaluate(arrays: LineArrays, u: np.ndarray):
+    """Points and first and second derivatives in u (each (n, 2)) of a piecewise cubic."""
+    k = np.clip(np.searchsorted(arrays.breaks, u, side="right") - 1, 0, len(arrays.breaks) - 2)
+    s = (u - arrays.breaks[k])[:, None]
+    c = np.stack([arrays.cx[k], arrays.cy[k]], axis=1)  # (n, 2, 4)
+    point = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * c[..., 3]))
+    return point, c[..., 1] + s * (2 * c[..., 2] + 3 * s * c[..., 3]), 2 * c[..., 2] + 6 * s * c[..., 3]
+
+
+def _detours(obstacles, u: np.ndarray):
+    """The detours' offset (eq. 15) and its derivative at u."""
+    offset, slope = np.zeros_like(u), np.zeros_like(u)
+    for obstacle in obstacles:
+        for a, b, c in obstacle.detour_pieces():
+            inside = (u >= a) & (u <= b)
+            s = u[inside] - a
+            offset[inside] += c[0] + s * (c[1] + s * (c[2] + s * c[3]))
+            slope[inside] += c[1] + s * (2 * c[2] + 3 * s * c[3])
+    return offset, slope
+
+
+def ideal_from_lane(centre: CentreLine, obstacles) -> CentreLine:
+    """The centre line shifted along its left normal n by the detours d (eq. 15): P = c + d n,
+    P' = c' + d' n - d kappa |c'| t, as Hermite pieces between the centre's breaks and the
+    detours' start, middle and end (where a rough one kinks: its derivatives one-sided)."""
+    breaks = centre.arrays.breaks
+    marks = [x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)]
+    breaks = np.union1d(breaks, [m for m in marks if breaks[0] < m < breaks[-1]])
+    breaks = breaks[np.concatenate([[True], np.diff(breaks) > 1e-6])]
+
+    def at(u, side):
+        point, d1, d2 = _evaluate(centre.arrays, u)
+        speed = np.hypot(d1[:, 0], d1[:, 1])
+        tangent = d1 / speed[:, None]
+        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+        kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / speed**3
+        offset, slope = _detours(obstacles, u + side * 1e-9)
+        return (point + offset[:, None] * normal,
+                d1 + slope[:, None] * normal - (offset * kappa * speed)[:, None] * tangent)
+
+    (starts, start_slopes), (ends, end_slopes) = at(breaks[:-1], 1.0), at(breaks[1:], -1.0)
+    return _hermite(breaks, starts, ends, start_slopes, end_slopes)
 
 
 class LaneMap:
@@ -122,7 +173,9 @@ class LaneMap:
             begin, end, epsilon, shape = lane.detour
             x0, xe = self.station + begin, self.station + end
             self.detours = [d for d in self.detours if d[1] < x0 or d[0] > xe] + [(x0, xe, epsilon, shape)]
-        self.road = Road(centre, lane.lane_width, tuple(self._obstacles(centre)))
+        obstacles = tuple(self._obstacles(centre))
+        detoured = [o for o in obstacles if o.epsilon != 0]
+        self.road = Road(centre, lane.lane_width, obstacles, ideal_from_lane(centre, detoured) if detoured else None)
         return self.road
 
     def _keep_box(self, centre: CentreLine, box) -> None:

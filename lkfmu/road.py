@@ -7,8 +7,8 @@ chord-length cubic spline through waypoints. Following HighwayEnv's lane interfa
 else (closest point, lateral offset, heading) is built once on `position` and `project`.
 
 Obstacle detours shift the ideal line by epsilon between x0 and xe with the peak at the middle:
-on graph roads in +y, as in the paper; on other lines along the left normal, with x0 and xe
-read as stations (the line's parameter: chord length along a track).
+on graph roads in +y, as in the paper; on waypoint tracks along the left normal, with x0 and xe
+read as stations (chord length) along the track.
 """
 
 import csv
@@ -331,15 +331,13 @@ def _with_graph_detours(line: CentreLine, obstacles) -> CentreLine:
 
 def _with_normal_detours(line: CentreLine, obstacles) -> CentreLine:
     """A waypoint track shifted along its normal by the detours, re-splined densely."""
-    u, _ = line.sample(0.2)
-    marks = np.array([x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
-    u = np.union1d(u[np.abs(u[:, None] - marks).min(axis=1) > 1e-3], marks)  # no two waypoints at one place
+    u, points = line.sample(0.2)
+    u = np.union1d(u, [x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
     points = line.position(u)
     headings = np.array([line.heading(v) for v in u])
     offset = sum(o.detour(u) for o in obstacles)
     shifted = points + offset[:, None] * np.column_stack([-np.sin(headings), np.cos(headings)])
-    ideal = waypoint_line(shifted)  # its parameter from the centre line's start, as the detours' stations
-    return CentreLine(ideal.arrays._replace(breaks=ideal.arrays.breaks + line.start), is_graph=False)
+    return waypoint_line(shifted)
 
 
 @dataclass(frozen=True)
@@ -349,6 +347,7 @@ class Road:
     centre: CentreLine
     lane_width: float = DEFAULT_LANE_WIDTH
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+    ideal: CentreLine | None = field(default=None, repr=False, compare=False)  # the ideal line, where built with the road
 
     def __post_init__(self):
         if not (math.isfinite(self.lane_width) and self.lane_width > 0):
@@ -358,6 +357,8 @@ class Road:
     @cached_property
     def ideal_line(self) -> CentreLine:
         """The line the controller follows: the centre line with every obstacle's detour."""
+        if self.ideal is not None:
+            return self.ideal
         if not self.obstacles:
             return self.centre
         if self.centre.is_graph:

@@ -6,15 +6,22 @@ give; the closed loop (the ECU's core and a plant of the library's vehicle model
 actuator and the camera, one process, no latency: `pair_run`) against the scenario-file ECU in
 the same loop, with tests/test_nodes.py's tolerances (`check_close`), on the shipped protocols;
 a road that is not the plant's, given to the ECU, changes nothing; a missing, stale or spoilt
-lane set leaves the ECU waiting or drops its request, with events saying why.
+lane set leaves the ECU waiting or drops its request, with events saying why; and the command
+line's ECU steers `lkfmu plant`'s road, two processes on udp_multicast in a namespace of the
+test's own (as tests/test_nodes.py).
 """
 
+import json
 import math
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import require_tool
 from harness.can.actuator import ActuatorLimits, ActuatorNode, acceleration_per_ratio
 from harness.can.camera import LANE_SET, CameraNode, advance, lane_set, lane_signals
 from harness.can.codec import FrameCodec
@@ -25,10 +32,12 @@ from lkfmu.evaluation import evaluate
 from lkfmu.lane_road import BEHIND, LaneMap
 from lkfmu.road import Road, curvature, straight_line
 from lkfmu.scenario import resolve_scenario
-from lkfmu.simulation import COMPLETED, RunResult
+from lkfmu.simulation import COMPLETED, RunResult, run_closed_loop
 from lkfmu.trace import Trace
 from lkfmu.vehicle import simulate_hold
-from test_nodes import check_close
+from test_nodes import WAIT_FOR, check_close
+
+REPO = Path(__file__).parents[1]
 
 CODEC = FrameCodec()
 STEP = 1e-3  # s: the plant's step, as `lkfmu plant`'s default
@@ -285,3 +294,61 @@ def test_a_lost_or_spoilt_lane_set_drops_the_request(fault, reason):
         assert core.report()["lane_rejected"]["bad_checksum"] >= 3
     dropped = min(t for t, _, text in core.trace.events if "request dropped" in text)
     assert dropped <= 0.5 + (10 * 0.05 if fault == "stale" else 0.05 * 3) + 0.02
+
+
+# --- the two processes (`lkfmu ecu --lane-from bus`, `lkfmu plant`) on udp_multicast in a namespace -------
+
+UDP = "udp_multicast:239.74.163.2"
+SCALE = 10.0  # wall seconds per simulated second: the machine is shared
+WRONG_ROAD = """name = "table4_wrong_road"
+description = "table4's settings on a straight road 4 m to the right of table4's start, no obstacle"
+[vehicle]
+parameters = "paper"
+[road]
+type = "straight"
+m = -4.0
+[initial]
+x = 0.01
+y = -1.0
+vx = 10.0
+vy = 1.0
+[controller]
+n_divisions = 50
+vmax = 9.5
+weights = [0.75, 0.45, 0.1, 0.1]
+[simulation]
+t_end = 2.0
+"""
+
+
+def test_the_cli_ecu_steers_the_plants_road_from_the_bus(tmp_path, fmi2_fmus):
+    """`lkfmu ecu --lane-from bus` with a scenario file whose road is another against `lkfmu plant
+    table4`, as two processes: the plant's run is table4's in-process one within check_close's
+    tolerances (its lag: the ECU's largest command lateness and one plant step)."""
+    require_tool("unshare", "a network namespace of the test's own for udp_multicast (util-linux)")
+    require_tool("ip", "the namespace's loopback and multicast route (iproute2)")
+    (tmp_path / "wrong.toml").write_text(WRONG_ROAD)
+    common = f"--can {UDP} --stop-time 1 --time-scale {SCALE} --quiet --no-recording"
+    lkfmu = f"{sys.executable} -m harness.cli"
+    script = tmp_path / "run.sh"
+    script.write_text(f"""set -u
+{WAIT_FOR}ip link set lo up
+ip route add 224.0.0.0/4 dev lo
+cd {REPO}
+export PYTHONPATH={REPO}${{PYTHONPATH:+:$PYTHONPATH}}
+{lkfmu} ecu {tmp_path / 'wrong.toml'} --lane-from bus {common} --out {tmp_path}/ecu > {tmp_path}/ecu.out 2>&1 &
+E=$!
+wait_for listening {tmp_path}/ecu.out $E || exit 3
+{lkfmu} plant table4 {common} --out {tmp_path}/plant --fmu-dir {Path(fmi2_fmus['VehicleDynamics']).parent} \\
+    > {tmp_path}/plant.out 2>&1
+echo $? > {tmp_path}/plant.status
+wait $E; echo $? > {tmp_path}/ecu.status
+""")
+    done = subprocess.run(["unshare", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
+    assert (tmp_path / "plant.status").read_text().strip() == "0" and (tmp_path / "ecu.status").read_text().strip() == "0"
+    ecu = json.loads((tmp_path / "ecu" / "evaluation.json").read_text())["ecu"]
+    assert ecu["lane_from"] == "bus" and ecu["lane_sets_used"] >= 15 and not any(ecu["request_drops"].values())
+    plant = json.loads((tmp_path / "plant" / "evaluation.json").read_text())
+    reference = run_closed_loop(with_overrides(resolve_scenario("table4"), stop_time=1.0))
+    check_close(plant, reference, lag=ecu["command_lateness_ms"]["max"] / 1e3 + STEP)

@@ -53,6 +53,68 @@ node cannot tell them from another's by the frame: it must remember what it sent
 and drop those frames once each. SocketCAN does not echo (with `receive_own_messages=False`).
 lkfmu's nodes (harness/nodes/bus.py) and examples/dbc_node.py do so.
 
+## Steering from the lane set (`lkfmu ecu --lane-from bus`)
+
+`lkfmu ecu SCENARIO --can INTERFACE:CHANNEL --lane-from bus` steers on the road the camera's lane
+set describes, not on the scenario file's: the file gives the controller's settings only (its
+kind, weights, vmax, bounds, the vehicle parameters its predictions use, the run's length). So a
+rig whose camera model and path planner send the lane set drives our controller. `lkfmu plant`'s
+camera sends it from the scenario's road (harness/can/camera.py).
+
+**What the ECU needs.** All seven lane messages of one instant, one E2E counter: LaneGeometry,
+LanePreview, ObstacleAhead, DetourAhead, ObstacleExtent, CurvatureNear, CurvatureFar, sent right
+after a feedback set with the state of that set's instant (a complete lane set belongs to the
+feedback set whose bus time is nearest its arrival). The pose feedback is then odometry only.
+
+**The road it rebuilds** (lkfmu/lane_road.py), at each lane set, in the frame of the car at that
+instant: the centre line from the closest point, 20 m behind to 120 m ahead, its direction the yaw
+minus HeadingError, its curvature linear between the lane set's knots (0, 5, 10, 15,
+PreviewDistance, 30, 40, 60 m), constant beyond and behind, integrated to cubic Hermite pieces 1 m
+long; the lane LaneWidth wide; the box of ObstacleAhead and ObstacleExtent, aligned with the line;
+the detour of DetourAhead on it (eq. 15, along the line's normal). It is placed with the pose of
+the lane set's feedback set (the foot point LateralOffset to the CoG's right), so a sample's pose
+places the car in it by the motion since that instant alone. Its stations go on from lane set to
+lane set (the new closest point's station on the previous road), so a controller's warm start
+carries over; boxes and detours are kept while they lie on the rebuilt stretch (a box stands
+still; ObstacleAhead reports only the nearest not yet passed, and a detour may go on past its
+box). A detour with no box beside it is not followed (the scenario format has none).
+
+**Its schedule and rules.** The first sample waits for the first lane set (EcuState
+waiting_for_feedback, no commands, the actuator stays unarmed; no lane set within
+`--feedback-wait` seconds ends the ECU with that error, none by the scenario's end with an
+event). A sample due when a new lane set is waits for it as for its feedback set (up to one
+feedback cycle), then decides from the previous one. At each new road the controller is made anew
+on it with its warm start. The lane messages are feedback too: without a valid frame of one for
+its GenMsgTimeoutTime (500 ms, 10 cycles) the ECU drops its request (stale_feedback, the event
+names the message), as after 3 rejected lane frames in a row (bad_frames), and requests again
+after 5 valid frames in a row of every message. The risk frames (ControllerStatus' warnings,
+ControllerRisk) and the ECU's timeseries.csv are measured on the rebuilt road; the run
+directory's geometry.json and run.rrd still draw the scenario file's road (records, not input).
+
+**Within the bus's resolution.** The lane set rounds the offset to 0.5 mm, the heading error to
+0.1 mrad, curvatures to 1e-6 1/m, the detour's stations to 1 cm, and samples the road every
+50 ms, its curvature at 5 to 20 m steps; tests/test_lane_from_bus.py checks the rebuilt road
+against the true one within what these steps allow, and the lane-from-bus ECU against the
+scenario-file ECU in one closed loop (both ECUs' cores, the same plant, no latency) with the
+tolerances of tests/test_nodes.py (0.02 m and rad, 0.05 m of clearance, each plus one plant step
+times the reference's largest rate; 0.1 m/s of final speed). Measured over every shipped
+scenario's whole run (`PYTHONPATH=$PWD taskset -c 1 python benchmarks/lane_from_bus.py`): within
+them on all but curve_r80_26 and curve_r80_30, where the bus ECU stays closer to the line than
+the scenario-file one (max deviation 0.08 against 0.20 m at 26 m/s). The cause, measured: the
+track's natural spline rings at the bend's entry (curvature -0.0017 and 0.0142 1/m 0.5 m before
+and after it, 0.0125 on the arc), which the scenario-file MPC follows and 5 m knots do not
+resolve; given the curvature every metre (a test's camera), the lane-from-bus ECU equals the
+scenario-file one there too.
+
+**Changes in lkfmu 0.3.** Four new messages in the lane set, new IDs only (0x313-0x316; 0.2's
+layouts unchanged, tests/data/lkfmu_0.2.dbc is checked decodable): DetourAhead, the path
+planner's detour (the ideal line of eq. 15 is its choice, not something a camera sees, and both
+controllers follow it); ObstacleExtent, the box's length, which ObstacleAhead lacked; CurvatureNear
+and CurvatureFar, the curvature profile (with one preview point at 20 m a bend's entry was a ramp
+20 m long, and the MPC at 26 m/s entered curve_r80_26 too fast and left the lane). The camera
+measures a box's extents over its outline: on a bend a straight box's sides bow away from the line
+between its corners (4.5 cm on table4's).
+
 **Reference nodes.** examples/third_party_ecu.py (a lane keeper steering from the lane set) and
 examples/third_party_plant.py (a single-track vehicle behind an actuator of these rules) use
 python-can, cantools, numpy and this DBC only; the tests run them against `lkfmu plant` and

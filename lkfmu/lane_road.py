@@ -8,11 +8,14 @@ and at distances s_k along the line ahead (the preview distance, 5 to 60 m), the
 nearest box and the detour ahead (eq. 15). `LaneMap.update` rebuilds from it, at each lane set,
 the centre line around the car:
 
-    kappa(s) linear between the s_k (s_0 = 0), constant beyond the last and behind the car,
+    kappa(s) linear between the knots, constant beyond the last and behind the first,
     theta(s) = theta0 + integral of kappa,  c(s) = foot point + integral of (cos theta, sin theta),
 
 with s the arc length from the closest point (BEHIND metres behind it to AHEAD ahead), as cubic
-Hermite pieces SEGMENT long (positions by Simpson's rule per piece, tangents exact). It is placed
+Hermite pieces SEGMENT long (positions by Simpson's rule per piece, tangents exact). The knots
+are this lane set's s_k and those of the earlier ones still on the stretch, at their stations
+(within MERGE of a newer knot an older one is dropped): the s_k move on with the car, so the sets
+together sample the curvature densely (every 0.5 m at 10 m/s), not every 5 to 20 m. It is placed
 with the pose of the lane set's instant (the feedback set of the same instant): the foot point is
 that position moved e to the right of the line, theta0 that yaw minus the heading error. A later
 sample's pose then places the car in it by the motion since that instant alone: the pose serves as
@@ -38,6 +41,7 @@ from lkfmu.road import Box, CentreLine, LineArrays, Obstacle, Road, curvature
 BEHIND = 20.0  # m of centre line behind the closest point
 AHEAD = 120.0  # m ahead: the MPC's horizon (about 1.5 s) at up to 80 m/s; Algorithm 1's samples a few metres
 SEGMENT = 1.0  # m: the length of a Hermite piece
+MERGE = 0.25  # m: an earlier lane set's curvature this close to a newer one's is dropped
 
 
 @dataclass(frozen=True)
@@ -64,24 +68,31 @@ class LaneSet:
 
 
 def lane_heading(s, theta0: float, distances: np.ndarray, kappa: np.ndarray) -> np.ndarray:
-    """theta(s) of the rebuilt line: the curvature linear between the knots (distances, kappa),
-    constant beyond the last and behind the first (0)."""
+    """theta(s) of the rebuilt line, theta0 at s = 0: the curvature linear between the knots
+    (distances ascending, kappa), constant beyond the last and behind the first."""
     s = np.asarray(s, dtype=float)
+    if distances[0] != 0.0:
+        return theta0 + _turned(s, distances, kappa) - _turned(np.zeros(1), distances, kappa)[0]
+    return theta0 + _turned(s, distances, kappa)
+
+
+def _turned(s: np.ndarray, distances: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+    """The integral of the interpolated curvature from the first knot to s."""
     inside = np.clip(s, distances[0], distances[-1])
     lengths = np.diff(distances)
     turned = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * lengths)])  # theta at the knots
     k = np.clip(np.searchsorted(distances, inside, side="right") - 1, 0, max(len(distances) - 2, 0))
     into = inside - distances[k]
     slope = np.diff(kappa)[k] / lengths[k] if len(distances) > 1 else 0.0
-    return (theta0 + turned[k] + kappa[k] * into + 0.5 * slope * into**2
+    return (turned[k] + kappa[k] * into + 0.5 * slope * into**2
             + np.where(s > distances[-1], kappa[-1], kappa[0]) * (s - inside))
 
 
-def centre_from_lane(x: float, y: float, theta0: float, lane: LaneSet, station: float) -> CentreLine:
-    """The centre line through (x, y) with direction theta0 there (parameter `station`), with the
-    lane set's curvatures; BEHIND to AHEAD metres, Hermite pieces SEGMENT long."""
+def centre_from_lane(x: float, y: float, theta0: float, distances, kappa, station: float) -> CentreLine:
+    """The centre line through (x, y) with direction theta0 there (parameter `station`), its
+    curvature `kappa` at `distances` from there (ascending); BEHIND to AHEAD metres, Hermite
+    pieces SEGMENT long."""
     nodes = np.arange(-BEHIND, AHEAD + SEGMENT / 2, SEGMENT)
-    distances, kappa = lane.knots()
     heading = lambda s: lane_heading(s, theta0, distances, kappa)  # noqa: E731
     theta, middle = heading(nodes), heading(nodes[:-1] + SEGMENT / 2)
     steps = SEGMENT / 6 * np.column_stack([np.cos(theta[:-1]) + 4 * np.cos(middle) + np.cos(theta[1:]),
@@ -155,6 +166,7 @@ class LaneMap:
         self.station = 0.0  # the closest point's station at the last lane set
         self.boxes: list[Box] = []  # in the odometry frame
         self.detours: list[tuple[float, float, float, str]] = []  # (x0, xe, epsilon, shape) in stations
+        self.curvatures = np.empty((0, 2))  # (station, curvature) of the lane sets so far, ascending
 
     def update(self, lane: LaneSet, pose) -> Road:
         """The road of a lane set, placed by the pose (X, Y, psi) of its instant."""
@@ -163,8 +175,9 @@ class LaneMap:
         fx, fy = px + lane.offset * math.sin(theta0), py - lane.offset * math.cos(theta0)
         if self.road is not None:
             self.station = self.road.centre.project(fx, fy, self.station)[0]
-        centre = centre_from_lane(fx, fy, theta0, lane, self.station)
         start = self.station - BEHIND
+        distances, kappa = self._profile(lane)
+        centre = centre_from_lane(fx, fy, theta0, distances - self.station, kappa, self.station)
         self.boxes = [b for b in self.boxes if centre.project(b.x, b.y, self.station)[0] + b.length / 2 >= start]
         self.detours = [d for d in self.detours if d[1] >= start]
         if lane.box is not None:
@@ -177,6 +190,19 @@ class LaneMap:
         detoured = [o for o in obstacles if o.epsilon != 0]
         self.road = Road(centre, lane.lane_width, obstacles, ideal_from_lane(centre, detoured) if detoured else None)
         return self.road
+
+    def _profile(self, lane: LaneSet) -> tuple[np.ndarray, np.ndarray]:
+        """The curvature at stations: this lane set's knots, and those of earlier ones on the
+        rebuilt stretch not within MERGE of a newer knot (the knots move on with the car, so the
+        sets together sample the road densely)."""
+        distances, kappa = lane.knots()
+        new = np.column_stack([self.station + distances, kappa])
+        old = self.curvatures[(self.curvatures[:, 0] >= self.station - BEHIND)]
+        if len(old):
+            old = old[np.abs(old[:, 0, None] - new[None, :, 0]).min(axis=1) > MERGE]
+        merged = np.vstack([old, new])
+        self.curvatures = merged[np.argsort(merged[:, 0], kind="stable")]
+        return self.curvatures[:, 0], self.curvatures[:, 1]
 
     def _keep_box(self, centre: CentreLine, box) -> None:
         """The reported box, replacing any kept one it overlaps along the line; alongside

@@ -217,9 +217,9 @@ def test_the_lane_from_bus_ecu_equals_the_scenario_file_ecu(name, stop):
 def test_on_a_curve_the_ecu_equals_the_scenario_file_one_where_the_lane_set_resolves_the_bend(monkeypatch):
     """curve_r80_26 (the MPC at 26 m/s into an 80 m bend): the track's natural spline rings at the
     bend's entry (curvature -0.0017, 0.0142 1/m 0.5 m before and after it, 0.0125 on the arc),
-    which the scenario-file ECU follows and the DBC's profile (5 m knots) smooths out. Given the
-    curvature every metre, the lane-from-bus ECU equals the scenario-file one; with the DBC's lane
-    set it passes the protocol, no farther from the line."""
+    which the scenario-file ECU follows and the lane sets' knots (1.3 m apart at that speed) smooth
+    out. Given the curvature every metre, the lane-from-bus ECU equals the scenario-file one; with
+    the DBC's lane set it passes the protocol, no farther from the line."""
     scenario = with_overrides(resolve_scenario("curve_r80_26"), stop_time=4.0)
     reference, _ = pair_run(scenario)
     result, _ = pair_run(scenario, lane_from="bus")

@@ -68,9 +68,10 @@ feedback set whose bus time is nearest its arrival). The pose feedback is then o
 
 **The road it rebuilds** (lkfmu/lane_road.py), at each lane set, in the frame of the car at that
 instant: the centre line from the closest point, 20 m behind to 120 m ahead, its direction the yaw
-minus HeadingError, its curvature linear between the lane set's knots (0, 5, 10, 15,
-PreviewDistance, 30, 40, 60 m), constant beyond and behind, integrated to cubic Hermite pieces 1 m
-long; the lane LaneWidth wide; the box of ObstacleAhead and ObstacleExtent, aligned with the line;
+minus HeadingError, its curvature linear between the knots (0, 5, 10, 15, PreviewDistance, 30, 40,
+60 m ahead, and the earlier lane sets' knots still on the stretch, at their stations: the knots
+move on with the car, so together they sample the bend every 0.5 m at 10 m/s), constant beyond
+and behind, integrated to cubic Hermite pieces 1 m long; the lane LaneWidth wide; the box of ObstacleAhead and ObstacleExtent, aligned with the line;
 the detour of DetourAhead on it (eq. 15, along the line's normal). It is placed with the pose of
 the lane set's feedback set (the foot point LateralOffset to the CoG's right), so a sample's pose
 places the car in it by the motion since that instant alone. Its stations go on from lane set to
@@ -92,19 +93,23 @@ ControllerRisk) and the ECU's timeseries.csv are measured on the rebuilt road; t
 directory's geometry.json and run.rrd still draw the scenario file's road (records, not input).
 
 **Within the bus's resolution.** The lane set rounds the offset to 0.5 mm, the heading error to
-0.1 mrad, curvatures to 1e-6 1/m, the detour's stations to 1 cm, and samples the road every
-50 ms, its curvature at 5 to 20 m steps; tests/test_lane_from_bus.py checks the rebuilt road
-against the true one within what these steps allow, and the lane-from-bus ECU against the
-scenario-file ECU in one closed loop (both ECUs' cores, the same plant, no latency) with the
-tolerances of tests/test_nodes.py (0.02 m and rad, 0.05 m of clearance, each plus one plant step
-times the reference's largest rate; 0.1 m/s of final speed). Measured over every shipped
-scenario's whole run (`PYTHONPATH=$PWD taskset -c 1 python benchmarks/lane_from_bus.py`): within
-them on all but curve_r80_26 and curve_r80_30, where the bus ECU stays closer to the line than
-the scenario-file one (max deviation 0.08 against 0.20 m at 26 m/s). The cause, measured: the
+0.1 mrad, curvatures to 1e-6 1/m, the detour's stations to 1 cm, and comes every 50 ms;
+tests/test_lane_from_bus.py checks the rebuilt road against the true one within what these steps
+allow, and the lane-from-bus ECU against the scenario-file ECU in one closed loop (both ECUs'
+cores, the same plant, no latency) with the tolerances of tests/test_nodes.py (0.02 m and rad,
+0.05 m of clearance, each plus one plant step times the reference's largest rate; 0.1 m/s of
+final speed). Measured over every shipped scenario's whole run (`PYTHONPATH=$PWD taskset -c 1
+python benchmarks/lane_from_bus.py`, the largest difference of rms and maximum lateral deviation,
+maximum heading error, least box clearance, final speed): within them on 24 of the 25; Algorithm
+1's scenarios within 0.4 mm, 0.3 mrad, 0.7 mm of clearance and 2 mm/s; the MPC's within 1 mm on
+ISO 3888, the tanh lane changes and Euro NCAP, 2.5 mm and 5 mm/s on table3_rough_mpc's rough
+detour, 12 mm on curve_r80_30 (over each run's whole length, e.g. 10 s of iso3888_15).
+curve_r80_26 is outside by 2 mm: its maximum deviation is 0.175 m against the scenario-file
+ECU's 0.197 m, 22 mm apart (the bus ECU stays closer to the line). The cause, measured: the
 track's natural spline rings at the bend's entry (curvature -0.0017 and 0.0142 1/m 0.5 m before
-and after it, 0.0125 on the arc), which the scenario-file MPC follows and 5 m knots do not
-resolve; given the curvature every metre (a test's camera), the lane-from-bus ECU equals the
-scenario-file one there too.
+and after it, 0.0125 on the arc), which the scenario-file MPC follows at 26 m/s and the lane set's
+knots, 1.3 m apart at that speed, do not resolve; given the curvature every metre of the 80 ahead
+(a test's camera), the lane-from-bus ECU is within the tolerances there too.
 
 **Changes in lkfmu 0.3.** Four new messages in the lane set, new IDs only (0x313-0x316; 0.2's
 layouts unchanged, tests/data/lkfmu_0.2.dbc is checked decodable): DetourAhead, the path

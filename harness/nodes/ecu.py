@@ -421,10 +421,12 @@ class EcuCore:
 
 
 def _warm_up_road(scenario):
-    """A straight lane at the scenario's start, for the controller before the first lane set (it
-    loads the kernels; the file's road is not read)."""
+    """A straight lane at the scenario's start with a box and a detour 30 m ahead, for the
+    controller before the first lane set (it loads the kernels, those of the obstacles too; the
+    file's road is not read)."""
     state = scenario.initial_state
-    lane = LaneSet(0.0, 0.0, 0.0, 0.0, 0.0, DEFAULT_LANE_WIDTH)
+    lane = LaneSet(0.0, 0.0, 0.0, 0.0, 0.0, DEFAULT_LANE_WIDTH, box=(30.0, -1.0, -1.5, 2.0),
+                   detour=(28.0, 34.0, 0.3, "smooth"))
     return LaneMap().update(lane, (state[X], state[Y], state[PSI]))
 
 

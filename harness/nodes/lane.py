@@ -6,7 +6,8 @@ the feedback's rules (harness/can/feedback.py `FeedbackInput`: length, E2E CRC, 
 after FEEDBACK_TIMEOUT_CYCLES of their 50 ms cycle, their GenMsgTimeoutTime; MaxBadFrames rejected
 in a row). The messages with one E2E counter form a lane set; the camera sends it right after a
 feedback set, with the state of that set's instant, so a complete lane set belongs to the feedback
-set whose bus time is nearest its arrival, and the road is rebuilt (`LaneMap.update`) once that set
+set whose bus time is nearest its arrival (it must complete within half a feedback cycle, 5 ms, of
+that set's bus time: the eleven frames take about 3 ms at 500 kbit/s), and the road is rebuilt (`LaneMap.update`) once that set
 is in, placed by its pose. A lane set completed before bus time started is dropped (its instant
 is unknown), and so is one whose feedback set never came (it is looked for HISTORY sets long).
 """

@@ -23,7 +23,7 @@ import pytest
 
 from conftest import require_tool
 from harness.can.actuator import ActuatorLimits, ActuatorNode, acceleration_per_ratio
-from harness.can.camera import LANE_SET, CameraNode, advance, lane_set, lane_signals
+from harness.can.camera import LANE_SET, CameraNode, lane_set, lane_signals
 from harness.can.codec import FrameCodec
 from harness.can.nodes import ECU_STATES, VehicleNode
 from harness.cosim import with_overrides
@@ -230,8 +230,8 @@ def test_on_a_curve_the_ecu_equals_the_scenario_file_one_where_the_lane_set_reso
 
     def send_lane(self, t, state):
         u = scenario.road.centre.project(state[0], state[1], self.u)[0]
-        dense[self.counter % 16] = tuple((d, curvature(scenario.road.centre, advance(scenario.road.centre, u, d)))
-                                    for d in np.arange(1.0, 80.5, 1.0))
+        dense[self.counter % 16] = tuple((d, curvature(scenario.road.centre, self.arcs.advance(u, d)))
+                                         for d in np.arange(1.0, 80.5, 1.0))
         sent(self, t, state)
 
     sent = CameraNode.send_lane

@@ -299,7 +299,8 @@ def test_a_lost_or_spoilt_lane_set_drops_the_request(fault, reason):
 # --- the two processes (`lkfmu ecu --lane-from bus`, `lkfmu plant`) on udp_multicast in a namespace -------
 
 UDP = "udp_multicast:239.74.163.2"
-SCALE = 10.0  # wall seconds per simulated second: the machine is shared
+SCALE = 20.0  # wall seconds per simulated second: the machine is shared (a 0.6 s stall is 30 ms, the actuator's stale time)
+STOP = 0.6  # s of table4: past the ECU's first lane sets and the car's turn towards the line
 WRONG_ROAD = """name = "table4_wrong_road"
 description = "table4's settings on a straight road 4 m to the right of table4's start, no obstacle"
 [vehicle]
@@ -328,7 +329,7 @@ def test_the_cli_ecu_steers_the_plants_road_from_the_bus(tmp_path, fmi2_fmus):
     require_tool("unshare", "a network namespace of the test's own for udp_multicast (util-linux)")
     require_tool("ip", "the namespace's loopback and multicast route (iproute2)")
     (tmp_path / "wrong.toml").write_text(WRONG_ROAD)
-    common = f"--can {UDP} --stop-time 1 --time-scale {SCALE} --quiet --no-recording"
+    common = f"--can {UDP} --stop-time {STOP} --time-scale {SCALE} --quiet --no-recording"
     lkfmu = f"{sys.executable} -m harness.cli"
     script = tmp_path / "run.sh"
     script.write_text(f"""set -u
@@ -348,7 +349,7 @@ wait $E; echo $? > {tmp_path}/ecu.status
     assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
     assert (tmp_path / "plant.status").read_text().strip() == "0" and (tmp_path / "ecu.status").read_text().strip() == "0"
     ecu = json.loads((tmp_path / "ecu" / "evaluation.json").read_text())["ecu"]
-    assert ecu["lane_from"] == "bus" and ecu["lane_sets_used"] >= 15 and not any(ecu["request_drops"].values())
+    assert ecu["lane_from"] == "bus" and ecu["lane_sets_used"] >= STOP / 0.05 - 2 and not any(ecu["request_drops"].values())
     plant = json.loads((tmp_path / "plant" / "evaluation.json").read_text())
-    reference = run_closed_loop(with_overrides(resolve_scenario("table4"), stop_time=1.0))
+    reference = run_closed_loop(with_overrides(resolve_scenario("table4"), stop_time=STOP))
     check_close(plant, reference, lag=ecu["command_lateness_ms"]["max"] / 1e3 + STEP)

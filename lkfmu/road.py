@@ -88,6 +88,12 @@ def project_point(line, px, py, u):
     return u, tx * (py - y) - ty * (px - x), tx, ty
 
 
+def curvature(line, u: float) -> float:
+    """Signed curvature of a line (a `CentreLine`) at parameter u, left turns positive [1/m]."""
+    _, _, dx, dy, ddx, ddy = line_point(line.arrays, float(u))
+    return (dx * ddy - dy * ddx) / (dx * dx + dy * dy) ** 1.5
+
+
 def _shift(coeffs: np.ndarray, c: float) -> np.ndarray:
     """Coefficients of p(s + c) from those of the cubic p(s)."""
     a0, a1, a2, a3 = coeffs
@@ -341,6 +347,7 @@ class Road:
     centre: CentreLine
     lane_width: float = DEFAULT_LANE_WIDTH
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+    ideal: CentreLine | None = field(default=None, repr=False, compare=False)  # the ideal line, where built with the road
 
     def __post_init__(self):
         if not (math.isfinite(self.lane_width) and self.lane_width > 0):
@@ -350,6 +357,8 @@ class Road:
     @cached_property
     def ideal_line(self) -> CentreLine:
         """The line the controller follows: the centre line with every obstacle's detour."""
+        if self.ideal is not None:
+            return self.ideal
         if not self.obstacles:
             return self.centre
         if self.centre.is_graph:

@@ -1,26 +1,33 @@
 """NMPC time per sample, the reference QP solver beside the one the MPC uses, with a profile,
 and the QP solvers against proxsuite and OSQP.
 
-    python benchmarks/mpc_timing.py [--repeat N] [--core C] [--scenarios NAME ...]
+    python benchmarks/mpc_timing.py [--repeat N] [--core C] [--scenarios NAME ...] [--baseline DIR]
 
 Pinned to one core (default: core 1). Runs every shipped scenario with controller.kind = "mpc"
 (the paper's with the MPC, the protocols', the 80 m bends beyond the friction limit, the
 straights at 10, 20 and 33 m/s) in the closed loop, each with the reference solver
 (`MpcController(reference=True)`: H factorised in the feedback, the bounds as dense rows, as
 before the preparation split) and with the MPC's own (H factorised in the preparation, bounds as
-bounds), the two runs taking turns; prints per scenario the controller's wall time per sample
-(median, p99) of both, the commands' largest difference, and where the MPC's time goes
-(linearisation: the RK4 intervals' sensitivities and the errors to the ideal line; condensing:
-building the dense QP and factorising its H; QP: moving it to the measurement and the dual
-active-set solve; other: the Python glue, shift, projection of the measurement, the Decision).
-Then every scenario with 18 ms asleep before each sample and `prepare()` called after it, as the
-ECU's loop does: the feedback phase alone after idle, both solvers. Then the QPs of the 20 m/s
-run solved again by both and by proxsuite (dense ProxQP) and OSQP where installed.
-The first run of each scenario is a warm-up (numba loads its cache).
+bounds), the runs taking turns; with `--baseline DIR` also an older checkout of lkfmu (its
+MpcController, run by this script in a child process with PYTHONPATH=DIR on the same core, the
+same loop), so that code before and after a change is timed under the same load. Prints per
+scenario the controller's wall time per sample (median, p99) of each, the commands' largest
+difference to the MPC's (per sample, each run driving its own plant), and where the MPC's time
+goes (preparation: `rti.condense`, the linearisation, the errors to the ideal line and the
+condensed QP with its factor; feedback: `rti.feedback`, the QP moved to the measurement, solved
+and its step taken; other: Python between the kernels, the projection of the measurement, the
+no-passage check, `rti.finish`, the Decision). Then every scenario with 18 ms asleep before
+each sample and `prepare()` called after it, as the ECU's loop does: the feedback phase alone
+after idle. Then the QPs of the 20 m/s run solved again by both and by proxsuite (dense ProxQP)
+and OSQP where installed. The first run of each scenario and path is a warm-up (numba loads its
+cache).
 """
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -74,12 +81,13 @@ def compare_qp_solvers(scenario, limit=150):
     """Solve the QPs of a run again with both of ours, proxsuite and OSQP (where installed)."""
     controller = MpcController(scenario.mpc, scenario.road, reference=True)
     captured = []
-    solve = controller._qp.solve
+    solved = controller._solved
 
-    def capture(*args):
-        captured.append(tuple(np.array(a) for a in args))
-        return solve(*args)
-    controller._qp.solve = capture
+    def capture(*args):  # the QP as the feedback solved it: moved to the measurement
+        result = solved(*args)
+        captured.append(tuple(controller._arrays[key].copy() for key in ("h", "g", "c", "rhs", "lower", "upper")))
+        return result
+    controller._solved = capture
     state = scenario.initial_state.copy()
     for _ in range(limit):
         decision = controller.step(state)
@@ -134,62 +142,112 @@ def compare_qp_solvers(scenario, limit=150):
         print(f"{name:26s}{np.median(times):11.3f}{np.percentile(times, 99):9.3f}{failed:8d}{worst:17.2e}")
 
 
+def baseline_run(directory: str, name: str, core: int, repeat: int, idle: float = 0.0):
+    """`run` of the checkout at `directory` (its MpcController), in a child process on `core`:
+    per run the wall times [s], the commands and, after idle, the preparations' wall times."""
+    done = subprocess.run([sys.executable, __file__, "--worker", name, "--core", str(core), "--repeat", str(repeat),
+                           "--idle", str(idle)], env={**os.environ, "PYTHONPATH": directory}, capture_output=True,
+                          text=True, check=True)
+    return [{key: np.array(value) for key, value in result.items()} for result in json.loads(done.stdout)]
+
+
+def worker(name: str, repeat: int, idle: float) -> None:
+    """The child process of `baseline_run`: a warm-up, then `repeat` runs, as JSON on stdout."""
+    scenario = resolve_scenario(name)
+    run(scenario)
+    results = []
+    for _ in range(repeat):
+        prepared = [] if idle else None
+        wall, _, commands, _ = run(scenario, idle, prepared)
+        results.append({"wall": wall.tolist(), "commands": commands.tolist(), "prepared": prepared or []})
+    print(json.dumps(results))
+
+
+def _difference(a, b) -> float:
+    """Largest difference of two runs' commands over the samples both have."""
+    n = min(len(a), len(b))
+    return float(np.max(np.abs(a[:n] - b[:n]))) if n else 0.0
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--core", type=int, default=1)
     parser.add_argument("--scenarios", nargs="+", help="shipped MPC scenarios (default: all)")
+    parser.add_argument("--baseline", help="an older lkfmu checkout to time beside (its directory)")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--idle", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         cores = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, {args.core if args.core in cores else min(cores)})
+        args.core = args.core if args.core in cores else min(cores)
+        os.sched_setaffinity(0, {args.core})
+    if args.worker:
+        return worker(args.worker, args.repeat, args.idle)
     names = args.scenarios or mpc_scenarios()
-    print(f"NMPC; one core; {args.repeat} timed runs per scenario and solver; "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'':28s}{'wall time per sample [ms]':^36s}{'':10s}{'MPC: share of wall time [%]':^30s}")
-    print(f"{'':28s}{'reference':^18s}{'MPC':^18s}{'max |d':>10s}")
-    print(f"{'scenario':20s}{'samples':>8s}" + f"{'median':>9s}{'p99':>9s}" * 2 + f"{'command|':>10s}"
-          f"{'lin':>7s}{'cond':>7s}{'QP':>7s}{'other':>9s}")
-    every = {label: [] for label, _ in PATHS}
+    labels = (["baseline"] if args.baseline else []) + [label for label, _ in PATHS]
+    print(f"NMPC; one core; {args.repeat} timed runs per scenario and path; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+          + (f"; baseline: {args.baseline}" if args.baseline else ""))
+    print(f"{'':28s}{'wall time per sample [ms]':^{18 * len(labels)}s}{'max |d command| to MPC':^22s}"
+          f"{'MPC: share of wall time [%]':^24s}")
+    print(f"{'':28s}" + "".join(f"{label:^18s}" for label in labels))
+    print(f"{'scenario':20s}{'samples':>8s}" + f"{'median':>9s}{'p99':>9s}" * len(labels)
+          + "".join(f"{label[:10]:>11s}" for label in labels if label != "MPC")
+          + f"{'prep':>7s}{'fb':>7s}{'other':>8s}")
+    every = {label: [] for label in labels}
     for name in names:
         scenario = resolve_scenario(name)
-        run(scenario)  # warm-up
-        wall = {label: [] for label, _ in PATHS}
-        commands, profile = {}, {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+        for _, reference in PATHS:
+            run(scenario, reference=reference)  # warm-up
+        wall = {label: [] for label in labels}
+        commands, profile = {label: [] for label in labels}, {"preparation": 0.0, "feedback": 0.0}
         for _ in range(args.repeat):
+            if args.baseline:
+                result = baseline_run(args.baseline, name, args.core, 1)[0]
+                wall["baseline"].append(result["wall"])
+                commands["baseline"].append(result["commands"])
             for label, reference in PATHS:
-                w, _, commands[label], controller = run(scenario, reference=reference)
+                w, _, c, controller = run(scenario, reference=reference)
                 wall[label].append(w)
+                commands[label].append(c)
                 if not reference:
                     for key in profile:
                         profile[key] += controller.profile[key]
         ms = {label: np.concatenate(w) * 1e3 for label, w in wall.items()}
         for label in ms:
             every[label].append(ms[label])
-        shares = [100 * profile[k] / ms["MPC"].sum() * 1e3 for k in ("linearisation", "condensing", "qp")]
-        difference = np.max(np.abs(commands["MPC"] - commands["reference"]))
+        shares = [100 * profile[k] / ms["MPC"].sum() * 1e3 for k in ("preparation", "feedback")]
+        differences = [max(_difference(a, b) for a, b in zip(commands[label], commands["MPC"]))
+                       for label in labels if label != "MPC"]
         print(f"{name:20s}{len(ms['MPC']) // args.repeat:8d}"
-              + "".join(f"{np.median(ms[label]):9.3f}{np.percentile(ms[label], 99):9.3f}" for label, _ in PATHS)
-              + f"{difference:10.1e}{shares[0]:7.0f}{shares[1]:7.0f}{shares[2]:7.0f}{100 - sum(shares):9.0f}")
+              + "".join(f"{np.median(ms[label]):9.3f}{np.percentile(ms[label], 99):9.3f}" for label in labels)
+              + "".join(f"{d:11.1e}" for d in differences)
+              + f"{shares[0]:7.0f}{shares[1]:7.0f}{100 - sum(shares):8.0f}")
     every = {label: np.concatenate(ms) for label, ms in every.items()}
     print(f"{'all':20s}{len(every['MPC']):8d}"
-          + "".join(f"{np.median(every[label]):9.3f}{np.percentile(every[label], 99):9.3f}" for label, _ in PATHS))
+          + "".join(f"{np.median(every[label]):9.3f}{np.percentile(every[label], 99):9.3f}" for label in labels))
     print("target (issue 21): median 0.2 ms, p99 0.6 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
-    idle_after(names)
+    idle_after(names, args.baseline, args.core)
     compare_qp_solvers(resolve_scenario("straight_highway_20"))
 
 
-def idle_after(names, idle: float = 0.018) -> None:
+def idle_after(names, baseline: str | None, core: int, idle: float = 0.018) -> None:
     """Each scenario with `idle` s asleep before each sample, as in the ECU's 20 ms loop (a
     sample that starts on a cold core, caches and predictors, takes longer), and `prepare()`
-    called after each sample as the ECU does: the feedback phase's wall time, both solvers."""
+    called after each sample as the ECU does: the feedback phase's wall time, every path."""
+    labels = (["baseline"] if baseline else []) + [label for label, _ in PATHS]
     print(f"\nafter {idle * 1e3:g} ms idle, prepared: wall time per sample [ms]; target: feedback median 0.1 ms")
-    print(f"{'':20s}" + "".join(f"{label + ' feedback':^18s}" for label, _ in PATHS) + f"{'MPC prepare()':^18s}")
-    print(f"{'scenario':20s}" + f"{'median':>9s}{'p99':>9s}" * 3)
-    every = {label: [] for label, _ in PATHS}
+    print(f"{'':20s}" + "".join(f"{label + ' feedback':^18s}" for label in labels) + f"{'MPC prepare()':^18s}")
+    print(f"{'scenario':20s}" + f"{'median':>9s}{'p99':>9s}" * (len(labels) + 1))
+    every = {label: [] for label in labels}
     for name in names:
         scenario = resolve_scenario(name)
         row = ""
+        if baseline:
+            ms = baseline_run(baseline, name, core, 1, idle)[0]["wall"] * 1e3
+            every["baseline"].append(ms)
+            row += f"{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
         for label, reference in PATHS:
             preparations = []
             ms = run(scenario, idle, preparations, reference)[0] * 1e3
@@ -198,7 +256,7 @@ def idle_after(names, idle: float = 0.018) -> None:
         prepared = np.array(preparations) * 1e3
         print(f"{name:20s}{row}{np.median(prepared):9.3f}{np.percentile(prepared, 99):9.3f}")
     print(f"{'all':20s}" + "".join(f"{np.median(np.concatenate(every[label])):9.3f}"
-                                   f"{np.percentile(np.concatenate(every[label]), 99):9.3f}" for label, _ in PATHS))
+                                   f"{np.percentile(np.concatenate(every[label]), 99):9.3f}" for label in labels))
 
 
 if __name__ == "__main__":

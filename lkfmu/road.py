@@ -65,6 +65,13 @@ def line_point(line, u):
 
 
 @kernel
+def line_third_derivatives(line, u):
+    """d^3 X / du^3 and d^3 Y / du^3 at u (constant on a segment)."""
+    k = _segment(line.breaks, u)
+    return 6.0 * line.cx[k, 3], 6.0 * line.cy[k, 3]
+
+
+@kernel
 def project_point(line, px, py, u):
     """Closest point of the line to (px, py) by Newton's method from the guess u.
 

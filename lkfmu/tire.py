@@ -33,7 +33,27 @@ def lateral_force(alpha, eta, mu, fz, c_alpha):
     saturation = eta * mu * fz
     if abs(alpha) >= slip_limit_angle(eta, mu, fz, c_alpha):
         return -saturation * math.copysign(1.0, alpha)  # (7b)
-    t = math.tan(alpha)
-    return (-c_alpha * t  # (7a)
+    return _unsaturated(math.tan(alpha), saturation, c_alpha)
+
+
+@kernel
+def _unsaturated(t, saturation, c_alpha):
+    """(7a) at t = tan(alpha), saturation = eta mu F_z."""
+    return (-c_alpha * t
             + c_alpha ** 2 / (3.0 * saturation) * abs(t) * t
             - c_alpha ** 3 / (27.0 * saturation ** 2) * t ** 3)
+
+
+@kernel
+def lateral_force_slopes(alpha, eta, limit, mu, fz, c_alpha):
+    """`lateral_force` and its derivatives in alpha and in eta, (force, d/d alpha, d/d eta), with
+    one tan; limit: the slip limit angle (eq. 11) at eta, worked out by the caller."""
+    saturation = eta * mu * fz
+    if abs(alpha) >= limit:
+        sign = math.copysign(1.0, alpha)
+        return -saturation * sign, 0.0, -mu * fz * sign  # (7b): -eta mu F_z sign(alpha)
+    t = math.tan(alpha)
+    d_t = -c_alpha + 2.0 * c_alpha ** 2 / (3.0 * saturation) * abs(t) - c_alpha ** 3 / (9.0 * saturation ** 2) * t * t
+    d_saturation = (-c_alpha ** 2 / (3.0 * saturation ** 2) * abs(t) * t
+                    + 2.0 * c_alpha ** 3 / (27.0 * saturation ** 3) * t ** 3)
+    return _unsaturated(t, saturation, c_alpha), d_t * (1.0 + t * t), d_saturation * mu * fz

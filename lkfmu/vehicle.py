@@ -70,19 +70,23 @@ def _derivatives_into(state, delta, beta, p, out):
     psi, vx, vy, r = state[PSI], state[VX], state[VY], state[R]
     alpha_f, alpha_r = slip_angles(vx, vy, r, delta, p)
     eta = braking_eta(beta)
-    fx_f = longitudinal_force(beta, p.mu, p.fz_front)
-    fx_r = longitudinal_force(beta, p.mu, p.fz_rear)
     fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
     fy_r = lateral_force(alpha_r, eta, p.mu, p.fz_rear, p.c_alpha)
-    cos_d, sin_d = math.cos(delta), math.sin(delta)
+    out[X] = vx * math.cos(psi) - vy * math.sin(psi)
+    out[Y] = vx * math.sin(psi) + vy * math.cos(psi)
+    out[PSI] = r
+    body_rates(vx, vy, r, longitudinal_force(beta, p.mu, p.fz_front), fy_f, longitudinal_force(beta, p.mu, p.fz_rear),
+               fy_r, math.cos(delta), math.sin(delta), p, out)
+
+
+@kernel
+def body_rates(vx, vy, r, fx_f, fy_f, fx_r, fy_r, cos_d, sin_d, p, out):
+    """out[VX], out[VY], out[R] (eqs. 1-5) from each axle's tire-frame forces and cos, sin delta."""
     # eqs. 4-5 for wheels 1, 2 (steered by delta) and 3, 4 (delta_3 = delta_4 = 0)
     fx1 = fx2 = fx_f * cos_d - fy_f * sin_d
     fy1 = fy2 = fx_f * sin_d + fy_f * cos_d
     fx3 = fx4 = fx_r
     fy3 = fy4 = fy_r
-    out[X] = vx * math.cos(psi) - vy * math.sin(psi)
-    out[Y] = vx * math.sin(psi) + vy * math.cos(psi)
-    out[PSI] = r
     out[VX] = vy * r + (fx1 + fx2 + fx3 + fx4) / p.m  # eq. 1
     out[VY] = -vx * r + (fy1 + fy2 + fy3 + fy4) / p.m  # eq. 2
     out[R] = (p.lf * (fy1 + fy2) - p.lr * (fy3 + fy4)  # eq. 3

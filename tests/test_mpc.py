@@ -143,7 +143,14 @@ def test_a_failed_qp_falls_back_to_the_shifted_plan_and_says_so(table4, monkeypa
     first = controller.step(state)
     assert first.status in ("converged", "max_iterations")
     plan = controller._us.copy()
-    monkeypatch.setattr(controller._qp, "solve", lambda *args: (None, False, 7))
+    upper = controller._arrays["upper"]
+    condense = controller._condense
+
+    def infeasible(*args):  # a box that is empty: the QP has no solution
+        status = condense(*args)
+        upper[0] = controller._arrays["lower"][0] - 1.0
+        return status
+    monkeypatch.setattr(controller, "_condense", infeasible)
     state = simulate_hold(state, first.delta, first.beta, first.dt, table4.vehicle)
     failed = controller.step(state)
     assert failed.status == "fallback"
@@ -158,14 +165,8 @@ def test_non_finite_qp_data_fall_back_and_a_nan_state_is_refused(table4, monkeyp
     controller = MpcController(table4.mpc, table4.road)
     state = table4.initial_state.copy()
     controller.step(state)
-    import lkfmu.control.mpc.controller as module
-
-    def poisoned(*args):
-        args[5][1, 0] = np.nan  # the deviation at node 1, so the gradient
-        return real(*args)
-    real = module.build_qp
-    monkeypatch.setattr(module, "build_qp", poisoned)
-    assert controller.step(state).status == "fallback"
+    monkeypatch.setattr(controller._speed_profile, "speed", np.full_like(controller._speed_profile.speed, np.nan))
+    assert controller.step(state).status == "fallback"  # the speed errors, so the gradient, are NaN
     with pytest.raises(ModelDomainError, match="vy"):
         controller.step(np.array([0.01, -1.0, 0.0, 10.0, np.nan, 0.0]))
 

@@ -8,7 +8,8 @@ the measured state onto the centre line, moves the QP to it (`feedback_qp`: affi
 difference) and solves it; the first interval's command is held for the period. A QP that fails (not solved, non-finite
 data) or a plan that leaves the model's domain keeps the shifted plan: its first command is
 sent, status "fallback". Deterministic: no wall-clock limits inside, and the same commands
-whether `prepare` was called between samples or `step` prepared for itself.
+whether `prepare` was called between samples or `step` prepared for itself. Each phase is one
+compiled kernel (`rti`) over arrays allocated once per controller.
 """
 
 import math
@@ -20,16 +21,16 @@ import numpy as np
 from lkfmu.control.base import (BRAKING_TO_STOP, COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES,
                                 Decision, check_state)
 from lkfmu.control.mpc.config import MpcConfig
-from lkfmu.control.mpc.frenet import (EPSI, N_INPUTS, N_STATES, OK, U, VX, global_to_frenet, held_rollout,
-                                      ideal_errors_along, linearise_plan)
+from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
-from lkfmu.control.mpc.qp import (N_SLACKS, PreparedQpSolver, QpSolver, build_qp, feedback_qp, lane_bounds, row_counts,
-                                  step_plan)
+from lkfmu.control.mpc.qp import N_SLACKS, row_counts
+from lkfmu.control.mpc.rti import condense, feedback, finish, shift_states
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
 from lkfmu.passage import lane_allowance
 from lkfmu.road import Road
-from lkfmu.vehicle import R, VY, slip_angles
+
+MAX_QP_STEPS = 2000  # active-set steps of a QP before it counts as failed
 
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 EXPECTED_TOLERANCE = 0.05  # a first state further from the expected one (any component) is prepared anew
@@ -46,14 +47,11 @@ class _Shift:
         self.inputs = np.minimum(np.searchsorted(times, midpoints, side="right") - 1, len(times) - 2)
         self.inside = np.flatnonzero(shifted < times[-1])
         self.node = np.searchsorted(times, shifted[self.inside], side="right") - 1
-        self.span = (times[self.node + 1] - times[self.node])[:, None]
-        self.offset = (shifted[self.inside] - times[self.node])[:, None]
+        self.span = times[self.node + 1] - times[self.node]
+        self.offset = shifted[self.inside] - times[self.node]
 
     def states(self, xs: np.ndarray) -> np.ndarray:
-        out = np.repeat(xs[-1:], len(xs), axis=0)
-        low, high = xs[self.node], xs[self.node + 1]
-        out[self.inside] = (high - low) / self.span * self.offset + low
-        return out
+        return shift_states(xs, self.inside, self.node, self.span, self.offset, np.empty_like(xs))
 
 
 @dataclass
@@ -65,9 +63,6 @@ class _Condensed:
     xs: np.ndarray
     us: np.ndarray
     ideal_u: np.ndarray | None = None
-    gm: np.ndarray | None = None
-    cm: np.ndarray | None = None
-    phi: np.ndarray | None = None
     finite: bool = False
 
 
@@ -88,8 +83,8 @@ class MpcController:
     def __init__(self, config: MpcConfig, road: Road, lane_allowance: float = 0.0, reference: bool = False):
         """`lane_allowance`: how far the footprint may leave the lane (the scenario's criterion)
         when the MPC judges whether a box leaves room to pass; `reference`: solve each QP with the
-        reference solver (`QpSolver`: H factorised in the feedback, the bounds as dense rows), for
-        benchmarks and tests; the same decisions."""
+        reference solver (`dense_qp.solve_qp`: H factorised in the feedback, the bounds as dense
+        rows), for benchmarks and tests; the same decisions."""
         self.config = config
         self.road = road
         self._centre = road.centre.arrays
@@ -123,16 +118,22 @@ class MpcController:
         self._n = N_INPUTS * n_int + N_SLACKS
         self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
         # no memory between solves but the factor of the prepared QP's H: a restored warm start continues exactly
-        self._qp = QpSolver() if reference else PreparedQpSolver(self._n, self._m)
-        self._arrays = dict(
+        self.reference = reference
+        n_u, n = N_INPUTS * n_int, self._n
+        self._arrays = dict(  # the kernels' working set, allocated once (about 130 kB at N = 20)
             ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
             b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
-            error_jac=np.zeros((n_int + 1, 2, 3)), h=np.empty((self._n, self._n)),
-            g=np.empty(self._n), c=np.empty((self._m, self._n), order="F"), rhs=np.empty(self._m),
-            lower=np.empty(self._n), upper=np.empty(self._n),
-            r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, N_INPUTS * n_int)),
-            r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)))
-        self.profile = {"linearisation": 0.0, "condensing": 0.0, "qp": 0.0}
+            error_jac=np.zeros((n_int + 1, 2, 3)), sides=np.zeros(n_int + 1, dtype=np.int64),
+            bounds=np.zeros(n_int + 1), speed_ref=np.empty(n_int + 1), h=np.empty((n, n)),
+            g=np.empty(n), c=np.empty((self._m, n), order="F"), rhs=np.empty(self._m),
+            lower=np.empty(n), upper=np.empty(n),
+            r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, n_u)),
+            r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)),
+            gm=np.zeros((n_int + 1, N_STATES, n_u)), cm=np.zeros((n_int + 1, N_STATES)),
+            phi=np.zeros((n_int + 1, N_STATES, N_STATES)), linv=np.empty((n, n)), work=np.empty((n + 4, n)),
+            lam=np.empty(self._m + 2 * n), z=np.empty(n), dx0=np.empty(N_STATES), cost=np.empty(5),
+            command=np.empty(N_INPUTS), node_speeds=np.empty(n_int + 1))
+        self.profile = {"preparation": 0.0, "feedback": 0.0}
         self._shift = _Shift(self.times, config.period)
         self.reset()
 
@@ -217,32 +218,25 @@ class MpcController:
             cost = self._cost
         self._cost = cost
         events = self._stop.update(x0, xs, self._obstacles)  # no passage: brake to a stop
-        if self._stop.active is not None:
-            us = np.column_stack([us[:, 0], np.full(len(us), self._stop.beta(x0))])
+        braking = self._stop.active is not None
+        if braking:
             status = BRAKING_TO_STOP
-        elif status != FALLBACK:  # no traction planned past the speed reference
-            self._stop.limit_plan(xs, us, self.lengths, self._speed_profile.at(xs[:, U]))
-        command = self._within_bounds(us[0])
+        command, self._predicted, predicted_global = np.empty(N_INPUTS), np.empty(N_STATES), np.empty(N_STATES)
+        # while braking the braking held; else no traction planned past the speed reference
+        alpha_front, alpha_rear = finish(x0, xs, us, self._u_prev, self._command_bounds, self._slew,
+                                         self.config.period, self.config.predict_step, self.lengths,
+                                         self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta,
+                                         braking, self._stop.beta(x0) if braking else 0.0, status != FALLBACK,
+                                         self._centre, self.config.vehicle, self._arrays["node_speeds"], command,
+                                         self._predicted, predicted_global)
         self._xs, self._us, self._u_prev = xs, us, command
         self._line_u = float(x0[U])
-        _, self._predicted, predicted_global = held_rollout(x0, command[0], command[1], self.config.period,
-                                                            self.config.predict_step, self._centre,
-                                                            self.config.vehicle)
-        alpha_front, alpha_rear = slip_angles(self._predicted[VX], self._predicted[VY], self._predicted[R],
-                                              command[0], self.config.vehicle)
         return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
                         cost=dict(cost),
                         alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
                         predicted_state=predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],
                         wall_time=time.perf_counter() - started, events=tuple(events))
-
-    def _within_bounds(self, u) -> np.ndarray:
-        """`u` clipped exactly into the bounds and the slew limits from the held command (the
-        QP meets them only to its tolerance)."""
-        lower = np.maximum(self._command_bounds[0], self._u_prev - self._slew)
-        upper = np.minimum(self._command_bounds[1], self._u_prev + self._slew)
-        return np.minimum(np.maximum(u, lower), upper)
 
     def _shifted_plan(self, x0):
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""
@@ -262,55 +256,48 @@ class MpcController:
         return xs, us
 
     def _condensed(self, xs, us) -> _Condensed:
-        """The QP of one Gauss-Newton iteration condensed around the plan (xs, us)."""
-        cfg, arr = self.config, self._arrays
-        t0 = time.perf_counter()
-        if linearise_plan(xs, us, self.lengths, cfg.predict_step, self._centre, cfg.vehicle,
-                          arr["ends"], arr["a"], arr["b"]) != OK:
+        """The QP of one Gauss-Newton iteration condensed around the plan (xs, us) (`rti.condense`)."""
+        started = time.perf_counter()
+        ideal_u = self._ideal_u.copy() if self._ideal_u is not None else xs[:, U].copy()
+        status = self._condense(xs, us, ideal_u)
+        if status == OUT_OF_DOMAIN:
             # the plan leaves the model's domain (it brakes to a stop within the horizon, vx <= 0):
             # start again from its steering without braking, rolled out
             xs, us = self._rolled_out(xs[0], np.column_stack([us[:, 0], np.maximum(us[:, 1], 0.0)]))
-            if linearise_plan(xs, us, self.lengths, cfg.predict_step, self._centre, cfg.vehicle,
-                              arr["ends"], arr["a"], arr["b"]) != OK:
-                return _Condensed(xs, us)
-        ideal_u = self._ideal_u.copy() if self._ideal_u is not None else xs[:, U].copy()
-        ideal_errors_along(xs, self._centre, self._ideal, ideal_u, arr["errors"], arr["error_jac"])
-        sides, bounds = self._obstacles.sides(xs)
-        self._geometry[5:] = lane_bounds(xs[0], self._geometry, self._lane_bound)
-        speed_ref = self._speed_profile.at(xs[:, U])
-        t1 = time.perf_counter()
-        gm, cm, phi, finite = build_qp(xs, us, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
-                                       self.lengths, self._taus, self._u_prev, self._weights,
-                                       speed_ref, self._limits,
-                                       self._geometry, sides, bounds, self._rate_pairs, self._obstacles.any,
-                                       arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"],
-                                       arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"])
-        if finite:
-            self._qp.prepare(arr["h"])
-        self._stop.bound(xs, us, self.lengths, speed_ref, arr["lower"], arr["upper"])  # traction, a stop
-        self.profile["linearisation"] += t1 - t0
-        self.profile["condensing"] += time.perf_counter() - t1
-        return _Condensed(xs, us, ideal_u, gm, cm, phi, finite)
+            status = self._condense(xs, us, ideal_u)
+        self.profile["preparation"] += time.perf_counter() - started
+        if status == OUT_OF_DOMAIN:
+            return _Condensed(xs, us)
+        return _Condensed(xs, us, ideal_u, status == OK)
+
+    def _condense(self, xs, us, ideal_u) -> int:
+        cfg, arr, stop, obstacles = self.config, self._arrays, self._stop, self._obstacles
+        held = stop.active is not None
+        return condense(xs, us, self.lengths, self._taus, cfg.predict_step, self._centre, self._ideal, cfg.vehicle,
+                        ideal_u, self._u_prev, self._weights, self._limits, self._geometry, self._lane_bound,
+                        obstacles.table, obstacles.reach, self._speed_profile.u, self._speed_profile.speed,
+                        self._rate_pairs, obstacles.any, stop.per_beta, held, stop.beta(xs[0]) if held else 0.0,
+                        not self.reference, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
+                        arr["sides"], arr["bounds"], arr["speed_ref"], arr["h"], arr["g"], arr["c"], arr["rhs"],
+                        arr["lower"], arr["upper"], arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"], arr["gm"],
+                        arr["cm"], arr["phi"], arr["linv"])
 
     def _solved(self, condensed: _Condensed, x0):
-        """The QP moved to the measurement x0 and solved: (plan, QP steps, cost, largest input
-        step), or None when there is none."""
+        """The QP moved to the measurement x0 and solved (`rti.feedback`): (plan, QP steps, cost,
+        largest input step), or None when there is none."""
         if not condensed.finite:
             return None
         arr = self._arrays
-        t0 = time.perf_counter()
-        dx0 = np.empty(N_STATES)
-        feedback_qp(x0, condensed.xs[0], self._geometry, self._lane_bound, self._obstacles.any, arr["rj"], arr["r0"],
-                    arr["r_dx0"], arr["c_dx0"], arr["g"], arr["rhs"], dx0)
-        z, solved, qp_iterations = self._qp.solve(arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"],
-                                                  arr["upper"])
-        self.profile["qp"] += time.perf_counter() - t0
+        started = time.perf_counter()
+        new_xs, new_us = np.empty_like(condensed.xs), np.empty_like(condensed.us)
+        solved, qp_iterations, largest = feedback(
+            x0, condensed.xs, condensed.us, self._geometry, self._lane_bound, self._obstacles.any, self._limits,
+            self._weights[7:], self.reference, MAX_QP_STEPS, arr["rj"], arr["r0"], arr["r_dx0"], arr["c_dx0"],
+            arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"], arr["phi"],
+            arr["linv"], arr["work"], arr["lam"], arr["z"], arr["dx0"], new_xs, new_us, arr["cost"])
+        self.profile["feedback"] += time.perf_counter() - started
         if not solved:
             return None
         self._ideal_u = condensed.ideal_u
-        new_xs, new_us, cost = np.empty_like(condensed.xs), np.empty_like(condensed.us), np.empty(5)
-        largest = step_plan(z, dx0, condensed.xs, condensed.us, condensed.gm, condensed.cm, condensed.phi, arr["r0"],
-                            arr["rj"], self._limits, self._weights[7:], new_xs, new_us, cost)
-        new_xs[0] = x0
-        cost = dict(zip(COST_COMPONENTS + ("total",), cost.tolist()))
-        return new_xs, new_us, qp_iterations, cost, largest
+        cost = dict(zip(COST_COMPONENTS + ("total",), arr["cost"].tolist()))
+        return new_xs, new_us, int(qp_iterations), cost, largest

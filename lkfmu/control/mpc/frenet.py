@@ -21,13 +21,13 @@ import math
 import numpy as np
 
 from lkfmu._jit import kernel
-from lkfmu.road import line_point, project_point
-from lkfmu.tire import lateral_force, slip_limit_angle
-from lkfmu.vehicle import OK, OUT_OF_DOMAIN, _derivatives_into
+from lkfmu.road import line_point, line_third_derivatives, project_point
+from lkfmu.tire import lateral_force_slopes, slip_limit_angle
+from lkfmu.vehicle import OK, OUT_OF_DOMAIN, _derivatives_into, body_rates, slip_angles
 
 U, EY, EPSI, VX, VY, R = range(6)
 N_STATES, N_INPUTS = 6, 2
-_FD_RELATIVE = 1.5e-8  # forward-difference step, relative to max(1, |value|)
+N_TERMS = 8  # `held_input_terms`
 
 
 @kernel
@@ -37,11 +37,29 @@ def wrap_angle(angle):
 
 
 @kernel
+def _metric(dx, dy, ddx, ddy):
+    """g = |c'(u)| and the curvature from the centre line's first and second derivatives."""
+    g = math.sqrt(dx * dx + dy * dy)
+    return g, (dx * ddy - dy * ddx) / (g * g * g)
+
+
+@kernel
 def centre_frame(line, u):
     """Point, tangent heading, speed of the parameter g = |c'(u)| and curvature at u."""
     x, y, dx, dy, ddx, ddy = line_point(line, u)
-    g = math.sqrt(dx * dx + dy * dy)
-    return x, y, math.atan2(dy, dx), g, (dx * ddy - dy * ddx) / (g * g * g)
+    g, kappa = _metric(dx, dy, ddx, ddy)
+    return x, y, math.atan2(dy, dx), g, kappa
+
+
+@kernel
+def centre_metric(line, u):
+    """g and kappa at u (as `centre_frame`) and their derivatives in u: g' = (X' X'' + Y' Y'') / g,
+    kappa' = (X' Y''' - Y' X''') / g^3 - 3 kappa g' / g."""
+    _, _, dx, dy, ddx, ddy = line_point(line, u)
+    dddx, dddy = line_third_derivatives(line, u)
+    g, kappa = _metric(dx, dy, ddx, ddy)
+    dg = (dx * ddx + dy * ddy) / g
+    return g, kappa, dg, (dx * dddy - dy * dddx) / (g * g * g) - 3.0 * kappa * dg / g
 
 
 @kernel
@@ -52,12 +70,34 @@ def frenet_derivatives(x, delta, beta, line, p, body, rates, out):
 
 
 @kernel
-def _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, out):
-    """`frenet_derivatives` with the centre line's g and kappa at x[U] given."""
+def _in_domain(x, delta, beta):
+    """A finite state with vx > 0 and |beta| < 1 (Assumption 4, eq. 13)."""
     for i in range(6):
         if not math.isfinite(x[i]):
-            return OUT_OF_DOMAIN
-    if not (x[VX] > 0.0 and abs(beta) < 1.0 and math.isfinite(delta)):
+            return False
+    return x[VX] > 0.0 and abs(beta) < 1.0 and math.isfinite(delta)
+
+
+@kernel
+def _kinematics(x, g, kappa, out):
+    """u', ey', epsi' into out[:3] (the module's equations); returns (1 - kappa ey, cos epsi,
+    sin epsi, the speed along the centre line). Where 1 - kappa ey <= 0 (beyond the centre of
+    curvature) the frame is not defined and out is left as it is."""
+    shrink = 1.0 - kappa * x[EY]
+    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
+    if not shrink > 0.0:
+        return shrink, ce, se, 0.0
+    along = (x[VX] * ce - x[VY] * se) / shrink
+    out[U] = along / g
+    out[EY] = x[VX] * se + x[VY] * ce
+    out[EPSI] = x[R] - kappa * along
+    return shrink, ce, se, along
+
+
+@kernel
+def _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, out):
+    """`frenet_derivatives` with the centre line's g and kappa at x[U] given."""
+    if not _in_domain(x, delta, beta):
         return OUT_OF_DOMAIN
     body[0] = 0.0
     body[1] = 0.0
@@ -66,14 +106,8 @@ def _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, out):
     body[4] = x[VY]
     body[5] = x[R]
     _derivatives_into(body, delta, beta, p, rates)
-    shrink = 1.0 - kappa * x[EY]
-    if shrink <= 0.0:  # beyond the centre of curvature: the frame is not defined
+    if not _kinematics(x, g, kappa, out)[0] > 0.0:
         return OUT_OF_DOMAIN
-    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
-    along = (x[VX] * ce - x[VY] * se) / shrink  # speed along the centre line [m/s]
-    out[U] = along / g
-    out[EY] = x[VX] * se + x[VY] * ce
-    out[EPSI] = x[R] - kappa * along
     out[VX] = rates[3]
     out[VY] = rates[4]
     out[R] = rates[5]
@@ -127,24 +161,10 @@ def held_rollout(x, delta, beta, duration, predict_step, line, p):
 
 
 @kernel
-def _tire_derivatives(alpha, eta, limit, mu, fz, c_alpha):
-    """d/d alpha and d/d eta of the modified Fiala lateral force (eq. 7, `lkfmu.tire`); limit:
-    its slip limit angle (eq. 11) at eta."""
-    saturation = eta * mu * fz
-    if abs(alpha) >= limit:
-        return 0.0, -mu * fz * math.copysign(1.0, alpha)  # (7b): -eta mu F_z sign(alpha)
-    t = math.tan(alpha)
-    d_t = -c_alpha + 2.0 * c_alpha ** 2 / (3.0 * saturation) * abs(t) - c_alpha ** 3 / (9.0 * saturation ** 2) * t * t
-    d_saturation = (-c_alpha ** 2 / (3.0 * saturation ** 2) * abs(t) * t
-                    + 2.0 * c_alpha ** 3 / (27.0 * saturation ** 3) * t ** 3)
-    return d_t * (1.0 + t * t), d_saturation * mu * fz
-
-
-@kernel
 def held_input_terms(delta, beta, p, terms):
-    """What `frenet_jacobian` needs of a held input, once per interval, into terms (7,): eta
-    (eq. 13), d eta / d beta, cos and sin of delta, the front longitudinal force and the slip
-    limit angles of the front and rear tires (eq. 11)."""
+    """What `frenet_jacobian` needs of a held input, once per interval, into terms (N_TERMS,):
+    eta (eq. 13), d eta / d beta, cos and sin of delta, the front longitudinal force, the slip
+    limit angles of the front and rear tires (eq. 11) and the rear longitudinal force (eq. 6)."""
     eta = math.sqrt(1.0 - beta * beta)
     terms[0] = eta
     terms[1] = -beta / eta
@@ -153,25 +173,29 @@ def held_input_terms(delta, beta, p, terms):
     terms[4] = beta * p.mu * p.fz_front
     terms[5] = slip_limit_angle(eta, p.mu, p.fz_front, p.c_alpha)
     terms[6] = slip_limit_angle(eta, p.mu, p.fz_rear, p.c_alpha)
+    terms[7] = beta * p.mu * p.fz_rear
 
 
 @kernel
-def frenet_jacobian(x, delta, beta, terms, line, p, body, rates, f, jac):
-    """f = d(x)/dt (as `frenet_derivatives`) and its Jacobian jac (6, 8) in (x, delta, beta);
-    terms: `held_input_terms` of (delta, beta).
+def frenet_jacobian(x, delta, beta, terms, line, p, f, jac):
+    """f = d(x)/dt (to the bit as `frenet_derivatives`) and its Jacobian jac (6, 8) in
+    (x, delta, beta); terms: `held_input_terms` of (delta, beta).
 
-    Analytic (eqs. 1-3, 6-9 differentiated), except d/du of the centre line's g and kappa, by a
-    forward difference. Returns OK or OUT_OF_DOMAIN."""
-    _, _, _, g, kappa = centre_frame(line, x[U])
-    if _derivatives_in_frame(x, delta, beta, g, kappa, p, body, rates, f) != OK:
+    Analytic (eqs. 1-3, 6-9 differentiated; the centre line's g and kappa by `centre_metric`),
+    each tire force and the frame's cos and sin evaluated once for both. Returns OK or
+    OUT_OF_DOMAIN."""
+    if not _in_domain(x, delta, beta):
+        return OUT_OF_DOMAIN
+    g, kappa, dg, dkappa = centre_metric(line, x[U])
+    shrink, ce, se, along = _kinematics(x, g, kappa, f)
+    if not shrink > 0.0:
         return OUT_OF_DOMAIN
     vx, vy, r = x[VX], x[VY], x[R]
     eta, d_eta, cd, sd, fx_f = terms[0], terms[1], terms[2], terms[3], terms[4]
-    alpha_f = (vy + p.lf * r) / vx - delta
-    alpha_r = (vy - p.lr * r) / vx
-    fy_f = lateral_force(alpha_f, eta, p.mu, p.fz_front, p.c_alpha)
-    fyf_a, fyf_e = _tire_derivatives(alpha_f, eta, terms[5], p.mu, p.fz_front, p.c_alpha)
-    fyr_a, fyr_e = _tire_derivatives(alpha_r, eta, terms[6], p.mu, p.fz_rear, p.c_alpha)
+    alpha_f, alpha_r = slip_angles(vx, vy, r, delta, p)
+    fy_f, fyf_a, fyf_e = lateral_force_slopes(alpha_f, eta, terms[5], p.mu, p.fz_front, p.c_alpha)
+    fy_r, fyr_a, fyr_e = lateral_force_slopes(alpha_r, eta, terms[6], p.mu, p.fz_rear, p.c_alpha)
+    body_rates(vx, vy, r, fx_f, fy_f, terms[7], fy_r, cd, sd, p, f)
     for i in range(6):
         for j in range(8):
             jac[i, j] = 0.0
@@ -195,9 +219,6 @@ def frenet_jacobian(x, delta, beta, terms, line, p, body, rates, f, jac):
         jac[VX, col] = 2.0 * (dfx1 + dfxr) / p.m + (r if w == 1 else 0.0) + (vy if w == 2 else 0.0)
         jac[VY, col] = 2.0 * (dfy1 + dfyr) / p.m - (r if w == 0 else 0.0) - (vx if w == 2 else 0.0)
         jac[R, col] = 2.0 * (p.lf * dfy1 - p.lr * dfyr) / p.jz
-    shrink = 1.0 - kappa * x[EY]
-    ce, se = math.cos(x[EPSI]), math.sin(x[EPSI])
-    along = (vx * ce - vy * se) / shrink
     d_along = ((vx * ce - vy * se) * kappa / (shrink * shrink), (-vx * se - vy * ce) / shrink,
                ce / shrink, -se / shrink)  # in ey, epsi, vx, vy
     for i, col in enumerate((EY, EPSI, VX, VY)):
@@ -207,11 +228,9 @@ def frenet_jacobian(x, delta, beta, terms, line, p, body, rates, f, jac):
     jac[EY, VX] = se
     jac[EY, VY] = ce
     jac[EPSI, R] = 1.0
-    h = _FD_RELATIVE * max(1.0, abs(x[U]))
-    _, _, _, g_h, kappa_h = centre_frame(line, x[U] + h)
-    along_h = (vx * ce - vy * se) / (1.0 - kappa_h * x[EY])
-    jac[U, U] = (along_h / g_h - along / g) / h
-    jac[EPSI, U] = -(kappa_h * along_h - kappa * along) / h
+    along_u = along * x[EY] * dkappa / shrink  # d along / du, through kappa(u)
+    jac[U, U] = (along_u * g - along * dg) / (g * g)
+    jac[EPSI, U] = -(dkappa * along + kappa * along_u)
     return OK
 
 
@@ -224,10 +243,8 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
     derivatives of what `rollout` computes. Returns OK or OUT_OF_DOMAIN.
     """
     y = np.empty(6)
-    terms = np.empty(7)
+    terms = np.empty(N_TERMS)
     stage = np.empty(6)
-    body = np.empty(6)
-    rates = np.empty(6)
     f = np.empty((4, 6))
     jac = np.empty((6, 8))
     sens = np.empty((6, 8))
@@ -250,14 +267,16 @@ def linearise_intervals(xs, us, lengths, steps, line, p, ends, a, b):
                     stage[i] = y[i] + fraction * f[s - 1, i] if s > 0 else y[i]
                     for j in range(8):
                         stage_sens[i, j] = sens[i, j] + fraction * dk[s - 1, i, j] if s > 0 else sens[i, j]
-                if frenet_jacobian(stage, delta, beta, terms, line, p, body, rates, f[s], jac) != OK:
+                if frenet_jacobian(stage, delta, beta, terms, line, p, f[s], jac) != OK:
                     return OUT_OF_DOMAIN
-                for i in range(6):
+                for i in range(6):  # dk = J_x stage_sens + J_u, over J_x's nonzeros
                     for j in range(8):
-                        acc = jac[i, j] if j >= 6 else 0.0
-                        for m in range(6):
-                            acc += jac[i, m] * stage_sens[m, j]
-                        dk[s, i, j] = acc
+                        dk[s, i, j] = jac[i, j] if j >= 6 else 0.0
+                    for m in range(6):
+                        jim = jac[i, m]
+                        if jim != 0.0:
+                            for j in range(8):
+                                dk[s, i, j] += jim * stage_sens[m, j]
             for i in range(6):
                 y[i] += (h / 6.0) * (f[0, i] + 2.0 * f[1, i] + 2.0 * f[2, i] + f[3, i])
                 for j in range(8):

@@ -11,6 +11,7 @@ has no side rows (steering cannot help; `stopping` brakes for it).
 
 import numpy as np
 
+from lkfmu._jit import kernel
 from lkfmu.control.mpc.frenet import EPSI, EY, U
 
 
@@ -32,6 +33,9 @@ class ObstacleSides:
             rows.append((room.u - half_u, room.u + half_u, room.side, bound, room.g, index))
         self.boxes = rows
         self.any = bool(rows)
+        # for `node_sides`: u_lo, u_hi, side, bound, g per box, and the footprint's front and rear
+        self.table = np.array([row[:5] for row in rows], dtype=float).reshape(-1, 5)
+        self.reach = np.array([self.front, self.rear])
 
     def _near(self, xs, u_lo, u_hi, g):
         return (xs[:, U] + self.front / g >= u_lo) & (xs[:, U] - self.rear / g <= u_hi)
@@ -40,10 +44,7 @@ class ObstacleSides:
         """Per node: the side (+1 keep above `bound`, -1 below, 0 free) and the bound [m]."""
         sides = np.zeros(len(xs), dtype=np.int64)
         bounds = np.zeros(len(xs))
-        for u_lo, u_hi, side, bound, g, _ in reversed(self.boxes):
-            near = self._near(xs, u_lo, u_hi, g)
-            sides[near] = side
-            bounds[near] = bound
+        node_sides(xs, self.table, self.reach, sides, bounds)
         return sides, bounds
 
     def contact(self, xs: np.ndarray) -> int | None:
@@ -61,3 +62,19 @@ class ObstacleSides:
             if np.any(near & (crossing > self.margin)):
                 return index
         return None
+
+
+@kernel
+def node_sides(xs, table, reach, sides, bounds):
+    """`ObstacleSides.sides` into sides and bounds: the first box (in `table`'s order) whose
+    u-range the node's footprint overlaps decides."""
+    for k in range(xs.shape[0]):
+        sides[k] = 0
+        bounds[k] = 0.0
+        u = xs[k, U]
+        for box in range(table.shape[0]):
+            u_lo, u_hi, side, bound, g = table[box]
+            if u + reach[0] / g >= u_lo and u - reach[1] / g <= u_hi:
+                sides[k] = int(side)
+                bounds[k] = bound
+                break

@@ -83,9 +83,48 @@ def _state_row(coef, node, gm, phi, cm, scale, row_du, row_dx0):
 
 
 @kernel
+def _row_support(row):
+    """The columns [first, last) where row `row` of R can be nonzero: a residual at node k + 1
+    depends on the inputs of intervals 0..k, the rates of interval k on those of k - 1 and k."""
+    k = row // 5
+    return (0, 2 * k + 2) if row % 5 < 3 else (max(2 * k - 2, 0), 2 * k + 2)
+
+
+@kernel
+def _gradient(rj, r0, g_out):
+    """g_out[:2N] = 2 R' r0 over R's nonzeros."""
+    for i in range(rj.shape[1]):
+        g_out[i] = 0.0
+    for row in range(r0.shape[0]):
+        first, last = _row_support(row)
+        for i in range(first, last):
+            g_out[i] += rj[row, i] * r0[row]
+    for i in range(rj.shape[1]):
+        g_out[i] *= 2.0
+
+
+@kernel
+def _row_into(coef, node, gm, phi, cm, row_du, row_dx0):
+    """`_state_row` with scale 1 into row_du (its first 2 node entries) and row_dx0."""
+    for i in range(2 * node):
+        row_du[i] = 0.0
+    return _state_row(coef, node, gm, phi, cm, 1.0, row_du, row_dx0)
+
+
+@kernel
+def _put_row(row_du, row_dx0, sign, count, c_out, c_dx0, row):
+    """sign times a row from `_row_into` into row `row` of C (its first `count` columns) and of
+    the Jacobian in dx_0."""
+    for i in range(count):
+        c_out[row, i] = sign * row_du[i]
+    for i in range(6):
+        c_dx0[row, i] = sign * row_dx0[i]
+
+
+@kernel
 def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
              geometry, obstacle_side, obstacle_bound, rate_pairs, with_obstacles,
-             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0):
+             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0, gm, cm, phi):
     """Condense and fill the QP's arrays in place (see the module docstring), at dx_0 = 0.
 
     weights: w_lateral, w_heading, w_speed, w_steering_rate, w_braking_rate, w_terminal_lateral,
@@ -98,17 +137,24 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
     input j) pairs whose slew limit can bind. r0 and rj receive the residuals and their
     Jacobian in du (rows: lateral, heading, speed per node, two terminal, two rates per
     interval); r_dx0 and c_dx0 the residuals' and the inequality rows' Jacobians in dx_0, for
-    `feedback_qp`. Returns (G, c, Phi, finite).
+    `feedback_qp`. gm (N+1, 6, 2N), cm (N+1, 6), phi (N+1, 6, 6) receive G, c and Phi; G's
+    columns from node k's interval on are left as they are (zero by definition: nothing reads
+    them). Returns True where all the QP's data are finite.
+
+    H = 2 R'R and g = 2 R'r0 are summed over the nonzeros of R: a residual at node k depends
+    on the first k intervals' inputs, a rate on two (a third of the dense product's work at
+    N = 20).
     """
     n_int = us.shape[0]
     n_u = 2 * n_int
-    gm = np.zeros((n_int + 1, 6, n_u))
-    cm = np.zeros((n_int + 1, 6))
-    phi = np.zeros((n_int + 1, 6, 6))
     for i in range(6):
-        phi[0, i, i] = 1.0
+        cm[0, i] = 0.0
+        for col in range(6):
+            phi[0, i, col] = 1.0 if i == col else 0.0
     for k in range(n_int):  # G's columns from interval k on are zero at node k
         for i in range(6):
+            for col in range(2 * k):
+                gm[k + 1, i, col] = 0.0
             for s in range(6):
                 ais = a[k, i, s]
                 for col in range(2 * k):
@@ -124,7 +170,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
                 for s in range(6):
                     acc += a[k, i, s] * phi[k, s, col]
                 phi[k + 1, i, col] = acc
-    coef = np.zeros(6)
+    coef = np.empty(6)
     w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad = weights
     rj[:] = 0.0
     r_dx0[:] = 0.0
@@ -155,11 +201,20 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
                 rj[row, 2 * (k - 1) + j] = -scale
             row += 1
     h_out[:] = 0.0
-    h_out[:n_u, :n_u] = 2.0 * np.dot(rj.T, rj)
+    for row in range(r0.shape[0]):  # the lower triangle of R'R, row by row over R's nonzeros
+        first, last = _row_support(row)
+        for i in range(first, last):
+            ri = rj[row, i]
+            if ri != 0.0:
+                for j in range(first, i + 1):
+                    h_out[i, j] += ri * rj[row, j]
     for i in range(n_u):
-        h_out[i, i] += 1e-9
+        for j in range(i):
+            h_out[i, j] *= 2.0
+            h_out[j, i] = h_out[i, j]
+        h_out[i, i] = 2.0 * h_out[i, i] + 1e-9
     g_out[:] = 0.0
-    g_out[:n_u] = 2.0 * np.dot(rj.T, r0)
+    _gradient(rj, r0, g_out)
     for s in range(N_SLACKS):
         h_out[n_u + s, n_u + s] = 2.0 * s_quad
         g_out[n_u + s] = s_lin
@@ -178,6 +233,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         lower[n_u + s] = 0.0
         upper[n_u + s] = INFINITE
     lf, lr, front, rear, half_width, lane_left, lane_right = geometry
+    row_du, row_dx0 = np.empty(n_u), np.empty(6)  # a row built contiguous, then put into C (Fortran order)
     c_out[:] = 0.0
     c_dx0[:] = 0.0
     row = 0
@@ -191,8 +247,10 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             alpha = (vy + arm * r) / vx - (us[k, 0] if axle == 0 else 0.0)
             coef[:] = 0.0
             coef[VX], coef[VY], coef[R] = -(vy + arm * r) / (vx * vx), 1.0 / vx, arm / vx
+            gaps = _row_into(coef, node, gm, phi, cm, row_du, row_dx0)
             for sign in (1.0, -1.0):
-                value = alpha + _state_row(coef, node, gm, phi, cm, sign, c_out[row, :n_u], c_dx0[row])
+                value = alpha + gaps
+                _put_row(row_du, row_dx0, sign, 2 * node, c_out, c_dx0, row)
                 if axle == 0:
                     c_out[row, 2 * k] -= sign
                 c_out[row, n_u + SLIP] = -1.0
@@ -211,7 +269,8 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, upper_side)
             coef[:] = 0.0
             coef[EY], coef[EPSI] = 1.0, slope
-            value = lateral + _state_row(coef, node, gm, phi, cm, sign, c_out[row, :n_u], c_dx0[row])
+            value = lateral + _row_into(coef, node, gm, phi, cm, row_du, row_dx0)
+            _put_row(row_du, row_dx0, sign, 2 * node, c_out, c_dx0, row)
             if kind < 2:
                 c_out[row, n_u + LANE] = -1.0
                 b_out[row] = (lane_left if upper_side else lane_right) - sign * value
@@ -228,9 +287,17 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             c_out[row, 2 * (k - 1) + j] = -sign
             b_out[row] = limit - sign * change
             row += 1
-    finite = (np.all(np.isfinite(h_out)) and np.all(np.isfinite(g_out)) and np.all(np.isfinite(c_out))
-              and np.all(np.isfinite(b_out)) and np.all(np.isfinite(c_dx0)) and np.all(np.isfinite(r_dx0)))
-    return gm, cm, phi, finite
+    return _finite(h_out) and _finite(g_out) and _finite(c_out) and _finite(b_out) and _finite(c_dx0) \
+        and _finite(r_dx0)
+
+
+@kernel
+def _finite(values):
+    """All entries finite."""
+    for value in values.flat:
+        if not math.isfinite(value):
+            return False
+    return True
 
 
 @kernel
@@ -254,11 +321,18 @@ def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_
         dx0[i] = x0[i] - first_node[i]
     dx0[EPSI] = wrap_angle(dx0[EPSI])
     n_u = rj.shape[1]
-    r0 += np.dot(r_dx0, dx0)
-    g_out[:n_u] = 2.0 * np.dot(rj.T, r0)
+    for row in range(r0.shape[0]):
+        acc = 0.0
+        for i in range(6):
+            acc += r_dx0[row, i] * dx0[i]
+        r0[row] += acc
+    _gradient(rj, r0, g_out)
     for row in range(b_out.shape[0]):
         if b_out[row] < INFINITE:
-            b_out[row] -= np.dot(c_dx0[row], dx0)
+            acc = 0.0
+            for i in range(6):
+                acc += c_dx0[row, i] * dx0[i]
+            b_out[row] -= acc
     left, right = lane_bounds(x0, geometry, lane_bound)
     per_node = SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)
     for k in range(n_u // 2):
@@ -283,7 +357,7 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
     for node in range(1, n_int + 1):
         for i in range(6):
             acc = xs[node, i] + cm[node, i]
-            for col in range(n_u):
+            for col in range(2 * node):
                 acc += gm[node, i, col] * z[col]
             for s in range(6):
                 acc += phi[node, i, s] * dx0[s]

@@ -19,7 +19,8 @@ left out of the Gauss-Newton step).
 
 import numpy as np
 
-from lkfmu.control.mpc.frenet import centre_frame
+from lkfmu._jit import kernel
+from lkfmu.control.mpc.frenet import U, centre_frame
 from lkfmu.params import GRAVITY
 
 SPACING = 0.5  # m between the profile's stations along the centre line
@@ -53,3 +54,9 @@ class SpeedProfile:
     def at(self, u) -> np.ndarray:
         """v_ref at centre-line parameters u (the ends' values beyond them)."""
         return np.interp(u, self.u, self.speed)
+
+
+@kernel
+def speeds_at(xs, stations, speeds, out):
+    """`SpeedProfile.at` of the plan's nodes xs (N+1, 6) into out, from its `u` and `speed`."""
+    out[:] = np.interp(xs[:, U], stations, speeds)

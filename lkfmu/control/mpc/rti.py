@@ -1,0 +1,110 @@
+"""The real-time iteration's phases, each one compiled kernel over preallocated arrays.
+
+`MpcController` calls, per sample: `shift_states` and `condense` (the preparation: the plan
+moved on by one period, linearised, the errors to the ideal line, the obstacle sides and the
+speed reference at its nodes, the condensed QP and the factor of its Hessian), then `feedback`
+(the QP moved to the measurement, solved, its step taken) and `finish` (the braking or traction
+cut of `stopping`, the command clipped into its bounds and slew limits, the state it leads to).
+Between them Python only decides the no-passage brake (`stopping.NoPassageBrake.update`) and
+builds the Decision: each phase is one call, its arrays the controller's, allocated once.
+"""
+
+from lkfmu._jit import kernel
+from lkfmu.control.mpc.dense_qp import SOLVED, dual_active_set, factor, inequality_rows, solve_qp
+from lkfmu.control.mpc.frenet import OK, OUT_OF_DOMAIN, R, VX, VY, held_rollout, ideal_errors_along, linearise_plan
+from lkfmu.control.mpc.obstacles import node_sides
+from lkfmu.control.mpc.qp import INFINITE, _finite, build_qp, feedback_qp, lane_bounds, step_plan
+from lkfmu.control.mpc.speed_profile import speeds_at
+from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
+from lkfmu.vehicle import slip_angles
+
+NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
+
+
+@kernel
+def shift_states(xs, inside, node, span, offset, out):
+    """The node states xs (N+1, 6) interpolated at the shifted times (`controller._Shift`'s
+    nodes inside the horizon; the last state held beyond it) into out."""
+    for k in range(xs.shape[0]):
+        for i in range(6):
+            out[k, i] = xs[-1, i]
+    for index in range(inside.shape[0]):
+        k, j = inside[index], node[index]
+        for i in range(6):
+            low, high = xs[j, i], xs[j + 1, i]
+            out[k, i] = (high - low) / span[index] * offset[index] + low
+    return out
+
+
+@kernel
+def condense(xs, us, lengths, taus, predict_step, centre, ideal, p, ideal_u, u_prev, weights, limits, geometry,
+             lane_bound, box_table, box_reach, stations, speeds, rate_pairs, with_obstacles, per_beta, held,
+             held_beta, factorise, ends, a, b, errors, error_jac, sides, bounds, speed_ref, h, g, c, rhs, lower,
+             upper, r0, rj, r_dx0, c_dx0, gm, cm, phi, linv):
+    """The preparation around the plan (xs, us): the QP of one Gauss-Newton iteration condensed
+    into the arrays (`build_qp`), the braking steps' box (`NoPassageBrake.bound`: `held` with
+    `held_beta` while braking to a stop) and, with `factorise`, L^-1 of its H into linv.
+    ideal_u: the ideal line's parameters at the nodes (warm start, updated). Returns OK,
+    OUT_OF_DOMAIN (the plan leaves the model's domain: nothing else done) or NO_QP."""
+    if linearise_plan(xs, us, lengths, predict_step, centre, p, ends, a, b) != OK:
+        return OUT_OF_DOMAIN
+    ideal_errors_along(xs, centre, ideal, ideal_u, errors, error_jac)
+    node_sides(xs, box_table, box_reach, sides, bounds)
+    geometry[5], geometry[6] = lane_bounds(xs[0], geometry, lane_bound)
+    speeds_at(xs, stations, speeds, speed_ref)
+    ready = build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
+                     geometry, sides, bounds, rate_pairs, with_obstacles, h, g, c, rhs, lower, upper, r0, rj, r_dx0,
+                     c_dx0, gm, cm, phi)
+    if ready and factorise:
+        ready = factor(h, linv)
+    _braking_box(xs, us, lengths, speed_ref, per_beta, held, held_beta, lower, upper)
+    return OK if ready else NO_QP
+
+
+@kernel
+def feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_weights, dense, max_steps, rj, r0,
+             r_dx0, c_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, new_xs, new_us, cost):
+    """The QP `condense` prepared around the plan (xs, us), moved to the measurement x0
+    (`feedback_qp`) and solved by the dual active-set method: from the prepared L^-1 with the
+    bounds as bounds, or (`dense`, the reference) factorising H here with every bound a dense
+    row. On success the new plan into new_xs, new_us and its cost (`step_plan`). Returns
+    (solved, active-set steps, largest input step)."""
+    feedback_qp(x0, xs[0], geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g, rhs, dx0)
+    if dense:
+        nm, nb = inequality_rows(c, rhs, lower, upper, INFINITE / 2)
+        solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)
+        z[:] = solution
+    else:
+        status, steps = dual_active_set(linv, g, c, rhs, lower, upper, INFINITE / 2, max_steps, work, z, lam)
+    if status != SOLVED or not _finite(z):
+        return False, steps, 0.0
+    largest = step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs, new_us, cost)
+    new_xs[0] = x0
+    return True, steps, largest
+
+
+@kernel
+def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengths, stations, speeds, per_beta,
+           braking, braking_beta, cut_traction, centre, p, speed_ref, command, predicted, predicted_global):
+    """The plan (xs, us) made the one to follow: its braking held at `braking_beta` while braking
+    to a stop, else (with `cut_traction`) its traction cut to the speed reference
+    (`NoPassageBrake.limit_plan`); its first input clipped exactly into the bounds and the slew
+    limits from the held command u_prev (the QP meets them only to its tolerance) into command,
+    and the state holding it for a period leads to, Frenet and global. Returns the slip angles
+    there (eqs. 8-9)."""
+    if braking:
+        for k in range(us.shape[0]):
+            us[k, 1] = braking_beta
+    elif cut_traction:
+        speeds_at(xs, stations, speeds, speed_ref)
+        _cut_traction(xs, us, lengths, speed_ref, per_beta)
+    for j in range(2):
+        low = max(command_bounds[0, j], u_prev[j] - slew[j])
+        high = min(command_bounds[1, j], u_prev[j] + slew[j])
+        command[j] = min(max(us[0, j], low), high)
+    _, end, end_global = held_rollout(x0, command[0], command[1], period, predict_step, centre, p)
+    for i in range(6):
+        predicted[i] = end[i]
+        predicted_global[i] = end_global[i]
+    return slip_angles(predicted[VX], predicted[VY], predicted[R], command[0], p)
+

@@ -233,7 +233,7 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
 
     def data():
         rhs = arrays["rhs"]
-        return np.concatenate([arrays["r0"], rhs[rhs < INFINITE]])
+        return np.concatenate([arrays["r0"], arrays["g"], rhs[rhs < INFINITE]])
     moved, unmoved = {}, {}
     for size in (1e-3, 1e-4):
         measured = xs.copy()
@@ -243,8 +243,8 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
         controller._condensed(xs, us)
         unmoved[size] = np.max(np.abs(data() - exact))
         feedback_qp(measured[0], xs[0], controller._geometry, controller._lane_bound, controller._obstacles.any,
-                    arrays["rj"], arrays["r0"], arrays["r_dx0"], arrays["c_dx0"], arrays["g"], arrays["rhs"],
-                    np.empty(6))
+                    arrays["rj"], arrays["r0"], arrays["r_dx0"], arrays["c_dx0"], arrays["g_dx0"], arrays["g"],
+                    arrays["rhs"], np.empty(6))
         moved[size] = np.max(np.abs(data() - exact))
     assert 5 < unmoved[1e-3] / unmoved[1e-4] < 20  # first order
     assert 30 < moved[1e-3] / moved[1e-4] < 300  # second order
@@ -258,14 +258,15 @@ def test_the_condensed_states_follow_the_linearised_shooting_recursion(table4, r
     controller.step(table4.initial_state)
     xs, us = controller._shifted_plan(controller._predicted)
     xs[1:] += rng.normal(scale=[0.1, 0.05, 0.01, 0.1, 0.05, 0.01], size=xs[1:].shape)  # shooting gaps
-    condensed = controller._condensed(xs, us)
+    controller._condensed(xs, us)
     arrays = controller._arrays
     for _ in range(5):
         du, dx = rng.normal(scale=0.01, size=us.shape), rng.normal(scale=0.1, size=6)
         dx0 = dx.copy()
         for k in range(len(us)):
             dx = arrays["a"][k] @ dx + arrays["b"][k] @ du[k] + arrays["ends"][k] - xs[k + 1]
-            condensed_dx = condensed.gm[k + 1] @ du.ravel() + condensed.phi[k + 1] @ dx0 + condensed.cm[k + 1]
+            condensed_dx = (arrays["gm"][k + 1, :, :2 * k + 2] @ du.ravel()[:2 * k + 2] + arrays["phi"][k + 1] @ dx0
+                            + arrays["cm"][k + 1])
             assert np.allclose(condensed_dx, dx, rtol=1e-12, atol=1e-12), k
 
 

@@ -24,7 +24,7 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
-from lkfmu.control.mpc.rti import condense, feedback, finish, shift_states
+from lkfmu.control.mpc.rti import condense, feedback, finish, shift_states, steerable
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
 from lkfmu.passage import lane_allowance
@@ -128,7 +128,7 @@ class MpcController:
             g=np.empty(n), c=np.empty((self._m, n), order="F"), rhs=np.empty(self._m),
             lower=np.empty(n), upper=np.empty(n),
             r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, n_u)),
-            r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)),
+            r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)), g_dx0=np.empty((n_u, N_STATES)),
             gm=np.zeros((n_int + 1, N_STATES, n_u)), cm=np.zeros((n_int + 1, N_STATES)),
             phi=np.zeros((n_int + 1, N_STATES, N_STATES)), linv=np.empty((n, n)), work=np.empty((n + 4, n)),
             lam=np.empty(self._m + 2 * n), z=np.empty(n), dx0=np.empty(N_STATES), cost=np.empty(5),
@@ -192,7 +192,9 @@ class MpcController:
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
-        state = check_state(state)
+        if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (N_STATES,)
+                and steerable(state)):
+            state = check_state(state)  # raises, naming what is wrong, unless only the type was
         started = time.perf_counter()
         x0 = self._frenet(state)
         if self._us is not None:
@@ -279,8 +281,8 @@ class MpcController:
                         self._rate_pairs, obstacles.any, stop.per_beta, held, stop.beta(xs[0]) if held else 0.0,
                         not self.reference, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
                         arr["sides"], arr["bounds"], arr["speed_ref"], arr["h"], arr["g"], arr["c"], arr["rhs"],
-                        arr["lower"], arr["upper"], arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"], arr["gm"],
-                        arr["cm"], arr["phi"], arr["linv"])
+                        arr["lower"], arr["upper"], arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"], arr["g_dx0"],
+                        arr["gm"], arr["cm"], arr["phi"], arr["linv"])
 
     def _solved(self, condensed: _Condensed, x0):
         """The QP moved to the measurement x0 and solved (`rti.feedback`): (plan, QP steps, cost,
@@ -293,7 +295,7 @@ class MpcController:
         solved, qp_iterations, largest = feedback(
             x0, condensed.xs, condensed.us, self._geometry, self._lane_bound, self._obstacles.any, self._limits,
             self._weights[7:], self.reference, MAX_QP_STEPS, arr["rj"], arr["r0"], arr["r_dx0"], arr["c_dx0"],
-            arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"], arr["phi"],
+            arr["g_dx0"], arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"], arr["phi"],
             arr["linv"], arr["work"], arr["lam"], arr["z"], arr["dx0"], new_xs, new_us, arr["cost"])
         self.profile["feedback"] += time.perf_counter() - started
         if not solved:

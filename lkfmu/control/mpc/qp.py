@@ -92,7 +92,7 @@ def _row_support(row):
 
 @kernel
 def _gradient(rj, r0, g_out):
-    """g_out[:2N] = 2 R' r0 over R's nonzeros."""
+    """g_out[:2N] = 2 R' r0 over R's nonzeros (r0 and g_out may be strided)."""
     for i in range(rj.shape[1]):
         g_out[i] = 0.0
     for row in range(r0.shape[0]):
@@ -124,7 +124,7 @@ def _put_row(row_du, row_dx0, sign, count, c_out, c_dx0, row):
 @kernel
 def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
              geometry, obstacle_side, obstacle_bound, rate_pairs, with_obstacles,
-             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0, gm, cm, phi):
+             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi):
     """Condense and fill the QP's arrays in place (see the module docstring), at dx_0 = 0.
 
     weights: w_lateral, w_heading, w_speed, w_steering_rate, w_braking_rate, w_terminal_lateral,
@@ -136,8 +136,8 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
     already beyond that: an excess the car starts with is not made worse). rate_pairs (M, 2): (interval k >= 1,
     input j) pairs whose slew limit can bind. r0 and rj receive the residuals and their
     Jacobian in du (rows: lateral, heading, speed per node, two terminal, two rates per
-    interval); r_dx0 and c_dx0 the residuals' and the inequality rows' Jacobians in dx_0, for
-    `feedback_qp`. gm (N+1, 6, 2N), cm (N+1, 6), phi (N+1, 6, 6) receive G, c and Phi; G's
+    interval); r_dx0, c_dx0 and g_dx0 the residuals', the inequality rows' and the gradient's
+    (2 R' r_dx0, 2N x 6) Jacobians in dx_0, for `feedback_qp`. gm (N+1, 6, 2N), cm (N+1, 6), phi (N+1, 6, 6) receive G, c and Phi; G's
     columns from node k's interval on are left as they are (zero by definition: nothing reads
     them). Returns True where all the QP's data are finite.
 
@@ -215,6 +215,8 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         h_out[i, i] = 2.0 * h_out[i, i] + 1e-9
     g_out[:] = 0.0
     _gradient(rj, r0, g_out)
+    for s in range(6):
+        _gradient(rj, r_dx0[:, s], g_dx0[:, s])
     for s in range(N_SLACKS):
         h_out[n_u + s, n_u + s] = 2.0 * s_quad
         g_out[n_u + s] = s_lin
@@ -288,7 +290,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             b_out[row] = limit - sign * change
             row += 1
     return _finite(h_out) and _finite(g_out) and _finite(c_out) and _finite(b_out) and _finite(c_dx0) \
-        and _finite(r_dx0)
+        and _finite(r_dx0) and _finite(g_dx0)
 
 
 @kernel
@@ -312,11 +314,12 @@ def lane_bounds(x, geometry, lane_bound):
 
 
 @kernel
-def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_out, b_out, dx0):
+def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g_out, b_out, dx0):
     """The QP `build_qp` condensed at dx_0 = 0 around a plan starting at first_node, moved to
     the measurement x0 (the real-time iteration's feedback): the residuals r0 and the rows'
     bounds b_out in place, the gradient, and the lane rows to the measurement's `lane_bounds`.
-    dx0 receives x0 - first_node (the heading difference wrapped)."""
+    dx0 receives x0 - first_node (the heading difference wrapped); g_dx0: the gradient's
+    Jacobian in dx_0 (`build_qp`)."""
     for i in range(6):
         dx0[i] = x0[i] - first_node[i]
     dx0[EPSI] = wrap_angle(dx0[EPSI])
@@ -326,7 +329,11 @@ def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_
         for i in range(6):
             acc += r_dx0[row, i] * dx0[i]
         r0[row] += acc
-    _gradient(rj, r0, g_out)
+    for i in range(n_u):  # g + 2 R' r_dx0 dx0, without reading R
+        acc = 0.0
+        for s in range(6):
+            acc += g_dx0[i, s] * dx0[s]
+        g_out[i] += acc
     for row in range(b_out.shape[0]):
         if b_out[row] < INFINITE:
             acc = 0.0
@@ -365,7 +372,8 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
     cost[:] = 0.0
     for row in range(r0.shape[0]):
         residual = r0[row]
-        for col in range(n_u):
+        first, last = _row_support(row)
+        for col in range(first, last):
             residual += rj[row, col] * z[col]
         square = residual * residual
         if row % 5 < 3:  # lateral, heading, speed; then the two rates

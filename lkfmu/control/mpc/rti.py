@@ -9,16 +9,29 @@ Between them Python only decides the no-passage brake (`stopping.NoPassageBrake.
 builds the Decision: each phase is one call, its arrays the controller's, allocated once.
 """
 
+import math
+
 from lkfmu._jit import kernel
+from lkfmu.control.base import MIN_SPEED
 from lkfmu.control.mpc.dense_qp import SOLVED, dual_active_set, factor, inequality_rows, solve_qp
 from lkfmu.control.mpc.frenet import OK, OUT_OF_DOMAIN, R, VX, VY, held_rollout, ideal_errors_along, linearise_plan
 from lkfmu.control.mpc.obstacles import node_sides
 from lkfmu.control.mpc.qp import INFINITE, _finite, build_qp, feedback_qp, lane_bounds, step_plan
 from lkfmu.control.mpc.speed_profile import speeds_at
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
-from lkfmu.vehicle import slip_angles
+from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
+
+
+@kernel
+def steerable(state):
+    """`control.base.check_state` would pass the global state (6,): finite, within the
+    STATE_BOUNDS, vx at MIN_SPEED at least."""
+    for i in range(6):
+        if not (math.isfinite(state[i]) and abs(state[i]) <= STATE_BOUNDS[i]):
+            return False
+    return state[3] >= MIN_SPEED
 
 
 @kernel
@@ -40,7 +53,7 @@ def shift_states(xs, inside, node, span, offset, out):
 def condense(xs, us, lengths, taus, predict_step, centre, ideal, p, ideal_u, u_prev, weights, limits, geometry,
              lane_bound, box_table, box_reach, stations, speeds, rate_pairs, with_obstacles, per_beta, held,
              held_beta, factorise, ends, a, b, errors, error_jac, sides, bounds, speed_ref, h, g, c, rhs, lower,
-             upper, r0, rj, r_dx0, c_dx0, gm, cm, phi, linv):
+             upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv):
     """The preparation around the plan (xs, us): the QP of one Gauss-Newton iteration condensed
     into the arrays (`build_qp`), the braking steps' box (`NoPassageBrake.bound`: `held` with
     `held_beta` while braking to a stop) and, with `factorise`, L^-1 of its H into linv.
@@ -54,7 +67,7 @@ def condense(xs, us, lengths, taus, predict_step, centre, ideal, p, ideal_u, u_p
     speeds_at(xs, stations, speeds, speed_ref)
     ready = build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
                      geometry, sides, bounds, rate_pairs, with_obstacles, h, g, c, rhs, lower, upper, r0, rj, r_dx0,
-                     c_dx0, gm, cm, phi)
+                     c_dx0, g_dx0, gm, cm, phi)
     if ready and factorise:
         ready = factor(h, linv)
     _braking_box(xs, us, lengths, speed_ref, per_beta, held, held_beta, lower, upper)
@@ -63,13 +76,14 @@ def condense(xs, us, lengths, taus, predict_step, centre, ideal, p, ideal_u, u_p
 
 @kernel
 def feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_weights, dense, max_steps, rj, r0,
-             r_dx0, c_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, new_xs, new_us, cost):
+             r_dx0, c_dx0, g_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, new_xs, new_us,
+             cost):
     """The QP `condense` prepared around the plan (xs, us), moved to the measurement x0
     (`feedback_qp`) and solved by the dual active-set method: from the prepared L^-1 with the
     bounds as bounds, or (`dense`, the reference) factorising H here with every bound a dense
     row. On success the new plan into new_xs, new_us and its cost (`step_plan`). Returns
     (solved, active-set steps, largest input step)."""
-    feedback_qp(x0, xs[0], geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g, rhs, dx0)
+    feedback_qp(x0, xs[0], geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g, rhs, dx0)
     if dense:
         nm, nb = inequality_rows(c, rhs, lower, upper, INFINITE / 2)
         solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)

@@ -66,6 +66,8 @@ class NoPassageBrake:
     def update(self, x, plan, obstacles) -> list[tuple[str, str]]:
         """Decide from the measurement x (Frenet) and the plan (checked against `obstacles`, an
         `ObstacleSides`, only when a stop is due); the event of a stop begun."""
+        if not self.rooms:
+            return []
         u, speed = float(x[U]), float(x[VX])
         if self.active is not None and self.rooms[self.active].distance(u, self.front) < \
                 -2 * self.rooms[self.active].half_length - self.front:

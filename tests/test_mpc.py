@@ -224,7 +224,8 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
     """`feedback_qp` (the Jacobians in dx_0 through Phi_k = A_k-1 ... A_0): the residuals and
     row bounds of the QP prepared at the predicted state, moved to a measurement dx0 away, are
     those of the QP condensed at the measurement up to O(|dx0|^2); unmoved they are off by
-    O(|dx0|)."""
+    O(|dx0|). The gradient, moved by its own Jacobian, is the prepared 2 R' times the moved
+    residuals (R is the prepared one: the real-time iteration's)."""
     controller = MpcController(table4.mpc, table4.road)
     controller.step(table4.initial_state)
     xs, us = controller._shifted_plan(controller._predicted)
@@ -233,7 +234,7 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
 
     def data():
         rhs = arrays["rhs"]
-        return np.concatenate([arrays["r0"], arrays["g"], rhs[rhs < INFINITE]])
+        return np.concatenate([arrays["r0"], rhs[rhs < INFINITE]])
     moved, unmoved = {}, {}
     for size in (1e-3, 1e-4):
         measured = xs.copy()
@@ -246,6 +247,8 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
                     arrays["rj"], arrays["r0"], arrays["r_dx0"], arrays["c_dx0"], arrays["g_dx0"], arrays["g"],
                     arrays["rhs"], np.empty(6))
         moved[size] = np.max(np.abs(data() - exact))
+        n_u = arrays["rj"].shape[1]  # the gradient moved by its Jacobian: the prepared R' times the moved residuals
+        assert arrays["g"][:n_u] == pytest.approx(2 * arrays["rj"].T @ arrays["r0"], rel=1e-12, abs=1e-12)
     assert 5 < unmoved[1e-3] / unmoved[1e-4] < 20  # first order
     assert 30 < moved[1e-3] / moved[1e-4] < 300  # second order
     assert moved[1e-3] < 0.05 * unmoved[1e-3]

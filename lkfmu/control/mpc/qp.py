@@ -201,11 +201,16 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
                 rj[row, 2 * (k - 1) + j] = -scale
             row += 1
     h_out[:] = 0.0
-    for row in range(r0.shape[0]):  # the lower triangle of R'R, row by row over R's nonzeros
-        first, last = _row_support(row)
-        for i in range(first, last):
-            ri = rj[row, i]
-            if ri != 0.0:
+    for k in range(n_int):  # the lower triangle of R'R over R's nonzeros: a node's 3 residuals at once
+        row = 5 * k
+        for i in range(2 * k + 2):
+            r1, r2, r3 = rj[row, i], rj[row + 1, i], rj[row + 2, i]
+            for j in range(i + 1):
+                h_out[i, j] += r1 * rj[row, j] + r2 * rj[row + 1, j] + r3 * rj[row + 2, j]
+        for row in range(5 * k + 3, 5 * k + 5):  # its rates
+            first, last = _row_support(row)
+            for i in range(first, last):
+                ri = rj[row, i]
                 for j in range(first, i + 1):
                     h_out[i, j] += ri * rj[row, j]
     for i in range(n_u):

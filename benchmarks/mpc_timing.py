@@ -189,9 +189,9 @@ def main():
     print(f"NMPC; one core; {args.repeat} timed runs per scenario and path; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
           + (f"; baseline: {args.baseline}" if args.baseline else ""))
-    print(f"{'':28s}{'wall time per sample [ms]':^{18 * len(labels)}s}{'max |d command| to MPC':^22s}"
-          f"{'MPC: share of wall time [%]':^24s}")
-    print(f"{'':28s}" + "".join(f"{label:^18s}" for label in labels))
+    print(f"{'':28s}{'wall time per sample [ms]':^{18 * len(labels)}s}"
+          f"{'max |d command|':^{11 * (len(labels) - 1)}s}{'MPC: share of wall [%]':^22s}")
+    print(f"{'':28s}" + "".join(f"{label:^18s}" for label in labels) + f"{'to the MPC':^{11 * (len(labels) - 1)}s}")
     print(f"{'scenario':20s}{'samples':>8s}" + f"{'median':>9s}{'p99':>9s}" * len(labels)
           + "".join(f"{label[:10]:>11s}" for label in labels if label != "MPC")
           + f"{'prep':>7s}{'fb':>7s}{'other':>8s}")

@@ -295,8 +295,8 @@ class MpcController:
         solved, qp_iterations, largest = feedback(
             x0, condensed.xs, condensed.us, self._geometry, self._lane_bound, self._obstacles.any, self._limits,
             self._weights[7:], self.reference, MAX_QP_STEPS, arr["rj"], arr["r0"], arr["r_dx0"], arr["c_dx0"],
-            arr["g_dx0"], arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"], arr["phi"],
-            arr["linv"], arr["work"], arr["lam"], arr["z"], arr["dx0"], new_xs, new_us, arr["cost"])
+            arr["g_dx0"], arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"],
+            arr["phi"], arr["linv"], arr["work"], arr["lam"], arr["z"], arr["dx0"], new_xs, new_us, arr["cost"])
         self.profile["feedback"] += time.perf_counter() - started
         if not solved:
             return None

@@ -137,9 +137,10 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
     input j) pairs whose slew limit can bind. r0 and rj receive the residuals and their
     Jacobian in du (rows: lateral, heading, speed per node, two terminal, two rates per
     interval); r_dx0, c_dx0 and g_dx0 the residuals', the inequality rows' and the gradient's
-    (2 R' r_dx0, 2N x 6) Jacobians in dx_0, for `feedback_qp`. gm (N+1, 6, 2N), cm (N+1, 6), phi (N+1, 6, 6) receive G, c and Phi; G's
-    columns from node k's interval on are left as they are (zero by definition: nothing reads
-    them). Returns True where all the QP's data are finite.
+    (2 R' r_dx0, 2N x 6) Jacobians in dx_0, for `feedback_qp`. gm (N+1, 6, 2N), cm (N+1, 6)
+    and phi (N+1, 6, 6) receive G, c and Phi; G's columns from node k's interval on are left as
+    they are (zero by definition: nothing reads them). Returns True where all the QP's data are
+    finite.
 
     H = 2 R'R and g = 2 R'r0 are summed over the nonzeros of R: a residual at node k depends
     on the first k intervals' inputs, a rate on two (a third of the dense product's work at
@@ -391,8 +392,24 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
     return largest
 
 
+@kernel
+def solve_condensed(dense, h, linv, g, c, b, lower, upper, max_steps, work, lam, z):
+    """Solve the condensed QP into z: from L^-1 of H (`dense_qp.factor`, prepared) with the
+    bounds as bounds (`dense_qp.dual_active_set`), or (`dense`, the reference) factorising H
+    here with every bound a dense row (`dense_qp.solve_qp`; linv, work and lam unused).
+    Returns (solved, active-set steps)."""
+    if dense:
+        nm, nb = inequality_rows(c, b, lower, upper, INFINITE / 2)
+        solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)
+        z[:] = solution
+    else:
+        status, steps = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam)
+    return status == SOLVED and _finite(z), steps
+
+
 class QpSolver:
-    """The reference solver of the condensed QP: Goldfarb-Idnani's dual active-set method
+    """The reference solver of the condensed QP as an object (for benchmarks and tests; the MPC
+    calls `solve_condensed` in `rti.feedback`): Goldfarb-Idnani's dual active-set method
     (`dense_qp.solve_qp`) on the bounds and rows as one dense set, H factorised in each solve."""
 
     def __init__(self, max_steps: int = 2000):
@@ -403,9 +420,10 @@ class QpSolver:
 
     def solve(self, h, g, c, b, lower, upper):
         """(z, solved, steps): z is None when the QP is infeasible or ill-posed."""
-        nm, rhs = inequality_rows(c, b, lower, upper, INFINITE / 2)
-        z, _, status, steps = solve_qp(h, g, nm, rhs, self._max_steps)
-        solved = status == SOLVED and bool(np.all(np.isfinite(z)))
+        n = len(g)
+        z = np.empty(n)
+        solved, steps = solve_condensed(True, h, np.empty((n, n)), g, c, b, lower, upper, self._max_steps,
+                                        np.empty((n + 4, n)), np.empty(len(b) + 2 * n), z)
         return (z if solved else None), solved, int(steps)
 
 
@@ -430,7 +448,6 @@ class PreparedQpSolver:
         if not self._factored:
             return None, False, 0
         z = np.empty(len(g))
-        status, steps = dual_active_set(self._linv, g, c, b, lower, upper, INFINITE / 2, self._max_steps, self._work,
-                                        z, self._lam)
-        solved = status == SOLVED and bool(np.all(np.isfinite(z)))
+        solved, steps = solve_condensed(False, h, self._linv, g, c, b, lower, upper, self._max_steps, self._work,
+                                        self._lam, z)
         return (z if solved else None), solved, int(steps)

@@ -13,10 +13,10 @@ import math
 
 from lkfmu._jit import kernel
 from lkfmu.control.base import MIN_SPEED
-from lkfmu.control.mpc.dense_qp import SOLVED, dual_active_set, factor, inequality_rows, solve_qp
+from lkfmu.control.mpc.dense_qp import factor
 from lkfmu.control.mpc.frenet import OK, OUT_OF_DOMAIN, R, VX, VY, held_rollout, ideal_errors_along, linearise_plan
 from lkfmu.control.mpc.obstacles import node_sides
-from lkfmu.control.mpc.qp import INFINITE, _finite, build_qp, feedback_qp, lane_bounds, step_plan
+from lkfmu.control.mpc.qp import build_qp, feedback_qp, lane_bounds, solve_condensed, step_plan
 from lkfmu.control.mpc.speed_profile import speeds_at
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
@@ -84,13 +84,8 @@ def feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_wei
     row. On success the new plan into new_xs, new_us and its cost (`step_plan`). Returns
     (solved, active-set steps, largest input step)."""
     feedback_qp(x0, xs[0], geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g, rhs, dx0)
-    if dense:
-        nm, nb = inequality_rows(c, rhs, lower, upper, INFINITE / 2)
-        solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)
-        z[:] = solution
-    else:
-        status, steps = dual_active_set(linv, g, c, rhs, lower, upper, INFINITE / 2, max_steps, work, z, lam)
-    if status != SOLVED or not _finite(z):
+    solved, steps = solve_condensed(dense, h, linv, g, c, rhs, lower, upper, max_steps, work, lam, z)
+    if not solved:
         return False, steps, 0.0
     largest = step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs, new_us, cost)
     new_xs[0] = x0

@@ -69,8 +69,9 @@ def _state_row(coef, node, gm, phi, cm, scale, row_du, row_dx0):
         if coef[s] != 0.0:
             for i in range(2 * node):
                 row_du[i] += coef[s] * gm[node, s, i]
-    for i in range(2 * node):
-        row_du[i] *= scale
+    if scale != 1.0:
+        for i in range(2 * node):
+            row_du[i] *= scale
     for i in range(6):
         acc = 0.0
         for s in range(6):
@@ -295,17 +296,25 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             c_out[row, 2 * (k - 1) + j] = -sign
             b_out[row] = limit - sign * change
             row += 1
-    return _finite(h_out) and _finite(g_out) and _finite(c_out) and _finite(b_out) and _finite(c_dx0) \
+    return _finite(h_out) and _finite(g_out) and _finite(c_out.T) and _finite(b_out) and _finite(c_dx0) \
         and _finite(r_dx0) and _finite(g_dx0)
 
 
 @kernel
 def _finite(values):
-    """All entries finite."""
-    for value in values.flat:
-        if not math.isfinite(value):
-            return False
-    return True
+    """All entries of a C-contiguous array finite (x * 0 is 0 for a finite x, NaN for an
+    infinite or NaN one; four sums, so that they run side by side)."""
+    flat = values.reshape(values.size)
+    a = b = c = d = 0.0
+    tail = flat.size - flat.size % 4
+    for i in range(0, tail, 4):
+        a += flat[i] * 0.0
+        b += flat[i + 1] * 0.0
+        c += flat[i + 2] * 0.0
+        d += flat[i + 3] * 0.0
+    for i in range(tail, flat.size):
+        a += flat[i] * 0.0
+    return a + b + c + d == 0.0
 
 
 @kernel

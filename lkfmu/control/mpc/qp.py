@@ -457,6 +457,6 @@ class PreparedQpSolver:
         if not self._factored:
             return None, False, 0
         z = np.empty(len(g))
-        solved, steps = solve_condensed(False, h, self._linv, g, c, b, lower, upper, self._max_steps, self._work,
-                                        self._lam, z)
+        solved, steps = solve_condensed(False, self._linv, self._linv, g, c, b, lower, upper, self._max_steps,
+                                        self._work, self._lam, z)  # H itself is not read
         return (z if solved else None), solved, int(steps)

@@ -143,7 +143,14 @@ def test_a_failed_qp_falls_back_to_the_shifted_plan_and_says_so(table4, monkeypa
     first = controller.step(state)
     assert first.status in ("converged", "max_iterations")
     plan = controller._us.copy()
-    monkeypatch.setattr(controller._qp, "solve", lambda *args: (None, False, 7))
+    upper = controller._arrays["upper"]
+    condense = controller._condense
+
+    def infeasible(*args):  # a box that is empty: the QP has no solution
+        status = condense(*args)
+        upper[0] = controller._arrays["lower"][0] - 1.0
+        return status
+    monkeypatch.setattr(controller, "_condense", infeasible)
     state = simulate_hold(state, first.delta, first.beta, first.dt, table4.vehicle)
     failed = controller.step(state)
     assert failed.status == "fallback"
@@ -158,14 +165,8 @@ def test_non_finite_qp_data_fall_back_and_a_nan_state_is_refused(table4, monkeyp
     controller = MpcController(table4.mpc, table4.road)
     state = table4.initial_state.copy()
     controller.step(state)
-    import lkfmu.control.mpc.controller as module
-
-    def poisoned(*args):
-        args[5][1, 0] = np.nan  # the deviation at node 1, so the gradient
-        return real(*args)
-    real = module.build_qp
-    monkeypatch.setattr(module, "build_qp", poisoned)
-    assert controller.step(state).status == "fallback"
+    monkeypatch.setattr(controller._speed_profile, "speed", np.full_like(controller._speed_profile.speed, np.nan))
+    assert controller.step(state).status == "fallback"  # the speed errors, so the gradient, are NaN
     with pytest.raises(ModelDomainError, match="vy"):
         controller.step(np.array([0.01, -1.0, 0.0, 10.0, np.nan, 0.0]))
 
@@ -223,7 +224,8 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
     """`feedback_qp` (the Jacobians in dx_0 through Phi_k = A_k-1 ... A_0): the residuals and
     row bounds of the QP prepared at the predicted state, moved to a measurement dx0 away, are
     those of the QP condensed at the measurement up to O(|dx0|^2); unmoved they are off by
-    O(|dx0|)."""
+    O(|dx0|). The gradient, moved by its own Jacobian, is the prepared 2 R' times the moved
+    residuals (R is the prepared one: the real-time iteration's)."""
     controller = MpcController(table4.mpc, table4.road)
     controller.step(table4.initial_state)
     xs, us = controller._shifted_plan(controller._predicted)
@@ -242,9 +244,11 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
         controller._condensed(xs, us)
         unmoved[size] = np.max(np.abs(data() - exact))
         feedback_qp(measured[0], xs[0], controller._geometry, controller._lane_bound, controller._obstacles.any,
-                    arrays["rj"], arrays["r0"], arrays["r_dx0"], arrays["c_dx0"], arrays["g"], arrays["rhs"],
-                    np.empty(6))
+                    arrays["rj"], arrays["r0"], arrays["r_dx0"], arrays["c_dx0"], arrays["g_dx0"], arrays["g"],
+                    arrays["rhs"], np.empty(6))
         moved[size] = np.max(np.abs(data() - exact))
+        n_u = arrays["rj"].shape[1]  # the gradient moved by its Jacobian: the prepared R' times the moved residuals
+        assert arrays["g"][:n_u] == pytest.approx(2 * arrays["rj"].T @ arrays["r0"], rel=1e-12, abs=1e-12)
     assert 5 < unmoved[1e-3] / unmoved[1e-4] < 20  # first order
     assert 30 < moved[1e-3] / moved[1e-4] < 300  # second order
     assert moved[1e-3] < 0.05 * unmoved[1e-3]
@@ -257,14 +261,15 @@ def test_the_condensed_states_follow_the_linearised_shooting_recursion(table4, r
     controller.step(table4.initial_state)
     xs, us = controller._shifted_plan(controller._predicted)
     xs[1:] += rng.normal(scale=[0.1, 0.05, 0.01, 0.1, 0.05, 0.01], size=xs[1:].shape)  # shooting gaps
-    condensed = controller._condensed(xs, us)
+    controller._condensed(xs, us)
     arrays = controller._arrays
     for _ in range(5):
         du, dx = rng.normal(scale=0.01, size=us.shape), rng.normal(scale=0.1, size=6)
         dx0 = dx.copy()
         for k in range(len(us)):
             dx = arrays["a"][k] @ dx + arrays["b"][k] @ du[k] + arrays["ends"][k] - xs[k + 1]
-            condensed_dx = condensed.gm[k + 1] @ du.ravel() + condensed.phi[k + 1] @ dx0 + condensed.cm[k + 1]
+            condensed_dx = (arrays["gm"][k + 1, :, :2 * k + 2] @ du.ravel()[:2 * k + 2] + arrays["phi"][k + 1] @ dx0
+                            + arrays["cm"][k + 1])
             assert np.allclose(condensed_dx, dx, rtol=1e-12, atol=1e-12), k
 
 

@@ -69,8 +69,9 @@ def _state_row(coef, node, gm, phi, cm, scale, row_du, row_dx0):
         if coef[s] != 0.0:
             for i in range(2 * node):
                 row_du[i] += coef[s] * gm[node, s, i]
-    for i in range(2 * node):
-        row_du[i] *= scale
+    if scale != 1.0:
+        for i in range(2 * node):
+            row_du[i] *= scale
     for i in range(6):
         acc = 0.0
         for s in range(6):
@@ -83,9 +84,48 @@ def _state_row(coef, node, gm, phi, cm, scale, row_du, row_dx0):
 
 
 @kernel
+def _row_support(row):
+    """The columns [first, last) where row `row` of R can be nonzero: a residual at node k + 1
+    depends on the inputs of intervals 0..k, the rates of interval k on those of k - 1 and k."""
+    k = row // 5
+    return (0, 2 * k + 2) if row % 5 < 3 else (max(2 * k - 2, 0), 2 * k + 2)
+
+
+@kernel
+def _gradient(rj, r0, g_out):
+    """g_out[:2N] = 2 R' r0 over R's nonzeros (r0 and g_out may be strided)."""
+    for i in range(rj.shape[1]):
+        g_out[i] = 0.0
+    for row in range(r0.shape[0]):
+        first, last = _row_support(row)
+        for i in range(first, last):
+            g_out[i] += rj[row, i] * r0[row]
+    for i in range(rj.shape[1]):
+        g_out[i] *= 2.0
+
+
+@kernel
+def _row_into(coef, node, gm, phi, cm, row_du, row_dx0):
+    """`_state_row` with scale 1 into row_du (its first 2 node entries) and row_dx0."""
+    for i in range(2 * node):
+        row_du[i] = 0.0
+    return _state_row(coef, node, gm, phi, cm, 1.0, row_du, row_dx0)
+
+
+@kernel
+def _put_row(row_du, row_dx0, sign, count, c_out, c_dx0, row):
+    """sign times a row from `_row_into` into row `row` of C (its first `count` columns) and of
+    the Jacobian in dx_0."""
+    for i in range(count):
+        c_out[row, i] = sign * row_du[i]
+    for i in range(6):
+        c_dx0[row, i] = sign * row_dx0[i]
+
+
+@kernel
 def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weights, speed_ref, limits,
              geometry, obstacle_side, obstacle_bound, rate_pairs, with_obstacles,
-             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0):
+             h_out, g_out, c_out, b_out, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi):
     """Condense and fill the QP's arrays in place (see the module docstring), at dx_0 = 0.
 
     weights: w_lateral, w_heading, w_speed, w_steering_rate, w_braking_rate, w_terminal_lateral,
@@ -97,18 +137,26 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
     already beyond that: an excess the car starts with is not made worse). rate_pairs (M, 2): (interval k >= 1,
     input j) pairs whose slew limit can bind. r0 and rj receive the residuals and their
     Jacobian in du (rows: lateral, heading, speed per node, two terminal, two rates per
-    interval); r_dx0 and c_dx0 the residuals' and the inequality rows' Jacobians in dx_0, for
-    `feedback_qp`. Returns (G, c, Phi, finite).
+    interval); r_dx0, c_dx0 and g_dx0 the residuals', the inequality rows' and the gradient's
+    (2 R' r_dx0, 2N x 6) Jacobians in dx_0, for `feedback_qp`. gm (N+1, 6, 2N), cm (N+1, 6)
+    and phi (N+1, 6, 6) receive G, c and Phi; G's columns from node k's interval on are left as
+    they are (zero by definition: nothing reads them). Returns True where all the QP's data are
+    finite.
+
+    H = 2 R'R and g = 2 R'r0 are summed over the nonzeros of R: a residual at node k depends
+    on the first k intervals' inputs, a rate on two (a third of the dense product's work at
+    N = 20).
     """
     n_int = us.shape[0]
     n_u = 2 * n_int
-    gm = np.zeros((n_int + 1, 6, n_u))
-    cm = np.zeros((n_int + 1, 6))
-    phi = np.zeros((n_int + 1, 6, 6))
     for i in range(6):
-        phi[0, i, i] = 1.0
+        cm[0, i] = 0.0
+        for col in range(6):
+            phi[0, i, col] = 1.0 if i == col else 0.0
     for k in range(n_int):  # G's columns from interval k on are zero at node k
         for i in range(6):
+            for col in range(2 * k):
+                gm[k + 1, i, col] = 0.0
             for s in range(6):
                 ais = a[k, i, s]
                 for col in range(2 * k):
@@ -124,7 +172,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
                 for s in range(6):
                     acc += a[k, i, s] * phi[k, s, col]
                 phi[k + 1, i, col] = acc
-    coef = np.zeros(6)
+    coef = np.empty(6)
     w_lat, w_head, w_speed, w_sr, w_br, w_tl, w_th, s_lin, s_quad = weights
     rj[:] = 0.0
     r_dx0[:] = 0.0
@@ -155,11 +203,27 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
                 rj[row, 2 * (k - 1) + j] = -scale
             row += 1
     h_out[:] = 0.0
-    h_out[:n_u, :n_u] = 2.0 * np.dot(rj.T, rj)
+    for k in range(n_int):  # the lower triangle of R'R over R's nonzeros: a node's 3 residuals at once
+        row = 5 * k
+        for i in range(2 * k + 2):
+            r1, r2, r3 = rj[row, i], rj[row + 1, i], rj[row + 2, i]
+            for j in range(i + 1):
+                h_out[i, j] += r1 * rj[row, j] + r2 * rj[row + 1, j] + r3 * rj[row + 2, j]
+        for row in range(5 * k + 3, 5 * k + 5):  # its rates
+            first, last = _row_support(row)
+            for i in range(first, last):
+                ri = rj[row, i]
+                for j in range(first, i + 1):
+                    h_out[i, j] += ri * rj[row, j]
     for i in range(n_u):
-        h_out[i, i] += 1e-9
+        for j in range(i):
+            h_out[i, j] *= 2.0
+            h_out[j, i] = h_out[i, j]
+        h_out[i, i] = 2.0 * h_out[i, i] + 1e-9
     g_out[:] = 0.0
-    g_out[:n_u] = 2.0 * np.dot(rj.T, r0)
+    _gradient(rj, r0, g_out)
+    for s in range(6):
+        _gradient(rj, r_dx0[:, s], g_dx0[:, s])
     for s in range(N_SLACKS):
         h_out[n_u + s, n_u + s] = 2.0 * s_quad
         g_out[n_u + s] = s_lin
@@ -178,6 +242,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
         lower[n_u + s] = 0.0
         upper[n_u + s] = INFINITE
     lf, lr, front, rear, half_width, lane_left, lane_right = geometry
+    row_du, row_dx0 = np.empty(n_u), np.empty(6)  # a row built contiguous, then put into C (Fortran order)
     c_out[:] = 0.0
     c_dx0[:] = 0.0
     row = 0
@@ -191,8 +256,10 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             alpha = (vy + arm * r) / vx - (us[k, 0] if axle == 0 else 0.0)
             coef[:] = 0.0
             coef[VX], coef[VY], coef[R] = -(vy + arm * r) / (vx * vx), 1.0 / vx, arm / vx
+            gaps = _row_into(coef, node, gm, phi, cm, row_du, row_dx0)
             for sign in (1.0, -1.0):
-                value = alpha + _state_row(coef, node, gm, phi, cm, sign, c_out[row, :n_u], c_dx0[row])
+                value = alpha + gaps
+                _put_row(row_du, row_dx0, sign, 2 * node, c_out, c_dx0, row)
                 if axle == 0:
                     c_out[row, 2 * k] -= sign
                 c_out[row, n_u + SLIP] = -1.0
@@ -211,7 +278,8 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             lateral, slope = footprint_lateral(x[EY], x[EPSI], front, rear, half_width, upper_side)
             coef[:] = 0.0
             coef[EY], coef[EPSI] = 1.0, slope
-            value = lateral + _state_row(coef, node, gm, phi, cm, sign, c_out[row, :n_u], c_dx0[row])
+            value = lateral + _row_into(coef, node, gm, phi, cm, row_du, row_dx0)
+            _put_row(row_du, row_dx0, sign, 2 * node, c_out, c_dx0, row)
             if kind < 2:
                 c_out[row, n_u + LANE] = -1.0
                 b_out[row] = (lane_left if upper_side else lane_right) - sign * value
@@ -228,9 +296,25 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             c_out[row, 2 * (k - 1) + j] = -sign
             b_out[row] = limit - sign * change
             row += 1
-    finite = (np.all(np.isfinite(h_out)) and np.all(np.isfinite(g_out)) and np.all(np.isfinite(c_out))
-              and np.all(np.isfinite(b_out)) and np.all(np.isfinite(c_dx0)) and np.all(np.isfinite(r_dx0)))
-    return gm, cm, phi, finite
+    return _finite(h_out) and _finite(g_out) and _finite(c_out.T) and _finite(b_out) and _finite(c_dx0) \
+        and _finite(r_dx0) and _finite(g_dx0)
+
+
+@kernel
+def _finite(values):
+    """All entries of a C-contiguous array finite (x * 0 is 0 for a finite x, NaN for an
+    infinite or NaN one; four sums, so that they run side by side)."""
+    flat = values.reshape(values.size)
+    a = b = c = d = 0.0
+    tail = flat.size - flat.size % 4
+    for i in range(0, tail, 4):
+        a += flat[i] * 0.0
+        b += flat[i + 1] * 0.0
+        c += flat[i + 2] * 0.0
+        d += flat[i + 3] * 0.0
+    for i in range(tail, flat.size):
+        a += flat[i] * 0.0
+    return a + b + c + d == 0.0
 
 
 @kernel
@@ -245,20 +329,32 @@ def lane_bounds(x, geometry, lane_bound):
 
 
 @kernel
-def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_out, b_out, dx0):
+def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g_out, b_out, dx0):
     """The QP `build_qp` condensed at dx_0 = 0 around a plan starting at first_node, moved to
     the measurement x0 (the real-time iteration's feedback): the residuals r0 and the rows'
     bounds b_out in place, the gradient, and the lane rows to the measurement's `lane_bounds`.
-    dx0 receives x0 - first_node (the heading difference wrapped)."""
+    dx0 receives x0 - first_node (the heading difference wrapped); g_dx0: the gradient's
+    Jacobian in dx_0 (`build_qp`)."""
     for i in range(6):
         dx0[i] = x0[i] - first_node[i]
     dx0[EPSI] = wrap_angle(dx0[EPSI])
     n_u = rj.shape[1]
-    r0 += np.dot(r_dx0, dx0)
-    g_out[:n_u] = 2.0 * np.dot(rj.T, r0)
+    for row in range(r0.shape[0]):
+        acc = 0.0
+        for i in range(6):
+            acc += r_dx0[row, i] * dx0[i]
+        r0[row] += acc
+    for i in range(n_u):  # g + 2 R' r_dx0 dx0, without reading R
+        acc = 0.0
+        for s in range(6):
+            acc += g_dx0[i, s] * dx0[s]
+        g_out[i] += acc
     for row in range(b_out.shape[0]):
         if b_out[row] < INFINITE:
-            b_out[row] -= np.dot(c_dx0[row], dx0)
+            acc = 0.0
+            for i in range(6):
+                acc += c_dx0[row, i] * dx0[i]
+            b_out[row] -= acc
     left, right = lane_bounds(x0, geometry, lane_bound)
     per_node = SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)
     for k in range(n_u // 2):
@@ -283,7 +379,7 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
     for node in range(1, n_int + 1):
         for i in range(6):
             acc = xs[node, i] + cm[node, i]
-            for col in range(n_u):
+            for col in range(2 * node):
                 acc += gm[node, i, col] * z[col]
             for s in range(6):
                 acc += phi[node, i, s] * dx0[s]
@@ -291,7 +387,8 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
     cost[:] = 0.0
     for row in range(r0.shape[0]):
         residual = r0[row]
-        for col in range(n_u):
+        first, last = _row_support(row)
+        for col in range(first, last):
             residual += rj[row, col] * z[col]
         square = residual * residual
         if row % 5 < 3:  # lateral, heading, speed; then the two rates
@@ -304,8 +401,24 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
     return largest
 
 
+@kernel
+def solve_condensed(dense, h, linv, g, c, b, lower, upper, max_steps, work, lam, z):
+    """Solve the condensed QP into z: from L^-1 of H (`dense_qp.factor`, prepared) with the
+    bounds as bounds (`dense_qp.dual_active_set`), or (`dense`, the reference) factorising H
+    here with every bound a dense row (`dense_qp.solve_qp`; linv, work and lam unused).
+    Returns (solved, active-set steps)."""
+    if dense:
+        nm, nb = inequality_rows(c, b, lower, upper, INFINITE / 2)
+        solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)
+        z[:] = solution
+    else:
+        status, steps = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam)
+    return status == SOLVED and _finite(z), steps
+
+
 class QpSolver:
-    """The reference solver of the condensed QP: Goldfarb-Idnani's dual active-set method
+    """The reference solver of the condensed QP as an object (for benchmarks and tests; the MPC
+    calls `solve_condensed` in `rti.feedback`): Goldfarb-Idnani's dual active-set method
     (`dense_qp.solve_qp`) on the bounds and rows as one dense set, H factorised in each solve."""
 
     def __init__(self, max_steps: int = 2000):
@@ -316,9 +429,10 @@ class QpSolver:
 
     def solve(self, h, g, c, b, lower, upper):
         """(z, solved, steps): z is None when the QP is infeasible or ill-posed."""
-        nm, rhs = inequality_rows(c, b, lower, upper, INFINITE / 2)
-        z, _, status, steps = solve_qp(h, g, nm, rhs, self._max_steps)
-        solved = status == SOLVED and bool(np.all(np.isfinite(z)))
+        n = len(g)
+        z = np.empty(n)
+        solved, steps = solve_condensed(True, h, np.empty((n, n)), g, c, b, lower, upper, self._max_steps,
+                                        np.empty((n + 4, n)), np.empty(len(b) + 2 * n), z)
         return (z if solved else None), solved, int(steps)
 
 
@@ -343,7 +457,6 @@ class PreparedQpSolver:
         if not self._factored:
             return None, False, 0
         z = np.empty(len(g))
-        status, steps = dual_active_set(self._linv, g, c, b, lower, upper, INFINITE / 2, self._max_steps, self._work,
-                                        z, self._lam)
-        solved = status == SOLVED and bool(np.all(np.isfinite(z)))
+        solved, steps = solve_condensed(False, self._linv, self._linv, g, c, b, lower, upper, self._max_steps,
+                                        self._work, self._lam, z)  # H itself is not read
         return (z if solved else None), solved, int(steps)

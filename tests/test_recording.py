@@ -297,8 +297,9 @@ def test_an_interrupted_run_leaves_a_complete_recording(tmp_path, signum):
     process = subprocess.Popen([sys.executable, "-m", "harness.cli", "simulate", str(scenario), "--out", str(out),
                                 "--quiet"], cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    while time.time() < deadline:  # interrupt well into the run
-        if (out / "samples.csv").exists() and len((out / "samples.csv").read_text().splitlines()) > 300:
+    while time.time() < deadline:  # interrupt well into the run (60 samples, 9 of its 300 s: rrd verify's
+        # time grows faster than the file, 2 minutes at 300 samples)
+        if (out / "samples.csv").exists() and len((out / "samples.csv").read_text().splitlines()) > 60:
             break
         time.sleep(0.2)
     process.send_signal(signum)

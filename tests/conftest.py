@@ -1,7 +1,12 @@
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from lkfmu.params import paper_parameters, static_parameters
+
+REPO = Path(__file__).parents[1]
 
 
 @pytest.fixture(params=["paper", "static"])
@@ -53,13 +58,20 @@ def fmi3_fmus(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmi3_fmus"), force=True, fmi=3)
 
 
-_VCAN_PARTS = {}  # name -> make(out, fmus) -> shell commands (see vcan_part)
+_VCAN_PARTS = {}  # name -> make(out, fmus, python) -> shell commands (see vcan_part)
+# what the guest's fork server imports once (tests/forkserver.py): the modules the node and run
+# processes of the parts import (measured with PYTHONPROFILEIMPORTTIME)
+GUEST_PRELOADED = ("harness.cli", "harness.nodes.ecu", "harness.nodes.plant", "harness.nodes.launcher",
+                   "harness.cosim", "harness.can.loop", "harness.can.faults", "harness.rundir", "harness.recording",
+                   "lkfmu.evaluation", "lkfmu.control.mpc", "lkfmu.fmu.build", "lkfmu.offnominal",
+                   "lkfmu.protocols", "can.interfaces.socketcan", "can.io", "fmpy.simulation", "cantools")
 
 
 def vcan_part(name: str):
-    """Register a part of the SocketCAN tests: `make(out, fmus)` prepares the folder `out` on the
-    host and returns the shell commands to run on vcan0 (`fmus`: a folder of the built FMI 2.0
-    FMUs). All parts run one after the other in one `vcan_guest`."""
+    """Register a part of the SocketCAN tests: `make(out, fmus, python)` prepares the folder `out`
+    on the host and returns the shell commands to run on vcan0 (`fmus`: a folder of the built FMI
+    2.0 FMUs; `python`: the interpreter to start, in the guest the fork server's). All parts run
+    one after the other in one `vcan_guest`."""
     def register(make):
         _VCAN_PARTS[name] = make
         return make
@@ -80,23 +92,62 @@ def native_vcan() -> bool:
         return False
 
 
+def pytest_collection_modifyitems(items):
+    """The tests on vcan0 last: the guest runs beside the others (_vcan_started), these wait for it."""
+    on_vcan = [item for item in items if "vcan_guest" in getattr(item, "fixturenames", ())]
+    items[:] = [item for item in items if item not in on_vcan] + on_vcan
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _vcan_started(request, tmp_path_factory):
+    """Every registered vcan part, started at the session's start where a test will use vcan0, so
+    that the guest's minutes pass while the other tests run (it is stopped at the session's end
+    if still running)."""
+    if not any("vcan_guest" in getattr(item, "fixturenames", ()) for item in request.session.items):
+        yield None
+        return
+    started = _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
+    yield started
+    if started[0].poll() is None:
+        started[0].kill()
+        started[0].wait()
+
+
 @pytest.fixture(scope="session")
-def vcan_guest(tmp_path_factory, fmi2_fmus):
-    """Every registered vcan part, run once on vcan0: natively where the host has it, else in one
-    virtme-ng guest (Debian's kernel under qemu without KVM: a boot costs 30-60 s, so one boot
-    serves all parts). Returns {part: its folder}; each part's exit status is in FOLDER/part.status
-    and its output in FOLDER/part.out. In the guest numba is hidden: it would compile for minutes
-    under emulation, and even disabled its import costs ~18 s a process there (lkfmu/_jit.py runs
-    the kernels as plain Python without it)."""
+def vcan_guest(_vcan_started):
+    """{part: its folder} once every vcan part ran (see _start_vcan)."""
     import subprocess
-    from pathlib import Path
+
+    process, folders, out = _vcan_started
+    try:
+        process.wait(timeout=3600)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+    assert process.returncode == 0, ((out / "vng.out").read_text()[-3000:], (out / "vng.err").read_text()[-3000:])
+    return folders
+
+
+def _start_vcan(out: Path, fmi2_fmus: dict):
+    """Start every registered vcan part on vcan0, into folders under `out`: natively where the host
+    has vcan0, else in one virtme-ng guest (Debian's kernel under qemu without KVM: a boot costs
+    30-60 s, so one boot serves all parts). Returns the process, {part: its folder} and `out`;
+    each part's exit status is in FOLDER/part.status and its output in FOLDER/part.out; out/timeline
+    holds when each part ended.
+
+    In the guest numba is hidden: it would compile for minutes under emulation, and even disabled
+    its import costs ~18 s a process there (lkfmu/_jit.py runs the kernels as plain Python without
+    it). A Python process's imports cost a minute or more there, so the parts' processes are forked
+    by one Python that imported them once (tests/forkserver.py: same command lines, files,
+    environment, signals and exit statuses)."""
+    import subprocess
 
     require_tool("candump", "records the bus (can-utils)")
-    out = tmp_path_factory.mktemp("vcan")
     fmus = Path(fmi2_fmus["LaneKeepingController"]).parent
     folders = {name: out / name for name in _VCAN_PARTS}
-    lines = ["set -u"]
+    lines = ["set -u", f"mark() {{ echo \"$(date +%s.%N) $1\" >> {out}/timeline; }}", "mark booted"]
     guest = not native_vcan()
+    python = sys.executable
     if guest:
         vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
         require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
@@ -104,19 +155,28 @@ def vcan_guest(tmp_path_factory, fmi2_fmus):
         hidden = out / "without_numba" / "numba"
         hidden.mkdir(parents=True)
         (hidden / "__init__.py").write_text('raise ImportError("numba is hidden in the guest")\n')
+        python = str(out / "python")
         lines += ["modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0",
-                  f"export PYTHONPATH={hidden.parent}${{PYTHONPATH:+:$PYTHONPATH}}"]
+                  f"export PYTHONPATH={hidden.parent}${{PYTHONPATH:+:$PYTHONPATH}}",
+                  "SOCKETS=$(mktemp -d -p /run 2>/dev/null || mktemp -d)",
+                  f"(cd {REPO} && exec {sys.executable} {REPO}/tests/forkserver.py serve $SOCKETS/python.sock "
+                  f"{python} {' '.join(GUEST_PRELOADED)}) > {out}/forkserver.out 2>&1 &",
+                  "SERVER=$!",
+                  "until [ -S $SOCKETS/python.sock ]; do kill -0 $SERVER || exit 3; sleep 0.2; done",
+                  "mark 'fork server ready'"]
     for name, make in _VCAN_PARTS.items():
         folders[name].mkdir()
-        (folders[name] / "part.sh").write_text(make(folders[name], fmus))
+        (folders[name] / "part.sh").write_text(make(folders[name], fmus, python))
         lines.append(f"sh {folders[name]}/part.sh > {folders[name]}/part.out 2>&1; "
-                     f"echo $? > {folders[name]}/part.status")
+                     f"echo $? > {folders[name]}/part.status; mark '{name} done'")
+    if guest:
+        lines.append("kill $SERVER")
     (out / "run.sh").write_text("\n".join(lines) + "\n")
     command = ([vng, "--disable-kvm", "-r", kernels[-1], "--user", "root", "--rwdir", str(out),
                 "--exec", f"sh {out / 'run.sh'}"] if guest else ["sh", str(out / "run.sh")])
-    done = subprocess.run(command, capture_output=True, text=True, timeout=3600, cwd=Path(__file__).parents[1])
-    assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
-    return folders
+    with open(out / "vng.out", "w") as stdout, open(out / "vng.err", "w") as stderr:
+        process = subprocess.Popen(command, stdout=stdout, stderr=stderr, cwd=REPO)
+    return process, folders, out
 
 
 def vcan_part_folder(folders: dict, name: str):

@@ -55,11 +55,12 @@ WAIT_FOR = """wait_for() {  # until file $2 holds $1; fails at once if process $
 
 def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
                 setup: str = "", run_extra: str = "", after_run: str = "", kills: bool = True, also: str = "",
-                options: str = "") -> str:
+                options: str = "", also_scale: float | None = None) -> str:
     """Shell commands: `run --nodes` (with `run_extra` while it runs, `after_run` once it
     ended), then, with `kills`, an ECU killed (SIGTERM) and a plant killed (SIGKILL) half way
-    through their runs; `also`: a second scenario's `run --nodes` (into out/also). `options` go
-    to every run; a PYTHONPATH that `setup` exports is kept (after the repository)."""
+    through their runs; `also`: a second scenario's `run --nodes` (into out/also), at time scale
+    `also_scale` (default `scale`). `options` go to every run; a PYTHONPATH that `setup` exports
+    is kept (after the repository)."""
     common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet {options}"
     half = stop * scale / 2
     kill_runs = textwrap.dedent(f"""\
@@ -89,7 +90,7 @@ L="{python} -m harness.cli"
 $L run {common} --nodes --out {out}/run --fmu-dir {fmus} > {out}/run.out 2>&1 &
 RUN=$!
 {run_extra}wait $RUN; echo $? > {out}/run.status
-{after_run}{kill_runs}""" + (f"""$L run {also} --can {bus} --stop-time {stop} --time-scale {scale} --quiet {options} \
+{after_run}{kill_runs}""" + (f"""$L run {also} --can {bus} --stop-time {stop} --time-scale {also_scale or scale} --quiet {options} \
     --nodes --out {out}/also --fmu-dir {fmus} > {out}/also.out 2>&1; echo $? > {out}/also.status
 """ if also else "")
 
@@ -130,8 +131,9 @@ def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4", 
 
     A busy host makes the ECU's commands late in bus time (a wall-clock stall over the time
     scale): a response that starts up to `lag` later differs from the reference by at most `lag`
-    times the largest rate of the figure's column, which the tolerances add to their own. `lag`
-    is the ECU's largest command lateness, as it measured it, and one plant step."""
+    times the largest rate of the figure's column, which the tolerances add to their own (the
+    final speed's too: a braking command late by `lag` changes it by at most that). `lag` is the
+    ECU's largest command lateness, as it measured it, and one plant step."""
     result = run_closed_loop(with_overrides(resolve_scenario(scenario), stop_time=stop))
     reference = evaluate(result)
     plant = evaluation(run / "plant" / "evaluation.json")
@@ -152,7 +154,7 @@ def check_close_to_in_process(run: Path, stop: float, scenario: str = "table4", 
                            ("max_lateral_deviation", 0.02 + allowance("lateral_deviation")),
                            ("max_heading_error", 0.02 + allowance("heading_error")),
                            ("min_obstacle_clearance", 0.05 + allowance("obstacle_clearance")),
-                           ("final_speed", speed_tolerance)):
+                           ("final_speed", speed_tolerance + allowance("speed"))):
         assert plant["metrics"][key] == pytest.approx(reference["metrics"][key], abs=tolerance), (key, lag)
     assert plant["can"]["fallbacks"] == 0
     assert ecu["samples"] > 0.5 * reference["metrics"]["samples"]
@@ -243,9 +245,20 @@ def _bus_times(path: Path, origin: float, scale: float, rx: bool, name: str, **s
     return out
 
 
+def lateness(report: dict, *figures: str) -> float:
+    """The largest of a node's own lateness figures (its evaluation's, in ms) in simulated s: how
+    late a busy host made it act (0 where it kept time)."""
+    return max(((report.get(name) or {}).get("max", 0.0) for name in figures), default=0.0) / 1e3
+
+
+ECU_LATENESS = ("command_lateness_ms", "cyclic_frame_lateness_ms")  # the ECU's timing figures
+PLANT_LATENESS = ("step_lateness_ms",)
+
+
 def check_ecu_killed(run: Path, scale: float) -> None:
-    """The plant's actuator falls back within its stale time once the ECU's frames stop, and the
-    vehicle stays in the model's domain (the plant completes)."""
+    """The plant's actuator falls back within its stale time once the ECU's frames stop (and the
+    plant's own lateness: its steps notice), and the vehicle stays in the model's domain (the
+    plant completes)."""
     assert (run / "ecu.status").read_text().strip() == "130"  # SIGTERM: files finished
     ecu = evaluation(run / "ecu" / "evaluation.json")
     assert ecu["status"] == "interrupted" and ecu["message"].startswith("interrupted by SIGTERM at t = ")
@@ -257,7 +270,7 @@ def check_ecu_killed(run: Path, scale: float) -> None:
     fallback = next(float(line.split()[0]) for line in (run / "plant" / "events.log").read_text().splitlines()
                     if "actuator fallback" in line)
     stale = ActuatorLimits().stale_cycles * CYCLE
-    assert 0 < fallback - last_command <= stale + 0.005
+    assert 0 < fallback - last_command <= stale + 0.005 + lateness(plant["plant"], *PLANT_LATENESS)
     steps = np.genfromtxt(run / "plant" / "timeseries.csv", delimiter=",", names=True)
     after = steps["time"] > fallback + 0.05
     assert np.allclose(steps["beta"][after], ActuatorLimits().fallback_beta)
@@ -265,7 +278,8 @@ def check_ecu_killed(run: Path, scale: float) -> None:
 
 
 def check_plant_killed(run: Path, scale: float) -> None:
-    """The ECU drops its request within its feedback timeout once the plant's frames stop."""
+    """The ECU drops its request within its feedback timeout once the plant's frames stop (and its
+    own lateness: its loop notices)."""
     assert (run / "ecu.status").read_text().strip() == "0"
     ecu = evaluation(run / "ecu" / "evaluation.json")
     assert ecu["ecu"]["request_drops"]["stale_feedback"] == 1
@@ -274,7 +288,7 @@ def check_plant_killed(run: Path, scale: float) -> None:
     last_feedback = max(_bus_times(log, origin, scale, True, "VehicleMotion"))
     dropped = _bus_times(log, origin, scale, False, "SteeringCommand", SteerRequest=0)
     assert dropped and all(t > last_feedback for t in dropped)
-    assert dropped[0] - last_feedback <= FEEDBACK_TIMEOUT_CYCLES * CYCLE + 0.005
+    assert dropped[0] - last_feedback <= FEEDBACK_TIMEOUT_CYCLES * CYCLE + 0.005 + lateness(ecu["ecu"], *ECU_LATENESS)
     assert "request dropped (stale_feedback)" in (run / "ecu" / "events.log").read_text()
 
 

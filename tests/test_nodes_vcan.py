@@ -11,11 +11,12 @@ the two nodes logged (each sent its frames, and received every other frame on th
 order); a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the
 plant, a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log
 replays with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE); the MPC
-(mpc_table4) completes close to its in-process run at its fixed period; killing the ECU makes the
-actuator fall back within its stale time with the vehicle in the domain, killing the plant makes
-the ECU drop its request within its timeout.
+(mpc_table4, on a clock slowed twice as much) completes close to its in-process run at its fixed
+period; killing the ECU makes the actuator fall back within its stale time with the vehicle in
+the domain, killing the plant makes the ECU drop its request within its timeout.
 """
 
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -23,11 +24,13 @@ import pytest
 
 from conftest import vcan_part, vcan_part_folder
 from harness.can.codec import FrameCodec
-from test_nodes import (MPC, check_close_to_in_process, check_ecu_killed, check_mpc_close_to_in_process,
-                        check_plant_killed, frames, keys, node_script, since_joined)
+from test_nodes import (CYCLE, ECU_LATENESS, MPC, PLANT_LATENESS, check_close_to_in_process, check_ecu_killed,
+                        check_mpc_close_to_in_process, check_plant_killed, evaluation, frames, keys, lateness,
+                        node_script, since_joined)
 
 STOP_TIME = 0.3  # s of table4
 TIME_SCALE = 150.0
+MPC_TIME_SCALE = 300.0  # the plain-Python MPC's sample takes up to 2.5 s there: 6 s a period (20 ms) leaves room
 CODEC = FrameCodec()
 
 
@@ -60,7 +63,7 @@ echo $STALE > {out}/stale.txt
 
 
 @vcan_part("nodes")
-def _node_commands(out: Path, fmus: Path) -> str:
+def _node_commands(out: Path, fmus: Path, python: str) -> str:
     """The node scripts on vcan0 under candump, the injection while table4 runs, the replay."""
     setup = f"candump -L vcan0 > {out}/capture.log &\nDUMP=$!\nsleep 0.3\n"
     replay = f"""sleep 0.3
@@ -74,8 +77,8 @@ canplayer -I {out}/plant_fast.log
 sleep 0.3
 kill $DUMP
 """
-    return node_script(out, fmus, "socketcan:vcan0", STOP_TIME, TIME_SCALE, setup=setup,
-                       run_extra=_injection(out), after_run=replay, also=str(MPC),
+    return node_script(out, fmus, "socketcan:vcan0", STOP_TIME, TIME_SCALE, python=python, setup=setup,
+                       run_extra=_injection(out), after_run=replay, also=str(MPC), also_scale=MPC_TIME_SCALE,
                        options="--no-recording")  # rerun's import is slow there
 
 
@@ -113,11 +116,15 @@ def test_candump_capture_equals_the_union_of_both_nodes_logs(guest_run):
     injected = [(int(text.split("#")[0], 16), bytes.fromhex(text.split("#")[1]))
                 for text in injected_frames() + [stale]]
     assert Counter(capture) == Counter(ecu_sent + plant_sent + injected)
+    # a node stops at its scenario's end; the other may send a cycle's frames more (the plant's: 3
+    # feedback, ActuatorStatus, a lane set), and a cycle more for every cycle either was late by
+    lag = max(lateness(evaluation(guest_run / "run" / "ecu" / "evaluation.json")["ecu"], *ECU_LATENESS),
+              lateness(evaluation(guest_run / "run" / "plant" / "evaluation.json")["plant"], *PLANT_LATENESS))
+    after = 7 * (1 + math.ceil(lag / CYCLE - 1e-9))
     for log, sent in ((ecu, ecu_sent), (plant, plant_sent)):  # everything else, in bus order,
         received, others = keys(frames(log, rx=True)), _without(capture, sent)  # until the node stopped
         others = since_joined(received, others)  # from when it joined the bus
-        # what came after it stopped: at most a cycle's frames (the plant's: 3 feedback, ActuatorStatus, a lane set)
-        assert received == others[:len(received)] and len(others) - len(received) <= 7
+        assert received == others[:len(received)] and len(others) - len(received) <= after, lag
     assert len(ecu_sent) > 50 and len(plant_sent) > 50
 
 

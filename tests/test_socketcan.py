@@ -14,7 +14,6 @@ SocketCAN tests), two runs of table4:
 """
 
 import json
-import sys
 import textwrap
 from pathlib import Path
 
@@ -44,10 +43,10 @@ def _forged(counter: int) -> str:
 
 
 @vcan_part("socketcan")
-def _run_commands(out: Path, fmus: Path) -> str:
+def _run_commands(out: Path, fmus: Path, python: str) -> str:
     """Shell commands on vcan0: the clean run under candump, then the attacked run with cansend
     while it runs (`alive` marks it still going after the last frame)."""
-    run = (f"{sys.executable} -m harness.cli run table4 --can socketcan:vcan0 --stop-time {STOP_TIME} "
+    run = (f"{python} -m harness.cli run table4 --can socketcan:vcan0 --stop-time {STOP_TIME} "
            f"--fmu-dir {fmus} --quiet --no-recording --out {out}")
     bad_crc = "\n".join(f"cansend vcan0 {_bad_crc(k)}" for k in range(BAD_CRC_FRAMES))
     forged = "\n".join(f"cansend vcan0 {_forged(counter)}" for counter in (7, 8, 9))

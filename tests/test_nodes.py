@@ -256,9 +256,10 @@ PLANT_LATENESS = ("step_lateness_ms",)
 
 
 def check_ecu_killed(run: Path, scale: float) -> None:
-    """The plant's actuator falls back within its stale time once the ECU's frames stop (and the
-    plant's own lateness: its steps notice), and the vehicle stays in the model's domain (the
-    plant completes)."""
+    """The plant's actuator falls back within its stale time once the ECU's frames stop, and the
+    vehicle stays in the model's domain (the plant completes). The fallback's time is the plant's
+    step time, the commands' their arrival on the bus: a plant late by its measured step lateness
+    reads the one that much behind the other."""
     assert (run / "ecu.status").read_text().strip() == "130"  # SIGTERM: files finished
     ecu = evaluation(run / "ecu" / "evaluation.json")
     assert ecu["status"] == "interrupted" and ecu["message"].startswith("interrupted by SIGTERM at t = ")
@@ -270,7 +271,8 @@ def check_ecu_killed(run: Path, scale: float) -> None:
     fallback = next(float(line.split()[0]) for line in (run / "plant" / "events.log").read_text().splitlines()
                     if "actuator fallback" in line)
     stale = ActuatorLimits().stale_cycles * CYCLE
-    assert 0 < fallback - last_command <= stale + 0.005 + lateness(plant["plant"], *PLANT_LATENESS)
+    late = lateness(plant["plant"], *PLANT_LATENESS)
+    assert -late < fallback - last_command <= stale + 0.005 + late
     steps = np.genfromtxt(run / "plant" / "timeseries.csv", delimiter=",", names=True)
     after = steps["time"] > fallback + 0.05
     assert np.allclose(steps["beta"][after], ActuatorLimits().fallback_beta)

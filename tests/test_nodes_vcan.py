@@ -11,7 +11,7 @@ the two nodes logged (each sent its frames, and received every other frame on th
 order); a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the
 plant, a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log
 replays with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE); the MPC
-(mpc_table4, on a clock slowed twice as much) completes close to its in-process run at its fixed
+(mpc_table4, on a clock slowed four times as much) completes close to its in-process run at its fixed
 period; killing the ECU makes the actuator fall back within its stale time with the vehicle in
 the domain, killing the plant makes the ECU drop its request within its timeout.
 """
@@ -30,7 +30,7 @@ from test_nodes import (CYCLE, ECU_LATENESS, MPC, PLANT_LATENESS, check_close_to
 
 STOP_TIME = 0.3  # s of table4
 TIME_SCALE = 150.0
-MPC_TIME_SCALE = 300.0  # the plain-Python MPC's sample takes up to 2.5 s there: 6 s a period (20 ms) leaves room
+MPC_TIME_SCALE = 600.0  # the plain-Python MPC's sample takes 2.5-8 s there: 12 s a period (20 ms)
 CODEC = FrameCodec()
 
 

@@ -92,38 +92,53 @@ def native_vcan() -> bool:
         return False
 
 
-def pytest_collection_modifyitems(items):
-    """The tests on vcan0 last: the guest runs beside the others (_vcan_started), these wait for it."""
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist (pyproject's addopts): a test module a group (its module fixtures run
+    once), the tests on vcan0 one group, first: their worker boots the guest at once and waits
+    for it while the others run the rest. Without: the tests on vcan0 last, the guest started
+    with the session (_vcan_started) so that it runs beside the others."""
     on_vcan = [item for item in items if "vcan_guest" in getattr(item, "fixturenames", ())]
-    items[:] = [item for item in items if item not in on_vcan] + on_vcan
+    rest = [item for item in items if item not in on_vcan]
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group("vcan" if item in on_vcan else item.nodeid.split("::")[0]))
+    items[:] = on_vcan + rest if hasattr(config, "workerinput") else rest + on_vcan
 
 
 @pytest.fixture(scope="session", autouse=True)
 def _vcan_started(request, tmp_path_factory):
-    """Every registered vcan part, started at the session's start where a test will use vcan0, so
-    that the guest's minutes pass while the other tests run (it is stopped at the session's end
-    if still running)."""
-    if not any("vcan_guest" in getattr(item, "fixturenames", ()) for item in request.session.items):
+    """Every registered vcan part, started at the session's start where a test will use vcan0 (in
+    a pytest-xdist worker: when its first test on vcan0 asks, see pytest_collection_modifyitems),
+    so that the guest's minutes pass while the other tests run; stopped at the session's end if
+    still running."""
+    if hasattr(request.config, "workerinput") or not any(
+            "vcan_guest" in getattr(item, "fixturenames", ()) for item in request.session.items):
         yield None
         return
     started = _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
     yield started
-    if started[0].poll() is None:
-        started[0].kill()
-        started[0].wait()
+    _stop(started[0])
+
+
+def _stop(process) -> None:
+    if process.poll() is None:
+        process.kill()
+        process.wait()
 
 
 @pytest.fixture(scope="session")
-def vcan_guest(_vcan_started):
+def vcan_guest(request, _vcan_started, tmp_path_factory):
     """{part: its folder} once every vcan part ran (see _start_vcan)."""
     import subprocess
 
-    process, folders, out = _vcan_started
+    started = _vcan_started or _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
+    process, folders, out = started
+    if _vcan_started is None:
+        request.addfinalizer(lambda: _stop(process))
     try:
         process.wait(timeout=3600)
     except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
+        _stop(process)
     assert process.returncode == 0, ((out / "vng.out").read_text()[-3000:], (out / "vng.err").read_text()[-3000:])
     return folders
 

@@ -86,6 +86,7 @@ nav:
       - The figures and how they are measured: performance.md
       - NMPC step time: performance-mpc.md
       - Runs around the controller: performance-runs.md
+      - The test suite: performance-tests.md
   - Reliability and security:
       - What is checked: security.md
       - Edge cases: reliability.md

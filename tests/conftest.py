@@ -96,8 +96,8 @@ def native_vcan() -> bool:
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (pyproject's addopts): a test module a group (its module fixtures run
     once), the tests on vcan0 one group, first: their worker boots the guest at once and waits
-    for it while the others run the rest. Without: the tests on vcan0 last, the guest started
-    with the session (_vcan_started) so that it runs beside the others."""
+    for it while the others run the rest. Without workers (-n 0): the tests on vcan0 last, the
+    guest started with the session (_vcan_started) so that it runs beside the others."""
     on_vcan = [item for item in items if "vcan_guest" in getattr(item, "fixturenames", ())]
     rest = [item for item in items if item not in on_vcan]
     for item in items:

@@ -1,10 +1,12 @@
 """The co-simulation master: the controller FMU and a vehicle FMU, stepped to the samples.
 
-At each communication point the master reads the vehicle's state, gives it to the controller
-and reads the controller's outputs (Gauss-Seidel, controller first, no delay). When the
-controller starts a sample, the master covers it in `plant_substeps(duration, step)` equal
-communication steps, as the in-process simulation does, so both runs agree to the bit; with a
-bus, steps are also split where a cyclic frame falls due.
+At each sample's start the master reads the vehicle's state, gives it to the controller and
+reads the controller's outputs (Gauss-Seidel, controller first, no delay). The controller's
+outputs are held until the sample ends, so it is stepped once over the sample; the master
+covers the sample with the vehicle in `plant_substeps(duration, step)` equal communication
+steps, as the in-process simulation does, so both runs agree to the bit; with a bus, steps are
+also split where a cyclic frame falls due (the frames, the actuator's rate limits and its
+stale checks act at each step).
 
 A vehicle FMU other than ours (one without the `scenario` parameter) must have the inputs delta
 and beta and the outputs X, Y, psi, vx, vy, r, by these names or others mapped to them
@@ -246,7 +248,7 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
         while status == COMPLETED and t < scenario.t_end - END_TOLERANCE:
             measured = vehicle.get_reals(sensed) if sensed is SENSED_NAMES else state
             seen = bus.controller_state(t, measured) if bus else measured
-            controller.set(dict(zip(STATE_NAMES, seen)))
+            controller.set_reals(STATE_NAMES, seen)
             reals = dict(zip(SAMPLE_REALS, controller.get_reals(SAMPLE_REALS)))
             integers = dict(zip(SAMPLE_INTEGERS, controller.get_integers(SAMPLE_INTEGERS)))
             sample = integers["sample"]
@@ -261,14 +263,14 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 risk = dict(zip(RISK_REALS, controller.get_reals(RISK_REALS)))
                 bus.new_sample(t, {**reals, **integers, **flags, **risk})
             steps = _steps(t, duration, n, bus)
+            controller.do_step(t, duration)  # its outputs are held over the sample: one step covers it
             for k, (now, h) in enumerate(steps):
                 interrupt.check()
                 if bus:
                     bus.wait_until(now)
                 delta, beta = bus.command(now, h) if bus else (reals["delta"], reals["beta"])
-                vehicle.set({"delta": delta, "beta": beta})
-                for unit in (vehicle, controller):
-                    unit.fmu.doStep(currentCommunicationPoint=now, communicationStepSize=h)
+                vehicle.set_reals(COMMAND, (delta, beta))
+                vehicle.do_step(now, h)
                 state = vehicle.get_reals(STATE_NAMES)
                 end = steps[k + 1][0] if k + 1 < len(steps) else t + duration
                 _check_state(vehicle, state, end)

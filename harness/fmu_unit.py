@@ -10,10 +10,11 @@ import hashlib
 import os
 import re
 import tempfile
-from ctypes import byref
+from ctypes import byref, c_bool, c_double, c_int, c_int32, c_uint
 from pathlib import Path
 
 from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, free)
 from fmpy.fmi3 import FMU3Slave
@@ -23,6 +24,10 @@ from lkfmu.errors import LkfmuError
 from lkfmu.fmu.binding import UNITS
 
 STATUS_NAMES = ("ok", "warning", "discard", "error", "fatal", "pending")
+WARNING = 1  # the worst FMI status that is not a failure
+# variable type: (FMI function suffix, C type) in FMI 2.0 and in FMI 3.0
+TYPED_CALLS = {2: {"Real": ("Real", c_double), "Integer": ("Integer", c_int), "Boolean": ("Boolean", c_int)},
+               3: {"Real": ("Float64", c_double), "Integer": ("Int32", c_int32), "Boolean": ("Boolean", c_bool)}}
 
 
 class HarnessError(LkfmuError):
@@ -95,6 +100,7 @@ class FmuUnit:
         self.units = dict(units or {})
         self._scales: dict[str, tuple[float, float]] = {}
         self._refs: dict[tuple, list] = {}
+        self._calls: dict[tuple, tuple] = {}  # prepared FMI calls (`_call`), made after instantiation
         self.messages: list[tuple[str, str]] = []
         self.fmi3 = self.description.fmiVersion.startswith("3.")
         arguments = dict(guid=self.description.guid, unzipDirectory=str(_extract_once(path, Path(cache))),
@@ -175,6 +181,7 @@ class FmuUnit:
             raise HarnessError(f"{self.path.name} failed to initialise: {self.last_error()} ({error})") from error
 
     def instantiate(self) -> None:
+        self._calls.clear()
         if self.fmi3:
             self.fmu.instantiate(loggingOn=True, logMessage=self._log3)
         else:
@@ -182,6 +189,7 @@ class FmuUnit:
         self.instantiated = True
 
     def set(self, values: dict) -> None:
+        """Set variables of any type by the master's names (each converted to the FMU's unit)."""
         for name, value in values.items():
             variable = self.variables[self.their(name)]
             vr = [variable.valueReference]
@@ -205,19 +213,62 @@ class FmuUnit:
             self._refs[key] = refs, [(k, *self.scale(key[k])) for k in real if self.scale(key[k]) != (1.0, 0.0)]
         return self._refs[key]
 
-    def get_reals(self, names) -> list[float]:
-        refs, conversions = self._references(names)
-        values = (self.fmu.getFloat64 if self.fmi3 else self.fmu.getReal)(refs)
+    def _call(self, direction: str, kind: str, names) -> tuple:
+        """(FMI function, its arguments, the values array, name, conversions) of getting or setting
+        `names` of one type: the value-reference and value arrays are made once and reused."""
+        key = (direction, kind, names)
+        if key not in self._calls:
+            refs, conversions = self._references(names)
+            suffix, ctype = TYPED_CALLS[3 if self.fmi3 else 2][kind]
+            name = f"fmi{3 if self.fmi3 else 2}{direction}{suffix}"
+            values = (ctype * len(refs))()
+            arguments = (self.fmu.component, (c_uint * len(refs))(*refs), len(refs), values)
+            self._calls[key] = (self.fmu._functions[name], arguments + ((len(refs),) if self.fmi3 else ()),
+                                values, name, conversions)
+        return self._calls[key]
+
+    def _get(self, kind: str, names) -> list:
+        function, arguments, values, name, conversions = self._call("Get", kind, names)
+        status = function(*arguments)
+        if status > WARNING:
+            raise FMICallException(function=name, status=status)
+        values = values[:]
         for k, a, b in conversions:  # none where the units agree: the values pass as they are
             values[k] = a * values[k] + b
         return values
 
-    def get_integers(self, names) -> list[int]:
-        refs = self._references(names)[0]
-        return self.fmu.getInt32(refs) if self.fmi3 else self.fmu.getInteger(refs)
+    def get_reals(self, names) -> list[float]:
+        return self._get("Real", tuple(names))
 
-    def get_booleans(self, names) -> list[bool]:
-        return self.fmu.getBoolean(self._references(names)[0])
+    def get_integers(self, names) -> list[int]:
+        return self._get("Integer", tuple(names))
+
+    def get_booleans(self, names) -> list:
+        return self._get("Boolean", tuple(names))
+
+    def set_reals(self, names: tuple, values) -> None:
+        """Set Reals by the master's names (as `set`, through one prepared call)."""
+        function, arguments, array, name, conversions = self._call("Set", "Real", names)
+        array[:] = values
+        for k, a, b in conversions:
+            array[k] = (array[k] - b) / a
+        status = function(*arguments)
+        if status > WARNING:
+            raise FMICallException(function=name, status=status)
+
+    def do_step(self, time: float, step: float) -> None:
+        """doStep from `time` over `step` (FMICallException on a status worse than warning); FMI
+        3.0's event, termination and early-return flags are not read (the harness's FMUs and
+        the master do not use them)."""
+        if ("doStep",) not in self._calls:
+            name = "fmi3DoStep" if self.fmi3 else "fmi2DoStep"
+            flags = (c_bool(True), *(byref(flag) for flag in (c_bool(), c_bool(), c_bool(), c_double())))
+            self._calls[("doStep",)] = (self.fmu._functions[name], self.fmu.component,
+                                        flags if self.fmi3 else (1,), name)
+        function, component, flags, name = self._calls[("doStep",)]
+        status = function(component, time, step, *flags)
+        if status > WARNING:
+            raise FMICallException(function=name, status=status)
 
     def last_error(self) -> str:
         """Why the FMU failed: its last error-level message (the model's own words), else its

@@ -15,8 +15,11 @@ from the same sources. Where that folder cannot be written, numba's locators app
 
 import functools
 import hashlib
+import importlib.machinery
+import importlib.util
 import os
 import re
+import sys
 from pathlib import Path
 
 try:
@@ -87,8 +90,33 @@ def _register_user_cache_locator() -> None:
         impl._locator_classes.insert(0, UserCacheLocator)
 
 
+def _blas_check_without_scipy_linalg() -> None:
+    """numba's first kernel load (compiled or cached) imports numba.np.arraymath, whose BLAS
+    check imports scipy.linalg.cython_blas and with it all of scipy.linalg (0.8 s of a run's
+    start). The check needs only that extension module: it is loaded alone, where scipy.linalg
+    is not imported yet (importing scipy.linalg later is unchanged; kernels that call BLAS,
+    np.dot, take its functions from this module as before)."""
+    if "scipy.linalg" in sys.modules or "scipy.linalg.cython_blas" in sys.modules:
+        return
+    spec = importlib.util.find_spec("scipy")
+    if spec is None or not spec.submodule_search_locations:
+        return  # no scipy: numba finds no BLAS, as before
+    folder = Path(list(spec.submodule_search_locations)[0], "linalg")
+    path = next((folder / f"cython_blas{suffix}" for suffix in importlib.machinery.EXTENSION_SUFFIXES
+                 if (folder / f"cython_blas{suffix}").is_file()), None)
+    if path is None:
+        return
+    import scipy  # noqa: F401  (numba imports it anyway)
+
+    blas = importlib.util.spec_from_file_location("scipy.linalg.cython_blas", path)
+    module = importlib.util.module_from_spec(blas)
+    blas.loader.exec_module(module)
+    sys.modules[blas.name] = module
+
+
 if numba is not None:
     _register_user_cache_locator()
+    _blas_check_without_scipy_linalg()
 
 
 def kernel(function):

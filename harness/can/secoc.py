@@ -28,9 +28,6 @@ import string
 from dataclasses import dataclass
 from pathlib import Path
 
-from cryptography.hazmat.primitives.ciphers import algorithms
-from cryptography.hazmat.primitives.cmac import CMAC
-
 from harness.can.codec import FrameCodec
 from lkfmu.errors import LkfmuError
 
@@ -120,6 +117,9 @@ class _Mac:
     def __init__(self, key: bytes, codec: FrameCodec):
         if len(key) != KEY_BYTES:
             raise SecOcKeyError(f"a SecOC key is {KEY_BYTES} bytes, got {len(key)}")
+        from cryptography.hazmat.primitives.ciphers import algorithms  # a run without SecOC does not load it
+        from cryptography.hazmat.primitives.cmac import CMAC
+
         self._cmac = CMAC(algorithms.AES(key))  # copied per frame: the key schedule is done once
         self.layouts = secured_layouts(codec)
 

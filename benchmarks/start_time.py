@@ -9,7 +9,8 @@ run on that tree in turn with this one (PYTHONPATH), in the same rounds. `python
 interpreter's start and exit, for scale. The first doStep is the first call of either FMU
 model's `do_step` (the run's process exits there). CPU: the process's user and system time
 (over the wall time, a host busy with other jobs inflates it far less). Each tree builds its
-FMUs once, into a temporary folder, in a warm-up run that is not counted.
+FMUs once, into a temporary folder, in a warm-up run that is not counted; the children cache
+their bytecode in that folder too.
 """
 
 import sys
@@ -51,13 +52,21 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _timed(command: list[str], tree: str, cwd, first_step: bool) -> tuple[float, float]:
+def _environment(tree: str, folder) -> dict:
+    """The children's: `tree` first on the path, the bytecode of every tree cached in `folder`
+    (part of a warm cache; this host's PYTHONDONTWRITEBYTECODE would compile every module anew)."""
+    import os
+
+    env = {**os.environ, "PYTHONPATH": tree, "PYTHONPYCACHEPREFIX": str(folder / "pycache")}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
+def _timed(command: list[str], env: dict, cwd, first_step: bool) -> tuple[float, float]:
     """(wall, CPU) seconds from spawning `command` to its end, or to the first doStep it
     reports (where it exits). It runs in `cwd`, so that `python -m` does not import from here."""
-    import os
     import subprocess
 
-    env = {**os.environ, "PYTHONPATH": tree}
     cpu = _children_cpu()
     started = time.monotonic()
     done = subprocess.run(command, env=env, cwd=cwd, capture_output=True, text=True)
@@ -104,14 +113,13 @@ def main() -> None:
         for label, tree in trees:  # warm-up: builds the FMUs, fills the caches
             warm = [python, "-m", "harness.cli", "run", args.scenario, "--quiet", "--stop-time", "0.1",
                     "--fmu-dir", str(folder / label / "fmu"), "--out", str(folder / label / "warm")]
-            subprocess.run(warm, env={**os.environ, "PYTHONPATH": tree}, cwd=folder, check=True,
-                           capture_output=True)
+            subprocess.run(warm, env=_environment(tree, folder), cwd=folder, check=True, capture_output=True)
         times = {(label, name): [] for label, _ in trees for name in commands(label)}
         for _ in range(args.repeat):
             for label, tree in trees:
                 for name, (command, first_step) in commands(label).items():
                     shutil.rmtree(folder / label / "run", ignore_errors=True)
-                    times[label, name].append(_timed(command, tree, folder, first_step))
+                    times[label, name].append(_timed(command, _environment(tree, folder), folder, first_step))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     print(f"scenario {args.scenario}, one core, medians of {args.repeat} fresh processes [s]: wall (CPU) "

@@ -120,7 +120,9 @@ def main():
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one scenario's figures
     args = parser.parse_args()
     os.sched_setaffinity(0, {args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))})
+    here = Path(__file__).resolve().parents[1]
     if args.calls:
+        sys.path.insert(0, str(here))  # this tree's harness, not an installed one
         calls(args.repeat)
         return
     names = args.only or SCENARIOS
@@ -130,7 +132,6 @@ def main():
     print(f"one core, medians of {args.repeat} timed runs (load average "
           f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}); share = the controller's solve time / wall time")
     print(f"{'scenario':28s}" + "".join(f"{'RTF ' + kind:>10s}{'cpu':>7s}{'share':>7s}" for kind in KINDS))
-    here = Path(__file__).resolve().parents[1]
     for name in names:
         for label, tree in ([("ref", Path(args.reference).resolve())] if args.reference else []) + [("", here)]:
             command = [sys.executable, __file__, "--json", "--only", name, "--repeat", str(args.repeat)]

@@ -1,6 +1,5 @@
 """What a command loads before it works: `lkfmu --help` none of the heavy packages, numba's
-first kernel load not scipy.linalg (yet BLAS kernels and scipy.linalg still work), and the
-recorder made in the background reports a failure where the run uses it."""
+first kernel load not scipy.linalg (yet BLAS kernels and scipy.linalg still work)."""
 
 import json
 import os
@@ -8,10 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
-from harness.cli.common import BackgroundRecorder
-from lkfmu.errors import LkfmuError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,39 +52,3 @@ print(json.dumps({"linalg_before": before, "dot_error": float(abs(product(a, b) 
     assert result["linalg_before"] is False
     assert result["dot_error"] < 1e-12
     assert result["solve_error"] < 1e-12
-
-
-def test_a_recorder_that_could_not_be_made_fails_at_its_first_use():
-    def make():
-        raise LkfmuError("run.rrd: cannot write")
-
-    recorder = BackgroundRecorder(make)
-    with pytest.raises(LkfmuError, match="cannot write"):
-        recorder.add_step({"time": 0.0})
-    with pytest.raises(LkfmuError, match="cannot write"):
-        recorder.close()
-
-
-def test_a_background_recorder_hands_every_call_to_the_recorder():
-    calls = []
-
-    class Recorder:
-        path = Path("run.rrd")
-
-        def add_step(self, row):
-            calls.append(("step", row))
-
-        def add_sample(self, row):
-            calls.append(("sample", row))
-
-        def event(self, time, level, text):
-            calls.append(("event", time, level, text))
-
-    recorder = BackgroundRecorder(Recorder)
-    recorder.event(0.0, "info", "started")
-    recorder.add_step({"time": 0.0})
-    recorder.add_sample({"time": 0.0})
-    recorder.add_step({"time": 0.001})
-    assert recorder.path == Path("run.rrd")
-    assert calls == [("event", 0.0, "info", "started"), ("step", {"time": 0.0}), ("sample", {"time": 0.0}),
-                     ("step", {"time": 0.001})]

@@ -3,7 +3,6 @@ scenario into a run directory whose files are finished whatever happens."""
 
 import argparse
 import sys
-import threading
 from pathlib import Path
 
 from lkfmu import interrupt
@@ -85,38 +84,6 @@ def _progress(enabled: bool):
     return update, bar.close
 
 
-class BackgroundRecorder:
-    """The run's recorder (harness.recording.RerunRecorder), made by `make` in a thread of its
-    own while the run sets up (loads the FMUs and numba's kernels): `import rerun` and the
-    recording's set-up (about 1 s) overlap with that where a core is free. The first call to it
-    waits for the thread (and raises what the thread raised); every call goes to the recorder."""
-
-    def __init__(self, make):
-        self._made = {}
-        self._thread = threading.Thread(target=self._make, args=(make,), name="lkfmu-recorder", daemon=True)
-        self._thread.start()
-
-    def _make(self, make) -> None:
-        try:
-            self._made["recorder"] = make()
-        except BaseException as error:  # raised in the run's thread at the first call
-            self._made["error"] = error
-
-    @property
-    def recorder(self):
-        self._thread.join()  # at once once it has ended
-        if "error" in self._made:
-            raise self._made["error"]
-        recorder = self._made["recorder"]
-        self.add_step, self.add_sample, self.event = recorder.add_step, recorder.add_sample, recorder.event  # per row
-        return recorder
-
-    def __getattr__(self, name):  # add_step, path, recording_id, finish, close, ...: the recorder's
-        if name.startswith("_"):
-            raise AttributeError(name)
-        return getattr(self.recorder, name)
-
-
 def execute(scenario, args, start) -> int:
     """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
     whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
@@ -141,8 +108,7 @@ def execute(scenario, args, start) -> int:
         write_geometry(directory / "geometry.json", scenario)
         paced = getattr(args, "paced", False) or getattr(args, "realtime", False)  # a bus node or --realtime
         batch = REALTIME_BATCH_ROWS if paced else BATCH_ROWS
-        recorder = None if args.no_recording else BackgroundRecorder(
-            lambda: RerunRecorder(directory / "run.rrd", scenario, text, batch, paced))
+        recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text, batch, paced)
         sinks += [recorder] if recorder else []
         result = start(sinks, progress)
     except BaseException as error:

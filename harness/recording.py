@@ -35,6 +35,7 @@ import numpy as np
 from lkfmu.columns import RowBlock
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.scenario import Scenario
+from lkfmu.trace import STEP_COLUMNS as TRACE_COLUMNS
 
 APPLICATION_ID = "lkfmu"
 BATCH_ROWS = 16384  # rows a batch: a 10-minute run at 1 ms keeps about 0.7 MiB of index
@@ -126,6 +127,7 @@ DECAYING = ("signals/cost",)  # the cost falls as the controller settles: its le
 TITLED = ("signals/deviation", "signals/orientation")  # one series, named by the plot's title: no legend
 TEXT_LEVELS = {"info": "INFO", "warn": "WARN", "error": "ERROR"}
 STEP_COLUMNS = ("time", *STEP_SIGNALS, "X", "Y", "psi")
+_FROM_TRACE = [TRACE_COLUMNS.index(name) for name in STEP_COLUMNS]  # where the trace's rows hold them
 SAMPLE_COLUMNS = ("time", "step", *SAMPLE_SIGNALS)
 SIDES = (("lower", -1), ("upper", 1))
 
@@ -496,9 +498,12 @@ class RerunRecorder:
             self.stream.log(bound.entity, rr.SeriesLines(names=bound.name, colors=bound.colour, widths=1.0),
                             static=True)
 
-    def add_step(self, row: dict) -> None:
-        if self.step_rows.append([row[name] for name in STEP_COLUMNS]):
-            self._send_steps()
+    def add_steps(self, rows: np.ndarray) -> None:
+        rows, start = rows[:, _FROM_TRACE], 0
+        while start < len(rows):
+            start += self.step_rows.extend(rows[start:])
+            if self.step_rows.full:
+                self._send_steps()
 
     def add_sample(self, row: dict) -> None:
         if self.sample_rows.append([row["time"], self._current_step(), *(row[name] for name in SAMPLE_SIGNALS)]):

@@ -14,6 +14,9 @@ import re
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
+import orjson
+
 from lkfmu.errors import LkfmuError
 from lkfmu.scenario import NAME_PATTERN
 from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
@@ -48,6 +51,27 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
     return directory, created
 
 
+_INTEGERS = [STEP_COLUMNS.index(name) for name in ("sample", "lane_departure_warning", "collision_warning")]
+
+
+def csv_lines(rows: np.ndarray) -> str:
+    """The CSV lines of step rows (n, STEP_COLUMNS), byte for byte as csv.writer writes the row
+    dicts (floats as repr, the sample and the warnings as integers), formatted in C: orjson's
+    shortest round-trip digits are repr's wherever repr writes no exponent (|x| in [1e-4, 1e16)
+    or 0), and the other values (and inf, nan) are repr's own."""
+    cells = rows.tolist()
+    for row in cells:
+        for j in _INTEGERS:
+            row[j] = int(row[j])
+    magnitude = np.abs(rows)
+    spelled = ~(((magnitude >= 1e-4) & (magnitude < 1e16)) | (rows == 0))
+    spelled[:, _INTEGERS] = False
+    for i, j in zip(*np.nonzero(spelled)):
+        cells[i][j] = repr(cells[i][j])
+    text = orjson.dumps(cells).decode()  # [[...],[...]], the spelled values quoted
+    return text[2:-2].replace("],[", "\r\n").replace('"', "") + "\r\n" if cells else ""
+
+
 def _cells(row: dict, columns: tuple) -> list:
     """A row's cells in column order: booleans as 0/1 (floats print as repr does, inf as inf)."""
     return [int(value) if isinstance(value := row[name], bool) else value for name in columns]
@@ -62,11 +86,12 @@ class RunFiles:
         self.directory.mkdir(parents=True, exist_ok=True)
         (self.directory / "scenario.toml").write_text(scenario_text)
         self._files = []
-        self._steps = self._writer("timeseries.csv", STEP_COLUMNS)
+        self._writer("timeseries.csv", STEP_COLUMNS)
+        self._steps = self._files[-1]
         self._samples = self._writer("samples.csv", SAMPLE_COLUMNS)
         self._events = open(self.directory / "events.log", "w")
         self._files.append(self._events)
-        self._step_rows = []  # not yet written
+        self._step_rows = []  # CSV lines not yet written
 
     def _writer(self, name, columns):
         handle = open(self.directory / name, "w", newline="")
@@ -75,8 +100,8 @@ class RunFiles:
         writer.writerow(columns)
         return writer
 
-    def add_step(self, row: dict) -> None:
-        self._step_rows.append(_cells(row, STEP_COLUMNS))
+    def add_steps(self, rows: np.ndarray) -> None:
+        self._step_rows.append(csv_lines(rows))
 
     def add_sample(self, row: dict) -> None:
         self._samples.writerow(_cells(row, SAMPLE_COLUMNS))
@@ -87,7 +112,7 @@ class RunFiles:
         self._events.flush()
 
     def _write_steps(self) -> None:
-        self._steps.writerows(self._step_rows)
+        self._steps.write("".join(self._step_rows))
         self._step_rows.clear()
 
     def flush(self) -> None:

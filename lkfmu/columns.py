@@ -31,6 +31,18 @@ class RowBlock:
         self.count += 1
         return self.count == self.values.shape[1]
 
+    def extend(self, rows: np.ndarray) -> int:
+        """Store the first of `rows` (n, columns) that fit; how many did (the block is full
+        when fewer than n)."""
+        count = min(len(rows), self.values.shape[1] - self.count)
+        self.values[:, self.count:self.count + count] = rows[:count].T
+        self.count += count
+        return count
+
+    @property
+    def full(self) -> bool:
+        return self.count == self.values.shape[1]
+
     @property
     def filled(self) -> np.ndarray:
         """The rows stored so far, by column (a view)."""
@@ -58,6 +70,16 @@ class ColumnTable:
             values[j] = codes.setdefault(values[j], len(codes))
         if self._latest.append(values):
             self._spill()
+
+    def extend(self, rows: np.ndarray) -> None:
+        """Append rows (n, columns) of values in column order (a table without STR columns)."""
+        if self._codes:
+            raise TypeError("extend takes no STR columns")  # pragma: no cover - a caller's mistake
+        start = 0
+        while start < len(rows):
+            start += self._latest.extend(rows[start:])
+            if self._latest.full:
+                self._spill()
 
     def _spill(self) -> None:
         if self._file is None:

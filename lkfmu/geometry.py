@@ -10,15 +10,29 @@ import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.params import VehicleParams
-from lkfmu.road import Box
+from lkfmu.road import Box, box_corners
+
+
+def _body(p: VehicleParams) -> tuple[float, float]:
+    """The body's length and the shift from the CoG to its centre along the heading."""
+    front = p.lf + p.front_overhang
+    rear = p.lr + p.rear_overhang
+    return front + rear, 0.5 * (front - rear)
 
 
 def vehicle_footprint(x: float, y: float, psi: float, p: VehicleParams) -> Box:
     """The vehicle's body as a box: length lf + lr plus overhangs, width w_t, rotated by psi."""
-    front = p.lf + p.front_overhang
-    rear = p.lr + p.rear_overhang
-    shift = 0.5 * (front - rear)  # from the CoG to the box centre, along the heading
-    return Box(x + shift * math.cos(psi), y + shift * math.sin(psi), front + rear, p.wt, psi)
+    length, shift = _body(p)
+    return Box(x + shift * math.cos(psi), y + shift * math.sin(psi), length, p.wt, psi)
+
+
+def footprint_corners(states: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """The corners (n, 4, 2) of `vehicle_footprint` at the states' (X, Y, psi) (n, >= 3), in
+    one product for all of them (the same operations as `Box.corners`, so the same values)."""
+    length, shift = _body(p)
+    psi = states[:, 2]
+    cos, sin = np.fromiter(map(math.cos, psi), float, len(psi)), np.fromiter(map(math.sin, psi), float, len(psi))
+    return box_corners(states[:, 0] + shift * cos, states[:, 1] + shift * sin, length, p.wt, cos, sin)
 
 
 @kernel

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lkfmu.params import VehicleParams
-from lkfmu.vehicle import plant_step
+from lkfmu.vehicle import at_rest, plant_steps
 
 SENSED = ("x", "y", "psi", "vx", "vy", "r")  # the [sensors] tables, in the state's order
 SENSOR_FIELDS = ("noise", "bias", "delay", "rate")
@@ -117,10 +117,30 @@ class PlantModel:
         self.applied = (0.0, 0.0)
 
     def step(self, t: float, state, delta: float, beta: float, h: float) -> np.ndarray:
-        if not self.actuators.nominal:
-            delta, beta = self.actuators.apply(t, delta, beta, h)
-        self.applied = (delta, beta)
-        return plant_step(state, delta, beta, h, self.params_at(state))
+        states, error = self.steps(t, state, delta, beta, h, 1)
+        if error is not None:
+            raise error
+        return states[0]
+
+    def steps(self, t: float, state, delta: float, beta: float, duration: float, n: int):
+        """`step` n times over [t, t + duration] (steps of duration / n, commanded (delta,
+        beta) from t): `lkfmu.vehicle.plant_steps`' states and error. The nominal car takes
+        them in one compiled call; actuator dynamics and friction zones one step at a time."""
+        if self.actuators.nominal and self.friction.patch is None and self.friction.split is None:
+            self.applied = (delta, beta)
+            return plant_steps(state, delta, beta, duration, n, self.params)
+        states = np.empty((n, 6))
+        for i in range(n):
+            applied = (delta, beta)
+            if not self.actuators.nominal:
+                applied = self.actuators.apply(t + duration * i / n, delta, beta, duration / n)
+            self.applied = applied
+            row, error = plant_steps(state, *applied, duration / n, 1, self.params_at(state))
+            if error is not None or at_rest(row[0]):
+                states[i:i + len(row)] = row
+                return states[:i + len(row)], error
+            states[i] = state = row[0]
+        return states, None
 
     def params_at(self, state) -> VehicleParams:
         """The car's parameters where it is: mu of the friction zone under its CoG."""

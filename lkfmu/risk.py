@@ -15,9 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from lkfmu._jit import kernel
-from lkfmu.geometry import corner_contact_time, corner_distance, vehicle_footprint
+from lkfmu.geometry import corner_contact_time, corner_distance, footprint_corners
 from lkfmu.params import VehicleParams
 from lkfmu.road import Road, project_point
+
+
+FIGURES = ("cog_offset", "lane_clearance", "tlc", "obstacle_clearance", "ttc")  # the columns of `assess_many`
 
 
 @dataclass(frozen=True)
@@ -50,17 +53,35 @@ class RiskMonitor:
         self._u = None
 
     def assess(self, state) -> Risk:
-        x, y, psi, vx, vy, _ = map(float, state)
-        centre = self.road.centre
-        guess = centre.nearest_sample(x, y) if self._u is None else self._u
-        corners = vehicle_footprint(x, y, psi, self.vehicle).corners()
-        self._u, cog_offset, lane_clearance, tlc, clearance, ttc = _figures(
-            centre.arrays, self.road.lane_width / 2, x, y, psi, vx, vy, guess, corners, self._obstacle_corners,
-            self.box_clearances)
+        figures, lane, collision = self.assess_many(np.asarray(state, dtype=float).reshape(1, -1))
+        cog_offset, lane_clearance, tlc, clearance, ttc = map(float, figures[0])
         return Risk(tlc=tlc, ttc=ttc, obstacle_clearance=clearance, lane_clearance=lane_clearance,
-                    cog_offset=cog_offset,
-                    lane_departure_warning=bool(tlc < self.tlc_warning or lane_clearance < 0),
-                    collision_warning=bool(ttc < self.ttc_warning))
+                    cog_offset=cog_offset, lane_departure_warning=bool(lane[0]), collision_warning=bool(collision[0]))
+
+    def assess_many(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`assess` of successive states (n, 6) in one compiled call: the figures (n, 5) in the
+        order of FIGURES, the lane departure and the collision warnings (n,)."""
+        centre = self.road.centre
+        if self._u is None:
+            self._u = centre.nearest_sample(float(states[0, 0]), float(states[0, 1]))
+        figures = np.empty((len(states), len(FIGURES)))
+        self._u = _figures_of(centre.arrays, self.road.lane_width / 2, states, self._u,
+                              footprint_corners(states, self.vehicle), self._obstacle_corners, self.box_clearances,
+                              figures)
+        lane_departure = (figures[:, 2] < self.tlc_warning) | (figures[:, 1] < 0)
+        return figures, lane_departure, figures[:, 4] < self.ttc_warning
+
+
+@kernel
+def _figures_of(line, half, states, u, corners, obstacles, least, out):
+    """`_figures` of each state's row (x, y, psi, vx, vy, ...) and footprint corners (n, 4, 2),
+    the closest point searched from the previous one's: rows of `out` (n, 5), the last u returned."""
+    for i in range(states.shape[0]):
+        u, cog_offset, lane_clearance, tlc, clearance, ttc = _figures(
+            line, half, states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], u, corners[i],
+            obstacles, least)
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4] = cog_offset, lane_clearance, tlc, clearance, ttc
+    return u
 
 
 @kernel

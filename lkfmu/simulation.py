@@ -2,7 +2,8 @@
 
 Each sample's command is held for exactly the chosen dt (the last one ends at t_end), the plant
 integrating it in `plant_substeps(dt, step)` equal RK4 steps no longer than the scenario's base
-step; one trace row per substep. The co-simulation harness steps its FMUs to the same instants.
+step; one trace row per substep. A sample's substeps are integrated in one compiled call and
+recorded as one block of rows (`PlantModel.steps`, `Trace.record_steps`). The co-simulation harness steps its FMUs to the same instants.
 The plant is the scenario's simulated car and the controller sees it through its sensors
 (lkfmu/offnominal.py: [plant], [sensors], [actuators]); without those tables, the car is the
 controller's model and the controller sees the state itself.
@@ -10,6 +11,8 @@ controller's model and the controller sees the state itself.
 
 import time as clock
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from lkfmu import interrupt
 from lkfmu.control import make_controller
@@ -52,7 +55,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
 
     A vehicle braked to rest ends the run as STOPPED (the plant's stopped regime, see
     `lkfmu.vehicle.plant_step`). A model-domain error or Ctrl-C (or a signal noted by `lkfmu.interrupt`, checked before
-    every plant step) ends the run early with its status set; what was recorded until then
+    every sample's plant steps) ends the run early with its status set; what was recorded until then
     stays in the trace and its sinks.
     """
     started = clock.perf_counter()
@@ -71,15 +74,19 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
             duration = min(decision.dt, scenario.t_end - t)
             n = plant_substeps(duration, scenario.step)
             trace.record_sample(t, sample, decision, duration)
-            for i in range(1, n + 1):
-                interrupt.check()
-                start = t + duration * (i - 1) / n
-                state = plant.step(start, state, decision.delta, decision.beta, duration / n)
-                now = t + duration * i / n
-                trace.record_step(now, sample, state, decision.delta, decision.beta)
-                sensors.observe(now, state)
+            interrupt.check()
+            states, error = plant.steps(t, state, decision.delta, decision.beta, duration, n)
+            times = t + duration * np.arange(1, len(states) + 1) / n
+            trace.record_steps(times, sample, states, decision.delta, decision.beta)
+            if not sensors.nominal:
+                for now, row in zip(times.tolist(), states):
+                    sensors.observe(now, row)
+            if error is not None:
+                raise error
+            if len(states):
+                state = states[-1]
                 if at_rest(state):
-                    raise VehicleAtRest(now)
+                    raise VehicleAtRest(float(times[-1]))
             t += duration
             sample += 1
             if progress is not None:

@@ -2,7 +2,8 @@
 
 `Trace` derives every logged quantity from the state and command in one place, so that the
 in-process simulation and the FMU co-simulation record exactly the same columns. Rows are
-passed on to sinks (CSV writers, the Rerun recorder) as they come, so that a run cut short
+passed on to sinks (CSV writers, the Rerun recorder) as they come, a block of rows at a time
+(a sample's plant steps), so that a run cut short
 still leaves everything logged up to then, and kept in compact column tables
 (`lkfmu.columns`: blocks on disk), so that a long run's memory stays flat.
 """
@@ -14,7 +15,9 @@ import numpy as np
 
 from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
-from lkfmu.risk import RiskMonitor
+from lkfmu._jit import kernel
+from lkfmu.risk import FIGURES, RiskMonitor
+from lkfmu.road import project_point
 from lkfmu.scenario import Scenario
 from lkfmu.vehicle import slip_angles
 
@@ -42,9 +45,14 @@ UNITS = {
 
 
 class Sink(Protocol):
-    def add_step(self, row: dict) -> None: ...
+    def add_steps(self, rows: np.ndarray) -> None: ...  # (n, STEP_COLUMNS) floats, booleans as 0/1
     def add_sample(self, row: dict) -> None: ...
     def event(self, time: float, level: str, text: str) -> None: ...
+
+
+_COLUMN = {name: j for j, name in enumerate(STEP_COLUMNS)}
+_RISK = [_COLUMN[name] for name in FIGURES]
+_EDGES = [_COLUMN[name] for name in ("lane_clearance", "obstacle_clearance", "alpha_front", "alpha_rear")]
 
 
 class Trace:
@@ -60,29 +68,57 @@ class Trace:
         self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                  scenario.ttc_warning)
         self._u = None
-        self._was = {"lane": False, "collision": False, "alpha_front": False, "alpha_rear": False}
+        self._was = np.zeros(len(_EDGES), dtype=bool)  # lane departure, collision, front and rear slip
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""
-        x, y, psi, vx, vy, r = map(float, state)
-        self._u, deviation, heading = self.scenario.road.ideal_line.project(x, y, self._u)
-        course = psi + math.atan2(vy, vx)
-        alpha_front, alpha_rear = slip_angles(vx, vy, r, delta, self.scenario.vehicle) if vx != 0 else (0.0, 0.0)  # at rest
-        risk = self._risk.assess((x, y, psi, vx, vy, r))
-        row = {"time": time, "sample": sample, "X": x, "Y": y, "psi": psi, "vx": vx, "vy": vy, "r": r,
-               "speed": math.hypot(vx, vy), "delta": delta, "beta": beta,
-               "alpha_front": alpha_front, "alpha_rear": alpha_rear,
-               "lateral_deviation": deviation,
-               "heading_error": math.remainder(course - heading, 2 * math.pi),
-               "tlc": risk.tlc, "ttc": risk.ttc, "obstacle_clearance": risk.obstacle_clearance,
-               "lane_clearance": risk.lane_clearance, "cog_offset": risk.cog_offset,
-               "lane_departure_warning": risk.lane_departure_warning,
-               "collision_warning": risk.collision_warning}
-        self.steps.append(row)
-        for sink in self.sinks:
-            sink.add_step(row)
-        self._edge_events(time, risk, row)
-        return row
+        values = self.record_steps(np.array([time], dtype=float), sample,
+                                   np.asarray(state, dtype=float).reshape(1, 6), delta, beta)[0]
+        return {name: STEP_KINDS.get(name, float)(value) for name, value in zip(STEP_COLUMNS, values)}
+
+    def record_steps(self, times: np.ndarray, sample: int, states: np.ndarray, delta: float, beta: float) -> np.ndarray:
+        """Derive and record the step rows (n, STEP_COLUMNS) of successive plant states (n, 6) at
+        `times` under one applied command, in one compiled call for the line and one for the risk."""
+        rows = np.empty((len(states), len(STEP_COLUMNS)))
+        if not len(rows):
+            return rows
+        road = self.scenario.road
+        rows[:, 0], rows[:, 1], rows[:, 2:8] = times, sample, states
+        rows[:, _COLUMN["delta"]], rows[:, _COLUMN["beta"]] = delta, beta
+        if self._u is None:
+            self._u = road.ideal_line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
+        self._u = _line_and_slip(road.ideal_line.arrays, states, self._u, float(delta), self.scenario.vehicle,
+                                 rows[:, 11:15])
+        rows[:, 8] = [math.hypot(vx, vy) for vx, vy in states[:, 3:5].tolist()]
+        rows[:, 14] = [math.remainder(angle, 2 * math.pi) for angle in rows[:, 14].tolist()]
+        figures, rows[:, -2], rows[:, -1] = self._risk.assess_many(states)
+        rows[:, _RISK] = figures
+        self.steps.extend(rows)
+        self._hand_on(times, rows)
+        return rows
+
+    def _hand_on(self, times: np.ndarray, rows: np.ndarray) -> None:
+        """Rows to the sinks, each row where a condition begins followed by its events."""
+        limit = self.scenario.controller.cost.slip_limit
+        edges = rows[:, _EDGES]
+        now = np.empty(edges.shape, dtype=bool)
+        np.less(edges[:, :2], 0, out=now[:, :2])
+        np.greater(np.abs(edges[:, 2:]), limit, out=now[:, 2:])
+        begins = now.copy()
+        begins[0] &= ~self._was
+        begins[1:] &= ~now[:-1]
+        self._was = now[-1]
+        start = 0
+        for k in np.flatnonzero(begins.any(axis=1)).tolist():
+            self._to_sinks(rows[start:k + 1])
+            start = k + 1
+            self._edge_events(float(times[k]), begins[k], rows[k], limit)
+        self._to_sinks(rows[start:])
+
+    def _to_sinks(self, rows: np.ndarray) -> None:
+        if len(rows):
+            for sink in self.sinks:
+                sink.add_steps(rows)
 
     def record_sample(self, time: float, sample: int, decision: Decision, dt_applied: float) -> dict:
         """Record one controller sample."""
@@ -106,20 +142,19 @@ class Trace:
         for sink in self.sinks:
             sink.event(time, level, text)
 
-    def _edge_events(self, time, risk, row) -> None:
-        """Events where a condition begins: lane departure, collision, slip beyond the penalty limit."""
-        limit = self.scenario.controller.cost.slip_limit
-        now = {"lane": risk.lane_clearance < 0, "collision": risk.obstacle_clearance < 0,
-               "alpha_front": abs(row["alpha_front"]) > limit, "alpha_rear": abs(row["alpha_rear"]) > limit}
-        if now["lane"] and not self._was["lane"]:
-            self.event(time, "warn", f"lane departure: footprint {-risk.lane_clearance:.3f} m beyond the lane edge")
-        if now["collision"] and not self._was["collision"]:
-            self.event(time, "error", f"collision: footprint overlaps an obstacle by {-risk.obstacle_clearance:.3f} m")
-        for key, axle in (("alpha_front", "front"), ("alpha_rear", "rear")):
-            if now[key] and not self._was[key]:
-                self.event(time, "warn", f"constraint: {axle} slip angle {row[key]:.4f} rad beyond the "
-                                         f"penalty limit {limit:.4f} rad")
-        self._was = now
+    def _edge_events(self, time: float, begins, row: np.ndarray, limit: float) -> None:
+        """Events of the conditions that begin at a row: lane departure, collision, slip beyond the penalty limit."""
+        lane, collision, front, rear = begins.tolist()
+        if lane:
+            self.event(time, "warn", f"lane departure: footprint {-row[_COLUMN['lane_clearance']]:.3f} m "
+                                     f"beyond the lane edge")
+        if collision:
+            self.event(time, "error", f"collision: footprint overlaps an obstacle by "
+                                      f"{-row[_COLUMN['obstacle_clearance']]:.3f} m")
+        for began, axle in ((front, "front"), (rear, "rear")):
+            if began:
+                self.event(time, "warn", f"constraint: {axle} slip angle {row[_COLUMN['alpha_' + axle]]:.4f} rad "
+                                         f"beyond the penalty limit {limit:.4f} rad")
 
     @property
     def box_clearances(self) -> list[float]:
@@ -137,3 +172,17 @@ class Trace:
     def column(self, name: str, table: str = "steps") -> np.ndarray:
         """One column as an array."""
         return (self.steps if table == "steps" else self.samples).column(name)
+
+
+@kernel
+def _line_and_slip(line, states, u, delta, p, out):
+    """Per state (n, 6), into the rows of `out` (n, 4): the slip angles (eqs. 8-9; zero at
+    rest), the lateral deviation from the ideal line and the course's angle to the line's
+    heading (unwrapped), its closest point searched from the previous one's; the last u returned."""
+    for i in range(states.shape[0]):
+        x, y, psi, vx, vy, r = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], states[i, 5]
+        u, deviation, tx, ty = project_point(line, x, y, u)
+        alpha_front, alpha_rear = slip_angles(vx, vy, r, delta, p) if vx != 0.0 else (0.0, 0.0)
+        out[i, 0], out[i, 1], out[i, 2] = alpha_front, alpha_rear, deviation
+        out[i, 3] = (psi + math.atan2(vy, vx)) - math.atan2(ty, tx)
+    return u

@@ -193,23 +193,57 @@ def plant_step(state, delta: float, beta: float, h: float, p: VehicleParams) -> 
     rest whatever the command (driving off from rest is outside the model). The controller's
     predictions do not use this regime (there such a state is infeasible, Algorithm 1 as is).
     """
+    states, error = plant_steps(state, delta, beta, h, 1, p)
+    if error is not None:
+        raise error
+    return states[0]
+
+
+def plant_steps(state, delta: float, beta: float, duration: float, n: int,
+                p: VehicleParams) -> tuple[np.ndarray, ModelDomainError | None]:
+    """`plant_step` n times over `duration` (steps of duration / n, the command held), in one
+    compiled call: the states after each step (n, 6), or fewer rows and the error the next
+    step raises (the rows end at a state at rest where the vehicle came to rest)."""
     state = np.asarray(state, dtype=float)
-    out = np.empty(6)
-    if state.shape == (6,):
-        outcome = _plant_kernel(state, float(delta), float(beta), float(h), p, out)
-        if outcome == OK:
-            return out
+    if state.shape != (6,):
+        check_domain(state, delta, beta)  # raises, naming the shape
+    out = np.empty((n, 6))
+    count, outcome = _plant_block(state, float(delta), float(beta), float(duration), n, p, out)
+    if outcome == OUT_OF_DOMAIN:
+        return out[:count], _left_domain(delta, beta, out[count])
+    if outcome == _CHECK:
+        try:
+            check_domain(state if count == 0 else out[count - 1], delta, beta)
+        except ModelDomainError as error:
+            return out[:count], error
+        raise AssertionError("unreachable: the plant kernel and check_domain disagree")  # pragma: no cover
+    return out[:count], None
+
+
+@kernel
+def _plant_block(state, delta, beta, duration, n, p, out):
+    """n plant steps of duration / n from `state` into the rows of `out` (n, 6): (rows
+    written, OK) after all of them, or after the step that came to rest (its row at rest);
+    (rows written, OUT_OF_DOMAIN) with the last valid state in the next row; (rows, _CHECK)
+    where `check_domain` rejects the state before the next step."""
+    h = duration / n
+    current = state.copy()
+    for i in range(n):
+        outcome = _plant_kernel(current, delta, beta, h, p, out[i])
         if outcome == _AT_REST:
-            return rest(out)
-        if outcome == OUT_OF_DOMAIN:
-            raise _left_domain(delta, beta, out)
-    check_domain(state, delta, beta)  # raises, naming what is outside
-    raise AssertionError("unreachable: the plant kernel and check_domain disagree")  # pragma: no cover
+            out[i, VX] = out[i, VY] = out[i, R] = 0.0
+            return i + 1, OK
+        if outcome != OK:
+            return i, outcome
+        if out[i, VX] == 0.0 and out[i, VY] == 0.0 and out[i, R] == 0.0:
+            return i + 1, OK
+        current[:] = out[i]
+    return n, OK
 
 
 @kernel
 def _plant_kernel(state, delta, beta, h, p, out):
-    """plant_step in compiled code: OK with the RK4 step in `out`; _AT_REST with `out` the state
+    """One plant step in compiled code: OK with the RK4 step in `out`; _AT_REST with `out` the state
     to come to rest at; OUT_OF_DOMAIN with `out` the last valid state; _CHECK where
     `check_domain` rejects the input."""
     out[:] = state
@@ -225,11 +259,6 @@ def _plant_kernel(state, delta, beta, h, p, out):
     if beta < 0.0 and in_domain(out, beta):  # braked through vx = 0 within the step
         return _AT_REST
     return OUT_OF_DOMAIN
-
-
-def rest(state) -> np.ndarray:
-    """The state at rest where `state` stands: position and heading kept, velocities zero."""
-    return np.array([state[X], state[Y], state[PSI], 0.0, 0.0, 0.0])
 
 
 def plant_substeps(duration: float, max_step: float) -> int:

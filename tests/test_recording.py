@@ -15,6 +15,7 @@ from csvfiles import read_rows
 from harness.cli import main
 from harness.recording import RISK_TIME_CLIP, SAMPLE_SIGNALS, STEP_SIGNALS
 from lkfmu.scenario import resolve_scenario
+from lkfmu.trace import STEP_COLUMNS
 
 
 def read_rrd(path: Path) -> dict:
@@ -240,7 +241,7 @@ def test_a_paced_recorder_whose_send_failed_says_so_when_it_closes(tmp_path):
     recorder = RerunRecorder(tmp_path / "run.rrd", resolve_scenario("straight_3"), "", batch_rows=10, paced=True)
     recorder._send = broken
     for k in range(25):
-        recorder.add_step({name: float(k) for name in recorder.step_rows.index})
+        recorder.add_steps(np.full((1, len(STEP_COLUMNS)), float(k)))
     with pytest.raises(OSError, match="disk full"):
         recorder.close()
     assert recorder.closed and recorder.stream is None
@@ -406,8 +407,8 @@ def test_a_plant_nodes_recording_has_the_layout_its_steps_and_its_source(tmp_pat
     recorder = RerunRecorder(tmp_path / "run.rrd", scenario, "", batch_rows=128, paced=True)
     trace = Trace(scenario, [recorder])
     trace.event(0.0, "info", "plant: scenario straight_3, vehicle vehicle.fmu")
-    for row in steps:
-        recorder.add_step(row)
+    for start in range(0, len(steps), 7):  # blocks of rows across the batches' ends
+        recorder.add_steps(np.array([[row[name] for name in STEP_COLUMNS] for row in steps[start:start + 7]], dtype=float))
     recorder.finish({"scenario": "straight_3", "status": "completed", "success": True})
     rrd, layout = read_rrd(tmp_path / "run.rrd"), stored_layout(tmp_path / "run.rrd")
     assert events(rrd) == [(0.0, "plant", "INFO", "plant: scenario straight_3, vehicle vehicle.fmu")]

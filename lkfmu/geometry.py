@@ -10,7 +10,7 @@ import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.params import VehicleParams
-from lkfmu.road import Box, box_corners
+from lkfmu.road import Box, half_extents
 
 
 def _body(p: VehicleParams) -> tuple[float, float]:
@@ -27,12 +27,22 @@ def vehicle_footprint(x: float, y: float, psi: float, p: VehicleParams) -> Box:
 
 
 def footprint_corners(states: np.ndarray, p: VehicleParams) -> np.ndarray:
-    """The corners (n, 4, 2) of `vehicle_footprint` at the states' (X, Y, psi) (n, >= 3), in
-    one product for all of them (the same operations as `Box.corners`, so the same values)."""
+    """The corners (n, 4, 2) of `vehicle_footprint` at the states' (X, Y, psi) (n, >= 3), with
+    the operations of `Box.corners` (numpy's product of the 4x2 half-extents by each 2x2
+    rotation in a stack rounds as the single product does), so the same values."""
     length, shift = _body(p)
-    psi = states[:, 2]
-    cos, sin = np.fromiter(map(math.cos, psi), float, len(psi)), np.fromiter(map(math.sin, psi), float, len(psi))
-    return box_corners(states[:, 0] + shift * cos, states[:, 1] + shift * sin, length, p.wt, cos, sin)
+    rotation, centre = np.empty((len(states), 2, 2)), np.empty((len(states), 1, 2))
+    _poses(states, shift, rotation, centre)
+    return centre + half_extents(length, p.wt) @ rotation
+
+
+@kernel
+def _poses(states, shift, rotation, centre):
+    """The footprints' rotations (n, 2, 2) and centres (n, 1, 2), as in `vehicle_footprint`."""
+    for i in range(states.shape[0]):
+        c, s = math.cos(states[i, 2]), math.sin(states[i, 2])
+        rotation[i, 0, 0], rotation[i, 0, 1], rotation[i, 1, 0], rotation[i, 1, 1] = c, s, -s, c
+        centre[i, 0, 0], centre[i, 0, 1] = states[i, 0] + shift * c, states[i, 1] + shift * s
 
 
 @kernel

@@ -20,7 +20,8 @@ from lkfmu.params import VehicleParams
 from lkfmu.road import Road, project_point
 
 
-FIGURES = ("cog_offset", "lane_clearance", "tlc", "obstacle_clearance", "ttc")  # the columns of `assess_many`
+FIGURES = ("tlc", "ttc", "obstacle_clearance", "lane_clearance", "cog_offset",  # the columns of `assess_many`
+           "lane_departure_warning", "collision_warning")
 
 
 @dataclass(frozen=True)
@@ -53,34 +54,35 @@ class RiskMonitor:
         self._u = None
 
     def assess(self, state) -> Risk:
-        figures, lane, collision = self.assess_many(np.asarray(state, dtype=float).reshape(1, -1))
-        cog_offset, lane_clearance, tlc, clearance, ttc = map(float, figures[0])
+        figures = np.empty((1, len(FIGURES)))
+        self.assess_many(np.asarray(state, dtype=float).reshape(1, -1), figures)
+        tlc, ttc, clearance, lane_clearance, cog_offset, lane, collision = figures[0].tolist()
         return Risk(tlc=tlc, ttc=ttc, obstacle_clearance=clearance, lane_clearance=lane_clearance,
-                    cog_offset=cog_offset, lane_departure_warning=bool(lane[0]), collision_warning=bool(collision[0]))
+                    cog_offset=cog_offset, lane_departure_warning=bool(lane), collision_warning=bool(collision))
 
-    def assess_many(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`assess` of successive states (n, 6) in one compiled call: the figures (n, 5) in the
-        order of FIGURES, the lane departure and the collision warnings (n,)."""
+    def assess_many(self, states: np.ndarray, out: np.ndarray) -> None:
+        """`assess` of successive states (n, 6) in one compiled call, into the rows of `out`
+        (n, FIGURES; the warnings 0 or 1)."""
         centre = self.road.centre
         if self._u is None:
             self._u = centre.nearest_sample(float(states[0, 0]), float(states[0, 1]))
-        figures = np.empty((len(states), len(FIGURES)))
         self._u = _figures_of(centre.arrays, self.road.lane_width / 2, states, self._u,
                               footprint_corners(states, self.vehicle), self._obstacle_corners, self.box_clearances,
-                              figures)
-        lane_departure = (figures[:, 2] < self.tlc_warning) | (figures[:, 1] < 0)
-        return figures, lane_departure, figures[:, 4] < self.ttc_warning
+                              self.tlc_warning, self.ttc_warning, out)
 
 
 @kernel
-def _figures_of(line, half, states, u, corners, obstacles, least, out):
-    """`_figures` of each state's row (x, y, psi, vx, vy, ...) and footprint corners (n, 4, 2),
-    the closest point searched from the previous one's: rows of `out` (n, 5), the last u returned."""
+def _figures_of(line, half, states, u, corners, obstacles, least, tlc_warning, ttc_warning, out):
+    """`_figures` and the warnings of each state's row (x, y, psi, vx, vy, ...) and footprint
+    corners (n, 4, 2), the closest point searched from the previous one's: rows of `out` (n,
+    FIGURES), the last u returned."""
     for i in range(states.shape[0]):
         u, cog_offset, lane_clearance, tlc, clearance, ttc = _figures(
             line, half, states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], u, corners[i],
             obstacles, least)
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4] = cog_offset, lane_clearance, tlc, clearance, ttc
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4] = tlc, ttc, clearance, lane_clearance, cog_offset
+        out[i, 5] = 1.0 if tlc < tlc_warning or lane_clearance < 0.0 else 0.0
+        out[i, 6] = 1.0 if ttc < ttc_warning else 0.0
     return u
 
 

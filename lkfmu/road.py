@@ -244,18 +244,13 @@ class Box:
 
     def corners(self) -> np.ndarray:
         """The four corners (4, 2), counter-clockwise."""
-        return box_corners(self.x, self.y, self.length, self.width, math.cos(self.heading), math.sin(self.heading))
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        return (self.x, self.y) + half_extents(self.length, self.width) @ np.array([[c, s], [-s, c]])
 
 
-def box_corners(x, y, length: float, width: float, cos, sin) -> np.ndarray:
-    """Corners (4, 2) of a box centred at (x, y) with its heading's cos and sin, counter-clockwise;
-    for arrays of n centres and headings (n, 4, 2), each as the one box's (numpy's product of
-    the 4x2 half-extents by a stack of 2x2 rotations rounds as the single product does)."""
-    half = _UNIT_CORNERS * (length / 2, width / 2)
-    rotation = np.array([[cos, sin], [-sin, cos]])  # (2, 2) or (2, 2, n)
-    if rotation.ndim == 2:
-        return (x, y) + half @ rotation
-    return np.stack([x, y], axis=-1)[:, None, :] + half @ np.moveaxis(rotation, -1, 0)
+def half_extents(length: float, width: float) -> np.ndarray:
+    """A box's corners (4, 2) relative to its centre at heading 0, counter-clockwise."""
+    return _UNIT_CORNERS * (length / 2, width / 2)
 
 
 OBSTACLE_SHAPES = ("smooth", "rough")

@@ -51,8 +51,10 @@ class Sink(Protocol):
 
 
 _COLUMN = {name: j for j, name in enumerate(STEP_COLUMNS)}
-_RISK = [_COLUMN[name] for name in FIGURES]
-_EDGES = [_COLUMN[name] for name in ("lane_clearance", "obstacle_clearance", "alpha_front", "alpha_rear")]
+_RISK = slice(_COLUMN[FIGURES[0]], _COLUMN[FIGURES[0]] + len(FIGURES))  # the risk figures' columns, in order
+_LANE, _OBSTACLE = _COLUMN["lane_clearance"], _COLUMN["obstacle_clearance"]
+_SPEED, _LINE = _COLUMN["speed"], _COLUMN["alpha_front"]  # alpha_front, alpha_rear, lateral_deviation, heading_error
+assert STEP_COLUMNS[_LINE:_LINE + 4] == ("alpha_front", "alpha_rear", "lateral_deviation", "heading_error")
 
 
 class Trace:
@@ -68,52 +70,43 @@ class Trace:
         self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                  scenario.ttc_warning)
         self._u = None
-        self._was = np.zeros(len(_EDGES), dtype=bool)  # lane departure, collision, front and rear slip
+        self._was = np.zeros(4, dtype=bool)  # lane departure, collision, front and rear slip at the last row
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""
         values = self.record_steps(np.array([time], dtype=float), sample,
                                    np.asarray(state, dtype=float).reshape(1, 6), delta, beta)[0]
-        return {name: STEP_KINDS.get(name, float)(value) for name, value in zip(STEP_COLUMNS, values)}
+        row = dict(zip(STEP_COLUMNS, values.tolist()))
+        row["sample"] = int(row["sample"])
+        row["lane_departure_warning"] = bool(row["lane_departure_warning"])
+        row["collision_warning"] = bool(row["collision_warning"])
+        return row
 
     def record_steps(self, times: np.ndarray, sample: int, states: np.ndarray, delta: float, beta: float) -> np.ndarray:
         """Derive and record the step rows (n, STEP_COLUMNS) of successive plant states (n, 6) at
-        `times` under one applied command, in one compiled call for the line and one for the risk."""
+        `times` under one applied command, in one compiled call for the risk and one for the line."""
         rows = np.empty((len(states), len(STEP_COLUMNS)))
         if not len(rows):
             return rows
         road = self.scenario.road
         rows[:, 0], rows[:, 1], rows[:, 2:8] = times, sample, states
         rows[:, _COLUMN["delta"]], rows[:, _COLUMN["beta"]] = delta, beta
+        self._risk.assess_many(states, rows[:, _RISK])
         if self._u is None:
             self._u = road.ideal_line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
-        self._u = _line_and_slip(road.ideal_line.arrays, states, self._u, float(delta), self.scenario.vehicle,
-                                 rows[:, 11:15])
-        rows[:, 8] = [math.hypot(vx, vy) for vx, vy in states[:, 3:5].tolist()]
-        rows[:, 14] = [math.remainder(angle, 2 * math.pi) for angle in rows[:, 14].tolist()]
-        figures, rows[:, -2], rows[:, -1] = self._risk.assess_many(states)
-        rows[:, _RISK] = figures
+        begins = np.empty((len(rows), len(self._was)), dtype=bool)
+        self._u, began = _line_and_edges(road.ideal_line.arrays, states, self._u, float(delta), self.scenario.vehicle,
+                                         self.scenario.controller.cost.slip_limit, self._was, rows, begins)
+        rows[:, _SPEED] = [math.hypot(vx, vy) for vx, vy in states[:, 3:5].tolist()]
+        rows[:, _LINE + 3] = [math.remainder(angle, 2 * math.pi) for angle in rows[:, _LINE + 3].tolist()]
         self.steps.extend(rows)
-        self._hand_on(times, rows)
-        return rows
-
-    def _hand_on(self, times: np.ndarray, rows: np.ndarray) -> None:
-        """Rows to the sinks, each row where a condition begins followed by its events."""
-        limit = self.scenario.controller.cost.slip_limit
-        edges = rows[:, _EDGES]
-        now = np.empty(edges.shape, dtype=bool)
-        np.less(edges[:, :2], 0, out=now[:, :2])
-        np.greater(np.abs(edges[:, 2:]), limit, out=now[:, 2:])
-        begins = now.copy()
-        begins[0] &= ~self._was
-        begins[1:] &= ~now[:-1]
-        self._was = now[-1]
         start = 0
-        for k in np.flatnonzero(begins.any(axis=1)).tolist():
-            self._to_sinks(rows[start:k + 1])
+        for k in np.flatnonzero(begins.any(axis=1)).tolist() if began else ():
+            self._to_sinks(rows[start:k + 1])  # each row where a condition begins followed by its events
             start = k + 1
-            self._edge_events(float(times[k]), begins[k], rows[k], limit)
+            self._edge_events(float(times[k]), begins[k], rows[k])
         self._to_sinks(rows[start:])
+        return rows
 
     def _to_sinks(self, rows: np.ndarray) -> None:
         if len(rows):
@@ -142,8 +135,9 @@ class Trace:
         for sink in self.sinks:
             sink.event(time, level, text)
 
-    def _edge_events(self, time: float, begins, row: np.ndarray, limit: float) -> None:
+    def _edge_events(self, time: float, begins, row: np.ndarray) -> None:
         """Events of the conditions that begin at a row: lane departure, collision, slip beyond the penalty limit."""
+        limit = self.scenario.controller.cost.slip_limit
         lane, collision, front, rear = begins.tolist()
         if lane:
             self.event(time, "warn", f"lane departure: footprint {-row[_COLUMN['lane_clearance']]:.3f} m "
@@ -175,14 +169,22 @@ class Trace:
 
 
 @kernel
-def _line_and_slip(line, states, u, delta, p, out):
-    """Per state (n, 6), into the rows of `out` (n, 4): the slip angles (eqs. 8-9; zero at
-    rest), the lateral deviation from the ideal line and the course's angle to the line's
-    heading (unwrapped), its closest point searched from the previous one's; the last u returned."""
+def _line_and_edges(line, states, u, delta, p, limit, was, rows, begins):
+    """Per state (n, 6), into its row of `rows` (the risk figures there already): the slip
+    angles (eqs. 8-9; zero at rest), the lateral deviation from the ideal line and the course's
+    angle to the line's heading (unwrapped), its closest point searched from the previous
+    one's; and where lane departure, collision, front and rear slip beyond `limit` begin
+    (`begins` (n, 4), against `was` (4,), updated). Returns the last u and whether any began."""
+    began = False
     for i in range(states.shape[0]):
         x, y, psi, vx, vy, r = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], states[i, 5]
         u, deviation, tx, ty = project_point(line, x, y, u)
         alpha_front, alpha_rear = slip_angles(vx, vy, r, delta, p) if vx != 0.0 else (0.0, 0.0)
-        out[i, 0], out[i, 1], out[i, 2] = alpha_front, alpha_rear, deviation
-        out[i, 3] = (psi + math.atan2(vy, vx)) - math.atan2(ty, tx)
-    return u
+        rows[i, _LINE], rows[i, _LINE + 1], rows[i, _LINE + 2] = alpha_front, alpha_rear, deviation
+        rows[i, _LINE + 3] = (psi + math.atan2(vy, vx)) - math.atan2(ty, tx)
+        now = (rows[i, _LANE] < 0.0, rows[i, _OBSTACLE] < 0.0, abs(alpha_front) > limit, abs(alpha_rear) > limit)
+        for k in range(4):
+            begins[i, k] = now[k] and not was[k]
+            began = began or begins[i, k]
+            was[k] = now[k]
+    return u, began

@@ -1,0 +1,102 @@
+"""A sample's 1 ms steps as one block (issue 21): the plant's substeps in one call, the trace's
+rows of a block and the CSV lines of the run files equal what the one-step paths give."""
+
+import csv
+import io
+import math
+
+import numpy as np
+import pytest
+
+from harness.rundir import csv_lines
+from lkfmu.errors import ModelDomainError
+from lkfmu.geometry import footprint_corners, vehicle_footprint
+from lkfmu.scenario import resolve_scenario
+from lkfmu.simulation import run_closed_loop
+from lkfmu.trace import STEP_COLUMNS, Trace
+from lkfmu.vehicle import at_rest, plant_step, plant_steps
+
+
+def _one_at_a_time(state, delta, beta, duration, n, p):
+    """plant_step n times, as the loop did: the states until one raises or comes to rest."""
+    states = []
+    try:
+        for _ in range(n):
+            state = plant_step(state, delta, beta, duration / n, p)
+            states.append(state)
+            if at_rest(state):
+                break
+    except ModelDomainError as error:
+        return np.array(states).reshape(-1, 6), str(error)
+    return np.array(states), None
+
+
+@pytest.mark.parametrize("start, delta, beta, ends", [
+    ([0.0, 0.0, 0.1, 10.0, 0.5, 0.1], 0.05, -0.2, "all"),  # driving on: all 20 steps
+    ([0.0, 0.0, 0.0, 0.35, 0.0, 0.0], 0.0, -0.9, "rest"),  # braked to rest within the block
+    ([1e6 - 0.05, 0.0, 0.0, 10.0, 0.0, 0.0], 0.0, 0.0, "error"),  # beyond the state's bound after 5 steps
+    ([0.0, 0.0, 0.0, 10.0, 0.0, 0.0], 0.0, 1.0, "error"),  # beta outside (-1, 1): rejected before the first step
+])
+def test_a_block_of_plant_steps_is_plant_step_repeated_stopping_where_it_stops(params, start, delta, beta, ends):
+    block, error = plant_steps(np.array(start), delta, beta, 0.02, 20, params)
+    states, message = _one_at_a_time(np.array(start), delta, beta, 0.02, 20, params)
+    assert block.tobytes() == states.tobytes()
+    assert (error is None and message is None) or str(error) == message
+    assert {"all": len(block) == 20 and error is None, "rest": 0 < len(block) < 20 and at_rest(block[-1]),
+            "error": len(block) < 20 and error is not None}[ends]
+
+
+def test_the_footprints_corners_of_many_poses_are_each_pose_s_box_corners(params):
+    rng = np.random.default_rng(7)
+    states = np.column_stack([rng.uniform(-300, 300, 5000), rng.uniform(-30, 30, 5000), rng.uniform(-7, 7, 5000)])
+    expected = np.array([vehicle_footprint(x, y, psi, params).corners() for x, y, psi in states])
+    assert footprint_corners(states, params).tobytes() == expected.tobytes()
+
+
+def test_a_trace_s_blocks_record_what_its_single_steps_record():
+    """table4 (obstacle, lane departure, slip events) as blocks of 12 rows and row by row: the
+    same rows, events and least clearances."""
+    scenario = resolve_scenario("table4")
+    run = run_closed_loop(scenario).trace
+    rows = np.array([[row[name] for name in STEP_COLUMNS] for row in run.steps], dtype=float)
+    blocks, single = Trace(scenario), Trace(scenario)
+    for start in range(0, len(rows), 12):
+        part = rows[start:start + 12]
+        sample, delta, beta = int(part[0, 1]), part[0, 9], part[0, 10]
+        same = (part[:, 1] == sample) & (part[:, 9] == delta) & (part[:, 10] == beta)
+        part = part[:np.argmin(same) if not same.all() else len(part)]
+        blocks.record_steps(part[:, 0], sample, part[:, 2:8], delta, beta)
+        for row in part:
+            single.record_step(row[0], sample, row[2:8], delta, beta)
+    recorded = [blocks.column(name).tobytes() for name in STEP_COLUMNS]
+    assert recorded == [single.column(name).tobytes() for name in STEP_COLUMNS]
+    assert blocks.events == single.events and blocks.box_clearances == single.box_clearances
+    assert any("collision" in text or "lane departure" in text or "slip" in text for _, _, text in blocks.events)
+
+
+def _special_values(rng, n):
+    values = rng.normal(0, 1, n) * 10.0 ** rng.integers(-8, 18, n)
+    values[rng.random(n) < 0.05] = 0.0
+    values[rng.random(n) < 0.02] = -0.0
+    values[rng.random(n) < 0.03] = math.inf
+    values[rng.random(n) < 0.01] = -math.inf
+    values[rng.random(n) < 0.01] = math.nan
+    edges = [1e-4, np.nextafter(1e-4, 0), -1e-4, 1e16, np.nextafter(1e16, 0), -1e16, 5e-324, 1.7976931348623157e308]
+    values[:len(edges)] = edges
+    return values
+
+
+def test_csv_lines_are_csv_writer_s_lines_of_the_row_dicts():
+    """Many random and edge values (exponents from 1e-8 to 1e18, zeros, inf, nan): the lines
+    equal csv.writer's of the cells as the rows' dicts give them (Python floats, the sample
+    an int, the warnings bools)."""
+    rng = np.random.default_rng(11)
+    rows = _special_values(rng, 5000 * len(STEP_COLUMNS)).reshape(-1, len(STEP_COLUMNS))
+    rows[:, 1] = rng.integers(0, 10**6, len(rows))
+    rows[:, -2:] = rng.integers(0, 2, (len(rows), 2))
+    expected = io.StringIO()
+    writer = csv.writer(expected)
+    for row in rows.tolist():
+        writer.writerow([int(v) if j == 1 else int(bool(v)) if j >= len(row) - 2 else v for j, v in enumerate(row)])
+    assert csv_lines(rows) == expected.getvalue()
+    assert csv_lines(rows[:0]) == ""

@@ -8,9 +8,11 @@ itself runs exactly as `lkfmu sweep --scheduler ADDRESS` does (run_sweep: submit
 write the CSV and Parquet rows).
 
     python benchmarks/sweep_scaling.py [--cases 24] [--workers 1 2] [--t-end 2.0]
-    python benchmarks/sweep_scaling.py --spec table4_obstacle [--cases N] [--workers 2]
+    python benchmarks/sweep_scaling.py --spec table4_obstacle [--cases N] [--workers 2] [--reference TREE]
 
 `--spec` takes a shipped SPEC (or a SPEC file) instead, its first N cases when --cases is given.
+`--reference TREE` first measures the same on another checkout (e.g. main's) in a subprocess,
+then this one, so that both sets of figures come from one run on the same host load.
 
 Overhead per case = (elapsed x workers - the cases' own wall times) / cases: everything a
 worker-slot spends outside a case (scheduling, transfer, the client's writing, idle at the end).
@@ -83,7 +85,17 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--t-end", type=float, default=2.0)
     parser.add_argument("--spec", help="a shipped SPEC or a SPEC file in place of the generated one")
+    parser.add_argument("--reference", metavar="TREE", help="measure this checkout first (printed as the reference)")
     args = parser.parse_args()
+    if args.reference:
+        import os
+        import subprocess
+
+        command = [sys.executable, __file__, *(a for a in sys.argv[1:] if a not in ("--reference", args.reference))]
+        env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
+        print(f"reference {args.reference}:", flush=True)
+        subprocess.run(command, env=env, check=True)
+        print("this tree:", flush=True)
     if args.spec:
         import dataclasses
 

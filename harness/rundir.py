@@ -118,7 +118,8 @@ class RunFiles:
     def flush(self) -> None:
         self._write_steps()
         for handle in self._files:
-            handle.flush()
+            if handle is not self._events:  # flushed with each event
+                handle.flush()
 
     def close(self) -> None:
         self._write_steps()

@@ -4,6 +4,7 @@ The distance and contact-time computations are compiled kernels over corner arra
 counter-clockwise; the functions taking `Box` objects are the public interface.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -30,10 +31,19 @@ def footprint_corners(states: np.ndarray, p: VehicleParams) -> np.ndarray:
     """The corners (n, 4, 2) of `vehicle_footprint` at the states' (X, Y, psi) (n, >= 3), with
     the operations of `Box.corners` (numpy's product of the 4x2 half-extents by each 2x2
     rotation in a stack rounds as the single product does), so the same values."""
-    length, shift = _body(p)
+    half, shift = _footprint(p)
     rotation, centre = np.empty((len(states), 2, 2)), np.empty((len(states), 1, 2))
     _poses(states, shift, rotation, centre)
-    return centre + half_extents(length, p.wt) @ rotation
+    return centre + half @ rotation
+
+
+@functools.cache
+def _footprint(p: VehicleParams) -> tuple[np.ndarray, float]:
+    """The footprint's half-extents (4, 2) and the shift of its centre from the CoG."""
+    length, shift = _body(p)
+    half = half_extents(length, p.wt)
+    half.flags.writeable = False
+    return half, shift
 
 
 @kernel

@@ -53,7 +53,10 @@ class Sink(Protocol):
 _COLUMN = {name: j for j, name in enumerate(STEP_COLUMNS)}
 _RISK = slice(_COLUMN[FIGURES[0]], _COLUMN[FIGURES[0]] + len(FIGURES))  # the risk figures' columns, in order
 _LANE, _OBSTACLE = _COLUMN["lane_clearance"], _COLUMN["obstacle_clearance"]
-_SPEED, _LINE = _COLUMN["speed"], _COLUMN["alpha_front"]  # alpha_front, alpha_rear, lateral_deviation, heading_error
+_SPEED, _DELTA, _LINE = _COLUMN["speed"], _COLUMN["delta"], _COLUMN["alpha_front"]
+# the kernel's row: time, sample, the state, ..., delta, beta, then alpha_front, alpha_rear, lateral_deviation, heading_error
+assert STEP_COLUMNS[:8] == ("time", "sample", "X", "Y", "psi", "vx", "vy", "r")
+assert STEP_COLUMNS[_DELTA:_DELTA + 2] == ("delta", "beta")
 assert STEP_COLUMNS[_LINE:_LINE + 4] == ("alpha_front", "alpha_rear", "lateral_deviation", "heading_error")
 
 
@@ -89,14 +92,13 @@ class Trace:
         if not len(rows):
             return rows
         road = self.scenario.road
-        rows[:, 0], rows[:, 1], rows[:, 2:8] = times, sample, states
-        rows[:, _COLUMN["delta"]], rows[:, _COLUMN["beta"]] = delta, beta
         self._risk.assess_many(states, rows[:, _RISK])
         if self._u is None:
             self._u = road.ideal_line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
         begins = np.empty((len(rows), len(self._was)), dtype=bool)
-        self._u, began = _line_and_edges(road.ideal_line.arrays, states, self._u, float(delta), self.scenario.vehicle,
-                                         self.scenario.controller.cost.slip_limit, self._was, rows, begins)
+        self._u, began = _line_and_edges(road.ideal_line.arrays, times, float(sample), states, self._u, float(delta),
+                                         float(beta), self.scenario.vehicle, self.scenario.controller.cost.slip_limit,
+                                         self._was, rows, begins)
         rows[:, _SPEED] = [math.hypot(vx, vy) for vx, vy in states[:, 3:5].tolist()]
         rows[:, _LINE + 3] = [math.remainder(angle, 2 * math.pi) for angle in rows[:, _LINE + 3].tolist()]
         self.steps.extend(rows)
@@ -169,15 +171,18 @@ class Trace:
 
 
 @kernel
-def _line_and_edges(line, states, u, delta, p, limit, was, rows, begins):
-    """Per state (n, 6), into its row of `rows` (the risk figures there already): the slip
-    angles (eqs. 8-9; zero at rest), the lateral deviation from the ideal line and the course's
-    angle to the line's heading (unwrapped), its closest point searched from the previous
-    one's; and where lane departure, collision, front and rear slip beyond `limit` begin
-    (`begins` (n, 4), against `was` (4,), updated). Returns the last u and whether any began."""
+def _line_and_edges(line, times, sample, states, u, delta, beta, p, limit, was, rows, begins):
+    """Per state (n, 6), into its row of `rows` (the risk figures there already): the time,
+    sample, state and command, the slip angles (eqs. 8-9; zero at rest), the lateral deviation
+    from the ideal line and the course's angle to the line's heading (unwrapped), its closest
+    point searched from the previous one's; and where lane departure, collision, front and
+    rear slip beyond `limit` begin (`begins` (n, 4), against `was` (4,), updated). Returns the
+    last u and whether any began."""
     began = False
     for i in range(states.shape[0]):
         x, y, psi, vx, vy, r = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], states[i, 5]
+        rows[i, 0], rows[i, 1], rows[i, _DELTA], rows[i, _DELTA + 1] = times[i], sample, delta, beta
+        rows[i, 2], rows[i, 3], rows[i, 4], rows[i, 5], rows[i, 6], rows[i, 7] = x, y, psi, vx, vy, r
         u, deviation, tx, ty = project_point(line, x, y, u)
         alpha_front, alpha_rear = slip_angles(vx, vy, r, delta, p) if vx != 0.0 else (0.0, 0.0)
         rows[i, _LINE], rows[i, _LINE + 1], rows[i, _LINE + 2] = alpha_front, alpha_rear, deviation

@@ -13,6 +13,7 @@ import argparse
 import csv
 import io
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -52,7 +53,7 @@ def differences(ours: Path, theirs: Path) -> list[str]:
 def check(name: str, reference: Path, folder: Path, hidden: Path | None) -> tuple[str, list[str], int]:
     label = Path(name).stem
     ours, theirs = folder / f"{label}-ours", folder / f"{label}-ref"
-    subprocess.run(["rm", "-rf", str(ours)], check=True)
+    shutil.rmtree(ours, ignore_errors=True)
     scenario = str(Path(name).resolve()) if name.endswith(".toml") else name
     simulate(HERE, scenario, ours, hidden)
     if not (theirs / "events.log").exists():  # kept from an earlier check in the same --folder

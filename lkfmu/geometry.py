@@ -4,21 +4,55 @@ The distance and contact-time computations are compiled kernels over corner arra
 counter-clockwise; the functions taking `Box` objects are the public interface.
 """
 
+import functools
 import math
 
 import numpy as np
 
 from lkfmu._jit import kernel
 from lkfmu.params import VehicleParams
-from lkfmu.road import Box
+from lkfmu.road import Box, half_extents
+
+
+def _body(p: VehicleParams) -> tuple[float, float]:
+    """The body's length and the shift from the CoG to its centre along the heading."""
+    front = p.lf + p.front_overhang
+    rear = p.lr + p.rear_overhang
+    return front + rear, 0.5 * (front - rear)
 
 
 def vehicle_footprint(x: float, y: float, psi: float, p: VehicleParams) -> Box:
     """The vehicle's body as a box: length lf + lr plus overhangs, width w_t, rotated by psi."""
-    front = p.lf + p.front_overhang
-    rear = p.lr + p.rear_overhang
-    shift = 0.5 * (front - rear)  # from the CoG to the box centre, along the heading
-    return Box(x + shift * math.cos(psi), y + shift * math.sin(psi), front + rear, p.wt, psi)
+    length, shift = _body(p)
+    return Box(x + shift * math.cos(psi), y + shift * math.sin(psi), length, p.wt, psi)
+
+
+def footprint_corners(states: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """The corners (n, 4, 2) of `vehicle_footprint` at the states' (X, Y, psi) (n, >= 3), with
+    the operations of `Box.corners` (numpy's product of the 4x2 half-extents by each 2x2
+    rotation in a stack rounds as the single product does), so the same values."""
+    half, shift = _footprint(p)
+    rotation, centre = np.empty((len(states), 2, 2)), np.empty((len(states), 1, 2))
+    _poses(states, shift, rotation, centre)
+    return centre + half @ rotation
+
+
+@functools.cache
+def _footprint(p: VehicleParams) -> tuple[np.ndarray, float]:
+    """The footprint's half-extents (4, 2) and the shift of its centre from the CoG."""
+    length, shift = _body(p)
+    half = half_extents(length, p.wt)
+    half.flags.writeable = False
+    return half, shift
+
+
+@kernel
+def _poses(states, shift, rotation, centre):
+    """The footprints' rotations (n, 2, 2) and centres (n, 1, 2), as in `vehicle_footprint`."""
+    for i in range(states.shape[0]):
+        c, s = math.cos(states[i, 2]), math.sin(states[i, 2])
+        rotation[i, 0, 0], rotation[i, 0, 1], rotation[i, 1, 0], rotation[i, 1, 1] = c, s, -s, c
+        centre[i, 0, 0], centre[i, 0, 1] = states[i, 0] + shift * c, states[i, 1] + shift * s
 
 
 @kernel

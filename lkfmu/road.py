@@ -258,8 +258,12 @@ class Box:
     def corners(self) -> np.ndarray:
         """The four corners (4, 2), counter-clockwise."""
         c, s = math.cos(self.heading), math.sin(self.heading)
-        half = _UNIT_CORNERS * (self.length / 2, self.width / 2)
-        return (self.x, self.y) + half @ np.array([[c, s], [-s, c]])
+        return (self.x, self.y) + half_extents(self.length, self.width) @ np.array([[c, s], [-s, c]])
+
+
+def half_extents(length: float, width: float) -> np.ndarray:
+    """A box's corners (4, 2) relative to its centre at heading 0, counter-clockwise."""
+    return _UNIT_CORNERS * (length / 2, width / 2)
 
 
 OBSTACLE_SHAPES = ("smooth", "rough")

@@ -499,11 +499,7 @@ class RerunRecorder:
                             static=True)
 
     def add_steps(self, rows: np.ndarray) -> None:
-        rows, start = rows[:, _FROM_TRACE], 0
-        while start < len(rows):
-            start += self.step_rows.extend(rows[start:])
-            if self.step_rows.full:
-                self._send_steps()
+        self.step_rows.extend(rows[:, _FROM_TRACE], self._send_steps)
 
     def add_sample(self, row: dict) -> None:
         if self.sample_rows.append([row["time"], self._current_step(), *(row[name] for name in SAMPLE_SIGNALS)]):

@@ -31,17 +31,17 @@ class RowBlock:
         self.count += 1
         return self.count == self.values.shape[1]
 
-    def extend(self, rows: np.ndarray) -> int:
-        """Store the first of `rows` (n, columns) that fit; how many did (the block is full
-        when fewer than n)."""
-        count = min(len(rows), self.values.shape[1] - self.count)
-        self.values[:, self.count:self.count + count] = rows[:count].T
-        self.count += count
-        return count
-
-    @property
-    def full(self) -> bool:
-        return self.count == self.values.shape[1]
+    def extend(self, rows: np.ndarray, when_full) -> None:
+        """Store rows (n, columns), calling `when_full()` each time the block fills (it must
+        empty the block)."""
+        start = 0
+        while start < len(rows):
+            count = min(len(rows) - start, self.values.shape[1] - self.count)
+            self.values[:, self.count:self.count + count] = rows[start:start + count].T
+            self.count += count
+            start += count
+            if self.count == self.values.shape[1]:
+                when_full()
 
     @property
     def filled(self) -> np.ndarray:
@@ -75,11 +75,7 @@ class ColumnTable:
         """Append rows (n, columns) of values in column order (a table without STR columns)."""
         if self._codes:
             raise TypeError("extend takes no STR columns")  # pragma: no cover - a caller's mistake
-        start = 0
-        while start < len(rows):
-            start += self._latest.extend(rows[start:])
-            if self._latest.full:
-                self._spill()
+        self._latest.extend(rows, self._spill)
 
     def _spill(self) -> None:
         if self._file is None:

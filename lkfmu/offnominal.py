@@ -55,6 +55,11 @@ class Friction:
     patch: tuple | None  # (start, end, mu)
     split: tuple | None  # (station, mu)
 
+    @property
+    def uniform(self) -> bool:
+        """No patch and no split: the car's own mu everywhere."""
+        return self.patch is None and self.split is None
+
     def mu_at(self, station: float, base: float) -> float:
         if self.patch is not None and self.patch[0] <= station <= self.patch[1]:
             return self.patch[2]
@@ -126,7 +131,7 @@ class PlantModel:
         """`step` n times over [t, t + duration] (steps of duration / n, commanded (delta,
         beta) from t): `lkfmu.vehicle.plant_steps`' states and error. The nominal car takes
         them in one compiled call; actuator dynamics and friction zones one step at a time."""
-        if self.actuators.nominal and self.friction.patch is None and self.friction.split is None:
+        if self.actuators.nominal and self.friction.uniform:
             self.applied = (delta, beta)
             return plant_steps(state, delta, beta, duration, n, self.params)
         states = np.empty((n, 6))
@@ -144,7 +149,7 @@ class PlantModel:
 
     def params_at(self, state) -> VehicleParams:
         """The car's parameters where it is: mu of the friction zone under its CoG."""
-        if self.friction.patch is None and self.friction.split is None:
+        if self.friction.uniform:
             return self.params
         self._station, _, _ = self.centre.project(float(state[0]), float(state[1]), self._station)
         mu = self.friction.mu_at(self._station, self.params.mu)

@@ -20,10 +20,11 @@ DELAY = 0.0005  # s: each set's frames arrive this long after their bus time
 class _Plant:
     """The bus and the ECU's clock in one, in simulated time: the plant sends its feedback set
     n at n c (arriving DELAY later) whatever the ECU does; the ECU's process does not run between
-    `stall` = (start, end) (SIGSTOP, SIGCONT), so the frames of that time wait in its queue."""
+    `stall` = (start, end) (SIGSTOP, SIGCONT), so the frames of that time wait in its queue;
+    the first `missed` frames sent never reach it (it started after them)."""
 
-    def __init__(self, scenario, stall=(math.inf, math.inf), offsets=None):
-        self.scenario, self.stall = scenario, stall
+    def __init__(self, scenario, stall=(math.inf, math.inf), offsets=None, missed=0):
+        self.scenario, self.stall, self.missed = scenario, stall, missed
         self.t = 0.0
         self.queue = []
         self.vehicle = VehicleNode(self, FrameCodec())
@@ -35,7 +36,9 @@ class _Plant:
         self.core = None
 
     def transmit(self, node, name, frame, t) -> None:
-        if node == "vehicle":
+        if node == "vehicle" and self.missed:
+            self.missed -= 1
+        elif node == "vehicle":
             frame.timestamp = t + DELAY
             self.queue.append(frame)
 
@@ -78,9 +81,9 @@ class _Plant:
         self.t = max(self.t, t)
 
 
-def _run(stall=(math.inf, math.inf), offsets=None, t_end=0.4):
+def _run(stall=(math.inf, math.inf), offsets=None, t_end=0.4, missed=0):
     scenario = with_overrides(resolve_scenario("table4_mpc"), stop_time=t_end)
-    plant = _Plant(scenario, stall, offsets)
+    plant = _Plant(scenario, stall, offsets, missed)
     trace = Trace(scenario)
     core = plant.core = EcuCore(scenario, plant, trace, realtime=False)
     core.warm_up()
@@ -115,3 +118,14 @@ def test_feedback_sets_whose_counters_do_not_advance_together_are_refused_and_co
 def test_together_counters_from_any_start_are_accepted():
     core, _ = _run(offsets={"VehicleMotion": 7, "VehiclePose": 7, "VehicleYaw": 7}, t_end=0.2)
     assert core.refused_sets == 0 and core.finished and core.sample >= 5
+
+
+@pytest.mark.parametrize("missed", [1, 2])
+def test_an_ecu_started_between_the_frames_of_a_set_takes_the_next_whole_set(missed):
+    """Started after the first frames of a set, the ECU's first three frames carry two counters:
+    each frame that completes a window of two counters is refused until the older set's last
+    frame is replaced, and then a set of one counter is taken (the ECU used to refuse every set
+    after, each mixing the same two instants, until its feedback wait ran out)."""
+    core, trace = _run(t_end=0.2, missed=missed)
+    older = 3 - missed  # the frames of the first, partly missed set the ECU did get
+    assert core.refused_sets == older and core.finished and core.sample >= 5

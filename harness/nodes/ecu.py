@@ -168,9 +168,9 @@ class EcuCore:
         parts[name] = self.input.signals[name]
         if len(parts) < len(FEEDBACK):
             return
-        self.pending = {k: v for k, v in self.pending.items() if k > index}
         if self._counters_apart(tau, parts):
-            return
+            return  # kept: each message's next frame replaces its own (an ECU that joined mid-set)
+        self.pending = {k: v for k, v in self.pending.items() if k > index}
         if self.anchor is None:
             self.anchor = t
             self.counter_origin = int(self.input.signals[name]["Counter"])
@@ -194,8 +194,11 @@ class EcuCore:
     def _counters_apart(self, tau: float, parts: dict) -> bool:
         """Refuse (and count) a set whose messages carry different E2E counters: the three are
         sent at one instant with one counter, so such a set mixes states of different instants.
-        Before bus time starts every frame goes to the first set, which this checks; after it, a
-        frame's counter chooses its set, so the messages of a set share their counter."""
+        Before bus time starts every frame goes to the first set, which this checks at each frame
+        once all three are in: an ECU that started between the frames of a set has its first one
+        refused and the next frame completes a set of one counter; counters that never agree
+        are refused at every frame. After it, a frame's counter chooses its set, so the messages
+        of a set share their counter."""
         counters = {message: int(signals["Counter"]) for message, signals in parts.items()}
         if len(set(counters.values())) == 1:
             return False

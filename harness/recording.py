@@ -18,7 +18,9 @@ wait the 7-15 ms a batch takes to build and encode (the footprints' line strips 
 The layout is stored when the recording closes (also after Ctrl-C and SIGTERM; a killed process
 leaves the viewer's default), framed on the region travelled, with y ranges that hold the bounds
 and the data: rerun 0.41's reader does not tell which of two stored layouts came last.
-A closed recorder leaves nothing behind in a long-lived process (`close`).
+A closed recorder leaves nothing behind in a long-lived process (`close`). rerun is imported and
+the file opened at the first batch sent (or the close; a paced loop's at once), not before the
+run's first step: the events until then wait in a list.
 """
 
 import json
@@ -420,14 +422,12 @@ class RerunRecorder:
 
     def __init__(self, path: Path, scenario: Scenario, scenario_text: str, batch_rows: int = BATCH_ROWS,
                  paced: bool = False):
-        import rerun as rr
-
-        self.rr = rr
         self.path = Path(path)
         self.recording_id = str(uuid.uuid4())
         self.scenario = scenario
-        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        self.stream.save(str(self.path))
+        self.scenario_text = scenario_text
+        self.rr = self.stream = None  # rerun and the file: at the first batch (see `_open`)
+        self._early_events = []  # (time, step, level, text) logged before the file is open
         self.step_rows = _Rows(STEP_COLUMNS, batch_rows)  # rows not yet sent
         self.sample_rows = _Rows(SAMPLE_COLUMNS, batch_rows)  # with the index of the step they came at
         self.steps = 0  # step rows sent
@@ -438,10 +438,28 @@ class RerunRecorder:
         self._events = set()  # event sources seen
         self.closed = False
         self._sender = _Sender() if paced else None
-        self._static_world(scenario)
+        if paced:  # a paced loop must not wait for rerun's import at its first batch
+            self._open()
+
+    def _open(self) -> None:
+        """Import rerun, open the file and log the static entities and the events so far: at the
+        first batch sent or at the close, so that rerun's import (about a third of a run's start)
+        is not in the time to the first step; the recording's content and order are the same
+        (no row is sent before the first batch)."""
+        if self.stream is not None:
+            return
+        import rerun as rr
+
+        self.rr = rr
+        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+        self.stream.save(str(self.path))
+        self._static_world(self.scenario)
         self._static_styles()
-        self.stream.log("scenario", rr.TextDocument(f"```toml\n{scenario_text}\n```", media_type="text/markdown"),
-                        static=True)
+        self.stream.log("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
+                                                    media_type="text/markdown"), static=True)
+        for event in self._early_events:
+            self._log_event(*event)
+        self._early_events.clear()
 
     def _static_world(self, scenario: Scenario) -> None:
         rr, road = self.rr, scenario.road
@@ -509,8 +527,14 @@ class RerunRecorder:
         return max(self.steps + self.step_rows.count - 1, 0)
 
     def event(self, time: float, level: str, text: str) -> None:
+        if self.stream is None:
+            self._early_events.append((time, self._current_step(), level, text))
+        else:
+            self._log_event(time, self._current_step(), level, text)
+
+    def _log_event(self, time: float, step: int, level: str, text: str) -> None:
         self.stream.set_time("sim_time", duration=time)
-        self.stream.set_time("step", sequence=self._current_step())
+        self.stream.set_time("step", sequence=step)
         self.stream.log(f"events/{event_source(text)}", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
 
     def _send(self, entity: str, times, steps, columns) -> None:
@@ -532,6 +556,7 @@ class RerunRecorder:
             self._sender.put(send, *args)
 
     def _send_steps(self) -> None:
+        self._open()
         rows = self.step_rows.take()
         count = len(rows["time"])
         for name in ("X", "Y"):
@@ -565,6 +590,7 @@ class RerunRecorder:
             translation=translation, scale=np.tile([1.0, -1.0, 1.0], (count, 1))))
 
     def _send_samples(self) -> None:
+        self._open()
         rows = self.sample_rows.take()
         for column, entity in SAMPLE_SIGNALS.items():
             self.extents.add(entity, rows[column])
@@ -593,6 +619,7 @@ class RerunRecorder:
     def finish(self, evaluation: dict) -> None:
         """Store the evaluation and close the file."""
         self.flush()
+        self._open()
         self.stream.log("evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
                                                            media_type="text/markdown"), static=True)
         self.close()
@@ -602,6 +629,7 @@ class RerunRecorder:
         SDK's stream is released entirely."""
         if not self.closed:
             self.closed = True
+            self._open()
             self.flush()
             try:
                 if self._sender is not None:

@@ -114,9 +114,38 @@ def _blas_check_without_scipy_linalg() -> None:
     sys.modules[blas.name] = module
 
 
+def _kernel_cache_class():
+    """numba's FunctionCache, loading a cached kernel without numba's registry refresh (a numba
+    internal: where it has moved, numba's own cache serves).
+
+    numba refreshes its target context before every cache load (`Cache.load_overload`), which
+    the first time imports the typing and lowering registries of all of numba's builtins, numpy
+    and typed containers (0.19 s of CPU, a third of numba's part of a run's start). Code loaded
+    from the cache is not typed or lowered again: it needs the runtime (NRT) initialised, whose
+    symbols the object code links to, and the hash secret's symbols (numba.cpython.hashing), the
+    only other ones numba registers at an import; both are done here. A kernel compiled later
+    (a signature not cached) refreshes the context in numba's compiler as ever."""
+    from numba.core import caching
+
+    if not hasattr(caching.Cache, "_guard_against_spurious_io_errors"):  # pragma: no cover
+        return caching.FunctionCache
+
+    class KernelCache(caching.FunctionCache):
+        def load_overload(self, sig, target_context):
+            from numba.core.runtime import rtsys
+            from numba.cpython import hashing  # noqa: F401  (registers the hash secret's symbols)
+
+            rtsys.initialize(target_context)
+            with self._guard_against_spurious_io_errors():
+                return self._load_overload(sig, target_context)
+
+    return KernelCache
+
+
 if numba is not None:
     _register_user_cache_locator()
     _blas_check_without_scipy_linalg()
+    _KernelCache = _kernel_cache_class()
 
 
 def kernel(function):
@@ -127,7 +156,9 @@ def kernel(function):
     """
     if numba is None:  # pragma: no cover
         return function
+    dispatcher = numba.njit(nogil=True)(function)
     try:
-        return numba.njit(cache=True, nogil=True)(function)
+        dispatcher._cache = _KernelCache(function)  # what cache=True does, with the cache above
     except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, nogil=True)(function)
+        pass
+    return dispatcher

@@ -1,5 +1,6 @@
 """Start time of the command line: wall time from a fresh process's start to `lkfmu --help`
-done and to `lkfmu run`'s first doStep, with a warm cache (FMUs built, kernels compiled).
+done, to `lkfmu run`'s first doStep and to its end, with a warm cache (FMUs built, kernels
+compiled).
 
     python benchmarks/start_time.py [--repeat N] [--reference TREE] [--scenario NAME] [--cpu K]
 
@@ -20,15 +21,18 @@ MODELS = {"lkfmu.fmu.vehicle": "VehicleModel", "lkfmu.fmu.controller": "Controll
 
 
 def _child(argv: list[str]) -> None:
-    """Run `lkfmu ARGV`; at the first doStep of either FMU model print the clock and exit."""
+    """Run `lkfmu ARGV`; at the first doStep of either FMU model print the clock and the modules
+    loaded (a JSON list, for tests/test_start.py) and exit."""
     import builtins
+    import json
     import os
 
     patched = set()
     original_import = builtins.__import__
 
     def first_step(*_):
-        print(f"first-step {time.monotonic()!r}", file=sys.stderr, flush=True)
+        print(f"first-step {time.monotonic()!r}\nmodules {json.dumps(sorted(sys.modules))}", file=sys.stderr,
+              flush=True)
         os._exit(0)
 
     def watching_import(*args, **kwargs):  # patch the models as soon as they are imported
@@ -107,7 +111,9 @@ def main() -> None:
         run = [python, __file__, "--child", "run", args.scenario, "--quiet", "--fmu-dir", str(folder / label / "fmu")]
         return {"python": ([python, "-c", "pass"], False),
                 "lkfmu --help": ([python, "-m", "harness.cli", "--help"], False),
-                "lkfmu run: first doStep": (run + ["--out", str(folder / label / "run")], True)}
+                "lkfmu run: first doStep": (run + ["--out", str(folder / label / "run")], True),
+                "lkfmu run: whole run": (run[:1] + ["-m", "harness.cli"] + run[3:] + ["--out", str(folder / label / "run")],
+                                         False)}
 
     try:
         for label, tree in trees:  # warm-up: builds the FMUs, fills the caches

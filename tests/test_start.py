@@ -52,3 +52,74 @@ print(json.dumps({"linalg_before": before, "dot_error": float(abs(product(a, b) 
     assert result["linalg_before"] is False
     assert result["dot_error"] < 1e-12
     assert result["solve_error"] < 1e-12
+
+# modules only numba's registry refresh imports (CPUContext.load_additional_registries): the
+# cached kernels' environments import the others they use (numba.np.arraymath, ...)
+REFRESH_ONLY = ("numba.np.polynomial.polynomial_functions", "numba.misc.cffiimpl", "numba.experimental.function_type")
+
+
+def test_a_run_reaches_its_first_step_without_the_recorder_or_numba_registries(fmi2_fmus, tmp_path):
+    """Up to `lkfmu run`'s first doStep (benchmarks/start_time.py's child stops there) nothing
+    loads rerun (the recording opens at its first batch), scipy.linalg, matplotlib, dask, or
+    numba's typing and lowering registries (the cached kernels load without them); the whole
+    run records its events and steps all the same."""
+    fmu_dir = fmi2_fmus["VehicleDynamics"].parent
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run = [sys.executable, "-m", "harness.cli", "run", "table4", "--quiet", "--fmu-dir", str(fmu_dir)]
+    done = subprocess.run(run + ["--stop-time", "0.05", "--out", str(tmp_path / "whole")], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=900)  # also fills the kernel cache
+    assert done.returncode == 0, done.stderr
+    events = (tmp_path / "whole" / "events.log").read_text()
+    assert "scenario table4 started" in events and (tmp_path / "whole" / "run.rrd").stat().st_size > 0
+    child = [sys.executable, str(ROOT / "benchmarks" / "start_time.py"), "--child", *run[3:]]
+    done = subprocess.run(child + ["--out", str(tmp_path / "first")], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=900)
+    lines = [line for line in done.stderr.splitlines() if line.startswith("modules ")]
+    assert lines, done.stderr
+    loaded = set(json.loads(lines[0].removeprefix("modules ")))
+    assert {"numba", "can", "cantools", "fmpy"} <= loaded  # the run's own
+    assert {"rerun", "scipy.linalg", "matplotlib", "dask", *REFRESH_ONLY} & loaded == set()
+    assert not (tmp_path / "first" / "run.rrd").exists()
+
+
+KERNELS = '''
+import numpy as np
+from lkfmu._jit import kernel
+
+@kernel
+def scaled(x):
+    return 2.5 * x + 1.0
+
+@kernel
+def ramp(n):
+    return np.arange(n) * 0.5  # an array: numba's runtime (NRT)
+
+@kernel
+def hashed(text):
+    return hash(text)  # the hash secret's symbols
+'''
+
+
+def test_kernels_loaded_from_the_cache_without_numba_refresh_run_and_compile_anew(tmp_path):
+    """A kernel loaded from numba's cache (lkfmu/_jit.py skips numba's registry refresh) returns
+    what plain Python does, allocates arrays and hashes strings as CPython; a signature not
+    cached is then compiled (with the registries) as ever."""
+    (tmp_path / "kernels_here.py").write_text(KERNELS)
+    code = """
+import json, sys
+sys.path.insert(0, ".")
+import numpy as np
+import kernels_here as k
+values = [k.scaled(3.0), k.ramp(4).tolist(), k.hashed("lkfmu") == hash("lkfmu")]
+hits = sum(sum(f.stats.cache_hits.values()) for f in (k.scaled, k.ramp, k.hashed))
+registries = [name for name in %r if name in sys.modules]
+values.append(k.scaled(np.array([1.0, 2.0])).tolist())  # a new signature: compiled here
+print(json.dumps({"values": values, "hits": hits, "registries": registries}))
+"""
+    code %= (REFRESH_ONLY,)
+    first = _python(code, tmp_path)  # compiles and caches
+    second = _python(code, tmp_path)
+    expected = [8.5, [0.0, 0.5, 1.0, 1.5], True, [3.5, 6.0]]
+    assert first["values"] == second["values"] == expected
+    assert first["hits"] == 0 and second["hits"] == 3
+    assert first["registries"] == list(REFRESH_ONLY) and second["registries"] == []

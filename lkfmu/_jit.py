@@ -142,6 +142,26 @@ def _kernel_cache_class():
     return KernelCache
 
 
+class _LazyCache:
+    """A kernel's cache, made at its first load or compile rather than at its definition: finding
+    the cache folder (numba checks it is writable with a temporary file) costs about half a
+    millisecond a kernel, at import, for some 80 kernels of which a run loads a dozen."""
+
+    def __init__(self, function):
+        self._function = function
+        self._cache = None
+
+    def __getattr__(self, name):  # numba's dispatcher uses load_overload, save_overload, flush, cache_path
+        if self._cache is None:
+            try:
+                self._cache = _KernelCache(self._function)
+            except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+                from numba.core.caching import NullCache
+
+                self._cache = NullCache()
+        return getattr(self._cache, name)
+
+
 if numba is not None:
     _register_user_cache_locator()
     _blas_check_without_scipy_linalg()
@@ -157,8 +177,5 @@ def kernel(function):
     if numba is None:  # pragma: no cover
         return function
     dispatcher = numba.njit(nogil=True)(function)
-    try:
-        dispatcher._cache = _KernelCache(function)  # what cache=True does, with the cache above
-    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
-        pass
+    dispatcher._cache = _LazyCache(function)  # what cache=True does, with the cache above
     return dispatcher

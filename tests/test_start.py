@@ -12,10 +12,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _python(code: str, cwd: Path) -> dict:
+def _python(code: str, cwd: Path, **env: str) -> dict:
     """Run `code` in a fresh interpreter on this tree (outside it, so that the path is the
-    tree's, not the folder's) and return the JSON it prints last."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    tree's, not the folder's), with `env` added to the environment, and return the JSON it
+    prints last."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **env}
     done = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr
@@ -123,3 +124,25 @@ print(json.dumps({"values": values, "hits": hits, "registries": registries}))
     assert first["values"] == second["values"] == expected
     assert first["hits"] == 0 and second["hits"] == 3
     assert first["registries"] == list(REFRESH_ONLY) and second["registries"] == []
+
+
+def test_kernels_run_where_no_cache_folder_can_be_written(tmp_path):
+    """With every cache folder numba and lkfmu could use unwritable (each below a plain file,
+    which stops root too), the kernels are compiled in each process (their cache is made at the
+    first call) and give the same results."""
+    (tmp_path / "kernels_here.py").write_text(KERNELS)
+    (tmp_path / "__pycache__").write_text("")  # numba's folder beside the source
+    (tmp_path / "file").write_text("")
+    unwritable = str(tmp_path / "file" / "cache")
+    code = """
+import json, sys
+sys.path.insert(0, ".")
+import kernels_here as k
+values = [k.scaled(3.0), k.ramp(4).tolist(), k.hashed("lkfmu") == hash("lkfmu")]
+print(json.dumps({"values": values, "hits": sum(sum(f.stats.cache_hits.values()) for f in (k.scaled, k.ramp, k.hashed)),
+                  "path": k.scaled.stats.cache_path}))
+"""
+    for _ in range(2):
+        result = _python(code, tmp_path, LKFMU_CACHE_DIR=unwritable, NUMBA_CACHE_DIR=unwritable,
+                         XDG_CACHE_HOME=unwritable, HOME=unwritable)
+        assert result == {"values": [8.5, [0.0, 0.5, 1.0, 1.5], True], "hits": 0, "path": None}

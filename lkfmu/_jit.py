@@ -17,10 +17,11 @@ import functools
 import hashlib
 import importlib.machinery
 import importlib.util
-import os
 import re
 import sys
 from pathlib import Path
+
+from lkfmu.cache import cache_root
 
 try:
     import numba
@@ -30,15 +31,6 @@ except ImportError:  # pragma: no cover - exercised only where numba is absent
 PACKAGE_DIR = Path(__file__).resolve().parent
 _LKFMU_IMPORT = re.compile(r"^from lkfmu\.([\w.]+) import", re.MULTILINE)
 _USES_KERNEL = "from lkfmu._jit import kernel"
-
-
-def cache_root() -> Path | None:
-    """The per-user cache folder of lkfmu (None where there is no home directory)."""
-    for variable, suffix in (("LKFMU_CACHE_DIR", ()), ("XDG_CACHE_HOME", ("lkfmu",))):
-        if os.environ.get(variable):
-            return Path(os.environ[variable], *suffix)
-    home = os.path.expanduser("~")
-    return Path(home, ".cache", "lkfmu") if home != "~" else None
 
 
 @functools.cache

@@ -146,3 +146,36 @@ print(json.dumps({"values": values, "hits": sum(sum(f.stats.cache_hits.values())
         result = _python(code, tmp_path, LKFMU_CACHE_DIR=unwritable, NUMBA_CACHE_DIR=unwritable,
                          XDG_CACHE_HOME=unwritable, HOME=unwritable)
         assert result == {"values": [8.5, [0.0, 0.5, 1.0, 1.5], True], "hits": 0, "path": None}
+
+
+def test_the_parsed_dbc_is_cached_by_content_and_never_stale(tmp_path, monkeypatch):
+    """load_database keeps the parsed DBC in the per-user cache (lkfmu/cache.py), keyed by the
+    file's bytes: the cached database is cantools' parse, a changed DBC is parsed anew, a
+    damaged entry is parsed again, and where the cache cannot be written the DBC still loads."""
+    import cantools
+
+    from can_dbc import LKFMU_DBC
+    from harness.can.codec import load_database
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("LKFMU_CACHE_DIR", str(cache))
+    dbc = tmp_path / "copy.dbc"
+    text = LKFMU_DBC.read_text(encoding="cp1252")
+    dbc.write_text(text, encoding="cp1252")
+    parsed = cantools.database.load_file(str(dbc), strict=True).as_dbc_string()
+    assert load_database(dbc).as_dbc_string() == parsed  # parsed and stored
+    entries = list((cache / "dbc").glob("*.pickle"))
+    assert len(entries) == 1
+    assert load_database(dbc).as_dbc_string() == parsed  # from the entry
+    changed = text.replace('[-0.06|0.06] "rad"', '[-0.05|0.05] "rad"', 1)
+    assert changed != text
+    dbc.write_text(changed, encoding="cp1252")
+    angle = load_database(dbc).get_message_by_name("SteeringCommand").get_signal_by_name("SteeringAngle")
+    assert (angle.minimum, angle.maximum) == (-0.05, 0.05)
+    assert len(list((cache / "dbc").glob("*.pickle"))) == 2
+    entries[0].write_bytes(b"damaged")
+    dbc.write_text(text, encoding="cp1252")
+    assert load_database(dbc).as_dbc_string() == parsed
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("LKFMU_CACHE_DIR", str(tmp_path / "file" / "cache"))  # below a plain file: unwritable
+    assert load_database(dbc).as_dbc_string() == parsed

@@ -19,12 +19,14 @@ and a Counter, whose DBC ranges fit their bits; `FrameCodec` refuses a DBC with 
 
 import operator
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 import cantools
 
 from can_dbc import LKFMU_DBC
 from harness.can.e2e_crc import profile2_crc, profile5_crc
+from lkfmu.cache import cached
 from lkfmu.errors import LkfmuError
 
 COUNTER_MODULUS = {"P02": 16, "P05": 256}
@@ -73,7 +75,10 @@ class Decoded:
 
 
 def load_database(path=LKFMU_DBC) -> cantools.database.can.Database:
-    return cantools.database.load_file(str(path), strict=True)
+    """The DBC's database, parsed once for each content and cantools version (lkfmu/cache.py):
+    the parse was about 15 ms of a run's start, its pickle loads in 2."""
+    source = cantools.__version__.encode() + b"\0" + Path(path).read_bytes()
+    return cached("dbc", source, lambda: cantools.database.load_file(str(path), strict=True))
 
 
 def attribute(database, owner, name: str):

@@ -14,8 +14,9 @@ jobs inflates it less than the wall time), and `share`: the controller's solve t
 (samples.csv) over that wall time; medians of the N runs.
 
 `--calls`: the cost of one FMI call on the vehicle FMU (get the six states, set the command,
-a 1 ms doStep) through fmpy's FMU2Slave methods and through the harness's prepared calls
-(harness/fmu_unit.py), in turn, medians of N rounds of 2,000 calls each [us].
+a 1 ms doStep, a 20 ms doStep with its 20 states read from `step_states`) through fmpy's
+FMU2Slave methods and through the harness's prepared calls (harness/fmu_unit.py), in turn,
+medians of N rounds of 2,000 calls each [us].
 """
 
 import argparse
@@ -67,6 +68,7 @@ def calls(repeat: int) -> None:
     from harness.cosim import COMMAND
     from harness.fmu_unit import FmuUnit
     from lkfmu.fmu.build import build_fmus
+    from lkfmu.fmu.vehicle import STEP_STATES, decode_states
     from lkfmu.scenario import resolve_scenario
     from lkfmu.vehicle import STATE_NAMES
 
@@ -87,10 +89,23 @@ def calls(repeat: int) -> None:
         vehicle.do_step(clock[0], 1e-3)
         clock[0] += 1e-3
 
+    block = [vehicle.variables[STEP_STATES].valueReference]
+
+    def fmpy_sample():
+        vehicle.fmu.doStep(currentCommunicationPoint=clock[0], communicationStepSize=20e-3)
+        decode_states(vehicle.fmu.getString(block)[0])
+        clock[0] += 20e-3
+
+    def prepared_sample():
+        vehicle.do_step(clock[0], 20e-3)
+        decode_states(vehicle.get_strings((STEP_STATES,))[0])
+        clock[0] += 20e-3
+
     kinds = {"get 6 states": (lambda: vehicle.fmu.getReal(states), lambda: vehicle.get_reals(STATE_NAMES)),
              "set the command": (lambda: vehicle.fmu.setReal(command, [0.0, 0.0]),
                                  lambda: vehicle.set_reals(COMMAND, (0.0, 0.0))),
-             "doStep 1 ms": (fmpy_step, prepared_step)}
+             "doStep 1 ms": (fmpy_step, prepared_step),
+             "doStep 20 ms, states": (fmpy_sample, prepared_sample)}
     print(f"one core, per call [us], medians of {repeat} rounds of 2000 calls (load average "
           f"{' '.join(f'{v:.1f}' for v in os.getloadavg())})")
     print(f"{'call':20s}{'fmpy':>8s}{'prepared':>10s}")

@@ -2,11 +2,15 @@
 
 At each sample's start the master reads the vehicle's state, gives it to the controller and
 reads the controller's outputs (Gauss-Seidel, controller first, no delay). The controller's
-outputs are held until the sample ends, so it is stepped once over the sample; the master
-covers the sample with the vehicle in `plant_substeps(duration, step)` equal communication
-steps, as the in-process simulation does, so both runs agree to the bit; with a bus, steps are
-also split where a cyclic frame falls due (the frames, the actuator's rate limits and its
-stale checks act at each step).
+outputs are held until the sample ends, so it is stepped once over the sample. The sample's
+steps are `plant_substeps(duration, step)` equal ones, as the in-process simulation takes them,
+with a bus also split where a cyclic frame falls due. The vehicle takes them in communication
+steps as long as its input stays as it is: without a bus one doStep a sample; with the bus a
+new one where a frame goes out or arrives, the actuator's rate limit acts or its stale time
+ends (`CanLoop.holds`). Our vehicle FMU integrates a doStep in those same RK4 steps and gives
+their states (`step_states`), so the trace keeps a row per step and the run is, to the bit, the
+one that steps the vehicle at every step (and without a bus the in-process run); a vehicle FMU
+without `step_states` is stepped at every step.
 
 A vehicle FMU other than ours (one without the `scenario` parameter) must have the inputs delta
 and beta and the outputs X, Y, psi, vx, vy, r, by these names or others mapped to them
@@ -34,6 +38,7 @@ from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, Decision
 from lkfmu.errors import ScenarioError
 from lkfmu.fmu.controller import NO_SAMPLE
+from lkfmu.fmu.vehicle import STEP_STATES, decode_states
 from lkfmu.offnominal import tested_under
 from lkfmu.scenario import INITIAL_FIELDS, SCHEMA, Scenario, scenario_from_data
 from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
@@ -219,15 +224,59 @@ def _check_state(vehicle: FmuUnit, state, time: float) -> None:
 
 
 def _steps(t: float, duration: float, n: int, bus) -> list[tuple[float, float]]:
-    """(start, length) of a sample's communication steps: n equal steps of duration / n, as
-    run_closed_loop takes them, split where a cyclic frame falls due in between."""
+    """(start, length) of a sample's steps: n equal steps of duration / n, as run_closed_loop
+    takes them, split where a cyclic frame falls due in between (the parts' lengths the
+    differences of their ends; the steps not split keep duration / n)."""
     equal = [(t + duration * i / n, duration / n) for i in range(n)]
     due = [c for c in (bus.controller.cyclic_due(t + duration) if bus else []) if c > t + 1e-9]
     if not due:
         return equal
     points = sorted({start for start, _ in equal} | set(due) | {t + duration})
     points = [p for k, p in enumerate(points) if k == 0 or p - points[k - 1] > 1e-9]
-    return list(zip(points[:-1], np.diff(points)))
+    grid = {start: end for (start, _), end in zip(equal, [start for start, _ in equal[1:]] + [t + duration])}
+    return [(p, duration / n if grid.get(p) == q else q - p) for p, q in zip(points[:-1], points[1:])]
+
+
+def _held(steps, ends, k: int, bus, base_step: float, duration: float) -> tuple[int, float]:
+    """The communication step from the sample's step k: (the end index, exclusive, its length).
+    It takes the steps after k of the same length at whose starts the bus needs nothing
+    (`CanLoop.holds`: no frame due, the actuator's command held; without a bus, all), with a
+    length that the vehicle FMU divides into exactly these steps (`plant_substeps`, and the same
+    length to the bit), so that it integrates them as it would one by one."""
+    start, h = steps[k]
+    j = k + 1
+    while j < len(steps) and steps[j][1] == h and (bus is None or bus.holds(*steps[j])):
+        j += 1
+    for count in range(j - k, 1, -1):
+        whole = count == len(steps)  # a whole sample: its duration, as the in-process loop divides it
+        for span in ((duration,) if whole else ()) + (ends[k + count - 1] - start, h * count):
+            for candidate in (span, math.nextafter(span, math.inf), math.nextafter(span, -math.inf)):
+                if candidate / count == h and plant_substeps(candidate, base_step) == count:
+                    return k + count, candidate
+    return k + 1, h
+
+
+def _step_states(vehicle: FmuUnit, count: int) -> np.ndarray:
+    """The states after each RK4 step of the vehicle FMU's last doStep (at most `count`)."""
+    states = decode_states(vehicle.get_strings((STEP_STATES,))[0] or b"")
+    if len(states) > count:
+        raise HarnessError(f"{vehicle.path.name}: {STEP_STATES} holds {len(states)} states for {count} steps")
+    return states
+
+
+def _record(trace: Trace, vehicle: FmuUnit, times, states, sample: int, delta: float, beta: float) -> None:
+    """Record the vehicle's states at `times` up to the first that is not finite (NonFiniteState
+    at its time) or at rest (recorded, then VehicleAtRest at its time)."""
+    times = times[:len(states)]
+    finite = np.isfinite(states).all(axis=1)
+    stop = np.flatnonzero(~finite | (states[:, VX] <= 0.0))
+    if not len(stop):
+        trace.record_steps(times, sample, states, delta, beta)
+        return
+    end = int(stop[0]) + bool(finite[stop[0]])
+    trace.record_steps(times[:end], sample, states[:end], delta, beta)
+    _check_state(vehicle, states[stop[0]], float(times[stop[0]]))  # raises where not finite
+    raise VehicleAtRest(float(times[stop[0]]))
 
 
 def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress, bus):
@@ -236,7 +285,13 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
     status, message = COMPLETED, f"co-simulated {scenario.t_end} s"
     trace.event(0.0, "info", f"scenario {scenario.name} started (FMU co-simulation"
                               f"{', commands over CAN' if bus else ''})")
+    # the state through the vehicle's sensors where it has them (ours: where the scenario has any)
     sensed = SENSED_NAMES if all(n in vehicle.variables for n in SENSED_NAMES) else STATE_NAMES
+    if vehicle.has("scenario", "parameter") and not tested_under(scenario.data)["sensors"]:
+        sensed = STATE_NAMES
+    blocks = vehicle.has("scenario", "parameter") and vehicle.has(STEP_STATES)  # ours: a doStep of many steps
+    outputs = SAMPLE_REALS + (RISK_REALS if bus else ())  # the risk figures go out on the bus
+    command = None  # the vehicle's inputs as last set
     try:
         state = vehicle.get_reals(STATE_NAMES)
         _check_state(vehicle, state, 0.0)
@@ -249,7 +304,7 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
             measured = vehicle.get_reals(sensed) if sensed is SENSED_NAMES else state
             seen = bus.controller_state(t, measured) if bus else measured
             controller.set_reals(STATE_NAMES, seen)
-            reals = dict(zip(SAMPLE_REALS, controller.get_reals(SAMPLE_REALS)))
+            reals = dict(zip(outputs, controller.get_reals(outputs)))
             integers = dict(zip(SAMPLE_INTEGERS, controller.get_integers(SAMPLE_INTEGERS)))
             sample = integers["sample"]
             # as run_closed_loop, to the bit; no sample yet (a state outside the model's domain):
@@ -260,23 +315,33 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 trace.record_sample(t, sample, _decision(reals, integers), duration)
             if bus:
                 flags = dict(zip(SAMPLE_FLAGS, controller.get_booleans(SAMPLE_FLAGS)))
-                risk = dict(zip(RISK_REALS, controller.get_reals(RISK_REALS)))
-                bus.new_sample(t, {**reals, **integers, **flags, **risk})
+                bus.new_sample(t, {**reals, **integers, **flags})
             steps = _steps(t, duration, n, bus)
+            ends = [start for start, _ in steps[1:]] + [t + duration]
             controller.do_step(t, duration)  # its outputs are held over the sample: one step covers it
-            for k, (now, h) in enumerate(steps):
+            k = 0
+            while k < len(steps):
                 interrupt.check()
+                now, h = steps[k]
                 if bus:
                     bus.wait_until(now)
                 delta, beta = bus.command(now, h) if bus else (reals["delta"], reals["beta"])
-                vehicle.set_reals(COMMAND, (delta, beta))
-                vehicle.do_step(now, h)
-                state = vehicle.get_reals(STATE_NAMES)
-                end = steps[k + 1][0] if k + 1 < len(steps) else t + duration
-                _check_state(vehicle, state, end)
-                trace.record_step(end, sample, state, delta, beta)
-                if state[VX] <= 0.0:  # at rest (our vehicle's stopped regime), or an external one's
-                    raise VehicleAtRest(end)
+                j, span = _held(steps, ends, k, bus, scenario.step, duration) if blocks else (k + 1, h)
+                if (delta, beta) != command:  # FMI inputs keep their values: set only a new one
+                    vehicle.set_reals(COMMAND, (delta, beta))
+                    command = delta, beta
+                times = np.array(ends[k:j])
+                try:
+                    vehicle.do_step(now, span)
+                except FMICallException:
+                    if blocks and not vehicle.fatal:  # the steps it took before it failed
+                        _record(trace, vehicle, times, _step_states(vehicle, j - k), sample, delta, beta)
+                    raise
+                states = (_step_states(vehicle, j - k) if blocks
+                          else np.array(vehicle.get_reals(STATE_NAMES)).reshape(1, len(STATE_NAMES)))
+                state = states[-1]
+                _record(trace, vehicle, times, states, sample, delta, beta)
+                k = j
             t += duration
             if progress is not None:
                 progress(t / scenario.t_end)

@@ -10,7 +10,7 @@ import hashlib
 import os
 import re
 import tempfile
-from ctypes import byref, c_bool, c_double, c_int, c_int32, c_uint
+from ctypes import byref, c_bool, c_char_p, c_double, c_int, c_int32, c_uint
 from pathlib import Path
 
 from fmpy import extract, read_model_description
@@ -26,8 +26,10 @@ from lkfmu.fmu.binding import UNITS
 STATUS_NAMES = ("ok", "warning", "discard", "error", "fatal", "pending")
 WARNING = 1  # the worst FMI status that is not a failure
 # variable type: (FMI function suffix, C type) in FMI 2.0 and in FMI 3.0
-TYPED_CALLS = {2: {"Real": ("Real", c_double), "Integer": ("Integer", c_int), "Boolean": ("Boolean", c_int)},
-               3: {"Real": ("Float64", c_double), "Integer": ("Int32", c_int32), "Boolean": ("Boolean", c_bool)}}
+TYPED_CALLS = {2: {"Real": ("Real", c_double), "Integer": ("Integer", c_int), "Boolean": ("Boolean", c_int),
+                   "String": ("String", c_char_p)},
+               3: {"Real": ("Float64", c_double), "Integer": ("Int32", c_int32), "Boolean": ("Boolean", c_bool),
+                   "String": ("String", c_char_p)}}
 
 
 class HarnessError(LkfmuError):
@@ -245,6 +247,10 @@ class FmuUnit:
 
     def get_booleans(self, names) -> list:
         return self._get("Boolean", tuple(names))
+
+    def get_strings(self, names) -> list[bytes]:
+        """Strings as the FMU's bytes (copied before the next call may free them)."""
+        return self._get("String", tuple(names))
 
     def set_reals(self, names: tuple, values) -> None:
         """Set Reals by the master's names (as `set`, through one prepared call)."""

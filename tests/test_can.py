@@ -355,6 +355,30 @@ def test_rate_limits_slew_the_applied_command():
     assert delta == pytest.approx(0.01) and beta == pytest.approx(-0.02)
 
 
+def test_the_actuator_holds_only_where_a_command_call_would_change_nothing():
+    """`holds(t, h)` (a master may then skip `command`) agrees with what `command` does: not while
+    the rate limit slews, not at the stale time's end, and before the first frame (unarmed, 0)."""
+    limits = ActuatorLimits(max_steering_rate=10.0, max_braking_rate=100.0)
+    actuator = ActuatorNode(CODEC, limits)
+    assert actuator.holds(0.0, 0.001) and actuator.command(0.0, 0.001) == (0.0, 0.0)
+    actuator.receive(_steer(0.035, 0), 0.0)
+    actuator.receive(_brake(-0.1, 0), 0.0)
+    assert not actuator.holds(0.0, 0.001)  # the first frame arms it
+    t, calls = 0.0, 0
+    while not actuator.holds(t, 0.001):  # 0.035 rad at 10 rad/s: 4 steps of 1 ms
+        before = dict(actuator.applied)
+        actuator.command(t, 0.001)
+        assert actuator.applied != before
+        t, calls = t + 0.001, calls + 1
+    assert calls == 4 and actuator.applied == pytest.approx({"SteeringCommand": 0.035, "BrakeCommand": -0.1})
+    stale = 3 * CYCLE  # no frame for 3 cycles from t = 0
+    assert actuator.holds(stale, 0.001) and not actuator.holds(stale + 0.001, 0.001)
+    applied = actuator.command(stale, 0.001)
+    assert actuator.command(stale, 0.001) == applied and actuator.state == ACTIVE
+    actuator.command(stale + 0.001, 0.001)
+    assert actuator.state == FALLBACK and not actuator.holds(stale + 0.002, 0.001)  # slewing to the fallback
+
+
 def test_stale_commands_fall_back_and_recover_after_five_valid_frames():
     limits = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)
     actuator = ActuatorNode(CODEC, limits)

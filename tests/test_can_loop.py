@@ -15,6 +15,7 @@ from harness.can.codec import FrameCodec
 from harness.can.loop import CanOptions
 from harness.cli import main
 from harness.cosim import CosimOptions, cosimulate
+from harness.fmu_unit import FmuUnit
 from lkfmu.evaluation import evaluate
 from lkfmu.scenario import resolve_scenario
 
@@ -45,6 +46,63 @@ def test_through_the_bus_the_evaluation_is_the_same_within_quantisation(fmus, tm
                            ("min_obstacle_clearance", 1e-3), ("final_speed", 1e-3), ("max_heading_error", 1e-3)):
         assert bus["metrics"][key] == pytest.approx(direct["metrics"][key], abs=tolerance), key
     assert sum(bus["can"]["rejected"].values()) == 0 and bus["can"]["fallbacks"] == 0
+
+
+def _stepped(monkeypatch, run):
+    """`run()`'s result and the vehicle FMU's doSteps [(time, step)]."""
+    calls = []
+    do_step = FmuUnit.do_step
+
+    def recorded(unit, time, step):
+        if unit.name == "vehicle":
+            calls.append((time, step))
+        do_step(unit, time, step)
+
+    monkeypatch.setattr(FmuUnit, "do_step", recorded)
+    result = run()
+    monkeypatch.setattr(FmuUnit, "do_step", do_step)
+    return result, calls
+
+
+def test_without_a_bus_the_vehicle_fmu_takes_one_step_a_sample_and_the_trace_every_ms(fmus, monkeypatch):
+    result, calls = _stepped(monkeypatch, lambda: cosimulate(resolve_scenario("table4"), _options(fmus, stop_time=0.5)))
+    samples = result.trace.samples
+    assert calls == [(s["time"], s["dt_applied"]) for s in samples]  # the held command: one doStep
+    times = result.trace.column("time")
+    assert len(times) == 1 + sum(round(s["dt_applied"] / 0.001) for s in samples) and np.max(np.diff(times)) <= 0.001 + 1e-12
+
+
+BUS_CASES = {"clean": CanOptions(), "state over the bus": CanOptions(state_over_can=True),
+             "dropped frames: fallback and recovery": CanOptions(faults=("drop:start=0.2,end=0.3",)),
+             "delayed frames": CanOptions(faults=("delay:start=0.1,end=0.4,delay=0.0137",)),
+             "slow rate limits": CanOptions(limits=ActuatorLimits(max_steering_rate=0.5, max_braking_rate=5.0))}
+
+
+@pytest.mark.parametrize("case", BUS_CASES)
+def test_with_a_bus_the_vehicle_steps_to_every_frame_instant_as_step_by_step(fmus, tmp_path, monkeypatch, case):
+    """The master's communication points take in every instant a frame goes on the bus (and where
+    the actuator's rate limits act), and the run is bit for bit the one that steps the vehicle at
+    every step (as a vehicle FMU without `step_states` is stepped): same rows, events and frames."""
+    scenario = resolve_scenario("table4")
+    runs, points = [], []
+    for name, vehicle_map in (("blocks", None), ("steps", {"step_states": "absent"})):
+        options = _options(fmus, stop_time=0.5, can=BUS_CASES[case], log_directory=tmp_path / name,
+                           vehicle_map=vehicle_map)
+        (tmp_path / name).mkdir()
+        result, calls = _stepped(monkeypatch, lambda: cosimulate(scenario, options))
+        runs.append(result)
+        points.append(calls)
+    blocks, steps = runs
+    for column in blocks.trace.steps.columns:
+        assert np.array_equal(blocks.trace.column(column), steps.trace.column(column), equal_nan=True), column
+    assert blocks.trace.events == steps.trace.events and blocks.extra["can"] == steps.extra["can"]
+    logs = [(tmp_path / name / "frames.log").read_text() for name in ("blocks", "steps")]
+    assert logs[0] == logs[1]
+    starts = {time for time, _ in points[0]}
+    frames = {f.timestamp for f in can.LogReader(str(tmp_path / "blocks" / "frames.log"))}
+    assert frames and all(any(abs(t - s) < 5e-7 for s in starts) for t in frames)  # the log: microseconds
+    assert len(points[1]) == len(steps.trace.steps) - 1
+    assert len(points[0]) < len(points[1]) / (1 if case == "slow rate limits" else 2)  # those slew most of the time
 
 
 def test_the_mpc_through_the_bus_agrees_with_the_direct_run_and_sends_bounded_commands(fmus, tmp_path):

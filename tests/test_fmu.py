@@ -109,6 +109,40 @@ def _drive(unit, steps, h=0.01):
     return out
 
 
+@pytest.mark.parametrize("start, command", [({}, (0.03, -0.2)),  # Table 4's car, steered and braked
+                                            ({"initial.vx": 0.6}, (0.0, -0.9))])  # braked to rest within
+def test_a_vehicle_step_of_20_ms_equals_20_steps_of_1_ms_bit_for_bit(fmus, start, command):
+    """One doStep of 20 ms integrates the 20 RK4 steps of 1 ms that 20 doSteps take (the plant's
+    own `plant_steps`), and `step_states` holds each step's state exactly; a host that steps every
+    1 ms sees one row, its outputs."""
+    from lkfmu.fmu.vehicle import STEP_STATES, decode_states
+    from lkfmu.offnominal import plant_vehicle
+    from lkfmu.vehicle import plant_steps
+
+    long, short = _unit(fmus, "VehicleDynamics", "long"), _unit(fmus, "VehicleDynamics", "short")
+    try:
+        for unit in (long, short):
+            unit.start(0.0, 2.0, start)
+            unit.set_reals(("delta", "beta"), command)
+        initial = np.array(long.get_reals(STATE_NAMES))
+        assert decode_states(long.get_strings([STEP_STATES])[0]).shape == (0, 6)  # before the first doStep
+        long.do_step(0.0, 0.02)
+        block = decode_states(long.get_strings([STEP_STATES])[0])
+        rows = []
+        for k in range(20):
+            short.do_step(k * 0.001, 0.02 / 20)
+            rows.append(short.get_reals(STATE_NAMES))
+            assert decode_states(short.get_strings([STEP_STATES])[0]).tolist() == [rows[-1]]
+        assert block.tolist() == rows and long.get_reals(STATE_NAMES) == rows[-1]
+        expected, error = plant_steps(initial, *command, 0.02, 20, plant_vehicle(resolve_scenario("table4").data))
+        assert error is None and expected.tolist()[:len(expected)] == rows[:len(expected)]
+        if start:  # it came to rest: the rows after are the state at rest
+            assert len(expected) < 20 and rows[-1] == expected.tolist()[-1] and rows[-1][3] == 0.0
+    finally:
+        long.close()
+        short.close()
+
+
 def test_reset_gives_the_same_run_again(fmus):
     unit = _unit(fmus, "LaneKeepingController")
     try:

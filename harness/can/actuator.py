@@ -203,8 +203,7 @@ class ActuatorNode:
         """The (delta, beta) applied over [t, t + h]: arming, fallback logic, then the rate limits."""
         if self.state == UNARMED:
             self._arm(t)
-        stale = [name for name, ch in self.channels.items()
-                 if t - ch.last_accepted > self.limits.stale_cycles * self.cycle[name]] if self.state != UNARMED else []
+        stale = self._stale(t)
         if self.state == ACTIVE and stale:
             self.state = FALLBACK
             self.report.fallbacks += 1
@@ -213,20 +212,44 @@ class ActuatorNode:
             self.events(t, "error", f"actuator fallback: no valid {' or '.join(stale)} for "
                                     f"{self.limits.stale_cycles:g} cycles; steering to 0, braking ratio "
                                     f"{self.limits.fallback_beta}")
-        elif self.state == FALLBACK and not stale and all(
-                ch.valid_run >= self.limits.recovery_frames for ch in self.channels.values()):
+        elif self._recovers(stale):
             self.state = ACTIVE
             self.report.recoveries += 1
             self.events(t, "info", f"actuator recovered after {self.limits.recovery_frames} valid frames")
+        for name, change in self._slew(h).items():
+            self.applied[name] += change
+        return self.applied[STEERING], self.applied[BRAKE]
+
+    def holds(self, t: float, h: float) -> bool:
+        """Whether `command(t, h)` would change nothing, no frame arriving before: no arming,
+        fallback or recovery due at t, both commands at their targets (a master may then skip it)."""
+        if self.state == UNARMED:
+            return all(ch.last_counter is None for ch in self.channels.values())
+        stale = self._stale(t)
+        if (self.state == ACTIVE and stale) or self._recovers(stale):
+            return False
+        return all(self.applied[name] + change == self.applied[name] for name, change in self._slew(h).items())
+
+    def _stale(self, t: float) -> list[str]:
+        """The command messages without an accepted frame for `stale_cycles` cycles at t (armed)."""
+        if self.state == UNARMED:
+            return []
+        return [name for name, ch in self.channels.items()
+                if t - ch.last_accepted > self.limits.stale_cycles * self.cycle[name]]
+
+    def _recovers(self, stale: list) -> bool:
+        return self.state == FALLBACK and not stale and all(
+            ch.valid_run >= self.limits.recovery_frames for ch in self.channels.values())
+
+    def _slew(self, h: float) -> dict:
+        """How far each applied command moves towards its target over h, within its rate limit."""
         if self.state != FALLBACK:
             target = {name: ch.value for name, ch in self.channels.items()}
         else:
             target = {STEERING: 0.0, BRAKE: self.limits.fallback_beta}
         rates = {STEERING: self.limits.max_steering_rate, BRAKE: self.limits.max_braking_rate}
-        for name, goal in target.items():
-            step = rates[name] * h
-            self.applied[name] += min(max(goal - self.applied[name], -step), step)
-        return self.applied[STEERING], self.applied[BRAKE]
+        return {name: min(max(goal - self.applied[name], -rates[name] * h), rates[name] * h)
+                for name, goal in target.items()}
 
     def _arm(self, t: float) -> None:
         """Armed once a command frame was accepted: the stale timer of a command message not

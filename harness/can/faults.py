@@ -147,6 +147,10 @@ class FaultInjector:
             payload = layout.with_fields(bytes(payload), freshness + 1, rng.getrandbits(layout.mac_bits))
         return self.codec.with_crc(name, payload)
 
+    def waiting(self, t: float) -> bool:
+        """Whether a delayed frame is due by t."""
+        return any(release <= t for release, _, _ in self.pending)
+
     def due(self, t: float) -> list[tuple[str, can.Message]]:
         """Delayed frames whose time has come, as (sender, frame)."""
         ready = [(sender, frame) for release, sender, frame in self.pending if release <= t]

@@ -49,6 +49,8 @@ class CanLoop:
         self.initial_state = None  # what the controller is given before its first feedback set
         self.cycle = self.controller.cycle
         self.network.realtime = options.realtime
+        # only the harness's nodes talk, and not on the wall clock: a step may be skipped (`holds`)
+        self.closed = parse_bus(options.bus)[0] == "virtual" and not options.realtime
         self._clock_started = False
 
     def wait_until(self, t: float) -> None:
@@ -101,6 +103,14 @@ class CanLoop:
         if not self.state_over_can:
             self.controller.read_feedback()
         return self.actuator.command(t, h)
+
+    def holds(self, t: float, h: float) -> bool:
+        """Whether `command(t, h)` would change nothing and send nothing, so that the master may
+        go on without it: on the virtual bus outside real time (no frame can come from elsewhere,
+        and `command` drained every queue), no cyclic or delayed frame due by t, and the actuator
+        holding its command (`ActuatorNode.holds`: no rate limit acting, no fallback or recovery due)."""
+        return (self.closed and not self.controller.due(t) and not self.network.injector.waiting(t)
+                and self.actuator.holds(t, h))
 
     def report(self) -> dict:
         actuator = self.actuator.report

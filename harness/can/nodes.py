@@ -81,9 +81,13 @@ class ControllerNode:
         count = max(0, math.ceil((until - self.next_cyclic) / self.cycle - 1e-9))
         return [self.next_cyclic + k * self.cycle for k in range(count)]
 
+    def due(self, t: float) -> bool:
+        """Whether the held sample's frames are due again at t."""
+        return bool(self.signals) and t >= self.next_cyclic - 1e-12
+
     def tick(self, t: float) -> None:
         """Repeat the held sample's frames when a cycle time has passed."""
-        while self.signals and t >= self.next_cyclic - 1e-12:
+        while self.due(t):
             if self.network.realtime:
                 self.cyclic_lateness.add(self.network.wall_time() - self.next_cyclic)
             self._send(t, COMMAND_MESSAGES)

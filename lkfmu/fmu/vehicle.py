@@ -4,7 +4,9 @@ Inputs: steering angle and braking ratio, held over each communication step. Out
 state, the speed, slip angles and tire-frame forces; in initialisation mode the state is the
 `initial.*` parameters' as set so far (a master that propagates values before
 fmi2ExitInitializationMode hands the controller the right first state). Each doStep integrates
-in equal RK4 steps no longer than `simulation.step`. Braked below V_STOP (0.3 m/s) the vehicle
+in equal RK4 steps no longer than `simulation.step` (one compiled call for the nominal car); the
+local String `step_states` holds the state after each of them (`encode_states`), for a master
+that records every base step of a longer communication step. Braked below V_STOP (0.3 m/s) the vehicle
 comes to rest and stays there (`lkfmu.vehicle.plant_step`: vx = vy = r = 0, position kept; the
 tire outputs 0).
 Leaving the model's domain otherwise (|beta| >= 1, a non-finite input) is logged as an error
@@ -14,6 +16,7 @@ parameters set how it differs from the controller's [vehicle], and the `sensed.*
 the state through its `sensors.*` (what a controller should be given).
 """
 
+import binascii
 import math
 
 import numpy as np
@@ -23,6 +26,21 @@ from lkfmu.fmu.model import FmuModel, Variable
 from lkfmu.offnominal import PlantModel, SensorModel
 from lkfmu.scenario import INITIAL_FIELDS
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, at_rest, plant_step, plant_substeps, tire_state
+
+STEP_STATES = "step_states"  # the local variable of the last doStep's states (`encode_states`)
+
+
+def encode_states(states) -> str:
+    """States (k, 6) as text: the hexadecimal digits of little-endian IEEE 754 doubles, row by
+    row (exact, and cheap to write and read in every step)."""
+    return np.ascontiguousarray(states, dtype="<f8").tobytes().hex()
+
+
+def decode_states(text) -> np.ndarray:
+    """The states (k, 6) of `encode_states`' text (str or ASCII bytes)."""
+    data = binascii.unhexlify(text)
+    return np.frombuffer(data, dtype="<f8").reshape(-1, len(STATE_NAMES))
+
 
 TIRE_OUTPUTS = {
     "alpha_front": "slip angle of the front wheels (eq. 8) [rad]",
@@ -45,6 +63,7 @@ class VehicleModel(FmuModel):
         self.delta = 0.0
         self.beta = 0.0
         self.state = self.scenario.initial_state.copy()
+        self.steps = np.empty((0, len(STATE_NAMES)))  # the states after each RK4 step of the last doStep
         self.plant, self.sensors = PlantModel(self.scenario), SensorModel(self.scenario.data)
 
     def signals(self) -> list[Variable]:
@@ -64,7 +83,11 @@ class VehicleModel(FmuModel):
                             lambda: math.hypot(*self.output_state()[3:5]))]
         derived += [Variable(name, "Real", "output", description, lambda n=name: self._tires(n))
                     for name, description in TIRE_OUTPUTS.items()]
-        return inputs + states + derived
+        block = Variable(STEP_STATES, "String", "local",
+                         "the state (X, Y, psi, vx, vy, r) after each RK4 step of the last doStep, as the "
+                         "hexadecimal digits of little-endian IEEE 754 doubles, row by row; '' before the first",
+                         lambda: encode_states(self.steps))
+        return inputs + states + derived + [block]
 
     def output_state(self) -> np.ndarray:
         """The state the outputs show: in initialisation mode the initial.* parameters'."""
@@ -92,6 +115,7 @@ class VehicleModel(FmuModel):
 
     def start(self) -> None:
         self.state = self.scenario.initial_state.copy()
+        self.steps = self.steps[:0]
         self.plant, self.sensors = PlantModel(self.scenario), SensorModel(self.scenario.data)
         self.sensors.observe(self.time, self.state)
 
@@ -103,23 +127,26 @@ class VehicleModel(FmuModel):
         if self.failure:
             return self.fail(f"{self.model_name}: refusing doStep after an error: {self.failure}")
         n = plant_substeps(step_size, self.scenario.step)
-        state = self.state
-        try:
-            for i in range(n):
-                state = self.plant.step(current_time + step_size * i / n, state, self.delta, self.beta, step_size / n)
-                self.sensors.observe(current_time + step_size * (i + 1) / n, state)
-        except ModelDomainError as error:
-            return self.fail(f"{self.model_name} at t = {current_time:.6f} s: {error}")
-        self.state = state
+        states, error = self.plant.steps(current_time, self.state, self.delta, self.beta, step_size, n)
+        if len(states) < n and error is None:  # came to rest: it stays there for the rest of the step
+            states = np.concatenate([states, np.repeat(states[-1:], n - len(states), axis=0)])
+        for i, row in enumerate(states):
+            self.sensors.observe(current_time + step_size * (i + 1) / n, row)
+        self.steps = states
+        if len(states):
+            self.state = states[-1]
+        if error is not None:  # the state and `step_states` end at the last valid step
+            return self.fail(f"{self.model_name} at t = {current_time + step_size * len(states) / n:.6f} s: {error}")
         self.time = current_time + step_size
         return True
 
     def dynamic_state(self) -> dict:
-        return {"state": [float(v) for v in self.state], "delta": self.delta, "beta": self.beta,
+        return {"state": [float(v) for v in self.state], "steps": self.steps.tolist(), "delta": self.delta, "beta": self.beta,
                 "actuators": self.plant.actuators.saved(), "sensors": self.sensors.saved()}
 
     def restore_dynamic_state(self, state: dict) -> None:
         self.state = np.array(state["state"], dtype=float)
+        self.steps = np.array(state["steps"], dtype=float).reshape(-1, len(STATE_NAMES))
         self.delta, self.beta = state["delta"], state["beta"]
         self.plant.actuators.restore(state["actuators"])
         self.sensors.restore(state["sensors"])

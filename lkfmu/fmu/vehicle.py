@@ -130,8 +130,9 @@ class VehicleModel(FmuModel):
         states, error = self.plant.steps(current_time, self.state, self.delta, self.beta, step_size, n)
         if len(states) < n and error is None:  # came to rest: it stays there for the rest of the step
             states = np.concatenate([states, np.repeat(states[-1:], n - len(states), axis=0)])
-        for i, row in enumerate(states):
-            self.sensors.observe(current_time + step_size * (i + 1) / n, row)
+        if not self.sensors.nominal:
+            for i, row in enumerate(states):
+                self.sensors.observe(current_time + step_size * (i + 1) / n, row)
         self.steps = states
         if len(states):
             self.state = states[-1]

@@ -23,7 +23,6 @@ from lkfmu.scenario import resolve_scenario, shipped_scenarios
 from lkfmu.simulation import COMPLETED, run_closed_loop
 from lkfmu.vehicle import STATE_NAMES
 
-AGREEMENT = 1e-9  # largest |run - simulate| in any state: the master steps to the same instants
 
 
 @pytest.fixture(scope="module")
@@ -87,12 +86,10 @@ def test_cosimulation_agrees_with_the_in_process_run(fmus, name):
     options = CosimOptions(fmus["LaneKeepingController"], fmus["VehicleDynamics"], fmus["cache"])
     cosim, direct = cosimulate(scenario, options), run_closed_loop(scenario)
     assert cosim.status == direct.status == COMPLETED
-    a = np.array([[row[k] for k in STATE_NAMES] for row in cosim.trace.steps])
-    b = np.array([[row[k] for k in STATE_NAMES] for row in direct.trace.steps])
-    assert a.shape == b.shape
-    assert np.max(np.abs(a - b)) <= AGREEMENT
-    assert [s["delta"] for s in cosim.trace.samples] == pytest.approx([s["delta"] for s in direct.trace.samples],
-                                                                     abs=AGREEMENT)
+    # the vehicle FMU takes each sample in one doStep of the in-process loop's RK4 steps: to the bit
+    for column in ("time", *STATE_NAMES, "delta", "beta"):
+        assert np.array_equal(cosim.trace.column(column), direct.trace.column(column)), column
+    assert [s["delta"] for s in cosim.trace.samples] == [s["delta"] for s in direct.trace.samples]
 
 
 def _drive(unit, steps, h=0.01):

@@ -256,10 +256,11 @@ def _held(steps, ends, k: int, bus, base_step: float, duration: float) -> tuple[
     return k + 1, h
 
 
-def _step_states(vehicle: FmuUnit, count: int) -> np.ndarray:
-    """The states after each RK4 step of the vehicle FMU's last doStep (at most `count`)."""
+def _step_states(vehicle: FmuUnit, count: int, failed: bool = False) -> np.ndarray:
+    """The states after each of the `count` RK4 steps of the vehicle FMU's last doStep (after
+    a failed one, those it took)."""
     states = decode_states(vehicle.get_strings((STEP_STATES,))[0] or b"")
-    if len(states) > count:
+    if len(states) > count or (len(states) < count and not failed):
         raise HarnessError(f"{vehicle.path.name}: {STEP_STATES} holds {len(states)} states for {count} steps")
     return states
 
@@ -335,7 +336,7 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                     vehicle.do_step(now, span)
                 except FMICallException:
                     if blocks and not vehicle.fatal:  # the steps it took before it failed
-                        _record(trace, vehicle, times, _step_states(vehicle, j - k), sample, delta, beta)
+                        _record(trace, vehicle, times, _step_states(vehicle, j - k, failed=True), sample, delta, beta)
                     raise
                 states = (_step_states(vehicle, j - k) if blocks
                           else np.array(vehicle.get_reals(STATE_NAMES)).reshape(1, len(STATE_NAMES)))

@@ -69,7 +69,8 @@ def test_without_a_bus_the_vehicle_fmu_takes_one_step_a_sample_and_the_trace_eve
     samples = result.trace.samples
     assert calls == [(s["time"], s["dt_applied"]) for s in samples]  # the held command: one doStep
     times = result.trace.column("time")
-    assert len(times) == 1 + sum(round(s["dt_applied"] / 0.001) for s in samples) and np.max(np.diff(times)) <= 0.001 + 1e-12
+    assert len(times) == 1 + sum(round(s["dt_applied"] / 0.001) for s in samples)
+    assert np.max(np.diff(times)) <= 0.001 + 1e-12
 
 
 BUS_CASES = {"clean": CanOptions(), "state over the bus": CanOptions(state_over_can=True),

@@ -6,8 +6,8 @@ state, the speed, slip angles and tire-frame forces; in initialisation mode the 
 fmi2ExitInitializationMode hands the controller the right first state). Each doStep integrates
 in equal RK4 steps no longer than `simulation.step` (one compiled call for the nominal car); the
 local String `step_states` holds the state after each of them (`encode_states`), for a master
-that records every base step of a longer communication step. Braked below V_STOP (0.3 m/s) the vehicle
-comes to rest and stays there (`lkfmu.vehicle.plant_step`: vx = vy = r = 0, position kept; the
+that records every base step of a longer communication step. Braked below V_STOP (0.3 m/s) the
+vehicle comes to rest and stays there (`lkfmu.vehicle.plant_step`: vx = vy = r = 0, position kept; the
 tire outputs 0).
 Leaving the model's domain otherwise (|beta| >= 1, a non-finite input) is logged as an error
 naming the quantity and the step returns fmi2Discard, the state kept at the last valid value.
@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from lkfmu.errors import LkfmuError, ModelDomainError
+from lkfmu.errors import LkfmuError
 from lkfmu.fmu.model import FmuModel, Variable
 from lkfmu.offnominal import PlantModel, SensorModel
 from lkfmu.scenario import INITIAL_FIELDS
@@ -137,13 +137,14 @@ class VehicleModel(FmuModel):
         if len(states):
             self.state = states[-1]
         if error is not None:  # the state and `step_states` end at the last valid step
-            return self.fail(f"{self.model_name} at t = {current_time + step_size * len(states) / n:.6f} s: {error}")
+            failed = current_time + step_size * len(states) / n
+            return self.fail(f"{self.model_name} at t = {failed:.6f} s: {error}")
         self.time = current_time + step_size
         return True
 
     def dynamic_state(self) -> dict:
-        return {"state": [float(v) for v in self.state], "steps": self.steps.tolist(), "delta": self.delta, "beta": self.beta,
-                "actuators": self.plant.actuators.saved(), "sensors": self.sensors.saved()}
+        return {"state": [float(v) for v in self.state], "steps": self.steps.tolist(), "delta": self.delta,
+                "beta": self.beta, "actuators": self.plant.actuators.saved(), "sensors": self.sensors.saved()}
 
     def restore_dynamic_state(self, state: dict) -> None:
         self.state = np.array(state["state"], dtype=float)

@@ -225,16 +225,15 @@ def _check_state(vehicle: FmuUnit, state, time: float) -> None:
 
 def _steps(t: float, duration: float, n: int, bus) -> list[tuple[float, float]]:
     """(start, length) of a sample's steps: n equal steps of duration / n, as run_closed_loop
-    takes them, split where a cyclic frame falls due in between (the parts' lengths the
-    differences of their ends; the steps not split keep duration / n)."""
+    takes them, split where a cyclic frame falls due in between (then every step's length the
+    difference of its ends)."""
     equal = [(t + duration * i / n, duration / n) for i in range(n)]
     due = [c for c in (bus.controller.cyclic_due(t + duration) if bus else []) if c > t + 1e-9]
     if not due:
         return equal
     points = sorted({start for start, _ in equal} | set(due) | {t + duration})
     points = [p for k, p in enumerate(points) if k == 0 or p - points[k - 1] > 1e-9]
-    grid = {start: end for (start, _), end in zip(equal, [start for start, _ in equal[1:]] + [t + duration])}
-    return [(p, duration / n if grid.get(p) == q else q - p) for p, q in zip(points[:-1], points[1:])]
+    return list(zip(points[:-1], np.diff(points)))
 
 
 def _held(steps, ends, k: int, bus, base_step: float, duration: float) -> tuple[int, float]:

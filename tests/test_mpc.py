@@ -165,7 +165,7 @@ def test_non_finite_qp_data_fall_back_and_a_nan_state_is_refused(table4, monkeyp
     controller = MpcController(table4.mpc, table4.road)
     state = table4.initial_state.copy()
     controller.step(state)
-    monkeypatch.setattr(controller._speed_profile, "speed", np.full_like(controller._speed_profile.speed, np.nan))
+    controller._speed_profile.speed[:] = np.nan  # in place: the kernels' arguments are the controller's arrays
     assert controller.step(state).status == "fallback"  # the speed errors, so the gradient, are NaN
     with pytest.raises(ModelDomainError, match="vy"):
         controller.step(np.array([0.01, -1.0, 0.0, 10.0, np.nan, 0.0]))

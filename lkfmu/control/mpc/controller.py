@@ -24,7 +24,8 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
-from lkfmu.control.mpc.rti import condense, feedback, finish, shift_states, steerable
+from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, condense, feedback, finish, sample, shift_states,
+                                   steerable)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
 from lkfmu.passage import lane_allowance
@@ -32,7 +33,6 @@ from lkfmu.road import Road
 
 MAX_QP_STEPS = 2000  # active-set steps of a QP before it counts as failed
 
-STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 EXPECTED_TOLERANCE = 0.05  # a first state further from the expected one (any component) is prepared anew
 
 
@@ -54,16 +54,29 @@ class _Shift:
         return shift_states(xs, self.inside, self.node, self.span, self.offset, np.empty_like(xs))
 
 
+class _Outputs:
+    """A sample's result arrays: the plan (states (N+1, 6), inputs (N, 2)), the command and the
+    state it leads to (Frenet, global); allocated with the preparation, so that the feedback
+    phase allocates none."""
+
+    def __init__(self, shape):
+        self.xs, self.us = np.empty(shape), np.empty((shape[0] - 1, N_INPUTS))
+        self.command, self.predicted, self.predicted_global = np.empty(N_INPUTS), np.empty(N_STATES), np.empty(N_STATES)
+
+
 @dataclass
 class _Condensed:
     """A QP condensed around the plan (xs, us), whose first node xs[0] the measurement will be
     compared with; its data are in the controller's arrays. `finite` False: no QP to solve
-    (the plan left the model's domain, or the data are not finite)."""
+    (the plan left the model's domain, or the data are not finite). `outputs`: the sample's."""
 
     xs: np.ndarray
     us: np.ndarray
     ideal_u: np.ndarray | None = None
     finite: bool = False
+
+    def __post_init__(self):
+        self.outputs = _Outputs(self.xs.shape)
 
 
 def _near(x, expected) -> bool:
@@ -132,9 +145,26 @@ class MpcController:
             gm=np.zeros((n_int + 1, N_STATES, n_u)), cm=np.zeros((n_int + 1, N_STATES)),
             phi=np.zeros((n_int + 1, N_STATES, N_STATES)), linv=np.empty((n, n)), work=np.empty((n + 4, n)),
             lam=np.empty(self._m + 2 * n), z=np.empty(n), dx0=np.empty(N_STATES), cost=np.empty(5),
-            command=np.empty(N_INPUTS), node_speeds=np.empty(n_int + 1))
+            node_speeds=np.empty(n_int + 1), x0=np.empty(N_STATES), out=np.zeros(3))
         self.profile = {"preparation": 0.0, "feedback": 0.0}
         self._shift = _Shift(self.times, config.period)
+        arr, shift, obstacles = self._arrays, self._shift, self._obstacles
+        self._condense_args = (  # the kernels' fixed arguments, in their order
+            self.lengths, self._taus, config.predict_step, self._centre, self._ideal, config.vehicle, self._weights,
+            self._limits, self._geometry, self._lane_bound, obstacles.table, obstacles.reach, self._speed_profile.u,
+            self._speed_profile.speed, self._rate_pairs, obstacles.any, self._stop.per_beta, not reference,
+            *(arr[key] for key in ("ends", "a", "b", "errors", "error_jac", "sides", "bounds", "speed_ref", "h", "g", "c",
+                                   "rhs", "lower", "upper", "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi",
+                                   "linv")))
+        self._one_call = config.max_iterations == 1  # one kernel for the feedback phase (`_sampled`)
+        self._sample_args = (
+            self._centre, config.vehicle, shift.inside, shift.node, shift.span, shift.offset, shift.inputs,
+            self._geometry, self._lane_bound, obstacles.any, self._limits, self._weights[7:], reference, MAX_QP_STEPS,
+            *(arr[key] for key in ("rj", "r0", "r_dx0", "c_dx0", "g_dx0", "h", "g", "c", "rhs", "lower", "upper", "gm",
+                                   "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost")),
+            not self._stop.rooms, self._command_bounds, self._slew, config.period, config.predict_step, self.lengths,
+            self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta, arr["node_speeds"], arr["x0"],
+            arr["out"])
         self.reset()
 
     # -- memory ------------------------------------------------------------------------------
@@ -192,14 +222,20 @@ class MpcController:
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
-        if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (N_STATES,)
-                and steerable(state)):
+        if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (N_STATES,)):
             state = check_state(state)  # raises, naming what is wrong, unless only the type was
         started = time.perf_counter()
-        x0 = self._frenet(state)
-        if self._us is not None:
+        if self._us is not None and self._prepared is None:
             self.prepare()
-        condensed, self._prepared = self._prepared, None
+        condensed = self._prepared
+        if self._one_call and condensed is not None and self._us is not None and self._line_u is not None:
+            decision = self._sampled(state, condensed, started)
+            if decision is not None:
+                return decision
+        if not steerable(state):
+            state = check_state(state)
+        x0 = self._frenet(state)
+        self._prepared = None
         if condensed is None or (self._us is None and not _near(x0, condensed.xs[0])):
             # no plan yet, and not started where expected: prepared around the measurement
             condensed = self._condensed(*self._shifted_plan(x0))
@@ -218,25 +254,61 @@ class MpcController:
         if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
             xs, us = self._shifted_plan(x0)
             cost = self._cost
+        return self._finished(x0, xs, us, status, cost, iterations, evaluations, started, _Outputs(xs.shape))
+
+    def _sampled(self, state, condensed: "_Condensed", started: float) -> Decision | None:
+        """`step` when the sample is prepared, with one iteration: the feedback phase in one
+        kernel (`rti.sample`: the check, the projection, the QP, the shifted plan where it fails
+        and, on a road without boxes, `finish`), with the same results as phase by phase. None:
+        the state fails `steerable` (nothing done)."""
+        arr, cfg, plan = self._arrays, self.config, condensed.outputs
+        feedback_started = time.perf_counter()
+        status = sample(state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
+                        self._u_prev, *self._sample_args, plan.xs, plan.us, plan.command, plan.predicted,
+                        plan.predicted_global)
+        self.profile["feedback"] += time.perf_counter() - feedback_started
+        if status == NOT_STEERABLE:
+            return None
+        self._prepared = None
+        x0 = arr["x0"]  # rewritten by the next sample only
+        if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
+            cost = self._cost
+        else:
+            self._ideal_u = condensed.ideal_u
+            cost = dict(zip(COST_COMPONENTS + ("total",), arr["cost"].tolist()))
+        steps, alpha_front, alpha_rear = arr["out"].tolist()
+        if self._stop.rooms:  # the no-passage brake decided in Python, then `finish`
+            return self._finished(x0, plan.xs, plan.us, status, cost, 1, int(steps), started, plan)
+        self._cost = cost
+        self._xs, self._us, self._u_prev, self._predicted = plan.xs, plan.us, plan.command, plan.predicted
+        self._line_u = float(x0[U])
+        command = plan.command.tolist()
+        return Decision(delta=command[0], beta=command[1], dt=cfg.period, cost=dict(cost), alpha_front=alpha_front,
+                        alpha_rear=alpha_rear, predicted_state=plan.predicted_global, iterations=1,
+                        evaluations=int(steps), status=STATUS_NAMES[status],
+                        wall_time=time.perf_counter() - started, events=())
+
+    def _finished(self, x0, xs, us, status, cost, iterations, evaluations, started, out: "_Outputs") -> Decision:
+        """The sample's Decision from its plan (xs, us): the no-passage brake decided, `rti.finish`
+        (into `out`), the plan kept for the next sample."""
         self._cost = cost
         events = self._stop.update(x0, xs, self._obstacles)  # no passage: brake to a stop
         braking = self._stop.active is not None
         if braking:
             status = BRAKING_TO_STOP
-        command, self._predicted, predicted_global = np.empty(N_INPUTS), np.empty(N_STATES), np.empty(N_STATES)
         # while braking the braking held; else no traction planned past the speed reference
         alpha_front, alpha_rear = finish(x0, xs, us, self._u_prev, self._command_bounds, self._slew,
                                          self.config.period, self.config.predict_step, self.lengths,
                                          self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta,
                                          braking, self._stop.beta(x0) if braking else 0.0, status != FALLBACK,
-                                         self._centre, self.config.vehicle, self._arrays["node_speeds"], command,
-                                         self._predicted, predicted_global)
-        self._xs, self._us, self._u_prev = xs, us, command
+                                         self._centre, self.config.vehicle, self._arrays["node_speeds"], out.command,
+                                         out.predicted, out.predicted_global)
+        self._xs, self._us, self._u_prev, self._predicted = xs, us, out.command, out.predicted
         self._line_u = float(x0[U])
-        return Decision(delta=float(command[0]), beta=float(command[1]), dt=self.config.period,
+        return Decision(delta=float(out.command[0]), beta=float(out.command[1]), dt=self.config.period,
                         cost=dict(cost),
                         alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
-                        predicted_state=predicted_global, iterations=iterations,
+                        predicted_state=out.predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],
                         wall_time=time.perf_counter() - started, events=tuple(events))
 
@@ -273,16 +345,9 @@ class MpcController:
         return _Condensed(xs, us, ideal_u, status == OK)
 
     def _condense(self, xs, us, ideal_u) -> int:
-        cfg, arr, stop, obstacles = self.config, self._arrays, self._stop, self._obstacles
+        stop = self._stop
         held = stop.active is not None
-        return condense(xs, us, self.lengths, self._taus, cfg.predict_step, self._centre, self._ideal, cfg.vehicle,
-                        ideal_u, self._u_prev, self._weights, self._limits, self._geometry, self._lane_bound,
-                        obstacles.table, obstacles.reach, self._speed_profile.u, self._speed_profile.speed,
-                        self._rate_pairs, obstacles.any, stop.per_beta, held, stop.beta(xs[0]) if held else 0.0,
-                        not self.reference, arr["ends"], arr["a"], arr["b"], arr["errors"], arr["error_jac"],
-                        arr["sides"], arr["bounds"], arr["speed_ref"], arr["h"], arr["g"], arr["c"], arr["rhs"],
-                        arr["lower"], arr["upper"], arr["r0"], arr["rj"], arr["r_dx0"], arr["c_dx0"], arr["g_dx0"],
-                        arr["gm"], arr["cm"], arr["phi"], arr["linv"])
+        return condense(xs, us, ideal_u, self._u_prev, held, stop.beta(xs[0]) if held else 0.0, *self._condense_args)
 
     def _solved(self, condensed: _Condensed, x0):
         """The QP moved to the measurement x0 and solved (`rti.feedback`): (plan, QP steps, cost,

@@ -2,19 +2,22 @@
 
 `MpcController` calls, per sample: `shift_states` and `condense` (the preparation: the plan
 moved on by one period, linearised, the errors to the ideal line, the obstacle sides and the
-speed reference at its nodes, the condensed QP and the factor of its Hessian), then `feedback`
-(the QP moved to the measurement, solved, its step taken) and `finish` (the braking or traction
-cut of `stopping`, the command clipped into its bounds and slew limits, the state it leads to).
-Between them Python only decides the no-passage brake (`stopping.NoPassageBrake.update`) and
-builds the Decision: each phase is one call, its arrays the controller's, allocated once.
+speed reference at its nodes, the condensed QP and the factor of its Hessian), then `sample`
+(the feedback phase in one call: the measurement checked and projected on the centre line,
+`feedback`: the QP moved to it, solved, its step taken, or the shifted plan where it fails; and,
+on a road without boxes, `finish`: the traction cut of `stopping`, the command clipped into its
+bounds and slew limits, the state it leads to). On a road with boxes Python decides the
+no-passage brake (`stopping.NoPassageBrake.update`) between `sample` and `finish`. Python builds
+the Decision: each phase is one call, its arrays the controller's, allocated once.
 """
 
 import math
 
 from lkfmu._jit import kernel
-from lkfmu.control.base import MIN_SPEED
+from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, MIN_SPEED
 from lkfmu.control.mpc.dense_qp import factor
-from lkfmu.control.mpc.frenet import OK, OUT_OF_DOMAIN, R, VX, VY, held_rollout, ideal_errors_along, linearise_plan
+from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, VX, VY, global_to_frenet, held_rollout, ideal_errors_along,
+                                     linearise_plan)
 from lkfmu.control.mpc.obstacles import node_sides
 from lkfmu.control.mpc.qp import build_qp, feedback_qp, lane_bounds, solve_condensed, step_plan
 from lkfmu.control.mpc.speed_profile import speeds_at
@@ -22,6 +25,8 @@ from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
+NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)
+STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 
 
 @kernel
@@ -50,9 +55,9 @@ def shift_states(xs, inside, node, span, offset, out):
 
 
 @kernel
-def condense(xs, us, lengths, taus, predict_step, centre, ideal, p, ideal_u, u_prev, weights, limits, geometry,
-             lane_bound, box_table, box_reach, stations, speeds, rate_pairs, with_obstacles, per_beta, held,
-             held_beta, factorise, ends, a, b, errors, error_jac, sides, bounds, speed_ref, h, g, c, rhs, lower,
+def condense(xs, us, ideal_u, u_prev, held, held_beta, lengths, taus, predict_step, centre, ideal, p, weights, limits,
+             geometry, lane_bound, box_table, box_reach, stations, speeds, rate_pairs, with_obstacles, per_beta,
+             factorise, ends, a, b, errors, error_jac, sides, bounds, speed_ref, h, g, c, rhs, lower,
              upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv):
     """The preparation around the plan (xs, us): the QP of one Gauss-Newton iteration condensed
     into the arrays (`build_qp`), the braking steps' box (`NoPassageBrake.bound`: `held` with
@@ -117,3 +122,42 @@ def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengt
         predicted_global[i] = end_global[i]
     return slip_angles(predicted[VX], predicted[VY], predicted[R], command[0], p)
 
+
+
+@kernel
+def sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
+           geometry, lane_bound, with_obstacles, limits, slack_weights, dense, max_steps, rj, r0, r_dx0, c_dx0, g_dx0,
+           h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, cost, with_finish, command_bounds, slew,
+           period, predict_step, lengths, stations, speeds, per_beta, node_speeds, x0, out, new_xs, new_us, command,
+           predicted, predicted_global):
+    """The feedback phase of one real-time iteration (one Gauss-Newton iteration) in one call:
+    the global measurement `state` checked (`steerable`) and projected on the centre line into
+    x0 (from u_guess), the QP `condense` prepared around (xs, us) solved there (`feedback`; where
+    there is none, `finite` False, or it fails: the last plan (plan_xs, plan_us) shifted by one period
+    as `shift_states` and `controller._Shift.inputs` give it, from x0) into (new_xs, new_us), and
+    with `with_finish` (a road without boxes: no brake to decide) `finish` without braking, the
+    traction cut unless falling back. out: the active-set steps and, with `with_finish`, the
+    slip angles. Returns NOT_STEERABLE or the status: FALLBACK, CONVERGED or
+    MAX_ITERATIONS."""
+    if not steerable(state):
+        return NOT_STEERABLE
+    x0[:] = global_to_frenet(state, centre, u_guess)
+    solved, steps, largest = False, 0, 0.0
+    if finite:
+        solved, steps, largest = feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_weights,
+                                          dense, max_steps, rj, r0, r_dx0, c_dx0, g_dx0, h, g, c, rhs, lower, upper,
+                                          gm, cm, phi, linv, work, lam, z, dx0, new_xs, new_us, cost)
+    if solved:
+        status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
+    else:
+        status, steps = FALLBACK, 0
+        shift_states(plan_xs, inside, node, span, offset, new_xs)
+        new_xs[0] = x0
+        for k in range(inputs.shape[0]):
+            new_us[k] = plan_us[inputs[k]]
+    out[0] = steps
+    if with_finish:
+        out[1], out[2] = finish(x0, new_xs, new_us, u_prev, command_bounds, slew, period, predict_step, lengths,
+                                stations, speeds, per_beta, False, 0.0, status != FALLBACK, centre, p, node_speeds,
+                                command, predicted, predicted_global)
+    return status

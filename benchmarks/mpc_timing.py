@@ -80,6 +80,7 @@ def run(scenario, idle: float = 0.0, prepared: list | None = None, reference: bo
 def compare_qp_solvers(scenario, limit=150):
     """Solve the QPs of a run again with both of ours, proxsuite and OSQP (where installed)."""
     controller = MpcController(scenario.mpc, scenario.road, reference=True)
+    controller._one_call = False  # phase by phase: each QP passes `_solved`
     captured = []
     solved = controller._solved
 

@@ -360,6 +360,49 @@ def test_the_speed_reference_keeps_bends_within_the_grip_and_brakes_before_them(
 
 
 
+def _infeasible_from(controller, sample):
+    """Make the QP condensed for `sample` and later empty (its first box row), through `_condense`."""
+    condense, calls = controller._condense, []
+
+    def condensed(*args):
+        status = condense(*args)
+        calls.append(None)
+        if len(calls) >= sample:
+            controller._arrays["upper"][0] = controller._arrays["lower"][0] - 1.0
+        return status
+    controller._condense = condensed
+
+
+@pytest.mark.parametrize("road", ["straight", "table4"])
+def test_the_one_kernel_feedback_decides_as_the_phases_do(road, table4):
+    """`rti.sample` (the feedback phase in one call, its outputs allocated with the preparation,
+    the kernel called past numba's dispatch) against the phase-by-phase path on the same states:
+    equal decisions, to the bit, on a road without boxes (`finish` in the kernel) and with one,
+    through a QP that fails (the shifted plan in the kernel) and samples prepared apart or not."""
+    scenario = _straight(20.0, t_end=3.0) if road == "straight" else table4
+    one, phases = MpcController.from_scenario(scenario), MpcController.from_scenario(scenario)
+    phases._one_call = False
+    for controller in (one, phases):
+        _infeasible_from(controller, 30)
+    state, decisions = scenario.initial_state.copy(), []
+    for k in range(40):
+        if k % 3 == 0:
+            one.prepare()  # as the ECU: prepared between samples; the others prepared by `step`
+            phases.prepare()
+        a, b = one.step(state), phases.step(state)
+        for field in ("delta", "beta", "cost", "alpha_front", "alpha_rear", "iterations", "evaluations", "status",
+                      "events"):
+            assert getattr(a, field) == getattr(b, field), (k, field)
+        assert np.array_equal(a.predicted_state, b.predicted_state)
+        decisions.append((a, a.predicted_state.copy()))
+        state = simulate_hold(state, a.delta, a.beta, a.dt, scenario.vehicle)
+    statuses = {d.status for d, _ in decisions}
+    assert "fallback" in statuses and statuses & {"converged", "max_iterations"}  # both branches ran
+    # a decision's arrays stay its own while the controller runs on
+    assert all(np.array_equal(d.predicted_state, kept) for d, kept in decisions)
+    assert one.warm_start() == phases.warm_start()
+
+
 def test_without_numba_the_mpc_gives_the_same_commands(table4):
     """The FMUs may run where numba is missing: the kernels as plain Python decide the same."""
     import json

@@ -24,8 +24,8 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
-from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, condense, feedback, finish, sample, shift_states,
-                                   steerable)
+from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, compiled, condense, feedback, finish, sample,
+                                   shift_states, steerable)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
 from lkfmu.passage import lane_allowance
@@ -62,6 +62,7 @@ class _Outputs:
     def __init__(self, shape):
         self.xs, self.us = np.empty(shape), np.empty((shape[0] - 1, N_INPUTS))
         self.command, self.predicted, self.predicted_global = np.empty(N_INPUTS), np.empty(N_STATES), np.empty(N_STATES)
+        self.arrays = self.xs, self.us, self.command, self.predicted, self.predicted_global  # `rti.sample`'s order
 
 
 @dataclass
@@ -157,6 +158,7 @@ class MpcController:
                                    "rhs", "lower", "upper", "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi",
                                    "linv")))
         self._one_call = config.max_iterations == 1  # one kernel for the feedback phase (`_sampled`)
+        self._sample, self._condense_kernel = sample, condense
         self._sample_args = (
             self._centre, config.vehicle, shift.inside, shift.node, shift.span, shift.offset, shift.inputs,
             self._geometry, self._lane_bound, obstacles.any, self._limits, self._weights[7:], reference, MAX_QP_STEPS,
@@ -190,13 +192,13 @@ class MpcController:
                 "cost": dict(self._cost), "stop": self._stop.memory()}
 
     def restore_warm_start(self, memory: dict) -> None:
-        self._xs = None if memory["xs"] is None else np.array(memory["xs"])
-        self._us = None if memory["us"] is None else np.array(memory["us"])
-        self._u_prev = np.array(memory["u_prev"])
-        self._line_u = memory["line_u"]
-        self._ideal_u = None if memory["ideal_u"] is None else np.array(memory["ideal_u"])
+        self._xs = None if memory["xs"] is None else np.array(memory["xs"], dtype=float)
+        self._us = None if memory["us"] is None else np.array(memory["us"], dtype=float)
+        self._u_prev = np.array(memory["u_prev"], dtype=float)
+        self._line_u = None if memory["line_u"] is None else float(memory["line_u"])
+        self._ideal_u = None if memory["ideal_u"] is None else np.array(memory["ideal_u"], dtype=float)
         predicted = memory.get("predicted")  # None in a state saved before the preparation split
-        self._predicted = None if predicted is None else np.array(predicted)
+        self._predicted = None if predicted is None else np.array(predicted, dtype=float)
         self._cost = dict(memory["cost"])
         self._stop.restore(memory.get("stop"))  # absent in a state saved before the brake
         self._prepared = None
@@ -222,8 +224,9 @@ class MpcController:
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
-        if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (N_STATES,)):
-            state = check_state(state)  # raises, naming what is wrong, unless only the type was
+        if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (N_STATES,)
+                and state.flags.c_contiguous):
+            state = np.ascontiguousarray(check_state(state))  # raises, naming what is wrong, unless only the type was
         started = time.perf_counter()
         if self._us is not None and self._prepared is None:
             self.prepare()
@@ -263,10 +266,12 @@ class MpcController:
         the state fails `steerable` (nothing done)."""
         arr, cfg, plan = self._arrays, self.config, condensed.outputs
         feedback_started = time.perf_counter()
-        status = sample(state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
-                        self._u_prev, *self._sample_args, plan.xs, plan.us, plan.command, plan.predicted,
-                        plan.predicted_global)
+        status = self._sample(state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
+                              self._u_prev, *self._sample_args, *plan.arrays)
         self.profile["feedback"] += time.perf_counter() - feedback_started
+        if self._sample is sample:  # from now on without numba's dispatch: the arguments' types stay
+            self._sample = compiled(sample, (state, self._line_u, condensed.xs, condensed.us, condensed.finite,
+                                             self._xs, self._us, self._u_prev, *self._sample_args, *plan.arrays))
         if status == NOT_STEERABLE:
             return None
         self._prepared = None
@@ -347,7 +352,13 @@ class MpcController:
     def _condense(self, xs, us, ideal_u) -> int:
         stop = self._stop
         held = stop.active is not None
-        return condense(xs, us, ideal_u, self._u_prev, held, stop.beta(xs[0]) if held else 0.0, *self._condense_args)
+        args = (xs, us, ideal_u, self._u_prev, held, stop.beta(xs[0]) if held else 0.0)
+        if not all(a.dtype == np.float64 and a.flags.c_contiguous for a in (xs, us, ideal_u)):
+            return condense(*args, *self._condense_args)  # the entry point below takes these only
+        status = self._condense_kernel(*args, *self._condense_args)
+        if self._condense_kernel is condense:  # from now on without numba's dispatch: the arguments' types stay
+            self._condense_kernel = compiled(condense, args + self._condense_args)
+        return status
 
     def _solved(self, condensed: _Condensed, x0):
         """The QP moved to the measurement x0 and solved (`rti.feedback`): (plan, QP steps, cost,

@@ -19,8 +19,9 @@ and its step taken; other: Python between the kernels, the projection of the mea
 no-passage check, `rti.finish`, the Decision). Then every scenario with 18 ms asleep before
 each sample and `prepare()` called after it, as the ECU's loop does: the feedback phase alone
 after idle. Then the QPs of the 20 m/s run solved again by both and by proxsuite (dense ProxQP)
-and OSQP where installed. The first run of each scenario and path is a warm-up (numba loads its
-cache).
+and OSQP where installed; last, what small pieces of work and the feedback kernel cost hot and
+after 18 ms on the core (`cold_costs`). The first run of each scenario and path is a warm-up
+(numba loads its cache).
 """
 
 import argparse
@@ -33,6 +34,7 @@ import time
 import numpy as np
 
 import lkfmu.simulation as simulation
+from lkfmu._jit import kernel
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.qp import INFINITE, PreparedQpSolver, QpSolver
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
@@ -143,6 +145,75 @@ def compare_qp_solvers(scenario, limit=150):
         print(f"{name:26s}{np.median(times):11.3f}{np.percentile(times, 99):9.3f}{failed:8d}{worst:17.2e}")
 
 
+def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: int = 200) -> None:
+    """What the same small pieces of work cost right after the previous one (hot) and after
+    `wait` s of busy-waiting on the same core (no sleep: the core never idles), [us] medians: a
+    Python call, np.empty, a compiled kernel through numba's dispatcher and through its entry
+    point, arithmetic in registers, and the feedback kernel on a prepared sample, alone and with
+    the controller's arrays read just before. Where pieces cost the same hot and cold the clock
+    is not it; where they cost more, what they touch (code, data) has left the caches."""
+    from lkfmu.control.mpc import rti
+
+    scenario = resolve_scenario(name)
+    controller = MpcController(scenario.mpc, scenario.road)
+    state = scenario.initial_state.copy()
+    for _ in range(50):
+        decision = controller.step(state)
+        state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle, scenario.step)
+    controller.prepare()
+    condensed, plan, saved = controller._prepared, controller._prepared.outputs, {}
+    args = (state, controller._line_u, condensed.xs, condensed.us, condensed.finite, controller._xs, controller._us,
+            controller._u_prev, *controller._sample_args, *plan.arrays)
+    arrays = [a for a in controller._arrays.values() if a.dtype == np.float64]
+    for key in ("g", "rhs", "r0"):  # the feedback moves these in place: each call starts from the prepared ones
+        saved[key] = controller._arrays[key].copy()
+
+    def restore():
+        for key, value in saved.items():
+            controller._arrays[key][:] = value
+    entry = rti.compiled(rti.steerable, (state,))
+    _arithmetic(10)
+    arithmetic = rti.compiled(_arithmetic, (10,))
+    kernel = rti.compiled(rti.sample, args)
+    pieces = {"a Python function call": lambda: _nothing(state),
+              "np.empty(6)": lambda: np.empty(6),
+              "a kernel (1 argument), numba's dispatcher": lambda: rti.steerable(state),
+              "the same, its compiled entry point": lambda: entry(state),
+              "20,000 multiply-adds in registers": lambda: arithmetic(20000),
+              "rti.sample on a prepared sample": lambda: kernel(*args),
+              "the same, its arrays read just before": lambda: kernel(*args)}
+    print(f"\ncold costs [us], {name}: hot (back to back) and after {wait * 1e3:g} ms busy-waiting on the core")
+    for label, piece in pieces.items():
+        figures = []
+        for spin in (0.0, wait):
+            times = []
+            for _ in range(repeat):
+                restore()
+                until = time.perf_counter() + spin
+                while time.perf_counter() < until:
+                    pass
+                if label.endswith("just before"):
+                    for a in arrays:
+                        a.sum()
+                started = time.perf_counter_ns()
+                piece()
+                times.append(time.perf_counter_ns() - started)
+            figures.append(np.median(times) / 1e3)
+        print(f"{label:44s}{figures[0]:9.1f}{figures[1]:9.1f}")
+
+
+def _nothing(value):
+    return value
+
+
+@kernel
+def _arithmetic(n):
+    x = 1.0
+    for _ in range(n):
+        x = x * 1.0000001 + 1e-9
+    return x
+
+
 def baseline_run(directory: str, name: str, core: int, repeat: int, idle: float = 0.0):
     """`run` of the checkout at `directory` (its MpcController), in a child process on `core`:
     per run the wall times [s], the commands and, after idle, the preparations' wall times."""
@@ -231,6 +302,7 @@ def main():
     print("target (issue 21): median 0.2 ms, p99 0.6 ms; openpilot's acados lateral MPC (compiled C): 0.2-0.3 ms mean")
     idle_after(names, args.baseline, args.core)
     compare_qp_solvers(resolve_scenario("straight_highway_20"))
+    cold_costs()
 
 
 def idle_after(names, baseline: str | None, core: int, idle: float = 0.018) -> None:

@@ -501,9 +501,9 @@ class RerunRecorder:
     def add_steps(self, rows: np.ndarray) -> None:
         self.step_rows.extend(rows[:, _FROM_TRACE], self._send_steps)
 
-    def add_sample(self, row: dict) -> None:
-        if self.sample_rows.append([row["time"], self._current_step(), *(row[name] for name in SAMPLE_SIGNALS)]):
-            self._send_samples()
+    def add_samples(self, rows: list[dict]) -> None:
+        values = np.array([[row["time"], row["step"], *(row[name] for name in SAMPLE_SIGNALS)] for row in rows])
+        self.sample_rows.extend(values, self._send_samples)
 
     def _current_step(self) -> int:
         return max(self.steps + self.step_rows.count - 1, 0)

@@ -6,11 +6,18 @@
 - `events.log`: start, end, violations and faults, one line each;
 - `evaluation.json`: the evaluation, written at the end (also after an interruption).
 
-Rows are flushed after every controller sample, so a run cut short leaves readable files.
+The rows are written in blocks, at most `WRITE_INTERVAL` of wall time apart, before each event
+line and when the files close (also after Ctrl-C and SIGTERM), each block in one write of
+whole lines: a run cut short, even killed, leaves readable files, the CSV files holding every
+row up to the last block and events.log no event past them.
 """
 
 import csv
+import io
+import operator
+import os
 import re
+import time as clock
 from datetime import datetime
 from pathlib import Path
 
@@ -52,6 +59,7 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
 
 
 _INTEGERS = [STEP_COLUMNS.index(name) for name in ("sample", "lane_departure_warning", "collision_warning")]
+_BARE = re.compile(r"[\w.+-]+\Z", re.ASCII)  # text that csv.writer writes unquoted and orjson as it is
 
 
 def csv_lines(rows: np.ndarray) -> str:
@@ -68,63 +76,100 @@ def csv_lines(rows: np.ndarray) -> str:
     spelled[:, _INTEGERS] = False
     for i, j in zip(*np.nonzero(spelled)):
         cells[i][j] = repr(cells[i][j])
-    text = orjson.dumps(cells).decode()  # [[...],[...]], the spelled values quoted
+    return _joined(cells)
+
+
+def csv_text(cells: list[list]) -> str:
+    """The CSV lines of rows of cells (floats, integers, booleans as 0/1, plain words), byte for
+    byte csv.writer's, formatted as `csv_lines` does; rows holding anything else go through
+    csv.writer itself. The lists are changed."""
+    for row in cells:
+        for j, value in enumerate(row):
+            kind = type(value)
+            if kind is float:
+                if not (1e-4 <= abs(value) < 1e16 or value == 0.0):
+                    row[j] = repr(value)
+            elif kind is bool:
+                row[j] = int(value)
+            elif not (kind is int or kind is str and _BARE.match(value)):
+                text = io.StringIO()
+                csv.writer(text).writerows(cells)
+                return text.getvalue()
+    return _joined(cells)
+
+
+def _joined(cells: list[list]) -> str:
+    """Rows of floats, integers and strings (words, the floats spelled by repr) as CSV lines."""
+    text = orjson.dumps(cells).decode()  # [[...],[...]], the strings quoted
     return text[2:-2].replace("],[", "\r\n").replace('"', "") + "\r\n" if cells else ""
 
 
-def _cells(row: dict, columns: tuple) -> list:
-    """A row's cells in column order: booleans as 0/1 (floats print as repr does, inf as inf)."""
-    return [int(value) if isinstance(value := row[name], bool) else value for name in columns]
+_SAMPLE_CELLS = operator.itemgetter(*SAMPLE_COLUMNS)
+WRITE_INTERVAL = 0.1  # s of wall time: the longest the rows wait before they are written
 
 
 class RunFiles:
-    """A trace sink that streams the run's rows into its directory (the step rows of a sample
-    are written together, when the next sample comes or the files are flushed)."""
+    """A trace sink that streams the run's rows into its directory: they are kept and written
+    as a block when `WRITE_INTERVAL` has passed since the last, before an event is written and
+    when the files are flushed or closed. A block of step rows is kept as given (its array must
+    not change after `add_steps`)."""
 
     def __init__(self, directory: Path, scenario_text: str):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         (self.directory / "scenario.toml").write_text(scenario_text)
-        self._files = []
-        self._writer("timeseries.csv", STEP_COLUMNS)
-        self._steps = self._files[-1]
-        self._samples = self._writer("samples.csv", SAMPLE_COLUMNS)
-        self._events = open(self.directory / "events.log", "w")
-        self._files.append(self._events)
-        self._step_rows = []  # CSV lines not yet written
+        self._steps = self._open("timeseries.csv", STEP_COLUMNS)
+        self._samples = self._open("samples.csv", SAMPLE_COLUMNS)
+        self._events = self._open("events.log")
+        self._step_blocks = []  # step rows not yet written
+        self._sample_rows = []  # sample rows' cells not yet written
+        self._due = clock.monotonic() + WRITE_INTERVAL
 
-    def _writer(self, name, columns):
-        handle = open(self.directory / name, "w", newline="")
-        self._files.append(handle)
-        writer = csv.writer(handle)
-        writer.writerow(columns)
-        return writer
+    def _open(self, name: str, columns: tuple = ()):
+        handle = open(self.directory / name, "wb", buffering=0)
+        if columns:
+            header = io.StringIO()
+            csv.writer(header).writerow(columns)
+            _write(handle, header.getvalue())
+        return handle
 
     def add_steps(self, rows: np.ndarray) -> None:
-        self._step_rows.append(csv_lines(rows))
+        self._step_blocks.append(rows)
+        if clock.monotonic() >= self._due:
+            self.flush()
 
-    def add_sample(self, row: dict) -> None:
-        self._samples.writerow(_cells(row, SAMPLE_COLUMNS))
-        self.flush()
+    def add_samples(self, rows: list[dict]) -> None:
+        self._sample_rows += [list(_SAMPLE_CELLS(row)) for row in rows]
+        if clock.monotonic() >= self._due:
+            self.flush()
 
     def event(self, time: float, level: str, text: str) -> None:
-        self._events.write(f"{time:10.6f} {level.upper():5s} {text}\n")
-        self._events.flush()
-
-    def _write_steps(self) -> None:
-        self._steps.write("".join(self._step_rows))
-        self._step_rows.clear()
+        self.flush()  # the rows up to the event first
+        _write(self._events, f"{time:10.6f} {level.upper():5s} {text}\n")
 
     def flush(self) -> None:
-        self._write_steps()
-        for handle in self._files:
-            if handle is not self._events:  # flushed with each event
-                handle.flush()
+        """Write the rows kept (whole lines, one write a file)."""
+        if self._step_blocks:
+            blocks, self._step_blocks = self._step_blocks, []
+            _write(self._steps, csv_lines(blocks[0] if len(blocks) == 1 else np.concatenate(blocks)))
+        if self._sample_rows:
+            rows, self._sample_rows = self._sample_rows, []
+            _write(self._samples, csv_text(rows))
+        self._due = clock.monotonic() + WRITE_INTERVAL
 
     def close(self) -> None:
-        self._write_steps()
-        for handle in self._files:
+        if not self._steps.closed:
+            self.flush()
+        for handle in (self._steps, self._samples, self._events):
             handle.close()
+
+
+def _write(handle, text: str) -> None:
+    """All of `text` to an unbuffered file, in as few writes as the system takes (one, on a
+    local file)."""
+    data = memoryview(text.encode())
+    while data:
+        data = data[os.write(handle.fileno(), data):]
 
 
 def write_geometry(path: Path, scenario) -> None:

@@ -25,6 +25,7 @@ from lkfmu.vehicle import V_STOP, at_rest, plant_substeps
 COMPLETED, DOMAIN_ERROR, INTERRUPTED = "completed", "model_domain_error", "interrupted"
 STOPPED = "stopped"  # the vehicle came to rest (the plant's stopped regime): a run that ended well
 END_TOLERANCE = 1e-9  # s: a remainder shorter than this does not start another sample
+BATCH_ROWS = 512  # step rows the trace gathers before handing them to its sinks
 
 
 @dataclass
@@ -56,10 +57,11 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     A vehicle braked to rest ends the run as STOPPED (the plant's stopped regime, see
     `lkfmu.vehicle.plant_step`). A model-domain error or Ctrl-C (or a signal noted by `lkfmu.interrupt`, checked before
     every sample's plant steps) ends the run early with its status set; what was recorded until then
-    stays in the trace and its sinks.
+    stays in the trace and its sinks (which take the rows in blocks of `BATCH_ROWS`, and before
+    each event).
     """
     started = clock.perf_counter()
-    trace = Trace(scenario, sinks)
+    trace = Trace(scenario, sinks, BATCH_ROWS)
     controller = make_controller(scenario)
     plant, sensors = PlantModel(scenario), SensorModel(scenario.data)
     state = scenario.initial_state.copy()
@@ -100,5 +102,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
     except KeyboardInterrupt as signal:
         status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)
+    finally:
+        trace.flush()  # the rows before an error that ends the run here
     trace.event(t, "info", f"scenario {scenario.name} ended: {status}")
     return RunResult(scenario, trace, status, message, clock.perf_counter() - started)

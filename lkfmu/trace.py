@@ -2,9 +2,9 @@
 
 `Trace` derives every logged quantity from the state and command in one place, so that the
 in-process simulation and the FMU co-simulation record exactly the same columns. Rows are
-passed on to sinks (CSV writers, the Rerun recorder) as they come, a block of rows at a time
-(a sample's plant steps), so that a run cut short
-still leaves everything logged up to then, and kept in compact column tables
+passed on to sinks (CSV writers, the Rerun recorder) in blocks: as they come, or, with
+`batch_rows`, gathered over several samples (always before an event, and at `flush`), so that
+a run cut short still leaves everything logged up to then; and kept in compact column tables
 (`lkfmu.columns`: blocks on disk), so that a long run's memory stays flat.
 """
 
@@ -47,7 +47,7 @@ UNITS = {
 
 class Sink(Protocol):
     def add_steps(self, rows: np.ndarray) -> None: ...  # (n, STEP_COLUMNS) floats, booleans as 0/1
-    def add_sample(self, row: dict) -> None: ...
+    def add_samples(self, rows: list[dict]) -> None: ...  # SAMPLE_COLUMNS and "step" (see record_sample)
     def event(self, time: float, level: str, text: str) -> None: ...
 
 
@@ -63,14 +63,19 @@ assert STEP_COLUMNS[_LINE:_LINE + 4] == ("alpha_front", "alpha_rear", "lateral_d
 
 class Trace:
     """The rows of one run, passed to sinks as they come and kept in column tables (`steps`,
-    `samples`: sequences of row dicts; `column` reads one column)."""
+    `samples`: sequences of row dicts; `column` reads one column). With `batch_rows`, rows
+    wait until that many step rows have gathered, an event comes or `flush` is called."""
 
-    def __init__(self, scenario: Scenario, sinks=()):
+    def __init__(self, scenario: Scenario, sinks=(), batch_rows: int = 0):
         self.scenario = scenario
         self.sinks = list(sinks)
-        self.steps = ColumnTable(STEP_COLUMNS, STEP_KINDS)
-        self.samples = ColumnTable(SAMPLE_COLUMNS, SAMPLE_KINDS)
+        self._steps = ColumnTable(STEP_COLUMNS, STEP_KINDS)
+        self._samples = ColumnTable(SAMPLE_COLUMNS, SAMPLE_KINDS)
         self.events: list[tuple[float, str, str]] = []
+        self._batch_rows = batch_rows
+        self._step_blocks: list[np.ndarray] = []  # rows not yet in the tables and sinks
+        self._sample_rows: list[dict] = []
+        self._recorded = 0  # step rows recorded, waiting ones included
         self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                  scenario.ttc_warning)
         self._u = None
@@ -109,38 +114,65 @@ class Trace:
                                          self._was, rows, begins)
         rows[:, _SPEED] = [math.hypot(vx, vy) for vx, vy in states[:, 3:5].tolist()]
         rows[:, _LINE + 3] = [math.remainder(angle, 2 * math.pi) for angle in rows[:, _LINE + 3].tolist()]
-        self.steps.extend(rows)
+        self._recorded += len(rows)
         start = 0
         for k in np.flatnonzero(begins.any(axis=1)).tolist() if began else ():
-            self._to_sinks(rows[start:k + 1])  # each row where a condition begins followed by its events
+            self._step_blocks.append(rows[start:k + 1])  # each row where a condition begins followed by its events
             start = k + 1
             self._edge_events(float(times[k]), begins[k], rows[k])
-        self._to_sinks(rows[start:])
+        if start < len(rows):
+            self._step_blocks.append(rows[start:])
+        if self._recorded - len(self._steps) >= self._batch_rows:
+            self.flush()
         return rows
 
-    def _to_sinks(self, rows: np.ndarray) -> None:
-        if len(rows):
+    def flush(self) -> None:
+        """Hand the rows waiting to the tables and the sinks."""
+        if self._sample_rows:
+            samples, self._sample_rows = self._sample_rows, []
+            for row in samples:
+                self._samples.append(row)
+            for sink in self.sinks:
+                sink.add_samples(samples)
+        if self._step_blocks:
+            blocks, self._step_blocks = self._step_blocks, []
+            rows = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+            self._steps.extend(rows)
             for sink in self.sinks:
                 sink.add_steps(rows)
 
+    @property
+    def steps(self) -> ColumnTable:
+        self.flush()
+        return self._steps
+
+    @property
+    def samples(self) -> ColumnTable:
+        self.flush()
+        return self._samples
+
     def record_sample(self, time: float, sample: int, decision: Decision, dt_applied: float) -> dict:
-        """Record one controller sample."""
+        """Record one controller sample; the row handed to the sinks also holds "step", the
+        index of the last step row recorded before it (0 before any)."""
         row = {"time": time, "sample": sample, "delta": decision.delta, "beta": decision.beta,
                "dt": decision.dt, "dt_applied": dt_applied, "cost": decision.cost["total"],
                **{f"cost_{k}": decision.cost[k] for k in ("position", "orientation", "speed", "slip")},
                "alpha_front_predicted": decision.alpha_front,
                "alpha_rear_predicted": decision.alpha_rear, "iterations": decision.iterations,
                "evaluations": decision.evaluations, "status": decision.status,
-               "solve_time": decision.wall_time}
-        self.samples.append(row)
-        for sink in self.sinks:
-            sink.add_sample(row)
-        for level, text in decision.events:
-            self.event(time, level, text)
+               "solve_time": decision.wall_time, "step": max(self._recorded - 1, 0)}
+        self._sample_rows.append(row)
+        if decision.events:
+            for level, text in decision.events:
+                self.event(time, level, text)
+        elif not self._batch_rows:
+            self.flush()
         return row
 
     def event(self, time: float, level: str, text: str) -> None:
-        """A text event (start, end, violations, faults), level "info", "warn" or "error"."""
+        """A text event (start, end, violations, faults), level "info", "warn" or "error"; the
+        rows waiting go to the sinks first."""
+        self.flush()
         self.events.append((time, level, text))
         for sink in self.sinks:
             sink.event(time, level, text)

@@ -14,6 +14,7 @@ row up to the last block and events.log no event past them.
 
 import csv
 import io
+import itertools
 import operator
 import os
 import re
@@ -64,19 +65,23 @@ _BARE = re.compile(r"[\w.+-]+\Z", re.ASCII)  # text that csv.writer writes unquo
 
 def csv_lines(rows: np.ndarray) -> str:
     """The CSV lines of step rows (n, STEP_COLUMNS), byte for byte as csv.writer writes the row
-    dicts (floats as repr, the sample and the warnings as integers), formatted in C: orjson's
-    shortest round-trip digits are repr's wherever repr writes no exponent (|x| in [1e-4, 1e16)
-    or 0), and the other values (and inf, nan) are repr's own."""
-    cells = rows.tolist()
-    for row in cells:
-        for j in _INTEGERS:
-            row[j] = int(row[j])
+    dicts (floats as repr, the sample and the warnings as integers), formatted in C: orjson
+    writes the array with the shortest round-trip digits, which are repr's wherever repr writes
+    no exponent (|x| in [1e-4, 1e16) or 0); the other values (and inf, nan) and the integers go
+    in as nan (orjson's null) and are replaced by their text, repr's and str's."""
+    if not len(rows):
+        return ""
     magnitude = np.abs(rows)
     spelled = ~(((magnitude >= 1e-4) & (magnitude < 1e16)) | (rows == 0))
-    spelled[:, _INTEGERS] = False
-    for i, j in zip(*np.nonzero(spelled)):
-        cells[i][j] = repr(cells[i][j])
-    return _joined(cells)
+    spelled[:, _INTEGERS] = True
+    values, columns = rows[spelled], np.nonzero(spelled)[1]
+    integer = np.isin(columns, _INTEGERS)
+    texts = np.empty(len(values), dtype=object)
+    texts[integer] = list(map(str, values[integer].astype(np.int64).tolist()))
+    texts[~integer] = list(map(repr, values[~integer].tolist()))
+    text = orjson.dumps(np.where(spelled, np.nan, rows), option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    parts = text[2:-2].replace("],[", "\r\n").split("null")  # [[...],[...]]: the lines, split at each null
+    return "".join(itertools.chain.from_iterable(zip(parts, texts.tolist()))) + parts[-1] + "\r\n"
 
 
 def csv_text(cells: list[list]) -> str:

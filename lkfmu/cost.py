@@ -84,10 +84,8 @@ def residuals(state, delta, line, u_guess, vp, cp, out):
 
 def split_components(r: np.ndarray) -> dict[str, float]:
     """The cost components (and total) from a residual vector."""
-    squares = np.square(r)
-    parts = {"position": squares[0], "orientation": squares[1], "speed": squares[2],
-             "slip": squares[3] + squares[4]}
-    parts = {name: float(value) for name, value in parts.items()}
+    position, orientation, speed, front, rear = (value * value for value in r.tolist())
+    parts = {"position": position, "orientation": orientation, "speed": speed, "slip": front + rear}
     parts["total"] = sum(parts.values())
     return parts
 

@@ -32,6 +32,9 @@ from lkfmu.vehicle import OK, R, VX, VY, X, Y, rk4_hold, slip_angles
 SOLVERS = ("lm", "lbfgsb")
 LBFGSB_NEEDS = 'the L-BFGS-B reference solver (controller.solver = "lbfgsb")'
 
+# eqs. 8-9 of the decision's outcome in Python: the same operations, without the compiled
+# call's conversion of the vehicle's parameters (most of its cost)
+_slip_angles = getattr(slip_angles, "py_func", slip_angles)
 _FD_STEP = 1e-6  # forward-difference step in the scaled variables
 _INFEASIBLE_COST = 1e6  # stands in for C where the prediction leaves the model's domain
 # The cost a decision reports when no point is feasible (no residuals exist): the stand-in total.
@@ -267,12 +270,11 @@ class LaneKeepingController:
         _, feasible = _evaluate(z, *args, end_state, r)
         wall_time = time.perf_counter() - started
         self._z, self._u = z, u
-        delta, beta, dt = self._lo + z * self._span
-        alpha_front, alpha_rear = slip_angles(end_state[VX], end_state[VY], end_state[R], delta,
-                                              self.config.vehicle)
-        cost = split_components(r) if feasible else INFEASIBLE_COMPONENTS
-        return Decision(delta=float(delta), beta=float(beta), dt=float(dt),
-                        cost=dict(cost), alpha_front=alpha_front, alpha_rear=alpha_rear,
+        delta, beta, dt = (self._lo + z * self._span).tolist()
+        vx, vy, yaw_rate = end_state[VX:R + 1].tolist()
+        alpha_front, alpha_rear = _slip_angles(vx, vy, yaw_rate, delta, self.config.vehicle)
+        cost = split_components(r) if feasible else dict(INFEASIBLE_COMPONENTS)
+        return Decision(delta=delta, beta=beta, dt=dt, cost=cost, alpha_front=alpha_front, alpha_rear=alpha_rear,
                         predicted_state=end_state, iterations=int(iterations),
                         evaluations=int(evaluations), status=STATUS_NAMES[status],
                         wall_time=wall_time)

@@ -98,7 +98,7 @@ def csv_text(cells: list[list]) -> str:
                 row[j] = int(value)
             elif not (kind is int or kind is str and _BARE.match(value)):
                 text = io.StringIO()
-                csv.writer(text).writerows(cells)
+                csv.writer(text).writerows([int(v) if type(v) is bool else v for v in row] for row in cells)
                 return text.getvalue()
     return _joined(cells)
 

@@ -100,3 +100,41 @@ def test_csv_lines_are_csv_writer_s_lines_of_the_row_dicts():
         writer.writerow([int(v) if j == 1 else int(bool(v)) if j >= len(row) - 2 else v for j, v in enumerate(row)])
     assert csv_lines(rows) == expected.getvalue()
     assert csv_lines(rows[:0]) == ""
+
+
+def test_run_files_written_in_blocks_hold_csv_writer_s_lines_of_every_row(tmp_path, monkeypatch):
+    """Step rows in blocks of 1-40 and sample rows (floats of all magnitudes, integers, a
+    status word, a boolean, and cells csv.writer must quote or spell itself), written whenever
+    the interval passes or an event comes: the files are csv.writer's lines of the rows one by
+    one, in order, and the events follow the rows before them."""
+    from harness import rundir
+    from lkfmu.trace import SAMPLE_COLUMNS
+
+    rng = np.random.default_rng(5)
+    clock = iter(np.cumsum(rng.exponential(rundir.WRITE_INTERVAL / 3, 10**6)))
+    monkeypatch.setattr(rundir.clock, "monotonic", lambda: next(clock))
+    files = rundir.RunFiles(tmp_path, "")
+    steps, samples = io.StringIO(), io.StringIO()
+    step_writer, sample_writer = csv.writer(steps), csv.writer(samples)
+    step_writer.writerow(STEP_COLUMNS)
+    sample_writer.writerow(SAMPLE_COLUMNS)
+    odd = ["a, b", 'say "x"', np.float64(1e-7), None, True, "line\nbreak"]
+    for k in range(300):
+        rows = _special_values(rng, rng.integers(1, 41) * len(STEP_COLUMNS)).reshape(-1, len(STEP_COLUMNS))
+        rows[:, 1] = k
+        rows[:, -2:] = rng.integers(0, 2, (len(rows), 2))
+        files.add_steps(rows)
+        for row in rows.tolist():
+            step_writer.writerow([int(v) if j == 1 else int(bool(v)) if j >= len(row) - 2 else v
+                                  for j, v in enumerate(row)])
+        cells = [*_special_values(rng, len(SAMPLE_COLUMNS)).tolist()]
+        cells[1], cells[13], cells[15] = k, bool(k % 2), "converged" if k % 7 else odd[k // 7 % len(odd)]
+        files.add_samples([dict(zip(SAMPLE_COLUMNS, cells)), {**dict(zip(SAMPLE_COLUMNS, cells)), "step": k}])
+        sample_writer.writerows([[int(v) if isinstance(v, bool) else v for v in cells]] * 2)
+        if k % 50 == 0:
+            files.event(float(k), "info", f"event {k}")
+            assert (tmp_path / "timeseries.csv").read_bytes() == steps.getvalue().encode()
+    files.close()
+    assert (tmp_path / "timeseries.csv").read_bytes() == steps.getvalue().encode()
+    assert (tmp_path / "samples.csv").read_bytes() == samples.getvalue().encode()
+    assert (tmp_path / "events.log").read_text().splitlines()[-1].split() == ["250.000000", "INFO", "event", "250"]

@@ -6,10 +6,10 @@
 - `events.log`: start, end, violations and faults, one line each;
 - `evaluation.json`: the evaluation, written at the end (also after an interruption).
 
-The rows are written in blocks, at most `WRITE_INTERVAL` of wall time apart, before each event
-line and when the files close (also after Ctrl-C and SIGTERM), each block in one write of
-whole lines: a run cut short, even killed, leaves readable files, the CSV files holding every
-row up to the last block and events.log no event past them.
+The rows are written in blocks of whole lines, at most `WRITE_INTERVAL` of wall time apart,
+before each event line and when the files close (also after Ctrl-C and SIGTERM): a run cut
+short leaves readable files, a killed one its rows up to the last block (its last line cut if
+the kill fell in that write), events.log no event past them.
 """
 
 import csv
@@ -170,8 +170,7 @@ class RunFiles:
 
 
 def _write(handle, text: str) -> None:
-    """All of `text` to an unbuffered file, in as few writes as the system takes (one, on a
-    local file)."""
+    """All of `text` to an unbuffered file (a short write is continued)."""
     data = memoryview(text.encode())
     while data:
         data = data[os.write(handle.fileno(), data):]

@@ -144,7 +144,7 @@ def check_domain(state, delta: float, beta: float) -> np.ndarray:
     state = np.asarray(state, dtype=float)
     if state.shape != (6,):
         raise ModelDomainError(f"state must have 6 entries {STATE_NAMES}, got shape {state.shape}")
-    for name, value, bound in zip(STATE_NAMES, state, STATE_BOUNDS):
+    for name, value, bound in zip(STATE_NAMES, state.tolist(), STATE_BOUNDS):
         if not math.isfinite(value):
             raise ModelDomainError(f"state {name} is not finite ({value})")
         if abs(value) > bound:

@@ -138,33 +138,35 @@ def _without_solve_time(lines: list[str]) -> list[list[str]]:
     return [row[:drop] + row[drop + 1:] for row in rows]
 
 
-def test_a_killed_run_leaves_whole_lines_the_complete_run_begins_with(tmp_path):
+def test_a_killed_run_leaves_the_first_lines_of_the_whole_run(tmp_path):
     """The run files are written in blocks a tenth of a second of wall time apart: SIGKILL (no
-    handler, nothing closed) as soon as the first block is out leaves CSV files of whole lines,
-    the first lines of what the whole run writes, and no event past their rows."""
+    handler, nothing closed) once the first rows are out leaves the first bytes of what the
+    whole run writes (the last line cut where a write was cut short), and no event past their
+    rows."""
     whole = _launch(["simulate", "iso3888_10", "--no-recording"], tmp_path / "whole", None)
     _, err = whole.communicate(timeout=300)
     assert whole.returncode == 0, err
     out = tmp_path / "killed"
     process = _launch(["simulate", "iso3888_10", "--no-recording"], out, None)
     started = time.perf_counter()
-    while not (out / "timeseries.csv").exists() or (out / "timeseries.csv").read_bytes().count(b"\n") < 2:
+    while not (out / "timeseries.csv").exists() or (out / "timeseries.csv").read_bytes().count(b"\n") < 3:
         assert process.poll() is None, process.communicate()  # the run ended before its first block
         assert time.perf_counter() - started < 120, "no rows written"
         time.sleep(0.001)
+    time.sleep(np.random.default_rng(3).uniform(0, 0.2))
     process.kill()
     process.communicate(timeout=60)
     assert not (out / "evaluation.json").exists()  # killed, not ended
     for name in ("timeseries.csv", "samples.csv"):
         killed, complete = (out / name).read_bytes(), (tmp_path / "whole" / name).read_bytes()
-        assert killed.endswith(b"\r\n") and len(killed) < len(complete), name
-        lines, reference = killed.decode().splitlines(), complete.decode().splitlines()
+        assert 0 < len(killed) < len(complete), name
+        lines, reference = killed.decode().split("\r\n")[:-1], complete.decode().split("\r\n")  # whole lines
+        assert len(lines) > 1
         if name == "timeseries.csv":
             assert killed == complete[:len(killed)]
         else:  # the solver's wall times apart
             assert _without_solve_time(lines) == _without_solve_time(reference[:len(lines)])
-        assert len(lines) > 1 and {len(line.split(",")) for line in lines} == {len(lines[0].split(","))}
-    last_step = float(read_rows(out / "timeseries.csv")[-1]["time"])
+    steps = (out / "timeseries.csv").read_bytes().decode().split("\r\n")[1:-1]
     events = (out / "events.log").read_text().splitlines()
     assert events[0].split()[2:4] == ["scenario", "iso3888_10"]
-    assert all(float(line.split()[0]) <= last_step + 1e-9 for line in events)
+    assert all(float(line.split()[0]) <= float(steps[-1].split(",")[0]) + 1e-9 for line in events)

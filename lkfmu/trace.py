@@ -8,6 +8,7 @@ a run cut short still leaves everything logged up to then; and kept in compact c
 (`lkfmu.columns`: blocks on disk), so that a long run's memory stays flat.
 """
 
+import itertools
 import math
 from dataclasses import replace
 from typing import Protocol
@@ -112,8 +113,8 @@ class Trace:
         self._u, began = _line_and_edges(road.ideal_line.arrays, times, float(sample), states, self._u, float(delta),
                                          float(beta), self.scenario.vehicle, self.scenario.controller.cost.slip_limit,
                                          self._was, rows, begins)
-        rows[:, _SPEED] = [math.hypot(vx, vy) for vx, vy in states[:, 3:5].tolist()]
-        rows[:, _LINE + 3] = [math.remainder(angle, 2 * math.pi) for angle in rows[:, _LINE + 3].tolist()]
+        rows[:, _SPEED] = list(map(math.hypot, states[:, 3].tolist(), states[:, 4].tolist()))
+        rows[:, _LINE + 3] = list(map(math.remainder, rows[:, _LINE + 3].tolist(), itertools.repeat(2 * math.pi)))
         self._recorded += len(rows)
         start = 0
         for k in np.flatnonzero(begins.any(axis=1)).tolist() if began else ():

@@ -75,10 +75,11 @@ def csv_lines(rows: np.ndarray) -> str:
     spelled = ~(((magnitude >= 1e-4) & (magnitude < 1e16)) | (rows == 0))
     spelled[:, _INTEGERS] = True
     values, columns = rows[spelled], np.nonzero(spelled)[1]
-    integer = np.isin(columns, _INTEGERS)
-    texts = np.empty(len(values), dtype=object)
+    integer, finite = np.isin(columns, _INTEGERS), np.isfinite(values)
+    texts = np.where(np.isnan(values), "nan", np.where(values > 0, "inf", "-inf")).astype(object)  # repr's
     texts[integer] = list(map(str, values[integer].astype(np.int64).tolist()))
-    texts[~integer] = list(map(repr, values[~integer].tolist()))
+    spelled_floats = finite & ~integer
+    texts[spelled_floats] = list(map(repr, values[spelled_floats].tolist()))
     text = orjson.dumps(np.where(spelled, np.nan, rows), option=orjson.OPT_SERIALIZE_NUMPY).decode()
     parts = text[2:-2].replace("],[", "\r\n").split("null")  # [[...],[...]]: the lines, split at each null
     return "".join(itertools.chain.from_iterable(zip(parts, texts.tolist()))) + parts[-1] + "\r\n"

@@ -60,11 +60,14 @@ def fmi3_fmus(tmp_path_factory):
 
 _VCAN_PARTS = {}  # name -> make(out, fmus, python) -> shell commands (see vcan_part)
 # what the guest's fork server imports once (tests/forkserver.py): the modules the node and run
-# processes of the parts import (measured with PYTHONPROFILEIMPORTTIME)
+# processes of the parts import (measured with PYTHONPROFILEIMPORTTIME; the FMUs' too, from
+# sys.modules after a run)
 GUEST_PRELOADED = ("harness.cli", "harness.nodes.ecu", "harness.nodes.plant", "harness.nodes.launcher",
-                   "harness.cosim", "harness.can.loop", "harness.can.faults", "harness.rundir", "harness.recording",
-                   "lkfmu.evaluation", "lkfmu.control.mpc", "lkfmu.fmu.build", "lkfmu.offnominal",
-                   "lkfmu.protocols", "can.interfaces.socketcan", "can.io", "fmpy.simulation", "cantools")
+                   "harness.nodes.options", "harness.cosim", "harness.can.loop", "harness.can.faults", "harness.rundir",
+                   "harness.recording", "lkfmu.evaluation", "lkfmu.control.mpc", "lkfmu.fmu.build", "lkfmu.fmu.vehicle",
+                   "lkfmu.fmu.controller", "lkfmu.offnominal", "lkfmu.protocols", "can.interfaces.socketcan", "can.io",
+                   "fmpy.simulation", "fmpy.validation", "lxml.etree", "xml.dom.minidom", "pythonfmu.fmi2slave",
+                   "numpy.ma", "cantools")
 
 
 def vcan_part(name: str):
@@ -117,13 +120,14 @@ def _vcan_started(request, tmp_path_factory):
         return
     started = _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
     yield started
-    _stop(started[0])
+    _stop(*started[0])
 
 
-def _stop(process) -> None:
-    if process.poll() is None:
-        process.kill()
-        process.wait()
+def _stop(*processes) -> None:
+    for process in processes:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
 
 
 @pytest.fixture(scope="session")
@@ -132,13 +136,15 @@ def vcan_guest(request, _vcan_started, tmp_path_factory):
     import subprocess
 
     started = _vcan_started or _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
-    process, folders, out = started
+    (process, *build), folders, out = started
     if _vcan_started is None:
-        request.addfinalizer(lambda: _stop(process))
+        request.addfinalizer(lambda: _stop(process, *build))
     try:
         process.wait(timeout=3600)
     except subprocess.TimeoutExpired:
         _stop(process)
+    _stop(*build)  # done long before, unless the guest failed
+    assert [p.returncode for p in build] == [0] * len(build), (out / "kernels.out").read_text()[-3000:]
     assert process.returncode == 0, ((out / "vng.out").read_text()[-3000:], (out / "vng.err").read_text()[-3000:])
     return folders
 
@@ -146,16 +152,19 @@ def vcan_guest(request, _vcan_started, tmp_path_factory):
 def _start_vcan(out: Path, fmi2_fmus: dict):
     """Start every registered vcan part on vcan0, into folders under `out`: natively where the host
     has vcan0, else in one virtme-ng guest (Debian's kernel under qemu without KVM: a boot costs
-    30-60 s, so one boot serves all parts). Returns the process, {part: its folder} and `out`;
-    each part's exit status is in FOLDER/part.status and its output in FOLDER/part.out; out/timeline
-    holds when each part ended.
+    30-60 s, so one boot serves all parts). Returns the processes (the guest's, then the kernel
+    build's), {part: its folder} and `out`; each part's exit status is in FOLDER/part.status and its
+    output in FOLDER/part.out; out/timeline holds when each part ended.
 
-    In the guest numba is hidden: it would compile for minutes under emulation, and even disabled
-    its import costs ~18 s a process there (lkfmu/_jit.py runs the kernels as plain Python without
-    it). A Python process's imports cost a minute or more there, so the parts' processes are forked
-    by one Python that imported them once (tests/forkserver.py: same command lines, files,
-    environment, signals and exit statuses)."""
+    A Python process's imports cost a minute or more in the guest, so the parts' processes are
+    forked by one Python that imported them once (tests/forkserver.py: same command lines, files,
+    environment, signals and exit statuses). numba would compile for minutes there: the host
+    compiles the kernels for a generic CPU while the guest boots (tests/kernel_cache.py, into
+    out/kernels) and the fork server loads them from that cache before it forks anything."""
+    import os
     import subprocess
+
+    import kernel_cache
 
     require_tool("candump", "records the bus (can-utils)")
     fmus = Path(fmi2_fmus["LaneKeepingController"]).parent
@@ -163,19 +172,25 @@ def _start_vcan(out: Path, fmi2_fmus: dict):
     lines = ["set -u", f"mark() {{ echo \"$(date +%s.%N) $1\" >> {out}/timeline; }}", "mark booted"]
     guest = not native_vcan()
     python = sys.executable
+    build = []
     if guest:
         vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
         require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
         kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
-        hidden = out / "without_numba" / "numba"
-        hidden.mkdir(parents=True)
-        (hidden / "__init__.py").write_text('raise ImportError("numba is hidden in the guest")\n')
+        cache = out / "kernels"
+        cache.mkdir()
+        env = {**kernel_cache.ENV, "LKFMU_CACHE_DIR": str(cache)}
+        path = os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])  # the guest's copy
+        with open(out / "kernels.out", "w") as log:
+            build.append(subprocess.Popen([sys.executable, str(REPO / "tests" / "kernel_cache.py"), "build", str(cache),
+                                           str(fmus)], env={**os.environ, **env, "PYTHONPATH": path}, cwd=out,
+                                          stdout=log, stderr=subprocess.STDOUT))
         python = str(out / "python")
         lines += ["modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0",
-                  f"export PYTHONPATH={hidden.parent}${{PYTHONPATH:+:$PYTHONPATH}}",
+                  *(f"export {name}={value}" for name, value in env.items()),
                   "SOCKETS=$(mktemp -d -p /run 2>/dev/null || mktemp -d)",
                   f"(cd {REPO} && exec {sys.executable} {REPO}/tests/forkserver.py serve $SOCKETS/python.sock "
-                  f"{python} {' '.join(GUEST_PRELOADED)}) > {out}/forkserver.out 2>&1 &",
+                  f"{python} --kernels {cache} {' '.join(GUEST_PRELOADED)}) > {out}/forkserver.out 2>&1 &",
                   "SERVER=$!",
                   "until [ -S $SOCKETS/python.sock ]; do kill -0 $SERVER || exit 3; sleep 0.2; done",
                   "mark 'fork server ready'"]
@@ -191,7 +206,7 @@ def _start_vcan(out: Path, fmi2_fmus: dict):
                 "--exec", f"sh {out / 'run.sh'}"] if guest else ["sh", str(out / "run.sh")])
     with open(out / "vng.out", "w") as stdout, open(out / "vng.err", "w") as stderr:
         process = subprocess.Popen(command, stdout=stdout, stderr=stderr, cwd=REPO)
-    return process, folders, out
+    return [process, *build], folders, out
 
 
 def vcan_part_folder(folders: dict, name: str):

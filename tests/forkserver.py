@@ -14,12 +14,14 @@ the client, so the processes a node starts (`run --nodes`: the ECU and the plant
 an invocation other than `-m MODULE` runs the real interpreter.
 """
 
+import gc
 import json
 import os
 import select
 import signal
 import socket
 import sys
+from pathlib import Path
 
 FORWARDED = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2)
 _MESSAGE = 1 << 20  # bytes: a request (arguments and environment) fits
@@ -32,13 +34,26 @@ def write_wrapper(path: str, socket_path: str) -> None:
     os.chmod(path, 0o755)
 
 
-def serve(socket_path: str, wrapper: str, modules: list[str]) -> None:
-    """Import `modules`, then serve requests until killed (a forked child returns from here to
-    run its module and exit)."""
+def serve(socket_path: str, wrapper: str, modules: list[str], kernels: str | None = None) -> None:
+    """Import `modules` (and, with `kernels`, load the numba kernels the host compiled into that
+    folder: tests/kernel_cache.py), then serve requests until killed (a forked child returns from
+    here to run its module and exit)."""
     import importlib
+    import importlib.util
+    import time
 
+    start = time.perf_counter()
     for name in modules:
         importlib.import_module(name)
+    print(f"forkserver: imported in {time.perf_counter() - start:.1f} s", flush=True)
+    if kernels:
+        spec = importlib.util.spec_from_file_location("kernel_cache", os.path.join(os.path.dirname(__file__),
+                                                                                   "kernel_cache.py"))
+        kernel_cache = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(kernel_cache)
+        print("forkserver:", kernel_cache.load(Path(kernels)), flush=True)
+    gc.collect()
+    gc.freeze()  # the children's collector leaves the imported objects alone: their pages stay shared
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     listener.bind(socket_path + ".new")
     listener.listen(16)
@@ -75,11 +90,13 @@ def _supervise(connection: socket.socket, wrapper: str) -> None:
     for fd in fds:
         os.close(fd)
     connection.sendall(json.dumps({"pid": child}).encode())
+    _log(f"{child} forked: {' '.join(request['argv'][:3])}")
     while True:
         readable = select.select([connection], [], [], 0.05)[0]
         pid, status = os.waitpid(child, os.WNOHANG)
         if pid:
             code = os.waitstatus_to_exitcode(status)
+            _log(f"{child} ended: {code}")
             try:
                 connection.sendall(json.dumps({"status": code}).encode())
             except OSError:
@@ -89,6 +106,13 @@ def _supervise(connection: socket.socket, wrapper: str) -> None:
             os.kill(child, signal.SIGKILL)
             os.waitpid(child, 0)
             os._exit(0)
+
+
+def _log(line: str) -> None:
+    """A line on the server's output, with the time: when each process was forked and ended."""
+    import time
+
+    os.write(1, f"forkserver: {time.time():.3f} {line}\n".encode())
 
 
 def _become(request: dict, fds: list[int], wrapper: str) -> None:
@@ -156,10 +180,11 @@ def client(socket_path: str, argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    if sys.argv[1] == "serve":  # serve SOCKET WRAPPER MODULE... (from the folder `python -m` would run in)
+    if sys.argv[1] == "serve":  # serve SOCKET WRAPPER [--kernels DIR] MODULE... (from the folder `python -m` runs in)
         sys.path[0] = os.getcwd()
         write_wrapper(sys.argv[3], sys.argv[2])
-        serve(sys.argv[2], sys.argv[3], sys.argv[4:])
+        kernels = sys.argv[5] if sys.argv[4:5] == ["--kernels"] else None
+        serve(sys.argv[2], sys.argv[3], sys.argv[6:] if kernels else sys.argv[4:], kernels)
         run_module()
     else:  # SOCKET ARGS...
         client(sys.argv[1], sys.argv[2:])

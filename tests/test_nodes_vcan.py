@@ -1,8 +1,8 @@
 """The ECU and the plant as two processes on SocketCAN (vcan0) in a virtme-ng guest, while
 candump records the bus and cansend injects frames. As in tests/test_socketcan.py, the guest boots
-Debian's kernel under qemu (no KVM here) and runs without numba, so the scenarios are short and
-the clock slowed (TIME_SCALE wall seconds per simulated second) to leave the plain-Python kernels
-time under emulation. The guest boot of tests/conftest.py's vcan_guest (shared with
+Debian's kernel under qemu (no KVM here), where Python runs 20-100 times slower than on the host
+(the kernels are numba's, compiled on the host: tests/kernel_cache.py), so the scenarios are short
+and the clock slowed (TIME_SCALE wall seconds per simulated second). The guest boot of tests/conftest.py's vcan_guest (shared with
 tests/test_socketcan.py) runs everything below, one node script after the other
 (tests/test_nodes.py's node_script, as on the host route).
 
@@ -11,8 +11,7 @@ the two nodes logged (each sent its frames, and received every other frame on th
 order); a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the
 plant, a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log
 replays with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE); the MPC
-(mpc_table4, on a clock slowed four times as much) completes close to its in-process run at its fixed
-period; killing the ECU makes the actuator fall back within its stale time with the vehicle in
+(mpc_table4) completes close to its in-process run at its fixed period; killing the ECU makes the actuator fall back within its stale time with the vehicle in
 the domain, killing the plant makes the ECU drop its request within its timeout.
 """
 
@@ -30,7 +29,6 @@ from test_nodes import (CYCLE, ECU_LATENESS, MPC, PLANT_LATENESS, check_close_to
 
 STOP_TIME = 0.3  # s of table4
 TIME_SCALE = 150.0
-MPC_TIME_SCALE = 600.0  # the plain-Python MPC's sample takes 2.5-8 s there: 12 s a period (20 ms)
 CODEC = FrameCodec()
 
 
@@ -78,7 +76,7 @@ sleep 0.3
 kill $DUMP
 """
     return node_script(out, fmus, "socketcan:vcan0", STOP_TIME, TIME_SCALE, python=python, setup=setup,
-                       run_extra=_injection(out), after_run=replay, also=str(MPC), also_scale=MPC_TIME_SCALE,
+                       run_extra=_injection(out), after_run=replay, also=str(MPC),
                        options="--no-recording")  # rerun's import is slow there
 
 
@@ -102,7 +100,7 @@ def _without(sequence: list, removed: list) -> list:
 
 
 def test_two_processes_on_vcan0_complete_table4_close_to_the_in_process_run(guest_run):
-    # the plain-Python ECU under emulation decides late by about a sample (table4 at 0.3 s: dt up
+    # the ECU under emulation decides late by about a sample (table4 at 0.3 s: dt up
     # to 6 ms), so the speed, which Algorithm 1 trims with the braking ratio sample by sample,
     # drifts further than on the host
     check_close_to_in_process(guest_run / "run", STOP_TIME, speed_tolerance=0.3)

@@ -106,8 +106,8 @@ def load(cache: Path) -> str:
         dispatcher = getattr(importlib.import_module(module), name)
         for sig in sigs:
             dispatcher.compile(sig)
-    count = sum(map(len, signatures.values()))
-    return f"{count} signatures of {len(signatures)} kernels loaded from the cache in {time.perf_counter() - start:.1f} s"
+    count, took = sum(map(len, signatures.values())), time.perf_counter() - start
+    return f"{count} signatures of {len(signatures)} kernels loaded from the cache in {took:.1f} s"
 
 
 if __name__ == "__main__":

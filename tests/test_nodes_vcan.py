@@ -2,17 +2,18 @@
 candump records the bus and cansend injects frames. As in tests/test_socketcan.py, the guest boots
 Debian's kernel under qemu (no KVM here), where Python runs 20-100 times slower than on the host
 (the kernels are numba's, compiled on the host: tests/kernel_cache.py), so the scenarios are short
-and the clock slowed (TIME_SCALE wall seconds per simulated second). The guest boot of tests/conftest.py's vcan_guest (shared with
-tests/test_socketcan.py) runs everything below, one node script after the other
-(tests/test_nodes.py's node_script, as on the host route).
+and the clock slowed (TIME_SCALE wall seconds per simulated second). The guest boot of
+tests/conftest.py's vcan_guest (shared with tests/test_socketcan.py) runs everything below, one
+node script after the other (tests/test_nodes.py's node_script, as on the host route).
 
 Checked: table4 completes close to the in-process run; candump's capture of that run equals what
 the two nodes logged (each sent its frames, and received every other frame on the bus, in bus
 order); a command with a bad CRC and a forged one beyond the actuator's limit are rejected by the
 plant, a replayed (stale-counter) feedback frame by the ECU, each counted; the plant's frame log
 replays with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE); the MPC
-(mpc_table4) completes close to its in-process run at its fixed period; killing the ECU makes the actuator fall back within its stale time with the vehicle in
-the domain, killing the plant makes the ECU drop its request within its timeout.
+(mpc_table4) completes close to its in-process run at its fixed period; killing the ECU makes the
+actuator fall back within its stale time with the vehicle in the domain, killing the plant makes
+the ECU drop its request within its timeout.
 """
 
 import math

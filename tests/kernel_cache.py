@@ -5,12 +5,13 @@ make the MPC ECU's samples take seconds. So the host compiles them (`build`), in
 its own with `NUMBA_CPU_NAME=generic` (the guest's CPU is qemu's, not the host's: numba keys a
 cached kernel by the CPU name and features, which `ENV` fixes for both), into
 `$LKFMU_CACHE_DIR` (lkfmu/_jit.py), by running what the guest runs: Algorithm 1 and the MPC in
-process, the FMUs co-simulated, the ECU's core fed frames. It lists the kernels called from
-Python (not only as another kernel's callee, whose code the caller's carries) with their
-signatures. The guest's fork server (tests/forkserver.py) loads those once (`load`), so that its
-forked children have them, and from then on any compilation in it or a child fails at once,
-naming the kernel: under emulation it would take minutes, and it means the host's build missed
-it. A kernel not listed loads from the cache where a child calls it.
+process, the FMUs co-simulated, the ECU's core fed frames; then, in a new process that runs the
+same with the kernels loaded from the cache, it lists those called from Python (not only as
+another kernel's callee, whose code the caller's carries) with their signatures. The guest's
+fork server (tests/forkserver.py) loads those once (`load`), so that its forked children have
+them, and from then on any compilation in it or a child fails at once, naming the kernel: under
+emulation it would take minutes, and it means the host's build missed it. A kernel not listed
+loads from the cache where a child calls it.
 
     python tests/kernel_cache.py build CACHE_DIR FMU_DIR   # on the host, with ENV set
 """
@@ -56,17 +57,40 @@ def _name(dispatcher) -> tuple[str, str]:
     return dispatcher.py_func.__module__, dispatcher.py_func.__name__
 
 
-def build(cache: Path, fmus: Path) -> None:
-    """Compile into `cache` every kernel the guest's parts use (see the module's doc); list those
-    called from Python, with their signatures, in `cache`/SIGNATURES."""
+def _run_parts(fmus: Path, runs: Path) -> None:
+    """What the guest's parts run, briefly, with their kernels: table4 and mpc_table4 co-simulated
+    through the FMUs in `fmus` (into `runs`), each ECU's core fed the run's frames."""
     import can
-    from numba.core.dispatcher import Dispatcher
 
     from harness.cli import main
     from harness.cosim import with_overrides
     from harness.nodes.ecu import replay
     from lkfmu.scenario import resolve_scenario
     from lkfmu.simulation import run_closed_loop
+
+    for scenario in ("table4", str(Path(__file__).parent / "data" / "mpc_table4.toml")):
+        run_closed_loop(with_overrides(resolve_scenario(scenario), stop_time=0.3))
+        out = runs / Path(scenario).stem
+        assert main(["run", scenario, "--stop-time", "0.3", "--fmu-dir", str(fmus), "--quiet", "--no-recording",
+                     "--out", str(out)]) == 0
+        replay(with_overrides(resolve_scenario(scenario), stop_time=0.3), can.LogReader(str(out / "frames.log")))
+
+
+def build(cache: Path, fmus: Path) -> None:
+    """Compile into `cache` every kernel the guest's parts use (see the module's doc), then list
+    those called from Python, with their signatures, in `cache`/SIGNATURES (`listing`)."""
+    import subprocess
+
+    _run_parts(fmus, cache / "runs" / "compiled")
+    subprocess.run([sys.executable, __file__, "list", str(cache), str(fmus)], check=True)
+    (cache / BUILT).touch()
+
+
+def listing(cache: Path, fmus: Path) -> None:
+    """The parts again, with the kernels `build` compiled: in a new process every kernel called
+    from Python comes through numba's first-call path as it loads from the cache (compiled in
+    one, a kernel that another one's compilation had compiled as its callee would not)."""
+    from numba.core.dispatcher import Dispatcher
 
     called = set()
     first_call = getattr(Dispatcher, "_compile_for_args", None)  # numba's: a call from Python with new types
@@ -76,16 +100,9 @@ def build(cache: Path, fmus: Path) -> None:
             return first_call(dispatcher, *args, **kws)
 
         Dispatcher._compile_for_args = noted
-    mpc = str(Path(__file__).parent / "data" / "mpc_table4.toml")
-    for scenario in ("table4", mpc):
-        run_closed_loop(with_overrides(resolve_scenario(scenario), stop_time=0.3))
-        out = cache / "runs" / Path(scenario).stem
-        assert main(["run", scenario, "--stop-time", "0.3", "--fmu-dir", str(fmus), "--quiet", "--no-recording",
-                     "--out", str(out)]) == 0
-        replay(with_overrides(resolve_scenario(scenario), stop_time=0.3), can.LogReader(str(out / "frames.log")))
+    _run_parts(fmus, cache / "runs" / "listed")
     listed = called if first_call is not None else _kernels()  # where numba moved it: all
     (cache / SIGNATURES).write_bytes(pickle.dumps({_name(d): list(d.signatures) for d in listed}))
-    (cache / BUILT).touch()
 
 
 def load(cache: Path) -> str:
@@ -111,7 +128,10 @@ def load(cache: Path) -> str:
 
 
 if __name__ == "__main__":
-    assert sys.argv[1] == "build" and all(os.environ.get(k) == v for k, v in ENV.items()), "see the docstring"
+    assert sys.argv[1] in ("build", "list") and all(os.environ.get(k) == v for k, v in ENV.items()), "see the doc"
+    if sys.argv[1] == "list":
+        listing(Path(sys.argv[2]), Path(sys.argv[3]))
+        sys.exit()
     try:
         started = time.perf_counter()
         build(Path(sys.argv[2]), Path(sys.argv[3]))

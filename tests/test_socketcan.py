@@ -22,7 +22,9 @@ import pytest
 from conftest import vcan_part, vcan_part_folder
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
 
-STOP_TIME = 0.3  # s of table4: a few dozen samples, over a hundred frames
+# s of table4: dozens of samples, hundreds of frames; long enough that the attacked run outlasts the
+# 35 cansend processes in the guest (with compiled kernels there a run of 0.3 s ended before them)
+STOP_TIME = 0.6
 BAD_CRC_FRAMES = 30
 CODEC = FrameCodec()
 
@@ -45,7 +47,7 @@ def _forged(counter: int) -> str:
 @vcan_part("socketcan")
 def _run_commands(out: Path, fmus: Path, python: str) -> str:
     """Shell commands on vcan0: the clean run under candump, then the attacked run with cansend
-    while it runs (`alive` marks it still going after the last frame)."""
+    while it runs (`alive` marks it still going after the last frame: not yet writing its end)."""
     run = (f"{python} -m harness.cli run table4 --can socketcan:vcan0 --stop-time {STOP_TIME} "
            f"--fmu-dir {fmus} --quiet --no-recording --out {out}")
     bad_crc = "\n".join(f"cansend vcan0 {_bad_crc(k)}" for k in range(BAD_CRC_FRAMES))
@@ -67,7 +69,7 @@ timeout 600 candump -L -n 1 vcan0,110:7FF > {out}/first_steering.log
 cansend vcan0 $(cut -d' ' -f3 {out}/first_steering.log)
 {forged}
 cansend vcan0 7A1#0102030405060708
-if kill -0 $RUN; then touch {out}/attacked/alive; fi
+if kill -0 $RUN && [ ! -e {out}/attacked/evaluation.json ]; then touch {out}/attacked/alive; fi
 wait $RUN
 """
 

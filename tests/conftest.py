@@ -64,7 +64,7 @@ _VCAN_PARTS = {}  # name -> make(out, fmus, python) -> shell commands (see vcan_
 # sys.modules after a run)
 GUEST_PRELOADED = ("harness.cli", "harness.nodes.ecu", "harness.nodes.plant", "harness.nodes.launcher",
                    "harness.nodes.options", "harness.cosim", "harness.can.loop", "harness.can.faults", "harness.rundir",
-                   "harness.recording", "lkfmu.evaluation", "lkfmu.control.mpc", "lkfmu.fmu.build", "lkfmu.fmu.vehicle",
+                   "harness.recording", "lkfmu.evaluation", "lkfmu.control.mpc.controller", "lkfmu.fmu.build", "lkfmu.fmu.vehicle",
                    "lkfmu.fmu.controller", "lkfmu.offnominal", "lkfmu.protocols", "can.interfaces.socketcan", "can.io",
                    "fmpy.simulation", "fmpy.validation", "lxml.etree", "xml.dom.minidom", "pythonfmu.fmi2slave",
                    "numpy.ma", "cantools")

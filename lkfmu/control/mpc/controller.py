@@ -264,7 +264,7 @@ class MpcController:
         kernel (`rti.sample`: the check, the projection, the QP, the shifted plan where it fails
         and, on a road without boxes, `finish`), with the same results as phase by phase. None:
         the state fails `steerable` (nothing done)."""
-        arr, cfg, plan = self._arrays, self.config, condensed.outputs
+        arr, plan = self._arrays, condensed.outputs
         feedback_started = time.perf_counter()
         status = self._sample(state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
                               self._u_prev, *self._sample_args, *plan.arrays)
@@ -284,19 +284,12 @@ class MpcController:
         steps, alpha_front, alpha_rear = arr["out"].tolist()
         if self._stop.rooms:  # the no-passage brake decided in Python, then `finish`
             return self._finished(x0, plan.xs, plan.us, status, cost, 1, int(steps), started, plan)
-        self._cost = cost
-        self._xs, self._us, self._u_prev, self._predicted = plan.xs, plan.us, plan.command, plan.predicted
-        self._line_u = float(x0[U])
-        command = plan.command.tolist()
-        return Decision(delta=command[0], beta=command[1], dt=cfg.period, cost=dict(cost), alpha_front=alpha_front,
-                        alpha_rear=alpha_rear, predicted_state=plan.predicted_global, iterations=1,
-                        evaluations=int(steps), status=STATUS_NAMES[status],
-                        wall_time=time.perf_counter() - started, events=())
+        return self._decided(x0, plan.xs, plan.us, plan, status, cost, alpha_front, alpha_rear, 1, int(steps), started,
+                             ())
 
     def _finished(self, x0, xs, us, status, cost, iterations, evaluations, started, out: "_Outputs") -> Decision:
         """The sample's Decision from its plan (xs, us): the no-passage brake decided, `rti.finish`
         (into `out`), the plan kept for the next sample."""
-        self._cost = cost
         events = self._stop.update(x0, xs, self._obstacles)  # no passage: brake to a stop
         braking = self._stop.active is not None
         if braking:
@@ -308,14 +301,21 @@ class MpcController:
                                          braking, self._stop.beta(x0) if braking else 0.0, status != FALLBACK,
                                          self._centre, self.config.vehicle, self._arrays["node_speeds"], out.command,
                                          out.predicted, out.predicted_global)
+        return self._decided(x0, xs, us, out, status, cost, float(alpha_front), float(alpha_rear), iterations,
+                             evaluations, started, tuple(events))
+
+    def _decided(self, x0, xs, us, out: "_Outputs", status, cost, alpha_front, alpha_rear, iterations, evaluations,
+                 started, events) -> Decision:
+        """The sample's Decision from its plan (xs, us) and finished outputs (the command, the state
+        it leads to), all kept for the next sample."""
+        self._cost = cost
         self._xs, self._us, self._u_prev, self._predicted = xs, us, out.command, out.predicted
         self._line_u = float(x0[U])
-        return Decision(delta=float(out.command[0]), beta=float(out.command[1]), dt=self.config.period,
-                        cost=dict(cost),
-                        alpha_front=float(alpha_front), alpha_rear=float(alpha_rear),
-                        predicted_state=out.predicted_global, iterations=iterations,
+        delta, beta = out.command.tolist()
+        return Decision(delta=delta, beta=beta, dt=self.config.period, cost=dict(cost), alpha_front=alpha_front,
+                        alpha_rear=alpha_rear, predicted_state=out.predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],
-                        wall_time=time.perf_counter() - started, events=tuple(events))
+                        wall_time=time.perf_counter() - started, events=events)
 
     def _shifted_plan(self, x0):
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""

@@ -136,7 +136,6 @@ def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengt
     return slip_angles(predicted[VX], predicted[VY], predicted[R], command[0], p)
 
 
-
 @kernel
 def sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
            geometry, lane_bound, with_obstacles, limits, slack_weights, dense, max_steps, rj, r0, r_dx0, c_dx0, g_dx0,

@@ -26,6 +26,7 @@ import numpy as np
 import orjson
 
 from lkfmu.errors import LkfmuError
+from lkfmu.reprtext import COMPILED, csv_layout
 from lkfmu.scenario import NAME_PATTERN
 from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
 
@@ -60,17 +61,32 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
 
 
 _INTEGERS = [STEP_COLUMNS.index(name) for name in ("sample", "lane_departure_warning", "collision_warning")]
+_INTEGER_COLUMNS = np.isin(np.arange(len(STEP_COLUMNS)), _INTEGERS)
 _BARE = re.compile(r"[\w.+-]+\Z", re.ASCII)  # text that csv.writer writes unquoted and orjson as it is
 
 
 def csv_lines(rows: np.ndarray) -> str:
     """The CSV lines of step rows (n, STEP_COLUMNS), byte for byte as csv.writer writes the row
     dicts (floats as repr, the sample and the warnings as integers), formatted in C: orjson
-    writes the array with the shortest round-trip digits, which are repr's wherever repr writes
-    no exponent (|x| in [1e-4, 1e16) or 0); the other values (and inf, nan) and the integers go
-    in as nan (orjson's null) and are replaced by their text, repr's and str's."""
+    writes the array with the shortest round-trip digits (repr's), `csv_layout` puts them in
+    repr's layout (lkfmu.reprtext); nan and inf, orjson's null, are replaced by repr's text."""
     if not len(rows):
         return ""
+    if not COMPILED:
+        return _repr_lines(rows)
+    text = csv_layout(orjson.dumps(np.ascontiguousarray(rows), option=orjson.OPT_SERIALIZE_NUMPY), _INTEGER_COLUMNS)
+    finite = np.isfinite(rows)
+    if finite.all():
+        return text
+    parts = text.split("null")
+    texts = map(repr, rows[~finite].tolist())  # row by row, as the nulls come
+    return "".join(itertools.chain.from_iterable(zip(parts, texts))) + parts[-1]
+
+
+def _repr_lines(rows: np.ndarray) -> str:
+    """`csv_lines` without compiled code: orjson's text where it is repr's (|x| in [1e-4, 1e16)
+    or 0), the other values (and inf, nan) and the integers in as nan (orjson's null) and
+    replaced by their text, repr's and str's."""
     magnitude = np.abs(rows)
     spelled = ~(((magnitude >= 1e-4) & (magnitude < 1e16)) | (rows == 0))
     spelled[:, _INTEGERS] = True

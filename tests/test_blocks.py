@@ -6,11 +6,13 @@ import io
 import math
 
 import numpy as np
+import orjson
 import pytest
 
-from harness.rundir import csv_lines
+from harness.rundir import _repr_lines, csv_lines
 from lkfmu.errors import ModelDomainError
 from lkfmu.geometry import footprint_corners, vehicle_footprint
+from lkfmu.reprtext import csv_layout
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
 from lkfmu.trace import STEP_COLUMNS, Trace
@@ -86,10 +88,11 @@ def _special_values(rng, n):
     return values
 
 
-def test_csv_lines_are_csv_writer_s_lines_of_the_row_dicts():
+@pytest.mark.parametrize("lines", [csv_lines, _repr_lines], ids=["compiled", "python"])
+def test_csv_lines_are_csv_writer_s_lines_of_the_row_dicts(lines):
     """Many random and edge values (exponents from 1e-8 to 1e18, zeros, inf, nan): the lines
     equal csv.writer's of the cells as the rows' dicts give them (Python floats, the sample
-    an int, the warnings bools)."""
+    an int, the warnings bools), with compiled code and without."""
     rng = np.random.default_rng(11)
     rows = _special_values(rng, 5000 * len(STEP_COLUMNS)).reshape(-1, len(STEP_COLUMNS))
     rows[:, 1] = rng.integers(0, 10**6, len(rows))
@@ -98,8 +101,36 @@ def test_csv_lines_are_csv_writer_s_lines_of_the_row_dicts():
     writer = csv.writer(expected)
     for row in rows.tolist():
         writer.writerow([int(v) if j == 1 else int(bool(v)) if j >= len(row) - 2 else v for j, v in enumerate(row)])
-    assert csv_lines(rows) == expected.getvalue()
+    assert lines(rows) == expected.getvalue()
     assert csv_lines(rows[:0]) == ""
+
+
+def _doubles(rng, n: int) -> np.ndarray:
+    """Doubles of every kind: random bit patterns (subnormals among them), log-uniform
+    magnitudes around repr's switches to an exponent (1e-4, 1e16) and the ends of the range,
+    powers of ten and their neighbours, short decimals (values near halfway between two
+    neighbours' digits), both signs; finite only."""
+    signs = np.where(rng.random(n) < 0.5, -1.0, 1.0)
+    powers = 10.0 ** np.arange(-323, 309)
+    values = np.concatenate([
+        rng.integers(0, 2**64, n, dtype=np.uint64).view(np.float64),
+        rng.integers(0, 2**52, n // 4, dtype=np.uint64).view(np.float64),  # subnormals
+        *(signs * 10.0 ** rng.uniform(low, high, n) for low, high in ((-7, -3), (14, 18), (-323, -300), (300, 308))),
+        powers, np.nextafter(powers, 0), np.nextafter(powers, np.inf), -powers,
+        signs * rng.integers(1, 10**6, n) * 10.0 ** rng.integers(-300, 300, n),
+        [0.0, -0.0, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 9.999999999999999e-05],
+    ])
+    return values[np.isfinite(values)]
+
+
+def test_csv_layout_writes_repr_s_text_of_every_kind_of_double():
+    """orjson's text of an array relaid by the compiled pass is `repr`'s text of each value
+    (row by row, comma-separated), on 2 million doubles of every kind."""
+    values = _doubles(np.random.default_rng(3), 200_000)
+    columns = 22
+    rows = values[:len(values) // columns * columns].reshape(-1, columns)
+    text = csv_layout(orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY), np.zeros(columns, dtype=bool))
+    assert text == "".join(",".join(map(repr, row)) + "\r\n" for row in rows.tolist())
 
 
 def test_run_files_written_in_blocks_hold_csv_writer_s_lines_of_every_row(tmp_path, monkeypatch):

@@ -17,7 +17,7 @@ import numpy as np
 from lkfmu._jit import kernel
 from lkfmu.geometry import corner_contact_time, corner_distance, footprint_corners
 from lkfmu.params import VehicleParams
-from lkfmu.road import Road, project_point
+from lkfmu.road import LineArrays, Road, project_point
 
 
 FIGURES = ("tlc", "ttc", "obstacle_clearance", "lane_clearance", "cog_offset",  # the columns of `assess_many`
@@ -66,16 +66,18 @@ class RiskMonitor:
         centre = self.road.centre
         if self._u is None:
             self._u = centre.nearest_sample(float(states[0, 0]), float(states[0, 1]))
-        self._u = _figures_of(centre.arrays, self.road.lane_width / 2, states, self._u,
+        self._u = _figures_of(*centre.arrays, self.road.lane_width / 2, states, self._u,
                               footprint_corners(states, self.vehicle), self._obstacle_corners, self.box_clearances,
                               self.tlc_warning, self.ttc_warning, out)
 
 
 @kernel
-def _figures_of(line, half, states, u, corners, obstacles, least, tlc_warning, ttc_warning, out):
+def _figures_of(breaks, cx, cy, half, states, u, corners, obstacles, least, tlc_warning, ttc_warning, out):
     """`_figures` and the warnings of each state's row (x, y, psi, vx, vy, ...) and footprint
     corners (n, 4, 2), the closest point searched from the previous one's: rows of `out` (n,
-    FIGURES), the last u returned."""
+    FIGURES), the last u returned. The line comes as its three arrays (a NamedTuple argument
+    costs numba a few microseconds a call)."""
+    line = LineArrays(breaks, cx, cy)
     for i in range(states.shape[0]):
         u, cog_offset, lane_clearance, tlc, clearance, ttc = _figures(
             line, half, states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], u, corners[i],

@@ -19,9 +19,9 @@ from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
 from lkfmu._jit import kernel
 from lkfmu.risk import FIGURES, RiskMonitor
-from lkfmu.road import project_point
+from lkfmu.road import LineArrays, project_point
 from lkfmu.scenario import Scenario
-from lkfmu.vehicle import slip_angles
+from lkfmu.vehicle import params_of, params_vector, slip_angles
 
 STEP_COLUMNS = (
     "time", "sample", "X", "Y", "psi", "vx", "vy", "r", "speed", "delta", "beta",
@@ -110,9 +110,9 @@ class Trace:
         if self._u is None:
             self._u = road.ideal_line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
         begins = np.empty((len(rows), len(self._was)), dtype=bool)
-        self._u, began = _line_and_edges(road.ideal_line.arrays, times, float(sample), states, self._u, float(delta),
-                                         float(beta), self.scenario.vehicle, self.scenario.controller.cost.slip_limit,
-                                         self._was, rows, begins)
+        self._u, began = _line_and_edges(*road.ideal_line.arrays, times, float(sample), states, self._u, float(delta),
+                                         float(beta), params_vector(self.scenario.vehicle),
+                                         self.scenario.controller.cost.slip_limit, self._was, rows, begins)
         rows[:, _SPEED] = list(map(math.hypot, states[:, 3].tolist(), states[:, 4].tolist()))
         rows[:, _LINE + 3] = list(map(math.remainder, rows[:, _LINE + 3].tolist(), itertools.repeat(2 * math.pi)))
         self._recorded += len(rows)
@@ -212,13 +212,15 @@ class Trace:
 
 
 @kernel
-def _line_and_edges(line, times, sample, states, u, delta, beta, p, limit, was, rows, begins):
+def _line_and_edges(breaks, cx, cy, times, sample, states, u, delta, beta, values, limit, was, rows, begins):
     """Per state (n, 6), into its row of `rows` (the risk figures there already): the time,
     sample, state and command, the slip angles (eqs. 8-9; zero at rest), the lateral deviation
     from the ideal line and the course's angle to the line's heading (unwrapped), its closest
     point searched from the previous one's; and where lane departure, collision, front and
     rear slip beyond `limit` begin (`begins` (n, 4), against `was` (4,), updated). Returns the
-    last u and whether any began."""
+    last u and whether any began. The line's arrays and the vehicle's `params_vector` come as
+    arrays (numba converts a NamedTuple argument at every call, a few microseconds)."""
+    line, p = LineArrays(breaks, cx, cy), params_of(values)
     began = False
     for i in range(states.shape[0]):
         x, y, psi, vx, vy, r = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], states[i, 5]

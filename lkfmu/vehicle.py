@@ -15,6 +15,7 @@ The plant (`plant_step`, for the closed loop and the vehicle FMU) adds a stopped
 braked below V_STOP comes to rest and stays there instead of leaving the domain at vx = 0.
 """
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -101,29 +102,29 @@ def rk4_hold(state, delta, beta, duration, n_steps, p, out):
     leaves the model's domain (out then holds the last state inside it).
     """
     h = duration / n_steps
-    k1 = np.empty(6)
-    k2 = np.empty(6)
-    k3 = np.empty(6)
-    k4 = np.empty(6)
-    stage = np.empty(6)
+    k1, k2, k3, k4, stage = np.empty(6), np.empty(6), np.empty(6), np.empty(6), np.empty(6)
     out[:] = state
     if not in_domain(out, beta):
         return OUT_OF_DOMAIN
-    for _ in range(n_steps):
+    for _ in range(n_steps):  # element by element, the array expressions' operations in their order
         _derivatives_into(out, delta, beta, p, k1)
-        stage[:] = out + 0.5 * h * k1
+        for i in range(6):
+            stage[i] = out[i] + 0.5 * h * k1[i]
         if not in_domain(stage, beta):
             return OUT_OF_DOMAIN
         _derivatives_into(stage, delta, beta, p, k2)
-        stage[:] = out + 0.5 * h * k2
+        for i in range(6):
+            stage[i] = out[i] + 0.5 * h * k2[i]
         if not in_domain(stage, beta):
             return OUT_OF_DOMAIN
         _derivatives_into(stage, delta, beta, p, k3)
-        stage[:] = out + h * k3
+        for i in range(6):
+            stage[i] = out[i] + h * k3[i]
         if not in_domain(stage, beta):
             return OUT_OF_DOMAIN
         _derivatives_into(stage, delta, beta, p, k4)
-        stage[:] = out + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        for i in range(6):
+            stage[i] = out[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         if not in_domain(stage, beta):
             return OUT_OF_DOMAIN
         out[:] = stage
@@ -212,7 +213,7 @@ def plant_steps(state, delta: float, beta: float, duration: float, n: int,
     if state.shape != (6,):
         check_domain(state, delta, beta)  # raises, naming the shape
     out = np.empty((n, 6))
-    count, outcome = _plant_block(state, float(delta), float(beta), float(duration), n, p, out)
+    count, outcome = _plant_block(state, float(delta), float(beta), float(duration), n, params_vector(p), out)
     if outcome == OUT_OF_DOMAIN:
         return out[:count], _left_domain(delta, beta, out[count])
     if outcome == _CHECK:
@@ -224,12 +225,33 @@ def plant_steps(state, delta: float, beta: float, duration: float, n: int,
     return out[:count], None
 
 
+@functools.cache
+def params_vector(p: VehicleParams) -> np.ndarray:
+    """The parameters' fields as a read-only float array, for the compiled calls made every
+    sample: numba takes an array in a fraction of a microsecond, a NamedTuple of floats in 4
+    (see `params_of`)."""
+    values = np.array(p, dtype=float)
+    values.flags.writeable = False
+    return values
+
+
+assert len(VehicleParams._fields) == 11  # params_of's fields
+
+
 @kernel
-def _plant_block(state, delta, beta, duration, n, p, out):
+def params_of(values):
+    """The VehicleParams of `params_vector`'s array, inside compiled code."""
+    return VehicleParams(values[0], values[1], values[2], values[3], values[4], values[5], values[6], values[7],
+                         values[8], values[9], values[10])
+
+
+@kernel
+def _plant_block(state, delta, beta, duration, n, values, out):
     """n plant steps of duration / n from `state` into the rows of `out` (n, 6): (rows
     written, OK) after all of them, or after the step that came to rest (its row at rest);
     (rows written, OUT_OF_DOMAIN) with the last valid state in the next row; (rows, _CHECK)
-    where `check_domain` rejects the state before the next step."""
+    where `check_domain` rejects the state before the next step. `values`: `params_vector`'s."""
+    p = params_of(values)
     h = duration / n
     current = state.copy()
     for i in range(n):

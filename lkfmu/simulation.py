@@ -12,15 +12,13 @@ controller's model and the controller sees the state itself.
 import time as clock
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from lkfmu import interrupt
 from lkfmu.control import make_controller
 from lkfmu.errors import ModelDomainError
 from lkfmu.offnominal import PlantModel, SensorModel
 from lkfmu.scenario import Scenario
 from lkfmu.trace import Trace
-from lkfmu.vehicle import V_STOP, at_rest, plant_substeps
+from lkfmu.vehicle import V_STOP, at_rest, plant_substeps, substep_times
 
 COMPLETED, DOMAIN_ERROR, INTERRUPTED = "completed", "model_domain_error", "interrupted"
 STOPPED = "stopped"  # the vehicle came to rest (the plant's stopped regime): a run that ended well
@@ -78,7 +76,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
             trace.record_sample(t, sample, decision, duration)
             interrupt.check()
             states, error = plant.steps(t, state, decision.delta, decision.beta, duration, n)
-            times = t + duration * np.arange(1, len(states) + 1) / n
+            times = substep_times(t, duration, n, len(states))
             trace.record_steps(times, sample, states, decision.delta, decision.beta)
             if not sensors.nominal:
                 for now, row in zip(times.tolist(), states):

@@ -292,6 +292,16 @@ def plant_substeps(duration: float, max_step: float) -> int:
     return max(1, math.ceil(duration / max_step - 1e-9))
 
 
+@kernel
+def substep_times(t, duration, n, m):
+    """The instants t + duration k / n after the first m of n substeps (k = 1..m), as numpy's
+    `t + duration * np.arange(1, m + 1) / n` rounds them, without its five array operations."""
+    times = np.empty(m)
+    for k in range(m):
+        times[k] = t + duration * (k + 1) / n
+    return times
+
+
 def simulate_hold(state, delta: float, beta: float, duration: float, p: VehicleParams,
                   max_step: float = 1e-3) -> np.ndarray:
     """State after holding delta and beta for `duration` seconds (RK4, steps <= max_step)."""

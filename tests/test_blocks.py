@@ -16,7 +16,7 @@ from lkfmu.reprtext import csv_layout
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
 from lkfmu.trace import STEP_COLUMNS, Trace
-from lkfmu.vehicle import at_rest, plant_step, plant_steps
+from lkfmu.vehicle import at_rest, params_of, params_vector, plant_step, plant_steps, substep_times
 
 
 def _one_at_a_time(state, delta, beta, duration, n, p):
@@ -169,3 +169,15 @@ def test_run_files_written_in_blocks_hold_csv_writer_s_lines_of_every_row(tmp_pa
     assert (tmp_path / "timeseries.csv").read_bytes() == steps.getvalue().encode()
     assert (tmp_path / "samples.csv").read_bytes() == samples.getvalue().encode()
     assert (tmp_path / "events.log").read_text().splitlines()[-1].split() == ["250.000000", "INFO", "event", "250"]
+
+
+def test_substep_times_are_numpy_s_instants_and_parameters_pass_as_an_array():
+    """The compiled instants equal numpy's t + duration * arange(1, m + 1) / n bit for bit (the
+    loop's former expression); the parameter array gives back the same VehicleParams."""
+    rng = np.random.default_rng(8)
+    for _ in range(5000):
+        t, duration, n = rng.uniform(0.0, 60.0), rng.uniform(1e-4, 0.2), int(rng.integers(1, 200))
+        m = int(rng.integers(1, n + 1))
+        assert np.array_equal(substep_times(t, duration, n, m), t + duration * np.arange(1, m + 1) / n)
+    p = resolve_scenario("table4").vehicle
+    assert tuple(params_of(params_vector(p))) == tuple(p)

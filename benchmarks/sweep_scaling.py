@@ -8,11 +8,12 @@ itself runs exactly as `lkfmu sweep --scheduler ADDRESS` does (run_sweep: submit
 write the CSV and Parquet rows).
 
     python benchmarks/sweep_scaling.py [--cases 24] [--workers 1 2] [--t-end 2.0]
-    python benchmarks/sweep_scaling.py --spec table4_obstacle [--cases N] [--workers 2] [--reference TREE]
+    python benchmarks/sweep_scaling.py --spec table4_obstacle [--cases N] [--workers 2] [--reference TREE [--rounds N]]
 
 `--spec` takes a shipped SPEC (or a SPEC file) instead, its first N cases when --cases is given.
 `--reference TREE` first measures the same on another checkout (e.g. main's) in a subprocess,
-then this one, so that both sets of figures come from one run on the same host load.
+then this one, so that both sets of figures come from one run on the same host load; `--rounds N`
+measures the two in turn N times (a shared host's load drifts within a run).
 
 Overhead per case = (elapsed x workers - the cases' own wall times) / cases: everything a
 worker-slot spends outside a case (scheduling, transfer, the client's writing, idle at the end).
@@ -86,16 +87,26 @@ def main() -> None:
     parser.add_argument("--t-end", type=float, default=2.0)
     parser.add_argument("--spec", help="a shipped SPEC or a SPEC file in place of the generated one")
     parser.add_argument("--reference", metavar="TREE", help="measure this checkout first (printed as the reference)")
+    parser.add_argument("--rounds", type=int, default=1, help="with --reference: the reference and this tree in turn, N times")
     args = parser.parse_args()
-    if args.reference:
-        import os
-        import subprocess
+    if not args.reference:
+        measure(args)
+        return
+    import os
+    import subprocess
 
-        command = [sys.executable, __file__, *(a for a in sys.argv[1:] if a not in ("--reference", args.reference))]
-        env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
-        print(f"reference {args.reference}:", flush=True)
+    skip = {"--reference", args.reference, "--rounds", str(args.rounds)}
+    command = [sys.executable, __file__, *(a for a in sys.argv[1:] if a not in skip)]
+    env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
+    for round_ in range(1, args.rounds + 1):
+        print(f"round {round_}, reference {args.reference}:", flush=True)
         subprocess.run(command, env=env, check=True)
-        print("this tree:", flush=True)
+        print(f"round {round_}, this tree:", flush=True)
+        measure(args)
+
+
+def measure(args) -> None:
+    """The figures of this tree (the one on sys.path)."""
     if args.spec:
         import dataclasses
 

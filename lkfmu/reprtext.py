@@ -62,50 +62,36 @@ def _value(source, start, end, integer, out, k):
         dot = first
         while dot < end and source[dot] != _DOT:
             dot += 1
-        if not (dot == first + 1 and source[first] == _ZERO):
-            for j in range(start, first):
-                out[k] = _MINUS
-                k += 1
-        for j in range(first, dot):
-            out[k] = source[j]
-            k += 1
-        return k
+        return _copy(source, start if dot > first + 1 or source[first] != _ZERO else first, dot, out, k)
     e = first
     while e < end and source[e] != _E:
         e += 1
     if e < end:  # "d[.ddd]e[-]x": repr's sign and two digits at least
-        for j in range(start, e + 1):
-            out[k] = source[j]
-            k += 1
+        k = _copy(source, start, e + 1, out, k)
         negative = source[e + 1] == _MINUS
         digits = e + 2 if negative else e + 1
         out[k] = _MINUS if negative else _PLUS
-        k += 1
         if end - digits == 1:
-            out[k] = _ZERO
+            out[k + 1] = _ZERO
             k += 1
-        for j in range(digits, end):
-            out[k] = source[j]
-            k += 1
-        return k
+        return _copy(source, digits, end, out, k + 1)
     if end - first > 6 and source[first + 1] == _DOT and source[first + 2] == _ZERO and source[first + 3] == _ZERO \
             and source[first + 4] == _ZERO and source[first + 5] == _ZERO and source[first] == _ZERO:
         # "0.0000ddd" (1e-5 <= |x| < 1e-4): "d.dde-05"
-        for j in range(start, first):
-            out[k] = _MINUS
-            k += 1
+        k = _copy(source, start, first + 1, out, k) - 1  # the sign, if any, then the first digit over the 0
         out[k] = source[first + 6]
         k += 1
         if end - first > 7:
             out[k] = _DOT
-            k += 1
-            for j in range(first + 7, end):
-                out[k] = source[j]
-                k += 1
-        for c in (_E, _MINUS, _ZERO, _FIVE):
-            out[k] = c
-            k += 1
-        return k
+            k = _copy(source, first + 7, end, out, k + 1)
+        out[k], out[k + 1], out[k + 2], out[k + 3] = _E, _MINUS, _ZERO, _FIVE
+        return k + 4
+    return _copy(source, start, end, out, k)
+
+
+@kernel
+def _copy(source, start, end, out, k):
+    """source[start:end] to out[k:]; returns the new end of `out`."""
     for j in range(start, end):
         out[k] = source[j]
         k += 1

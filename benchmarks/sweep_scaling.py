@@ -95,8 +95,14 @@ def main() -> None:
     import os
     import subprocess
 
-    skip = {"--reference", args.reference, "--rounds", str(args.rounds)}
-    command = [sys.executable, __file__, *(a for a in sys.argv[1:] if a not in skip)]
+    given, own = sys.argv[1:], []
+    while given:  # the arguments without --reference TREE and --rounds N
+        word, given = given[0], given[1:]
+        if word in ("--reference", "--rounds"):
+            given = given[1:]
+        elif not word.startswith(("--reference=", "--rounds=")):
+            own.append(word)
+    command = [sys.executable, __file__, *own]
     env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
     for round_ in range(1, args.rounds + 1):
         print(f"round {round_}, reference {args.reference}:", flush=True)

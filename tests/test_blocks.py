@@ -125,7 +125,7 @@ def _doubles(rng, n: int) -> np.ndarray:
 
 def test_csv_layout_writes_repr_s_text_of_every_kind_of_double():
     """orjson's text of an array relaid by the compiled pass is `repr`'s text of each value
-    (row by row, comma-separated), on 2 million doubles of every kind."""
+    (row by row, comma-separated), on 1.25 million doubles of every kind."""
     values = _doubles(np.random.default_rng(3), 200_000)
     columns = 22
     rows = values[:len(values) // columns * columns].reshape(-1, columns)

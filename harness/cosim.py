@@ -236,15 +236,25 @@ def _steps(t: float, duration: float, n: int, bus) -> list[tuple[float, float]]:
     return list(zip(points[:-1], np.diff(points)))
 
 
-def _held(steps, ends, k: int, bus, base_step: float, duration: float) -> tuple[int, float]:
-    """The communication step from the sample's step k: (the end index, exclusive, its length).
-    It takes the steps after k of the same length at whose starts the bus needs nothing
-    (`CanLoop.holds`: no frame due, the actuator's command held; without a bus, all), with a
-    length that the vehicle FMU divides into exactly these steps (`plant_substeps`, and the same
-    length to the bit), so that it integrates them as it would one by one."""
+def _holding(steps, k: int, bus) -> int:
+    """The end (exclusive) of the steps from k that the bus command of step k covers: those after
+    it at whose starts the bus needs nothing (`CanLoop.holds`: no frame due, the actuator's
+    command held; without a bus, all), so that `command` need not be asked there."""
+    j = k + 1
+    while j < len(steps) and (bus is None or bus.holds(*steps[j])):
+        j += 1
+    return j
+
+
+def _held(steps, ends, k: int, end: int, base_step: float, duration: float) -> tuple[int, float]:
+    """The communication step from the sample's step k, within the steps before `end` under one
+    command: (its end index, exclusive, its length). It takes the steps after k of the same
+    length, with a length that the vehicle FMU divides into exactly these steps
+    (`plant_substeps`, and the same length to the bit), so that it integrates them as it would
+    one by one."""
     start, h = steps[k]
     j = k + 1
-    while j < len(steps) and steps[j][1] == h and (bus is None or bus.holds(*steps[j])):
+    while j < end and steps[j][1] == h:
         j += 1
     for count in range(j - k, 1, -1):
         whole = count == len(steps)  # a whole sample: its duration, as the in-process loop divides it
@@ -262,6 +272,32 @@ def _step_states(vehicle: FmuUnit, count: int, failed: bool = False) -> np.ndarr
     if len(states) > count or (len(states) < count and not failed):
         raise HarnessError(f"{vehicle.path.name}: {STEP_STATES} holds {len(states)} states for {count} steps")
     return states
+
+
+def _cover(vehicle: FmuUnit, steps, ends, k: int, end: int, base_step: float, duration: float, blocks: bool,
+           taken: list) -> None:
+    """Step the vehicle over the sample's steps k..end-1 under one command, in as few
+    communication steps as `_held` allows, appending the states after each step to `taken`
+    (after a failed doStep, those it took). It stops early after a communication step that ends
+    at rest or not finite (`_record` ends the run there)."""
+    if not blocks:
+        vehicle.do_step(*steps[k])
+        taken.append(np.array(vehicle.get_reals(STATE_NAMES)).reshape(1, len(STATE_NAMES)))
+        return
+    i = k
+    while i < end:
+        j, span = _held(steps, ends, i, end, base_step, duration)
+        try:
+            vehicle.do_step(steps[i][0], span)
+        except FMICallException:
+            if not vehicle.fatal:  # the steps it took before it failed
+                taken.append(_step_states(vehicle, j - i, failed=True))
+            raise
+        taken.append(_step_states(vehicle, j - i))
+        i = j
+        last = taken[-1][-1]
+        if not (last[VX] > 0.0 and math.isfinite(last.sum())):
+            return
 
 
 def _record(trace: Trace, vehicle: FmuUnit, times, states, sample: int, delta: float, beta: float) -> None:
@@ -326,22 +362,21 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
                 if bus:
                     bus.wait_until(now)
                 delta, beta = bus.command(now, h) if bus else (reals["delta"], reals["beta"])
-                j, span = _held(steps, ends, k, bus, scenario.step, duration) if blocks else (k + 1, h)
+                end = _holding(steps, k, bus) if blocks else k + 1  # the steps under this command
                 if (delta, beta) != command:  # FMI inputs keep their values: set only a new one
                     vehicle.set_reals(COMMAND, (delta, beta))
                     command = delta, beta
-                times = np.array(ends[k:j])
+                taken = []  # the states after each step the vehicle took
                 try:
-                    vehicle.do_step(now, span)
+                    _cover(vehicle, steps, ends, k, end, scenario.step, duration, blocks, taken)
                 except FMICallException:
-                    if blocks and not vehicle.fatal:  # the steps it took before it failed
-                        _record(trace, vehicle, times, _step_states(vehicle, j - k, failed=True), sample, delta, beta)
+                    if taken:
+                        _record(trace, vehicle, np.array(ends[k:]), np.concatenate(taken), sample, delta, beta)
                     raise
-                states = (_step_states(vehicle, j - k) if blocks
-                          else np.array(vehicle.get_reals(STATE_NAMES)).reshape(1, len(STATE_NAMES)))
+                states = taken[0] if len(taken) == 1 else np.concatenate(taken)
                 state = states[-1]
-                _record(trace, vehicle, times, states, sample, delta, beta)
-                k = j
+                _record(trace, vehicle, np.array(ends[k:k + len(states)]), states, sample, delta, beta)
+                k += len(states)
             t += duration
             if progress is not None:
                 progress(t / scenario.t_end)

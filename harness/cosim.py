@@ -41,7 +41,7 @@ from lkfmu.fmu.controller import NO_SAMPLE
 from lkfmu.fmu.vehicle import STEP_STATES, decode_states
 from lkfmu.offnominal import tested_under
 from lkfmu.scenario import INITIAL_FIELDS, SCHEMA, Scenario, scenario_from_data
-from lkfmu.simulation import (COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
+from lkfmu.simulation import (BATCH_ROWS, COMPLETED, END_TOLERANCE, INTERRUPTED, STOPPED, RunResult, VehicleAtRest,
                               interrupted_message)
 from lkfmu.trace import Trace
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS, VX, plant_substeps
@@ -186,7 +186,8 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
     parameters = {"scenario": str(Path(scenario.source).resolve()),
                   "simulation.step": scenario.step, "simulation.t_end": scenario.t_end}
     started = clock.perf_counter()
-    trace = Trace(scenario, sinks)
+    realtime = options.can is not None and options.can.realtime
+    trace = Trace(scenario, sinks, 0 if realtime else BATCH_ROWS)  # in blocks, before each event (paced: as they come)
     units = [FmuUnit(options.controller_fmu, "controller", options.cache)]
     try:
         units.append(FmuUnit(options.vehicle_fmu, "vehicle", options.cache, options.vehicle_map, vehicle_units()))
@@ -198,6 +199,7 @@ def cosimulate(scenario: Scenario, options: CosimOptions, sinks=(), progress=Non
         try:
             status, message = _step(scenario, controller, vehicle, trace, progress, bus)
         finally:
+            trace.flush()  # the rows before an error that ends the run here
             extra = {"can": bus.report()} if bus else {}
             if bus:
                 bus.close()

@@ -17,6 +17,7 @@ are cantools' own. That needs standard-ID messages of Intel integer signals, wit
 and a Counter, whose DBC ranges fit their bits; `FrameCodec` refuses a DBC with any other.
 """
 
+import copy
 import operator
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +65,21 @@ class E2E:
         if self.profile == "P02":
             return payload[0] == profile2_crc(payload, self.data_id_for(counter))
         return payload[0] | payload[1] << 8 == profile5_crc(payload, self.data_id)
+
+
+class Frame(can.Message):
+    """A frame the codec made. python-can's virtual bus copies a frame for each receiver with
+    `copy.deepcopy`, which copies a can.Message's payload through copy's generic reduction;
+    this copy is the same message with a payload of its own, made directly."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo):
+        return Frame(timestamp=self.timestamp, arbitration_id=self.arbitration_id, is_extended_id=self.is_extended_id,
+                     is_remote_frame=self.is_remote_frame, is_error_frame=self.is_error_frame,
+                     channel=copy.deepcopy(self.channel, memo), dlc=self.dlc, data=bytearray(self.data),
+                     is_fd=self.is_fd, is_rx=self.is_rx, bitrate_switch=self.bitrate_switch,
+                     error_state_indicator=self.error_state_indicator)
 
 
 @dataclass(frozen=True)
@@ -231,8 +247,7 @@ class FrameCodec:
         layout = self._layouts[name]
         if len(payload) != layout.length:
             raise ValueError(f"{name}: a payload of {len(payload)} bytes; the DBC's frame has {layout.length}")
-        return can.Message(arbitration_id=layout.message.frame_id, data=layout.e2e.with_crc(payload),
-                           is_extended_id=False)
+        return Frame(arbitration_id=layout.message.frame_id, data=layout.e2e.with_crc(payload), is_extended_id=False)
 
     def decode(self, frame: can.Message) -> Decoded | None:
         """The frame's message, or None for a frame that is none of the DBC's."""

@@ -7,7 +7,8 @@ steps are `plant_substeps(duration, step)` equal ones, as the in-process simulat
 with a bus also split where a cyclic frame falls due. The vehicle takes them in communication
 steps as long as its input stays as it is: without a bus one doStep a sample; with the bus a
 new one where a frame goes out or arrives, the actuator's rate limit acts or its stale time
-ends (`CanLoop.holds`). Our vehicle FMU integrates a doStep in those same RK4 steps and gives
+ends (`CanLoop.holds`): the bus loop's command is asked there only, and the steps it holds are
+recorded as one block (in doSteps of one length each). Our vehicle FMU integrates a doStep in those same RK4 steps and gives
 their states (`step_states`), so the trace keeps a row per step and the run is, to the bit, the
 one that steps the vehicle at every step (and without a bus the in-process run); a vehicle FMU
 without `step_states` is stepped at every step.

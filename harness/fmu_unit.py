@@ -13,6 +13,7 @@ import tempfile
 from ctypes import byref, c_bool, c_char_p, c_double, c_int, c_int32, c_uint
 from pathlib import Path
 
+import fmpy
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -20,6 +21,7 @@ from fmpy.fmi2 import (FMU2Slave, calloc, fmi2CallbackAllocateMemoryTYPE, fmi2Ca
 from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 
+from lkfmu.cache import cached
 from lkfmu.errors import LkfmuError
 from lkfmu.fmu.binding import UNITS
 
@@ -57,8 +59,8 @@ def extraction_folder(cache: Path) -> Path:
     return fallback
 
 
-def _extract_once(path: Path, cache: Path) -> Path:
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+def _extract_once(path: Path, cache: Path, digest: str) -> Path:
+    """The folder the FMU of content `digest` is extracted into (extracted at the first use)."""
     stem = re.sub(r"[^A-Za-z0-9._-]", "_", path.stem)  # the FMU file's name may have any letter
     target = extraction_folder(cache) / f"{stem}-{digest}"
     if not (target / "modelDescription.xml").exists():
@@ -87,8 +89,10 @@ class FmuUnit:
         path = Path(path)
         if not path.is_file():
             raise HarnessError(f"no FMU at {path}")
-        try:
-            self.description = read_model_description(str(path))
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        try:  # parsed once for each FMU content and fmpy version (lkfmu/cache.py): 8-10 ms of each run's start
+            self.description = cached("fmu-description", f"fmpy {fmpy.__version__}\0{digest}".encode(),
+                                      lambda: read_model_description(str(path)))
         except Exception as error:  # fmpy raises plain Exceptions for unreadable files
             lines = [line.strip() for line in str(error).splitlines() if line.strip()]
             first = " ".join(lines[:2]) + (f" (and {len(lines) - 2} more)" if len(lines) > 2 else "")
@@ -105,7 +109,7 @@ class FmuUnit:
         self._calls: dict[tuple, tuple] = {}  # prepared FMI calls (`_call`), made after instantiation
         self.messages: list[tuple[str, str]] = []
         self.fmi3 = self.description.fmiVersion.startswith("3.")
-        arguments = dict(guid=self.description.guid, unzipDirectory=str(_extract_once(path, Path(cache))),
+        arguments = dict(guid=self.description.guid, unzipDirectory=str(_extract_once(path, Path(cache), digest)),
                          modelIdentifier=self.description.coSimulation.modelIdentifier,
                          instanceName=instance_name)
         if self.fmi3:

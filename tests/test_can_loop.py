@@ -12,12 +12,13 @@ import pytest
 from conftest import require_tool
 from harness.can.actuator import ActuatorLimits
 from harness.can.codec import FrameCodec
-from harness.can.loop import CanOptions
+from harness.can.loop import CanLoop, CanOptions
 from harness.cli import main
 from harness.cosim import CosimOptions, cosimulate
 from harness.fmu_unit import FmuUnit
 from lkfmu.evaluation import evaluate
 from lkfmu.scenario import resolve_scenario
+from lkfmu.trace import Trace
 
 NO_SLEW = ActuatorLimits(max_steering_rate=1e6, max_braking_rate=1e6)  # only the DBC acts
 
@@ -104,6 +105,41 @@ def test_with_a_bus_the_vehicle_steps_to_every_frame_instant_as_step_by_step(fmu
     assert frames and all(any(abs(t - s) < 5e-7 for s in starts) for t in frames)  # the log: microseconds
     assert len(points[1]) == len(steps.trace.steps) - 1
     assert len(points[0]) < len(points[1]) / (1 if case == "slow rate limits" else 2)  # those slew most of the time
+
+
+def test_the_bus_is_asked_for_the_command_only_where_it_does_not_hold_and_each_command_is_one_block(
+        fmus, tmp_path, monkeypatch):
+    """The master asks `CanLoop.command` at a sample's first step and at each step where `holds`
+    said no, nowhere else; the steps under one command go to the trace as one block, however many
+    doSteps their lengths take."""
+    asked, refused, blocks = [], [], []
+    command, holds, record = CanLoop.command, CanLoop.holds, Trace.record_steps
+
+    def commanded(loop, t, h):
+        asked.append(t)
+        return command(loop, t, h)
+
+    def held(loop, t, h):
+        if not holds(loop, t, h):
+            refused.append(t)
+            return False
+        return True
+
+    def recorded(trace, times, *rest):
+        blocks.append(len(times))
+        return record(trace, times, *rest)
+
+    monkeypatch.setattr(CanLoop, "command", commanded)
+    monkeypatch.setattr(CanLoop, "holds", held)
+    monkeypatch.setattr(Trace, "record_steps", recorded)
+    options = _options(fmus, can=CanOptions(), log_directory=tmp_path)  # the whole run: samples split by frames
+    result, calls = _stepped(monkeypatch, lambda: cosimulate(resolve_scenario("table4"), options))
+    starts = [s["time"] for s in result.trace.samples]
+    assert sorted(asked) == sorted(starts + refused)  # each refusal is followed by a command there
+    assert len(set(asked)) == len(asked)
+    assert blocks[0] == 1 and len(blocks) == 1 + len(asked)  # the first row, then one block a command
+    assert sum(blocks) == len(result.trace.steps)
+    assert len(asked) < len(calls)  # steps of lengths that differ in the last bits: doSteps of their own
 
 
 def test_the_mpc_through_the_bus_agrees_with_the_direct_run_and_sends_bounded_commands(fmus, tmp_path):

@@ -116,14 +116,17 @@ class ActuatorNode:
                              "(attribute SecOCDataID, signals FreshnessValue and Authenticator)")
         self.cycle = {name: codec.cycle_time(name) for name in self.channels}
         self.command_signals = {name: codec.message(name).get_signal_by_name(SIGNALS[name]) for name in self.channels}
+        self._command_ids = frozenset(codec.message(name).frame_id for name in self.channels)
         self.report = ActuatorReport()
         self.state = UNARMED
         self.applied = {STEERING: 0.0, BRAKE: 0.0}
 
     def receive(self, frame, t: float) -> bool:
         """Check one frame; True when it was accepted."""
-        decoded = self.codec.decode(frame)
-        channel = self.channels.get(decoded.name) if decoded is not None else None
+        channel = None
+        if frame.arbitration_id in self._command_ids:  # the others are not decoded: none is a command
+            decoded = self.codec.decode(frame)
+            channel = self.channels.get(decoded.name) if decoded is not None else None
         if channel is None:
             if self.report.ignored == 0:
                 self.events(t, "info", f"actuator: ignoring frames that are not commands (first: "

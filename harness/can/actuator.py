@@ -116,7 +116,6 @@ class ActuatorNode:
                              "(attribute SecOCDataID, signals FreshnessValue and Authenticator)")
         self.cycle = {name: codec.cycle_time(name) for name in self.channels}
         self.command_signals = {name: codec.message(name).get_signal_by_name(SIGNALS[name]) for name in self.channels}
-        self._command_ids = frozenset(codec.message(name).frame_id for name in self.channels)
         self.report = ActuatorReport()
         self.state = UNARMED
         self.applied = {STEERING: 0.0, BRAKE: 0.0}
@@ -124,7 +123,7 @@ class ActuatorNode:
     def receive(self, frame, t: float) -> bool:
         """Check one frame; True when it was accepted."""
         channel = None
-        if frame.arbitration_id in self._command_ids:  # the others are not decoded: none is a command
+        if self.codec.message_of(frame.arbitration_id) in self.channels:  # others are not decoded: none is one
             decoded = self.codec.decode(frame)
             channel = self.channels.get(decoded.name) if decoded is not None else None
         if channel is None:

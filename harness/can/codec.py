@@ -221,6 +221,11 @@ class FrameCodec:
     def message(self, name: str):
         return self.db.get_message_by_name(name)
 
+    def message_of(self, frame_id: int) -> str | None:
+        """The name of the DBC message with this frame ID (None: none has it)."""
+        layout = self._by_frame_id.get(frame_id)
+        return layout.name if layout is not None else None
+
     def cycle_time(self, name: str) -> float:
         """GenMsgCycleTime in seconds."""
         return self.message(name).cycle_time / 1000.0

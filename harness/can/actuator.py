@@ -122,8 +122,10 @@ class ActuatorNode:
 
     def receive(self, frame, t: float) -> bool:
         """Check one frame; True when it was accepted."""
-        decoded = self.codec.decode(frame)
-        channel = self.channels.get(decoded.name) if decoded is not None else None
+        channel = None
+        if self.codec.message_of(frame.arbitration_id) in self.channels:  # others are not decoded: none is one
+            decoded = self.codec.decode(frame)
+            channel = self.channels.get(decoded.name) if decoded is not None else None
         if channel is None:
             if self.report.ignored == 0:
                 self.events(t, "info", f"actuator: ignoring frames that are not commands (first: "

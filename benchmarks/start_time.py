@@ -11,7 +11,9 @@ interpreter's start and exit, for scale. The first doStep is the first call of e
 model's `do_step` (the run's process exits there). CPU: the process's user and system time
 (over the wall time, a host busy with other jobs inflates it far less). Each tree builds its
 FMUs once, into a temporary folder, in a warm-up run that is not counted; the children cache
-their bytecode in that folder too.
+their bytecode in that folder too, and each tree's runs use a cache folder of their own there
+(`LKFMU_CACHE_DIR`): the warm-up compiles the kernels (numba's cache and, where the tree has
+it, the module compiled ahead of time that an FMU build makes).
 """
 
 import sys
@@ -56,12 +58,15 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _environment(tree: str, folder) -> dict:
+def _environment(tree: str, folder, label: str) -> dict:
     """The children's: `tree` first on the path, the bytecode of every tree cached in `folder`
-    (part of a warm cache; this host's PYTHONDONTWRITEBYTECODE would compile every module anew)."""
+    (part of a warm cache; this host's PYTHONDONTWRITEBYTECODE would compile every module anew),
+    lkfmu's cache (kernels, parsed DBC) one of the tree's own there, which no other checkout's
+    runs change."""
     import os
 
-    env = {**os.environ, "PYTHONPATH": tree, "PYTHONPYCACHEPREFIX": str(folder / "pycache")}
+    env = {**os.environ, "PYTHONPATH": tree, "PYTHONPYCACHEPREFIX": str(folder / "pycache"),
+           "LKFMU_CACHE_DIR": str(folder / label / "cache")}
     env.pop("PYTHONDONTWRITEBYTECODE", None)
     return env
 
@@ -119,13 +124,13 @@ def main() -> None:
         for label, tree in trees:  # warm-up: builds the FMUs, fills the caches
             warm = [python, "-m", "harness.cli", "run", args.scenario, "--quiet", "--stop-time", "0.1",
                     "--fmu-dir", str(folder / label / "fmu"), "--out", str(folder / label / "warm")]
-            subprocess.run(warm, env=_environment(tree, folder), cwd=folder, check=True, capture_output=True)
+            subprocess.run(warm, env=_environment(tree, folder, label), cwd=folder, check=True, capture_output=True)
         times = {(label, name): [] for label, _ in trees for name in commands(label)}
         for _ in range(args.repeat):
             for label, tree in trees:
                 for name, (command, first_step) in commands(label).items():
                     shutil.rmtree(folder / label / "run", ignore_errors=True)
-                    times[label, name].append(_timed(command, _environment(tree, folder), folder, first_step))
+                    times[label, name].append(_timed(command, _environment(tree, folder, label), folder, first_step))
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     print(f"scenario {args.scenario}, one core, medians of {args.repeat} fresh processes [s]: wall (CPU) "

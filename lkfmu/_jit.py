@@ -11,26 +11,50 @@ source's folder, which for an FMU is the host's new temporary unzip folder on ev
 every host run compiled from scratch (seconds in the first doStep); keyed by content, the
 kernels compiled once on a machine serve every later run, of the library and of any FMU built
 from the same sources. Where that folder cannot be written, numba's locators apply.
+
+Compiled ahead of time (lkfmu/_aot.py), the kernels a run calls from Python, with the argument
+types it calls them with, are one extension module in the same folder (`aot/<aot_key>`, keyed by
+the kernels' sources, numba's version and the CPU): where it loads, every kernel is a `_Kernel`
+that calls the module's function for the argument types it was compiled for and numba, imported
+then, for any others, so that a run that stays within the module never imports numba. Without
+the module (or with `LKFMU_AOT=0`) the kernels are numba's dispatchers, as they were.
 """
 
 import functools
 import hashlib
 import importlib.machinery
 import importlib.util
+import os
+import pickle
+import platform
 import re
 import sys
 from pathlib import Path
 
+import numpy
+
 from lkfmu.cache import cache_root
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - exercised only where numba is absent
-    numba = None
-
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
 PACKAGE_DIR = Path(__file__).resolve().parent
 _LKFMU_IMPORT = re.compile(r"^from lkfmu\.([\w.]+) import", re.MULTILINE)
 _USES_KERNEL = "from lkfmu._jit import kernel"
+AOT_MODULE, AOT_INDEX = "lkfmu_kernels", "kernels.pickle"  # the extension module, {kernel: [(key, export)]}
+COLLECT = "LKFMU_AOT_COLLECT"  # lkfmu/_aot.py's: the file where a run notes the kernels it calls from Python
+
+
+def numba_version() -> str:
+    """numba's version, read from its `_version.py` without importing it ('' without numba)."""
+    if not HAS_NUMBA:
+        return ""
+    folder = Path(list(importlib.util.find_spec("numba").submodule_search_locations)[0])
+    found = re.search(r'"version": "([^"]+)"', (folder / "_version.py").read_text()) \
+        if (folder / "_version.py").is_file() else None
+    if found:
+        return found.group(1)
+    import numba  # pragma: no cover - a numba without versioneer's file
+
+    return numba.__version__  # pragma: no cover
 
 
 @functools.cache
@@ -44,7 +68,7 @@ def kernel_sources_key() -> str:
     modules = kernels | {"_jit"}
     for name in kernels:
         modules |= set(_LKFMU_IMPORT.findall(texts[name].decode())) & set(texts)
-    digest = hashlib.sha256(numba.__version__.encode() if numba else b"")
+    digest = hashlib.sha256(numba_version().encode())
     for name in sorted(modules):
         digest.update(name.encode() + b"\0" + texts[name] + b"\0")
     return digest.hexdigest()[:16]
@@ -154,20 +178,186 @@ class _LazyCache:
         return getattr(self._cache, name)
 
 
-if numba is not None:
+_KernelCache = None  # the kernels' cache class, set with numba (`_numba`)
+
+
+@functools.cache
+def _numba():
+    """numba, imported and set up for lkfmu's cache (once, at the first kernel that needs it)."""
+    import numba
+
+    global _KernelCache
     _register_user_cache_locator()
     _blas_check_without_scipy_linalg()
     _KernelCache = _kernel_cache_class()
+    return numba
+
+
+def _dispatcher(function):
+    """numba's dispatcher of `function`, nopython, its code cached (see the module's docstring)."""
+    dispatcher = _numba().njit(nogil=True)(function)
+    dispatcher._cache = _LazyCache(function)  # what cache=True does, with the cache above
+    return dispatcher
+
+
+def _cpu() -> bytes:
+    """What the compiled code depends on of the machine: its CPU's model and features as the
+    kernel reads them (/proc/cpuinfo: a guest's emulated CPU has other flags), numba's CPU
+    settings, Python's ABI and numpy's version."""
+    try:
+        with open("/proc/cpuinfo", "rb") as handle:
+            lines = [line for line in handle.read().split(b"\n\n")[0].splitlines()
+                     if line.startswith((b"model name", b"flags", b"Features", b"CPU part"))]
+    except OSError:  # pragma: no cover - not Linux
+        lines = [platform.processor().encode()]
+    return b"\n".join([*lines, platform.machine().encode(), sys.implementation.cache_tag.encode(),
+                       numpy.__version__.encode(), os.environ.get("NUMBA_CPU_NAME", "").encode(),
+                       os.environ.get("NUMBA_CPU_FEATURES", "").encode()])
+
+
+def aot_folder() -> Path | None:
+    """The folder of the kernels compiled ahead of time for these sources, this numba and this
+    machine (None where there is no cache folder)."""
+    root = cache_root()
+    if root is None:
+        return None
+    return root / "aot" / hashlib.sha256(kernel_sources_key().encode() + b"\0" + _cpu()).hexdigest()[:16]
+
+
+def _refused(folder: Path, error: Exception) -> None:
+    print(f"lkfmu: ignoring the kernels compiled ahead of time in {folder} ({type(error).__name__}: {error}); "
+          "numba compiles them (the next FMU build compiles the module again)", file=sys.stderr)
+    import shutil
+
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+@functools.cache
+def _compiled_ahead() -> dict | None:
+    """{kernel's module.qualname: {argument types' key: compiled function}} from the module
+    compiled ahead of time; {} while lkfmu/_aot.py notes a run's kernels; None without a
+    module (then the kernels are numba's dispatchers)."""
+    if not HAS_NUMBA or os.environ.get("LKFMU_AOT") == "0":
+        return None
+    if os.environ.get(COLLECT):
+        return {}
+    folder = aot_folder()
+    if folder is None or not (folder / AOT_INDEX).is_file():
+        return None
+    try:
+        index = pickle.loads((folder / AOT_INDEX).read_bytes())
+        path = folder / (AOT_MODULE + importlib.machinery.EXTENSION_SUFFIXES[0])
+        loader = importlib.machinery.ExtensionFileLoader(AOT_MODULE, str(path))
+        module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(AOT_MODULE, path,
+                                                                                       loader=loader))
+        loader.exec_module(module)
+        return {name: {key: getattr(module, export) for key, export in entries} for name, entries in index.items()}
+    except Exception as error:  # noqa: BLE001 - any module that does not load is set aside
+        _refused(folder, error)
+        return None
+
+
+_SCALARS = {bool: "b1", complex: "c16", str: "str", type(None): "none",
+            **{kind: numpy.dtype(kind).str[1:] for kind in (numpy.float64, numpy.float32, numpy.int64, numpy.int32,
+                                                             numpy.uint64, numpy.uint32, numpy.uint8, numpy.bool_,
+                                                             numpy.complex128)}}  # as numba types them
+_TUPLE_KEYS: dict[int, tuple] = {}  # id -> (tuple, key): a kernel is mostly passed the same parameter tuples
+
+
+def _type_key(value):
+    """A key of the numba type `value` has as an argument (equal keys, equal types), None for
+    types this does not know (the call goes to numba)."""
+    kind = type(value)
+    if kind is float:
+        return "f8"
+    if kind is numpy.ndarray:
+        flags = value.flags
+        return (value.dtype, value.ndim, "C" if flags.c_contiguous else "F" if flags.f_contiguous else "A",
+                flags.writeable, flags.aligned)
+    if kind is int:
+        return "i8" if -2**63 <= value < 2**63 else None
+    if isinstance(value, tuple):
+        known = _TUPLE_KEYS.get(id(value))
+        if known is not None and known[0] is value:
+            return known[1]
+        items = tuple(map(_type_key, value))
+        key = None if None in items else (f"{kind.__module__}:{kind.__qualname__}", items)
+        if len(_TUPLE_KEYS) > 256:
+            _TUPLE_KEYS.clear()
+        _TUPLE_KEYS[id(value)] = (value, key)
+        return key
+    return _SCALARS.get(kind)
+
+
+def _note(kernel: "_Kernel", key: tuple, args: tuple) -> None:
+    """Add a kernel called from Python and its signature to the file lkfmu/_aot.py reads."""
+    path = Path(os.environ[COLLECT])
+    noted = pickle.loads(path.read_bytes()) if path.is_file() else {}
+    signature = tuple(kernel.dispatcher.typeof_pyval(a) for a in args)
+    noted[kernel.__module__, kernel.__qualname__, key] = signature
+    path.write_bytes(pickle.dumps(noted))
+
+
+class _Kernel:
+    """A kernel where a module compiled ahead of time loaded: the module's function for the
+    argument types it was compiled for, numba's dispatcher (made at its first need) for others;
+    other kernels that numba compiles call it as its dispatcher."""
+
+    def __init__(self, function, compiled: dict):
+        functools.update_wrapper(self, function)
+        self.py_func = function
+        self._compiled = compiled
+        self._targets, self._by_classes = {}, {}
+        self._numba_dispatcher = None
+
+    @property
+    def dispatcher(self):
+        if self._numba_dispatcher is None:
+            self._numba_dispatcher = _dispatcher(self.py_func)
+        return self._numba_dispatcher
+
+    @property
+    def _numba_type_(self):  # numba's typeof of a global: another kernel calling this one
+        return _numba().core.types.Dispatcher(self.dispatcher)
+
+    def __call__(self, *args, **kwargs):
+        if kwargs:
+            return self.dispatcher(*args, **kwargs)
+        classes = tuple(map(type, args))
+        target = self._by_classes.get(classes)  # arguments whose classes are their types (floats, ...)
+        if target is not None:
+            return target(*args)
+        key = tuple(map(_type_key, args))
+        target = self._targets.get(key)
+        if target is None:
+            target = self._compiled.get(key) if None not in key else None
+            if target is None:
+                target = self.dispatcher
+                if None not in key and os.environ.get(COLLECT):
+                    _note(self, key, args)
+            self._targets[key] = target
+            if all(kind in _SCALARS or kind is float for kind in classes):
+                self._by_classes[classes] = target
+        return target(*args)
+
+    def __getattr__(self, name):  # numba's dispatcher's attributes: signatures, stats, compile, ...
+        if name.startswith("__") or name in ("_numba_dispatcher", "py_func", "_compiled", "_targets", "_by_classes"):
+            raise AttributeError(name)
+        return getattr(self.dispatcher, name)
+
+    def __reduce__(self):
+        return self.__qualname__  # pickled by reference, like a function
 
 
 def kernel(function):
     """Compile `function` with numba in nopython mode when numba is available.
 
     Compiled code is cached (see the module's docstring); where no cache location is writable it
-    is compiled anew in each process.
+    is compiled anew in each process. Where the kernels were compiled ahead of time, a `_Kernel`.
     """
-    if numba is None:  # pragma: no cover
+    if not HAS_NUMBA:  # pragma: no cover
         return function
-    dispatcher = numba.njit(nogil=True)(function)
-    dispatcher._cache = _LazyCache(function)  # what cache=True does, with the cache above
-    return dispatcher
+    compiled = _compiled_ahead()
+    if compiled is None:
+        return _dispatcher(function)
+    return _Kernel(function, compiled.get(f"{function.__module__}.{function.__qualname__}", {}))

@@ -179,3 +179,106 @@ def test_the_parsed_dbc_is_cached_by_content_and_never_stale(tmp_path, monkeypat
     (tmp_path / "file").write_text("")
     monkeypatch.setenv("LKFMU_CACHE_DIR", str(tmp_path / "file" / "cache"))  # below a plain file: unwritable
     assert load_database(dbc).as_dbc_string() == parsed
+
+
+def _first_step_modules(run: list[str], out: Path, cwd: Path, env: dict) -> set:
+    """The modules loaded when `lkfmu RUN` reaches its first doStep (benchmarks/start_time.py's child)."""
+    child = [sys.executable, str(ROOT / "benchmarks" / "start_time.py"), "--child", *run, "--out", str(out)]
+    done = subprocess.run(child, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+    lines = [line for line in done.stderr.splitlines() if line.startswith("modules ")]
+    assert lines, done.stderr
+    return set(json.loads(lines[0].removeprefix("modules ")))
+
+
+def test_a_run_with_the_kernels_compiled_ahead_of_time_starts_without_numba_and_gives_the_same_files(
+        fmi2_fmus, tmp_path):
+    """With the run's kernels compiled ahead of time (harness/cli/common.py compile_kernels, as
+    after an FMU build; in the session's cache, once for these sources), `lkfmu run` reaches its
+    first doStep without importing numba, and its timeseries, events and frames are the same
+    bytes as with numba (LKFMU_AOT=0), on a scenario of its own (table3), longer than the short
+    run the kernels were found by."""
+    from harness.cli.common import compile_kernels
+    from lkfmu._jit import AOT_INDEX, aot_folder
+
+    fmu_dir = fmi2_fmus["VehicleDynamics"].parent
+    compile_kernels(fmu_dir, quiet=True)
+    assert (aot_folder() / AOT_INDEX).is_file()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run = ["run", "table3", "--quiet", "--no-recording", "--fmu-dir", str(fmu_dir), "--stop-time", "1.0"]
+    loaded = _first_step_modules(run, tmp_path / "first", tmp_path, env)
+    assert "fmpy" in loaded and not any(name == "numba" or name.startswith("numba.") for name in loaded)
+    for label, extra in (("aot", {}), ("numba", {"LKFMU_AOT": "0"})):
+        done = subprocess.run([sys.executable, "-m", "harness.cli", *run, "--out", str(tmp_path / label)],
+                              cwd=tmp_path, env={**env, **extra}, capture_output=True, text=True, timeout=900)
+        assert done.returncode == 0, done.stderr
+    for name in ("timeseries.csv", "events.log", "frames.log", "samples.csv"):
+        aot, numba = (tmp_path / label / name for label in ("aot", "numba"))
+        if name == "samples.csv":  # but for the solve-time column
+            aot, numba = ([line.rsplit(",", 1)[0] for line in path.read_text().splitlines()] for path in (aot, numba))
+            assert aot == numba and len(aot) > 10
+        else:
+            assert aot.read_bytes() == numba.read_bytes() and aot.stat().st_size > 0
+
+
+def _build_here(tmp_path: Path, env: dict) -> str | None:
+    """lkfmu._aot.build of KERNELS' kernels as a script in `tmp_path` calls them (the scalar,
+    the array and the hash kernel), in a fresh interpreter; returns its line."""
+    code = ("import sys; sys.path.insert(0, %r); import kernels_here as k; "
+            "k.scaled(3.0); k.ramp(4); k.hashed('lkfmu')") % str(tmp_path)
+    script = f"""
+import json, sys
+from lkfmu._aot import build
+print(json.dumps(build([[sys.executable, "-c", {code!r}]])))
+"""
+    return _python(script, tmp_path, **env)
+
+
+CALLS = """
+import json, sys
+sys.path.insert(0, ".")
+import numpy as np
+import kernels_here as k
+values = [k.scaled(3.0), k.scaled(np.float64(3.0)), k.ramp(4).tolist(), k.hashed("lkfmu") == hash("lkfmu")]
+compiled_ahead = "numba" not in sys.modules and type(k.scaled).__name__ == "_Kernel"
+values += [k.scaled(3), k.scaled(np.array([1.0, 2.0])).tolist(), k.scaled(np.arange(4.0)[::2]).tolist()]  # numba's
+print(json.dumps({"values": values, "compiled_ahead": compiled_ahead, "numba": "numba" in sys.modules}))
+"""
+EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 8.5, [3.5, 6.0], [1.0, 6.0]]
+
+
+def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_types_to_numba(tmp_path):
+    """Compiled ahead of time for the types a run called them with, kernels run without numba
+    and give numba's results; with other argument types (an int, arrays, a strided array) numba
+    is imported and compiles them; with LKFMU_AOT=0 they are numba's as before."""
+    (tmp_path / "kernels_here.py").write_text(KERNELS)
+    env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
+    assert "compiled 3 of 3 kernel signatures ahead of time" in _build_here(tmp_path, env)
+    assert _build_here(tmp_path, env) is None  # there already: nothing to do
+    ahead = _python(CALLS, tmp_path, **env)
+    assert ahead == {"values": EXPECTED, "compiled_ahead": True, "numba": True}
+    numba = _python(CALLS, tmp_path, LKFMU_AOT="0", **env)
+    assert numba == {"values": EXPECTED, "compiled_ahead": False, "numba": True}
+
+
+def test_a_damaged_module_is_set_aside_with_a_message_and_an_unwritable_cache_builds_none(tmp_path):
+    """A module compiled ahead of time that does not load is reported in one line, removed (so
+    that the next build makes it anew) and numba serves; where the cache cannot be written,
+    nothing is built and the kernels are numba's."""
+    from lkfmu._jit import AOT_MODULE
+
+    (tmp_path / "kernels_here.py").write_text(KERNELS)
+    env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
+    _build_here(tmp_path, env)
+    (module,) = (tmp_path / "cache" / "aot").glob(f"*/{AOT_MODULE}.*")
+    module.write_bytes(b"damaged")
+    done = subprocess.run([sys.executable, "-c", CALLS], cwd=tmp_path, env={**os.environ, **env},
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["values"] == EXPECTED and json.loads(done.stdout)["compiled_ahead"] is False
+    (message,) = [line for line in done.stderr.splitlines() if "compiled ahead of time" in line]
+    assert str(module.parent) in message and "numba compiles them" in message
+    assert not module.parent.exists()
+    (tmp_path / "file").write_text("")
+    unwritable = {**env, "LKFMU_CACHE_DIR": str(tmp_path / "file" / "cache")}
+    assert "kernels not compiled ahead of time" in _build_here(tmp_path, unwritable)
+    assert _python(CALLS, tmp_path, **unwritable)["compiled_ahead"] is False

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from harness.cli.common import DEFAULT_FMU_DIR, DEFAULT_SCENARIO
+from harness.cli.common import DEFAULT_FMU_DIR, DEFAULT_SCENARIO, compile_kernels
 
 
 def register(commands) -> None:
@@ -23,6 +23,7 @@ def cmd_build(args) -> int:
     files = build_fmus(out, force=True, fmi=args.fmi)
     if args.fmi == 2:  # fmpy.ssp and libcosim's OSP loader take FMI 2.0 FMUs
         files |= write_system_files(out, files, args.scenario)
+        compile_kernels(out, quiet=False)
     for name, path in files.items():
         print(f"{name}: {path}")
     return 0

@@ -4,7 +4,7 @@
 from pathlib import Path
 
 from harness.cli.common import (DEFAULT_FMU_DIR, DEFAULT_SCENARIO, UDP_EXAMPLE, actuator_limits, add_output_options,
-                                add_vehicle_map_option, execute, positive)
+                                add_vehicle_map_option, compile_kernels, execute, positive)
 from lkfmu.errors import LkfmuError
 
 
@@ -53,7 +53,7 @@ def cmd_run(args) -> int:
     from harness.can.loop import CanOptions
     from harness.can.secoc import load_key
     from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map, with_overrides
-    from lkfmu.fmu.build import build_fmus
+    from lkfmu.fmu.build import build_fmus, fmu_path, is_stale
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
@@ -66,8 +66,11 @@ def cmd_run(args) -> int:
     secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     vehicle_map = parse_vehicle_map(args.vehicle_map)
     fmu_dir = Path(args.fmu_dir)
-    fmus = build_fmus(fmu_dir, names=("LaneKeepingController",) if args.vehicle_fmu else
-                      ("LaneKeepingController", "VehicleDynamics"))
+    names = ("LaneKeepingController",) if args.vehicle_fmu else ("LaneKeepingController", "VehicleDynamics")
+    built = [name for name in names if is_stale(fmu_path(fmu_dir, name))]
+    fmus = build_fmus(fmu_dir, names=names)
+    if built:
+        compile_kernels(fmu_dir, args.quiet)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
         limits=args.actuator or actuator_limits(""), realtime=args.realtime, secoc_key=secoc_key)

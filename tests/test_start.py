@@ -63,9 +63,10 @@ def test_a_run_reaches_its_first_step_without_the_recorder_or_numba_registries(f
     """Up to `lkfmu run`'s first doStep (benchmarks/start_time.py's child stops there) nothing
     loads rerun (the recording opens at its first batch), scipy.linalg, matplotlib, dask, or
     numba's typing and lowering registries (the cached kernels load without them); the whole
-    run records its events and steps all the same."""
+    run records its events and steps all the same. The kernels are numba's here (LKFMU_AOT=0;
+    compiled ahead of time, below, numba stays out)."""
     fmu_dir = fmi2_fmus["VehicleDynamics"].parent
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "LKFMU_AOT": "0"}
     run = [sys.executable, "-m", "harness.cli", "run", "table4", "--quiet", "--fmu-dir", str(fmu_dir)]
     done = subprocess.run(run + ["--stop-time", "0.05", "--out", str(tmp_path / "whole")], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=900)  # also fills the kernel cache
@@ -98,6 +99,10 @@ def ramp(n):
 @kernel
 def hashed(text):
     return hash(text)  # the hash secret's symbols
+
+@kernel
+def scaled_twice(x):
+    return scaled(scaled(x))  # another kernel: numba types it as its dispatcher
 '''
 
 
@@ -240,16 +245,18 @@ import numpy as np
 import kernels_here as k
 values = [k.scaled(3.0), k.scaled(np.float64(3.0)), k.ramp(4).tolist(), k.hashed("lkfmu") == hash("lkfmu")]
 compiled_ahead = "numba" not in sys.modules and type(k.scaled).__name__ == "_Kernel"
-values += [k.scaled(3), k.scaled(np.array([1.0, 2.0])).tolist(), k.scaled(np.arange(4.0)[::2]).tolist()]  # numba's
+values += [k.scaled(3), k.scaled(np.array([1.0, 2.0])).tolist(), k.scaled(np.arange(4.0)[::2]).tolist(),
+           k.scaled_twice(2.0)]  # numba's
 print(json.dumps({"values": values, "compiled_ahead": compiled_ahead, "numba": "numba" in sys.modules}))
 """
-EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 8.5, [3.5, 6.0], [1.0, 6.0]]
+EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 8.5, [3.5, 6.0], [1.0, 6.0], 16.0]
 
 
 def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_types_to_numba(tmp_path):
     """Compiled ahead of time for the types a run called them with, kernels run without numba
     and give numba's results; with other argument types (an int, arrays, a strided array) numba
-    is imported and compiles them; with LKFMU_AOT=0 they are numba's as before."""
+    is imported and compiles them, as it compiles a kernel not compiled ahead that calls one
+    that was; with LKFMU_AOT=0 they are numba's as before."""
     (tmp_path / "kernels_here.py").write_text(KERNELS)
     env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
     assert "compiled 3 of 3 kernel signatures ahead of time" in _build_here(tmp_path, env)

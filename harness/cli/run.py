@@ -69,7 +69,7 @@ def cmd_run(args) -> int:
     names = ("LaneKeepingController",) if args.vehicle_fmu else ("LaneKeepingController", "VehicleDynamics")
     built = [name for name in names if is_stale(fmu_path(fmu_dir, name))]
     fmus = build_fmus(fmu_dir, names=names)
-    if built:
+    if built and not args.vehicle_fmu:  # the short run that finds the kernels uses both
         compile_kernels(fmu_dir, args.quiet)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),

@@ -43,6 +43,13 @@ def register(commands) -> None:
     sub.set_defaults(func=cmd_run, records_run=True)
 
 
+def _stamps(fmu_dir: Path, names) -> list:
+    """The FMU files' modification times (None for one missing): what `build_fmus` changed."""
+    from lkfmu.fmu.build import fmu_path
+
+    return [path.stat().st_mtime_ns if path.is_file() else None for path in (fmu_path(fmu_dir, n) for n in names)]
+
+
 def cmd_run(args) -> int:
     if args.nodes:  # ecu and plant as two processes (harness/nodes/launcher.py)
         from harness.nodes.launcher import run_nodes
@@ -53,7 +60,7 @@ def cmd_run(args) -> int:
     from harness.can.loop import CanOptions
     from harness.can.secoc import load_key
     from harness.cosim import CosimOptions, cosimulate, parse_vehicle_map, with_overrides
-    from lkfmu.fmu.build import build_fmus, fmu_path, is_stale
+    from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
     scenario = resolve_scenario(args.scenario)
@@ -67,9 +74,9 @@ def cmd_run(args) -> int:
     vehicle_map = parse_vehicle_map(args.vehicle_map)
     fmu_dir = Path(args.fmu_dir)
     names = ("LaneKeepingController",) if args.vehicle_fmu else ("LaneKeepingController", "VehicleDynamics")
-    built = [name for name in names if is_stale(fmu_path(fmu_dir, name))]
+    before = _stamps(fmu_dir, names)
     fmus = build_fmus(fmu_dir, names=names)
-    if built and not args.vehicle_fmu:  # the short run that finds the kernels uses both
+    if before != _stamps(fmu_dir, names) and not args.vehicle_fmu:  # built; the run that finds the kernels uses both
         compile_kernels(fmu_dir, args.quiet)
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),

@@ -1,5 +1,7 @@
 """What a command loads before it works: `lkfmu --help` none of the heavy packages, numba's
-first kernel load not scipy.linalg (yet BLAS kernels and scipy.linalg still work)."""
+first kernel load not scipy.linalg (yet BLAS kernels and scipy.linalg still work), a run with
+its kernels compiled ahead of time not numba (lkfmu/_aot.py: the same results as numba's, a
+damaged module set aside, no module where the cache cannot be written)."""
 
 import json
 import os

@@ -199,16 +199,16 @@ def _first_step_modules(run: list[str], out: Path, cwd: Path, env: dict) -> set:
 
 def test_a_run_with_the_kernels_compiled_ahead_of_time_starts_without_numba_and_gives_the_same_files(
         fmi2_fmus, tmp_path):
-    """With the run's kernels compiled ahead of time (harness/cli/common.py compile_kernels, as
-    after an FMU build; in the session's cache, once for these sources), `lkfmu run` reaches its
+    """With the run's kernels compiled ahead of time (harness/cli/build.py compile_kernels, as
+    `lkfmu build` does; in the session's cache, once for these sources), `lkfmu run` reaches its
     first doStep without importing numba, and its timeseries, events and frames are the same
     bytes as with numba (LKFMU_AOT=0), on a scenario of its own (table3), longer than the short
     run the kernels were found by."""
-    from harness.cli.common import compile_kernels
+    from harness.cli.build import compile_kernels
     from lkfmu._jit import AOT_INDEX, aot_folder
 
     fmu_dir = fmi2_fmus["VehicleDynamics"].parent
-    compile_kernels(fmu_dir, quiet=True)
+    compile_kernels(fmu_dir)
     assert (aot_folder() / AOT_INDEX).is_file()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     run = ["run", "table3", "--quiet", "--no-recording", "--fmu-dir", str(fmu_dir), "--stop-time", "1.0"]

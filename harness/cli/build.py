@@ -1,8 +1,9 @@
-"""`lkfmu build`: the FMUs and, for FMI 2.0, the system files."""
+"""`lkfmu build`: the FMUs and, for FMI 2.0, the system files and the kernels compiled ahead of time."""
 
+import sys
 from pathlib import Path
 
-from harness.cli.common import DEFAULT_FMU_DIR, DEFAULT_SCENARIO, compile_kernels
+from harness.cli.common import DEFAULT_FMU_DIR, DEFAULT_SCENARIO
 
 
 def register(commands) -> None:
@@ -23,7 +24,19 @@ def cmd_build(args) -> int:
     files = build_fmus(out, force=True, fmi=args.fmi)
     if args.fmi == 2:  # fmpy.ssp and libcosim's OSP loader take FMI 2.0 FMUs
         files |= write_system_files(out, files, args.scenario)
-        compile_kernels(out, quiet=False)
+        compile_kernels(out)
     for name, path in files.items():
         print(f"{name}: {path}")
     return 0
+
+
+def compile_kernels(fmu_dir: Path) -> None:
+    """Compile the kernels a run calls ahead of time (lkfmu/_aot.py), found by a short run of
+    the FMUs in `fmu_dir`, once for these sources and this machine: later runs start without
+    numba."""
+    from lkfmu._aot import build
+
+    line = build([[sys.executable, "-m", "harness.cli", "run", DEFAULT_SCENARIO, "--stop-time", "0.3", "--quiet",
+                   "--no-recording", "--fmu-dir", str(fmu_dir.resolve()), "--out", "run"]])
+    if line:
+        print(line, file=sys.stderr)

@@ -141,14 +141,3 @@ def execute(scenario, args, start) -> int:
     print(f"lkfmu: run ended {result.status}: {' '.join(result.message.splitlines())}", file=sys.stderr)
     return 1
 
-
-def compile_kernels(fmu_dir: Path, quiet: bool) -> None:
-    """Compile the kernels a run calls ahead of time (lkfmu/_aot.py), found by a short run of
-    the FMUs in `fmu_dir`, once for these sources and this machine: later runs start without
-    numba. Called where the FMUs were just built."""
-    from lkfmu._aot import build
-
-    line = build([[sys.executable, "-m", "harness.cli", "run", DEFAULT_SCENARIO, "--stop-time", "0.3", "--quiet",
-                   "--no-recording", "--fmu-dir", str(fmu_dir.resolve()), "--out", "run"]])
-    if line and not quiet:
-        print(line, file=sys.stderr)

@@ -4,7 +4,7 @@
 from pathlib import Path
 
 from harness.cli.common import (DEFAULT_FMU_DIR, DEFAULT_SCENARIO, UDP_EXAMPLE, actuator_limits, add_output_options,
-                                add_vehicle_map_option, compile_kernels, execute, positive)
+                                add_vehicle_map_option, execute, positive)
 from lkfmu.errors import LkfmuError
 
 
@@ -43,13 +43,6 @@ def register(commands) -> None:
     sub.set_defaults(func=cmd_run, records_run=True)
 
 
-def _stamps(fmu_dir: Path, names) -> list:
-    """The FMU files' modification times (None for one missing): what `build_fmus` changed."""
-    from lkfmu.fmu.build import fmu_path
-
-    return [path.stat().st_mtime_ns if path.is_file() else None for path in (fmu_path(fmu_dir, n) for n in names)]
-
-
 def cmd_run(args) -> int:
     if args.nodes:  # ecu and plant as two processes (harness/nodes/launcher.py)
         from harness.nodes.launcher import run_nodes
@@ -73,11 +66,8 @@ def cmd_run(args) -> int:
     secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     vehicle_map = parse_vehicle_map(args.vehicle_map)
     fmu_dir = Path(args.fmu_dir)
-    names = ("LaneKeepingController",) if args.vehicle_fmu else ("LaneKeepingController", "VehicleDynamics")
-    before = _stamps(fmu_dir, names)
-    fmus = build_fmus(fmu_dir, names=names)
-    if before != _stamps(fmu_dir, names) and not args.vehicle_fmu:  # built; the run that finds the kernels uses both
-        compile_kernels(fmu_dir, args.quiet)
+    fmus = build_fmus(fmu_dir, names=("LaneKeepingController",) if args.vehicle_fmu else
+                      ("LaneKeepingController", "VehicleDynamics"))
     can = None if args.can == "none" else CanOptions(
         bus=args.can, state_over_can=args.state_over_can, faults=tuple(args.fault),
         limits=args.actuator or actuator_limits(""), realtime=args.realtime, secoc_key=secoc_key)

@@ -19,8 +19,10 @@ The layout is stored when the recording closes (also after Ctrl-C and SIGTERM; a
 leaves the viewer's default), framed on the region travelled, with y ranges that hold the bounds
 and the data: rerun 0.41's reader does not tell which of two stored layouts came last.
 A closed recorder leaves nothing behind in a long-lived process (`close`). rerun is imported and
-the file opened at the first batch sent (or the close; a paced loop's at once), not before the
-run's first step: the events until then wait in a list.
+the file opened when the step rows go past the initial state (or at the close; a paced loop's at
+once), not before the run's first step: the events until then wait in a list. Opened then and
+not at the first batch, a run killed (SIGKILL) after its first steps leaves the scenario, the
+world and its events in run.rrd, as it did when the file opened before the run.
 """
 
 import json
@@ -442,10 +444,10 @@ class RerunRecorder:
             self._open()
 
     def _open(self) -> None:
-        """Import rerun, open the file and log the static entities and the events so far: at the
-        first batch sent or at the close, so that rerun's import (about a third of a run's start)
-        is not in the time to the first step; the recording's content and order are the same
-        (no row is sent before the first batch)."""
+        """Import rerun, open the file and log the static entities and the events so far: when
+        the run has stepped (`add_steps`) or at the close, so that rerun's import (about a third
+        of a run's start) is not in the time to the first step; the recording's content and order
+        are the same (no row is sent before the first batch)."""
         if self.stream is not None:
             return
         import rerun as rr
@@ -517,6 +519,8 @@ class RerunRecorder:
                             static=True)
 
     def add_steps(self, rows: np.ndarray) -> None:
+        if self.stream is None and self.step_rows.count + len(rows) > 1:
+            self._open()  # a row past the initial state's: the run has taken its first step
         self.step_rows.extend(rows[:, _FROM_TRACE], self._send_steps)
 
     def add_samples(self, rows: list[dict]) -> None:

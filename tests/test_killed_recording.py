@@ -1,0 +1,71 @@
+"""A run killed with SIGKILL (no handler, nothing closed) once it has stepped still leaves a
+recording that reads back with its scenario, its road and the events so far."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from test_recording import events, read_rrd
+
+ROOT = Path(__file__).parents[1]
+
+# a real run of table4 whose third sink kills the process at its first step rows past the
+# initial state's, once run.rrd has stopped growing (or after 30 s without one)
+CHILD = """
+import os, signal, sys, time
+from pathlib import Path
+from harness.recording import RerunRecorder
+from harness.rundir import RunFiles, write_geometry
+from lkfmu.scenario import resolve_scenario
+from lkfmu.simulation import run_closed_loop
+
+out = Path(sys.argv[1])
+scenario = resolve_scenario("table4")
+text = Path(scenario.source).read_text()
+
+class Killer:
+    rows = 0
+    def add_samples(self, rows): pass
+    def event(self, time, level, text): pass
+    def add_steps(self, rows):
+        self.rows += len(rows)
+        if self.rows < 2:
+            return
+        sizes, deadline = [], time.monotonic() + 30
+        while time.monotonic() < deadline and not (len(sizes) > 5 and sizes[-1] == sizes[-6] > 0):
+            path = out / "run.rrd"
+            sizes.append(path.stat().st_size if path.exists() else 0)
+            time.sleep(0.1)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+files = RunFiles(out, text)
+write_geometry(out / "geometry.json", scenario)
+run_closed_loop(scenario, [files, RerunRecorder(out / "run.rrd", scenario, text), Killer()])
+"""
+
+
+def test_a_run_killed_after_its_first_step_leaves_a_readable_recording(tmp_path):
+    out = tmp_path / "killed"
+    done = subprocess.run([sys.executable, "-c", CHILD, str(out)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == -signal.SIGKILL, done.stderr
+    assert not (out / "evaluation.json").exists()
+    assert (out / "run.rrd").exists(), "a killed run left no recording"
+    rrd = read_rrd(out / "run.rrd")
+    entities = rrd["entities"]
+    scenario_text = entities["/scenario"]["TextDocument:text"][0][0]
+    assert (out / "scenario.toml").read_text() in scenario_text
+    centre = json.loads((out / "geometry.json").read_text())["centre"]  # the road, as the plots draw it
+    (strip,) = entities["/world/road/centre"]["LineStrips2D:strips"][0]
+    assert len(strip) == len(centre) > 10 and max(abs(a - b) for p, q in zip(strip, centre) for a, b in zip(p, q)) < 1e-5
+    assert "/world/road/lane_margins" in entities and "/world/obstacles" in entities
+    logged = [text for *_, text in events(rrd)]
+    written = [line.split(None, 2)[2] for line in (out / "events.log").read_text().splitlines()]
+    # the events logged before the first step rows: the start, and table4's lane departure and
+    # slip constraints at its initial state, as events.log has them (the recording orders them by
+    # time only)
+    assert written[0] == "scenario table4 started" and "lane departure" in written[1]
+    assert sorted(logged) == sorted(written[:len(logged)]) and len(logged) >= 4

@@ -20,14 +20,19 @@ def cache_root() -> Path | None:
 
 def cached(kind: str, source: bytes, make):
     """`make()`, or the value it gave before for the same `source` bytes: a pickle in
-    `<cache_root>/<kind>/`, named by the SHA-256 of `source`, written whole or not at all. An
-    entry that cannot be read back (damaged, of another version) is made anew."""
+    `<cache_root>/<kind>/`, named by the SHA-256 of `source`, written whole or not at all and
+    holding that digest beside the value. An entry that cannot be read back (damaged, of another
+    version) or that is not one of these (a foreign pickle) is made anew; a value that cannot be
+    stored is only not cached."""
+    digest = hashlib.sha256(source).hexdigest()
     root = cache_root()
-    path = root / kind / f"{hashlib.sha256(source).hexdigest()[:32]}.pickle" if root else None
+    path = root / kind / f"{digest[:32]}.pickle" if root else None
     if path is not None and path.is_file():
         try:
             with open(path, "rb") as handle:
-                return pickle.load(handle)
+                entry = pickle.load(handle)
+            if type(entry) is tuple and len(entry) == 2 and entry[0] == digest:
+                return entry[1]
         except Exception:  # noqa: BLE001 - any unreadable entry is only a cache miss
             pass
     value = make()
@@ -40,8 +45,8 @@ def cached(kind: str, source: bytes, make):
         return value
     try:
         with handle:
-            pickle.dump(value, handle, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump((digest, value), handle, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(handle.name, path)
-    except OSError:
+    except Exception:  # noqa: BLE001 - a full disk, a value pickle cannot take: not cached
         Path(handle.name).unlink(missing_ok=True)
     return value

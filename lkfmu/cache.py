@@ -23,10 +23,11 @@ def cached(kind: str, source: bytes, make):
     `<cache_root>/<kind>/`, named by the SHA-256 of `source`, written whole or not at all and
     holding that digest beside the value. An entry that cannot be read back (damaged, of another
     version) or that is not one of these (a foreign pickle) is made anew; a value that cannot be
-    stored is only not cached."""
+    stored is only not cached. (The entries of 21cd654 and before, the bare value under the
+    digest's first 32 digits, are another name: the trees of both kinds share a folder.)"""
     digest = hashlib.sha256(source).hexdigest()
     root = cache_root()
-    path = root / kind / f"{digest[:32]}.pickle" if root else None
+    path = root / kind / f"{digest}.pickle" if root else None
     if path is not None and path.is_file():
         try:
             with open(path, "rb") as handle:

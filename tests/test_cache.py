@@ -90,3 +90,17 @@ def test_processes_filling_the_cache_at_once_each_get_their_values(cache):
         assert process.returncode == 0, err
     entries = sorted((cache / "parsed").iterdir())
     assert len(entries) == 7 and all(path.suffix == ".pickle" for path in entries)
+
+
+def test_the_entries_of_a_tree_without_the_digest_stay_apart(cache):
+    """An lkfmu of 21cd654 or before, sharing the folder, keeps the bare value under the
+    digest's first 32 hex digits and hands out whatever that file holds: this tree neither
+    reads nor writes that file."""
+    import hashlib
+
+    old = cache / "parsed" / f"{hashlib.sha256(b'source').hexdigest()[:32]}.pickle"
+    old.parent.mkdir(parents=True)
+    old.write_bytes(pickle.dumps({"older": True}))
+    assert cached("parsed", b"source", lambda: {"newer": True}) == {"newer": True}
+    assert pickle.loads(old.read_bytes()) == {"older": True}
+    assert cached("parsed", b"source", lambda: {"made": True}) == {"newer": True}

@@ -25,6 +25,7 @@ not at the first batch, a run killed (SIGKILL) after its first steps leaves the 
 world and its events in run.rrd, as it did when the file opened before the run.
 """
 
+import importlib.util
 import json
 import math
 import queue
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from lkfmu.columns import RowBlock
+from lkfmu.errors import LkfmuError
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.scenario import Scenario
 from lkfmu.trace import STEP_COLUMNS as TRACE_COLUMNS
@@ -134,6 +136,7 @@ STEP_COLUMNS = ("time", *STEP_SIGNALS, "X", "Y", "psi")
 _FROM_TRACE = [TRACE_COLUMNS.index(name) for name in STEP_COLUMNS]  # where the trace's rows hold them
 SAMPLE_COLUMNS = ("time", "step", *SAMPLE_SIGNALS)
 SIDES = (("lower", -1), ("upper", 1))
+UNAVAILABLE = "the recording (run.rrd) needs rerun-sdk ({}): pip install rerun-sdk, or run with --no-recording"
 
 
 @dataclass(frozen=True)
@@ -439,6 +442,8 @@ class RerunRecorder:
         self._last_period = -1  # the FOOTPRINT_PERIOD of the last footprint kept
         self._events = set()  # event sources seen
         self.closed = False
+        if importlib.util.find_spec("rerun") is None:  # before the run, not at its first steps
+            raise LkfmuError(UNAVAILABLE.format("not installed"))
         self._sender = _Sender() if paced else None
         if paced:  # a paced loop must not wait for rerun's import at its first batch
             self._open()
@@ -450,7 +455,10 @@ class RerunRecorder:
         are the same (no row is sent before the first batch)."""
         if self.stream is not None:
             return
-        import rerun as rr
+        try:
+            import rerun as rr
+        except ImportError as error:  # installed but broken
+            raise LkfmuError(UNAVAILABLE.format(f"it cannot be imported: {error}")) from None
 
         self.rr = rr
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
@@ -673,8 +681,6 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
     import time
 
     from rerun.experimental import ViewerClient
-
-    from lkfmu.errors import LkfmuError
 
     rerun = shutil.which("rerun")
     if rerun is None:

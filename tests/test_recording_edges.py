@@ -1,5 +1,6 @@
-"""A run killed with SIGKILL (no handler, nothing closed) once it has stepped still leaves a
-recording that reads back with its scenario, its road and the events so far."""
+"""The recording where a run ends badly: killed with SIGKILL (no handler, nothing closed) once
+it has stepped, it still reads back with its scenario, its road and the events so far; without
+a usable rerun-sdk the run says so in one line (exit 2)."""
 
 import json
 import os
@@ -69,3 +70,41 @@ def test_a_run_killed_after_its_first_step_leaves_a_readable_recording(tmp_path)
     # time only)
     assert written[0] == "scenario table4 started" and "lane departure" in written[1]
     assert sorted(logged) == sorted(written[:len(logged)]) and len(logged) >= 4
+
+
+BLOCKED = """
+import sys
+sys.modules["rerun"] = None  # as if rerun-sdk were not installed: import rerun fails, find_spec finds none
+from harness.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _run(tmp_path, code, *argv, pythonpath=str(ROOT)):
+    return subprocess.run([sys.executable, "-c", code, *argv], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "PYTHONPATH": pythonpath})
+
+
+def test_without_rerun_a_run_says_so_before_it_starts(tmp_path):
+    done = _run(tmp_path, BLOCKED, "simulate", "table4", "--out", str(tmp_path / "run"), "--quiet")
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.count("\n") == 1 and "rerun-sdk (not installed)" in done.stderr and "--no-recording" in done.stderr
+    assert not (tmp_path / "run").exists()  # refused at set-up: no run directory
+    done = _run(tmp_path, BLOCKED, "simulate", "table4", "--out", str(tmp_path / "plain"), "--quiet", "--no-recording")
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "plain" / "evaluation.json").exists() and not (tmp_path / "plain" / "run.rrd").exists()
+
+
+def test_a_rerun_that_cannot_be_imported_ends_the_run_in_one_line(tmp_path):
+    """An installed rerun whose import fails (here a package of that name that raises) ends the
+    run at its first steps with the import's reason, exit 2, the rows so far in the files."""
+    broken = tmp_path / "broken" / "rerun"
+    broken.mkdir(parents=True)
+    (broken / "__init__.py").write_text('raise ImportError("libsomething.so: cannot open shared object file")')
+    code = "import sys\nfrom harness.cli import main\nsys.exit(main(sys.argv[1:]))"
+    out = tmp_path / "run"
+    done = _run(tmp_path, code, "simulate", "table4", "--out", str(out), "--quiet",
+                pythonpath=f"{broken.parent}{os.pathsep}{ROOT}")
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.count("\n") == 1 and "libsomething.so" in done.stderr and "--no-recording" in done.stderr
+    assert (out / "events.log").read_text().splitlines()[0].split()[2:4] == ["scenario", "table4"]

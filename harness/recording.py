@@ -461,8 +461,13 @@ class RerunRecorder:
             raise LkfmuError(UNAVAILABLE.format(f"it cannot be imported: {error}")) from None
 
         self.rr = rr
-        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        self.stream.save(str(self.path))
+        stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+        try:
+            stream.save(str(self.path))
+        except RuntimeError as error:  # rerun's "Failed to create file: ...": the folder gone, full, read-only
+            stream.disconnect()
+            raise LkfmuError(f"{self.path}: cannot write the recording: {error}") from None
+        self.stream = stream
         self._static_world(self.scenario)
         self._static_styles()
         self.stream.log("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",

@@ -1,6 +1,6 @@
 """The recording where a run ends badly: killed with SIGKILL (no handler, nothing closed) once
 it has stepped, it still reads back with its scenario, its road and the events so far; without
-a usable rerun-sdk the run says so in one line (exit 2)."""
+a usable rerun-sdk, or where its file cannot be made, the run says so in one line (exit 2)."""
 
 import json
 import os
@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from test_recording import events, read_rrd
 
@@ -108,3 +110,25 @@ def test_a_rerun_that_cannot_be_imported_ends_the_run_in_one_line(tmp_path):
     assert done.returncode == 2, done.stderr
     assert done.stderr.count("\n") == 1 and "libsomething.so" in done.stderr and "--no-recording" in done.stderr
     assert (out / "events.log").read_text().splitlines()[0].split()[2:4] == ["scenario", "table4"]
+
+
+def test_a_recording_whose_folder_is_gone_at_its_first_steps_says_so(tmp_path):
+    """The file opens at the run's first steps: where its folder has gone by then (removed,
+    unmounted) the run ends in one error naming the file, not in rerun's RuntimeError."""
+    import numpy as np
+
+    from harness.recording import RerunRecorder
+    from lkfmu.errors import LkfmuError
+    from lkfmu.scenario import resolve_scenario
+    from lkfmu.trace import STEP_COLUMNS
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    recorder = RerunRecorder(folder / "run.rrd", resolve_scenario("table4"), "")
+    folder.rmdir()
+    rows = np.zeros((2, len(STEP_COLUMNS)))
+    rows[:, STEP_COLUMNS.index("time")] = [0.0, 0.001]
+    with pytest.raises(LkfmuError) as raised:
+        recorder.add_steps(rows)
+    assert str(folder / "run.rrd") in str(raised.value) and "\n" not in str(raised.value)
+    assert not folder.exists()

@@ -19,10 +19,13 @@ The layout is stored when the recording closes (also after Ctrl-C and SIGTERM; a
 leaves the viewer's default), framed on the region travelled, with y ranges that hold the bounds
 and the data: rerun 0.41's reader does not tell which of two stored layouts came last.
 A closed recorder leaves nothing behind in a long-lived process (`close`). rerun is imported and
-the file opened at the first batch sent (or the close; a paced loop's at once), not before the
-run's first step: the events until then wait in a list.
+the file opened when the step rows go past the initial state (or at the close; a paced loop's at
+once), not before the run's first step: the events until then wait in a list. Opened then and
+not at the first batch, a run killed (SIGKILL) after its first steps leaves the scenario, the
+world and its events in run.rrd, as it did when the file opened before the run.
 """
 
+import importlib.util
 import json
 import math
 import queue
@@ -35,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from lkfmu.columns import RowBlock
+from lkfmu.errors import LkfmuError
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.scenario import Scenario
 from lkfmu.trace import STEP_COLUMNS as TRACE_COLUMNS
@@ -132,6 +136,7 @@ STEP_COLUMNS = ("time", *STEP_SIGNALS, "X", "Y", "psi")
 _FROM_TRACE = [TRACE_COLUMNS.index(name) for name in STEP_COLUMNS]  # where the trace's rows hold them
 SAMPLE_COLUMNS = ("time", "step", *SAMPLE_SIGNALS)
 SIDES = (("lower", -1), ("upper", 1))
+UNAVAILABLE = "the recording (run.rrd) needs rerun-sdk ({}): pip install rerun-sdk, or run with --no-recording"
 
 
 @dataclass(frozen=True)
@@ -437,22 +442,32 @@ class RerunRecorder:
         self._last_period = -1  # the FOOTPRINT_PERIOD of the last footprint kept
         self._events = set()  # event sources seen
         self.closed = False
+        if importlib.util.find_spec("rerun") is None:  # before the run, not at its first steps
+            raise LkfmuError(UNAVAILABLE.format("not installed"))
         self._sender = _Sender() if paced else None
         if paced:  # a paced loop must not wait for rerun's import at its first batch
             self._open()
 
     def _open(self) -> None:
-        """Import rerun, open the file and log the static entities and the events so far: at the
-        first batch sent or at the close, so that rerun's import (about a third of a run's start)
-        is not in the time to the first step; the recording's content and order are the same
-        (no row is sent before the first batch)."""
+        """Import rerun, open the file and log the static entities and the events so far: when
+        the run has stepped (`add_steps`) or at the close, so that rerun's import (about a third
+        of a run's start) is not in the time to the first step; the recording's content and order
+        are the same (no row is sent before the first batch)."""
         if self.stream is not None:
             return
-        import rerun as rr
+        try:
+            import rerun as rr
+        except ImportError as error:  # installed but broken
+            raise LkfmuError(UNAVAILABLE.format(f"it cannot be imported: {error}")) from None
 
         self.rr = rr
-        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        self.stream.save(str(self.path))
+        stream = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+        try:
+            stream.save(str(self.path))
+        except RuntimeError as error:  # rerun's "Failed to create file: ...": the folder gone, full, read-only
+            stream.disconnect()
+            raise LkfmuError(f"{self.path}: cannot write the recording: {error}") from None
+        self.stream = stream
         self._static_world(self.scenario)
         self._static_styles()
         self.stream.log("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
@@ -517,6 +532,8 @@ class RerunRecorder:
                             static=True)
 
     def add_steps(self, rows: np.ndarray) -> None:
+        if self.stream is None and self.step_rows.count + len(rows) > 1:
+            self._open()  # a row past the initial state's: the run has taken its first step
         self.step_rows.extend(rows[:, _FROM_TRACE], self._send_steps)
 
     def add_samples(self, rows: list[dict]) -> None:
@@ -669,8 +686,6 @@ def screenshot(recording: Path, out: Path, views: tuple[str, ...] = (), settle: 
     import time
 
     from rerun.experimental import ViewerClient
-
-    from lkfmu.errors import LkfmuError
 
     rerun = shutil.which("rerun")
     if rerun is None:

@@ -34,6 +34,14 @@ from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
 DEFAULT_ROOT = Path("runs")  # where runs and sweeps go when no --out names a folder
 
 
+class RunFilesError(LkfmuError):
+    """A run file that cannot be written: a full disk, a folder removed or not writable."""
+
+
+def _unwritable(path, error: OSError) -> RunFilesError:
+    return RunFilesError(f"{path}: cannot write the run's files: {error.strerror or error}")
+
+
 def new_run_directory(root: Path, name: str) -> Path:
     """A fresh folder `root/NAME-YYYYmmdd-HHMMSS[-k]`; NAME must be a plain name (no path)."""
     if not re.fullmatch(NAME_PATTERN[0], name):
@@ -46,6 +54,8 @@ def new_run_directory(root: Path, name: str) -> Path:
             return path
         except FileExistsError:
             continue
+        except OSError as error:
+            raise _unwritable(path, error) from error
     raise FileExistsError(f"cannot create a new run directory under {root}")
 
 
@@ -56,7 +66,10 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
         return new_run_directory(root, name), True
     directory = Path(out)
     created = not directory.exists()
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise _unwritable(directory, error) from error
     return directory, created
 
 
@@ -113,7 +126,7 @@ def csv_text(cells: list[list]) -> str:
                     row[j] = repr(value)
             elif kind is bool:
                 row[j] = int(value)
-            elif not (kind is int or kind is str and _BARE.match(value)):
+            elif not (kind is int and -2**63 <= value < 2**63 or kind is str and _BARE.match(value)):
                 text = io.StringIO()
                 csv.writer(text).writerows([int(v) if type(v) is bool else v for v in row] for row in cells)
                 return text.getvalue()
@@ -138,8 +151,11 @@ class RunFiles:
 
     def __init__(self, directory: Path, scenario_text: str):
         self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
-        (self.directory / "scenario.toml").write_text(scenario_text)
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            (self.directory / "scenario.toml").write_text(scenario_text)
+        except OSError as error:
+            raise _unwritable(self.directory, error) from error
         self._steps = self._open("timeseries.csv", STEP_COLUMNS)
         self._samples = self._open("samples.csv", SAMPLE_COLUMNS)
         self._events = self._open("events.log")
@@ -148,7 +164,10 @@ class RunFiles:
         self._due = clock.monotonic() + WRITE_INTERVAL
 
     def _open(self, name: str, columns: tuple = ()):
-        handle = open(self.directory / name, "wb", buffering=0)
+        try:
+            handle = open(self.directory / name, "wb", buffering=0)
+        except OSError as error:
+            raise _unwritable(self.directory / name, error) from error
         if columns:
             header = io.StringIO()
             csv.writer(header).writerow(columns)
@@ -171,26 +190,34 @@ class RunFiles:
 
     def flush(self) -> None:
         """Write the rows kept (whole lines, one write a file)."""
-        if self._step_blocks:
-            blocks, self._step_blocks = self._step_blocks, []
-            _write(self._steps, csv_lines(blocks[0] if len(blocks) == 1 else np.concatenate(blocks)))
+        if self._step_blocks:  # the rows are let go once their text is made (a signal may come in between)
+            blocks = self._step_blocks
+            text = csv_lines(blocks[0] if len(blocks) == 1 else np.concatenate(blocks))
+            self._step_blocks = []
+            _write(self._steps, text)
         if self._sample_rows:
-            rows, self._sample_rows = self._sample_rows, []
-            _write(self._samples, csv_text(rows))
+            text = csv_text(self._sample_rows)
+            self._sample_rows = []
+            _write(self._samples, text)
         self._due = clock.monotonic() + WRITE_INTERVAL
 
     def close(self) -> None:
-        if not self._steps.closed:
-            self.flush()
-        for handle in (self._steps, self._samples, self._events):
-            handle.close()
+        try:
+            if not self._steps.closed:
+                self.flush()
+        finally:
+            for handle in (self._steps, self._samples, self._events):
+                handle.close()
 
 
 def _write(handle, text: str) -> None:
     """All of `text` to an unbuffered file (a short write is continued)."""
     data = memoryview(text.encode())
-    while data:
-        data = data[os.write(handle.fileno(), data):]
+    try:
+        while data:
+            data = data[os.write(handle.fileno(), data):]
+    except OSError as error:
+        raise _unwritable(handle.name, error) from error
 
 
 def write_geometry(path: Path, scenario) -> None:

@@ -359,5 +359,8 @@ def kernel(function):
         return function
     compiled = _compiled_ahead()
     if compiled is None:
-        return _dispatcher(function)
+        try:
+            return _dispatcher(function)
+        except ImportError:  # numba found but not importable (broken, hidden): plain Python, as without it
+            return function
     return _Kernel(function, compiled.get(f"{function.__module__}.{function.__qualname__}", {}))

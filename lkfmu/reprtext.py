@@ -8,11 +8,11 @@ at least two digits ("1e-07", "1.5e+17", "1e-05"). `csv_layout` turns orjson's t
 float array into CSV lines of `repr` texts in one pass over its bytes.
 """
 
+import types
+
 import numpy as np
 
-from lkfmu._jit import kernel, numba
-
-COMPILED = numba is not None  # without numba the pass runs as Python, slower than repr itself
+from lkfmu._jit import kernel
 
 
 def csv_layout(text: bytes, integers: np.ndarray) -> str:
@@ -96,3 +96,6 @@ def _copy(source, start, end, out, k):
         out[k] = source[j]
         k += 1
     return k
+
+
+COMPILED = not isinstance(_layout, types.FunctionType)  # as plain Python the pass is slower than repr itself

@@ -84,6 +84,16 @@ def _progress(enabled: bool):
     return update, bar.close
 
 
+def _close(sinks) -> None:
+    """Close every sink, each whatever the others do: the error that stopped the run is the
+    one raised; a sink that cannot close (a full disk) is said in one line."""
+    for sink in sinks:
+        try:
+            sink.close()
+        except Exception as error:  # noqa: BLE001 - the others still close
+            print(f"lkfmu: {' '.join(str(error).splitlines())}", file=sys.stderr)
+
+
 def execute(scenario, args, start) -> int:
     """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
     whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
@@ -92,7 +102,7 @@ def execute(scenario, args, start) -> int:
     import shutil
 
     from harness.recording import BATCH_ROWS, REALTIME_BATCH_ROWS, RerunRecorder
-    from harness.rundir import RunFiles, run_directory, write_geometry
+    from harness.rundir import RunFiles, RunFilesError, run_directory, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED, STOPPED
 
@@ -112,21 +122,28 @@ def execute(scenario, args, start) -> int:
         sinks += [recorder] if recorder else []
         result = start(sinks, progress)
     except BaseException as error:
-        for sink in sinks:
-            sink.close()
-        if isinstance(error, LkfmuError) and created:
-            shutil.rmtree(directory, ignore_errors=True)
+        _close(sinks)
+        if isinstance(error, LkfmuError) and not isinstance(error, RunFilesError) and created:
+            shutil.rmtree(directory, ignore_errors=True)  # bad input: no run; a full disk keeps what it has
         raise
     finally:
         close_progress()
-    files.close()
-    evaluation = evaluate(result)
-    if recorder:
-        evaluation["recording"] = {"file": recorder.path.name, "application_id": "lkfmu",
-                                   "recording_id": recorder.recording_id}
-    write_evaluation(evaluation, directory / "evaluation.json")
-    if recorder:
-        recorder.finish(evaluation)
+    try:
+        files.close()
+        evaluation = evaluate(result)
+        if recorder:
+            evaluation["recording"] = {"file": recorder.path.name, "application_id": "lkfmu",
+                                       "recording_id": recorder.recording_id}
+        try:
+            write_evaluation(evaluation, directory / "evaluation.json")
+        except OSError as error:
+            raise RunFilesError(f"{directory / 'evaluation.json'}: cannot write the run's files: "
+                                f"{error.strerror or error}") from error
+        if recorder:
+            recorder.finish(evaluation)
+    except BaseException:
+        _close(sinks)
+        raise
     if args.plot:
         from harness.plots import plot_run
 

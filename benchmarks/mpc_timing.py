@@ -174,13 +174,13 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
     entry = rti.compiled(rti.steerable, (state,))
     _arithmetic(10)
     arithmetic = rti.compiled(_arithmetic, (10,))
-    kernel = rti.compiled(rti.sample, args)
+    kernel = rti.compiled(rti.sample_in, args)
     pieces = {"a Python function call": lambda: _nothing(state),
               "np.empty(6)": lambda: np.empty(6),
               "a kernel (1 argument), numba's dispatcher": lambda: rti.steerable(state),
               "the same, its compiled entry point": lambda: entry(state),
               "20,000 multiply-adds in registers": lambda: arithmetic(20000),
-              "rti.sample on a prepared sample": lambda: kernel(*args),
+              "rti.sample_in on a prepared sample": lambda: kernel(*args),
               "the same, its arrays read just before": lambda: kernel(*args)}
     print(f"\ncold costs [us], {name}: hot (back to back) and after {wait * 1e3:g} ms busy-waiting on the core")
     for label, piece in pieces.items():

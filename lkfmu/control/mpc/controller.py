@@ -24,8 +24,8 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
-from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, compiled, condense, feedback, finish, sample,
-                                   shift_states, steerable)
+from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, compiled, condense, feedback, finish,
+                                   sample_in, shift_plan, shift_states, steerable, workspace)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
 from lkfmu.passage import lane_allowance
@@ -33,6 +33,8 @@ from lkfmu.road import Road
 
 MAX_QP_STEPS = 2000  # active-set steps of a QP before it counts as failed
 
+_FLOAT = np.dtype(np.float64)
+_COST_KEYS = COST_COMPONENTS + ("total",)
 EXPECTED_TOLERANCE = 0.05  # a first state further from the expected one (any component) is prepared anew
 
 
@@ -108,18 +110,8 @@ class MpcController:
         self.times = np.concatenate([[0.0], np.cumsum(self.lengths)])
         self._taus = np.concatenate([[config.period], self.lengths[:-1]])
         (d_min, d_max), (b_min, b_max) = config.delta_bounds, config.beta_bounds
-        self._limits = np.array([d_min, d_max, b_min, b_max, config.steering_rate_limit,
-                                 config.braking_rate_limit, config.slip_limit])
-        self._command_bounds = self._limits[[[0, 2], [1, 3]]]  # (delta, beta): lower, upper
-        self._slew = config.period * self._limits[4:6]  # largest change of the held command
-        self._weights = np.array([config.w_lateral, config.w_heading, config.w_speed,
-                                  config.w_steering_rate, config.w_braking_rate,
-                                  config.w_terminal_lateral, config.w_terminal_heading,
-                                  config.slack_linear, config.slack_quadratic])
         self._speed_profile = SpeedProfile(self._centre, config.vmax, p.mu, config.lateral_acceleration_fraction,
                                            config.braking_fraction)
-        self._geometry = np.array([p.lf, p.lr, p.lf + p.front_overhang, p.lr + p.rear_overhang,
-                                   0.5 * p.wt, 0.0, 0.0])
         self._lane_bound = 0.5 * road.lane_width - config.lane_margin
         spans = (d_max - d_min, b_max - b_min)
         rates = (config.steering_rate_limit, config.braking_rate_limit)
@@ -133,23 +125,25 @@ class MpcController:
         self._m = row_counts(n_int, 2 * len(self._rate_pairs), self._obstacles.any)
         # no memory between solves but the factor of the prepared QP's H: a restored warm start continues exactly
         self.reference = reference
-        n_u, n = N_INPUTS * n_int, self._n
-        self._arrays = dict(  # the kernels' working set, allocated once (about 130 kB at N = 20)
-            ends=np.empty((n_int, N_STATES)), a=np.empty((n_int, N_STATES, N_STATES)),
-            b=np.empty((n_int, N_STATES, N_INPUTS)), errors=np.zeros((n_int + 1, 2)),
-            error_jac=np.zeros((n_int + 1, 2, 3)), sides=np.zeros(n_int + 1, dtype=np.int64),
-            bounds=np.zeros(n_int + 1), speed_ref=np.empty(n_int + 1), h=np.empty((n, n)),
-            g=np.empty(n), c=np.empty((self._m, n), order="F"), rhs=np.empty(self._m),
-            lower=np.empty(n), upper=np.empty(n),
-            r0=np.empty(5 * n_int), rj=np.empty((5 * n_int, n_u)),
-            r_dx0=np.empty((5 * n_int, N_STATES)), c_dx0=np.empty((self._m, N_STATES)), g_dx0=np.empty((n_u, N_STATES)),
-            gm=np.zeros((n_int + 1, N_STATES, n_u)), cm=np.zeros((n_int + 1, N_STATES)),
-            phi=np.zeros((n_int + 1, N_STATES, N_STATES)), linv=np.empty((n, n)), work=np.empty((n + 4, n)),
-            lam=np.empty(self._m + 2 * n), z=np.empty(n), dx0=np.empty(N_STATES), cost=np.empty(5),
-            node_speeds=np.empty(n_int + 1), x0=np.empty(N_STATES), out=np.zeros(3))
+        # the kernels' working set, allocated once (about 130 kB at N = 20): views of one buffer
+        self._buffer = np.zeros(workspace(np.empty(0), n_int, self._m)[-1])
+        self._arrays = dict(zip(WORKSPACE, workspace(self._buffer, n_int, self._m)),
+                            sides=np.zeros(n_int + 1, dtype=np.int64))
+        arr = self._arrays
+        self._limits, self._geometry, self._weights = arr["limits"], arr["geometry"], arr["weights"]
+        self._limits[:] = d_min, d_max, b_min, b_max, config.steering_rate_limit, config.braking_rate_limit, \
+            config.slip_limit
+        self._command_bounds = arr["command_bounds"]  # (delta, beta): lower, upper
+        self._command_bounds[:] = self._limits[[[0, 2], [1, 3]]]
+        self._slew = arr["slew"]  # largest change of the held command
+        self._slew[:] = config.period * self._limits[4:6]
+        self._weights[:] = (config.w_lateral, config.w_heading, config.w_speed, config.w_steering_rate,
+                            config.w_braking_rate, config.w_terminal_lateral, config.w_terminal_heading,
+                            config.slack_linear, config.slack_quadratic)
+        self._geometry[:] = p.lf, p.lr, p.lf + p.front_overhang, p.lr + p.rear_overhang, 0.5 * p.wt, 0.0, 0.0
         self.profile = {"preparation": 0.0, "feedback": 0.0}
         self._shift = _Shift(self.times, config.period)
-        arr, shift, obstacles = self._arrays, self._shift, self._obstacles
+        shift, obstacles = self._shift, self._obstacles
         self._condense_args = (  # the kernels' fixed arguments, in their order
             self.lengths, self._taus, config.predict_step, self._centre, self._ideal, config.vehicle, self._weights,
             self._limits, self._geometry, self._lane_bound, obstacles.table, obstacles.reach, self._speed_profile.u,
@@ -157,16 +151,13 @@ class MpcController:
             *(arr[key] for key in ("ends", "a", "b", "errors", "error_jac", "sides", "bounds", "speed_ref", "h", "g", "c",
                                    "rhs", "lower", "upper", "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi",
                                    "linv")))
-        self._one_call = config.max_iterations == 1  # one kernel for the feedback phase (`_sampled`)
-        self._sample, self._condense_kernel = sample, condense
+        self._one_call = config.max_iterations == 1  # one kernel for the feedback phase (`rti.sample_in`)
+        self._sample, self._condense_kernel, self._shift_kernel = sample_in, condense, shift_plan
+        self._shift_args = shift.inside, shift.node, shift.span, shift.offset, shift.inputs
         self._sample_args = (
-            self._centre, config.vehicle, shift.inside, shift.node, shift.span, shift.offset, shift.inputs,
-            self._geometry, self._lane_bound, obstacles.any, self._limits, self._weights[7:], reference, MAX_QP_STEPS,
-            *(arr[key] for key in ("rj", "r0", "r_dx0", "c_dx0", "g_dx0", "h", "g", "c", "rhs", "lower", "upper", "gm",
-                                   "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost")),
-            not self._stop.rooms, self._command_bounds, self._slew, config.period, config.predict_step, self.lengths,
-            self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta, arr["node_speeds"], arr["x0"],
-            arr["out"])
+            self._centre, config.vehicle, *self._shift_args, self._buffer, n_int, self._m, self._lane_bound, obstacles.any, reference, MAX_QP_STEPS,
+            not self._stop.rooms, config.period, config.predict_step, self.lengths, self._speed_profile.u,
+            self._speed_profile.speed, self._stop.per_beta)
         self.reset()
 
     # -- memory ------------------------------------------------------------------------------
@@ -224,7 +215,7 @@ class MpcController:
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
-        if not (isinstance(state, np.ndarray) and state.dtype == np.float64 and state.shape == (N_STATES,)
+        if not (type(state) is np.ndarray and state.dtype is _FLOAT and state.shape == (N_STATES,)
                 and state.flags.c_contiguous):
             state = np.ascontiguousarray(check_state(state))  # raises, naming what is wrong, unless only the type was
         started = time.perf_counter()
@@ -232,9 +223,27 @@ class MpcController:
             self.prepare()
         condensed = self._prepared
         if self._one_call and condensed is not None and self._us is not None and self._line_u is not None:
-            decision = self._sampled(state, condensed, started)
-            if decision is not None:
-                return decision
+            # prepared, one iteration: the feedback phase in one kernel (`rti.sample_in`: the check, the
+            # projection, the QP, the shifted plan where it fails and, on a road without boxes, `finish`),
+            # with the same results as phase by phase; NOT_STEERABLE: nothing done, the check below raises
+            plan = condensed.outputs
+            args = (state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
+                    self._u_prev, *self._sample_args, *plan.arrays)
+            status, steps, alpha_front, alpha_rear, delta, beta, line_u, *costs = self._sample(*args)
+            self.profile["feedback"] += time.perf_counter() - started
+            if self._sample is sample_in:  # from now on without numba's dispatch: the arguments' types stay
+                self._sample = compiled(sample_in, args)
+            if status != NOT_STEERABLE:
+                self._prepared = None
+                if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
+                    cost = self._cost
+                else:
+                    self._ideal_u = condensed.ideal_u
+                    cost = dict(zip(_COST_KEYS, costs))
+                if self._stop.rooms:  # the no-passage brake decided in Python, then `finish`
+                    return self._finished(self._arrays["x0"], plan.xs, plan.us, status, cost, 1, steps, started, plan)
+                return self._decided(line_u, plan.xs, plan.us, plan, status, cost, delta, beta, alpha_front,
+                                     alpha_rear, 1, steps, started, ())
         if not steerable(state):
             state = check_state(state)
         x0 = self._frenet(state)
@@ -259,34 +268,6 @@ class MpcController:
             cost = self._cost
         return self._finished(x0, xs, us, status, cost, iterations, evaluations, started, _Outputs(xs.shape))
 
-    def _sampled(self, state, condensed: "_Condensed", started: float) -> Decision | None:
-        """`step` when the sample is prepared, with one iteration: the feedback phase in one
-        kernel (`rti.sample`: the check, the projection, the QP, the shifted plan where it fails
-        and, on a road without boxes, `finish`), with the same results as phase by phase. None:
-        the state fails `steerable` (nothing done)."""
-        arr, plan = self._arrays, condensed.outputs
-        feedback_started = time.perf_counter()
-        status = self._sample(state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
-                              self._u_prev, *self._sample_args, *plan.arrays)
-        self.profile["feedback"] += time.perf_counter() - feedback_started
-        if self._sample is sample:  # from now on without numba's dispatch: the arguments' types stay
-            self._sample = compiled(sample, (state, self._line_u, condensed.xs, condensed.us, condensed.finite,
-                                             self._xs, self._us, self._u_prev, *self._sample_args, *plan.arrays))
-        if status == NOT_STEERABLE:
-            return None
-        self._prepared = None
-        x0 = arr["x0"]  # rewritten by the next sample only
-        if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
-            cost = self._cost
-        else:
-            self._ideal_u = condensed.ideal_u
-            cost = dict(zip(COST_COMPONENTS + ("total",), arr["cost"].tolist()))
-        steps, alpha_front, alpha_rear = arr["out"].tolist()
-        if self._stop.rooms:  # the no-passage brake decided in Python, then `finish`
-            return self._finished(x0, plan.xs, plan.us, status, cost, 1, int(steps), started, plan)
-        return self._decided(x0, plan.xs, plan.us, plan, status, cost, alpha_front, alpha_rear, 1, int(steps), started,
-                             ())
-
     def _finished(self, x0, xs, us, status, cost, iterations, evaluations, started, out: "_Outputs") -> Decision:
         """The sample's Decision from its plan (xs, us): the no-passage brake decided, `rti.finish`
         (into `out`), the plan kept for the next sample."""
@@ -301,17 +282,18 @@ class MpcController:
                                          braking, self._stop.beta(x0) if braking else 0.0, status != FALLBACK,
                                          self._centre, self.config.vehicle, self._arrays["node_speeds"], out.command,
                                          out.predicted, out.predicted_global)
-        return self._decided(x0, xs, us, out, status, cost, float(alpha_front), float(alpha_rear), iterations,
-                             evaluations, started, tuple(events))
+        delta, beta = out.command.tolist()
+        return self._decided(float(x0[U]), xs, us, out, status, cost, delta, beta, float(alpha_front),
+                             float(alpha_rear), iterations, evaluations, started, tuple(events))
 
-    def _decided(self, x0, xs, us, out: "_Outputs", status, cost, alpha_front, alpha_rear, iterations, evaluations,
-                 started, events) -> Decision:
-        """The sample's Decision from its plan (xs, us) and finished outputs (the command, the state
-        it leads to), all kept for the next sample."""
+    def _decided(self, line_u, xs, us, out: "_Outputs", status, cost, delta, beta, alpha_front, alpha_rear,
+                 iterations, evaluations, started, events) -> Decision:
+        """The sample's Decision from its plan (xs, us) and finished outputs (the command (delta,
+        beta), the state it leads to), all kept for the next sample with the measurement's
+        centre-line parameter line_u."""
         self._cost = cost
         self._xs, self._us, self._u_prev, self._predicted = xs, us, out.command, out.predicted
-        self._line_u = float(x0[U])
-        delta, beta = out.command.tolist()
+        self._line_u = line_u
         return Decision(delta=delta, beta=beta, dt=self.config.period, cost=dict(cost), alpha_front=alpha_front,
                         alpha_rear=alpha_rear, predicted_state=out.predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],
@@ -321,8 +303,11 @@ class MpcController:
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""
         if self._us is None:  # no plan yet: hold the current command
             return self._rolled_out(x0, np.tile(self._u_prev, (self.config.intervals, 1)))
-        xs, us = self._shift.states(self._xs), self._us[self._shift.inputs]
-        xs[0] = x0
+        xs, us = np.empty_like(self._xs), np.empty_like(self._us)
+        args = (self._xs, self._us, x0, *self._shift_args, xs, us)
+        self._shift_kernel(*args)
+        if self._shift_kernel is shift_plan:  # from now on without numba's dispatch: the arguments' types stay
+            self._shift_kernel = compiled(shift_plan, args)
         return xs, us
 
     def _rolled_out(self, x0, us):
@@ -353,7 +338,7 @@ class MpcController:
         stop = self._stop
         held = stop.active is not None
         args = (xs, us, ideal_u, self._u_prev, held, stop.beta(xs[0]) if held else 0.0)
-        if not all(a.dtype == np.float64 and a.flags.c_contiguous for a in (xs, us, ideal_u)):
+        if not (xs.dtype is _FLOAT and us.dtype is _FLOAT and xs.flags.c_contiguous and us.flags.c_contiguous):
             return condense(*args, *self._condense_args)  # the entry point below takes these only
         status = self._condense_kernel(*args, *self._condense_args)
         if self._condense_kernel is condense:  # from now on without numba's dispatch: the arguments' types stay

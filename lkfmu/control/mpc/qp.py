@@ -92,16 +92,24 @@ def _row_support(row):
 
 
 @kernel
-def _gradient(rj, r0, g_out):
-    """g_out[:2N] = 2 R' r0 over R's nonzeros (r0 and g_out may be strided)."""
+def _gradients(rj, r0, r_dx0, g_out, g_dx0):
+    """g_out[:2N] = 2 R' r0 and g_dx0 = 2 R' r_dx0 (2N x 6) over R's nonzeros, in one pass over R."""
     for i in range(rj.shape[1]):
         g_out[i] = 0.0
+        for s in range(6):
+            g_dx0[i, s] = 0.0
     for row in range(r0.shape[0]):
         first, last = _row_support(row)
+        r = r0[row]
         for i in range(first, last):
-            g_out[i] += rj[row, i] * r0[row]
+            rji = rj[row, i]
+            g_out[i] += rji * r
+            for s in range(6):
+                g_dx0[i, s] += rji * r_dx0[row, s]
     for i in range(rj.shape[1]):
         g_out[i] *= 2.0
+        for s in range(6):
+            g_dx0[i, s] *= 2.0
 
 
 @kernel
@@ -221,9 +229,7 @@ def build_qp(xs, us, ends, a, b, errors, error_jac, lengths, taus, u_prev, weigh
             h_out[j, i] = h_out[i, j]
         h_out[i, i] = 2.0 * h_out[i, i] + 1e-9
     g_out[:] = 0.0
-    _gradient(rj, r0, g_out)
-    for s in range(6):
-        _gradient(rj, r_dx0[:, s], g_dx0[:, s])
+    _gradients(rj, r0, r_dx0, g_out, g_dx0)
     for s in range(N_SLACKS):
         h_out[n_u + s, n_u + s] = 2.0 * s_quad
         g_out[n_u + s] = s_lin

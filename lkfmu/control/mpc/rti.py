@@ -1,9 +1,9 @@
 """The real-time iteration's phases, each one compiled kernel over preallocated arrays.
 
-`MpcController` calls, per sample: `shift_states` and `condense` (the preparation: the plan
+`MpcController` calls, per sample: `shift_plan` and `condense` (the preparation: the plan
 moved on by one period, linearised, the errors to the ideal line, the obstacle sides and the
-speed reference at its nodes, the condensed QP and the factor of its Hessian), then `sample`
-(the feedback phase in one call: the measurement checked and projected on the centre line,
+speed reference at its nodes, the condensed QP and the factor of its Hessian), then `sample_in`
+(`sample` over the one buffer of `workspace`: the feedback phase in one call: the measurement checked and projected on the centre line,
 `feedback`: the QP moved to it, solved, its step taken, or the shifted plan where it fails; and,
 on a road without boxes, `finish`: the traction cut of `stopping`, the command clipped into its
 bounds and slew limits, the state it leads to). On a road with boxes Python decides the
@@ -13,17 +13,22 @@ the Decision: each phase is one call, its arrays the controller's, allocated onc
 
 import math
 
+import numpy as np
+
 from lkfmu._jit import kernel
 from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, MIN_SPEED
 from lkfmu.control.mpc.dense_qp import factor
 from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, VX, VY, global_to_frenet, held_rollout, ideal_errors_along,
                                      linearise_plan)
 from lkfmu.control.mpc.obstacles import node_sides
-from lkfmu.control.mpc.qp import build_qp, feedback_qp, lane_bounds, solve_condensed, step_plan
+from lkfmu.control.mpc.qp import N_SLACKS, build_qp, feedback_qp, lane_bounds, solve_condensed, step_plan
 from lkfmu.control.mpc.speed_profile import speeds_at
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
+WORKSPACE = ("ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "h", "g", "c", "rhs", "lower", "upper", "r0",
+             "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost",
+             "node_speeds", "x0", "out", "geometry", "limits", "weights", "command_bounds", "slew")  # `workspace`'s
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
 NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
@@ -40,6 +45,99 @@ def compiled(function, args):
         return function
     found = overloads.get(tuple(function.typeof_pyval(value) for value in args))
     return function if found is None else found.entry_point
+
+
+@kernel
+def _take(buf, start, size):
+    """buf[start:start + size], or a new array where buf is too short (`workspace`'s sizing)."""
+    if start + size <= buf.shape[0]:
+        return buf[start:start + size]
+    return np.empty(size)
+
+
+@kernel
+def workspace(buf, n_int, m):
+    """The real-time iteration's float arrays (WORKSPACE, for n_int intervals and m rows) as views
+    of one buffer, in a row, and the length they take. One buffer is one argument of `sample_in`
+    where there were 30 (each an object to look up and unbox), and its pages are neighbours;
+    from a short buffer (empty) the arrays are new ones and the length is the size to allocate.
+    The controller fills the fixed ones (geometry, limits, weights, command bounds, slew)."""
+    n_u = 2 * n_int
+    n = n_u + N_SLACKS
+    o = 0
+    ends = _take(buf, o, n_int * 6).reshape((n_int, 6))
+    o += n_int * 6
+    a = _take(buf, o, n_int * 36).reshape((n_int, 6, 6))
+    o += n_int * 36
+    b = _take(buf, o, n_int * 12).reshape((n_int, 6, 2))
+    o += n_int * 12
+    errors = _take(buf, o, (n_int + 1) * 2).reshape((n_int + 1, 2))
+    o += (n_int + 1) * 2
+    error_jac = _take(buf, o, (n_int + 1) * 6).reshape((n_int + 1, 2, 3))
+    o += (n_int + 1) * 6
+    bounds = _take(buf, o, n_int + 1)
+    o += n_int + 1
+    speed_ref = _take(buf, o, n_int + 1)
+    o += n_int + 1
+    h = _take(buf, o, n * n).reshape((n, n))
+    o += n * n
+    g = _take(buf, o, n)
+    o += n
+    c = _take(buf, o, m * n).reshape((n, m)).T  # Fortran order: a column of C contiguous
+    o += m * n
+    rhs = _take(buf, o, m)
+    o += m
+    lower = _take(buf, o, n)
+    o += n
+    upper = _take(buf, o, n)
+    o += n
+    r0 = _take(buf, o, 5 * n_int)
+    o += 5 * n_int
+    rj = _take(buf, o, 5 * n_int * n_u).reshape((5 * n_int, n_u))
+    o += 5 * n_int * n_u
+    r_dx0 = _take(buf, o, 5 * n_int * 6).reshape((5 * n_int, 6))
+    o += 5 * n_int * 6
+    c_dx0 = _take(buf, o, m * 6).reshape((m, 6))
+    o += m * 6
+    g_dx0 = _take(buf, o, n_u * 6).reshape((n_u, 6))
+    o += n_u * 6
+    gm = _take(buf, o, (n_int + 1) * 6 * n_u).reshape((n_int + 1, 6, n_u))
+    o += (n_int + 1) * 6 * n_u
+    cm = _take(buf, o, (n_int + 1) * 6).reshape((n_int + 1, 6))
+    o += (n_int + 1) * 6
+    phi = _take(buf, o, (n_int + 1) * 36).reshape((n_int + 1, 6, 6))
+    o += (n_int + 1) * 36
+    linv = _take(buf, o, n * n).reshape((n, n))
+    o += n * n
+    work = _take(buf, o, (n + 4) * n).reshape((n + 4, n))
+    o += (n + 4) * n
+    lam = _take(buf, o, m + 2 * n)
+    o += m + 2 * n
+    z = _take(buf, o, n)
+    o += n
+    dx0 = _take(buf, o, 6)
+    o += 6
+    cost = _take(buf, o, 5)
+    o += 5
+    node_speeds = _take(buf, o, n_int + 1)
+    o += n_int + 1
+    x0 = _take(buf, o, 6)
+    o += 6
+    out = _take(buf, o, 3)
+    o += 3
+    geometry = _take(buf, o, 7)
+    o += 7
+    limits = _take(buf, o, 7)
+    o += 7
+    weights = _take(buf, o, 9)
+    o += 9
+    command_bounds = _take(buf, o, 4).reshape((2, 2))
+    o += 4
+    slew = _take(buf, o, 2)
+    o += 2
+    return (ends, a, b, errors, error_jac, bounds, speed_ref, h, g, c, rhs, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0,
+            gm, cm, phi, linv, work, lam, z, dx0, cost, node_speeds, x0, out, geometry, limits, weights,
+            command_bounds, slew, o)
 
 
 @kernel
@@ -65,6 +163,18 @@ def shift_states(xs, inside, node, span, offset, out):
             low, high = xs[j, i], xs[j + 1, i]
             out[k, i] = (high - low) / span[index] * offset[index] + low
     return out
+
+
+@kernel
+def shift_plan(xs, us, x0, inside, node, span, offset, inputs, new_xs, new_us):
+    """The plan (xs, us) moved on by one period (`controller._Shift`: `shift_states`, the inputs
+    in force at each new interval's midpoint) into (new_xs, new_us), x0 its first node."""
+    shift_states(xs, inside, node, span, offset, new_xs)
+    for i in range(6):
+        new_xs[0, i] = x0[i]
+    for k in range(inputs.shape[0]):
+        new_us[k, 0] = us[inputs[k], 0]
+        new_us[k, 1] = us[inputs[k], 1]
 
 
 @kernel
@@ -146,7 +256,7 @@ def sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, 
     the global measurement `state` checked (`steerable`) and projected on the centre line into
     x0 (from u_guess), the QP `condense` prepared around (xs, us) solved there (`feedback`; where
     there is none, `finite` False, or it fails: the last plan (plan_xs, plan_us) shifted by one period
-    as `shift_states` and `controller._Shift.inputs` give it, from x0) into (new_xs, new_us), and
+    from x0, `shift_plan`) into (new_xs, new_us), and
     with `with_finish` (a road without boxes: no brake to decide) `finish` without braking, the
     traction cut unless falling back. out: the active-set steps and, with `with_finish`, the
     slip angles. Returns NOT_STEERABLE or the status: FALLBACK, CONVERGED or
@@ -163,13 +273,29 @@ def sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, 
         status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
     else:
         status, steps = FALLBACK, 0
-        shift_states(plan_xs, inside, node, span, offset, new_xs)
-        new_xs[0] = x0
-        for k in range(inputs.shape[0]):
-            new_us[k] = plan_us[inputs[k]]
+        shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
     out[0] = steps
     if with_finish:
         out[1], out[2] = finish(x0, new_xs, new_us, u_prev, command_bounds, slew, period, predict_step, lengths,
                                 stations, speeds, per_beta, False, 0.0, status != FALLBACK, centre, p, node_speeds,
                                 command, predicted, predicted_global)
     return status
+
+
+@kernel
+def sample_in(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
+              buf, n_int, m, lane_bound, with_obstacles, dense, max_steps, with_finish, period, predict_step, lengths,
+              stations, speeds, per_beta, new_xs, new_us, command, predicted, predicted_global):
+    """`sample` with its arrays in the one buffer `buf` (`workspace`): what `MpcController.step`
+    calls. Returns what the Decision needs as scalars: the status, the active-set steps, the
+    slip angles and the command (both with `with_finish`), the measurement's centre-line
+    parameter and the cost (position, orientation, speed, slip, total)."""
+    (_, _, _, _, _, _, _, h, g, c, rhs, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv, work, lam, z, dx0,
+     cost, node_speeds, x0, out, geometry, limits, weights, command_bounds, slew, _) = workspace(buf, n_int, m)
+    status = sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset,
+                  inputs, geometry, lane_bound, with_obstacles, limits, weights[7:], dense, max_steps, rj, r0, r_dx0,
+                  c_dx0, g_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, cost, with_finish,
+                  command_bounds, slew, period, predict_step, lengths, stations, speeds, per_beta, node_speeds, x0, out,
+                  new_xs, new_us, command, predicted, predicted_global)
+    return (status, int(out[0]), out[1], out[2], command[0], command[1], x0[0], cost[0], cost[1], cost[2], cost[3],
+            cost[4])

@@ -226,11 +226,11 @@ class MpcController:
             # prepared, one iteration: the feedback phase in one kernel (`rti.sample_in`: the check, the
             # projection, the QP, the shifted plan where it fails and, on a road without boxes, `finish`),
             # with the same results as phase by phase; NOT_STEERABLE: nothing done, the check below raises
-            plan = condensed.outputs
+            plan, feedback_started = condensed.outputs, time.perf_counter()
             args = (state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
                     self._u_prev, *self._sample_args, *plan.arrays)
             status, steps, alpha_front, alpha_rear, delta, beta, line_u, *costs = self._sample(*args)
-            self.profile["feedback"] += time.perf_counter() - started
+            self.profile["feedback"] += time.perf_counter() - feedback_started
             if self._sample is sample_in:  # from now on without numba's dispatch: the arguments' types stay
                 self._sample = compiled(sample_in, args)
             if status != NOT_STEERABLE:

@@ -131,8 +131,8 @@ class MpcController:
                             sides=np.zeros(n_int + 1, dtype=np.int64))
         arr = self._arrays
         self._limits, self._geometry, self._weights = arr["limits"], arr["geometry"], arr["weights"]
-        self._limits[:] = d_min, d_max, b_min, b_max, config.steering_rate_limit, config.braking_rate_limit, \
-            config.slip_limit
+        self._limits[:] = (d_min, d_max, b_min, b_max, config.steering_rate_limit, config.braking_rate_limit,
+                           config.slip_limit)
         self._command_bounds = arr["command_bounds"]  # (delta, beta): lower, upper
         self._command_bounds[:] = self._limits[[[0, 2], [1, 3]]]
         self._slew = arr["slew"]  # largest change of the held command
@@ -155,9 +155,9 @@ class MpcController:
         self._sample, self._condense_kernel, self._shift_kernel = sample_in, condense, shift_plan
         self._shift_args = shift.inside, shift.node, shift.span, shift.offset, shift.inputs
         self._sample_args = (
-            self._centre, config.vehicle, *self._shift_args, self._buffer, n_int, self._m, self._lane_bound, obstacles.any, reference, MAX_QP_STEPS,
-            not self._stop.rooms, config.period, config.predict_step, self.lengths, self._speed_profile.u,
-            self._speed_profile.speed, self._stop.per_beta)
+            self._centre, config.vehicle, *self._shift_args, self._buffer, n_int, self._m, self._lane_bound,
+            obstacles.any, reference, MAX_QP_STEPS, not self._stop.rooms, config.period, config.predict_step,
+            self.lengths, self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta)
         self.reset()
 
     # -- memory ------------------------------------------------------------------------------

@@ -2,13 +2,15 @@
 
 `MpcController` calls, per sample: `shift_plan` and `condense` (the preparation: the plan
 moved on by one period, linearised, the errors to the ideal line, the obstacle sides and the
-speed reference at its nodes, the condensed QP and the factor of its Hessian), then `sample_in`
-(`sample` over the one buffer of `workspace`: the feedback phase in one call: the measurement checked and projected on the centre line,
-`feedback`: the QP moved to it, solved, its step taken, or the shifted plan where it fails; and,
-on a road without boxes, `finish`: the traction cut of `stopping`, the command clipped into its
-bounds and slew limits, the state it leads to). On a road with boxes Python decides the
-no-passage brake (`stopping.NoPassageBrake.update`) between `sample` and `finish`. Python builds
-the Decision: each phase is one call, its arrays the controller's, allocated once.
+speed reference at its nodes, the condensed QP and the factor of its Hessian), then
+`sample_in` (`sample` over the one buffer of `workspace`: the feedback phase in one call: the
+measurement checked and projected on the centre line, `feedback`: the QP moved to it, solved,
+its step taken, or the shifted plan where it fails; and, on a road without boxes, `finish`: the
+traction cut of `stopping`, the command clipped into its bounds and slew limits, the state it
+leads to). On a road with boxes Python decides the no-passage brake
+(`stopping.NoPassageBrake.update`) between `sample_in` and `finish`. Python builds the Decision
+from the scalars `sample_in` returns: each phase is one call, its arrays the controller's,
+allocated once.
 """
 
 import math
@@ -26,8 +28,8 @@ from lkfmu.control.mpc.speed_profile import speeds_at
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
-WORKSPACE = ("ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "h", "g", "c", "rhs", "lower", "upper", "r0",
-             "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost",
+WORKSPACE = ("ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "h", "g", "c", "rhs", "lower", "upper",
+             "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost",
              "node_speeds", "x0", "out", "geometry", "limits", "weights", "command_bounds", "slew")  # `workspace`'s
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
 NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)

@@ -118,7 +118,7 @@ def _vcan_started(request, tmp_path_factory):
             "vcan_guest" in getattr(item, "fixturenames", ()) for item in request.session.items):
         yield None
         return
-    started = _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
+    started = _start_vcan(tmp_path_factory.mktemp("vcan"))
     yield started
     _stop(*started[0])
 
@@ -135,7 +135,7 @@ def vcan_guest(request, _vcan_started, tmp_path_factory):
     """{part: its folder} once every vcan part ran (see _start_vcan)."""
     import subprocess
 
-    started = _vcan_started or _start_vcan(tmp_path_factory.mktemp("vcan"), request.getfixturevalue("fmi2_fmus"))
+    started = _vcan_started or _start_vcan(tmp_path_factory.mktemp("vcan"))
     (process, *build), folders, out = started
     if _vcan_started is None:
         request.addfinalizer(lambda: _stop(process, *build))
@@ -149,31 +149,43 @@ def vcan_guest(request, _vcan_started, tmp_path_factory):
     return folders
 
 
-def _start_vcan(out: Path, fmi2_fmus: dict):
-    """Start every registered vcan part on vcan0, into folders under `out`: natively where the host
-    has vcan0, else in one virtme-ng guest (Debian's kernel under qemu without KVM: a boot costs
-    30-60 s, so one boot serves all parts). Returns the processes (the guest's, then the kernel
-    build's), {part: its folder} and `out`; each part's exit status is in FOLDER/part.status and its
-    output in FOLDER/part.out; out/timeline holds when each part ended.
+def _start_vcan(out: Path):
+    """Start every registered vcan part on vcan0, into folders under `out`, with the FMI 2.0 FMUs
+    built into out/fmus: natively where the host has vcan0, else in one virtme-ng guest (Debian's
+    kernel under qemu without KVM: a boot costs 30-60 s, so one boot serves all parts). Returns the
+    processes (the guest's, then the kernel build's), {part: its folder} and `out`; each part's exit
+    status is in FOLDER/part.status and its output in FOLDER/part.out; out/timeline holds when each
+    part ended.
 
     A Python process's imports cost a minute or more in the guest, so the parts' processes are
     forked by one Python that imported them once (tests/forkserver.py: same command lines, files,
     environment, signals and exit statuses). numba would compile for minutes there: the host
     compiles the kernels for a generic CPU while the guest boots (tests/kernel_cache.py, into
-    out/kernels) and the fork server loads them from that cache before it forks anything."""
+    out/kernels), having built the FMUs first, and the fork server loads them from that cache
+    before it forks anything (so the guest boots while the FMUs are built: its parts need them
+    only then). The repository's modules are compiled to bytecode before: where
+    PYTHONDONTWRITEBYTECODE is set (as on this project's machines) the guest would compile them
+    from source, 20-100 times slower than the host (where compiling them is a quarter of their
+    import time)."""
+    import compileall
     import os
     import subprocess
 
     import kernel_cache
+    from lkfmu.fmu.build import build_fmus
 
     require_tool("candump", "records the bus (can-utils)")
-    fmus = Path(fmi2_fmus["LaneKeepingController"]).parent
+    for package in ("lkfmu", "harness", "can_dbc", "tests"):
+        compileall.compile_dir(REPO / package, quiet=1)
+    fmus = out / "fmus"
     folders = {name: out / name for name in _VCAN_PARTS}
     lines = ["set -u", f"mark() {{ echo \"$(date +%s.%N) $1\" >> {out}/timeline; }}", "mark booted"]
     guest = not native_vcan()
     python = sys.executable
     build = []
-    if guest:
+    if not guest:
+        build_fmus(fmus, force=True)
+    else:
         vng = require_tool("vng", "boots a guest kernel with vcan (pip install virtme-ng)")
         require_tool("qemu-system-x86_64", "runs the guest (apt qemu-system-x86)")
         kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")

@@ -1,10 +1,11 @@
 """The numba kernels for the vcan guest: compiled on the host, loaded from the cache in the guest.
 
 Under emulation (qemu without KVM) numba compiles for minutes, and the kernels as plain Python
-make the MPC ECU's samples take seconds. So the host compiles them (`build`), in a process of
-its own with `NUMBA_CPU_NAME=generic` (the guest's CPU is qemu's, not the host's: numba keys a
-cached kernel by the CPU name and features, which `ENV` fixes for both), into
-`$LKFMU_CACHE_DIR` (lkfmu/_jit.py), by running what the guest runs: Algorithm 1 and the MPC in
+make the MPC ECU's samples take seconds. So the host compiles them (`build`, after it built the
+FMI 2.0 FMUs the guest's parts run: the guest boots meanwhile), in a process of its own with
+`NUMBA_CPU_NAME=generic` (the guest's CPU is qemu's, not the host's: numba keys a cached kernel
+by the CPU name and features, which `ENV` fixes for both), into `$LKFMU_CACHE_DIR`
+(lkfmu/_jit.py), by running what the guest runs: Algorithm 1 and the MPC in
 process, the FMUs co-simulated, the ECU's core fed frames; then, in a new process that runs the
 same with the kernels loaded from the cache, it lists those called from Python (not only as
 another kernel's callee, whose code the caller's carries) with their signatures. The guest's
@@ -13,7 +14,7 @@ them, and from then on any compilation in it or a child fails at once, naming th
 emulation it would take minutes, and it means the host's build missed it. A kernel not listed
 loads from the cache where a child calls it.
 
-    python tests/kernel_cache.py build CACHE_DIR FMU_DIR   # on the host, with ENV set
+    python tests/kernel_cache.py build CACHE_DIR FMU_DIR   # on the host, with ENV set: builds the FMUs there
 """
 
 import importlib
@@ -77,10 +78,14 @@ def _run_parts(fmus: Path, runs: Path) -> None:
 
 
 def build(cache: Path, fmus: Path) -> None:
-    """Compile into `cache` every kernel the guest's parts use (see the module's doc), then list
-    those called from Python, with their signatures, in `cache`/SIGNATURES (`listing`)."""
+    """Build the FMI 2.0 FMUs into `fmus`, compile into `cache` every kernel the guest's parts use
+    (see the module's doc), then list those called from Python, with their signatures, in
+    `cache`/SIGNATURES (`listing`)."""
     import subprocess
 
+    from lkfmu.fmu.build import build_fmus
+
+    build_fmus(fmus, force=True)
     _run_parts(fmus, cache / "runs" / "compiled")
     subprocess.run([sys.executable, __file__, "list", str(cache), str(fmus)], check=True)
     (cache / BUILT).touch()

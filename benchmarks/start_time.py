@@ -10,10 +10,10 @@ run on that tree in turn with this one (PYTHONPATH), in the same rounds. `python
 interpreter's start and exit, for scale. The first doStep is the first call of either FMU
 model's `do_step` (the run's process exits there). CPU: the process's user and system time
 (over the wall time, a host busy with other jobs inflates it far less). Each tree builds its
-FMUs once, into a temporary folder, in a warm-up run that is not counted; the children cache
-their bytecode in that folder too, and each tree's runs use a cache folder of their own there
-(`LKFMU_CACHE_DIR`): the warm-up compiles the kernels (numba's cache and, where the tree has
-it, the module compiled ahead of time that an FMU build makes).
+FMUs once, into a temporary folder, with `lkfmu build` and a warm-up run that are not counted;
+the children cache their bytecode in that folder too, and each tree's runs use a cache folder
+of their own there (`LKFMU_CACHE_DIR`): the warm-up compiles the kernels (numba's cache and,
+where the tree has it, the module compiled ahead of time that `lkfmu build` makes).
 """
 
 import sys
@@ -122,9 +122,12 @@ def main() -> None:
 
     try:
         for label, tree in trees:  # warm-up: builds the FMUs, fills the caches
+            build = [python, "-m", "harness.cli", "build", "--out", str(folder / label / "fmu")]
             warm = [python, "-m", "harness.cli", "run", args.scenario, "--quiet", "--stop-time", "0.1",
                     "--fmu-dir", str(folder / label / "fmu"), "--out", str(folder / label / "warm")]
-            subprocess.run(warm, env=_environment(tree, folder, label), cwd=folder, check=True, capture_output=True)
+            for command in (build, warm):
+                subprocess.run(command, env=_environment(tree, folder, label), cwd=folder, check=True,
+                               capture_output=True)
         times = {(label, name): [] for label, _ in trees for name in commands(label)}
         for _ in range(args.repeat):
             for label, tree in trees:

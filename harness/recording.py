@@ -458,6 +458,7 @@ class RerunRecorder:
         try:
             import rerun as rr
         except ImportError as error:  # installed but broken
+            self.closed = True  # nothing to close: no file
             raise LkfmuError(UNAVAILABLE.format(f"it cannot be imported: {error}")) from None
 
         self.rr = rr
@@ -466,6 +467,7 @@ class RerunRecorder:
             stream.save(str(self.path))
         except RuntimeError as error:  # rerun's "Failed to create file: ...": the folder gone, full, read-only
             stream.disconnect()
+            self.closed = True  # nothing to close: no file
             raise LkfmuError(f"{self.path}: cannot write the recording: {error}") from None
         self.stream = stream
         self._static_world(self.scenario)

@@ -38,7 +38,8 @@ class RunFilesError(LkfmuError):
     """A run file that cannot be written: a full disk, a folder removed or not writable."""
 
 
-def _unwritable(path, error: OSError) -> RunFilesError:
+def run_files_error(path, error: OSError) -> RunFilesError:
+    """The error of a run file at `path` that `error` did not let be written."""
     return RunFilesError(f"{path}: cannot write the run's files: {error.strerror or error}")
 
 
@@ -55,7 +56,7 @@ def new_run_directory(root: Path, name: str) -> Path:
         except FileExistsError:
             continue
         except OSError as error:
-            raise _unwritable(path, error) from error
+            raise run_files_error(path, error) from error
     raise FileExistsError(f"cannot create a new run directory under {root}")
 
 
@@ -69,7 +70,7 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as error:
-        raise _unwritable(directory, error) from error
+        raise run_files_error(directory, error) from error
     return directory, created
 
 
@@ -155,19 +156,20 @@ class RunFiles:
             self.directory.mkdir(parents=True, exist_ok=True)
             (self.directory / "scenario.toml").write_text(scenario_text)
         except OSError as error:
-            raise _unwritable(self.directory, error) from error
+            raise run_files_error(self.directory, error) from error
         self._steps = self._open("timeseries.csv", STEP_COLUMNS)
         self._samples = self._open("samples.csv", SAMPLE_COLUMNS)
         self._events = self._open("events.log")
         self._step_blocks = []  # step rows not yet written
         self._sample_rows = []  # sample rows' cells not yet written
         self._due = clock.monotonic() + WRITE_INTERVAL
+        self.started = False  # whether the run has handed over an event or rows
 
     def _open(self, name: str, columns: tuple = ()):
         try:
             handle = open(self.directory / name, "wb", buffering=0)
         except OSError as error:
-            raise _unwritable(self.directory / name, error) from error
+            raise run_files_error(self.directory / name, error) from error
         if columns:
             header = io.StringIO()
             csv.writer(header).writerow(columns)
@@ -175,16 +177,19 @@ class RunFiles:
         return handle
 
     def add_steps(self, rows: np.ndarray) -> None:
+        self.started = True
         self._step_blocks.append(rows)
         if clock.monotonic() >= self._due:
             self.flush()
 
     def add_samples(self, rows: list[dict]) -> None:
+        self.started = True
         self._sample_rows += [list(_SAMPLE_CELLS(row)) for row in rows]
         if clock.monotonic() >= self._due:
             self.flush()
 
     def event(self, time: float, level: str, text: str) -> None:
+        self.started = True
         self.flush()  # the rows up to the event first
         _write(self._events, f"{time:10.6f} {level.upper():5s} {text}\n")
 
@@ -217,7 +222,7 @@ def _write(handle, text: str) -> None:
         while data:
             data = data[os.write(handle.fileno(), data):]
     except OSError as error:
-        raise _unwritable(handle.name, error) from error
+        raise run_files_error(handle.name, error) from error
 
 
 def write_geometry(path: Path, scenario) -> None:

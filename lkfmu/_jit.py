@@ -226,7 +226,7 @@ def aot_folder() -> Path | None:
 
 def _refused(folder: Path, error: Exception) -> None:
     print(f"lkfmu: ignoring the kernels compiled ahead of time in {folder} ({type(error).__name__}: {error}); "
-          "numba compiles them (the next FMU build compiles the module again)", file=sys.stderr)
+          "numba compiles them (the next `lkfmu build` compiles the module again)", file=sys.stderr)
     import shutil
 
     shutil.rmtree(folder, ignore_errors=True)

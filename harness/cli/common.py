@@ -97,12 +97,12 @@ def _close(sinks) -> None:
 def execute(scenario, args, start) -> int:
     """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
     whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
-    (an LkfmuError) removes the directory again. The exit status: 0 completed or stopped,
+    (an LkfmuError before the run's first event) removes the directory again. The exit status: 0 completed or stopped,
     1 failed, 130 interrupted."""
     import shutil
 
     from harness.recording import BATCH_ROWS, REALTIME_BATCH_ROWS, RerunRecorder
-    from harness.rundir import RunFiles, RunFilesError, run_directory, write_geometry
+    from harness.rundir import RunFiles, run_directory, run_files_error, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED, STOPPED
 
@@ -123,8 +123,8 @@ def execute(scenario, args, start) -> int:
         result = start(sinks, progress)
     except BaseException as error:
         _close(sinks)
-        if isinstance(error, LkfmuError) and not isinstance(error, RunFilesError) and created:
-            shutil.rmtree(directory, ignore_errors=True)  # bad input: no run; a full disk keeps what it has
+        if isinstance(error, LkfmuError) and created and not (sinks and sinks[0].started):
+            shutil.rmtree(directory, ignore_errors=True)  # found at set-up: no run; a run's files stay
         raise
     finally:
         close_progress()
@@ -137,8 +137,7 @@ def execute(scenario, args, start) -> int:
         try:
             write_evaluation(evaluation, directory / "evaluation.json")
         except OSError as error:
-            raise RunFilesError(f"{directory / 'evaluation.json'}: cannot write the run's files: "
-                                f"{error.strerror or error}") from error
+            raise run_files_error(directory / "evaluation.json", error) from error
         if recorder:
             recorder.finish(evaluation)
     except BaseException:

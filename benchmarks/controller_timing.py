@@ -9,6 +9,7 @@ Pinned to one core. Per scenario and over all samples: controller wall time per 
 wall time (its solve times over the run's wall time) of
 - `trace`: run_closed_loop alone (the trace kept in memory),
 - `simulate`: as `lkfmu simulate` runs it, with the run files (CSV) and the recording (run.rrd),
+  their closing included (the recording opens at the run's first steps, or at its close),
 - `FMU`: the co-simulation of both FMUs through the fmpy master with the same sinks, as
   `lkfmu run --can none` does.
 `cpu`: the real-time factor over the process's CPU time, which a host busy with other jobs
@@ -46,17 +47,17 @@ def _timed(run, scenario, repeat: int, folder: Path | None):
     rtf, cpu, share, solve = [], [], [], None
     for k in range(repeat + 1):
         sinks = _with_files(folder / str(k), scenario) if folder else []
-        started = time.process_time()
+        started, wall = time.process_time(), time.perf_counter()
         result = run(scenario, sinks)
-        used = time.process_time() - started
-        for sink in sinks:
+        for sink in sinks:  # the files' and the recording's last writes are the run's too
             sink.close()
+        used, wall = time.process_time() - started, time.perf_counter() - wall
         if k:
             times = result.trace.column("solve_time", "samples")
             solve = times if solve is None else np.concatenate([solve, times])
-            rtf.append(scenario.t_end / result.wall_time)
+            rtf.append(scenario.t_end / wall)
             cpu.append(scenario.t_end / used)
-            share.append(times.sum() / result.wall_time)
+            share.append(times.sum() / wall)
     return float(np.median(rtf)), float(np.median(cpu)), float(np.median(share)), solve
 
 

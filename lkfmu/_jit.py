@@ -41,6 +41,7 @@ _LKFMU_IMPORT = re.compile(r"^from lkfmu\.([\w.]+) import", re.MULTILINE)
 _USES_KERNEL = "from lkfmu._jit import kernel"
 AOT_MODULE, AOT_INDEX = "lkfmu_kernels", "kernels.pickle"  # the extension module, {kernel: [(key, export)]}
 COLLECT = "LKFMU_AOT_COLLECT"  # lkfmu/_aot.py's: the file where a run notes the kernels it calls from Python
+_COLLECTING = bool(os.environ.get(COLLECT))
 
 
 def numba_version() -> str:
@@ -321,7 +322,7 @@ class _Kernel:
         return _numba().core.types.Dispatcher(self.dispatcher)
 
     def __call__(self, *args, **kwargs):
-        if kwargs:
+        if kwargs or not (self._compiled or _COLLECTING):  # none compiled ahead: numba's, which checks the types
             return self.dispatcher(*args, **kwargs)
         classes = tuple(map(type, args))
         target = self._by_classes.get(classes)  # arguments whose classes are their types (floats, ...)
@@ -333,7 +334,7 @@ class _Kernel:
             target = self._compiled.get(key) if None not in key else None
             if target is None:
                 target = self.dispatcher
-                if None not in key and os.environ.get(COLLECT):
+                if None not in key and _COLLECTING:
                     _note(self, key, args)
             self._targets[key] = target
             if all(kind in _SCALARS or kind is float for kind in classes):

@@ -32,11 +32,13 @@ def cmd_build(args) -> int:
 
 def compile_kernels(fmu_dir: Path) -> None:
     """Compile the kernels a run calls ahead of time (lkfmu/_aot.py), found by a short run of
-    the FMUs in `fmu_dir`, once for these sources and this machine: later runs start without
-    numba."""
+    the FMUs in `fmu_dir` and an in-process one, once for these sources and this machine: later
+    runs start without numba."""
     from lkfmu._aot import build
 
-    line = build([[sys.executable, "-m", "harness.cli", "run", DEFAULT_SCENARIO, "--stop-time", "0.3", "--quiet",
-                   "--no-recording", "--fmu-dir", str(fmu_dir.resolve()), "--out", "run"]])
+    cli = [sys.executable, "-m", "harness.cli"]
+    line = build([[*cli, "run", DEFAULT_SCENARIO, "--stop-time", "0.3", "--quiet", "--no-recording",
+                   "--fmu-dir", str(fmu_dir.resolve()), "--out", "run"],
+                  [*cli, "simulate", DEFAULT_SCENARIO, "--quiet", "--no-recording", "--out", "simulate"]])
     if line:
         print(line, file=sys.stderr)

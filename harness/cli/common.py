@@ -84,21 +84,24 @@ def _progress(enabled: bool):
     return update, bar.close
 
 
-def _close(sinks) -> None:
-    """Close every sink, each whatever the others do: the error that stopped the run is the
-    one raised; a sink that cannot close (a full disk) is said in one line."""
+def _close(sinks, raised: BaseException) -> None:
+    """Close every sink, each whatever the others do: `raised`, the error that stopped the run,
+    is the one raised; a sink that cannot close for another reason says so in one line."""
+    from harness.rundir import RunFilesError
+
     for sink in sinks:
         try:
             sink.close()
         except Exception as error:  # noqa: BLE001 - the others still close
-            print(f"lkfmu: {' '.join(str(error).splitlines())}", file=sys.stderr)
+            if not (isinstance(error, RunFilesError) and isinstance(raised, RunFilesError)):  # the same disk
+                print(f"lkfmu: {' '.join(str(error).splitlines())}", file=sys.stderr)
 
 
 def execute(scenario, args, start) -> int:
     """Make the run directory, run `start(sinks, progress)` with its sinks and finish the files
     whatever happens, so that an interrupted run leaves readable ones; a set-up that fails
-    (an LkfmuError before the run's first event) removes the directory again. The exit status: 0 completed or stopped,
-    1 failed, 130 interrupted."""
+    (an LkfmuError before the run's first event or row) removes the directory again. The exit
+    status: 0 completed or stopped, 1 failed, 130 interrupted."""
     import shutil
 
     from harness.recording import BATCH_ROWS, REALTIME_BATCH_ROWS, RerunRecorder
@@ -110,7 +113,7 @@ def execute(scenario, args, start) -> int:
         raise KeyboardInterrupt(interrupt.pending())  # before the run: nothing written
     directory, created = run_directory(args.out, scenario.name)
     text = _scenario_text(scenario)
-    sinks = []
+    sinks, files = [], None
     progress, close_progress = _progress(not args.quiet)
     try:
         files = RunFiles(directory, text)
@@ -122,8 +125,8 @@ def execute(scenario, args, start) -> int:
         sinks += [recorder] if recorder else []
         result = start(sinks, progress)
     except BaseException as error:
-        _close(sinks)
-        if isinstance(error, LkfmuError) and created and not (sinks and sinks[0].started):
+        _close(sinks, error)
+        if isinstance(error, LkfmuError) and created and not (files and files.started):
             shutil.rmtree(directory, ignore_errors=True)  # found at set-up: no run; a run's files stay
         raise
     finally:
@@ -140,8 +143,8 @@ def execute(scenario, args, start) -> int:
             raise run_files_error(directory / "evaluation.json", error) from error
         if recorder:
             recorder.finish(evaluation)
-    except BaseException:
-        _close(sinks)
+    except BaseException as error:
+        _close(sinks, error)
         raise
     if args.plot:
         from harness.plots import plot_run
@@ -156,4 +159,3 @@ def execute(scenario, args, start) -> int:
         return 0
     print(f"lkfmu: run ended {result.status}: {' '.join(result.message.splitlines())}", file=sys.stderr)
     return 1
-

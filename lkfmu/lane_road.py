@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lkfmu.road import Box, CentreLine, LineArrays, Obstacle, Road, curvature
+from lkfmu.road import Box, CentreLine, LineArrays, Obstacle, Road, curvature, line_values
 
 BEHIND = 20.0  # m of centre line behind the closest point
 AHEAD = 120.0  # m ahead: the MPC's horizon (about 1.5 s) at up to 80 m/s; Algorithm 1's samples a few metres
@@ -114,15 +114,6 @@ def _hermite(breaks, starts, ends, start_slopes, end_slopes) -> CentreLine:
     return CentreLine(LineArrays(np.asarray(breaks, dtype=float), *coefficients), is_graph=False)
 
 
-def _evaluate(arrays: LineArrays, u: np.ndarray):
-    """Points and first and second derivatives in u (each (n, 2)) of a piecewise cubic."""
-    k = np.clip(np.searchsorted(arrays.breaks, u, side="right") - 1, 0, len(arrays.breaks) - 2)
-    s = (u - arrays.breaks[k])[:, None]
-    c = np.stack([arrays.cx[k], arrays.cy[k]], axis=1)  # (n, 2, 4)
-    point = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * c[..., 3]))
-    return point, c[..., 1] + s * (2 * c[..., 2] + 3 * s * c[..., 3]), 2 * c[..., 2] + 6 * s * c[..., 3]
-
-
 def _detours(obstacles, u: np.ndarray):
     """The detours' offset (eq. 15) and its derivative at u."""
     offset, slope = np.zeros_like(u), np.zeros_like(u)
@@ -145,7 +136,7 @@ def ideal_from_lane(centre: CentreLine, obstacles) -> CentreLine:
     breaks = breaks[np.concatenate([[True], np.diff(breaks) > 1e-6])]
 
     def at(u, side):
-        point, d1, d2 = _evaluate(centre.arrays, u)
+        point, d1, d2 = line_values(centre.arrays, u)
         speed = np.hypot(d1[:, 0], d1[:, 1])
         tangent = d1 / speed[:, None]
         normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])

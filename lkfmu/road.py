@@ -64,6 +64,16 @@ def line_point(line, u):
     return x, y, dx, dy, ddx, ddy
 
 
+def line_values(arrays: LineArrays, u: np.ndarray):
+    """Points and first and second derivatives in u (each (n, 2)) at the parameters u (n,):
+    `line_point`'s operations, in its order, on arrays."""
+    k = np.clip(np.searchsorted(arrays.breaks, u, side="right") - 1, 0, len(arrays.breaks) - 2)
+    s = (u - arrays.breaks[k])[:, None]
+    c = np.stack([arrays.cx[k], arrays.cy[k]], axis=1)  # (n, 2, 4)
+    point = c[..., 0] + s * (c[..., 1] + s * (c[..., 2] + s * c[..., 3]))
+    return point, c[..., 1] + s * (2.0 * c[..., 2] + 3.0 * s * c[..., 3]), 2.0 * c[..., 2] + 6.0 * s * c[..., 3]
+
+
 @kernel
 def line_third_derivatives(line, u):
     """d^3 X / du^3 and d^3 Y / du^3 at u (constant on a segment)."""
@@ -130,7 +140,7 @@ class CentreLine:
     def position(self, u) -> np.ndarray:
         """Points (..., 2) at parameters u."""
         u = np.atleast_1d(np.asarray(u, dtype=float))
-        return np.array([line_point(self.arrays, float(v))[:2] for v in u]).reshape(u.shape + (2,))
+        return line_values(self.arrays, u.ravel())[0].reshape(u.shape + (2,))
 
     def heading(self, u: float) -> float:
         """Direction of the tangent at u [rad]."""
@@ -142,6 +152,14 @@ class CentreLine:
         n = max(2, int(math.ceil((self.end - self.start) / spacing)) + 1)
         u = np.linspace(self.start, self.end, n)
         return u, self.position(u)
+
+    def normals(self, spacing: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+        """The points of `sample` and the unit normals (left) there, from the tangent's heading
+        as `heading` gives it."""
+        u, _ = self.sample(spacing)
+        points, tangents, _ = line_values(self.arrays, u)
+        headings = np.array([math.atan2(dy, dx) for dx, dy in tangents.tolist()])
+        return points, np.column_stack([-np.sin(headings), np.cos(headings)])
 
     @cached_property
     def _search_grid(self):
@@ -162,9 +180,7 @@ class CentreLine:
 
     def offset_points(self, offset: float, spacing: float = 0.25) -> np.ndarray:
         """Points of the parallel curve at a lateral distance (left positive), e.g. lane edges."""
-        u, points = self.sample(spacing)
-        headings = np.array([self.heading(v) for v in u])
-        normals = np.column_stack([-np.sin(headings), np.cos(headings)])
+        points, normals = self.normals(spacing)
         return points + offset * normals
 
 
@@ -379,4 +395,5 @@ class Road:
     def lane_edges(self, spacing: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
         """Left and right lane margins as point arrays (N, 2)."""
         half = self.lane_width / 2
-        return self.centre.offset_points(half, spacing), self.centre.offset_points(-half, spacing)
+        points, normals = self.centre.normals(spacing)
+        return points + half * normals, points + -half * normals

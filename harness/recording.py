@@ -34,6 +34,7 @@ import threading
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -393,6 +394,19 @@ class _Rows(RowBlock):
         return columns
 
 
+class _Column(NamedTuple):
+    """A component column as `send_columns` takes it: its descriptor and its arrow array."""
+
+    descriptor: object
+    array: object
+
+    def component_descriptor(self):
+        return self.descriptor
+
+    def as_arrow_array(self):
+        return self.array
+
+
 class _Sender:
     """Runs the recorder's sends in a thread of its own, in order (rerun's encoder releases the
     GIL); `close` waits for the last one and re-raises a send that failed."""
@@ -470,68 +484,87 @@ class RerunRecorder:
             self.closed = True  # nothing to close: no file
             raise LkfmuError(f"{self.path}: cannot write the recording: {error}") from None
         self.stream = stream
-        self._static_world(self.scenario)
-        self._static_styles()
-        self.stream.log("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
-                                                    media_type="text/markdown"), static=True)
+        self._send([*self._static_world(self.scenario), *self._static_styles(),
+                    self._static("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
+                                                             media_type="text/markdown"))])
         for event in self._early_events:
             self._log_event(*event)
         self._early_events.clear()
 
-    def _static_world(self, scenario: Scenario) -> None:
+    def _static_world(self, scenario: Scenario) -> list:
         rr, road = self.rr, scenario.road
         _, centre = road.centre.sample(0.25)
         _, ideal = road.ideal_line.sample(0.25)
         left, right = road.lane_edges(0.25)
-        log, points = self.stream.log, rr.Radius.ui_points
-        self._static_world_transform(1)
-        log("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
-                                                                  draw_order=40), static=True)
-        log("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
-                                                                   draw_order=35), static=True)
-        log("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50),
-            static=True)
-        log("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75), draw_order=10),
-            static=True)
-        log("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
-                                                      draw_order=20), static=True)
-        log("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0), draw_order=30),
-            static=True)
+        static, points = self._static, rr.Radius.ui_points
+        chunks = [
+            self._world_transform(1),
+            static("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
+                                                                         draw_order=40)),
+            static("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
+                                                                          draw_order=35)),
+            static("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50)),
+            static("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75),
+                                                        draw_order=10)),
+            static("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
+                                                              draw_order=20)),
+            static("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0),
+                                                            draw_order=30)),
+        ]
         if road.obstacles:
             boxes = [_closed(o.box.corners()) for o in road.obstacles]
-            log("world/obstacles", rr.LineStrips2D(boxes, colors=OBSTACLE_COLOUR, radii=points(1.5), draw_order=25),
-                static=True)
+            chunks.append(static("world/obstacles", rr.LineStrips2D(boxes, colors=OBSTACLE_COLOUR, radii=points(1.5),
+                                                                    draw_order=25)))
             # labels beside the boxes, not over the path: 1 m beyond the box's side away from the centre line
             anchors = []
             for box in boxes:
                 x, y = box[:-1].mean(axis=0)
                 outward = y >= centre[np.argmin(np.abs(centre[:, 0] - x)), 1]
                 anchors.append([x, box[:, 1].max() + 1.0 if outward else box[:, 1].min() - 1.0])
-            log("world/obstacles/labels", rr.Points2D(anchors, radii=points(0.1), colors=OBSTACLE_COLOUR,
-                                                      labels=[o.name for o in road.obstacles], show_labels=True),
-                static=True)
+            chunks.append(static("world/obstacles/labels", rr.Points2D(
+                anchors, radii=points(0.1), colors=OBSTACLE_COLOUR, labels=[o.name for o in road.obstacles],
+                show_labels=True)))
         gates = _gates(scenario)
         if gates:
             lines = [[[g.x_start, g.y + side * g.width / 2], [g.x_end, g.y + side * g.width / 2]]
                      for g in gates for side in (-1, 1)]
-            log("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0), draw_order=26),
-                static=True)
             cones = [point for line in lines for point in _cones(*line)]
-            log("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27),
-                static=True)
-            log("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
-                                                  radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
-                                                  labels=[f"gate {k + 1}" for k in range(len(gates))]), static=True)
+            chunks += [
+                static("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0),
+                                                                 draw_order=26)),
+                static("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27)),
+                static("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
+                                                         radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
+                                                         labels=[f"gate {k + 1}" for k in range(len(gates))])),
+            ]
+        return chunks
 
-    def _static_styles(self) -> None:
-        rr = self.rr
-        for entity, series in recorded_series(self.scenario).items():
-            self.stream.log(entity, rr.SeriesLines(names=series.name, colors=series.colour, widths=1.25 if series.held else 2.0,
-                                                   interpolation_mode="StepAfter" if series.held else "Linear"),
-                            static=True)
-        for bound in self.bounds:
-            self.stream.log(bound.entity, rr.SeriesLines(names=bound.name, colors=bound.colour, widths=1.0),
-                            static=True)
+    def _static_styles(self) -> list:
+        """Each series' style and each bound's: two batches of SeriesLines built at once, a row of
+        them to each entity."""
+        rr, series = self.rr, recorded_series(self.scenario)
+        held = [style.held for style in series.values()]
+        return [*self._static_rows(list(series), rr.SeriesLines.columns(
+                    names=[style.name for style in series.values()], colors=[style.colour for style in series.values()],
+                    widths=[1.25 if h else 2.0 for h in held],
+                    interpolation_mode=["StepAfter" if h else "Linear" for h in held])),
+                *self._static_rows([bound.entity for bound in self.bounds], rr.SeriesLines.columns(
+                    names=[bound.name for bound in self.bounds], colors=[bound.colour for bound in self.bounds],
+                    widths=[1.0] * len(self.bounds)))]
+
+    def _static_rows(self, entities: list[str], columns) -> list:
+        """Static chunks: row k of `columns` (an archetype's `columns`, a row an entity) to entities[k]."""
+        arrays = [(column.component_descriptor(), column.as_arrow_array()) for column in columns]
+        return [self.rr.chunk.Chunk.from_columns(entity, [], [_Column(descriptor, array[k:k + 1])
+                                                              for descriptor, array in arrays])
+                for k, entity in enumerate(entities)]
+
+    def _static(self, entity: str, archetype):
+        """The chunk of `log(entity, archetype, static=True)`'s row: sent with others at once, without
+        the batcher, which costs a static row several times what its chunk costs."""
+        return self.rr.chunk.Chunk.from_columns(entity, [], [
+            self.rr.ComponentColumn(batch.component_descriptor(), batch, lengths=[len(batch.as_arrow_array())])
+            for batch in archetype.as_component_batches()])
 
     def add_steps(self, rows: np.ndarray) -> None:
         if self.stream is None and self.step_rows.count + len(rows) > 1:
@@ -556,10 +589,19 @@ class RerunRecorder:
         self.stream.set_time("step", sequence=step)
         self.stream.log(f"events/{event_source(text)}", self.rr.TextLog(text, level=TEXT_LEVELS.get(level, "INFO")))
 
-    def _send(self, entity: str, times, steps, columns) -> None:
+    def _send(self, chunks: list) -> None:
+        """Send chunks to the file in one call (a call a chunk costs more)."""
+        self.rr.send_chunks(chunks, recording=self.stream)
+
+    def _indexes(self, times: np.ndarray, steps: np.ndarray) -> list:
+        """The rows' places on both timelines, as `send_columns` takes them (built once a batch)."""
         rr = self.rr
-        self.stream.send_columns(entity, indexes=[rr.TimeColumn("sim_time", duration=times),
-                                                  rr.TimeColumn("step", sequence=steps)], columns=columns)
+        return [rr.TimeColumn("sim_time", duration=times), rr.TimeColumn("step", sequence=steps)]
+
+    def _scalars(self, values: np.ndarray) -> list:
+        """`Scalars.columns(scalars=values)`, one value a row, without its shape inference."""
+        rr = self.rr
+        return [rr.ComponentColumn(rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(values))]
 
     def flush(self) -> None:
         """Send every buffered row."""
@@ -589,24 +631,38 @@ class RerunRecorder:
         self.steps += count
 
     def _send_step_columns(self, rows: dict, steps: np.ndarray, kept: np.ndarray) -> None:
-        rr, times, count = self.rr, rows["time"], len(steps)
+        rr, chunk, count = self.rr, self.rr.chunk.Chunk.from_columns, len(steps)
+        indexes = self._indexes(rows["time"], steps)
+        chunks = []
         for column, entity in self.step_signals.items():
             values = rows[column]
             if column in RISK_TIMES:
                 values = np.minimum(values, RISK_TIME_CLIP)  # inf (no crossing ahead) too
             values[~np.isfinite(values)] = np.nan  # a gap in the plot rather than inf
-            self._send(entity, times, steps, rr.Scalars.columns(scalars=values))
+            chunks.append(chunk(entity, indexes, self._scalars(values)))
         pose = np.column_stack([rows["X"], rows["Y"], rows["psi"]])
         footprints = self._footprints(pose)
-        self._send("world/vehicle/footprint", times, steps,
-                   rr.LineStrips2D.columns(strips=footprints).partition([1] * count))
+        chunks.append(chunk("world/vehicle/footprint", indexes, self._strips(footprints)))
         if len(kept):
-            self._send("world/vehicle/footprints", times[kept], steps[kept],
-                       rr.LineStrips2D.columns(strips=footprints[kept]).partition([1] * len(kept)))
-        self._send("world/vehicle/cog", times, steps, rr.Points2D.columns(positions=pose[:, :2]))
+            chunks.append(chunk("world/vehicle/footprints", self._indexes(rows["time"][kept], steps[kept]),
+                                self._strips(footprints[kept])))
+        chunks.append(chunk("world/vehicle/cog", indexes, rr.Points2D.columns(positions=pose[:, :2])))
         translation = np.column_stack([pose[:, :2], np.zeros(count)])
-        self._send("world/follow", times, steps, rr.Transform3D.columns(  # the car's frame, Y up
-            translation=translation, scale=np.tile([1.0, -1.0, 1.0], (count, 1))))
+        chunks.append(chunk("world/follow", indexes, rr.Transform3D.columns(  # the car's frame, Y up
+            translation=translation, scale=np.tile([1.0, -1.0, 1.0], (count, 1)))))
+        self._send(chunks)
+
+    def _strips(self, outlines: np.ndarray) -> list:
+        """`LineStrips2D.columns(strips=outlines).partition(ones)`, a strip a row, for closed
+        outlines (N, 5, 2): the strips' offsets made at once where rerun counts them one by one."""
+        import pyarrow as pa
+        from rerun.encodings import Vec2DBatch
+
+        rr, points = self.rr, outlines.shape[1]
+        strips = pa.ListArray.from_arrays(np.arange(0, points * len(outlines) + 1, points, dtype=np.int32),
+                                          Vec2DBatch(outlines.reshape(-1)).as_arrow_array(),
+                                          type=rr.components.LineStrip2DBatch._ARROW_DATATYPE)
+        return [rr.ComponentColumn(rr.LineStrips2D.descriptor_strips(), rr.components.LineStrip2DBatch(strips))]
 
     def _send_samples(self) -> None:
         self._open()
@@ -616,15 +672,16 @@ class RerunRecorder:
         self._dispatch(self._send_sample_columns, rows)
 
     def _send_sample_columns(self, rows: dict) -> None:
-        rr, times, steps = self.rr, rows["time"], rows["step"].astype(np.int64)
-        for column, entity in SAMPLE_SIGNALS.items():
-            self._send(entity, times, steps, rr.Scalars.columns(scalars=rows[column]))
+        rr, chunk, times, steps = self.rr, self.rr.chunk.Chunk.from_columns, rows["time"], rows["step"].astype(np.int64)
+        indexes = self._indexes(times, steps)
+        chunks = [chunk(entity, indexes, self._scalars(rows[column])) for column, entity in SAMPLE_SIGNALS.items()]
         for bound in self.bounds:  # a line over the batch: its first and last sample
             at = np.flatnonzero(times >= bound.start)
             if len(at):
                 ends = at[[0, -1]]
                 span = np.array([max(times[ends[0]], bound.start), times[ends[1]]])
-                self._send(bound.entity, span, steps[ends], rr.Scalars.columns(scalars=np.full(2, bound.value)))
+                chunks.append(chunk(bound.entity, self._indexes(span, steps[ends]), self._scalars(np.full(2, bound.value))))
+        self._send(chunks)
 
     def _footprints(self, pose: np.ndarray) -> np.ndarray:
         """Closed footprint outlines (N, 5, 2) for poses (N, 3), as geometry.vehicle_footprint."""
@@ -639,8 +696,8 @@ class RerunRecorder:
         """Store the evaluation and close the file."""
         self.flush()
         self._open()
-        self.stream.log("evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
-                                                           media_type="text/markdown"), static=True)
+        self._send([self._static("evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
+                                                                     media_type="text/markdown"))])
         self.close()
 
     def close(self) -> None:
@@ -656,7 +713,7 @@ class RerunRecorder:
             finally:
                 try:
                     stretch = _path_frame(self.scenario, self.extents)[2]
-                    self._static_world_transform(stretch)
+                    self._send([self._world_transform(stretch)])
                     _send_blueprint(self.rr, self.stream, blueprint(self.scenario, self.extents))
                 finally:
                     self.stream.disconnect()
@@ -665,8 +722,8 @@ class RerunRecorder:
                     # swept once it has no Python reference left
                     self.rr.bindings.flush_and_cleanup_orphaned_recordings()
 
-    def _static_world_transform(self, stretch: int) -> None:
-        self.stream.log("world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]), static=True)
+    def _world_transform(self, stretch: int):
+        return self._static("world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]))
 
 
 def _cones(start, end, spacing: float = 5.0) -> list:

@@ -19,8 +19,8 @@ from lkfmu.trace import STEP_COLUMNS
 
 
 def read_rrd(path: Path) -> dict:
-    """entity path -> {column name: list of values} over all chunks, the chunks' row counts per
-    entity, and the store entries."""
+    """entity path -> {column name: list of values} over all chunks (`row_id`: the rows' RowIds,
+    which order them as they were logged), the chunks' row counts per entity, and the store entries."""
     from rerun.chunk import RrdReader
 
     reader = RrdReader(path)
@@ -31,11 +31,11 @@ def read_rrd(path: Path) -> dict:
         chunk_rows.setdefault(str(chunk.entity_path), []).append(table.num_rows)
         columns = entities.setdefault(str(chunk.entity_path), {})
         for name in table.schema.names:
-            if name in ("log_time", "rerun.controls.RowId"):
+            if name == "log_time":
                 continue
             column = table.column(name)
             values = column.cast("int64").to_pylist() if name in ("sim_time", "step") else column.to_pylist()
-            columns.setdefault(name, []).extend(values)
+            columns.setdefault("row_id" if name == "rerun.controls.RowId" else name, []).extend(values)
     return {"entities": entities, "chunk_rows": chunk_rows, "recordings": reader.recordings(),
             "blueprints": reader.blueprints()}
 
@@ -46,13 +46,14 @@ def texts(entity: dict, column: str) -> list[str]:
 
 
 def events(rrd: dict) -> list[tuple[float, str, str, str]]:
-    """(time, source, level, text) of every event, in time order (stable)."""
+    """(time, source, level, text) of every event, in time order, those at one time in the order
+    they were logged (their RowIds), as the viewer lists them."""
     rows = []
     for path, entity in rrd["entities"].items():
         if path.startswith("/events/"):
-            rows += [(time * 1e-9, path.removeprefix("/events/"), level[0], text[0])
-                     for time, level, text in zip(entity["sim_time"], entity["TextLog:level"], entity["TextLog:text"])]
-    return sorted(rows, key=lambda row: row[0])
+            rows += [(time * 1e-9, row_id, path.removeprefix("/events/"), level[0], text[0]) for time, row_id, level, text
+                     in zip(entity["sim_time"], entity["row_id"], entity["TextLog:level"], entity["TextLog:text"])]
+    return [(time, *rest) for time, _, *rest in sorted(rows, key=lambda row: row[:2])]
 
 
 def stored_evaluation(path) -> str:

@@ -1,57 +1,99 @@
 """What recording costs: real-time factors of in-process runs with and without run.rrd.
 
-    python benchmarks/recording_overhead.py [--repeat N] [SCENARIO ...]   (default: every shipped one)
+    python benchmarks/recording_overhead.py [--repeat N] [--reference TREE] [SCENARIO ...]
+                                            (default: every shipped one)
 
 Pinned to one core. Both variants write the CSV files (RunFiles); the difference is the Rerun
-recorder alone (medians of N interleaved pairs). The target is a recording cost of at most 20 % of a
-run's time.
+recorder alone (medians of N interleaved pairs, after a warm-up of each). Besides the real-time
+factors and the recording's share of a recorded run's wall time: the recording's cost per run in
+ms of wall time and of the process's CPU time (all threads: rerun encodes and writes in its own),
+which a host busy with other jobs inflates less. The target is a recording cost of at most 20 % of
+a run's time. `--reference TREE` runs the same measurement on another checkout (e.g. main's) in a
+subprocess, scenario by scenario in turn with this one, and prints both rows one above the other.
 """
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from harness.recording import RerunRecorder
-from harness.rundir import RunFiles
-from lkfmu.scenario import resolve_scenario, shipped_scenarios
-from lkfmu.simulation import run_closed_loop
 
+def timed(scenario, folder: Path, record: bool) -> tuple[float, float]:
+    """Wall and CPU time of one run with its files (and the recording), their closing included."""
+    from harness.recording import RerunRecorder
+    from harness.rundir import RunFiles
+    from lkfmu.simulation import run_closed_loop
 
-def timed(scenario, folder: Path, record: bool) -> float:
     files = RunFiles(folder, "")
     sinks = [files] + ([RerunRecorder(folder / "run.rrd", scenario, "")] if record else [])
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     run_closed_loop(scenario, sinks=sinks)
     for sink in sinks:
         sink.close()
-    return time.perf_counter() - started
+    return time.perf_counter() - started, time.process_time() - cpu
+
+
+def measure(name: str, repeat: int) -> dict:
+    """Median wall and CPU times of `repeat` interleaved pairs of runs, in this process."""
+    from lkfmu.scenario import resolve_scenario
+
+    scenario = resolve_scenario(name)
+    root = Path(tempfile.mkdtemp(prefix="lkfmu_recording_"))
+    timed(scenario, root / "warm-plain", False)
+    timed(scenario, root / "warm", True)
+    pairs = [(timed(scenario, root / f"p{k}", False), timed(scenario, root / f"r{k}", True))
+             for k in range(repeat)]  # interleaved, so that drift hits both alike
+    (plain, plain_cpu), (recorded, recorded_cpu) = np.median(pairs, axis=0)
+    return {"t_end": scenario.t_end, "plain": plain, "recorded": recorded,
+            "cost_cpu": float(np.median([r[1] - p[1] for p, r in pairs]))}
+
+
+def _row(label: str, figures: dict) -> str:
+    plain, recorded = figures["plain"], figures["recorded"]
+    return (f"{label:22s}{figures['t_end'] / plain:11.2f}{figures['t_end'] / recorded:14.2f}"
+            f"{(recorded - plain) * 1e3:12.1f}{figures['cost_cpu'] * 1e3:10.1f}{(recorded - plain) / recorded:9.1%}")
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--reference", metavar="TREE", help="also measure this checkout (rows marked ref)")
+    parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one scenario's figures
     parser.add_argument("scenario", nargs="*", help="shipped scenario names (default: all)")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    root = Path(tempfile.mkdtemp(prefix="lkfmu_recording_"))
-    print(f"{'scenario':16s}{'RTF plain':>11s}{'RTF recorded':>14s}{'recording cost':>16s}")
-    plain_total = recorded_total = 0.0
+    if args.json:
+        print(json.dumps(measure(args.scenario[0], args.repeat)))
+        return
+    from lkfmu.scenario import shipped_scenarios
+
+    print(f"one core, medians of {args.repeat} interleaved pairs; cost = recorded - plain run, "
+          f"share = cost / recorded run (wall time)")
+    print(f"{'scenario':22s}{'RTF plain':>11s}{'RTF recorded':>14s}{'cost ms':>12s}{'cpu ms':>10s}{'share':>9s}")
+    totals = {"ref": [0.0, 0.0], "": [0.0, 0.0]}
     for name in args.scenario or shipped_scenarios():
-        scenario = resolve_scenario(name)
-        timed(scenario, root / f"{name}-warm", True)  # warm-up
-        pairs = [(timed(scenario, root / f"{name}-p{k}", False), timed(scenario, root / f"{name}-r{k}", True))
-                 for k in range(args.repeat)]  # interleaved, so that drift hits both alike
-        plain, recorded = np.median(pairs, axis=0)
-        plain_total += plain
-        recorded_total += recorded
-        print(f"{name:16s}{scenario.t_end / plain:11.2f}{scenario.t_end / recorded:14.2f}"
-              f"{(recorded - plain) / recorded:15.1%}")
-    print(f"{'all':16s}{'':25s}{(recorded_total - plain_total) / recorded_total:15.1%}")
+        rows = []
+        if args.reference:
+            command = [sys.executable, __file__, "--json", "--repeat", str(args.repeat), name]
+            env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
+            output = subprocess.run(command, env=env, check=True, capture_output=True, text=True).stdout
+            rows.append(("ref", json.loads(output.splitlines()[-1])))
+        rows.append(("", measure(name, args.repeat)))
+        for tag, figures in rows:
+            totals[tag][0] += figures["plain"]
+            totals[tag][1] += figures["recorded"]
+            print(_row(f"{name} ({tag})" if tag else name, figures), flush=True)
+    for tag, (plain, recorded) in totals.items():
+        if recorded:
+            print(f"{'all' + (f' ({tag})' if tag else ''):22s}{'':25s}{(recorded - plain) * 1e3:12.1f}{'':10s}"
+                  f"{(recorded - plain) / recorded:9.1%}")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ kernel called from Python notes its argument types' key and numba signature, the
 those in a new process into `aot_folder()`: the module and its index ({kernel: [(key, export
 name)]}), moved into place whole. Kernels or signatures that pycc cannot compile are left out
 (numba serves them at run time); where nothing compiles, or there is no writable cache folder,
-there is no module and the kernels are numba's, as without this.
+there is no module and the kernels are numba's, as without this. `prune()` removes what other
+sources' versions and killed builds left in the cache (`lkfmu build` calls both).
 
     python -m lkfmu._aot compile FOLDER   # FOLDER/signatures.pickle -> FOLDER/<module>, FOLDER/<index>
 """
@@ -21,7 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from lkfmu._jit import AOT_INDEX, AOT_MODULE, COLLECT, HAS_NUMBA, aot_folder
+from lkfmu._jit import AOT_INDEX, AOT_MODULE, COLLECT, HAS_NUMBA, aot_folder, kernel_sources_key
+from lkfmu.cache import LEFTOVER_SECONDS, STALE_DAYS, VERSION, prune_files, prune_versions
 
 SIGNATURES = "signatures.pickle"
 
@@ -35,7 +37,7 @@ def build(commands: list[list[str]]) -> str | None:
         return None
     try:
         folder.parent.mkdir(parents=True, exist_ok=True)
-        lock = open(folder.parent / f"{folder.name}.lock", "w")
+        lock = open(_lock_path(folder.parent, folder.name), "w")
     except OSError as error:
         return f"lkfmu: kernels not compiled ahead of time: {error}"
     with lock:
@@ -45,7 +47,7 @@ def build(commands: list[list[str]]) -> str | None:
 
 def _build(commands: list[list[str]], folder: Path) -> str:
     started = time.perf_counter()
-    work = Path(tempfile.mkdtemp(dir=folder.parent, prefix=".build-"))
+    work = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f"{_BUILD}{folder.name}-"))  # its lock held
     try:
         env = {**os.environ, COLLECT: str(work / SIGNATURES)}
         for command in commands:
@@ -68,6 +70,61 @@ def _build(commands: list[list[str]], folder: Path) -> str:
         return f"lkfmu: {done.stdout.strip()} in {time.perf_counter() - started:.0f} s, into {folder}"
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+_BUILD = ".build-"  # a build's work folder: `.build-<version>-<random>`
+
+
+def _lock_path(folder: Path, version: str) -> Path:
+    return folder / f"{version}.lock"
+
+
+def prune() -> str | None:
+    """Remove from the cache the kernels of other sources' versions not used for STALE_DAYS
+    (the modules compiled ahead of time and numba's folders: lkfmu/cache.py `prune_versions`),
+    the work folders of builds that died (their version's lock free), the locks of versions
+    gone, and the files of writes that died (`prune_files`); a line saying what was removed."""
+    folder = aot_folder()
+    if folder is None:
+        return None
+    aot, now = folder.parent, time.time()
+    removed = [*prune_versions("aot", folder.name), *prune_versions("numba", kernel_sources_key()), *prune_files()]
+    for path in aot.glob(f"{_BUILD}*"):
+        version = path.name.removeprefix(_BUILD).split("-")[0]
+        if VERSION.fullmatch(version):
+            done = _unless_building(aot, version, lambda: shutil.rmtree(path))
+        else:  # a build of 9e5d540 or before, named without its version: by its age
+            done = now - _modified(path) > LEFTOVER_SECONDS
+            if done:
+                shutil.rmtree(path, ignore_errors=True)
+        if done:
+            removed.append(path)
+    for path in aot.glob("*.lock"):
+        if not (aot / path.stem).exists() and now - _modified(path) > STALE_DAYS * 86400 \
+                and _unless_building(aot, path.stem, path.unlink):
+            removed.append(path)
+    if not removed:
+        return None
+    return f"lkfmu: removed {len(removed)} stale entries from the cache in {aot.parent} (kernels of other " \
+           f"sources not used for {STALE_DAYS} days, leftovers of killed builds and writes)"
+
+
+def _modified(path: Path) -> float:
+    try:
+        return path.lstat().st_mtime
+    except OSError:  # removed meanwhile (another prune)
+        return time.time()
+
+
+def _unless_building(aot: Path, version: str, remove) -> bool:
+    """`remove()` done holding `version`'s build lock, unless a build holds it; whether done."""
+    try:
+        with open(_lock_path(aot, version), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # BlockingIOError: its build is running
+            remove()
+        return True
+    except OSError:
+        return False
 
 
 def _last_line(text: str) -> str:

@@ -33,12 +33,14 @@ def cmd_build(args) -> int:
 def compile_kernels(fmu_dir: Path) -> None:
     """Compile the kernels a run calls ahead of time (lkfmu/_aot.py), found by a short run of
     the FMUs in `fmu_dir` and an in-process one, once for these sources and this machine: later
-    runs start without numba."""
-    from lkfmu._aot import build
+    runs start without numba. Then what other sources' versions and killed builds left in the
+    cache is removed (lkfmu/_aot.py `prune`)."""
+    from lkfmu._aot import build, prune
 
     cli = [sys.executable, "-m", "harness.cli"]
     line = build([[*cli, "run", DEFAULT_SCENARIO, "--stop-time", "0.3", "--quiet", "--no-recording",
                    "--fmu-dir", str(fmu_dir.resolve()), "--out", "run"],
                   [*cli, "simulate", DEFAULT_SCENARIO, "--quiet", "--no-recording", "--out", "simulate"]])
-    if line:
-        print(line, file=sys.stderr)
+    for line in (line, prune()):
+        if line:
+            print(line, file=sys.stderr)

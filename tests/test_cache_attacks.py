@@ -1,0 +1,196 @@
+"""The per-user cache attacked as users meet it (lkfmu/cache.py, lkfmu/_aot.py, `lkfmu build`):
+a cache folder given as a relative path, the leftovers of other sources' versions and of killed
+builds and writes removed (and nothing that a live process uses), kernels compiled ahead of time
+never called with arguments of other types than theirs, FMUs extracted whole or not at all."""
+
+import fcntl
+import json
+import os
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from lkfmu.cache import STALE_DAYS, cache_root, cached
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_cache_folder_is_absolute_whatever_the_variables_say(tmp_path, monkeypatch):
+    """A relative LKFMU_CACHE_DIR is taken from the working folder once (`lkfmu build` runs
+    its collection and compilation in another folder: with the relative path they looked for
+    their files there and compiled nothing), `~` is expanded, and a relative XDG_CACHE_HOME is
+    ignored, as the XDG specification says."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("LKFMU_CACHE_DIR", "relative/cache")
+    assert cache_root() == tmp_path / "relative" / "cache"
+    monkeypatch.setenv("LKFMU_CACHE_DIR", "~/mine")
+    assert cache_root() == tmp_path / "home" / "mine"
+    monkeypatch.delenv("LKFMU_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative")
+    assert cache_root() == tmp_path / "home" / ".cache" / "lkfmu"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_root() == tmp_path / "xdg" / "lkfmu"
+
+
+def _aged(path: Path, days: float) -> Path:
+    """`path` and what it holds last read and written `days` ago."""
+    when = time.time() - days * 86400
+    for item in [*path.rglob("*"), path] if path.is_dir() else [path]:
+        os.utime(item, (when, when), follow_symlinks=False)
+    return path
+
+
+def _file(path: Path, days: float = 0.0, text: str = "x") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return _aged(path, days)
+
+
+def test_lkfmu_build_removes_what_no_process_can_use_and_keeps_the_rest(tmp_path, monkeypatch, capsys):
+    """`lkfmu build` (compile_kernels, here with LKFMU_AOT=0 so that it compiles nothing)
+    removes other sources' kernel folders not used for STALE_DAYS (modules compiled ahead of
+    time, numba's), their locks, the work folders of builds that died (their version's lock
+    free), a removal cut short, killed writes' `.part` files and numba's old `.tmp.` files,
+    and cache entries not read for STALE_DAYS. It keeps this tree's folders, other versions
+    used lately, a build's work folder while its lock is held, a `.part` whose writer holds its
+    lock, and recent entries; a second pass removes nothing."""
+    from harness.cli.build import compile_kernels
+    from lkfmu._jit import aot_folder, kernel_sources_key
+
+    monkeypatch.setenv("LKFMU_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("LKFMU_AOT", "0")
+    mine, numba = aot_folder(), tmp_path / "cache" / "numba"
+    aot = mine.parent
+    old, recent, building = "0123456789abcdef", "fedcba9876543210", "00000000000000aa"
+    stale = STALE_DAYS + 1
+    kept = [_file(mine / "kernels.pickle", stale), _file(aot / f"{mine.name}.lock", stale),
+            _file(aot / recent / "kernels.pickle", 1), _file(aot / f"{recent}.lock", stale),
+            _file(aot / f".build-{building}-live" / "signatures.pickle"), _file(aot / f"{building}.lock", stale),
+            _file(numba / kernel_sources_key() / "k.nbi", stale), _file(numba / recent / "k.nbi", 1),
+            _file(numba / recent / "k.nbi.tmp.0123", 0.001),
+            _file(tmp_path / "cache" / "dbc" / "fresh.pickle", 1), _file(tmp_path / "cache" / "dbc" / "live.part", 1),
+            _file(tmp_path / "cache" / "aot" / "not-a-version" / "mine.txt", stale)]
+    gone = [_aged(_file(aot / old / "kernels.pickle").parent, stale), _file(aot / f"{old}.lock", stale),
+            _file(aot / f"{'1' * 16}.lock", stale),  # a version whose build failed long ago
+            _aged(_file(aot / f".build-{old}-dead" / "signatures.pickle").parent, 0.01),
+            _aged(_file(aot / ".build-k2j4x7_q" / "signatures.pickle").parent, 1),  # 9e5d540's name
+            _file(aot / f".stale-{recent}-12" / "kernels.pickle").parent,  # a prune killed midway
+            _aged(_file(numba / old / "k.nbi").parent, stale), _file(numba / recent / "k.nbc.tmp.4567", 1),
+            _file(tmp_path / "cache" / "dbc" / "old.pickle", stale), _file(tmp_path / "cache" / "dbc" / "dead.part", 1),
+            _file(tmp_path / "cache" / "fmu-description" / "dead.part", 1)]
+    with open(aot / f"{building}.lock", "a") as build_lock, open(kept[10], "rb") as writer:
+        fcntl.flock(build_lock, fcntl.LOCK_EX)  # a build of that version is running
+        fcntl.flock(writer, fcntl.LOCK_EX)  # so is the write of that entry
+        compile_kernels(tmp_path)
+        (line,) = capsys.readouterr().err.splitlines()
+        assert f"removed {len(gone)} stale entries from the cache in {tmp_path / 'cache'}" in line
+        assert [path for path in gone if os.path.lexists(path)] == []
+        assert [path for path in kept if not path.exists()] == []
+        compile_kernels(tmp_path)
+        assert capsys.readouterr().err == ""
+
+
+def test_a_cache_entry_is_written_under_its_lock_and_a_killed_write_leaves_a_part_prune_removes(tmp_path,
+                                                                                                 monkeypatch):
+    """`cached` holds a lock on its `.part` file while it writes: a writer killed with SIGKILL
+    (here while pickling its value) leaves the file, whose lock is then free, and prune_files
+    removes it once a minute old; the entry is made again by the next process."""
+    from lkfmu.cache import prune_files
+
+    monkeypatch.setenv("LKFMU_CACHE_DIR", str(tmp_path / "cache"))
+    code = ("import os, signal\nfrom lkfmu.cache import cached\n"
+            "class Killed:\n    def __reduce__(self):\n        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "cached('kind', b'source', Killed)\n")
+    done = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
+    assert done.returncode == -9
+    (part,) = (tmp_path / "cache" / "kind").glob("*.part")
+    assert prune_files() == []  # under a minute old: it could be a live writer's
+    _aged(part, 0.001)
+    assert prune_files() == [part] and not part.exists()
+    assert cached("kind", b"source", lambda: 42) == 42 and cached("kind", b"source", lambda: 0) == 42
+
+
+TUPLE_KERNELS = '''
+import numpy as np
+from lkfmu._jit import kernel
+
+@kernel
+def head_sum(p):
+    a = p[0]
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i]
+    return s
+'''
+
+
+@pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): _type_key caches a tuple's key by its id, so "
+                   "an array in it whose dtype changed in place reaches the function compiled ahead of time for "
+                   "the old dtype (SIGSEGV); patch in attack4's report")
+def test_a_tuple_whose_array_changed_its_dtype_reaches_numba_not_the_module(tmp_path):
+    """A kernel compiled ahead of time for a tuple holding a float64 array, called again with
+    the same tuple after the array was viewed in place as float32 (`a.dtype = ...`: twice the
+    items, the same bytes), must compute numba's result: the module's function, which trusts
+    its argument types, read 8 doubles from 32 bytes and crashed."""
+    (tmp_path / "tuple_kernels.py").write_text(TUPLE_KERNELS)
+    env = {**os.environ, "LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
+    build = ("import sys\nfrom lkfmu._aot import build\n"
+             "print(build([[sys.executable, '-c', 'import numpy as np, tuple_kernels as k; "
+             "k.head_sum((np.arange(4.0),))']]))")
+    done = subprocess.run([sys.executable, "-c", build], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert "compiled 1 of 1 kernel signatures" in done.stdout, done.stderr
+    call = ("import json, sys, numpy as np, tuple_kernels as k\n"
+            "a = np.arange(4.0); p = (a,); first = k.head_sum(p); ahead = 'numba' not in sys.modules\n"
+            "a.dtype = np.float32\n"
+            "print(json.dumps([first, ahead, k.head_sum(p), float(a.astype(np.float64).sum())]))")
+    done = subprocess.run([sys.executable, "-c", call], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr
+    first, ahead, changed, expected = json.loads(done.stdout)
+    assert (first, ahead) == (6.0, True) and changed == expected
+
+
+def _fmu_like(path: Path) -> Path:
+    """A zip laid out as pythonfmu's FMUs (the binary before modelDescription.xml, the last entry)."""
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("resources/model.py", "# the slave\n")
+        archive.writestr("binaries/linux64/Model.so", b"\x7fELF" + bytes(4096))
+        archive.writestr("modelDescription.xml", "<fmiModelDescription/>")
+    return path
+
+
+@pytest.mark.xfail(strict=True, reason="harness/fmu_unit.py (cosim4's): _extract_once extracts into the final "
+                   "folder, so a second run that started before the first run's extraction ended rewrites the "
+                   "binary the first has loaded (SIGBUS/SIGSEGV); patch in attack4's report")
+def test_an_fmu_extraction_never_rewrites_a_folder_another_run_uses(tmp_path, monkeypatch):
+    """Two runs of a new FMU at once (a sweep's workers, parallel tests): the second finds no
+    modelDescription.xml yet and extracts too; meanwhile the first finished and opened its
+    binary. The second's extraction must not write into that file (truncated in place, it is
+    a crash in the process that mapped it), and the folder is the FMU's content."""
+    from harness import fmu_unit
+
+    fmu = _fmu_like(tmp_path / "Model.fmu")
+    opened = {}
+    real = fmu_unit.extract
+
+    def second_run(source, target):
+        monkeypatch.setattr(fmu_unit, "extract", real)
+        first = fmu_unit._extract_once(fmu, tmp_path / "cache", "d1")  # the first run, done meanwhile
+        opened["handle"] = open(first / "binaries" / "linux64" / "Model.so", "rb")
+        opened["before"] = os.fstat(opened["handle"].fileno()).st_mtime_ns
+        time.sleep(0.01)  # the file system's clock moves on
+        real(source, target)
+
+    monkeypatch.setattr(fmu_unit, "extract", second_run)
+    folder = fmu_unit._extract_once(fmu, tmp_path / "cache", "d1")
+    with opened["handle"] as handle:
+        assert os.fstat(handle.fileno()).st_mtime_ns == opened["before"]
+        assert handle.read() == b"\x7fELF" + bytes(4096)
+    assert sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()) == \
+        ["binaries/linux64/Model.so", "modelDescription.xml", "resources/model.py"]

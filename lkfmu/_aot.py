@@ -59,7 +59,9 @@ def _build(commands: list[list[str]], folder: Path) -> str:
         done = subprocess.run([sys.executable, "-m", "lkfmu._aot", "compile", str(work)], env={**env, "LKFMU_AOT": "0"},
                               cwd=work, capture_output=True, text=True)
         if done.returncode or not (work / AOT_INDEX).is_file():
-            return f"lkfmu: kernels not compiled ahead of time: {_last_line(done.stderr)}"
+            said = [line for line in done.stderr.splitlines() if " error: " in line or "failed: " in line]
+            return f"lkfmu: kernels not compiled ahead of time: {_last_line(done.stderr)}" \
+                   + (f": {said[0].strip()}" if said else "")  # the compiler's or linker's own first error
         for leftover in work.iterdir():  # the module and its index only
             if leftover.name != AOT_INDEX and not leftover.name.startswith(AOT_MODULE + "."):
                 shutil.rmtree(leftover) if leftover.is_dir() else leftover.unlink()
@@ -105,8 +107,9 @@ def prune() -> str | None:
             removed.append(path)
     if not removed:
         return None
-    return f"lkfmu: removed {len(removed)} stale entries from the cache in {aot.parent} (kernels of other " \
-           f"sources not used for {STALE_DAYS} days, leftovers of killed builds and writes)"
+    count = f"{len(removed)} stale {'entry' if len(removed) == 1 else 'entries'}"
+    return f"lkfmu: removed {count} from the cache in {aot.parent} (kernels of other sources not used for " \
+           f"{STALE_DAYS} days, leftovers of killed builds and writes)"
 
 
 def _modified(path: Path) -> float:
@@ -146,6 +149,7 @@ def compile_noted(work: Path) -> str:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
         from numba.pycc import CC
+        from setuptools.errors import CCompilerError  # pycc's compiler is setuptools' (distutils')
 
     def compiled(chosen) -> bool:
         cc = CC(AOT_MODULE)
@@ -155,7 +159,9 @@ def compile_noted(work: Path) -> str:
         try:
             cc.compile()
             return True
-        except Exception:  # noqa: BLE001 - numba's typing or lowering, the C compiler: left to numba
+        except Exception as error:  # noqa: BLE001 - numba's typing or lowering: those kernels left to numba
+            if isinstance(error, CCompilerError):  # the same for every kernel (a full disk): no retries
+                raise SystemExit(f"the C compiler failed ({error})") from None
             return False
 
     if not compiled(entries):  # some kernel pycc cannot compile: those that compile alone

@@ -194,3 +194,36 @@ def test_an_fmu_extraction_never_rewrites_a_folder_another_run_uses(tmp_path, mo
         assert handle.read() == b"\x7fELF" + bytes(4096)
     assert sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()) == \
         ["binaries/linux64/Model.so", "modelDescription.xml", "resources/model.py"]
+
+
+def test_a_c_compiler_that_fails_stops_the_build_at_once_saying_so(tmp_path, monkeypatch):
+    """Where pycc's C compiler or linker fails (a full disk: "final link failed: No space left
+    on device"), it would fail for every kernel: the build stops after the first attempt with
+    the compiler's failure, where it tried each kernel alone (20 more links) and then said that
+    pycc compiled none of the kernels."""
+    import pickle
+
+    import numba.pycc
+    from setuptools.errors import LinkError
+
+    from lkfmu._aot import SIGNATURES, compile_noted
+
+    attempts = []
+
+    class FullDisk:
+        def __init__(self, name):
+            self.name = name
+
+        def export(self, name, signature):
+            return lambda function: function
+
+        def compile(self):
+            attempts.append(self.name)
+            raise LinkError("command '/usr/bin/gcc' failed with exit code 1")
+
+    monkeypatch.setattr(numba.pycc, "CC", FullDisk)
+    noted = {("lkfmu.tire", name, ("f8",)): "f8(f8)" for name in ("lateral_force_slopes", "slip_limit_angle")}
+    (tmp_path / SIGNATURES).write_bytes(pickle.dumps(noted))
+    with pytest.raises(SystemExit, match=r"the C compiler failed \(command '/usr/bin/gcc' failed"):
+        compile_noted(tmp_path)
+    assert len(attempts) == 1

@@ -127,33 +127,68 @@ def head_sum(p):
         s += a[i]
     return s
 '''
+CALL = ("import json, sys, numpy as np, tuple_kernels as k\n"
+        "a = np.arange(4.0); p = (a,); first = k.head_sum(p); ahead = 'numba' not in sys.modules\n"
+        "if 'once' in sys.argv: print(json.dumps([first, ahead])); sys.exit()\n"
+        "a.dtype = np.float32\n"
+        "print(json.dumps([first, ahead, k.head_sum(p), float(a.astype(np.float64).sum())]))")
+
+
+@pytest.fixture(scope="module")
+def tuple_module(tmp_path_factory) -> dict:
+    """The environment of a cache holding TUPLE_KERNELS' head_sum compiled ahead of time for a
+    tuple of one float64 array (lkfmu._aot.build, as `lkfmu build` does; once for the module)."""
+    folder = tmp_path_factory.mktemp("tuple_kernels")
+    (folder / "tuple_kernels.py").write_text(TUPLE_KERNELS)
+    env = {**os.environ, "LKFMU_CACHE_DIR": str(folder / "cache"), "PYTHONPATH": f"{ROOT}:{folder}"}
+    build = ("import sys\nfrom lkfmu._aot import build\n"
+             "print(build([[sys.executable, '-c', 'import numpy as np, tuple_kernels as k; "
+             "k.head_sum((np.arange(4.0),))']]))")
+    done = subprocess.run([sys.executable, "-c", build], cwd=folder, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert "compiled 1 of 1 kernel signatures" in done.stdout, done.stderr
+    return env
+
+
+def _call(env: dict, cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", CALL, *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=600)
 
 
 @pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): _type_key caches a tuple's key by its id, so "
                    "an array in it whose dtype changed in place reaches the function compiled ahead of time for "
                    "the old dtype (SIGSEGV); patch in attack4's report")
-def test_a_tuple_whose_array_changed_its_dtype_reaches_numba_not_the_module(tmp_path):
+def test_a_tuple_whose_array_changed_its_dtype_reaches_numba_not_the_module(tuple_module, tmp_path):
     """A kernel compiled ahead of time for a tuple holding a float64 array, called again with
     the same tuple after the array was viewed in place as float32 (`a.dtype = ...`: twice the
     items, the same bytes), must compute numba's result: the module's function, which trusts
     its argument types, read 8 doubles from 32 bytes and crashed."""
-    (tmp_path / "tuple_kernels.py").write_text(TUPLE_KERNELS)
-    env = {**os.environ, "LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
-    build = ("import sys\nfrom lkfmu._aot import build\n"
-             "print(build([[sys.executable, '-c', 'import numpy as np, tuple_kernels as k; "
-             "k.head_sum((np.arange(4.0),))']]))")
-    done = subprocess.run([sys.executable, "-c", build], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=600)
-    assert "compiled 1 of 1 kernel signatures" in done.stdout, done.stderr
-    call = ("import json, sys, numpy as np, tuple_kernels as k\n"
-            "a = np.arange(4.0); p = (a,); first = k.head_sum(p); ahead = 'numba' not in sys.modules\n"
-            "a.dtype = np.float32\n"
-            "print(json.dumps([first, ahead, k.head_sum(p), float(a.astype(np.float64).sum())]))")
-    done = subprocess.run([sys.executable, "-c", call], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=600)
+    done = _call(tuple_module, tmp_path)
     assert done.returncode == 0, done.stderr
     first, ahead, changed, expected = json.loads(done.stdout)
     assert (first, ahead) == (6.0, True) and changed == expected
+
+
+@pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): a module compiled ahead of time whose file is "
+                   "cut short (a cache copied onto a full disk) is loaded (cut at 100 kB, it ended `lkfmu simulate` "
+                   "and fmpy's host with SIGBUS); patch in attack4's report")
+def test_a_module_cut_short_is_set_aside_not_loaded(tuple_module, tmp_path):
+    """A cache copied with its module cut short (cp on a full disk, a copy interrupted):
+    the module is reported in one line, removed, and numba computes, as for a damaged one.
+    Loaded, it runs as long as the pages it needs are there: cut at 100 kB, it ended `lkfmu
+    simulate` and `fmpy.simulate_fmu` with SIGBUS."""
+    import shutil
+
+    from lkfmu._jit import AOT_MODULE
+
+    shutil.copytree(tuple_module["LKFMU_CACHE_DIR"], tmp_path / "copy")
+    (module,) = (tmp_path / "copy" / "aot").glob(f"*/{AOT_MODULE}.*")
+    module.write_bytes(module.read_bytes()[:module.stat().st_size // 2])
+    done = _call({**tuple_module, "LKFMU_CACHE_DIR": str(tmp_path / "copy")}, tmp_path, "once")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout) == [6.0, False]
+    (message,) = [line for line in done.stderr.splitlines() if "compiled ahead of time" in line]
+    assert str(module.parent) in message and not module.parent.exists()
 
 
 def _fmu_like(path: Path) -> Path:
@@ -202,9 +237,13 @@ def test_a_c_compiler_that_fails_stops_the_build_at_once_saying_so(tmp_path, mon
     the compiler's failure, where it tried each kernel alone (20 more links) and then said that
     pycc compiled none of the kernels."""
     import pickle
+    import warnings
 
-    import numba.pycc
     from setuptools.errors import LinkError
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numba's pending deprecation of pycc
+        import numba.pycc
 
     from lkfmu._aot import SIGNATURES, compile_noted
 

@@ -13,6 +13,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from conftest import require_tool
 
 from lkfmu.cache import STALE_DAYS, cache_root, cached
 
@@ -266,3 +267,31 @@ def test_a_c_compiler_that_fails_stops_the_build_at_once_saying_so(tmp_path, mon
     with pytest.raises(SystemExit, match=r"the C compiler failed \(command '/usr/bin/gcc' failed"):
         compile_noted(tmp_path)
     assert len(attempts) == 1
+
+
+@pytest.mark.xfail(strict=True, reason="lkfmu/fmu/build.py (cosim4's): pythonfmu writes the FMU at its final path "
+                   "and the C-host shim is added by reading it back, so a second `lkfmu build` into the same folder "
+                   "meanwhile gives an FMU with two <model>_pythonfmu.so, the later one the shim, which then loads "
+                   "itself; patch in attack4's report")
+def test_two_builds_into_one_folder_leave_a_whole_fmu(tmp_path, monkeypatch):
+    """`lkfmu build` twice at once into one folder (two terminals, parallel jobs): the second
+    finishes its FMU, shim included, while the first is between pythonfmu's build and its shim.
+    The FMU left must hold each entry once, pythonfmu's binary under <model>_pythonfmu.so."""
+    from lkfmu.fmu import build
+
+    require_tool(build.c_compiler() or "gcc", "compiles the FMUs' C-host shim")
+    real, calls = build._add_c_host_shim, []
+
+    def meanwhile(fmu, name, fmi):
+        calls.append(name)
+        if len(calls) == 1:
+            build._build_one(name, tmp_path, build.source_fingerprint(), fmi)  # the other build, done first
+        real(fmu, name, fmi)
+
+    monkeypatch.setattr(build, "_add_c_host_shim", meanwhile)
+    fmu = build._build_one("VehicleDynamics", tmp_path, build.source_fingerprint(), 2)
+    with zipfile.ZipFile(fmu) as archive:
+        names = archive.namelist()
+        inner = archive.read("binaries/linux64/VehicleDynamics_pythonfmu.so")
+        shim = archive.read("binaries/linux64/VehicleDynamics.so")
+    assert len(names) == len(set(names)) and inner != shim

@@ -156,6 +156,31 @@ def _call(env: dict, cwd: Path, *args: str) -> subprocess.CompletedProcess:
                           timeout=600)
 
 
+OTHER_TYPES = """
+import json, sys, numpy as np, tuple_kernels as k
+class Sub(np.ndarray):
+    pass
+frozen = np.arange(5.0)
+frozen.flags.writeable = False
+arrays = [np.arange(4.0), np.arange(5, dtype=np.float32), frozen, np.arange(3.0).view(Sub),
+          np.asfortranarray(np.arange(7.0)), np.arange(4, dtype=np.int32) * 0.5]  # the last two: the module's
+ahead = [k.head_sum((arrays[0],)), "numba" not in sys.modules]
+print(json.dumps([ahead, [k.head_sum((a,)) for a in arrays], [float(np.sum(a, dtype=np.float64)) for a in arrays]]))
+"""
+
+
+def test_kernels_compiled_ahead_of_time_give_other_argument_types_to_numba(tuple_module, tmp_path):
+    """The function compiled ahead of time trusts its argument types (given a float32 array
+    it reads beyond it, or crashes); a tuple holding an array of another kind (float32,
+    read-only, an ndarray subclass; tests/test_start.py has strided and integer arrays) goes to
+    numba, and every call sums as numpy does."""
+    done = subprocess.run([sys.executable, "-c", OTHER_TYPES], cwd=tmp_path, env=tuple_module, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    ahead, sums, expected = json.loads(done.stdout)
+    assert ahead == [6.0, True] and sums == expected
+
+
 @pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): _type_key caches a tuple's key by its id, so "
                    "an array in it whose dtype changed in place reaches the function compiled ahead of time for "
                    "the old dtype (SIGSEGV); patch in attack4's report")

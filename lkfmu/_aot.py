@@ -65,6 +65,9 @@ def _build(commands: list[list[str]], folder: Path) -> str:
         for leftover in work.iterdir():  # the module and its index only
             if leftover.name != AOT_INDEX and not leftover.name.startswith(AOT_MODULE + "."):
                 shutil.rmtree(leftover) if leftover.is_dir() else leftover.unlink()
+        mask = os.umask(0o022)
+        os.umask(mask)
+        work.chmod(0o777 & ~mask)  # as a folder made with mkdir: mkdtemp's 0700 kept the cache's other users out
         try:
             work.rename(folder)
         except OSError:  # another process put its module there first

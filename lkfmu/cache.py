@@ -3,6 +3,7 @@ files (`cached`), each keyed by what it was made from, so that a changed input n
 stale entry. Where there is no such folder, or it cannot be written, nothing is cached.
 `prune_versions` and `prune_files` remove what no process can use any more (`lkfmu build`)."""
 
+import contextlib
 import fcntl
 import hashlib
 import os
@@ -39,20 +40,18 @@ def cached(kind: str, source: bytes, make):
     version) or that is not one of these (a foreign pickle) is made anew; a value that cannot be
     stored is only not cached. (The entries of 21cd654 and before, the bare value under the
     digest's first 32 digits, are another name: the trees of both kinds share a folder.)"""
-    digest = hashlib.sha256(source).hexdigest()
-    root = cache_root()
-    path = root / kind / f"{digest}.pickle" if root else None
-    if path is not None and path.is_file():
-        try:
-            with open(path, "rb") as handle:
-                entry = pickle.load(handle)
-            if type(entry) is tuple and len(entry) == 2 and entry[0] == digest:
-                return entry[1]
-        except Exception:  # noqa: BLE001 - any unreadable entry is only a cache miss
-            pass
+    digest, root = hashlib.sha256(source).hexdigest(), cache_root()
+    if root is None:
+        return make()
+    path = root / kind / f"{digest}.pickle"
+    try:
+        with open(path, "rb") as handle:
+            entry = pickle.load(handle)
+        if type(entry) is tuple and len(entry) == 2 and entry[0] == digest:
+            return entry[1]
+    except Exception:  # noqa: BLE001 - none, or unreadable (damaged, in another user's folder): a cache miss
+        pass
     value = make()
-    if path is None:
-        return value
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         handle = tempfile.NamedTemporaryFile(dir=path.parent, suffix=".part", delete=False)
@@ -60,7 +59,8 @@ def cached(kind: str, source: bytes, make):
         return value
     try:
         with handle:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held while writing: see prune_files
+            with contextlib.suppress(OSError):  # a file system without locks: written all the same
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held while writing: see prune_files
             pickle.dump((digest, value), handle, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(handle.name, path)
     except Exception:  # noqa: BLE001 - a full disk, a value pickle cannot take: not cached

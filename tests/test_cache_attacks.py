@@ -217,6 +217,63 @@ def test_a_module_cut_short_is_set_aside_not_loaded(tuple_module, tmp_path):
     assert str(module.parent) in message and not module.parent.exists()
 
 
+def _as_another_user(command: list[str]) -> list[str]:
+    """`command` run without root's powers over file modes (as root: setpriv dropping them), so
+    that a folder of mode 0 stands for another user's private folder."""
+    if os.geteuid() != 0:
+        return command
+    return [require_tool("setpriv", "drops root's override of file modes (util-linux)"),
+            "--bounding-set=-dac_override,-dac_read_search", *command]
+
+
+def test_the_module_folder_is_readable_by_the_caches_other_users(tuple_module):
+    """The folder of the module compiled ahead of time has a folder's usual mode (0777 less the
+    umask), as every other folder of the cache: it was mkdtemp's 0700, so in a cache shared by
+    several users (LKFMU_CACHE_DIR) only its builder could read it."""
+    from lkfmu._jit import AOT_INDEX
+
+    (index,) = Path(tuple_module["LKFMU_CACHE_DIR"]).glob(f"aot/*/{AOT_INDEX}")
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert index.parent.stat().st_mode & 0o777 == 0o777 & ~mask
+
+
+@pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): _compiled_ahead's is_file() on an AOT folder "
+                   "this user cannot read (another user's, in a shared cache) raises PermissionError at the "
+                   "import of every kernel module: every command ends in a traceback; patch in attack4's report")
+def test_a_module_folder_this_user_cannot_read_leaves_the_kernels_to_numba(tuple_module, tmp_path):
+    """A shared cache whose module folder this user may not read (another's, made 0700 by
+    lkfmu 9e5d540's builds): the kernels are numba's and the run goes on."""
+    import shutil
+
+    shutil.copytree(tuple_module["LKFMU_CACHE_DIR"], tmp_path / "shared")
+    (folder,) = (tmp_path / "shared" / "aot").glob("*/")
+    folder.chmod(0)
+    try:
+        done = subprocess.run(_as_another_user([sys.executable, "-c", CALL, "once"]), cwd=tmp_path, timeout=600,
+                              env={**tuple_module, "LKFMU_CACHE_DIR": str(tmp_path / "shared")},
+                              capture_output=True, text=True)
+    finally:
+        folder.chmod(0o700)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout) == [6.0, False]
+
+
+def test_cache_entries_in_a_folder_this_user_cannot_read_are_made_anew(tmp_path):
+    """`cached` in a shared cache whose entry folder this user may not read (another user's,
+    umask 077): the value is made, no error (it raised PermissionError from is_file)."""
+    (tmp_path / "cache" / "dbc").mkdir(parents=True)
+    (tmp_path / "cache" / "dbc").chmod(0)
+    code = "from lkfmu.cache import cached\nprint(cached('dbc', b'source', lambda: 42))"
+    try:
+        done = subprocess.run(_as_another_user([sys.executable, "-c", code]), capture_output=True, text=True,
+                              env={**os.environ, "PYTHONPATH": str(ROOT), "LKFMU_CACHE_DIR": str(tmp_path / "cache")},
+                              timeout=120)
+    finally:
+        (tmp_path / "cache" / "dbc").chmod(0o700)
+    assert done.returncode == 0 and done.stdout == "42\n", done.stderr
+
+
 def _fmu_like(path: Path) -> Path:
     """A zip laid out as pythonfmu's FMUs (the binary before modelDescription.xml, the last entry)."""
     with zipfile.ZipFile(path, "w") as archive:

@@ -80,6 +80,56 @@ def _base_unit(unit: str, definitions: dict) -> tuple[dict, float, float]:
     raise HarnessError(f"unit {unit!r}: neither defined in the FMU's UnitDefinitions nor known to lkfmu")
 
 
+_DESCRIBED: dict[tuple, tuple] = {}  # (path, size, mtime) -> (digest, model description), this process's
+
+
+def _described(path: Path) -> tuple:
+    """(content digest, fmpy's model description) of an FMU file: parsed once for each content
+    and fmpy version (lkfmu/cache.py: 8-10 ms of a run's start), and in a process once for each
+    file as it is (a sweep's or a benchmark's next run: 3 ms an FMU of hashing and unpickling)."""
+    status = path.stat()
+    key = (str(path.resolve()), status.st_size, status.st_mtime_ns)
+    if key not in _DESCRIBED:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        try:
+            description = cached("fmu-description", f"fmpy {fmpy.__version__}\0{digest}".encode(),
+                                 lambda: read_model_description(str(path)))
+        except Exception as error:  # fmpy raises plain Exceptions for unreadable files
+            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+            first = " ".join(lines[:2]) + (f" (and {len(lines) - 2} more)" if len(lines) > 2 else "")
+            raise HarnessError(f"{path}: not a readable FMU: {first}") from error
+        _DESCRIBED[key] = digest, description
+    return _DESCRIBED[key]
+
+
+_PROTOTYPES: dict[type, list] = {}  # fmpy class -> (name, argnames, argtypes, restype) of its FMI functions
+
+
+class _Prototyped:
+    """fmpy's slave with its FMI functions' ctypes prototypes made once in a process: fmpy
+    derives them for every instance from its methods' signatures (inspect: 2-3 ms an FMU); the
+    functions themselves are still looked up in each instance's library."""
+
+    def _loadFunctions(self) -> None:
+        kind = type(self)
+        if kind not in _PROTOTYPES:
+            super()._loadFunctions()
+            _PROTOTYPES[kind] = [(name, f.argnames, f.argtypes, f.restype) for name, f in self._functions.items()]
+            return
+        for name, argnames, argtypes, restype in _PROTOTYPES[kind]:
+            function = getattr(self.dll, name)
+            function.argnames, function.argtypes, function.restype = argnames, argtypes, restype
+            self._functions[name] = function
+
+
+class FMU2PrototypedSlave(_Prototyped, FMU2Slave):  # fmpy tells the FMI version by the class name's start
+    pass
+
+
+class FMU3PrototypedSlave(_Prototyped, FMU3Slave):
+    pass
+
+
 class FmuUnit:
     """An instantiated co-simulation FMU; `messages` collects what it logged. `names` maps the
     master's variable names to the FMU's (the rest are the same), `units` the master's names to
@@ -89,14 +139,7 @@ class FmuUnit:
         path = Path(path)
         if not path.is_file():
             raise HarnessError(f"no FMU at {path}")
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        try:  # parsed once for each FMU content and fmpy version (lkfmu/cache.py): 8-10 ms of each run's start
-            self.description = cached("fmu-description", f"fmpy {fmpy.__version__}\0{digest}".encode(),
-                                      lambda: read_model_description(str(path)))
-        except Exception as error:  # fmpy raises plain Exceptions for unreadable files
-            lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-            first = " ".join(lines[:2]) + (f" (and {len(lines) - 2} more)" if len(lines) > 2 else "")
-            raise HarnessError(f"{path}: not a readable FMU: {first}") from error
+        digest, self.description = _described(path)
         if self.description.coSimulation is None:
             raise HarnessError(f"{path}: not a co-simulation FMU")
         self.path = path
@@ -113,7 +156,7 @@ class FmuUnit:
                          modelIdentifier=self.description.coSimulation.modelIdentifier,
                          instanceName=instance_name)
         if self.fmi3:
-            self.fmu = FMU3Slave(**arguments)
+            self.fmu = FMU3PrototypedSlave(**arguments)
         else:
             self._logger = fmi2CallbackLoggerTYPE(self._log)
             self._callbacks = fmi2CallbackFunctions()
@@ -121,7 +164,7 @@ class FmuUnit:
             self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
             self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
             addLoggerProxy(byref(self._callbacks))
-            self.fmu = FMU2Slave(**arguments)
+            self.fmu = FMU2PrototypedSlave(**arguments)
         self.instantiated = False
 
     def _log(self, environment, instance, status, category, message):

@@ -9,6 +9,7 @@ returns fmi2Fatal for it); so is a scenario that does not validate, at fmi2ExitI
 """
 
 import copy
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass
@@ -124,6 +125,21 @@ def _fmu_names(message: str) -> str:
     return message
 
 
+_BUILT: dict[tuple, Scenario] = {}  # this process's scenarios of base files and values (`_built`)
+
+
+def _built(key: tuple | None, where: str, build: Callable[[], Scenario]) -> Scenario:
+    """`build()`, or the scenario it gave before for the same `key` (a base file as it is and
+    the values over it; None: do not keep), as from `where`. Each FMU instance builds its
+    scenario four times (the default base, its values, the host's base, the host's values),
+    both FMUs of a run the same ones, and a sweep's or benchmark's next run them all again."""
+    if key is None:
+        return build()
+    if key not in _BUILT:
+        _BUILT[key] = build()
+    return dataclasses.replace(_BUILT[key], source=where)
+
+
 class ParameterStore:
     """Parameter values: a base scenario plus the values a host set explicitly."""
 
@@ -134,12 +150,23 @@ class ParameterStore:
         self.scenario_name = ""
         self.explicit: dict[str, Any] = {}
         self._validated: Scenario | None = None  # scenario() of the values as they are, once valid
-        self._base_raw, self._base_dir = self._load_base("")
-        self._base = scenario_from_data(copy.deepcopy(self._base_raw), owner, self._base_dir)
+        self._base_raw, self._base_dir, self._base_key = self._load_base("")
+        self._base = self._built_base(owner)
 
     def _load_base(self, name: str):
+        """(the file's tables, its folder, its key for `_built`: None for a road read from a
+        track file, which may change without the scenario file)."""
         path = resolve_scenario_path(name or DEFAULT_SCENARIO, self.shipped_folder)
-        return tomllib.loads(read_text_file(path, MAX_FILE_BYTES, ScenarioError)), path.parent
+        raw = tomllib.loads(read_text_file(path, MAX_FILE_BYTES, ScenarioError))
+        road = raw.get("road")
+        if isinstance(road, dict) and road.get("type", "") == "track":
+            return raw, path.parent, None
+        status = path.stat()
+        return raw, path.parent, (str(path.resolve()), status.st_size, status.st_mtime_ns)
+
+    def _built_base(self, where: str) -> Scenario:
+        return _built(self._base_key and (self._base_key,), where,
+                      lambda: scenario_from_data(copy.deepcopy(self._base_raw), where, self._base_dir))
 
     def value(self, name: str):
         """The current value: set explicitly, else the base scenario's."""
@@ -169,12 +196,11 @@ class ParameterStore:
     def set_scenario(self, name: str) -> None:
         """Choose the base scenario (a shipped name or a .toml path; "" for the default)."""
         try:
-            self._base_raw, self._base_dir = self._load_base(name)
+            self._base_raw, self._base_dir, self._base_key = self._load_base(name)
         except (tomllib.TOMLDecodeError, RecursionError, ScenarioError) as error:
             reason = "not valid TOML" if not isinstance(error, ScenarioError) else clip(str(error))
             raise ScenarioError(f"{self.owner}: scenario: cannot load {echo(name)}: {reason}") from error
-        self._base = scenario_from_data(copy.deepcopy(self._base_raw), f"{self.owner}: scenario {echo(name)}",
-                                        self._base_dir)
+        self._base = self._built_base(f"{self.owner}: scenario {echo(name)}")
         self.scenario_name = name
         self._validated = None
 
@@ -182,7 +208,8 @@ class ParameterStore:
         """The scenario these values describe, validated as a whole (once for each set of values:
         the vehicle's tire outputs ask for it at every read in initialisation mode)."""
         if self._validated is None:
-            self._validated = self._validate()
+            key = self._base_key and (self._base_key, tuple((n, type(v), v) for n, v in self.explicit.items()))
+            self._validated = _built(key, f"{self.owner} parameters", self._validate)
         return self._validated
 
     def _validate(self) -> Scenario:

@@ -8,7 +8,8 @@ Timing: a new sample is decided the first time the outputs are read (or doStep i
 communication point at or after the end of the current sample, from the inputs set there; the
 command is then held until `next_sample_time`. A master that steps exactly to
 `next_sample_time` (as lkfmu's harness does; canHandleVariableCommunicationStepSize) realises
-the paper's sample lengths exactly; a fixed-step master realises them to its step.
+the paper's sample lengths exactly; a fixed-step master realises them to its step. The risk
+figures of a sample are computed when one of them is first read (`assess`).
 
 Inputs outside the model's domain (vx <= 0, a non-finite value) end the run with fmi2Discard,
 except before the first sample: a master may step the controller before it propagated the
@@ -25,6 +26,9 @@ from lkfmu.risk import RiskMonitor
 from lkfmu.vehicle import STATE_NAMES, STATE_UNITS
 
 NO_SAMPLE = -1
+RISK_OUTPUTS = frozenset(("tlc", "ttc", "obstacle_clearance", "lane_clearance", "lane_departure_warning",
+                          "collision_warning"))
+UNASSESSED_SAMPLES = 4096  # assessed then, read or not: a run that never reads them keeps no more states
 SAMPLE_TOLERANCE = 1e-9  # s: a communication point this close to the sample end starts the next one
 
 OUTPUTS = {  # name: (kind, description)
@@ -71,6 +75,7 @@ class ControllerModel(FmuModel):
                             collision_warning=False)
         self.controller = None
         self.risk = None
+        self.unassessed = []  # the sample states whose risk figures no one has read yet (`assess`)
         self.waiting = False  # the first sample waits for inputs in the domain (warned once)
 
     def signals(self) -> list[Variable]:
@@ -86,6 +91,7 @@ class ControllerModel(FmuModel):
         self.controller = make_controller(self.scenario)
         s = self.scenario
         self.risk = RiskMonitor(s.road, s.vehicle, s.tlc_warning, s.ttc_warning)
+        self.unassessed = []
         self.outputs["next_sample_time"] = self.time
 
     def load_kernels(self) -> None:
@@ -98,7 +104,24 @@ class ControllerModel(FmuModel):
 
     def output(self, name: str):
         self.decide()
+        if name in RISK_OUTPUTS and self.unassessed:
+            self.assess()
         return self.outputs[name]
+
+    def assess(self) -> None:
+        """The risk figures of the samples decided since they were last read, in turn (the
+        monitor searches each closest point from the last one's): the outputs show the latest.
+        A master that never reads them (lkfmu's without a bus) does not pay for them."""
+        for state in self.unassessed:
+            risk = self.risk.assess(state)
+        self.unassessed = []
+        self.outputs.update({
+            "tlc": finite_or_large(risk.tlc), "ttc": finite_or_large(risk.ttc),
+            "obstacle_clearance": finite_or_large(risk.obstacle_clearance),
+            "lane_clearance": risk.lane_clearance,
+            "lane_departure_warning": risk.lane_departure_warning,
+            "collision_warning": risk.collision_warning,
+        })
 
     def decide(self) -> None:
         """Start a new sample from the current inputs if the current one has ended."""
@@ -117,7 +140,9 @@ class ControllerModel(FmuModel):
                 self.log(f"{self.model_name} at t = {self.time:.6f} s: no sample yet, input {error}; "
                          "delta = beta = 0 until the inputs are a state in the model's domain", WARNING)
             return
-        risk = self.risk.assess(state)
+        self.unassessed.append(state)
+        if len(self.unassessed) >= UNASSESSED_SAMPLES:
+            self.assess()
         self.outputs.update({
             "delta": decision.delta, "beta": decision.beta, "dt": decision.dt,
             "next_sample_time": self.time + decision.dt, "sample": self.outputs["sample"] + 1,
@@ -125,11 +150,6 @@ class ControllerModel(FmuModel):
             **{f"cost_{k}": decision.cost[k] for k in ("position", "orientation", "speed", "slip")},
             "alpha_front_predicted": decision.alpha_front, "alpha_rear_predicted": decision.alpha_rear,
             **{f"predicted.{n}": float(v) for n, v in zip(STATE_NAMES, decision.predicted_state)},
-            "tlc": finite_or_large(risk.tlc), "ttc": finite_or_large(risk.ttc),
-            "obstacle_clearance": finite_or_large(risk.obstacle_clearance),
-            "lane_clearance": risk.lane_clearance,
-            "lane_departure_warning": risk.lane_departure_warning,
-            "collision_warning": risk.collision_warning,
             "solver_status": STATUS_NAMES.index(decision.status), "iterations": decision.iterations,
             "evaluations": decision.evaluations, "solve_time": decision.wall_time,
         })
@@ -145,12 +165,15 @@ class ControllerModel(FmuModel):
         return True
 
     def dynamic_state(self) -> dict:
+        if self.unassessed:  # the saved outputs are whole
+            self.assess()
         return {"inputs": dict(self.inputs), "outputs": dict(self.outputs),
                 "warm_start": self.controller.warm_start() if self.controller else None}
 
     def restore_dynamic_state(self, state: dict) -> None:
         self.inputs = dict(state["inputs"])
         self.outputs = dict(state["outputs"])
+        self.unassessed = []
         if self.risk is not None:
             self.risk.reset()
         if self.controller is not None and state["warm_start"] is not None:

@@ -207,6 +207,40 @@ def test_fmu_state_get_set_and_serialise(fmus, name):
         unit.close()
 
 
+def test_risk_outputs_read_late_are_the_latest_samples_with_every_sample_assessed_in_turn():
+    """The controller computes a sample's risk figures when one is read: read only after the
+    fifth sample they are what a RiskMonitor of its own gives for the fifth state after
+    assessing the four before (the closest point searched from the last one's), the same as
+    read at every sample; and an FMU state saved before any read holds them."""
+    from lkfmu.fmu.controller import ControllerModel
+    from lkfmu.fmu.model import finite_or_large
+    from lkfmu.risk import RiskMonitor
+
+    scenario = resolve_scenario("table4")
+    states = [scenario.initial_state + [2.0 * k, 0.3 * k, 0.02 * k, 0.0, 0.1, 0.0] for k in range(5)]
+    risk_names = ("tlc", "ttc", "obstacle_clearance", "lane_clearance", "lane_departure_warning", "collision_warning")
+
+    def run(read_each: bool):
+        model = ControllerModel(lambda message, level: None)
+        model.enter_initialization_mode()
+        model.exit_initialization_mode()
+        for state in states:
+            model.inputs = dict(zip(STATE_NAMES, state))
+            model.time = model.outputs["next_sample_time"]
+            model.decide()
+            if read_each:
+                model.output("tlc")
+        saved = model.get_state()["outputs"]
+        return [model.output(name) for name in risk_names], [saved[name] for name in risk_names]
+
+    monitor = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning, scenario.ttc_warning)
+    risk = [monitor.assess(state) for state in states][-1]
+    expected = [finite_or_large(risk.tlc), finite_or_large(risk.ttc), finite_or_large(risk.obstacle_clearance),
+                risk.lane_clearance, risk.lane_departure_warning, risk.collision_warning]
+    assert risk.tlc < 1e9 and risk.lane_clearance != 0.0  # figures that tell the states apart
+    assert run(read_each=False) == run(read_each=True) == (expected, expected)
+
+
 @pytest.mark.parametrize("parameters, words", [
     ({"controller.vmax": -1.0}, ["controller.vmax", "out of range"]),
     ({"controller.n_divisions": 0}, ["controller.n_divisions"]),

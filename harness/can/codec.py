@@ -75,11 +75,20 @@ class Frame(can.Message):
     __slots__ = ()
 
     def __deepcopy__(self, memo):
-        return Frame(timestamp=self.timestamp, arbitration_id=self.arbitration_id, is_extended_id=self.is_extended_id,
-                     is_remote_frame=self.is_remote_frame, is_error_frame=self.is_error_frame,
-                     channel=copy.deepcopy(self.channel, memo), dlc=self.dlc, data=bytearray(self.data),
-                     is_fd=self.is_fd, is_rx=self.is_rx, bitrate_switch=self.bitrate_switch,
-                     error_state_indicator=self.error_state_indicator)
+        copied = Frame.__new__(Frame)  # the fields as can.Message's constructor sets them, without it
+        copied.timestamp = self.timestamp
+        copied.arbitration_id = self.arbitration_id
+        copied.is_extended_id = self.is_extended_id
+        copied.is_remote_frame = self.is_remote_frame
+        copied.is_error_frame = self.is_error_frame
+        copied.channel = copy.deepcopy(self.channel, memo)
+        copied.is_fd = self.is_fd
+        copied.is_rx = self.is_rx
+        copied.bitrate_switch = self.bitrate_switch
+        copied.error_state_indicator = self.error_state_indicator
+        copied.dlc = self.dlc
+        copied.data = bytearray(self.data)
+        return copied
 
 
 @dataclass(frozen=True)

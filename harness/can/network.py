@@ -17,7 +17,6 @@ run never has a frame counted but not logged (or on the bus but not in the log).
 import signal
 import threading
 import time
-from collections import Counter
 
 import can
 
@@ -88,7 +87,10 @@ class CanNetwork:
         self.sent = {node: 0 for node in NODES}
         self.received = {node: 0 for node in NODES}  # frames of the harness's nodes
         self.foreign = {node: 0 for node in NODES}  # frames no node of the harness sent
-        self._expected = {node: Counter() for node in NODES}  # sent by the others, not yet arrived
+        # per node, frames (`_key`) sent by the others, not yet arrived: plain dicts (a Counter's
+        # __missing__ and __delitem__ are Python calls, two of them a frame and receiver)
+        self._expected: dict[str, dict[tuple, int]] = {node: {} for node in NODES}
+        self._others = {node: tuple(other for other in NODES if other != node) for node in NODES}
         self._outstanding = {node: 0 for node in NODES}
         self._hold = _SignalHold()
         self.wall_start = time.perf_counter()
@@ -124,10 +126,10 @@ class CanNetwork:
                 self.log.write(frame, self.wall_time() if self.realtime else t)
             self.sent[node] += 1
             key = _key(frame)
-            for other in NODES:
-                if other != node:
-                    self._expected[other][key] += 1
-                    self._outstanding[other] += 1
+            for other in self._others[node]:
+                expected = self._expected[other]
+                expected[key] = expected.get(key, 0) + 1
+                self._outstanding[other] += 1
         finally:
             self._hold.release()
 
@@ -155,9 +157,11 @@ class CanNetwork:
         """Count an arrived frame as one of the harness's (sent by another node) or foreign."""
         expected = self._expected[node]
         key = _key(frame)
-        if expected[key] > 0:
-            expected[key] -= 1
-            if not expected[key]:
+        count = expected.get(key, 0)
+        if count > 0:
+            if count > 1:
+                expected[key] = count - 1
+            else:
                 del expected[key]
             self._outstanding[node] -= 1
             self.received[node] += 1

@@ -3,6 +3,7 @@ virtual bus (the default) and without a bus (`--can none`), the run files and th
 
     python benchmarks/cosim_timing.py [--repeat N] [--reference TREE] [--only NAME ...] [--cpu K]
     python benchmarks/cosim_timing.py --calls [--repeat N]
+    python benchmarks/cosim_timing.py --start [--repeat N] [--reference TREE]
 
 Pinned to one core. Each tree (this one; with `--reference`, that checkout beside it, in turn
 scenario by scenario) runs in a process of its own: a warm-up run of each kind (it builds the
@@ -17,6 +18,11 @@ jobs inflates it less than the wall time), and `share`: the controller's solve t
 a 1 ms doStep, a 20 ms doStep with its 20 states read from `step_states`) through fmpy's
 FMU2Slave methods and through the harness's prepared calls (harness/fmu_unit.py), in turn,
 medians of N rounds of 2,000 calls each [us].
+
+`--start`: the CPU time of the two FMUs' start in a process that has started them before (a
+benchmark's, the test suite's or a library user's next `cosimulate`): both `FmuUnit`s made,
+the vehicle started as the master starts it, the controller started; the least of 3 N rounds
+[ms], in each tree (this one; with `--reference`, that one first) in a process of its own.
 """
 
 import argparse
@@ -121,6 +127,35 @@ def calls(repeat: int) -> None:
     vehicle.close()
 
 
+def start_figures(repeat: int) -> list[float]:
+    """The least CPU times [ms] of `--start`'s three parts over 3 * `repeat` rounds."""
+    from harness.cosim import start_vehicle, vehicle_units
+    from harness.fmu_unit import FmuUnit
+    from lkfmu.fmu.build import build_fmus
+    from lkfmu.scenario import resolve_scenario
+
+    folder = Path(tempfile.mkdtemp(prefix="lkfmu_start_"))
+    scenario = resolve_scenario("table4")
+    fmus = build_fmus(folder / "fmu")
+    parameters = {"scenario": str(Path(scenario.source).resolve()), "simulation.step": scenario.step,
+                  "simulation.t_end": scenario.t_end}
+    rounds = []
+    for k in range(3 * repeat + 1):  # the first: the process's first start
+        marks = [time.process_time()]
+        controller = FmuUnit(fmus["LaneKeepingController"], "controller", folder / "cache")
+        vehicle = FmuUnit(fmus["VehicleDynamics"], "vehicle", folder / "cache", None, vehicle_units())
+        marks.append(time.process_time())
+        start_vehicle(vehicle, scenario, scenario.step, print)
+        marks.append(time.process_time())
+        controller.start(0.0, scenario.t_end, parameters)
+        marks.append(time.process_time())
+        controller.close()
+        vehicle.close()
+        if k:
+            rounds.append([(b - a) * 1e3 for a, b in zip(marks, marks[1:])])
+    return [min(part) for part in zip(*rounds)]
+
+
 def _row(label: str, figures: dict) -> str:
     return f"{label:28s}" + "".join(f"{rtf:10.2f}{cpu:7.2f}{share:7.0%}" for rtf, cpu, share in figures.values())
 
@@ -132,6 +167,7 @@ def main():
     parser.add_argument("--reference", metavar="TREE", help="also measure this checkout (rows marked ref)")
     parser.add_argument("--cpu", type=int, help="the core to pin to (default: the first allowed)")
     parser.add_argument("--calls", action="store_true", help="the cost of single FMI calls, fmpy's and prepared")
+    parser.add_argument("--start", action="store_true", help="the CPU time of the FMUs' start, run after run")
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one scenario's figures
     args = parser.parse_args()
     os.sched_setaffinity(0, {args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))})
@@ -139,6 +175,21 @@ def main():
     if args.calls:
         sys.path.insert(0, str(here))  # this tree's harness, not an installed one
         calls(args.repeat)
+        return
+    if args.start and args.json:
+        print(json.dumps(start_figures(args.repeat)))
+        return
+    if args.start:
+        print(f"one core, CPU time [ms], least of {3 * args.repeat} starts after a first (load average "
+              f"{' '.join(f'{v:.1f}' for v in os.getloadavg())})")
+        print(f"{'tree':8s}{'FmuUnit x2':>12s}{'vehicle':>10s}{'controller':>12s}{'sum':>8s}")
+        for label, tree in ([("ref", Path(args.reference).resolve())] if args.reference else []) + [("this", here)]:
+            command = [sys.executable, __file__, "--start", "--json", "--repeat", str(args.repeat)]
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            output = subprocess.run(command, env=env, cwd=tempfile.gettempdir(), check=True,
+                                    capture_output=True, text=True).stdout
+            parts = json.loads(output.splitlines()[-1])
+            print(f"{label:8s}" + "".join(f"{v:{w}.1f}" for v, w in zip(parts, (12, 10, 12))) + f"{sum(parts):8.1f}")
         return
     names = args.only or SCENARIOS
     if args.json:

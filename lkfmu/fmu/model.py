@@ -126,17 +126,21 @@ def _fmu_names(message: str) -> str:
 
 
 _BUILT: dict[tuple, Scenario] = {}  # this process's scenarios of base files and values (`_built`)
+BUILT_KEPT = 64  # the most kept: the oldest goes first
 
 
 def _built(key: tuple | None, where: str, build: Callable[[], Scenario]) -> Scenario:
     """`build()`, or the scenario it gave before for the same `key` (a base file as it is and
     the values over it; None: do not keep), as from `where`. Each FMU instance builds its
     scenario four times (the default base, its values, the host's base, the host's values),
-    both FMUs of a run the same ones, and a sweep's or benchmark's next run them all again."""
+    both FMUs of a run the same ones, and a benchmark's or the test suite's next run them all again."""
     if key is None:
         return build()
     if key not in _BUILT:
-        _BUILT[key] = build()
+        scenario = build()
+        if len(_BUILT) >= BUILT_KEPT:
+            del _BUILT[next(iter(_BUILT))]
+        _BUILT[key] = scenario
     return dataclasses.replace(_BUILT[key], source=where)
 
 

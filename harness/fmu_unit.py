@@ -86,7 +86,7 @@ _DESCRIBED: dict[tuple, tuple] = {}  # (path, size, mtime) -> (digest, model des
 def _described(path: Path) -> tuple:
     """(content digest, fmpy's model description) of an FMU file: parsed once for each content
     and fmpy version (lkfmu/cache.py: 8-10 ms of a run's start), and in a process once for each
-    file as it is (a sweep's or a benchmark's next run: 3 ms an FMU of hashing and unpickling)."""
+    file as it is (a benchmark's or the test suite's next run: 3 ms an FMU of hashing and unpickling)."""
     status = path.stat()
     key = (str(path.resolve()), status.st_size, status.st_mtime_ns)
     if key not in _DESCRIBED:

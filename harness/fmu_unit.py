@@ -9,6 +9,7 @@ into a cache folder keyed by their content. A foreign FMU's own names can stand 
 import hashlib
 import os
 import re
+import shutil
 import tempfile
 from ctypes import byref, c_bool, c_char_p, c_double, c_int, c_int32, c_uint
 from pathlib import Path
@@ -60,12 +61,24 @@ def extraction_folder(cache: Path) -> Path:
 
 
 def _extract_once(path: Path, cache: Path, digest: str) -> Path:
-    """The folder the FMU of content `digest` is extracted into (extracted at the first use)."""
+    """The folder the FMU of content `digest` is extracted into (extracted at the first use into
+    a folder of its own, renamed into place whole: no process writes into a folder another
+    uses, nor takes a half-extracted one for complete)."""
     stem = re.sub(r"[^A-Za-z0-9._-]", "_", path.stem)  # the FMU file's name may have any letter
     target = extraction_folder(cache) / f"{stem}-{digest}"
     if not (target / "modelDescription.xml").exists():
-        target.mkdir(parents=True, exist_ok=True)
-        extract(str(path), str(target))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        work = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}-"))
+        try:
+            extract(str(path), str(work))
+            if target.exists() and not (target / "modelDescription.xml").exists():
+                shutil.rmtree(target, ignore_errors=True)  # half-extracted by lkfmu 9e5d540 or before
+            try:
+                work.rename(target)
+            except OSError:  # another process's extraction came first
+                pass
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     return target
 
 

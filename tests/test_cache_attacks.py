@@ -283,9 +283,6 @@ def _fmu_like(path: Path) -> Path:
     return path
 
 
-@pytest.mark.xfail(strict=True, reason="harness/fmu_unit.py (cosim4's): _extract_once extracts into the final "
-                   "folder, so a second run that started before the first run's extraction ended rewrites the "
-                   "binary the first has loaded (SIGBUS/SIGSEGV); patch in attack4's report")
 def test_an_fmu_extraction_never_rewrites_a_folder_another_run_uses(tmp_path, monkeypatch):
     """Two runs of a new FMU at once (a sweep's workers, parallel tests): the second finds no
     modelDescription.xml yet and extracts too; meanwhile the first finished and opened its
@@ -351,10 +348,6 @@ def test_a_c_compiler_that_fails_stops_the_build_at_once_saying_so(tmp_path, mon
     assert len(attempts) == 1
 
 
-@pytest.mark.xfail(strict=True, reason="lkfmu/fmu/build.py (cosim4's): pythonfmu writes the FMU at its final path "
-                   "and the C-host shim is added by reading it back, so a second `lkfmu build` into the same folder "
-                   "meanwhile gives an FMU with two <model>_pythonfmu.so, the later one the shim, which then loads "
-                   "itself; patch in attack4's report")
 def test_two_builds_into_one_folder_leave_a_whole_fmu(tmp_path, monkeypatch):
     """`lkfmu build` twice at once into one folder (two terminals, parallel jobs): the second
     finishes its FMU, shim included, while the first is between pythonfmu's build and its shim.

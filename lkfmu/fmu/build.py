@@ -195,22 +195,25 @@ def _build_one(name: str, directory: Path, fingerprint: str, fmi: int) -> Path:
         (temp / "requirements.txt").write_text(REQUIREMENTS)
         (temp / BUILD_INFO).write_text(json.dumps({"fingerprint": fingerprint, "fmu": name, "fmi": fmi,
                                                    "lkfmu": lkfmu.__version__, "c_host_shim": False}))
-        target = fmu_path(directory, name)
+        target, staged = fmu_path(directory, name), fmu_path(temp, name)  # built whole here, then moved in
         project_files = [package, temp / "requirements.txt", temp / BUILD_INFO]
         if fmi == 3:
             from pythonfmu3 import FmuBuilder as Fmi3Builder
 
-            Fmi3Builder.build_FMU(script, dest=directory, project_files=project_files, needsExecutionTool=False,
+            Fmi3Builder.build_FMU(script, dest=temp, project_files=project_files, needsExecutionTool=False,
                                   canHandleVariableCommunicationStepSize=True, canGetAndSetFMUState=True,
                                   canSerializeFMUState=True)
         else:
             from pythonfmu import FmuBuilder
 
-            FmuBuilder.build_FMU(script, dest=target, project_files=project_files, needsExecutionTool=False,
+            FmuBuilder.build_FMU(script, dest=staged, project_files=project_files, needsExecutionTool=False,
                                  canHandleVariableCommunicationStepSize=True, canGetAndSetFMUstate=True,
                                  canSerializeFMUstate=True)
-    if c_compiler():
-        _add_c_host_shim(target, name, fmi)
+        if c_compiler():
+            _add_c_host_shim(staged, name, fmi)
+        part = target.with_name(f".{target.name}.{os.getpid()}.part")  # a build or run beside sees either FMU whole
+        shutil.copyfile(staged, part)
+        os.replace(part, target)
     return target
 
 

@@ -14,12 +14,14 @@ same loop), so that code before and after a change is timed under the same load.
 scenario the controller's wall time per sample (median, p99) of each, the commands' largest
 difference to the MPC's (per sample, each run driving its own plant), and where the MPC's time
 goes (preparation: `rti.condense`, the linearisation, the errors to the ideal line and the
-condensed QP with its factor; feedback: `rti.feedback`, the QP moved to the measurement, solved
-and its step taken; other: Python between the kernels, the projection of the measurement, the
-no-passage check, `rti.finish`, the Decision). Then every scenario with 18 ms asleep before
-each sample and `prepare()` called after it, as the ECU's loop does: the feedback phase alone
-after idle. Then the QPs of the 20 m/s run solved again by both and by proxsuite (dense ProxQP)
-and OSQP where installed; last, what small pieces of work and the feedback kernel cost hot and
+condensed QP with its factor; feedback: `rti.command_in` and `rti.complete_in`, the measurement
+projected, the QP moved to it and solved, the command, then the step taken and `rti.finish`;
+other: Python between the kernels, the no-passage check, the Decision). Then every scenario
+with 18 ms asleep before each sample and `prepare()` called after it, as the ECU's loop does:
+the feedback phase alone after idle, up to the Decision `step` returns (whose cost, slip
+angles and predicted state the controller computes after the command, in `prepare()`). Then
+the QPs of the 20 m/s run solved again by both and by proxsuite (dense ProxQP) and OSQP where
+installed; last, what small pieces of work and the feedback kernel cost hot and
 after 18 ms on the core (`cold_costs`). The first run of each scenario and path is a warm-up
 (numba loads its cache).
 """
@@ -61,10 +63,12 @@ def run(scenario, idle: float = 0.0, prepared: list | None = None, reference: bo
     while t < scenario.t_end - simulation.END_TOLERANCE:
         if idle:
             time.sleep(idle)
-        started, started_cpu = time.perf_counter(), time.thread_time()
+        started_cpu = time.thread_time()  # a system call (14 us after 18 ms asleep): outside the wall time
+        started = time.perf_counter()
         decision = controller.step(state)
+        ended = time.perf_counter()
         cpu.append(time.thread_time() - started_cpu)
-        wall.append(time.perf_counter() - started)
+        wall.append(ended - started)
         commands.append((decision.delta, decision.beta))
         if prepared is not None:
             started = time.perf_counter()
@@ -149,7 +153,8 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
     """What the same small pieces of work cost right after the previous one (hot) and after
     `wait` s of busy-waiting on the same core (no sleep: the core never idles), [us] medians: a
     Python call, np.empty, a compiled kernel through numba's dispatcher and through its entry
-    point, arithmetic in registers, and the feedback kernel on a prepared sample, alone and with
+    point, arithmetic in registers, and the feedback kernel up to the command (`rti.command_in`) on a
+    prepared sample, alone and with
     the controller's arrays read just before. Where pieces cost the same hot and cold the clock
     is not it; where they cost more, what they touch (code, data) has left the caches."""
     from lkfmu.control.mpc import rti
@@ -161,11 +166,10 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
         decision = controller.step(state)
         state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle, scenario.step)
     controller.prepare()
-    condensed, plan, saved = controller._prepared, controller._prepared.outputs, {}
-    args = (state, controller._line_u, condensed.xs, condensed.us, condensed.finite, controller._xs, controller._us,
-            controller._u_prev, *controller._sample_args, *plan.arrays)
+    condensed, saved = controller._prepared, {}
+    args = (state, *condensed.command_args)
     arrays = [a for a in controller._arrays.values() if a.dtype == np.float64]
-    for key in ("g", "rhs", "r0"):  # the feedback moves these in place: each call starts from the prepared ones
+    for key in ("g", "rhs"):  # the feedback moves these in place: each call starts from the prepared ones
         saved[key] = controller._arrays[key].copy()
 
     def restore():
@@ -174,13 +178,13 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
     entry = rti.compiled(rti.steerable, (state,))
     _arithmetic(10)
     arithmetic = rti.compiled(_arithmetic, (10,))
-    kernel = rti.compiled(rti.sample_in, args)
+    kernel = rti.compiled(rti.command_in, args)
     pieces = {"a Python function call": lambda: _nothing(state),
               "np.empty(6)": lambda: np.empty(6),
               "a kernel (1 argument), numba's dispatcher": lambda: rti.steerable(state),
               "the same, its compiled entry point": lambda: entry(state),
               "20,000 multiply-adds in registers": lambda: arithmetic(20000),
-              "rti.sample_in on a prepared sample": lambda: kernel(*args),
+              "rti.command_in on a prepared sample": lambda: kernel(*args),
               "the same, its arrays read just before": lambda: kernel(*args)}
     print(f"\ncold costs [us], {name}: hot (back to back) and after {wait * 1e3:g} ms busy-waiting on the core")
     for label, piece in pieces.items():

@@ -375,9 +375,10 @@ def _infeasible_from(controller, sample):
 
 @pytest.mark.parametrize("road", ["straight", "table4"])
 def test_the_one_kernel_feedback_decides_as_the_phases_do(road, table4):
-    """`rti.sample` (the feedback phase in one call, its outputs allocated with the preparation,
-    the kernel called past numba's dispatch) against the phase-by-phase path on the same states:
-    equal decisions, to the bit, on a road without boxes (`finish` in the kernel) and with one,
+    """`rti.command_in` and `complete_in` (the feedback phase in two calls, its outputs allocated
+    with the preparation, the kernels called past numba's dispatch) against the phase-by-phase
+    path on the same states: equal decisions, to the bit, on a road without boxes (`finish` in
+    the kernel) and with one,
     through a QP that fails (the shifted plan in the kernel) and samples prepared apart or not."""
     scenario = _straight(20.0, t_end=3.0) if road == "straight" else table4
     one, phases = MpcController.from_scenario(scenario), MpcController.from_scenario(scenario)
@@ -401,6 +402,39 @@ def test_the_one_kernel_feedback_decides_as_the_phases_do(road, table4):
     # a decision's arrays stay its own while the controller runs on
     assert all(np.array_equal(d.predicted_state, kept) for d, kept in decisions)
     assert one.warm_start() == phases.warm_start()
+
+
+def test_a_decision_read_late_is_the_one_read_at_once():
+    """The feedback phase returns the Decision once its command is known, before its cost, slip
+    angles and predicted state are computed (at their first read or the controller's next
+    call): read at once, after the next preparation or at the end, pickled or copied, they are
+    the same."""
+    import copy
+    import pickle
+    from dataclasses import fields
+
+    from lkfmu.control.base import Decision
+
+    scenario = _straight(20.0, t_end=2.0)
+    now, late = MpcController.from_scenario(scenario), MpcController.from_scenario(scenario)
+    state, kept = scenario.initial_state.copy(), []
+    for k in range(30):
+        for controller in (now, late):
+            controller.prepare()
+        a, b = now.step(state), late.step(state)
+        assert k == 0 or "cost" not in vars(b)  # prepared: the command out first
+        kept.append(((a.delta, a.beta, a.cost, a.alpha_front, a.alpha_rear, a.predicted_state.copy(), a.status), b))
+        state = simulate_hold(state, a.delta, a.beta, a.dt, scenario.vehicle)
+    late.prepare()
+    for read, b in kept[:-1]:  # made whole by the controller's next call
+        assert (b.delta, b.beta, b.cost, b.alpha_front, b.alpha_rear) == read[:5]
+        assert np.array_equal(b.predicted_state, read[5]) and b.status == read[6]
+    last = kept[-1][1]
+    for made in (pickle.loads(pickle.dumps(last)), copy.deepcopy(last), copy.copy(last)):
+        assert type(made) is Decision
+        for field in fields(Decision):
+            assert np.array_equal(getattr(made, field.name), getattr(last, field.name)), field.name
+    assert last.cost == kept[-1][0][2] and now.warm_start() == late.warm_start()
 
 
 def test_without_numba_the_mpc_gives_the_same_commands(table4):

@@ -14,7 +14,7 @@ compiled kernel (`rti`) over arrays allocated once per controller.
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -24,8 +24,8 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
-from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, compiled, condense, feedback, finish,
-                                   sample_in, shift_plan, shift_states, steerable, workspace)
+from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, command_in, compiled, complete_in,
+                                   condense, feedback, finish, shift_plan, shift_states, steerable, workspace)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
 from lkfmu.passage import lane_allowance
@@ -34,7 +34,9 @@ from lkfmu.road import Road
 MAX_QP_STEPS = 2000  # active-set steps of a QP before it counts as failed
 
 _FLOAT = np.dtype(np.float64)
+_STRIDES = (_FLOAT.itemsize,)  # a vector's, contiguous
 _COST_KEYS = COST_COMPONENTS + ("total",)
+_SOLVED = frozenset((CONVERGED, MAX_ITERATIONS))  # `rti.command_in`'s statuses that give the command
 EXPECTED_TOLERANCE = 0.05  # a first state further from the expected one (any component) is prepared anew
 
 
@@ -71,15 +73,42 @@ class _Outputs:
 class _Condensed:
     """A QP condensed around the plan (xs, us), whose first node xs[0] the measurement will be
     compared with; its data are in the controller's arrays. `finite` False: no QP to solve
-    (the plan left the model's domain, or the data are not finite). `outputs`: the sample's."""
+    (the plan left the model's domain, or the data are not finite). `outputs`: the sample's;
+    `command_args`, `complete_args`: the arguments of `rti.command_in` but the measurement and
+    of `rti.complete_in` but the status, and `decision` (its command not filled in yet), where
+    `prepare` made them for the one-kernel feedback: the feedback phase makes no object but the
+    tuple of the kernel's results."""
 
     xs: np.ndarray
     us: np.ndarray
     ideal_u: np.ndarray | None = None
     finite: bool = False
+    command_args: tuple | None = None
+    complete_args: tuple | None = None
+    decision: Decision | None = None
 
     def __post_init__(self):
         self.outputs = _Outputs(self.xs.shape)
+
+
+_COMPLETED = ("cost", "alpha_front", "alpha_rear", "predicted_state")  # what `_Commanded` has once made whole
+
+
+class _Commanded(Decision):
+    """The Decision of a prepared sample, returned as soon as its command is known: the cost,
+    the slip angles and the predicted state, which the command does not need, are computed at
+    their first read or at the controller's next call (`MpcController._complete`), whichever
+    comes first; the same values as where they are computed before `step` returns. Pickled and
+    copied as a Decision."""
+
+    def __getattr__(self, name):  # a field not in the instance yet
+        if name not in _COMPLETED or "_controller" not in self.__dict__:
+            raise AttributeError(name)
+        self.__dict__["_controller"]._complete()
+        return self.__dict__[name]
+
+    def __reduce__(self):
+        return Decision, tuple(getattr(self, field.name) for field in fields(Decision))
 
 
 def _near(x, expected) -> bool:
@@ -151,18 +180,23 @@ class MpcController:
             *(arr[key] for key in ("ends", "a", "b", "errors", "error_jac", "sides", "bounds", "speed_ref", "h", "g", "c",
                                    "rhs", "lower", "upper", "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi",
                                    "linv")))
-        self._one_call = config.max_iterations == 1  # one kernel for the feedback phase (`rti.sample_in`)
-        self._sample, self._condense_kernel, self._shift_kernel = sample_in, condense, shift_plan
+        self._one_call = config.max_iterations == 1  # the feedback in two kernels (`rti.command_in`, `complete_in`)
+        self._command, self._complete_kernel, self._condense_kernel, self._shift_kernel = (command_in, complete_in,
+                                                                                          condense, shift_plan)
         self._shift_args = shift.inside, shift.node, shift.span, shift.offset, shift.inputs
-        self._sample_args = (
-            self._centre, config.vehicle, *self._shift_args, self._buffer, n_int, self._m, self._lane_bound,
-            obstacles.any, reference, MAX_QP_STEPS, not self._stop.rooms, config.period, config.predict_step,
-            self.lengths, self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta)
+        speeds = self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta
+        self._command_fixed = (self._centre, self._buffer, n_int, self._m, self._lane_bound, obstacles.any, reference,
+                               MAX_QP_STEPS, float(self.lengths[0]), *speeds)
+        self._complete_fixed = (self._centre, config.vehicle, *self._shift_args, self._buffer, n_int, self._m,
+                                not self._stop.rooms, config.period, config.predict_step, self.lengths, *speeds)
+        self._pending = None  # a sample whose command is out and its Decision not whole yet: `_complete`
         self.reset()
 
     # -- memory ------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the plan: the next sample starts from zero command."""
+        if self._pending is not None:
+            self._complete()
         self._xs = None  # plan: node states (N+1, 6) and inputs (N, 2) from the last sample
         self._us = None
         self._u_prev = np.zeros(N_INPUTS)  # the command being held
@@ -175,6 +209,8 @@ class MpcController:
 
     def warm_start(self) -> dict:
         """The plan and the held command as plain data."""
+        if self._pending is not None:
+            self._complete()
         return {"xs": None if self._xs is None else self._xs.tolist(),
                 "us": None if self._us is None else self._us.tolist(),
                 "u_prev": self._u_prev.tolist(), "line_u": self._line_u,
@@ -183,6 +219,8 @@ class MpcController:
                 "cost": dict(self._cost), "stop": self._stop.memory()}
 
     def restore_warm_start(self, memory: dict) -> None:
+        if self._pending is not None:
+            self._complete()
         self._xs = None if memory["xs"] is None else np.array(memory["xs"], dtype=float)
         self._us = None if memory["us"] is None else np.array(memory["us"], dtype=float)
         self._u_prev = np.array(memory["u_prev"], dtype=float)
@@ -200,10 +238,20 @@ class MpcController:
         period from the predicted state, linearised and condensed (call it between samples).
         With no plan yet, around `expected_state` (global) if given: a first sample that starts
         there then only solves the QP."""
+        if self._pending is not None:
+            self._complete()
         if self._prepared is not None:
             return
         if self._us is not None and self._predicted is not None:
-            self._prepared = self._condensed(*self._shifted_plan(self._predicted))
+            self._prepared = condensed = self._condensed(*self._shifted_plan(self._predicted))
+            if self._one_call and self._line_u is not None:  # the feedback's arguments, made ahead of it
+                condensed.command_args = (self._line_u, condensed.finite, condensed.xs, condensed.us, self._u_prev,
+                                          *self._command_fixed)
+                condensed.complete_args = (condensed.xs, condensed.us, self._xs, self._us, self._u_prev,
+                                           *self._complete_fixed, *condensed.outputs.arrays)
+                condensed.decision = _Commanded.__new__(_Commanded)
+                condensed.decision.__dict__ = {"delta": 0.0, "beta": 0.0, "dt": self.config.period, "iterations": 1,
+                                               "evaluations": 0, "status": "", "wall_time": 0.0, "events": ()}
         elif self._us is None and expected_state is not None:
             self._prepared = self._condensed(*self._shifted_plan(self._frenet(check_state(expected_state))))
 
@@ -215,31 +263,39 @@ class MpcController:
     def step(self, state) -> Decision:
         """Decide the next period's command from `state` (raises ModelDomainError outside the
         model's domain)."""
-        if not (type(state) is np.ndarray and state.dtype is _FLOAT and state.shape == (N_STATES,)
-                and state.flags.c_contiguous):
+        if not (type(state) is np.ndarray and state.dtype is _FLOAT and state.size == N_STATES
+                and state.strides == _STRIDES):  # a contiguous (6,) float array, as the kernels take it
             state = np.ascontiguousarray(check_state(state))  # raises, naming what is wrong, unless only the type was
-        started = time.perf_counter()
-        if self._us is not None and self._prepared is None:
-            self.prepare()
+        started = feedback_started = time.perf_counter()
+        if self._pending is not None or (self._us is not None and self._prepared is None):
+            self.prepare()  # the pending sample made whole first
+            feedback_started = time.perf_counter()
         condensed = self._prepared
-        if self._one_call and condensed is not None and self._us is not None and self._line_u is not None:
-            # prepared, one iteration: the feedback phase in one kernel (`rti.sample_in`: the check, the
-            # projection, the QP, the shifted plan where it fails and, on a road without boxes, `finish`),
-            # with the same results as phase by phase; NOT_STEERABLE: nothing done, the check below raises
-            plan, feedback_started = condensed.outputs, time.perf_counter()
-            args = (state, self._line_u, condensed.xs, condensed.us, condensed.finite, self._xs, self._us,
-                    self._u_prev, *self._sample_args, *plan.arrays)
-            status, steps, alpha_front, alpha_rear, delta, beta, line_u, *costs = self._sample(*args)
-            self.profile["feedback"] += time.perf_counter() - feedback_started
-            if self._sample is sample_in:  # from now on without numba's dispatch: the arguments' types stay
-                self._sample = compiled(sample_in, args)
+        if condensed is not None and condensed.command_args is not None:
+            # prepared, one iteration: the feedback phase up to the command in one kernel (`rti.command_in`: the
+            # check, the projection, the QP, the command), the rest (`rti.complete_in`: the new plan, its cost, the
+            # predicted state) after the Decision is out, where it is first needed (`_complete`), or at once where
+            # the plan decides the command (the no-passage brake, the shifted plan); the same results as phase by
+            # phase. NOT_STEERABLE: nothing done, the check below raises
+            status, steps, delta, beta, line_u = self._command(state, *condensed.command_args)
+            commanded = time.perf_counter()
+            if self._command is command_in:  # from now on without the dispatch: the arguments' types stay
+                self._command = compiled(command_in, (state, *condensed.command_args))
+            if status in _SOLVED and not self._stop.rooms:  # the command is out; the rest in `_complete`
+                decision = condensed.decision
+                made = decision.__dict__  # a frozen dataclass's fields, written as its __init__ does
+                made["delta"], made["beta"], made["evaluations"] = delta, beta, steps
+                made["status"], made["wall_time"], made["_controller"] = STATUS_NAMES[status], commanded - started, self
+                self._pending = decision, condensed, status, line_u, commanded - feedback_started
+                return decision
+            self.profile["feedback"] += commanded - feedback_started
             if status != NOT_STEERABLE:
                 self._prepared = None
-                if status == FALLBACK:  # follow the last plan; its cost stands (finite, for the bus)
-                    cost = self._cost
-                else:
+                if status != FALLBACK:
                     self._ideal_u = condensed.ideal_u
-                    cost = dict(zip(_COST_KEYS, costs))
+                plan = condensed.outputs
+                alpha_front, alpha_rear, delta, beta, *costs = self._completed(status, condensed)
+                cost = self._cost if status == FALLBACK else dict(zip(_COST_KEYS, costs))
                 if self._stop.rooms:  # the no-passage brake decided in Python, then `finish`
                     return self._finished(self._arrays["x0"], plan.xs, plan.us, status, cost, 1, steps, started, plan)
                 return self._decided(line_u, plan.xs, plan.us, plan, status, cost, delta, beta, alpha_front,
@@ -298,6 +354,34 @@ class MpcController:
                         alpha_rear=alpha_rear, predicted_state=out.predicted_global, iterations=iterations,
                         evaluations=evaluations, status=STATUS_NAMES[status],
                         wall_time=time.perf_counter() - started, events=events)
+
+    def _completed(self, status, condensed: _Condensed) -> tuple:
+        """`rti.complete_in` after `rti.command_in` gave `status` on the prepared `condensed`: its
+        outputs (slip angles, command, cost)."""
+        started = time.perf_counter()
+        args = (status, *condensed.complete_args)
+        result = self._complete_kernel(*args)
+        self.profile["feedback"] += time.perf_counter() - started
+        if self._complete_kernel is complete_in:  # from now on without the dispatch: the arguments' types stay
+            self._complete_kernel = compiled(complete_in, args)
+        return result
+
+    def _complete(self) -> None:
+        """The pending sample made whole (`_completed`): its new plan, cost and predicted state,
+        into its Decision, and the plan kept for the next sample, as `_decided` does."""
+        decision, condensed, status, line_u, feedback_time = self._pending
+        self._pending = None
+        self.profile["feedback"] += feedback_time
+        self._prepared = None
+        self._ideal_u = condensed.ideal_u
+        alpha_front, alpha_rear, _, _, *costs = self._completed(status, condensed)
+        self._cost = dict(zip(_COST_KEYS, costs))
+        plan = condensed.outputs
+        self._xs, self._us, self._u_prev, self._predicted = plan.xs, plan.us, plan.command, plan.predicted
+        self._line_u = line_u
+        decision.__dict__.pop("_controller", None)
+        decision.__dict__.update(cost=dict(self._cost), alpha_front=alpha_front, alpha_rear=alpha_rear,
+                                 predicted_state=plan.predicted_global)
 
     def _shifted_plan(self, x0):
         """The last plan moved on by one period (inputs held, states interpolated), x0 first."""

@@ -337,20 +337,21 @@ def lane_bounds(x, geometry, lane_bound):
 @kernel
 def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g_out, b_out, dx0):
     """The QP `build_qp` condensed at dx_0 = 0 around a plan starting at first_node, moved to
-    the measurement x0 (the real-time iteration's feedback): the residuals r0 and the rows'
-    bounds b_out in place, the gradient, and the lane rows to the measurement's `lane_bounds`.
-    dx0 receives x0 - first_node (the heading difference wrapped); g_dx0: the gradient's
-    Jacobian in dx_0 (`build_qp`)."""
+    the measurement x0 (the real-time iteration's feedback): `feedback_rows`, then the
+    residuals r0 in place (`move_residuals`)."""
+    feedback_rows(x0, first_node, geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g_out, b_out, dx0)
+    move_residuals(r0, r_dx0, dx0)
+
+
+@kernel
+def feedback_rows(x0, first_node, geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g_out, b_out, dx0):
+    """What the solve needs of `feedback_qp`: dx0 receives x0 - first_node (the heading
+    difference wrapped); the gradient (by its Jacobian in dx_0, g_dx0: `build_qp`) and the rows'
+    bounds b_out moved in place, the lane rows to the measurement's `lane_bounds`."""
     for i in range(6):
         dx0[i] = x0[i] - first_node[i]
     dx0[EPSI] = wrap_angle(dx0[EPSI])
-    n_u = rj.shape[1]
-    for row in range(r0.shape[0]):
-        acc = 0.0
-        for i in range(6):
-            acc += r_dx0[row, i] * dx0[i]
-        r0[row] += acc
-    for i in range(n_u):  # g + 2 R' r_dx0 dx0, without reading R
+    for i in range(g_dx0.shape[0]):  # g + 2 R' r_dx0 dx0, without reading R
         acc = 0.0
         for s in range(6):
             acc += g_dx0[i, s] * dx0[s]
@@ -363,9 +364,19 @@ def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_
             b_out[row] -= acc
     left, right = lane_bounds(x0, geometry, lane_bound)
     per_node = SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)
-    for k in range(n_u // 2):
+    for k in range(g_dx0.shape[0] // 2):
         b_out[k * per_node + SLIP_ROWS] += left - geometry[5]
         b_out[k * per_node + SLIP_ROWS + 1] += right - geometry[6]
+
+
+@kernel
+def move_residuals(r0, r_dx0, dx0):
+    """The residuals r0 (at dx_0 = 0) moved to dx0 in place (for the new plan's cost only)."""
+    for row in range(r0.shape[0]):
+        acc = 0.0
+        for i in range(6):
+            acc += r_dx0[row, i] * dx0[i]
+        r0[row] += acc
 
 
 @kernel

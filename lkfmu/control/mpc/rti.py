@@ -2,15 +2,16 @@
 
 `MpcController` calls, per sample: `shift_plan` and `condense` (the preparation: the plan
 moved on by one period, linearised, the errors to the ideal line, the obstacle sides and the
-speed reference at its nodes, the condensed QP and the factor of its Hessian), then
-`sample_in` (`sample` over the one buffer of `workspace`: the feedback phase in one call: the
-measurement checked and projected on the centre line, `feedback`: the QP moved to it, solved,
-its step taken, or the shifted plan where it fails; and, on a road without boxes, `finish`: the
-traction cut of `stopping`, the command clipped into its bounds and slew limits, the state it
-leads to). On a road with boxes Python decides the no-passage brake
-(`stopping.NoPassageBrake.update`) between `sample_in` and `finish`. Python builds the Decision
-from the scalars `sample_in` returns: each phase is one call, its arrays the controller's,
-allocated once.
+speed reference at its nodes, the condensed QP and the factor of its Hessian), then the
+feedback phase in two calls over the one buffer of `workspace`: `command_in` (the measurement
+checked and projected on the centre line, the QP moved to it and solved, the command it gives:
+what the next period's command needs, nothing else), and, once the command is out,
+`complete_in` (the QP's step taken, `step_plan`, or the shifted plan where it failed; on a road
+without boxes `finish`: the traction cut of `stopping`, the command clipped into its bounds and
+slew limits, the state it leads to). On a road with boxes Python decides the no-passage brake
+(`stopping.NoPassageBrake.update`) between `complete_in` and `finish`. Python builds the
+Decision from the scalars the kernels return: each phase is one call, its arrays the
+controller's, allocated once.
 """
 
 import math
@@ -20,17 +21,18 @@ import numpy as np
 from lkfmu._jit import kernel
 from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, MIN_SPEED
 from lkfmu.control.mpc.dense_qp import factor
-from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, VX, VY, global_to_frenet, held_rollout, ideal_errors_along,
-                                     linearise_plan)
+from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, U, VX, VY, global_to_frenet, held_rollout,
+                                     ideal_errors_along, linearise_plan)
 from lkfmu.control.mpc.obstacles import node_sides
-from lkfmu.control.mpc.qp import N_SLACKS, build_qp, feedback_qp, lane_bounds, solve_condensed, step_plan
+from lkfmu.control.mpc.qp import (N_SLACKS, build_qp, feedback_qp, feedback_rows, lane_bounds, move_residuals,
+                                 solve_condensed, step_plan)
 from lkfmu.control.mpc.speed_profile import speeds_at
-from lkfmu.control.mpc.stopping import _braking_box, _cut_traction
+from lkfmu.control.mpc.stopping import _braking_box, _cut_traction, _traction_cap
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
 WORKSPACE = ("ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "h", "g", "c", "rhs", "lower", "upper",
              "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost",
-             "node_speeds", "x0", "out", "geometry", "limits", "weights", "command_bounds", "slew")  # `workspace`'s
+             "node_speeds", "x0", "geometry", "limits", "weights", "command_bounds", "slew")  # `workspace`'s
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
 NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
@@ -60,7 +62,7 @@ def _take(buf, start, size):
 @kernel
 def workspace(buf, n_int, m):
     """The real-time iteration's float arrays (WORKSPACE, for n_int intervals and m rows) as views
-    of one buffer, in a row, and the length they take. One buffer is one argument of `sample_in`
+    of one buffer, in a row, and the length they take. One buffer is one argument of `command_in`
     where there were 30 (each an object to look up and unbox), and its pages are neighbours;
     from a short buffer (empty) the arrays are new ones and the length is the size to allocate.
     The controller fills the fixed ones (geometry, limits, weights, command bounds, slew)."""
@@ -125,8 +127,6 @@ def workspace(buf, n_int, m):
     o += n_int + 1
     x0 = _take(buf, o, 6)
     o += 6
-    out = _take(buf, o, 3)
-    o += 3
     geometry = _take(buf, o, 7)
     o += 7
     limits = _take(buf, o, 7)
@@ -138,8 +138,8 @@ def workspace(buf, n_int, m):
     slew = _take(buf, o, 2)
     o += 2
     return (ends, a, b, errors, error_jac, bounds, speed_ref, h, g, c, rhs, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0,
-            gm, cm, phi, linv, work, lam, z, dx0, cost, node_speeds, x0, out, geometry, limits, weights,
-            command_bounds, slew, o)
+            gm, cm, phi, linv, work, lam, z, dx0, cost, node_speeds, x0, geometry, limits, weights, command_bounds,
+            slew, o)
 
 
 @kernel
@@ -223,6 +223,14 @@ def feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_wei
 
 
 @kernel
+def _clipped(u, j, u_prev, command_bounds, slew):
+    """Input j's value u clipped into the command's bounds and its slew limit from u_prev."""
+    low = max(command_bounds[0, j], u_prev[j] - slew[j])
+    high = min(command_bounds[1, j], u_prev[j] + slew[j])
+    return min(max(u, low), high)
+
+
+@kernel
 def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengths, stations, speeds, per_beta,
            braking, braking_beta, cut_traction, centre, p, speed_ref, command, predicted, predicted_global):
     """The plan (xs, us) made the one to follow: its braking held at `braking_beta` while braking
@@ -238,9 +246,7 @@ def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengt
         speeds_at(xs, stations, speeds, speed_ref)
         _cut_traction(xs, us, lengths, speed_ref, per_beta)
     for j in range(2):
-        low = max(command_bounds[0, j], u_prev[j] - slew[j])
-        high = min(command_bounds[1, j], u_prev[j] + slew[j])
-        command[j] = min(max(us[0, j], low), high)
+        command[j] = _clipped(us[0, j], j, u_prev, command_bounds, slew)
     _, end, end_global = held_rollout(x0, command[0], command[1], period, predict_step, centre, p)
     for i in range(6):
         predicted[i] = end[i]
@@ -249,55 +255,64 @@ def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengt
 
 
 @kernel
-def sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
-           geometry, lane_bound, with_obstacles, limits, slack_weights, dense, max_steps, rj, r0, r_dx0, c_dx0, g_dx0,
-           h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, cost, with_finish, command_bounds, slew,
-           period, predict_step, lengths, stations, speeds, per_beta, node_speeds, x0, out, new_xs, new_us, command,
-           predicted, predicted_global):
-    """The feedback phase of one real-time iteration (one Gauss-Newton iteration) in one call:
-    the global measurement `state` checked (`steerable`) and projected on the centre line into
-    x0 (from u_guess), the QP `condense` prepared around (xs, us) solved there (`feedback`; where
-    there is none, `finite` False, or it fails: the last plan (plan_xs, plan_us) shifted by one period
-    from x0, `shift_plan`) into (new_xs, new_us), and
-    with `with_finish` (a road without boxes: no brake to decide) `finish` without braking, the
-    traction cut unless falling back. out: the active-set steps and, with `with_finish`, the
-    slip angles. Returns NOT_STEERABLE or the status: FALLBACK, CONVERGED or
-    MAX_ITERATIONS."""
+def command_in(state, u_guess, finite, xs, us, u_prev, centre, buf, n_int, m, lane_bound, with_obstacles, dense,
+               max_steps, first_length, stations, speeds, per_beta):
+    """The feedback phase of one real-time iteration (one Gauss-Newton iteration) up to the
+    command, in one call over the one buffer `buf` (`workspace`): the global measurement `state`
+    checked (`steerable`) and projected on the centre line into x0 (from u_guess), the QP
+    `condense` prepared around (xs, us) moved to it (`feedback_rows`) and solved, and the command
+    `complete_in` gives from its step on a road without boxes, to the bit: the first input
+    stepped into its bounds (`step_plan`), its traction cut to the speed reference at x0
+    (`finish`), clipped into the command's bounds and slew limits from the held u_prev. Nothing
+    else is read or written: the new plan, its cost and the predicted state are `complete_in`'s,
+    after the command is out. Returns (status, active-set steps, delta, beta, the measurement's
+    centre-line parameter); the status NOT_STEERABLE (nothing done), FALLBACK (no QP, `finite`
+    False, or it failed: `complete_in` decides the command), CONVERGED or MAX_ITERATIONS."""
+    (_, _, _, _, _, _, _, h, g, c, rhs, lower, upper, _, _, _, c_dx0, g_dx0, _, _, _, linv, work, lam, z, dx0, _, _, x0,
+     geometry, limits, _, command_bounds, slew, _) = workspace(buf, n_int, m)
     if not steerable(state):
-        return NOT_STEERABLE
+        return NOT_STEERABLE, 0, 0.0, 0.0, 0.0
     x0[:] = global_to_frenet(state, centre, u_guess)
-    solved, steps, largest = False, 0, 0.0
-    if finite:
-        solved, steps, largest = feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_weights,
-                                          dense, max_steps, rj, r0, r_dx0, c_dx0, g_dx0, h, g, c, rhs, lower, upper,
-                                          gm, cm, phi, linv, work, lam, z, dx0, new_xs, new_us, cost)
-    if solved:
-        status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
-    else:
-        status, steps = FALLBACK, 0
-        shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
-    out[0] = steps
-    if with_finish:
-        out[1], out[2] = finish(x0, new_xs, new_us, u_prev, command_bounds, slew, period, predict_step, lengths,
-                                stations, speeds, per_beta, False, 0.0, status != FALLBACK, centre, p, node_speeds,
-                                command, predicted, predicted_global)
-    return status
+    if not finite:
+        return FALLBACK, 0, 0.0, 0.0, x0[U]
+    feedback_rows(x0, xs[0], geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g, rhs, dx0)
+    solved, steps = solve_condensed(dense, h, linv, g, c, rhs, lower, upper, max_steps, work, lam, z)
+    if not solved:
+        return FALLBACK, 0, 0.0, 0.0, x0[U]
+    largest = 0.0
+    for i in range(2 * n_int):
+        largest = max(largest, abs(z[i]))
+    reference = np.interp(x0[U:U + 1], stations, speeds)[0]  # `speeds_at` of the new plan's first node, x0
+    delta = _clipped(min(max(us[0, 0] + z[0], limits[0]), limits[1]), 0, u_prev, command_bounds, slew)
+    beta = min(min(max(us[0, 1] + z[1], limits[2]), limits[3]),
+               _traction_cap(x0[VX], reference, first_length, per_beta))
+    status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
+    return status, steps, delta, _clipped(beta, 1, u_prev, command_bounds, slew), x0[U]
 
 
 @kernel
-def sample_in(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
-              buf, n_int, m, lane_bound, with_obstacles, dense, max_steps, with_finish, period, predict_step, lengths,
-              stations, speeds, per_beta, new_xs, new_us, command, predicted, predicted_global):
-    """`sample` with its arrays in the one buffer `buf` (`workspace`): what `MpcController.step`
-    calls. Returns what the Decision needs as scalars: the status, the active-set steps, the
-    slip angles and the command (both with `with_finish`), the measurement's centre-line
-    parameter and the cost (position, orientation, speed, slip, total)."""
-    (_, _, _, _, _, _, _, h, g, c, rhs, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv, work, lam, z, dx0,
-     cost, node_speeds, x0, out, geometry, limits, weights, command_bounds, slew, _) = workspace(buf, n_int, m)
-    status = sample(state, u_guess, xs, us, finite, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset,
-                  inputs, geometry, lane_bound, with_obstacles, limits, weights[7:], dense, max_steps, rj, r0, r_dx0,
-                  c_dx0, g_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, cost, with_finish,
-                  command_bounds, slew, period, predict_step, lengths, stations, speeds, per_beta, node_speeds, x0, out,
-                  new_xs, new_us, command, predicted, predicted_global)
-    return (status, int(out[0]), out[1], out[2], command[0], command[1], x0[0], cost[0], cost[1], cost[2], cost[3],
-            cost[4])
+def complete_in(status, xs, us, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs, buf, n_int,
+                m, with_finish, period, predict_step, lengths, stations, speeds, per_beta, new_xs, new_us, command,
+                predicted, predicted_global):
+    """The feedback phase after `command_in` (its `status`), over the same buffer: the new plan
+    into (new_xs, new_us), the QP's step (`step_plan`, the residuals moved to the measurement
+    first: `move_residuals`) with its cost, or (FALLBACK) the last plan (plan_xs, plan_us)
+    shifted by one period from x0 (`shift_plan`); and with `with_finish` (a road without boxes:
+    no brake to decide) `finish` without braking, the traction cut unless falling back, into
+    command, predicted and predicted_global. Returns the slip angles and the command (both
+    with `with_finish`) and the cost (position, orientation, speed, slip, total; not written
+    when falling back)."""
+    (_, _, _, _, _, _, _, _, _, _, _, _, _, r0, rj, r_dx0, _, _, gm, cm, phi, _, _, _, z, dx0, cost, node_speeds, x0,
+     geometry, limits, weights, command_bounds, slew, _) = workspace(buf, n_int, m)
+    if status == FALLBACK:
+        shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
+    else:
+        move_residuals(r0, r_dx0, dx0)
+        step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, weights[7:], new_xs, new_us, cost)
+        new_xs[0] = x0
+    alpha_front = alpha_rear = 0.0
+    if with_finish:
+        alpha_front, alpha_rear = finish(x0, new_xs, new_us, u_prev, command_bounds, slew, period, predict_step,
+                                         lengths, stations, speeds, per_beta, False, 0.0, status != FALLBACK, centre,
+                                         p, node_speeds, command, predicted, predicted_global)
+    return alpha_front, alpha_rear, command[0], command[1], cost[0], cost[1], cost[2], cost[3], cost[4]

@@ -66,7 +66,7 @@ class _Outputs:
     def __init__(self, shape):
         self.xs, self.us = np.empty(shape), np.empty((shape[0] - 1, N_INPUTS))
         self.command, self.predicted, self.predicted_global = np.empty(N_INPUTS), np.empty(N_STATES), np.empty(N_STATES)
-        self.arrays = self.xs, self.us, self.command, self.predicted, self.predicted_global  # `rti.sample`'s order
+        self.arrays = self.xs, self.us, self.command, self.predicted, self.predicted_global  # `rti.complete_in`'s order
 
 
 @dataclass

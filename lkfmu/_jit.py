@@ -24,6 +24,7 @@ import functools
 import hashlib
 import importlib.machinery
 import importlib.util
+import operator
 import os
 import pickle
 import platform
@@ -265,6 +266,10 @@ _SCALARS = {bool: "b1", complex: "c16", str: "str", type(None): "none",
 _TUPLE_KEYS: dict[int, tuple] = {}  # id -> (tuple, key): a kernel is mostly passed the same parameter tuples
 
 
+def _int64(value: int) -> bool:
+    return -2**63 <= value < 2**63
+
+
 def _type_key(value):
     """A key of the numba type `value` has as an argument (equal keys, equal types), None for
     types this does not know (the call goes to numba)."""
@@ -276,7 +281,7 @@ def _type_key(value):
         return (value.dtype, value.ndim, "C" if flags.c_contiguous else "F" if flags.f_contiguous else "A",
                 flags.writeable, flags.aligned)
     if kind is int:
-        return "i8" if -2**63 <= value < 2**63 else None
+        return "i8" if _int64(value) else None
     if isinstance(value, tuple):
         known = _TUPLE_KEYS.get(id(value))
         if known is not None and known[0] is value:
@@ -299,16 +304,52 @@ def _note(kernel: "_Kernel", key: tuple, args: tuple) -> None:
     path.write_bytes(pickle.dumps(noted))
 
 
+_ARRAY_KEY = operator.attrgetter("dtype", "ndim", "flags.num")  # in C: what numba types an array by, and more
+
+
+def _keys(of, positions: list[int]):
+    """A function of the arguments: the tuple of `of` of the arguments at `positions` (None
+    for no positions)."""
+    if len(positions) > 1:
+        pick = operator.itemgetter(*positions)
+        return lambda args: tuple(map(of, pick(args)))
+    if positions:
+        (i,) = positions
+        return lambda args: (of(args[i]),)
+    return None
+
+
+class _Plan:
+    """How a kernel's calls with one tuple of argument classes find their target: by the
+    arrays' `_ARRAY_KEY`s (`arrays`) and the tuples' `_type_key`s (`tuples`; None where some
+    type is unknown), the classes fixing the other arguments' types, ints within int64 (`ints`)."""
+
+    __slots__ = ("arrays", "tuples", "ints", "targets")
+
+    def __init__(self, classes: tuple):
+        def positions(test):
+            return [i for i, kind in enumerate(classes) if test(kind)]
+
+        self.arrays = _keys(_ARRAY_KEY, positions(lambda kind: kind is numpy.ndarray))
+        self.tuples = _keys(_type_key, positions(lambda kind: issubclass(kind, tuple)))
+        self.ints = _keys(_int64, positions(lambda kind: kind is int))
+        self.targets = {}  # (array keys, tuple keys) -> target
+
+
 class _Kernel:
     """A kernel where a module compiled ahead of time loaded: the module's function for the
     argument types it was compiled for, numba's dispatcher (made at its first need) for others;
-    other kernels that numba compiles call it as its dispatcher."""
+    other kernels that numba compiles call it as its dispatcher.
+
+    A call's target is found by its arguments' classes, then its arrays' dtype, ndim and flags
+    (`_Plan`), a few dictionary look-ups; the first call of each finds it by the numba type key
+    of every argument (`_type_key`)."""
 
     def __init__(self, function, compiled: dict):
         functools.update_wrapper(self, function)
         self.py_func = function
         self._compiled = compiled
-        self._targets, self._by_classes = {}, {}
+        self._targets, self._plans = {}, {}
         self._numba_dispatcher = None
 
     @property
@@ -324,10 +365,21 @@ class _Kernel:
     def __call__(self, *args, **kwargs):
         if kwargs or not (self._compiled or _COLLECTING):  # none compiled ahead: numba's, which checks the types
             return self.dispatcher(*args, **kwargs)
-        classes = tuple(map(type, args))
-        target = self._by_classes.get(classes)  # arguments whose classes are their types (floats, ...)
-        if target is not None:
-            return target(*args)
+        plan = self._plans.get(tuple(map(type, args)))
+        if plan is None:
+            plan = self._plans[tuple(map(type, args))] = _Plan(tuple(map(type, args)))
+        if plan.ints is not None and False in plan.ints(args):
+            return self._resolve(args)(*args)
+        key = (plan.arrays and plan.arrays(args), plan.tuples and plan.tuples(args))
+        target = plan.targets.get(key)
+        if target is None:
+            target = self._resolve(args)
+            if not (key[1] and None in key[1]):
+                plan.targets[key] = target
+        return target(*args)
+
+    def _resolve(self, args: tuple):
+        """The target of arguments by their numba type key: the module's function or numba's."""
         key = tuple(map(_type_key, args))
         target = self._targets.get(key)
         if target is None:
@@ -337,12 +389,10 @@ class _Kernel:
                 if None not in key and _COLLECTING:
                     _note(self, key, args)
             self._targets[key] = target
-            if all(kind in _SCALARS or kind is float for kind in classes):
-                self._by_classes[classes] = target
-        return target(*args)
+        return target
 
     def __getattr__(self, name):  # numba's dispatcher's attributes: signatures, stats, compile, ...
-        if name.startswith("__") or name in ("_numba_dispatcher", "py_func", "_compiled", "_targets", "_by_classes"):
+        if name.startswith("__") or name in ("_numba_dispatcher", "py_func", "_compiled", "_targets", "_plans"):
             raise AttributeError(name)
         return getattr(self.dispatcher, name)
 

@@ -103,6 +103,10 @@ def hashed(text):
     return hash(text)  # the hash secret's symbols
 
 @kernel
+def total(values):
+    return values.sum() + values.ndim  # an array's sum: what its dtype and layout must match
+
+@kernel
 def scaled_twice(x):
     return scaled(scaled(x))  # another kernel: numba types it as its dispatcher
 '''
@@ -230,8 +234,8 @@ def test_a_run_with_the_kernels_compiled_ahead_of_time_starts_without_numba_and_
 def _build_here(tmp_path: Path, env: dict) -> str | None:
     """lkfmu._aot.build of KERNELS' kernels as a script in `tmp_path` calls them (the scalar,
     the array and the hash kernel), in a fresh interpreter; returns its line."""
-    code = ("import sys; sys.path.insert(0, %r); import kernels_here as k; "
-            "k.scaled(3.0); k.ramp(4); k.hashed('lkfmu')") % str(tmp_path)
+    code = ("import sys; sys.path.insert(0, %r); import numpy as np; import kernels_here as k; "
+            "k.scaled(3.0); k.ramp(4); k.hashed('lkfmu'); k.total(np.arange(5.0))") % str(tmp_path)
     script = f"""
 import json, sys
 from lkfmu._aot import build
@@ -245,23 +249,28 @@ import json, sys
 sys.path.insert(0, ".")
 import numpy as np
 import kernels_here as k
-values = [k.scaled(3.0), k.scaled(np.float64(3.0)), k.ramp(4).tolist(), k.hashed("lkfmu") == hash("lkfmu")]
+values = [k.scaled(3.0), k.scaled(np.float64(3.0)), k.ramp(4).tolist(), k.hashed("lkfmu") == hash("lkfmu"),
+          k.total(np.arange(4.0)), k.total(np.arange(6.0)[:4])]  # a view with the flags of a new array
 compiled_ahead = "numba" not in sys.modules and type(k.scaled).__name__ == "_Kernel"
+frozen = np.arange(4.0)
+frozen.flags.writeable = False
 values += [k.scaled(3), k.scaled(np.array([1.0, 2.0])).tolist(), k.scaled(np.arange(4.0)[::2]).tolist(),
-           k.scaled_twice(2.0)]  # numba's
+           k.scaled_twice(2.0), k.total(np.arange(8.0)[::2]), k.total(frozen), k.total(np.arange(4, dtype=np.float32)),
+           k.total(np.arange(4)), k.total(np.arange(4.0).reshape(2, 2)), k.total(np.asfortranarray(np.ones((2, 2))))]  # numba's
 print(json.dumps({"values": values, "compiled_ahead": compiled_ahead, "numba": "numba" in sys.modules}))
 """
-EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 8.5, [3.5, 6.0], [1.0, 6.0], 16.0]
+EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 7.0, 7.0, 8.5, [3.5, 6.0], [1.0, 6.0], 16.0, 13.0, 7.0, 7.0, 7.0,
+            8.0, 6.0]
 
 
 def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_types_to_numba(tmp_path):
     """Compiled ahead of time for the types a run called them with, kernels run without numba
-    and give numba's results; with other argument types (an int, arrays, a strided array) numba
-    is imported and compiles them, as it compiles a kernel not compiled ahead that calls one
+    and give numba's results; with other argument types (an int, arrays, a strided array; for an
+    array kernel, other strides, a read-only array, other dtypes and dimensions) numba is imported and compiles them, as it compiles a kernel not compiled ahead that calls one
     that was; with LKFMU_AOT=0 they are numba's as before."""
     (tmp_path / "kernels_here.py").write_text(KERNELS)
     env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
-    assert "compiled 3 of 3 kernel signatures ahead of time" in _build_here(tmp_path, env)
+    assert "compiled 4 of 4 kernel signatures ahead of time" in _build_here(tmp_path, env)
     assert _build_here(tmp_path, env) is None  # there already: nothing to do
     ahead = _python(CALLS, tmp_path, **env)
     assert ahead == {"values": EXPECTED, "compiled_ahead": True, "numba": True}

@@ -83,7 +83,8 @@ def csv_lines(rows: np.ndarray) -> str:
     """The CSV lines of step rows (n, STEP_COLUMNS), byte for byte as csv.writer writes the row
     dicts (floats as repr, the sample and the warnings as integers), formatted in C: orjson
     writes the array with the shortest round-trip digits (repr's), `csv_layout` puts them in
-    repr's layout (lkfmu.reprtext); nan and inf, orjson's null, are replaced by repr's text."""
+    repr's layout (lkfmu.reprtext); nan and inf, orjson's null, are replaced by repr's text (all
+    in one pass where every one is inf)."""
     if not len(rows):
         return ""
     if not COMPILED:
@@ -92,6 +93,8 @@ def csv_lines(rows: np.ndarray) -> str:
     finite = np.isfinite(rows)
     if finite.all():
         return text
+    if np.isposinf(rows[~finite]).all():  # the common case: TLC, TTC, clearances inf, no nan
+        return text.replace("null", "inf")
     parts = text.split("null")
     texts = map(repr, rows[~finite].tolist())  # row by row, as the nulls come
     return "".join(itertools.chain.from_iterable(zip(parts, texts))) + parts[-1]

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lkfmu.params import VehicleParams
-from lkfmu.vehicle import at_rest, plant_steps
+from lkfmu.vehicle import at_rest, plant_steps, substep_times, timed_plant_steps
 
 SENSED = ("x", "y", "psi", "vx", "vy", "r")  # the [sensors] tables, in the state's order
 SENSOR_FIELDS = ("noise", "bias", "delay", "rate")
@@ -129,11 +129,16 @@ class PlantModel:
 
     def steps(self, t: float, state, delta: float, beta: float, duration: float, n: int):
         """`step` n times over [t, t + duration] (steps of duration / n, commanded (delta,
-        beta) from t): `lkfmu.vehicle.plant_steps`' states and error. The nominal car takes
-        them in one compiled call; actuator dynamics and friction zones one step at a time."""
+        beta) from t): `lkfmu.vehicle.plant_steps`' states and error."""
+        return self.timed_steps(t, state, delta, beta, duration, n)[1:]
+
+    def timed_steps(self, t: float, state, delta: float, beta: float, duration: float, n: int):
+        """`steps` with the states' instants first (`lkfmu.vehicle.timed_plant_steps`'). The
+        nominal car takes them in one compiled call; actuator dynamics and friction zones one
+        step at a time."""
         if self.actuators.nominal and self.friction.uniform:
             self.applied = (delta, beta)
-            return plant_steps(state, delta, beta, duration, n, self.params)
+            return timed_plant_steps(t, state, delta, beta, duration, n, self.params)
         states = np.empty((n, 6))
         for i in range(n):
             applied = (delta, beta)
@@ -143,9 +148,9 @@ class PlantModel:
             row, error = plant_steps(state, *applied, duration / n, 1, self.params_at(state))
             if error is not None or at_rest(row[0]):
                 states[i:i + len(row)] = row
-                return states[:i + len(row)], error
+                return substep_times(t, duration, n, i + len(row)), states[:i + len(row)], error
             states[i] = state = row[0]
-        return states, None
+        return substep_times(t, duration, n, n), states, None
 
     def params_at(self, state) -> VehicleParams:
         """The car's parameters where it is: mu of the friction zone under its CoG."""

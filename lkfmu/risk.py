@@ -63,16 +63,24 @@ class RiskMonitor:
     def assess_many(self, states: np.ndarray, out: np.ndarray) -> None:
         """`assess` of successive states (n, 6) in one compiled call, into the rows of `out`
         (n, FIGURES; the warnings 0 or 1)."""
+        self.advance(figures_of(*self.figures_arguments(states), out))
+
+    def figures_arguments(self, states: np.ndarray) -> tuple:
+        """`figures_of`'s arguments but `out` for successive states (n, 6), for a kernel that
+        assesses them in its own compiled call; `advance` takes the u it returns."""
         centre = self.road.centre
         if self._u is None:
             self._u = centre.nearest_sample(float(states[0, 0]), float(states[0, 1]))
-        self._u = _figures_of(*centre.arrays, self.road.lane_width / 2, states, self._u,
-                              footprint_corners(states, self.vehicle), self._obstacle_corners, self.box_clearances,
-                              self.tlc_warning, self.ttc_warning, out)
+        return (*centre.arrays, self.road.lane_width / 2, states, self._u, footprint_corners(states, self.vehicle),
+                self._obstacle_corners, self.box_clearances, self.tlc_warning, self.ttc_warning)
+
+    def advance(self, u: float) -> None:
+        """The closest point of the last state assessed, where the next search starts."""
+        self._u = u
 
 
 @kernel
-def _figures_of(breaks, cx, cy, half, states, u, corners, obstacles, least, tlc_warning, ttc_warning, out):
+def figures_of(breaks, cx, cy, half, states, u, corners, obstacles, least, tlc_warning, ttc_warning, out):
     """`_figures` and the warnings of each state's row (x, y, psi, vx, vy, ...) and footprint
     corners (n, 4, 2), the closest point searched from the previous one's: rows of `out` (n,
     FIGURES), the last u returned. The line comes as its three arrays (a NamedTuple argument

@@ -3,7 +3,7 @@
 Each sample's command is held for exactly the chosen dt (the last one ends at t_end), the plant
 integrating it in `plant_substeps(dt, step)` equal RK4 steps no longer than the scenario's base
 step; one trace row per substep. A sample's substeps are integrated in one compiled call and
-recorded as one block of rows (`PlantModel.steps`, `Trace.record_steps`). The co-simulation harness steps its FMUs to the same instants.
+recorded as one block of rows (`PlantModel.timed_steps`, `Trace.record_steps`). The co-simulation harness steps its FMUs to the same instants.
 The plant is the scenario's simulated car and the controller sees it through its sensors
 (lkfmu/offnominal.py: [plant], [sensors], [actuators]); without those tables, the car is the
 controller's model and the controller sees the state itself.
@@ -18,7 +18,7 @@ from lkfmu.errors import ModelDomainError
 from lkfmu.offnominal import PlantModel, SensorModel
 from lkfmu.scenario import Scenario
 from lkfmu.trace import Trace
-from lkfmu.vehicle import V_STOP, at_rest, plant_substeps, substep_times
+from lkfmu.vehicle import V_STOP, at_rest, plant_substeps
 
 COMPLETED, DOMAIN_ERROR, INTERRUPTED = "completed", "model_domain_error", "interrupted"
 STOPPED = "stopped"  # the vehicle came to rest (the plant's stopped regime): a run that ended well
@@ -75,8 +75,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
             n = plant_substeps(duration, scenario.step)
             trace.record_sample(t, sample, decision, duration)
             interrupt.check()
-            states, error = plant.steps(t, state, decision.delta, decision.beta, duration, n)
-            times = substep_times(t, duration, n, len(states))
+            times, states, error = plant.timed_steps(t, state, decision.delta, decision.beta, duration, n)
             trace.record_steps(times, sample, states, decision.delta, decision.beta)
             if not sensors.nominal:
                 for now, row in zip(times.tolist(), states):

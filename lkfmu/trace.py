@@ -8,7 +8,6 @@ a run cut short still leaves everything logged up to then; and kept in compact c
 (`lkfmu.columns`: blocks on disk), so that a long run's memory stays flat.
 """
 
-import itertools
 import math
 from dataclasses import replace
 from typing import Protocol
@@ -18,7 +17,7 @@ import numpy as np
 from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
 from lkfmu._jit import kernel
-from lkfmu.risk import FIGURES, RiskMonitor
+from lkfmu.risk import FIGURES, RiskMonitor, figures_of
 from lkfmu.road import LineArrays, project_point
 from lkfmu.scenario import Scenario
 from lkfmu.vehicle import params_of, params_vector, slip_angles
@@ -53,7 +52,8 @@ class Sink(Protocol):
 
 
 _COLUMN = {name: j for j, name in enumerate(STEP_COLUMNS)}
-_RISK = slice(_COLUMN[FIGURES[0]], _COLUMN[FIGURES[0]] + len(FIGURES))  # the risk figures' columns, in order
+_RISK_START = _COLUMN[FIGURES[0]]  # the risk figures' columns, in order
+_RISK_END = _RISK_START + len(FIGURES)
 _LANE, _OBSTACLE = _COLUMN["lane_clearance"], _COLUMN["obstacle_clearance"]
 _SPEED, _DELTA, _LINE = _COLUMN["speed"], _COLUMN["delta"], _COLUMN["alpha_front"]
 # the kernel's row: time, sample, the state, ..., delta, beta, then alpha_front, alpha_rear, lateral_deviation, heading_error
@@ -80,6 +80,7 @@ class Trace:
         self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                  scenario.ttc_warning)
         self._u = None
+        self._values = params_vector(scenario.vehicle)
         self._was = np.zeros(4, dtype=bool)  # lane departure, collision, front and rear slip at the last row
 
     def use_road(self, road) -> None:
@@ -101,20 +102,19 @@ class Trace:
 
     def record_steps(self, times: np.ndarray, sample: int, states: np.ndarray, delta: float, beta: float) -> np.ndarray:
         """Derive and record the step rows (n, STEP_COLUMNS) of successive plant states (n, 6) at
-        `times` under one applied command, in one compiled call for the risk and one for the line."""
+        `times` under one applied command, in one compiled call (the footprints' in another)."""
         rows = np.empty((len(states), len(STEP_COLUMNS)))
         if not len(rows):
             return rows
-        road = self.scenario.road
-        self._risk.assess_many(states, rows[:, _RISK])
+        line = self.scenario.road.ideal_line
         if self._u is None:
-            self._u = road.ideal_line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
+            self._u = line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
         begins = np.empty((len(rows), len(self._was)), dtype=bool)
-        self._u, began = _line_and_edges(*road.ideal_line.arrays, times, float(sample), states, self._u, float(delta),
-                                         float(beta), params_vector(self.scenario.vehicle),
-                                         self.scenario.controller.cost.slip_limit, self._was, rows, begins)
+        risk_u, self._u, began = _rows_of(*self._risk.figures_arguments(states), *line.arrays, times, float(sample),
+                                          self._u, float(delta), float(beta), self._values,
+                                          self.scenario.controller.cost.slip_limit, self._was, rows, begins)
+        self._risk.advance(risk_u)
         rows[:, _SPEED] = list(map(math.hypot, states[:, 3].tolist(), states[:, 4].tolist()))
-        rows[:, _LINE + 3] = list(map(math.remainder, rows[:, _LINE + 3].tolist(), itertools.repeat(2 * math.pi)))
         self._recorded += len(rows)
         start = 0
         for k in np.flatnonzero(begins.any(axis=1)).tolist() if began else ():
@@ -212,15 +212,20 @@ class Trace:
 
 
 @kernel
-def _line_and_edges(breaks, cx, cy, times, sample, states, u, delta, beta, values, limit, was, rows, begins):
-    """Per state (n, 6), into its row of `rows` (the risk figures there already): the time,
-    sample, state and command, the slip angles (eqs. 8-9; zero at rest), the lateral deviation
-    from the ideal line and the course's angle to the line's heading (unwrapped), its closest
-    point searched from the previous one's; and where lane departure, collision, front and
-    rear slip beyond `limit` begin (`begins` (n, 4), against `was` (4,), updated). Returns the
-    last u and whether any began. The line's arrays and the vehicle's `params_vector` come as
-    arrays (numba converts a NamedTuple argument at every call, a few microseconds)."""
-    line, p = LineArrays(breaks, cx, cy), params_of(values)
+def _rows_of(breaks, cx, cy, half, states, risk_u, corners, obstacles, least, tlc_warning, ttc_warning,
+             line_breaks, line_cx, line_cy, times, sample, u, delta, beta, values, limit, was, rows, begins):
+    """Per state (n, 6), its row of `rows`: the risk figures (`RiskMonitor.figures_arguments`'
+    first eleven arguments, `figures_of`); the time, sample, state and command, the slip angles
+    (eqs. 8-9; zero at rest), the lateral deviation from the ideal line and the course's angle
+    to the line's heading (wrapped to [-pi, pi] as `math.remainder` does), its closest point
+    searched from the previous one's; and where lane departure, collision, front and rear slip
+    beyond `limit` begin (`begins` (n, 4), against `was` (4,), updated). Returns the risk's last
+    u, the line's last u and whether any began. The lines' arrays and the vehicle's
+    `params_vector` come as arrays (numba converts a NamedTuple argument at every call, a few
+    microseconds)."""
+    risk_u = figures_of(breaks, cx, cy, half, states, risk_u, corners, obstacles, least, tlc_warning, ttc_warning,
+                         rows[:, _RISK_START:_RISK_END])
+    line, p = LineArrays(line_breaks, line_cx, line_cy), params_of(values)
     began = False
     for i in range(states.shape[0]):
         x, y, psi, vx, vy, r = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], states[i, 5]
@@ -229,10 +234,26 @@ def _line_and_edges(breaks, cx, cy, times, sample, states, u, delta, beta, value
         u, deviation, tx, ty = project_point(line, x, y, u)
         alpha_front, alpha_rear = slip_angles(vx, vy, r, delta, p) if vx != 0.0 else (0.0, 0.0)
         rows[i, _LINE], rows[i, _LINE + 1], rows[i, _LINE + 2] = alpha_front, alpha_rear, deviation
-        rows[i, _LINE + 3] = (psi + math.atan2(vy, vx)) - math.atan2(ty, tx)
+        rows[i, _LINE + 3] = _remainder((psi + math.atan2(vy, vx)) - math.atan2(ty, tx), 2 * math.pi)
         now = (rows[i, _LANE] < 0.0, rows[i, _OBSTACLE] < 0.0, abs(alpha_front) > limit, abs(alpha_rear) > limit)
         for k in range(4):
             begins[i, k] = now[k] and not was[k]
             began = began or begins[i, k]
             was[k] = now[k]
-    return u, began
+    return risk_u, u, began
+
+
+@kernel
+def _remainder(x, y):
+    """`math.remainder(x, y)` of finite x and y > 0: CPython's operations in its order
+    (`m_remainder` in Modules/mathmodule.c; fmod is exact), so the same double."""
+    absx = abs(x)
+    m = np.fmod(absx, y)
+    c = y - m
+    if m < c:
+        r = m
+    elif m > c:
+        r = -c
+    else:  # half-way: the even multiple
+        r = m - 2.0 * np.fmod(0.5 * (absx - m), y)
+    return math.copysign(1.0, x) * r

@@ -209,20 +209,28 @@ def plant_steps(state, delta: float, beta: float, duration: float, n: int,
     """`plant_step` n times over `duration` (steps of duration / n, the command held), in one
     compiled call: the states after each step (n, 6), or fewer rows and the error the next
     step raises (the rows end at a state at rest where the vehicle came to rest)."""
+    return timed_plant_steps(0.0, state, delta, beta, duration, n, p)[1:]
+
+
+def timed_plant_steps(t: float, state, delta: float, beta: float, duration: float, n: int,
+                      p: VehicleParams) -> tuple[np.ndarray, np.ndarray, ModelDomainError | None]:
+    """`plant_steps` from time t, also giving the states' instants (`substep_times`'), in the
+    same compiled call."""
     state = np.asarray(state, dtype=float)
     if state.shape != (6,):
         check_domain(state, delta, beta)  # raises, naming the shape
-    out = np.empty((n, 6))
-    count, outcome = _plant_block(state, float(delta), float(beta), float(duration), n, params_vector(p), out)
+    out, times = np.empty((n, 6)), np.empty(n)
+    count, outcome = _plant_block(state, float(delta), float(beta), float(t), float(duration), n, params_vector(p),
+                                  out, times)
     if outcome == OUT_OF_DOMAIN:
-        return out[:count], _left_domain(delta, beta, out[count])
+        return times[:count], out[:count], _left_domain(delta, beta, out[count])
     if outcome == _CHECK:
         try:
             check_domain(state if count == 0 else out[count - 1], delta, beta)
         except ModelDomainError as error:
-            return out[:count], error
+            return times[:count], out[:count], error
         raise AssertionError("unreachable: the plant kernel and check_domain disagree")  # pragma: no cover
-    return out[:count], None
+    return times[:count], out[:count], None
 
 
 @functools.cache
@@ -246,15 +254,17 @@ def params_of(values):
 
 
 @kernel
-def _plant_block(state, delta, beta, duration, n, values, out):
-    """n plant steps of duration / n from `state` into the rows of `out` (n, 6): (rows
-    written, OK) after all of them, or after the step that came to rest (its row at rest);
-    (rows written, OUT_OF_DOMAIN) with the last valid state in the next row; (rows, _CHECK)
-    where `check_domain` rejects the state before the next step. `values`: `params_vector`'s."""
+def _plant_block(state, delta, beta, t, duration, n, values, out, times):
+    """n plant steps of duration / n from `state` at t into the rows of `out` (n, 6), their
+    instants into `times` (n,) as `substep_times` makes them: (rows written, OK) after all of
+    them, or after the step that came to rest (its row at rest); (rows written, OUT_OF_DOMAIN)
+    with the last valid state in the next row; (rows, _CHECK) where `check_domain` rejects the
+    state before the next step. `values`: `params_vector`'s."""
     p = params_of(values)
     h = duration / n
     current = state.copy()
     for i in range(n):
+        times[i] = t + duration * (i + 1) / n
         outcome = _plant_kernel(current, delta, beta, h, p, out[i])
         if outcome == _AT_REST:
             out[i, VX] = out[i, VY] = out[i, R] = 0.0

@@ -15,8 +15,9 @@ from lkfmu.geometry import footprint_corners, vehicle_footprint
 from lkfmu.reprtext import csv_layout
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
-from lkfmu.trace import STEP_COLUMNS, Trace
-from lkfmu.vehicle import at_rest, params_of, params_vector, plant_step, plant_steps, substep_times
+from lkfmu.trace import STEP_COLUMNS, Trace, _remainder
+from lkfmu.vehicle import (at_rest, params_of, params_vector, plant_step, plant_steps, substep_times,
+                           timed_plant_steps)
 
 
 def _one_at_a_time(state, delta, beta, duration, n, p):
@@ -92,16 +93,19 @@ def _special_values(rng, n):
 def test_csv_lines_are_csv_writer_s_lines_of_the_row_dicts(lines):
     """Many random and edge values (exponents from 1e-8 to 1e18, zeros, inf, nan): the lines
     equal csv.writer's of the cells as the rows' dicts give them (Python floats, the sample
-    an int, the warnings bools), with compiled code and without."""
+    an int, the warnings bools), with compiled code and without; also where every non-finite
+    value is inf."""
     rng = np.random.default_rng(11)
     rows = _special_values(rng, 5000 * len(STEP_COLUMNS)).reshape(-1, len(STEP_COLUMNS))
     rows[:, 1] = rng.integers(0, 10**6, len(rows))
     rows[:, -2:] = rng.integers(0, 2, (len(rows), 2))
-    expected = io.StringIO()
-    writer = csv.writer(expected)
-    for row in rows.tolist():
-        writer.writerow([int(v) if j == 1 else int(bool(v)) if j >= len(row) - 2 else v for j, v in enumerate(row)])
-    assert lines(rows) == expected.getvalue()
+    only_inf = np.where(np.isfinite(rows), rows, math.inf)  # the common block: no nan, no -inf
+    for block in (rows, only_inf):
+        expected = io.StringIO()
+        writer = csv.writer(expected)
+        for row in block.tolist():
+            writer.writerow([int(v) if j == 1 else int(bool(v)) if j >= len(row) - 2 else v for j, v in enumerate(row)])
+        assert lines(block) == expected.getvalue()
     assert csv_lines(rows[:0]) == ""
 
 
@@ -169,6 +173,23 @@ def test_run_files_written_in_blocks_hold_csv_writer_s_lines_of_every_row(tmp_pa
     assert (tmp_path / "timeseries.csv").read_bytes() == steps.getvalue().encode()
     assert (tmp_path / "samples.csv").read_bytes() == samples.getvalue().encode()
     assert (tmp_path / "events.log").read_text().splitlines()[-1].split() == ["250.000000", "INFO", "event", "250"]
+
+
+def test_the_plant_s_block_gives_substep_times_instants_and_the_heading_error_is_math_remainder_s(params):
+    """The instants `timed_plant_steps` gives with its states are `substep_times`' (also where
+    the block stops early); the trace kernel's wrap of the heading error is `math.remainder`'s
+    bit for bit, on random angles, multiples of pi (the half-way cases) and signed zeros."""
+    for start, beta in (([0.0, 0.0, 0.1, 10.0, 0.5, 0.1], -0.2), ([0.0, 0.0, 0.0, 0.35, 0.0, 0.0], -0.9)):
+        times, states, error = timed_plant_steps(3.25, np.array(start), 0.05, beta, 0.02, 20, params)
+        assert error is None and 0 < len(states) == len(times)
+        assert times.tobytes() == substep_times(3.25, 0.02, 20, len(states)).tobytes()
+        assert states.tobytes() == plant_steps(np.array(start), 0.05, beta, 0.02, 20, params)[0].tobytes()
+    rng = np.random.default_rng(5)
+    angles = np.concatenate([rng.uniform(-60, 60, 20000), rng.normal(0, 1e-3, 2000), np.arange(-40, 41) * math.pi,
+                             [0.0, -0.0, 5e-324, -5e-324]]).tolist()
+    wrapped = [_remainder(x, 2 * math.pi) for x in angles]
+    expected = [math.remainder(x, 2 * math.pi) for x in angles]
+    assert np.array(wrapped).tobytes() == np.array(expected).tobytes()
 
 
 def test_substep_times_are_numpy_s_instants_and_parameters_pass_as_an_array():

@@ -256,7 +256,8 @@ frozen = np.arange(4.0)
 frozen.flags.writeable = False
 values += [k.scaled(3), k.scaled(np.array([1.0, 2.0])).tolist(), k.scaled(np.arange(4.0)[::2]).tolist(),
            k.scaled_twice(2.0), k.total(np.arange(8.0)[::2]), k.total(frozen), k.total(np.arange(4, dtype=np.float32)),
-           k.total(np.arange(4)), k.total(np.arange(4.0).reshape(2, 2)), k.total(np.asfortranarray(np.ones((2, 2))))]  # numba's
+           k.total(np.arange(4)), k.total(np.arange(4.0).reshape(2, 2)),
+           k.total(np.asfortranarray(np.ones((2, 2))))]  # numba's
 print(json.dumps({"values": values, "compiled_ahead": compiled_ahead, "numba": "numba" in sys.modules}))
 """
 EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 7.0, 7.0, 8.5, [3.5, 6.0], [1.0, 6.0], 16.0, 13.0, 7.0, 7.0, 7.0,
@@ -265,9 +266,11 @@ EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 7.0, 7.0, 8.5, [3.5, 6.0], [1.
 
 def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_types_to_numba(tmp_path):
     """Compiled ahead of time for the types a run called them with, kernels run without numba
-    and give numba's results; with other argument types (an int, arrays, a strided array; for an
-    array kernel, other strides, a read-only array, other dtypes and dimensions) numba is imported and compiles them, as it compiles a kernel not compiled ahead that calls one
-    that was; with LKFMU_AOT=0 they are numba's as before."""
+    and give numba's results (an array kernel also for a view with the flags of a new array);
+    with other argument types (an int, arrays, a strided array; for the array kernel other
+    strides, a read-only array, other dtypes and dimensions, Fortran order) numba is imported
+    and compiles them, as it compiles a kernel not compiled ahead that calls one that was; with
+    LKFMU_AOT=0 they are numba's as before."""
     (tmp_path / "kernels_here.py").write_text(KERNELS)
     env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
     assert "compiled 4 of 4 kernel signatures ahead of time" in _build_here(tmp_path, env)

@@ -29,6 +29,7 @@ import os
 import pickle
 import platform
 import re
+import struct
 import sys
 from pathlib import Path
 
@@ -54,9 +55,11 @@ def numba_version() -> str:
         if (folder / "_version.py").is_file() else None
     if found:
         return found.group(1)
-    import numba  # pragma: no cover - a numba without versioneer's file
-
-    return numba.__version__  # pragma: no cover
+    try:
+        import numba
+    except ImportError:  # found but not importable (broken, hidden): the kernels stay plain Python (`kernel`)
+        return ""
+    return numba.__version__  # a numba without versioneer's file
 
 
 @functools.cache
@@ -234,6 +237,20 @@ def _refused(folder: Path, error: Exception) -> None:
     shutil.rmtree(folder, ignore_errors=True)
 
 
+def _check_whole(path: Path) -> None:
+    """ImportError where the module's file is shorter than its ELF header says (a copy cut short
+    by a full disk or a kill): loaded, it ends the process with SIGBUS at the first page missing."""
+    with open(path, "rb") as handle:
+        header, size = handle.read(64), os.fstat(handle.fileno()).st_size
+    if len(header) == 64 and header[:5] == b"\x7fELF\x02":  # 64-bit ELF: its section headers end the file
+        order = "<" if header[5] == 1 else ">"
+        (table,), (entry, count) = struct.unpack_from(order + "Q", header, 0x28), struct.unpack_from(order + "HH",
+                                                                                                   header, 0x3A)
+        end = table + entry * count
+        if size < end:
+            raise ImportError(f"{path.name} is cut short: {size} bytes of {end}")
+
+
 @functools.cache
 def _compiled_ahead() -> dict | None:
     """{kernel's module.qualname: {argument types' key: compiled function}} from the module
@@ -244,11 +261,16 @@ def _compiled_ahead() -> dict | None:
     if os.environ.get(COLLECT):
         return {}
     folder = aot_folder()
-    if folder is None or not (folder / AOT_INDEX).is_file():
+    if folder is None:
         return None
     try:
-        index = pickle.loads((folder / AOT_INDEX).read_bytes())
+        index = (folder / AOT_INDEX).read_bytes()
+    except OSError:  # none built, or in a folder this user cannot read (another's, in a shared cache)
+        return None
+    try:
+        index = pickle.loads(index)
         path = folder / (AOT_MODULE + importlib.machinery.EXTENSION_SUFFIXES[0])
+        _check_whole(path)
         loader = importlib.machinery.ExtensionFileLoader(AOT_MODULE, str(path))
         module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(AOT_MODULE, path,
                                                                                        loader=loader))
@@ -263,7 +285,26 @@ _SCALARS = {bool: "b1", complex: "c16", str: "str", type(None): "none",
             **{kind: numpy.dtype(kind).str[1:] for kind in (numpy.float64, numpy.float32, numpy.int64, numpy.int32,
                                                              numpy.uint64, numpy.uint32, numpy.uint8, numpy.bool_,
                                                              numpy.complex128)}}  # as numba types them
-_TUPLE_KEYS: dict[int, tuple] = {}  # id -> (tuple, key): a kernel is mostly passed the same parameter tuples
+_TUPLE_KEYS: dict[int, tuple] = {}  # id -> (tuple, key, its arrays' `_ARRAY_KEY`s then): a kernel is mostly
+# passed the same parameter tuples; their arrays are checked at each call (a dtype or shape set in place)
+_ARRAY_KEY = operator.attrgetter("dtype", "ndim", "flags.num")  # in C: what numba types an array by, and more
+
+
+def _keys(of, positions: list[int]):
+    """A function of the arguments: the tuple of `of` of the arguments at `positions` (None
+    for no positions)."""
+    if len(positions) > 1:
+        pick = operator.itemgetter(*positions)
+        return lambda args: tuple(map(of, pick(args)))
+    if positions:
+        (i,) = positions
+        return lambda args: (of(args[i]),)
+    return None
+
+
+def _no_keys(args) -> None:
+    """`_keys` of no positions, as a function."""
+    return None
 
 
 def _int64(value: int) -> bool:
@@ -284,13 +325,15 @@ def _type_key(value):
         return "i8" if _int64(value) else None
     if isinstance(value, tuple):
         known = _TUPLE_KEYS.get(id(value))
-        if known is not None and known[0] is value:
+        if known is not None and known[0] is value and known[2](value) == known[3]:
             return known[1]
         items = tuple(map(_type_key, value))
         key = None if None in items else (f"{kind.__module__}:{kind.__qualname__}", items)
-        if len(_TUPLE_KEYS) > 256:
-            _TUPLE_KEYS.clear()
-        _TUPLE_KEYS[id(value)] = (value, key)
+        if not any(isinstance(item, tuple) for item in value):  # a nested tuple's arrays are not checked here
+            if len(_TUPLE_KEYS) > 256:
+                _TUPLE_KEYS.clear()
+            arrays = _keys(_ARRAY_KEY, [i for i, item in enumerate(value) if type(item) is numpy.ndarray]) or _no_keys
+            _TUPLE_KEYS[id(value)] = (value, key, arrays, arrays(value))
         return key
     return _SCALARS.get(kind)
 
@@ -302,21 +345,6 @@ def _note(kernel: "_Kernel", key: tuple, args: tuple) -> None:
     signature = tuple(kernel.dispatcher.typeof_pyval(a) for a in args)
     noted[kernel.__module__, kernel.__qualname__, key] = signature
     path.write_bytes(pickle.dumps(noted))
-
-
-_ARRAY_KEY = operator.attrgetter("dtype", "ndim", "flags.num")  # in C: what numba types an array by, and more
-
-
-def _keys(of, positions: list[int]):
-    """A function of the arguments: the tuple of `of` of the arguments at `positions` (None
-    for no positions)."""
-    if len(positions) > 1:
-        pick = operator.itemgetter(*positions)
-        return lambda args: tuple(map(of, pick(args)))
-    if positions:
-        (i,) = positions
-        return lambda args: (of(args[i]),)
-    return None
 
 
 class _Plan:

@@ -181,9 +181,6 @@ def test_kernels_compiled_ahead_of_time_give_other_argument_types_to_numba(tuple
     assert ahead == [6.0, True] and sums == expected
 
 
-@pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): _type_key caches a tuple's key by its id, so "
-                   "an array in it whose dtype changed in place reaches the function compiled ahead of time for "
-                   "the old dtype (SIGSEGV); patch in attack4's report")
 def test_a_tuple_whose_array_changed_its_dtype_reaches_numba_not_the_module(tuple_module, tmp_path):
     """A kernel compiled ahead of time for a tuple holding a float64 array, called again with
     the same tuple after the array was viewed in place as float32 (`a.dtype = ...`: twice the
@@ -195,9 +192,6 @@ def test_a_tuple_whose_array_changed_its_dtype_reaches_numba_not_the_module(tupl
     assert (first, ahead) == (6.0, True) and changed == expected
 
 
-@pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): a module compiled ahead of time whose file is "
-                   "cut short (a cache copied onto a full disk) is loaded (cut at 100 kB, it ended `lkfmu simulate` "
-                   "and fmpy's host with SIGBUS); patch in attack4's report")
 def test_a_module_cut_short_is_set_aside_not_loaded(tuple_module, tmp_path):
     """A cache copied with its module cut short (cp on a full disk, a copy interrupted):
     the module is reported in one line, removed, and numba computes, as for a damaged one.
@@ -238,9 +232,6 @@ def test_the_module_folder_is_readable_by_the_caches_other_users(tuple_module):
     assert index.parent.stat().st_mode & 0o777 == 0o777 & ~mask
 
 
-@pytest.mark.xfail(strict=True, reason="lkfmu/_jit.py (loop4's): _compiled_ahead's is_file() on an AOT folder "
-                   "this user cannot read (another user's, in a shared cache) raises PermissionError at the "
-                   "import of every kernel module: every command ends in a traceback; patch in attack4's report")
 def test_a_module_folder_this_user_cannot_read_leaves_the_kernels_to_numba(tuple_module, tmp_path):
     """A shared cache whose module folder this user may not read (another's, made 0700 by
     lkfmu 9e5d540's builds): the kernels are numba's and the run goes on."""

@@ -2,6 +2,12 @@
 a sample on the feedback grid starts as its set arrives, whatever the first set's delay; and a
 frame counts from its receive timestamp (harness/nodes/clock.py)."""
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -12,6 +18,7 @@ from harness.nodes.ecu import REPEAT_HOLD_CYCLES, REPLAY_STEP, WAIT_CYCLES, EcuC
 from lkfmu.scenario import resolve_scenario
 from lkfmu.trace import Trace
 
+REPO = Path(__file__).parents[1]
 CYCLE = FrameCodec().cycle_time("VehicleMotion")
 FIRST_DELAY, DELAY = 0.003, 0.0002  # s after its bus time: set 0, every later set
 
@@ -51,10 +58,10 @@ class _Clock:
         return core._now + self.latencies[min(core.sample, len(self.latencies) - 1)]
 
 
-def _fed(delays: dict, t_end: float = 0.2, latencies=None):
-    """An MPC ECU (20 ms samples) fed sets n at n c + DELAY, or + delays[n] (None: lost on the
-    way); with `latencies`, timed as in real time, sample k taking latencies[k]."""
-    scenario = with_overrides(resolve_scenario("table4_mpc"), stop_time=t_end)
+def _fed(delays: dict, t_end: float = 0.2, latencies=None, scenario: str = "table4_mpc"):
+    """An ECU of `scenario` (the MPC's: 20 ms samples) fed sets n at n c + DELAY, or + delays[n]
+    (None: lost on the way); with `latencies`, timed as in real time, sample k taking latencies[k]."""
+    scenario = with_overrides(resolve_scenario(scenario), stop_time=t_end)
     wire = _Wire()
     if latencies is not None:
         wire.clock = _Clock(wire, latencies)
@@ -128,3 +135,44 @@ def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
     lateness = np.array(latencies[:core.sample]) + np.where(np.arange(core.sample) == 2, 0.002, 0.0)
     assert figures["command_period_jitter_ms"]["max"] == pytest.approx(1e3 * np.abs(np.diff(lateness)).max(),
                                                                        abs=1e-6)
+
+
+LOADS_AFTER_WARM_UP = """
+import json, sys
+import numba.core.dispatcher
+from harness.nodes.ecu import EcuCore
+from test_ecu_schedule import _fed
+
+dispatcher, loads, warm_up = numba.core.dispatcher.Dispatcher, [], EcuCore.warm_up
+compile_for_args = dispatcher._compile_for_args  # a call whose types have no loaded code: load or compile
+
+
+def counted(self, *args, **kwargs):
+    loads.append(self.py_func.__qualname__)
+    return compile_for_args(self, *args, **kwargs)
+
+
+def warm_up_then_count(core):
+    warm_up(core)
+    dispatcher._compile_for_args = counted
+
+
+EcuCore.warm_up = warm_up_then_count
+core = _fed({}, t_end=0.3, scenario=sys.argv[1])[0]
+print(json.dumps({"samples": core.sample, "loads": loads}))
+"""
+
+
+@pytest.mark.parametrize("scenario", ["table4_mpc", "rough_obstacle_mpc", "curve_r80_26", "table4"])
+def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
+    """Every kernel a sample calls is loaded by `EcuCore.warm_up`, in a process of its own (one
+    that loaded them before proves nothing): the MPC's second sample took its feedback kernels
+    from numba's cache in 75-150 ms on an idle host, past the actuator's 30 ms stale time at
+    100 Hz, a fallback on every real-time run."""
+    pytest.importorskip("numba")
+    done = subprocess.run([sys.executable, "-c", LOADS_AFTER_WARM_UP, scenario], cwd=REPO / "tests",
+                          capture_output=True, text=True, timeout=900,
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")])})
+    assert done.returncode == 0, done.stderr[-3000:]
+    found = json.loads(done.stdout.splitlines()[-1])
+    assert found["samples"] >= 10 and found["loads"] == []

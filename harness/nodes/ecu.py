@@ -63,6 +63,7 @@ from harness.nodes.lane import LaneInput
 from harness.timing import SuccessiveDifferences, TimingFigures
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
+from lkfmu.control.base import warm_up
 from lkfmu.errors import ModelDomainError
 from lkfmu.lane_road import LaneMap, LaneSet
 from lkfmu.road import DEFAULT_LANE_WIDTH
@@ -141,9 +142,7 @@ class EcuCore:
         """Load the compiled kernels (controller, model, risk) before the clock matters, and have
         the controller prepare its first sample."""
         state = self.scenario.initial_state.copy()
-        self.controller.step(state)
-        self.controller.reset()
-        self.controller.prepare(state)  # the first sample's work, around the expected start
+        warm_up(self.controller, state)  # ends with the first sample's work prepared around the expected start
         simulate_hold(state, 0.0, 0.0, self.cycle, self.scenario.vehicle, self.scenario.step)
         Trace(replace(self.scenario, road=self.road)).record_step(0.0, 0, state, 0.0, 0.0)
 

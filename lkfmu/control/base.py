@@ -76,3 +76,16 @@ class Controller(Protocol):
 
     def restore_warm_start(self, memory: dict) -> None:
         """Resume from `warm_start()`'s data."""
+
+
+def warm_up(controller: Controller, state) -> None:
+    """Have `controller` load every kernel its samples call before a real-time loop starts, then
+    forget: two samples from `state` with the preparation between them (a warm sample takes
+    another path than a first one: the MPC's feedback kernels, which load from numba's cache in
+    75-150 ms on an idle host, a stall past the actuator's stale time at 100 Hz), a reset, and
+    the first sample prepared around `state`."""
+    controller.step(state)
+    controller.prepare()
+    controller.step(state)
+    controller.reset()  # completes the second sample (the MPC's plan after its command) and forgets both
+    controller.prepare(state)

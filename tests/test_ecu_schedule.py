@@ -58,14 +58,15 @@ class _Clock:
         return core._now + self.latencies[min(core.sample, len(self.latencies) - 1)]
 
 
-def _fed(delays: dict, t_end: float = 0.2, latencies=None, scenario: str = "table4_mpc"):
+def _fed(delays: dict, t_end: float = 0.2, latencies=None, scenario: str = "table4_mpc", sinks=()):
     """An ECU of `scenario` (the MPC's: 20 ms samples) fed sets n at n c + DELAY, or + delays[n]
-    (None: lost on the way); with `latencies`, timed as in real time, sample k taking latencies[k]."""
+    (None: lost on the way); with `latencies`, timed as in real time, sample k taking latencies[k];
+    its trace's rows go to `sinks`."""
     scenario = with_overrides(resolve_scenario(scenario), stop_time=t_end)
     wire = _Wire()
     if latencies is not None:
         wire.clock = _Clock(wire, latencies)
-    core = wire.core = EcuCore(scenario, wire, Trace(scenario), realtime=latencies is not None)
+    core = wire.core = EcuCore(scenario, wire, Trace(scenario, sinks), realtime=latencies is not None)
     core.warm_up()  # as run_ecu starts it
     starts = []  # the ECU's clock when each sample's commands went out
     send = core.node.send_commands
@@ -138,9 +139,10 @@ def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
 
 
 LOADS_AFTER_WARM_UP = """
-import json, sys
+import json, sys, tempfile
 import numba.core.dispatcher
 from harness.nodes.ecu import EcuCore
+from harness.rundir import RunFiles
 from test_ecu_schedule import _fed
 
 dispatcher, loads, warm_up = numba.core.dispatcher.Dispatcher, [], EcuCore.warm_up
@@ -158,21 +160,27 @@ def warm_up_then_count(core):
 
 
 EcuCore.warm_up = warm_up_then_count
-core = _fed({}, t_end=0.3, scenario=sys.argv[1])[0]
+files = RunFiles(tempfile.mkdtemp(), "")  # the ECU's run files, as `lkfmu ecu` writes them
+core = _fed({}, t_end=0.3, scenario=sys.argv[1], sinks=[files])[0]
+files.flush()  # their write, every WRITE_INTERVAL in a live run
 print(json.dumps({"samples": core.sample, "loads": loads}))
 """
 
 
 @pytest.mark.parametrize("scenario", ["table4_mpc", "rough_obstacle_mpc", "curve_r80_26", "table4"])
 def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
-    """Every kernel a sample calls is loaded by `EcuCore.warm_up`, in a process of its own (one
-    that loaded them before proves nothing): the MPC's second sample took its feedback kernels
-    from numba's cache in 75-150 ms on an idle host, past the actuator's 30 ms stale time at
-    100 Hz, a fallback on every real-time run."""
+    """Every kernel a sample calls, and the run files' writing of its rows, is loaded by
+    `EcuCore.warm_up`, in a process of its own (one that loaded them before proves nothing) and
+    with numba's dispatchers (LKFMU_AOT=0: a kernel of the module compiled ahead loads nothing,
+    so with it the count would miss what a fresh clone loads): the MPC's second sample took its
+    feedback kernels from numba's cache in 75-150 ms on an idle host, past the actuator's 30 ms
+    stale time at 100 Hz, a fallback on every real-time run; the run files' first write loaded
+    `csv_layout`'s kernel in the first sample (10-15 ms)."""
     pytest.importorskip("numba")
     done = subprocess.run([sys.executable, "-c", LOADS_AFTER_WARM_UP, scenario], cwd=REPO / "tests",
                           capture_output=True, text=True, timeout=900,
-                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")])})
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")]),
+                               "LKFMU_AOT": "0"})
     assert done.returncode == 0, done.stderr[-3000:]
     found = json.loads(done.stdout.splitlines()[-1])
     assert found["samples"] >= 10 and found["loads"] == []

@@ -31,9 +31,10 @@ Lane. With `lane_from` "scenario" the controller steers on the scenario file's r
 waiting_for_feedback, no commands) until its first lane set is matched to its feedback set, a
 sample due when a new lane set is waits for it as for its feedback set (at most `WAIT_CYCLES`),
 and the lane messages' timeouts and bad frames drop the request as the feedback's do. At each new
-road the controller is made anew on it with its warm start carried over (the road's stations go
-on), and the ECU's rows (its risk frames, timeseries.csv) are measured on it; the scenario file
-gives the settings (weights, vmax, bounds, the vehicle) and never the road.
+road, as its lane set is matched, the controller is made anew on it with its warm start carried
+over (the road's stations go on) and prepared, and the ECU's rows (its risk frames,
+timeseries.csv) are measured on it; the scenario file gives the settings (weights, vmax, bounds,
+the vehicle) and never the road.
 
 Request. SteerRequest and BrakeRequest are set only while the inputs are valid. The ECU drops
 them (commands 0 with the request bits clear) and logs why when a feedback message has had no
@@ -60,6 +61,7 @@ from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
 from harness.nodes.lane import LaneInput
+from harness.nodes.warm import warm_trace
 from harness.timing import SuccessiveDifferences, TimingFigures
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, make_controller
@@ -144,7 +146,7 @@ class EcuCore:
         state = self.scenario.initial_state.copy()
         warm_up(self.controller, state)  # ends with the first sample's work prepared around the expected start
         simulate_hold(state, 0.0, 0.0, self.cycle, self.scenario.vehicle, self.scenario.step)
-        Trace(replace(self.scenario, road=self.road)).record_step(0.0, 0, state, 0.0, 0.0)
+        warm_trace(replace(self.scenario, road=self.road), state)
 
     @property
     def waiting(self) -> bool:
@@ -187,8 +189,11 @@ class EcuCore:
         """Rebuild the road from a lane set whose feedback set is in; the first one starts the
         samples at its instant (an ECU that joined a running plant)."""
         first = self.lanes.road is None
-        if self.lanes.match(self.sets) and first and self.sample == 0:
+        if not self.lanes.match(self.sets):
+            return
+        if first and self.sample == 0:
             self.next_sample = max(self.next_sample, self.lanes.instant)
+        self._follow(self.lanes.road)
 
     def _counters_apart(self, tau: float, parts: dict) -> bool:
         """Refuse (and count) a set whose messages carry different E2E counters: the three are
@@ -341,8 +346,6 @@ class EcuCore:
         if self.lanes is not None:
             if not self.lanes.ready(when) and tau < when + WAIT_CYCLES * self.cycle:
                 return  # waiting for the lane set due
-            if self.lanes.road is not self.road:
-                self._follow(self.lanes.road)
         try:
             state = self._predict(feedback, when)
             decision = self.controller.step(state)
@@ -378,11 +381,14 @@ class EcuCore:
         self.controller.prepare()  # the next sample's work that needs no feedback, while none is due
 
     def _follow(self, road) -> None:
-        """Steer on a new road: the controller made anew on it with its warm start, the rows
-        measured on it."""
+        """Steer on a new road as its lane set is matched, not at the sample that needs it: the
+        controller made anew on it with its warm start and its next sample prepared (2-3 ms for
+        the MPC, which a sample due 7 ms after a lane set's arrival no longer waits for; `step`
+        would prepare as much itself), the rows measured on it."""
         memory = self.controller.warm_start()
         self.controller = make_controller(replace(self.scenario, road=road))
         self.controller.restore_warm_start(memory)
+        self.controller.prepare()
         self.trace.use_road(road)
         self.road = road
 

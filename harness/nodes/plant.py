@@ -26,6 +26,7 @@ from harness.cosim import CAN_ERROR, FMU_ERROR, SENSED_NAMES, start_vehicle, veh
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
 from harness.nodes.clock import NodeClock, no_collector_pauses
+from harness.nodes.warm import warm_trace
 from harness.timing import TimingFigures
 from lkfmu import interrupt
 from lkfmu.simulation import COMPLETED, INTERRUPTED, RunResult, interrupted_message
@@ -36,9 +37,10 @@ FLUSH_STEPS = 200  # steps between flushes of the frame log
 
 
 def _warm_up(scenario, vehicle: FmuUnit, step: float) -> None:
-    """Load the compiled kernels the loop calls (the FMU's step, the trace's risk figures) before
-    the clock runs: one step of the FMU from a saved state, restored after, where it can."""
-    Trace(scenario).record_step(0.0, 0, scenario.initial_state, 0.0, 0.0)
+    """Load the compiled kernels the loop calls (the FMU's step, the trace's risk figures and the
+    run files' rows) before the clock runs: one step of the FMU from a saved state, restored
+    after, where it can."""
+    warm_trace(scenario, scenario.initial_state)
     if vehicle.description.coSimulation.canGetAndSetFMUstate:
         saved = vehicle.fmu.getFMUstate()
         vehicle.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=step)

@@ -95,6 +95,50 @@ RUN=$!
 """ if also else "")
 
 
+# Put first on the nodes' PYTHONPATH (as sitecustomize): what a node's live loop imports and
+# which compiled kernels it loads (numba's dispatchers compiling or loading from the cache) from
+# its clock's start to its bus's close, written at exit to $LKFMU_LIVE_PROBE/<node>-<run>.json.
+LIVE_PROBE = """
+import atexit, json, os, sys
+from pathlib import Path
+from harness.nodes import bus, clock
+
+start, close, before, found = clock.NodeClock.start, bus.NodeBus.close, set(), {}
+
+
+def started(self, offset=0.0):
+    before.update(sys.modules)
+    found["loads"] = loads = []
+    dispatcher = sys.modules.get("numba.core.dispatcher")  # without it a load imports numba: an import
+    if dispatcher is not None:
+        compile_for_args = dispatcher.Dispatcher._compile_for_args
+
+        def counted(self, *args, **kwargs):
+            if "imports" not in found:
+                loads.append(self.py_func.__qualname__)
+            return compile_for_args(self, *args, **kwargs)
+
+        dispatcher.Dispatcher._compile_for_args = counted
+    start(self, offset)
+
+
+def closed(self):
+    if before and "imports" not in found:
+        found["imports"] = sorted(set(sys.modules) - before)
+    close(self)
+
+
+@atexit.register
+def dump():
+    if "imports" in found:
+        run = Path(sys.argv[sys.argv.index("--out") + 1]).parent.name
+        Path(os.environ["LKFMU_LIVE_PROBE"], f"{sys.argv[1]}-{run}.json").write_text(json.dumps(found))
+
+
+clock.NodeClock.start, bus.NodeBus.close = started, closed
+"""
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     require_tool("unshare", "a network namespace of the test's own for udp_multicast (util-linux)")
@@ -102,8 +146,12 @@ def runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("nodes")
     build_fmus(out / "fmu")
     script = out / "run.sh"
-    script.write_text(node_script(out, out / "fmu", UDP, STOP_TIME, TIME_SCALE,
-                                  setup="ip link set lo up\nip route add 224.0.0.0/4 dev lo\n", also=str(MPC)))
+    probe = out / "probe"
+    probe.mkdir()
+    (probe / "sitecustomize.py").write_text(LIVE_PROBE)
+    setup = f"ip link set lo up\nip route add 224.0.0.0/4 dev lo\nexport LKFMU_LIVE_PROBE={probe} " \
+            f"PYTHONPATH={probe}${{PYTHONPATH:+:$PYTHONPATH}}\n"
+    script.write_text(node_script(out, out / "fmu", UDP, STOP_TIME, TIME_SCALE, setup=setup, also=str(MPC)))
     done = subprocess.run(["unshare", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])
     return out
@@ -180,6 +228,17 @@ def check_mpc_close_to_in_process(run: Path, stop: float, **tolerances) -> None:
 
 def test_the_mpc_as_the_ecu_completes_close_to_the_in_process_run_at_its_fixed_period(runs):
     check_mpc_close_to_in_process(runs / "also", STOP_TIME)
+
+
+def test_the_live_loops_import_nothing_and_load_no_kernel_after_their_warm_ups(runs):
+    """What a node's loop needs is loaded before it listens (the warm-ups: the controller's two
+    samples, the FMU's step, the camera's lane set, the trace's rows and their text): a module
+    imported or a kernel loaded live stalls the loop for milliseconds (a kernel from numba's
+    cache 10-150 ms), past the actuator's 30 ms stale time at 100 Hz."""
+    for run in ("run", "also"):  # table4 (Algorithm 1), mpc_table4 (the MPC)
+        for node in ("ecu", "plant"):
+            assert json.loads((runs / "probe" / f"{node}-{run}.json").read_text()) == {"loads": [], "imports": []}, \
+                (run, node)
 
 
 def since_joined(received: list, others: list) -> list:

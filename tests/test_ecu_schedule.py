@@ -123,6 +123,22 @@ def test_a_frame_arrived_at_its_receive_timestamp_on_the_node_clock():
         assert clock.arrival(stamp) == pytest.approx(clock.now(), abs=2e-4)
 
 
+def test_a_node_asks_for_its_niceness_and_says_why_not_where_refused():
+    """In a process of its own (the test's keeps its niceness): root gets NODE_NICENESS; a user
+    that may not lower it (or, as root, once it is lower) keeps the niceness it had."""
+    from harness.nodes.clock import NODE_NICENESS
+
+    script = ("import json, os; from harness.nodes.clock import raise_priority\n"
+              "before = os.nice(0); why = raise_priority(); print(json.dumps([before, why, os.nice(0)]))")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    before, why, after = json.loads(done.stdout)
+    if os.geteuid() == 0 or before <= NODE_NICENESS:
+        assert why is None and after == min(before, NODE_NICENESS)
+    else:
+        assert after == before and why.startswith(f"its scheduling priority stays (niceness {before})")
+
+
 def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
     """Command period jitter: the feedback's arrival and the ECU's latency both move the command;
     latency_jitter_ms is the ECU's part alone."""

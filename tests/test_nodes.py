@@ -13,6 +13,7 @@ makes the ECU drop its request within its timeout.
 """
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -26,6 +27,7 @@ from conftest import require_tool
 from harness.can.actuator import ActuatorLimits
 from harness.can.codec import FrameCodec
 from harness.cosim import with_overrides
+from harness.nodes.clock import NODE_NICENESS
 from harness.nodes.ecu import FEEDBACK_TIMEOUT_CYCLES, replay
 from harness.nodes.launcher import FEEDBACK_WAIT
 from lkfmu.evaluation import evaluate
@@ -97,7 +99,8 @@ RUN=$!
 
 # Put first on the nodes' PYTHONPATH (as sitecustomize): what a node's live loop imports and
 # which compiled kernels it loads (numba's dispatchers compiling or loading from the cache) from
-# its clock's start to its bus's close, written at exit to $LKFMU_LIVE_PROBE/<node>-<run>.json.
+# its clock's start to its bus's close, and its niceness then, written at exit to
+# $LKFMU_LIVE_PROBE/<node>-<run>.json.
 LIVE_PROBE = """
 import atexit, json, os, sys
 from pathlib import Path
@@ -108,7 +111,8 @@ start, close, before, found = clock.NodeClock.start, bus.NodeBus.close, set(), {
 
 def started(self, offset=0.0):
     before.update(sys.modules)
-    found["loads"] = loads = []
+    found["niceness"], found["loads"] = os.nice(0), []
+    loads = found["loads"]
     dispatcher = sys.modules.get("numba.core.dispatcher")  # without it a load imports numba: an import
     if dispatcher is not None:
         compile_for_args = dispatcher.Dispatcher._compile_for_args
@@ -234,11 +238,13 @@ def test_the_live_loops_import_nothing_and_load_no_kernel_after_their_warm_ups(r
     """What a node's loop needs is loaded before it listens (the warm-ups: the controller's two
     samples, the FMU's step, the camera's lane set, the trace's rows and their text): a module
     imported or a kernel loaded live stalls the loop for milliseconds (a kernel from numba's
-    cache 10-150 ms), past the actuator's 30 ms stale time at 100 Hz."""
+    cache 10-150 ms), past the actuator's 30 ms stale time at 100 Hz. The loops run at the
+    niceness a node asks for where it may (root here: unshare -n)."""
     for run in ("run", "also"):  # table4 (Algorithm 1), mpc_table4 (the MPC)
         for node in ("ecu", "plant"):
-            assert json.loads((runs / "probe" / f"{node}-{run}.json").read_text()) == {"loads": [], "imports": []}, \
-                (run, node)
+            found = json.loads((runs / "probe" / f"{node}-{run}.json").read_text())
+            assert found == {"niceness": NODE_NICENESS if os.geteuid() == 0 else found["niceness"], "loads": [],
+                             "imports": []}, (run, node)
 
 
 def since_joined(received: list, others: list) -> list:

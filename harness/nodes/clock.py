@@ -5,11 +5,15 @@
 emulated guest). Deadlines are absolute (the k-th step is due at k h, never "h after the last
 one"), so lateness never accumulates into drift. `wait_until` sleeps until shortly before the
 deadline and spins the rest. `arrival` reads a frame's receive timestamp (SocketCAN's and
-udp_multicast's: the kernel's, on the epoch clock) on this clock.
+udp_multicast's: the kernel's, on the epoch clock) on this clock. `raise_priority` has a node
+run before the host's other work where it may: on a 2-core host with two busy processes beside
+the nodes, the MPC's command lateness at time scale 1 went from 86-333 ms (actuator fallbacks)
+to 6 ms at most, the plant's step lateness from 220-720 ms to 8-13 ms (benchmarks/node_lateness.py).
 """
 
 import gc
 import math
+import os
 import time
 from contextlib import contextmanager
 
@@ -57,6 +61,21 @@ class NodeClock:
         while (now := time.perf_counter()) < deadline:
             pass
         return (now - deadline) / self.time_scale
+
+
+NODE_NICENESS = -10  # the niceness a node asks for: a share of a busy core about 9 times a default process's
+
+
+def raise_priority() -> str | None:
+    """Lower this process's niceness to NODE_NICENESS (root or CAP_SYS_NICE); None when done or
+    already there, else why not (the node runs on at its niceness)."""
+    try:
+        current = os.nice(0)
+        if current > NODE_NICENESS:
+            os.nice(NODE_NICENESS - current)
+    except OSError as error:
+        return f"its scheduling priority stays (niceness {os.nice(0)}): {error.strerror}"
+    return None
 
 
 @contextmanager

@@ -59,7 +59,7 @@ from harness.can.nodes import ECU_STATES, FEEDBACK, NONE_TIME, ControllerNode
 from harness.can.secoc import SecOcSender
 from harness.cosim import CAN_ERROR
 from harness.nodes.bus import NodeBus
-from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses
+from harness.nodes.clock import SPIN, NodeClock, no_collector_pauses, raise_priority
 from harness.nodes.lane import LaneInput
 from harness.nodes.warm import warm_trace
 from harness.timing import SuccessiveDifferences, TimingFigures
@@ -464,6 +464,8 @@ def run_ecu(scenario, options, sinks=(), progress=None) -> RunResult:
         trace.event(0.0, "info", f"ecu: scenario {scenario.name} ({scenario.kind}), road from the "
                              f"{options.lane_from}, listening on {options.bus}")
         options.ready()
+        if (refused := raise_priority()) is not None:
+            trace.event(0.0, "warn", f"ecu: {refused}")
         with no_collector_pauses():
             clock.start()
             _serve(core, bus, clock, options, progress)

@@ -25,7 +25,7 @@ from harness.can.secoc import SecOcReceiver
 from harness.cosim import CAN_ERROR, FMU_ERROR, SENSED_NAMES, start_vehicle, vehicle_units
 from harness.fmu_unit import FmuUnit
 from harness.nodes.bus import NodeBus
-from harness.nodes.clock import NodeClock, no_collector_pauses
+from harness.nodes.clock import NodeClock, no_collector_pauses, raise_priority
 from harness.nodes.warm import warm_trace
 from harness.timing import TimingFigures
 from lkfmu import interrupt
@@ -78,6 +78,8 @@ def run_plant(scenario, options, vehicle_fmu, sinks=(), progress=None, vehicle_m
         _warm_up(scenario, vehicle, options.step)
         camera.warm_up(state)
         options.ready()
+        if (refused := raise_priority()) is not None:
+            trace.event(0.0, "warn", f"plant: {refused}")
         with no_collector_pauses():
             clock.start()
             for k in range(steps):

@@ -183,6 +183,15 @@ print(json.dumps({"samples": core.sample, "loads": loads}))
 """
 
 
+def _in_a_process_of_its_own(script: str, *args: str) -> dict:
+    """What `script` printed last (JSON), run with numba's dispatchers (LKFMU_AOT=0)."""
+    done = subprocess.run([sys.executable, "-c", script, *args], cwd=REPO / "tests", capture_output=True, text=True,
+                          timeout=900, env={**os.environ, "LKFMU_AOT": "0",
+                                            "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")])})
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.splitlines()[-1])
+
+
 @pytest.mark.parametrize("scenario", ["table4_mpc", "rough_obstacle_mpc", "curve_r80_26", "table4"])
 def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
     """Every kernel a sample calls, and the run files' writing of its rows, is loaded by
@@ -193,10 +202,55 @@ def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
     stale time at 100 Hz, a fallback on every real-time run; the run files' first write loaded
     `csv_layout`'s kernel in the first sample (10-15 ms)."""
     pytest.importorskip("numba")
-    done = subprocess.run([sys.executable, "-c", LOADS_AFTER_WARM_UP, scenario], cwd=REPO / "tests",
-                          capture_output=True, text=True, timeout=900,
-                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")]),
-                               "LKFMU_AOT": "0"})
-    assert done.returncode == 0, done.stderr[-3000:]
-    found = json.loads(done.stdout.splitlines()[-1])
+    found = _in_a_process_of_its_own(LOADS_AFTER_WARM_UP, scenario)
     assert found["samples"] >= 10 and found["loads"] == []
+
+
+LOADS_IN_A_WHOLE_RUN = """
+import json, sys
+import numba.core.dispatcher
+from harness.nodes.ecu import EcuCore
+from lkfmu.scenario import resolve_scenario
+from lkfmu.simulation import run_closed_loop
+from lkfmu.trace import Trace
+from test_ecu_schedule import _Wire
+
+scenario = resolve_scenario(sys.argv[1])
+core = EcuCore(scenario, _Wire(), Trace(scenario), realtime=False)
+core.warm_up()
+dispatcher, loads, inside = numba.core.dispatcher.Dispatcher, [], []
+compile_for_args = dispatcher._compile_for_args
+
+
+def counted(self, *args, **kwargs):
+    if inside:
+        loads.append(self.py_func.__qualname__)
+    return compile_for_args(self, *args, **kwargs)
+
+
+def timed(method):
+    def call(self, *args, **kwargs):
+        inside.append(True)
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            inside.pop()
+    return call
+
+
+kind = type(core.controller)
+kind.step, kind.prepare, dispatcher._compile_for_args = timed(kind.step), timed(kind.prepare), counted
+result = run_closed_loop(scenario)  # the same controller class, driven through the whole scenario
+print(json.dumps({"statuses": sorted({row["status"] for row in result.trace.samples}), "loads": loads}))
+"""
+
+
+def test_the_ecu_warm_up_loads_the_mpc_brake_to_a_stop_too():
+    """The paths a warm-up's two samples from the start do not take (the no-passage brake in front
+    of a box that blocks the lane, tests/data/mpc_blocked_lane.toml) call no kernel the warm-up
+    left unloaded: the controller's calls through the whole in-process run, after an ECU's
+    warm-up, in a process of its own with numba's dispatchers."""
+    pytest.importorskip("numba")
+    found = _in_a_process_of_its_own(LOADS_IN_A_WHOLE_RUN, str(REPO / "tests" / "data" / "mpc_blocked_lane.toml"))
+    assert "braking_to_stop" in found["statuses"] and found["loads"] == []
+

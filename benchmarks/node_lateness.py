@@ -11,7 +11,10 @@ samples, the worst sample (index and bus time), the plant's step lateness (p99, 
 step) and the actuator's fallbacks. The per-sample and per-step values come from the nodes'
 own TimingFigures (`send_lateness`, the plant's `lateness`), recorded value by value by a
 sitecustomize module this script puts first on the nodes' PYTHONPATH (the trees run unchanged).
-With --reference the same runs of that tree follow each run of this one, side by side.
+With --reference the same runs of that tree follow each run of this one, side by side. --load N
+starts N busy loops (default niceness) for the whole benchmark; --nice N starts the nodes at
+niceness N (the nodes of this tree lower theirs to -10 themselves where they may, an older
+tree's do not); --recording has both nodes write run.rrd, as `run --nodes` does by default.
 """
 
 import argparse
@@ -88,8 +91,7 @@ def one_run(tree: Path, scenario: str, scale: float, folder: Path, args) -> dict
     return {"status": done.returncode, "samples": ecu_report["samples"], **ecu_report["command_lateness_ms"],
             "first": [1e3 * v for v in values[:FIRST]], "worst": (worst, times[worst] if worst < len(times) else None),
             "step_p99": evaluation["plant"]["step_lateness_ms"]["p99"], "step_max": 1e3 * steps[worst_step],
-            "worst_step": worst_step, "fallbacks": evaluation["can"]["fallbacks"], "fallback_times": fallbacks,
-            "drops": sum(ecu_report["request_drops"].values())}
+            "worst_step": worst_step, "fallbacks": evaluation["can"]["fallbacks"], "fallback_times": fallbacks}
 
 
 def row(label: str, r: dict) -> str:

@@ -139,6 +139,32 @@ def test_a_node_asks_for_its_niceness_and_says_why_not_where_refused():
         assert after == before and why.startswith(f"its scheduling priority stays (niceness {before})")
 
 
+def test_a_road_from_the_bus_is_followed_as_its_lane_set_is_matched_not_inside_a_sample(monkeypatch):
+    """The MPC made anew on a rebuilt road (2-3 ms) and its first sample prepared (1-2 ms) come
+    as the lane set is matched, before the sample that steers on it, not inside that sample's
+    window (the MPC's sample 10 ms after a lane set no longer pays them)."""
+    from test_lane_from_bus import pair_run
+
+    inside, follows = [], []
+    sample, follow = EcuCore._sample, EcuCore._follow
+
+    def sampled(self, *args):
+        inside.append(True)
+        try:
+            return sample(self, *args)
+        finally:
+            inside.pop()
+
+    def followed(self, road):
+        follows.append(bool(inside))
+        follow(self, road)
+
+    monkeypatch.setattr(EcuCore, "_sample", sampled)
+    monkeypatch.setattr(EcuCore, "_follow", followed)
+    _, core = pair_run(with_overrides(resolve_scenario("table4_mpc"), stop_time=0.4), lane_from="bus")
+    assert len(follows) >= 6 and not any(follows) and core.sample >= 15
+
+
 def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
     """Command period jitter: the feedback's arrival and the ECU's latency both move the command;
     latency_jitter_ms is the ECU's part alone."""

@@ -166,10 +166,10 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
         decision = controller.step(state)
         state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle, scenario.step)
     controller.prepare()
-    condensed, saved = controller._prepared, {}
-    args = (state, *condensed.command_args)
+    saved = {}
+    args = (state, controller._buffer)
     arrays = [a for a in controller._arrays.values() if a.dtype == np.float64]
-    for key in ("g", "rhs"):  # the feedback moves these in place: each call starts from the prepared ones
+    for key in ("g", "rhs", "work"):  # the feedback changes these in place: each call starts from the prepared ones
         saved[key] = controller._arrays[key].copy()
 
     def restore():

@@ -404,6 +404,32 @@ def test_the_one_kernel_feedback_decides_as_the_phases_do(road, table4):
     assert one.warm_start() == phases.warm_start()
 
 
+def test_on_a_road_with_boxes_the_command_leaves_before_the_plan_unless_a_brake_is_due():
+    """With boxes, a sample at which no stop is under way or due (`NoPassageBrake.clear`) returns
+    its command before the new plan is made, as on a road without (the brake decided nothing
+    from the plan); the others decide the brake from the new plan first. Against the
+    phase-by-phase path over the whole rough-obstacle run, which brakes: equal decisions, to the
+    bit, and both kinds of sample."""
+    from lkfmu.control.mpc.controller import _Commanded
+
+    scenario = resolve_scenario("rough_obstacle_mpc")
+    one, phases = MpcController.from_scenario(scenario), MpcController.from_scenario(scenario)
+    phases._one_call = False
+    state, early = scenario.initial_state.copy(), []
+    for _ in range(int(scenario.t_end / scenario.mpc.period)):
+        a, b = one.step(state), phases.step(state)
+        early.append(type(a) is _Commanded)
+        for field in ("delta", "beta", "cost", "alpha_front", "alpha_rear", "status", "events"):
+            assert getattr(a, field) == getattr(b, field), field
+        assert np.array_equal(a.predicted_state, b.predicted_state)
+        one.prepare()
+        state = simulate_hold(state, a.delta, a.beta, a.dt, scenario.vehicle)
+        if at_rest(state):
+            break
+    assert any(early) and not all(early)
+    assert one.warm_start() == phases.warm_start()
+
+
 def test_a_decision_read_late_is_the_one_read_at_once():
     """The feedback phase returns the Decision once its command is known, before its cost, slip
     angles and predicted state are computed (at their first read or the controller's next

@@ -101,3 +101,26 @@ def test_the_prepared_solver_reports_infeasible_and_indefinite_qps():
     assert prepared.solve(None, np.zeros(1), np.ones((1, 1)), np.array([-1.0]), np.zeros(1), np.ones(1))[1] is False
     prepared.prepare(-np.eye(1))
     assert prepared.solve(None, np.zeros(1), np.ones((1, 1)), np.array([1.0]), np.zeros(1), np.ones(1))[:2] == (None, False)
+
+
+def test_the_solve_reads_no_scratch_it_has_not_written(rng):
+    """The active-set solve's scratch (J', R, and the rows' slacks in the multipliers' array)
+    needs no clearing between solves: filled with NaN before each, the same minimiser,
+    multipliers and steps to the bit as from zeros, through QPs that add and drop constraints."""
+    steps_seen = []
+    for _ in range(40):
+        n, m = int(rng.integers(2, 45)), int(rng.integers(1, 150))
+        h, g, c, b, lower, upper = _mpc_like_qp(rng, n, m)
+        results = []
+        for fill in (0.0, np.nan):
+            prepared = PreparedQpSolver(n, m)
+            prepared.prepare(h)
+            prepared._work[n:] = fill  # all but J', which the solve starts from L^-1
+            prepared._lam[:] = fill
+            z, solved, steps = prepared.solve(h, g, c, b, lower, upper)
+            assert solved
+            results.append((z, prepared._lam.copy(), steps))
+        (z0, lam0, steps0), (z1, lam1, steps1) = results
+        assert np.array_equal(z0, z1) and np.array_equal(lam0, lam1) and steps0 == steps1
+        steps_seen.append(steps0)
+    assert max(steps_seen) >= 3

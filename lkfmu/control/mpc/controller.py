@@ -24,7 +24,8 @@ from lkfmu.control.mpc.config import MpcConfig
 from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN, U, global_to_frenet, held_rollout
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
-from lkfmu.control.mpc.rti import (NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, command_in, compiled, complete_in,
+from lkfmu.control.mpc.rti import (HEADER, IN_DENSE, IN_LENGTH, IN_LANE, IN_OBSTACLES, IN_PER_BETA, IN_STEPS,
+                                   NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, command_in, compiled, complete_in,
                                    condense, feedback, finish, shift_plan, shift_states, steerable, workspace)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
@@ -74,16 +75,15 @@ class _Condensed:
     """A QP condensed around the plan (xs, us), whose first node xs[0] the measurement will be
     compared with; its data are in the controller's arrays. `finite` False: no QP to solve
     (the plan left the model's domain, or the data are not finite). `outputs`: the sample's;
-    `command_args`, `complete_args`: the arguments of `rti.command_in` but the measurement and
-    of `rti.complete_in` but the status, and `decision` (its command not filled in yet), where
-    `prepare` made them for the one-kernel feedback: the feedback phase makes no object but the
-    tuple of the kernel's results."""
+    `complete_args`: the arguments of `rti.complete_in` but the status and whether it
+    finishes, and `decision` (its command not filled in yet), where `prepare` made them for the
+    one-kernel feedback (`rti.command_in` reads the rest from the controller's buffer): the
+    feedback phase makes no object but the tuple of the kernel's results."""
 
     xs: np.ndarray
     us: np.ndarray
     ideal_u: np.ndarray | None = None
     finite: bool = False
-    command_args: tuple | None = None
     complete_args: tuple | None = None
     decision: Decision | None = None
 
@@ -155,10 +155,14 @@ class MpcController:
         # no memory between solves but the factor of the prepared QP's H: a restored warm start continues exactly
         self.reference = reference
         # the kernels' working set, allocated once (about 130 kB at N = 20): views of one buffer
-        self._buffer = np.zeros(workspace(np.empty(0), n_int, self._m)[-1])
-        self._arrays = dict(zip(WORKSPACE, workspace(self._buffer, n_int, self._m)),
-                            sides=np.zeros(n_int + 1, dtype=np.int64))
+        sizes = (n_int, self._m, len(self._centre.breaks), len(self._speed_profile.u))
+        self._buffer = np.zeros(workspace(np.empty(0), *sizes)[-1])
+        self._buffer[:HEADER] = sizes
+        self._arrays = dict(zip(WORKSPACE, workspace(self._buffer, *sizes)), sides=np.zeros(n_int + 1, dtype=np.int64))
         arr = self._arrays
+        for key, value in zip(("breaks", "cx", "cy", "stations", "speeds"), (*self._centre, self._speed_profile.u,
+                                                                             self._speed_profile.speed)):
+            arr[key][:] = value  # `rti.command_in`'s copies
         self._limits, self._geometry, self._weights = arr["limits"], arr["geometry"], arr["weights"]
         self._limits[:] = (d_min, d_max, b_min, b_max, config.steering_rate_limit, config.braking_rate_limit,
                            config.slip_limit)
@@ -174,21 +178,22 @@ class MpcController:
         self._shift = _Shift(self.times, config.period)
         shift, obstacles = self._shift, self._obstacles
         self._condense_args = (  # the kernels' fixed arguments, in their order
-            self.lengths, self._taus, config.predict_step, self._centre, self._ideal, config.vehicle, self._weights,
+            arr["feedback_in"], self.lengths, self._taus, config.predict_step, self._centre, self._ideal, config.vehicle, self._weights,
             self._limits, self._geometry, self._lane_bound, obstacles.table, obstacles.reach, self._speed_profile.u,
             self._speed_profile.speed, self._rate_pairs, obstacles.any, self._stop.per_beta, not reference,
             *(arr[key] for key in ("ends", "a", "b", "errors", "error_jac", "sides", "bounds", "speed_ref", "h", "g", "c",
                                    "rhs", "lower", "upper", "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi",
-                                   "linv")))
+                                   "linv", "work")))
         self._one_call = config.max_iterations == 1  # the feedback in two kernels (`rti.command_in`, `complete_in`)
         self._command, self._complete_kernel, self._condense_kernel, self._shift_kernel = (command_in, complete_in,
                                                                                           condense, shift_plan)
         self._shift_args = shift.inside, shift.node, shift.span, shift.offset, shift.inputs
         speeds = self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta
-        self._command_fixed = (self._centre, self._buffer, n_int, self._m, self._lane_bound, obstacles.any, reference,
-                               MAX_QP_STEPS, float(self.lengths[0]), *speeds)
-        self._complete_fixed = (self._centre, config.vehicle, *self._shift_args, self._buffer, n_int, self._m,
-                                not self._stop.rooms, config.period, config.predict_step, self.lengths, *speeds)
+        fixed = arr["feedback_in"]
+        fixed[[IN_LANE, IN_OBSTACLES, IN_DENSE, IN_STEPS, IN_LENGTH, IN_PER_BETA]] = (
+            self._lane_bound, obstacles.any, reference, MAX_QP_STEPS, self.lengths[0], self._stop.per_beta)
+        self._complete_fixed = (self._centre, config.vehicle, *self._shift_args, self._buffer, config.period,
+                                config.predict_step, self.lengths, *speeds)
         self._pending = None  # a sample whose command is out and its Decision not whole yet: `_complete`
         self.reset()
 
@@ -245,8 +250,6 @@ class MpcController:
         if self._us is not None and self._predicted is not None:
             self._prepared = condensed = self._condensed(*self._shifted_plan(self._predicted))
             if self._one_call and self._line_u is not None:  # the feedback's arguments, made ahead of it
-                condensed.command_args = (self._line_u, condensed.finite, condensed.xs, condensed.us, self._u_prev,
-                                          *self._command_fixed)
                 condensed.complete_args = (condensed.xs, condensed.us, self._xs, self._us, self._u_prev,
                                            *self._complete_fixed, *condensed.outputs.arrays)
                 condensed.decision = _Commanded.__new__(_Commanded)
@@ -271,17 +274,18 @@ class MpcController:
             self.prepare()  # the pending sample made whole first
             feedback_started = time.perf_counter()
         condensed = self._prepared
-        if condensed is not None and condensed.command_args is not None:
+        if condensed is not None and condensed.decision is not None:
             # prepared, one iteration: the feedback phase up to the command in one kernel (`rti.command_in`: the
             # check, the projection, the QP, the command), the rest (`rti.complete_in`: the new plan, its cost, the
             # predicted state) after the Decision is out, where it is first needed (`_complete`), or at once where
             # the plan decides the command (the no-passage brake, the shifted plan); the same results as phase by
             # phase. NOT_STEERABLE: nothing done, the check below raises
-            status, steps, delta, beta, line_u = self._command(state, *condensed.command_args)
+            status, steps, delta, beta, line_u, speed = self._command(state, self._buffer)
             commanded = time.perf_counter()
             if self._command is command_in:  # from now on without the dispatch: the arguments' types stay
-                self._command = compiled(command_in, (state, *condensed.command_args))
-            if status in _SOLVED and not self._stop.rooms:  # the command is out; the rest in `_complete`
+                self._command = compiled(command_in, (state, self._buffer))
+            if status in _SOLVED and (not self._stop.rooms or self._stop.clear(line_u, speed)):
+                # the command is out (no brake to decide); the rest in `_complete`
                 decision = condensed.decision
                 made = decision.__dict__  # a frozen dataclass's fields, written as its __init__ does
                 made["delta"], made["beta"], made["evaluations"] = delta, beta, steps
@@ -294,7 +298,7 @@ class MpcController:
                 if status != FALLBACK:
                     self._ideal_u = condensed.ideal_u
                 plan = condensed.outputs
-                alpha_front, alpha_rear, delta, beta, *costs = self._completed(status, condensed)
+                alpha_front, alpha_rear, delta, beta, *costs = self._completed(status, condensed, not self._stop.rooms)
                 cost = self._cost if status == FALLBACK else dict(zip(_COST_KEYS, costs))
                 if self._stop.rooms:  # the no-passage brake decided in Python, then `finish`
                     return self._finished(self._arrays["x0"], plan.xs, plan.us, status, cost, 1, steps, started, plan)
@@ -355,11 +359,11 @@ class MpcController:
                         evaluations=evaluations, status=STATUS_NAMES[status],
                         wall_time=time.perf_counter() - started, events=events)
 
-    def _completed(self, status, condensed: _Condensed) -> tuple:
-        """`rti.complete_in` after `rti.command_in` gave `status` on the prepared `condensed`: its
-        outputs (slip angles, command, cost)."""
+    def _completed(self, status, condensed: _Condensed, with_finish: bool) -> tuple:
+        """`rti.complete_in` after `rti.command_in` gave `status` on the prepared `condensed` (with
+        `rti.finish` where no brake is to be decided): its outputs (slip angles, command, cost)."""
         started = time.perf_counter()
-        args = (status, *condensed.complete_args)
+        args = (status, with_finish, *condensed.complete_args)
         result = self._complete_kernel(*args)
         self.profile["feedback"] += time.perf_counter() - started
         if self._complete_kernel is complete_in:  # from now on without the dispatch: the arguments' types stay
@@ -374,7 +378,7 @@ class MpcController:
         self.profile["feedback"] += feedback_time
         self._prepared = None
         self._ideal_u = condensed.ideal_u
-        alpha_front, alpha_rear, _, _, *costs = self._completed(status, condensed)
+        alpha_front, alpha_rear, _, _, *costs = self._completed(status, condensed, True)
         self._cost = dict(zip(_COST_KEYS, costs))
         plan = condensed.outputs
         self._xs, self._us, self._u_prev, self._predicted = plan.xs, plan.us, plan.command, plan.predicted
@@ -421,7 +425,8 @@ class MpcController:
     def _condense(self, xs, us, ideal_u) -> int:
         stop = self._stop
         held = stop.active is not None
-        args = (xs, us, ideal_u, self._u_prev, held, stop.beta(xs[0]) if held else 0.0)
+        args = (xs, us, ideal_u, self._u_prev, held, stop.beta(xs[0]) if held else 0.0,
+                0.0 if self._line_u is None else self._line_u)
         if not (xs.dtype is _FLOAT and us.dtype is _FLOAT and xs.flags.c_contiguous and us.flags.c_contiguous):
             return condense(*args, *self._condense_args)  # the entry point below takes these only
         status = self._condense_kernel(*args, *self._condense_args)

@@ -56,6 +56,8 @@ def _add_constraint(jt, rm, d, q):
         return False
     for i in range(q + 1):
         rm[i, q] = d[i]
+    for i in range(q + 1, n):  # the whole column: R needs no zeroing before a solve
+        rm[i, q] = 0.0
     return True
 
 
@@ -167,21 +169,26 @@ def _row_slack(c, b, x, p):
 
 
 @kernel
-def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, lam):
+def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, lam, start=True):
     """Solve min 1/2 x'Hx + g'x s.t. C x <= b, lower <= x <= upper, given L^-1 of H = L L'
     (`factor`), leaving out bounds at or beyond `infinite`.
 
     Constraint i is row i of C (i < m) or bound m + 2j (lower) / m + 2j + 1 (upper) of x_j, the
     order of `inequality_rows`; a bound's normal is a unit vector, so it costs O(1) where a row
     costs O(n). The rows' slacks are computed column by column (fastest with C in Fortran
-    order). `work` is scratch (n + 4, n); x receives the solution, lam (m + 2n) the
-    multipliers. Returns (status, steps)."""
+    order). `work` is scratch (2n + 4, n): J', four vectors, R (no allocation in the solve);
+    x receives the solution, lam (m + 2n) the multipliers (the rows' slacks while it runs).
+    `start` False: J' = L^-1 is in work[:n] already (`rti.condense` put it there in the
+    preparation; the solve changes it, so once per factorisation). Returns (status, steps)."""
     m, n = c.shape
     jt = work[:n]  # J' (J = L^-T), updated with the active set
     d, z, r, u = work[n], work[n + 1], work[n + 2], work[n + 3]
-    for i in range(n):
-        for j in range(n):
-            jt[i, j] = linv[i, j]
+    rm = work[n + 4:]  # R: a column written whole where a constraint joins (`_add_constraint`), none read before
+    slack = lam[:m]
+    if start:
+        for i in range(n):
+            for j in range(n):
+                jt[i, j] = linv[i, j]
     x[:] = 0.0
     for j in range(n):  # unconstrained minimum -J J' g
         acc = 0.0
@@ -189,9 +196,6 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             acc += jt[j, k] * g[k]
         for i in range(n):
             x[i] -= jt[j, i] * acc
-    rm = np.zeros((n, n))
-    slack = np.empty(m)
-    lam[:] = 0.0
     active = np.zeros(n, dtype=np.int64)
     is_active = np.zeros(m + 2 * n, dtype=np.bool_)
     for i in range(m):  # rows and bounds left out count as active: never added
@@ -219,6 +223,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             if not is_active[m + 2 * j + 1] and above < worst:
                 p, worst = m + 2 * j + 1, above
         if p < 0:
+            lam[:] = 0.0
             for k in range(q):
                 lam[active[k]] = u[k]
             return SOLVED, steps
@@ -228,6 +233,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
         while True:
             steps += 1
             if steps > max_steps:
+                lam[:] = 0.0
                 return ITERATION_LIMIT, steps
             for j in range(n):  # d = J' n_p
                 if column >= 0:
@@ -262,6 +268,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             t2 = -slack_p / zn if abs(zn) > _TINY else math.inf  # full step: p becomes tight
             t = min(t1, t2)
             if t == math.inf:
+                lam[:] = 0.0
                 return INFEASIBLE, steps
             if t2 < math.inf:
                 for i in range(n):
@@ -271,6 +278,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             u_plus += t
             if t2 <= t1:  # full step: p joins the active set
                 if not _add_constraint(jt, rm, d, q):
+                    lam[:] = 0.0
                     return INFEASIBLE, steps
                 active[q] = p
                 u[q] = u_plus
@@ -291,5 +299,5 @@ def solve_qp(h, g, nm, b, max_steps):
         return x, np.zeros(m), NOT_POSITIVE_DEFINITE, 0
     lam = np.zeros(m + 2 * n)
     box = np.full(n, math.inf)
-    status, steps = dual_active_set(linv, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((n + 4, n)), x, lam)
+    status, steps = dual_active_set(linv, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((2 * n + 4, n)), x, lam)
     return x, lam[:m], status, steps

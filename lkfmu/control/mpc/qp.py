@@ -419,17 +419,18 @@ def step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs
 
 
 @kernel
-def solve_condensed(dense, h, linv, g, c, b, lower, upper, max_steps, work, lam, z):
+def solve_condensed(dense, h, linv, g, c, b, lower, upper, max_steps, work, lam, z, start=True):
     """Solve the condensed QP into z: from L^-1 of H (`dense_qp.factor`, prepared) with the
     bounds as bounds (`dense_qp.dual_active_set`), or (`dense`, the reference) factorising H
     here with every bound a dense row (`dense_qp.solve_qp`; linv, work and lam unused).
-    Returns (solved, active-set steps)."""
+    `start` False: J' = L^-1 is in work already (`dual_active_set`). Returns (solved,
+    active-set steps)."""
     if dense:
         nm, nb = inequality_rows(c, b, lower, upper, INFINITE / 2)
         solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)
         z[:] = solution
     else:
-        status, steps = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam)
+        status, steps = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam, start)
     return status == SOLVED and _finite(z), steps
 
 
@@ -449,7 +450,7 @@ class QpSolver:
         n = len(g)
         z = np.empty(n)
         solved, steps = solve_condensed(True, h, np.empty((n, n)), g, c, b, lower, upper, self._max_steps,
-                                        np.empty((n + 4, n)), np.empty(len(b) + 2 * n), z)
+                                        np.empty((2 * n + 4, n)), np.empty(len(b) + 2 * n), z)
         return (z if solved else None), solved, int(steps)
 
 
@@ -461,7 +462,7 @@ class PreparedQpSolver:
     def __init__(self, n: int, m: int, max_steps: int = 2000):
         self._max_steps = max_steps
         self._linv = np.empty((n, n))
-        self._work = np.empty((n + 4, n))
+        self._work = np.empty((2 * n + 4, n))
         self._lam = np.empty(m + 2 * n)
         self._factored = False
 

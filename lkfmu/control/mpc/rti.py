@@ -27,12 +27,21 @@ from lkfmu.control.mpc.obstacles import node_sides
 from lkfmu.control.mpc.qp import (N_SLACKS, build_qp, feedback_qp, feedback_rows, lane_bounds, move_residuals,
                                  solve_condensed, step_plan)
 from lkfmu.control.mpc.speed_profile import speeds_at
+from lkfmu.road import LineArrays
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction, _traction_cap
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
 WORKSPACE = ("ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "h", "g", "c", "rhs", "lower", "upper",
              "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost",
-             "node_speeds", "x0", "geometry", "limits", "weights", "command_bounds", "slew")  # `workspace`'s
+             "node_speeds", "x0", "geometry", "limits", "weights", "command_bounds", "slew", "feedback_in", "breaks",
+             "cx", "cy", "stations", "speeds")  # `workspace`'s
+HEADER = 4  # `workspace`'s first entries: its sizes (intervals, rows, the centre line's breaks, the speed table's)
+# `feedback_in`, what `command_in` reads besides the measurement: per sample (`condense` writes them) the
+# projection's guess, whether the QP is finite, the plan's first node and input, the held command; fixed
+# (the controller's) the lane bound, whether the road has boxes, the reference solver, the QP's step limit,
+# the first interval's length and the deceleration per unit of braking
+(IN_GUESS, IN_FINITE, IN_NODE, IN_INPUT, IN_HELD, IN_LANE, IN_OBSTACLES, IN_DENSE, IN_STEPS, IN_LENGTH,
+ IN_PER_BETA, FEEDBACK_IN) = (0, 1, 2, 8, 10, 12, 13, 14, 15, 16, 17, 18)
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
 NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
@@ -60,15 +69,17 @@ def _take(buf, start, size):
 
 
 @kernel
-def workspace(buf, n_int, m):
-    """The real-time iteration's float arrays (WORKSPACE, for n_int intervals and m rows) as views
-    of one buffer, in a row, and the length they take. One buffer is one argument of `command_in`
-    where there were 30 (each an object to look up and unbox), and its pages are neighbours;
-    from a short buffer (empty) the arrays are new ones and the length is the size to allocate.
-    The controller fills the fixed ones (geometry, limits, weights, command bounds, slew)."""
+def workspace(buf, n_int, m, n_breaks, n_stations):
+    """The real-time iteration's float arrays (WORKSPACE, for n_int intervals, m rows, a centre
+    line of n_breaks breaks and a speed table of n_stations) as views of one buffer, in a row
+    after its HEADER, and the length they take. The buffer and the measurement are all
+    `command_in` takes (each argument is an object to look up and unbox), and its pages are
+    neighbours; from a short buffer (empty) the arrays are new ones and the length is the size
+    to allocate. The controller fills the header and the fixed ones (geometry, limits, weights,
+    command bounds, slew, feedback_in's fixed part, the centre line and the speed table)."""
     n_u = 2 * n_int
     n = n_u + N_SLACKS
-    o = 0
+    o = HEADER
     ends = _take(buf, o, n_int * 6).reshape((n_int, 6))
     o += n_int * 6
     a = _take(buf, o, n_int * 36).reshape((n_int, 6, 6))
@@ -113,8 +124,8 @@ def workspace(buf, n_int, m):
     o += (n_int + 1) * 36
     linv = _take(buf, o, n * n).reshape((n, n))
     o += n * n
-    work = _take(buf, o, (n + 4) * n).reshape((n + 4, n))
-    o += (n + 4) * n
+    work = _take(buf, o, (2 * n + 4) * n).reshape((2 * n + 4, n))
+    o += (2 * n + 4) * n
     lam = _take(buf, o, m + 2 * n)
     o += m + 2 * n
     z = _take(buf, o, n)
@@ -137,9 +148,27 @@ def workspace(buf, n_int, m):
     o += 4
     slew = _take(buf, o, 2)
     o += 2
+    feedback_in = _take(buf, o, FEEDBACK_IN)
+    o += FEEDBACK_IN
+    breaks = _take(buf, o, n_breaks)
+    o += n_breaks
+    cx = _take(buf, o, (n_breaks - 1) * 4).reshape((n_breaks - 1, 4))
+    o += (n_breaks - 1) * 4
+    cy = _take(buf, o, (n_breaks - 1) * 4).reshape((n_breaks - 1, 4))
+    o += (n_breaks - 1) * 4
+    stations = _take(buf, o, n_stations)
+    o += n_stations
+    speeds = _take(buf, o, n_stations)
+    o += n_stations
     return (ends, a, b, errors, error_jac, bounds, speed_ref, h, g, c, rhs, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0,
             gm, cm, phi, linv, work, lam, z, dx0, cost, node_speeds, x0, geometry, limits, weights, command_bounds,
-            slew, o)
+            slew, feedback_in, breaks, cx, cy, stations, speeds, o)
+
+
+@kernel
+def _views(buf):
+    """`workspace`'s arrays of a buffer whose header holds its sizes."""
+    return workspace(buf, int(buf[0]), int(buf[1]), int(buf[2]), int(buf[3]))
 
 
 @kernel
@@ -180,15 +209,25 @@ def shift_plan(xs, us, x0, inside, node, span, offset, inputs, new_xs, new_us):
 
 
 @kernel
-def condense(xs, us, ideal_u, u_prev, held, held_beta, lengths, taus, predict_step, centre, ideal, p, weights, limits,
+def condense(xs, us, ideal_u, u_prev, held, held_beta, u_guess, feedback_in, lengths, taus, predict_step, centre, ideal, p, weights, limits,
              geometry, lane_bound, box_table, box_reach, stations, speeds, rate_pairs, with_obstacles, per_beta,
              factorise, ends, a, b, errors, error_jac, sides, bounds, speed_ref, h, g, c, rhs, lower,
-             upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv):
+             upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv, work):
     """The preparation around the plan (xs, us): the QP of one Gauss-Newton iteration condensed
     into the arrays (`build_qp`), the braking steps' box (`NoPassageBrake.bound`: `held` with
-    `held_beta` while braking to a stop) and, with `factorise`, L^-1 of its H into linv.
-    ideal_u: the ideal line's parameters at the nodes (warm start, updated). Returns OK,
-    OUT_OF_DOMAIN (the plan leaves the model's domain: nothing else done) or NO_QP."""
+    `held_beta` while braking to a stop) and, with `factorise`, L^-1 of its H into linv and
+    into work (J' as the feedback's solve starts, `dual_active_set`, off the command's path).
+    ideal_u: the ideal line's parameters at the nodes (warm start, updated). Into feedback_in
+    what `command_in` reads of this sample: u_guess (the measurement's projection starts there),
+    whether the QP is there, the plan's first node and input, the held command u_prev. Returns
+    OK, OUT_OF_DOMAIN (the plan leaves the model's domain: nothing else done) or NO_QP."""
+    feedback_in[IN_GUESS] = u_guess
+    feedback_in[IN_FINITE] = 0.0
+    for i in range(6):
+        feedback_in[IN_NODE + i] = xs[0, i]
+    for j in range(2):
+        feedback_in[IN_INPUT + j] = us[0, j]
+        feedback_in[IN_HELD + j] = u_prev[j]
     if linearise_plan(xs, us, lengths, predict_step, centre, p, ends, a, b) != OK:
         return OUT_OF_DOMAIN
     ideal_errors_along(xs, centre, ideal, ideal_u, errors, error_jac)
@@ -200,7 +239,10 @@ def condense(xs, us, ideal_u, u_prev, held, held_beta, lengths, taus, predict_st
                      c_dx0, g_dx0, gm, cm, phi)
     if ready and factorise:
         ready = factor(h, linv)
+        n = linv.shape[0]
+        work[:n] = linv
     _braking_box(xs, us, lengths, speed_ref, per_beta, held, held_beta, lower, upper)
+    feedback_in[IN_FINITE] = 1.0 if ready else 0.0
     return OK if ready else NO_QP
 
 
@@ -255,55 +297,59 @@ def finish(x0, xs, us, u_prev, command_bounds, slew, period, predict_step, lengt
 
 
 @kernel
-def command_in(state, u_guess, finite, xs, us, u_prev, centre, buf, n_int, m, lane_bound, with_obstacles, dense,
-               max_steps, first_length, stations, speeds, per_beta):
+def command_in(state, buf):
     """The feedback phase of one real-time iteration (one Gauss-Newton iteration) up to the
-    command, in one call over the one buffer `buf` (`workspace`): the global measurement `state`
-    checked (`steerable`) and projected on the centre line into x0 (from u_guess), the QP
-    `condense` prepared around (xs, us) moved to it (`feedback_rows`) and solved, and the command
-    `complete_in` gives from its step on a road without boxes, to the bit: the first input
-    stepped into its bounds (`step_plan`), its traction cut to the speed reference at x0
-    (`finish`), clipped into the command's bounds and slew limits from the held u_prev. Nothing
-    else is read or written: the new plan, its cost and the predicted state are `complete_in`'s,
-    after the command is out. Returns (status, active-set steps, delta, beta, the measurement's
-    centre-line parameter); the status NOT_STEERABLE (nothing done), FALLBACK (no QP, `finite`
-    False, or it failed: `complete_in` decides the command), CONVERGED or MAX_ITERATIONS."""
+    command, in one call over the one buffer `buf` (`workspace`, its header holding the sizes;
+    the rest of what it reads in `feedback_in`, the centre line and the speed table there too,
+    so that the call unboxes two arrays): the global measurement `state` checked (`steerable`)
+    and projected on the centre line into x0, the QP `condense` prepared around the plan moved
+    to it (`feedback_rows`) and solved, and the command `complete_in` gives from its step on a
+    road without boxes, to the bit: the first input stepped into its bounds (`step_plan`), its
+    traction cut to the speed reference at x0 (`finish`), clipped into the command's bounds
+    and slew limits from the held command. Nothing else is read or written: the new plan, its
+    cost and the predicted state are `complete_in`'s, after the command is out. Returns
+    (status, active-set steps, delta, beta, the measurement's centre-line parameter and
+    speed); the status NOT_STEERABLE (nothing done), FALLBACK (no QP or it failed:
+    `complete_in` decides the command), CONVERGED or MAX_ITERATIONS."""
     (_, _, _, _, _, _, _, h, g, c, rhs, lower, upper, _, _, _, c_dx0, g_dx0, _, _, _, linv, work, lam, z, dx0, _, _, x0,
-     geometry, limits, _, command_bounds, slew, _) = workspace(buf, n_int, m)
+     geometry, limits, _, command_bounds, slew, fin, breaks, cx, cy, stations, speeds, _) = _views(buf)
     if not steerable(state):
-        return NOT_STEERABLE, 0, 0.0, 0.0, 0.0
-    x0[:] = global_to_frenet(state, centre, u_guess)
-    if not finite:
-        return FALLBACK, 0, 0.0, 0.0, x0[U]
-    feedback_rows(x0, xs[0], geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g, rhs, dx0)
-    solved, steps = solve_condensed(dense, h, linv, g, c, rhs, lower, upper, max_steps, work, lam, z)
+        return NOT_STEERABLE, 0, 0.0, 0.0, 0.0, 0.0
+    x0[:] = global_to_frenet(state, LineArrays(breaks, cx, cy), fin[IN_GUESS])
+    if fin[IN_FINITE] == 0.0:
+        return FALLBACK, 0, 0.0, 0.0, x0[U], x0[VX]
+    feedback_rows(x0, fin[IN_NODE:IN_NODE + 6], geometry, fin[IN_LANE], fin[IN_OBSTACLES] != 0.0, c_dx0, g_dx0, g,
+                  rhs, dx0)
+    solved, steps = solve_condensed(fin[IN_DENSE] != 0.0, h, linv, g, c, rhs, lower, upper, int(fin[IN_STEPS]), work,
+                                    lam, z, False)  # J' prepared in work by `condense`
     if not solved:
-        return FALLBACK, 0, 0.0, 0.0, x0[U]
+        return FALLBACK, 0, 0.0, 0.0, x0[U], x0[VX]
     largest = 0.0
-    for i in range(2 * n_int):
+    for i in range(h.shape[0] - N_SLACKS):
         largest = max(largest, abs(z[i]))
     reference = np.interp(x0[U:U + 1], stations, speeds)[0]  # `speeds_at` of the new plan's first node, x0
-    delta = _clipped(min(max(us[0, 0] + z[0], limits[0]), limits[1]), 0, u_prev, command_bounds, slew)
-    beta = min(min(max(us[0, 1] + z[1], limits[2]), limits[3]),
-               _traction_cap(x0[VX], reference, first_length, per_beta))
+    held = fin[IN_HELD:IN_HELD + 2]
+    delta = _clipped(min(max(fin[IN_INPUT] + z[0], limits[0]), limits[1]), 0, held, command_bounds, slew)
+    beta = min(min(max(fin[IN_INPUT + 1] + z[1], limits[2]), limits[3]),
+               _traction_cap(x0[VX], reference, fin[IN_LENGTH], fin[IN_PER_BETA]))
     status = CONVERGED if largest <= STEP_TOLERANCE else MAX_ITERATIONS
-    return status, steps, delta, _clipped(beta, 1, u_prev, command_bounds, slew), x0[U]
+    return status, steps, delta, _clipped(beta, 1, held, command_bounds, slew), x0[U], x0[VX]
 
 
 @kernel
-def complete_in(status, xs, us, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs, buf, n_int,
-                m, with_finish, period, predict_step, lengths, stations, speeds, per_beta, new_xs, new_us, command,
-                predicted, predicted_global):
+def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
+                buf, period, predict_step, lengths, stations, speeds, per_beta, new_xs, new_us, command, predicted,
+                predicted_global):
     """The feedback phase after `command_in` (its `status`), over the same buffer: the new plan
     into (new_xs, new_us), the QP's step (`step_plan`, the residuals moved to the measurement
     first: `move_residuals`) with its cost, or (FALLBACK) the last plan (plan_xs, plan_us)
-    shifted by one period from x0 (`shift_plan`); and with `with_finish` (a road without boxes:
-    no brake to decide) `finish` without braking, the traction cut unless falling back, into
+    shifted by one period from x0 (`shift_plan`); and with `with_finish` (no brake to decide)
+    `finish` without braking, the traction cut unless falling back, into
     command, predicted and predicted_global. Returns the slip angles and the command (both
     with `with_finish`) and the cost (position, orientation, speed, slip, total; not written
     when falling back)."""
     (_, _, _, _, _, _, _, _, _, _, _, _, _, r0, rj, r_dx0, _, _, gm, cm, phi, _, _, _, z, dx0, cost, node_speeds, x0,
-     geometry, limits, weights, command_bounds, slew, _) = workspace(buf, n_int, m)
+     geometry, limits, weights, command_bounds, slew, _, _, _, _, _, _, _) = _views(buf)
     if status == FALLBACK:
         shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
     else:

@@ -59,9 +59,23 @@ class NoPassageBrake:
         else:
             self.active, self.contacts = memory[0], (memory[1], memory[2])
 
-    def _distance(self, x, index: int) -> float:
-        """Metres left to stop in: to the box's near face, less the margin."""
-        return self.rooms[index].distance(float(x[U]), self.front) - self.gap
+    def _distance(self, u: float, index: int) -> float:
+        """Metres left to stop in at centre-line parameter u: to the box's near face, less the margin."""
+        return self.rooms[index].distance(u, self.front) - self.gap
+
+    def _due(self, u: float, speed: float) -> list[int]:
+        """The boxes ahead within `stop_trigger` times the stopping distance at full braking."""
+        return [index for index, room in enumerate(self.rooms) if room.distance(u, self.front) >= 0
+                and speed ** 2 >= 2 * self.trigger * self.a_brake * max(self._distance(u, index), 0.0)]
+
+    def clear(self, u: float, speed: float) -> bool:
+        """Whether `update` at centre-line parameter u and speed would decide nothing, the plan
+        unread: no stop under way and none due (then its memory is set as `update` sets it, and
+        the sample's command is the plan's first, without the plan: `MpcController.step`)."""
+        if self.active is not None or self._due(u, speed):
+            return False
+        self.contacts = (None, 0)
+        return True
 
     def update(self, x, plan, obstacles) -> list[tuple[str, str]]:
         """Decide from the measurement x (Frenet) and the plan (checked against `obstacles`, an
@@ -74,8 +88,7 @@ class NoPassageBrake:
             self.active = None  # passed it (a detour that worked while braking)
         if self.active is not None:
             return []
-        due = [index for index, room in enumerate(self.rooms) if room.distance(u, self.front) >= 0
-               and speed ** 2 >= 2 * self.trigger * self.a_brake * max(self._distance(x, index), 0.0)]
+        due = self._due(u, speed)
         contact = obstacles.contact(plan) if any(self.rooms[i].side != 0 for i in due) else None
         box, count = self.contacts
         self.contacts = (contact, count + 1 if contact == box else 1) if contact is not None else (None, 0)
@@ -83,7 +96,7 @@ class NoPassageBrake:
             room = self.rooms[index]
             if room.side == 0 or (index == contact and self.contacts[1] >= CONFIRM):
                 self.active = index
-                distance, stop = max(self._distance(x, index), 0.0), stopping_distance(speed, self.a_brake)
+                distance, stop = max(self._distance(u, index), 0.0), stopping_distance(speed, self.a_brake)
                 return [("warn", f"no passage: braking to stop before {room.name} ({distance:.2f} m "
                                  f"left at {speed:.2f} m/s, stopping distance {stop:.2f} m at "
                                  f"{self.a_brake:.2f} m/s^2)")]
@@ -91,7 +104,7 @@ class NoPassageBrake:
 
     def beta(self, x) -> float:
         """The braking ratio while active: HEADROOM times what stops in the distance left."""
-        distance = self._distance(x, self.active)
+        distance = self._distance(float(x[U]), self.active)
         needed = float(x[VX]) ** 2 / (2.0 * max(distance, 1e-3))
         return max(self.beta_min, -HEADROOM * needed / self.per_beta)
 

@@ -58,6 +58,18 @@ def fmi3_fmus(tmp_path_factory):
     return build_fmus(tmp_path_factory.mktemp("fmi3_fmus"), force=True, fmi=3)
 
 
+@pytest.fixture(scope="session")
+def aot_build(tmp_path_factory):
+    """tests/aot_kernels.py's kernel modules compiled ahead of time, once for the whole run (one
+    folder for all pytest-xdist workers): see aot_kernels.built."""
+    import os
+
+    import aot_kernels
+
+    base = tmp_path_factory.getbasetemp()
+    return aot_kernels.built((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "aot_kernels")
+
+
 _VCAN_PARTS = {}  # name -> make(out, fmus, python) -> shell commands (see vcan_part)
 # what the guest's fork server imports once (tests/forkserver.py): the modules the node and run
 # processes of the parts import (measured with PYTHONPROFILEIMPORTTIME; the FMUs' too, from

@@ -13,6 +13,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from aot_kernels import SIGNATURES, environment
 from conftest import require_tool
 
 from lkfmu.cache import STALE_DAYS, cache_root, cached
@@ -116,18 +117,6 @@ def test_a_cache_entry_is_written_under_its_lock_and_a_killed_write_leaves_a_par
     assert cached("kind", b"source", lambda: 42) == 42 and cached("kind", b"source", lambda: 0) == 42
 
 
-TUPLE_KERNELS = '''
-import numpy as np
-from lkfmu._jit import kernel
-
-@kernel
-def head_sum(p):
-    a = p[0]
-    s = 0.0
-    for i in range(a.shape[0]):
-        s += a[i]
-    return s
-'''
 CALL = ("import json, sys, numpy as np, tuple_kernels as k\n"
         "a = np.arange(4.0); p = (a,); first = k.head_sum(p); ahead = 'numba' not in sys.modules\n"
         "if 'once' in sys.argv: print(json.dumps([first, ahead])); sys.exit()\n"
@@ -136,19 +125,12 @@ CALL = ("import json, sys, numpy as np, tuple_kernels as k\n"
 
 
 @pytest.fixture(scope="module")
-def tuple_module(tmp_path_factory) -> dict:
+def tuple_module(aot_build) -> dict:
     """The environment of a cache holding TUPLE_KERNELS' head_sum compiled ahead of time for a
-    tuple of one float64 array (lkfmu._aot.build, as `lkfmu build` does; once for the module)."""
-    folder = tmp_path_factory.mktemp("tuple_kernels")
-    (folder / "tuple_kernels.py").write_text(TUPLE_KERNELS)
-    env = {**os.environ, "LKFMU_CACHE_DIR": str(folder / "cache"), "PYTHONPATH": f"{ROOT}:{folder}"}
-    build = ("import sys\nfrom lkfmu._aot import build\n"
-             "print(build([[sys.executable, '-c', 'import numpy as np, tuple_kernels as k; "
-             "k.head_sum((np.arange(4.0),))']]))")
-    done = subprocess.run([sys.executable, "-c", build], cwd=folder, env=env, capture_output=True, text=True,
-                          timeout=600)
-    assert "compiled 1 of 1 kernel signatures" in done.stdout, done.stderr
-    return env
+    tuple of one float64 array (the session's build of tests/aot_kernels.py, as `lkfmu build`
+    builds: lkfmu._aot.build)."""
+    assert f"compiled {SIGNATURES} of {SIGNATURES} kernel signatures" in aot_build["line"]
+    return environment(aot_build["folder"])
 
 
 def _call(env: dict, cwd: Path, *args: str) -> subprocess.CompletedProcess:

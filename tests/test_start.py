@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-
+from aot_kernels import KERNELS, SIGNATURES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,30 +86,6 @@ def test_a_run_reaches_its_first_step_without_the_recorder_or_numba_registries(f
     assert not (tmp_path / "first" / "run.rrd").exists()
 
 
-KERNELS = '''
-import numpy as np
-from lkfmu._jit import kernel
-
-@kernel
-def scaled(x):
-    return 2.5 * x + 1.0
-
-@kernel
-def ramp(n):
-    return np.arange(n) * 0.5  # an array: numba's runtime (NRT)
-
-@kernel
-def hashed(text):
-    return hash(text)  # the hash secret's symbols
-
-@kernel
-def total(values):
-    return values.sum() + values.ndim  # an array's sum: what its dtype and layout must match
-
-@kernel
-def scaled_twice(x):
-    return scaled(scaled(x))  # another kernel: numba types it as its dispatcher
-'''
 
 
 def test_kernels_loaded_from_the_cache_without_numba_refresh_run_and_compile_anew(tmp_path):
@@ -264,16 +240,17 @@ EXPECTED = [8.5, 8.5, [0.0, 0.5, 1.0, 1.5], True, 7.0, 7.0, 8.5, [3.5, 6.0], [1.
             8.0, 6.0]
 
 
-def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_types_to_numba(tmp_path):
-    """Compiled ahead of time for the types a run called them with, kernels run without numba
-    and give numba's results (an array kernel also for a view with the flags of a new array);
-    with other argument types (an int, arrays, a strided array; for the array kernel other
-    strides, a read-only array, other dtypes and dimensions, Fortran order) numba is imported
-    and compiles them, as it compiles a kernel not compiled ahead that calls one that was; with
-    LKFMU_AOT=0 they are numba's as before."""
+def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_types_to_numba(aot_build, tmp_path):
+    """Compiled ahead of time for the types a run called them with (the session's build of
+    tests/aot_kernels.py: KERNELS' 4 signatures and another module's 1), kernels run without
+    numba and give numba's results (an array kernel also for a view with the flags of a new
+    array); with other argument types (an int, arrays, a strided array; for the array kernel
+    other strides, a read-only array, other dtypes and dimensions, Fortran order) numba is
+    imported and compiles them, as it compiles a kernel not compiled ahead that calls one that
+    was; with LKFMU_AOT=0 they are numba's as before."""
     (tmp_path / "kernels_here.py").write_text(KERNELS)
-    env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
-    assert "compiled 4 of 4 kernel signatures ahead of time" in _build_here(tmp_path, env)
+    env = {"LKFMU_CACHE_DIR": str(aot_build["cache"]), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
+    assert f"compiled {SIGNATURES} of {SIGNATURES} kernel signatures ahead of time" in aot_build["line"]
     assert _build_here(tmp_path, env) is None  # there already: nothing to do
     ahead = _python(CALLS, tmp_path, **env)
     assert ahead == {"values": EXPECTED, "compiled_ahead": True, "numba": True}
@@ -281,15 +258,17 @@ def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_t
     assert numba == {"values": EXPECTED, "compiled_ahead": False, "numba": True}
 
 
-def test_a_damaged_module_is_set_aside_with_a_message_and_an_unwritable_cache_builds_none(tmp_path):
-    """A module compiled ahead of time that does not load is reported in one line, removed (so
-    that the next build makes it anew) and numba serves; where the cache cannot be written,
-    nothing is built and the kernels are numba's."""
+def test_a_damaged_module_is_set_aside_with_a_message_and_an_unwritable_cache_builds_none(aot_build, tmp_path):
+    """A module compiled ahead of time that does not load (in a copy of the session's cache) is
+    reported in one line, removed (so that the next build makes it anew) and numba serves;
+    where the cache cannot be written, nothing is built and the kernels are numba's."""
+    import shutil
+
     from lkfmu._jit import AOT_MODULE
 
     (tmp_path / "kernels_here.py").write_text(KERNELS)
     env = {"LKFMU_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
-    _build_here(tmp_path, env)
+    shutil.copytree(aot_build["cache"], tmp_path / "cache")
     (module,) = (tmp_path / "cache" / "aot").glob(f"*/{AOT_MODULE}.*")
     module.write_bytes(b"damaged")
     done = subprocess.run([sys.executable, "-c", CALLS], cwd=tmp_path, env={**os.environ, **env},

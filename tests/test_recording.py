@@ -300,8 +300,8 @@ def test_an_interrupted_run_leaves_a_complete_recording(tmp_path, signum):
                                 "--quiet"], cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     while time.time() < deadline:  # interrupt well into the run (60 samples of its 300 s: rrd verify's
-        # time grows faster than the file, 2 minutes at 300 samples), soon after: polled every 0.2 s, the run
-        # (20-40 times real time) went on to 19,000-27,000 steps, and their verify took 20-26 s of CPU
+        # time grows faster than the file, 2 minutes at 300 samples), and soon after: polled every 0.2 s, the
+        # signal landed at up to 27,000 steps, whose verify took 20-26 s of CPU (docs/performance-tests.md)
         if (out / "samples.csv").exists() and len((out / "samples.csv").read_text().splitlines()) > 60:
             break
         time.sleep(0.02)

@@ -132,11 +132,12 @@ def inside(args) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--time-scale", type=float, nargs="+", default=[1.0, 10.0])
-    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    parser.add_argument("--time-scale", type=float, nargs="+", default=[1.0, 10.0],
+                        help="wall seconds per simulated second, each in turn (default 1 10)")
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="shipped names or files")
     parser.add_argument("--load", type=int, default=0, help="busy-loop processes beside the nodes")
-    parser.add_argument("--runs", type=int, default=1)
+    parser.add_argument("--runs", type=int, default=1, help="runs of each scenario, time scale and tree")
     parser.add_argument("--nice", type=int, default=0, help="the nodes' niceness (negative: before the load)")
     parser.add_argument("--recording", action="store_true", help="the nodes write their run.rrd too")
     parser.add_argument("--keep", help="a folder to keep the runs in (else a temporary one)")

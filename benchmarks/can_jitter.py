@@ -20,7 +20,7 @@ SCENARIOS = ("straight_6", "table4", "inclined_12")
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--bus", default="virtual")
     args = parser.parse_args()

@@ -97,7 +97,7 @@ def _row(label: str, figures: dict) -> str:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--solver", default="lm", choices=("lm", "lbfgsb"))
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--no-cosim", action="store_true", help="skip the FMU co-simulation")

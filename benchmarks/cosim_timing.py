@@ -161,7 +161,7 @@ def _row(label: str, figures: dict) -> str:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--only", nargs="+", metavar="NAME", help=f"these scenarios (default {' '.join(SCENARIOS)})")
     parser.add_argument("--reference", metavar="TREE", help="also measure this checkout (rows marked ref)")

@@ -70,7 +70,7 @@ def runs(args, folder: Path) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--time-scale", type=float, default=1.0)
     parser.add_argument("--recording", action="store_true", help="the nodes write their run.rrd too")

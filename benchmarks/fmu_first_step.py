@@ -50,7 +50,7 @@ print(json.dumps(times))
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fmu-dir", help="use the FMUs there (default: build them into a temporary folder)")
     parser.add_argument("--runs", type=int, default=4)
     parser.add_argument("--fmi", type=int, choices=(2, 3), default=2)

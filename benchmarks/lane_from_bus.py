@@ -8,6 +8,7 @@ reference's largest rate, 0.1 m/s of final speed).
     PYTHONPATH=$PWD taskset -c 1 python benchmarks/lane_from_bus.py [scenario ...]
 """
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -40,4 +41,6 @@ def main(names) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")))
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("scenarios", nargs="*", help="shipped names or files (default: every shipped scenario)")
+    main(parser.parse_args().scenarios or sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")))

@@ -246,7 +246,7 @@ def _difference(a, b) -> float:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--core", type=int, default=1)
     parser.add_argument("--scenarios", nargs="+", help="shipped MPC scenarios (default: all)")

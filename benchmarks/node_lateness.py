@@ -132,7 +132,7 @@ def inside(args) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--time-scale", type=float, nargs="+", default=[1.0, 10.0],
                         help="wall seconds per simulated second, each in turn (default 1 10)")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="shipped names or files")

@@ -138,7 +138,7 @@ def differences(ours: dict, theirs: dict) -> list[str]:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("names", nargs="*", default=DEFAULT)
     parser.add_argument("--reference", required=True, type=Path)
     parser.add_argument("--folder", type=Path)

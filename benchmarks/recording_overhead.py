@@ -61,7 +61,7 @@ def _row(label: str, figures: dict) -> str:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--reference", metavar="TREE", help="also measure this checkout (rows marked ref)")
     parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one scenario's figures

@@ -99,7 +99,7 @@ def main() -> None:
     import tempfile
     from pathlib import Path
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeat", type=int, default=7, help="fresh processes per figure (default 7)")
     parser.add_argument("--reference", metavar="TREE", help="also measure this checkout (rows marked ref)")
     parser.add_argument("--scenario", default="table4", help="the run's scenario (default table4)")

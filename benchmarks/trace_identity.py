@@ -63,7 +63,7 @@ def check(name: str, reference: Path, folder: Path, hidden: Path | None) -> tupl
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("names", nargs="*")
     parser.add_argument("--reference", required=True, type=Path)
     parser.add_argument("--no-numba", action="store_true")

@@ -124,8 +124,9 @@ def test_a_frame_arrived_at_its_receive_timestamp_on_the_node_clock():
 
 
 def test_a_node_asks_for_its_niceness_and_says_why_not_where_refused():
-    """In a process of its own (the test's keeps its niceness): root gets NODE_NICENESS; a user
-    that may not lower it (or, as root, once it is lower) keeps the niceness it had."""
+    """In a process of its own (the test's keeps its niceness): one that may lower its niceness
+    (root with CAP_SYS_NICE) gets NODE_NICENESS, or keeps a lower one; one that may not keeps the
+    niceness it had and says why."""
     from harness.nodes.clock import NODE_NICENESS
 
     script = ("import json, os; from harness.nodes.clock import raise_priority\n"
@@ -133,7 +134,8 @@ def test_a_node_asks_for_its_niceness_and_says_why_not_where_refused():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                           env={**os.environ, "PYTHONPATH": str(REPO)})
     before, why, after = json.loads(done.stdout)
-    if os.geteuid() == 0 or before <= NODE_NICENESS:
+    may_lower = subprocess.run([sys.executable, "-c", "import os; os.nice(-1)"], capture_output=True).returncode == 0
+    if may_lower or before <= NODE_NICENESS:
         assert why is None and after == min(before, NODE_NICENESS)
     else:
         assert after == before and why.startswith(f"its scheduling priority stays (niceness {before})")

@@ -13,7 +13,6 @@ makes the ECU drop its request within its timeout.
 """
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
@@ -239,11 +238,12 @@ def test_the_live_loops_import_nothing_and_load_no_kernel_after_their_warm_ups(r
     samples, the FMU's step, the camera's lane set, the trace's rows and their text): a module
     imported or a kernel loaded live stalls the loop for milliseconds (a kernel from numba's
     cache 10-150 ms), past the actuator's 30 ms stale time at 100 Hz. The loops run at the
-    niceness a node asks for where it may (root here: unshare -n)."""
+    niceness a node asks for where it may (root with CAP_SYS_NICE: a process of ours may lower its own)."""
+    may_lower = subprocess.run([sys.executable, "-c", "import os; os.nice(-1)"], capture_output=True).returncode == 0
     for run in ("run", "also"):  # table4 (Algorithm 1), mpc_table4 (the MPC)
         for node in ("ecu", "plant"):
             found = json.loads((runs / "probe" / f"{node}-{run}.json").read_text())
-            assert found == {"niceness": NODE_NICENESS if os.geteuid() == 0 else found["niceness"], "loads": [],
+            assert found == {"niceness": NODE_NICENESS if may_lower else found["niceness"], "loads": [],
                              "imports": []}, (run, node)
 
 

@@ -86,8 +86,6 @@ def test_a_run_reaches_its_first_step_without_the_recorder_or_numba_registries(f
     assert not (tmp_path / "first" / "run.rrd").exists()
 
 
-
-
 def test_kernels_loaded_from_the_cache_without_numba_refresh_run_and_compile_anew(tmp_path):
     """A kernel loaded from numba's cache (lkfmu/_jit.py skips numba's registry refresh) returns
     what plain Python does, allocates arrays and hashes strings as CPython; a signature not

@@ -54,20 +54,25 @@ def test_signals_pass_to_the_forked_process_and_a_killed_client_takes_it_along(s
         client = subprocess.Popen([str(wrapper), "-m", "forkprobe", "0", "--sleep"], cwd=tmp_path,
                                   stdout=subprocess.PIPE, text=True)
         child = int(next(line for line in client.stdout if line.startswith("pid")).split()[1])
-        assert child != client.pid
+        started = _start_time(child)
+        assert child != client.pid and started is not None
         client.send_signal(number)
         assert client.wait(timeout=60) == status
         deadline = time.monotonic() + 10
-        while _alive(child):
+        while _start_time(child) == started:
             assert time.monotonic() < deadline, "the forked process outlived its client"
             time.sleep(0.05)
 
 
-def _alive(pid: int) -> bool:
+def _start_time(pid: int) -> str | None:
+    """The start time of process `pid` (/proc/pid/stat's 22nd field), None where it is gone or a
+    zombie: what tells the process from a later one given its pid once it was reaped (pid_max is
+    32768 here, and a busy suite goes through pids fast)."""
     try:
-        return "zombie" not in Path(f"/proc/{pid}/status").read_text()
+        state, *fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
-        return False
+        return None
+    return None if state == "Z" else fields[18]
 
 
 def test_anything_but_a_module_runs_the_real_interpreter(server):

@@ -1,4 +1,4 @@
-"""A scenario on a real SocketCAN bus (vcan0) while candump records it, and while cansend
+"""A scenario on a real SocketCAN bus (vcan0) while candump records it, and while canplayer
 puts foreign frames on it.
 
 Where the host has vcan0, the test runs natively; elsewhere (this project's machines: the
@@ -6,10 +6,11 @@ kernel has no CAN) in the virtme-ng guest of tests/conftest.py's vcan_guest (one
 SocketCAN tests), two runs of table4:
 - clean: candump's capture is decoded with the DBC and compared with the harness's own frame
   log, frame by frame: IDs, payloads, counters, checksums and order;
-- attacked, with --secoc-key: while it runs, cansend puts on the bus 30 bad-CRC steering frames,
-  a replay of the run's first steering frame (a stale counter and freshness value), three forged
-  steering frames with valid CRCs and consecutive counters (a takeover attempt) and a frame of an
-  ID for no node. All are rejected or ignored, and counted, and the vehicle gets every command at
+- attacked, with --secoc-key: while it runs, canplayer puts on the bus 30 bad-CRC steering
+  frames, a replay of the run's first steering frame (a stale counter and freshness value), three
+  forged steering frames with valid CRCs and consecutive counters (a takeover attempt) and a frame
+  of an ID for no node, 1 ms apart, from one process (35 cansend processes took longer under the
+  guest's emulation than the run did, now and then). All are rejected or ignored, and counted, and the vehicle gets every command at
   the same instant as in the clean run (SecOC leaves the command signals as they are).
 """
 
@@ -23,35 +24,38 @@ from conftest import vcan_part, vcan_part_folder
 from harness.can.codec import COUNTER_MODULUS, FrameCodec
 
 # s of table4: dozens of samples, hundreds of frames; long enough that the attacked run outlasts the
-# 35 cansend processes in the guest (with compiled kernels there a run of 0.3 s ended before them)
+# attack, one canplayer process in the guest (35 cansend processes outlasted a run of 0.3 s, and
+# now and then one of 0.6 s)
 STOP_TIME = 0.6
 BAD_CRC_FRAMES = 30
 CODEC = FrameCodec()
 
 
-def _cansend(frame) -> str:
-    return f"{frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}"
+def _logged(frame: str) -> str:
+    """A frame `ID#DATA` as a line of candump's log, which canplayer replays."""
+    return f"(0.000000) vcan0 {frame}"
 
 
 def _bad_crc(k: int) -> str:
     data = bytearray(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.05, "SteerRequest": 1}, k).data)
     data[0] ^= 0x5A
-    return f"110#{data.hex().upper()}"
+    return _logged(f"110#{data.hex().upper()}")
 
 
 def _forged(counter: int) -> str:
     """A steering frame with a valid E2E CRC, no key: its authenticator is a guess (0)."""
-    return _cansend(CODEC.encode("SteeringCommand", {"SteeringAngle": 0.059, "SteerRequest": 1}, counter))
+    frame = CODEC.encode("SteeringCommand", {"SteeringAngle": 0.059, "SteerRequest": 1}, counter)
+    return _logged(f"{frame.arbitration_id:03X}#{bytes(frame.data).hex().upper()}")
 
 
 @vcan_part("socketcan")
 def _run_commands(out: Path, fmus: Path, python: str) -> str:
-    """Shell commands on vcan0: the clean run under candump, then the attacked run with cansend
+    """Shell commands on vcan0: the clean run under candump, then the attacked run with canplayer
     while it runs (`alive` marks it still going after the last frame: not yet writing its end)."""
     run = (f"{python} -m harness.cli run table4 --can socketcan:vcan0 --stop-time {STOP_TIME} "
            f"--fmu-dir {fmus} --quiet --no-recording --out {out}")
-    bad_crc = "\n".join(f"cansend vcan0 {_bad_crc(k)}" for k in range(BAD_CRC_FRAMES))
-    forged = "\n".join(f"cansend vcan0 {_forged(counter)}" for counter in (7, 8, 9))
+    bad_crc = "\n".join(_bad_crc(k) for k in range(BAD_CRC_FRAMES))
+    forged = "\n".join(_forged(counter) for counter in (7, 8, 9))
     return textwrap.dedent(f"""\
         set -e
         candump -L vcan0 > {out}/capture.log &
@@ -65,10 +69,15 @@ def _run_commands(out: Path, fmus: Path, python: str) -> str:
 {run}/attacked --secoc-key {out}/key.hex &
 RUN=$!
 timeout 600 candump -L -n 1 vcan0,110:7FF > {out}/first_steering.log
+cat > {out}/attack.log <<'FRAMES'
 {bad_crc}
-cansend vcan0 $(cut -d' ' -f3 {out}/first_steering.log)
+FRAMES
+cat {out}/first_steering.log >> {out}/attack.log
+cat >> {out}/attack.log <<'FRAMES'
 {forged}
-cansend vcan0 7A1#0102030405060708
+{_logged("7A1#0102030405060708")}
+FRAMES
+canplayer -t -I {out}/attack.log
 if kill -0 $RUN && [ ! -e {out}/attacked/evaluation.json ]; then touch {out}/attacked/alive; fi
 wait $RUN
 """
@@ -124,7 +133,7 @@ def _evaluation(capture: Path, run: str) -> dict:
 
 
 def test_foreign_frames_are_rejected_counted_and_delay_no_command(capture):
-    assert (capture / "attacked" / "alive").exists(), "the run ended before cansend did"
+    assert (capture / "attacked" / "alive").exists(), "the run ended before canplayer did"
     evaluation = _evaluation(capture, "attacked")
     can = evaluation["can"]
     assert evaluation["status"] == "completed" and can["secoc"].startswith("SecOC profile 1")

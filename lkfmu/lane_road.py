@@ -28,7 +28,8 @@ on the rebuilt stretch (a box stands still; ObstacleAhead reports only the neare
 a detour may go on past its box): a box in the odometry frame, a detour in stations. Each box
 becomes an `Obstacle` with the detour that overlaps it (epsilon 0 without one); a detour without
 a box is not followed (the scenario format has none). The ideal line (`ideal_from_lane`) is the
-centre line shifted along its normal by the detours, on the centre line's stations.
+centre line shifted along its normal by the detours, on the centre line's stations; without a
+detour (boxes alone: a blocked lane) the centre line itself.
 """
 
 import math
@@ -179,7 +180,7 @@ class LaneMap:
             self.detours = [d for d in self.detours if d[1] < x0 or d[0] > xe] + [(x0, xe, epsilon, shape)]
         obstacles = tuple(self._obstacles(centre))
         detoured = [o for o in obstacles if o.epsilon != 0]
-        self.road = Road(centre, lane.lane_width, obstacles, ideal_from_lane(centre, detoured) if detoured else None)
+        self.road = Road(centre, lane.lane_width, obstacles, ideal_from_lane(centre, detoured) if detoured else centre)
         return self.road
 
     def _profile(self, lane: LaneSet) -> tuple[np.ndarray, np.ndarray]:

@@ -31,6 +31,7 @@ MAX_ROAD_LENGTH = 1e5  # m: a road's or track's length (so that sampling it stay
 MAX_TRACK_BYTES = 8 << 20
 MAX_WAYPOINTS = 100_000
 MAX_COORDINATE = 1e5  # m: |X|, |Y| of a waypoint
+KNOT_GAP = 1e-3  # m: the least distance of a re-splined track's samples from a detour's knots
 
 
 class LineArrays(NamedTuple):
@@ -357,9 +358,13 @@ def _with_graph_detours(line: CentreLine, obstacles) -> CentreLine:
 
 
 def _with_normal_detours(line: CentreLine, obstacles) -> CentreLine:
-    """A waypoint track shifted along its normal by the detours, re-splined densely."""
-    u, points = line.sample(0.2)
-    u = np.union1d(u, [x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
+    """A waypoint track shifted along its normal by the detours, re-splined densely: at 0.2 m
+    and at each detour's start, middle and end, a sample within KNOT_GAP of one of those (or of
+    an earlier one) left out, as the waypoints of a spline must not coincide."""
+    u, _ = line.sample(0.2)
+    knots = np.unique([x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
+    knots = knots[np.concatenate([[True], np.diff(knots) >= KNOT_GAP])]
+    u = np.union1d(u[np.abs(u[:, None] - knots).min(axis=1) >= KNOT_GAP], knots)
     points = line.position(u)
     headings = np.array([line.heading(v) for v in u])
     offset = sum(o.detour(u) for o in obstacles)

@@ -198,14 +198,16 @@ def test_the_station_goes_on_across_lane_sets():
 
 # --- the closed loop against the scenario-file ECU ---------------------------------------------------------
 
-PROTOCOLS = [  # (scenario, stop time [s]): Algorithm 1 (table4, straight_6), the MPC (an obstacle, ISO 3888, NCAP)
+PROTOCOLS = [  # (scenario, stop time [s]): Algorithm 1 (table4, straight_6), the MPC (an obstacle, ISO 3888, NCAP,
+    # a box that blocks the lane: a box without a detour, the brake to a stop)
     ("table4", 2.0), ("rough_obstacle_mpc", 3.0), ("iso3888_15", 4.0), ("ncap_lss_left_0_5", 2.0), ("straight_6", 2.0),
+    ("tests/data/mpc_blocked_lane.toml", 4.0),
 ]
 
 
 @pytest.mark.parametrize("name, stop", PROTOCOLS)
 def test_the_lane_from_bus_ecu_equals_the_scenario_file_ecu(name, stop):
-    scenario = with_overrides(resolve_scenario(name), stop_time=stop)
+    scenario = with_overrides(resolve_scenario(str(REPO / name) if name.endswith(".toml") else name), stop_time=stop)
     reference, _ = pair_run(scenario)
     result, core = pair_run(scenario, lane_from="bus")
     report = core.report()

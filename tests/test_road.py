@@ -98,6 +98,20 @@ def test_waypoint_track_interpolates_its_points_and_detours_along_the_normal(tmp
     assert abs(road.ideal_line.project(*shifted)[1]) < 2e-3
 
 
+@pytest.mark.parametrize("x0, xe, epsilon", [(38.0, 42.0, 0.0), (38.0, 42.0, 0.6), (38.0000004, 42.1, -0.5)])
+def test_a_detour_whose_knots_fall_on_the_tracks_samples_follows_the_normal(x0, xe, epsilon):
+    """On a straight track of waypoints 1 m apart (its parameter, the chord length, is X, give or
+    take a rounding), detour stations on the 0.2 m samples' grid or within a rounding of them:
+    the ideal line is the centre shifted by eq. 15's detour along the normal, and nothing else
+    (it raised 'track waypoints coincide', an ECU's road with a blocked lane among them)."""
+    line = waypoint_line(np.column_stack([np.arange(101.0), np.zeros(101)]))
+    obstacle = Obstacle(x0, xe, epsilon, BOX)
+    ideal = Road(line, obstacles=(obstacle,)).ideal_line
+    for x in (10.0, x0, 0.5 * (x0 + xe), 41.0, xe, 70.0):
+        expected = obstacle.detour(np.array([x]))[0]
+        assert ideal.project(x, expected)[1] == pytest.approx(0.0, abs=1e-6), x
+
+
 def test_track_input_errors_name_the_problem(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("X,Y\n0,0\n1,oops\n")

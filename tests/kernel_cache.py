@@ -95,19 +95,30 @@ def listing(cache: Path, fmus: Path) -> None:
     """The parts again, with the kernels `build` compiled: in a new process every kernel called
     from Python comes through numba's first-call path as it loads from the cache (compiled in
     one, a kernel that another one's compilation had compiled as its callee would not)."""
+    called = set()
+    noting = on_first_calls(called.add)
+    _run_parts(fmus, cache / "runs" / "listed")
+    listed = called if noting else _kernels()  # where numba moved it: all
+    (cache / SIGNATURES).write_bytes(pickle.dumps({_name(d): list(d.signatures) for d in listed}))
+
+
+def on_first_calls(noted) -> bool:
+    """From now on in this process, call `noted(dispatcher)` at each call of a numba kernel from
+    Python with argument types it has no code loaded for, before numba loads that code from its
+    cache or compiles it (numba's `Dispatcher._compile_for_args`, a numba internal). False, and
+    nothing noted, where numba has moved it. Imports numba."""
     from numba.core.dispatcher import Dispatcher
 
-    called = set()
-    first_call = getattr(Dispatcher, "_compile_for_args", None)  # numba's: a call from Python with new types
-    if first_call is not None:
-        def noted(dispatcher, *args, **kws):
-            called.add(dispatcher)
-            return first_call(dispatcher, *args, **kws)
+    first_call = getattr(Dispatcher, "_compile_for_args", None)
+    if first_call is None:
+        return False
 
-        Dispatcher._compile_for_args = noted
-    _run_parts(fmus, cache / "runs" / "listed")
-    listed = called if first_call is not None else _kernels()  # where numba moved it: all
-    (cache / SIGNATURES).write_bytes(pickle.dumps({_name(d): list(d.signatures) for d in listed}))
+    def noting(dispatcher, *args, **kws):
+        noted(dispatcher)
+        return first_call(dispatcher, *args, **kws)
+
+    Dispatcher._compile_for_args = noting
+    return True
 
 
 def load(cache: Path) -> str:

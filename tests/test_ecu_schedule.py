@@ -184,23 +184,17 @@ def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
 
 LOADS_AFTER_WARM_UP = """
 import json, sys, tempfile
-import numba.core.dispatcher
 from harness.nodes.ecu import EcuCore
 from harness.rundir import RunFiles
+from kernel_cache import on_first_calls
 from test_ecu_schedule import _fed
 
-dispatcher, loads, warm_up = numba.core.dispatcher.Dispatcher, [], EcuCore.warm_up
-compile_for_args = dispatcher._compile_for_args  # a call whose types have no loaded code: load or compile
-
-
-def counted(self, *args, **kwargs):
-    loads.append(self.py_func.__qualname__)
-    return compile_for_args(self, *args, **kwargs)
+loads, warm_up = [], EcuCore.warm_up
 
 
 def warm_up_then_count(core):
     warm_up(core)
-    dispatcher._compile_for_args = counted
+    assert on_first_calls(lambda kernel: loads.append(kernel.py_func.__qualname__))
 
 
 EcuCore.warm_up = warm_up_then_count
@@ -236,8 +230,8 @@ def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
 
 LOADS_IN_A_WHOLE_RUN = """
 import json, sys
-import numba.core.dispatcher
 from harness.nodes.ecu import EcuCore
+from kernel_cache import on_first_calls
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
 from lkfmu.trace import Trace
@@ -246,14 +240,12 @@ from test_ecu_schedule import _Wire
 scenario = resolve_scenario(sys.argv[1])
 core = EcuCore(scenario, _Wire(), Trace(scenario), realtime=False)
 core.warm_up()
-dispatcher, loads, inside = numba.core.dispatcher.Dispatcher, [], []
-compile_for_args = dispatcher._compile_for_args
+loads, inside = [], []
 
 
-def counted(self, *args, **kwargs):
+def noted(kernel):
     if inside:
-        loads.append(self.py_func.__qualname__)
-    return compile_for_args(self, *args, **kwargs)
+        loads.append(kernel.py_func.__qualname__)
 
 
 def timed(method):
@@ -267,7 +259,8 @@ def timed(method):
 
 
 kind = type(core.controller)
-kind.step, kind.prepare, dispatcher._compile_for_args = timed(kind.step), timed(kind.prepare), counted
+kind.step, kind.prepare = timed(kind.step), timed(kind.prepare)
+assert on_first_calls(noted)
 result = run_closed_loop(scenario)  # the same controller class, driven through the whole scenario
 print(json.dumps({"statuses": sorted({row["status"] for row in result.trace.samples}), "loads": loads}))
 """

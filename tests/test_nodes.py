@@ -104,24 +104,22 @@ LIVE_PROBE = """
 import atexit, json, os, sys
 from pathlib import Path
 from harness.nodes import bus, clock
+from kernel_cache import on_first_calls
 
 start, close, before, found = clock.NodeClock.start, bus.NodeBus.close, set(), {}
+
+
+def noted(kernel):
+    if "imports" not in found:
+        found["loads"].append(kernel.py_func.__qualname__)
 
 
 def started(self, offset=0.0):
     before.update(sys.modules)
     found["niceness"], found["loads"] = os.nice(0), []
-    loads = found["loads"]
-    dispatcher = sys.modules.get("numba.core.dispatcher")  # without it a load imports numba: an import
-    if dispatcher is not None:
-        compile_for_args = dispatcher.Dispatcher._compile_for_args
-
-        def counted(self, *args, **kwargs):
-            if "imports" not in found:
-                loads.append(self.py_func.__qualname__)
-            return compile_for_args(self, *args, **kwargs)
-
-        dispatcher.Dispatcher._compile_for_args = counted
+    # without numba imported a load imports it: an import; where numba moved its first-call path, no count
+    if "numba.core.dispatcher" in sys.modules and not on_first_calls(noted):
+        found["loads"] = "not counted: numba has no Dispatcher._compile_for_args"
     start(self, offset)
 
 
@@ -153,7 +151,7 @@ def runs(tmp_path_factory):
     probe.mkdir()
     (probe / "sitecustomize.py").write_text(LIVE_PROBE)
     setup = f"ip link set lo up\nip route add 224.0.0.0/4 dev lo\nexport LKFMU_LIVE_PROBE={probe} " \
-            f"PYTHONPATH={probe}${{PYTHONPATH:+:$PYTHONPATH}}\n"
+            f"PYTHONPATH={probe}:{REPO / 'tests'}${{PYTHONPATH:+:$PYTHONPATH}}\n"  # the probe imports kernel_cache
     script.write_text(node_script(out, out / "fmu", UDP, STOP_TIME, TIME_SCALE, setup=setup, also=str(MPC)))
     done = subprocess.run(["unshare", "-n", "sh", str(script)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, (done.stdout[-3000:], done.stderr[-3000:])

@@ -17,6 +17,8 @@ in the plan it linearises about and holds it over the iteration (its slope along
 left out of the Gauss-Newton step).
 """
 
+import math
+
 import numpy as np
 
 from lkfmu._jit import kernel
@@ -31,25 +33,8 @@ class SpeedProfile:
     interpolates."""
 
     def __init__(self, line, vmax: float, mu: float, lateral_fraction: float, braking_fraction: float):
-        breaks = line.breaks
-        start, end = float(breaks[0]), float(breaks[-1])
-        frames = [centre_frame(line, start)]
-        u = [start]
-        while u[-1] < end:  # about SPACING m of arc apart (u is X or chord length, g = |c'(u)|)
-            u.append(min(end, u[-1] + SPACING / frames[-1][3]))
-            frames.append(centre_frame(line, u[-1]))
-        self.u = np.array(u)
-        g = np.array([frame[3] for frame in frames])
-        kappa = np.abs(np.array([frame[4] for frame in frames]))
-        lateral = lateral_fraction * mu * GRAVITY
-        with np.errstate(divide="ignore"):
-            bend = np.minimum(vmax, np.sqrt(lateral / kappa))
-        arc = np.diff(self.u) * 0.5 * (g[1:] + g[:-1])
-        braking = 2.0 * braking_fraction * mu * GRAVITY
-        speed = bend.copy()
-        for i in range(len(speed) - 2, -1, -1):
-            speed[i] = min(speed[i], np.sqrt(speed[i + 1] ** 2 + braking * arc[i]))
-        self.speed = speed
+        self.u, self.speed = _profile(line, float(vmax), lateral_fraction * mu * GRAVITY,
+                                      2.0 * braking_fraction * mu * GRAVITY, 2.0)
 
     def at(self, u) -> np.ndarray:
         """v_ref at centre-line parameters u (the ends' values beyond them)."""
@@ -60,3 +45,29 @@ class SpeedProfile:
 def speeds_at(xs, stations, speeds, out):
     """`SpeedProfile.at` of the plan's nodes xs (N+1, 6) into out, from its `u` and `speed`."""
     out[:] = np.interp(xs[:, U], stations, speeds)
+
+
+@kernel
+def _profile(line, vmax, lateral, braking, square):
+    """`SpeedProfile`'s stations u, about SPACING m of arc apart from the line's start to its end
+    (u is X or chord length, g = |c'(u)|: the next one SPACING / g further), and v_ref at them:
+    v_bend (lateral = f_lat mu g), then the backward pass over the trapezoid rule's arcs (braking
+    = 2 f_brake mu g). `square` is 2.0, passed at run time: v^2 is then libm's pow(v, 2), as numpy's
+    `v ** 2`, where LLVM would put v * v for a constant 2.0 (the two differ in the last bit for
+    about one value in 1,300)."""
+    end = line.breaks[-1]
+    u, g, kappa = [line.breaks[0]], [], []
+    while True:
+        _, _, _, metric, curvature = centre_frame(line, u[-1])
+        g.append(metric)
+        kappa.append(abs(curvature))
+        if not u[-1] < end:
+            break
+        u.append(min(end, u[-1] + SPACING / metric))
+    speed = np.empty(len(u))
+    for i in range(len(u)):
+        speed[i] = vmax if kappa[i] == 0.0 else min(vmax, math.sqrt(lateral / kappa[i]))
+    for i in range(len(u) - 2, -1, -1):
+        arc = (u[i + 1] - u[i]) * 0.5 * (g[i + 1] + g[i])
+        speed[i] = min(speed[i], math.sqrt(speed[i + 1] ** square + braking * arc))
+    return np.array(u), speed

@@ -228,6 +228,55 @@ def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
     assert found["samples"] >= 10 and found["loads"] == []
 
 
+FALLBACKS_AFTER_WARM_UP = """
+import json, sys
+from harness.nodes.ecu import EcuCore
+from kernel_cache import on_first_calls
+from test_ecu_schedule import _fed
+
+loads, warm_up, FAILING = [], EcuCore.warm_up, {0, 1, 2, 6}  # the live samples whose QP has no solution
+
+
+def warm_up_then_fail(core):
+    warm_up(core)
+    controller, sample = core.controller, [0]
+    condense, qp = controller._condense, controller._arrays
+
+    def fail():  # the QP condensed last made empty: its first box row's upper bound below its lower
+        qp["upper"][0] = qp["lower"][0] - 1.0
+
+    def condensed(*args):  # the next sample's QP (one Gauss-Newton iteration a sample)
+        status = condense(*args)
+        sample[0] += 1
+        if sample[0] in FAILING:
+            fail()
+        return status
+
+    controller._condense = condensed
+    fail()  # sample 0's, condensed by the warm-up around the start
+    assert on_first_calls(lambda kernel: loads.append(kernel.py_func.__qualname__))
+
+
+EcuCore.warm_up = warm_up_then_fail
+core = _fed({}, t_end=0.3, scenario=sys.argv[1])[0]
+print(json.dumps({"failing": sorted(FAILING), "statuses": [row["status"] for row in core.trace.samples],
+                  "loads": loads}))
+"""
+
+
+@pytest.mark.parametrize("scenario", ["table4_mpc", "curve_r80_26"])
+def test_a_live_sample_whose_qp_fails_loads_no_kernel_once_the_ecu_warmed_up(scenario):
+    """A first QP failure (the FALLBACK decision: the last plan's next command) takes a path the
+    warm-up's two solved samples do not, at the first live sample (no plan yet: the command held,
+    rolled out) and later (the plan shifted on, in the feedback kernels), once or in a row, on a
+    road with boxes (the no-passage brake's check) and without: it loads no kernel, in a process
+    of its own with numba's dispatchers (as test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up)."""
+    pytest.importorskip("numba")
+    found = _in_a_process_of_its_own(FALLBACKS_AFTER_WARM_UP, scenario)
+    assert [k for k, status in enumerate(found["statuses"]) if status == "fallback"] == found["failing"]
+    assert len(found["statuses"]) >= 10 and found["loads"] == []
+
+
 LOADS_IN_A_WHOLE_RUN = """
 import json, sys
 from harness.nodes.ecu import EcuCore

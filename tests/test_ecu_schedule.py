@@ -184,23 +184,17 @@ def test_the_jitter_the_ecu_adds_is_told_from_the_feedbacks():
 
 LOADS_AFTER_WARM_UP = """
 import json, sys, tempfile
-import numba.core.dispatcher
 from harness.nodes.ecu import EcuCore
 from harness.rundir import RunFiles
+from kernel_cache import on_first_calls
 from test_ecu_schedule import _fed
 
-dispatcher, loads, warm_up = numba.core.dispatcher.Dispatcher, [], EcuCore.warm_up
-compile_for_args = dispatcher._compile_for_args  # a call whose types have no loaded code: load or compile
-
-
-def counted(self, *args, **kwargs):
-    loads.append(self.py_func.__qualname__)
-    return compile_for_args(self, *args, **kwargs)
+loads, warm_up = [], EcuCore.warm_up
 
 
 def warm_up_then_count(core):
     warm_up(core)
-    dispatcher._compile_for_args = counted
+    assert on_first_calls(lambda kernel: loads.append(kernel.py_func.__qualname__))
 
 
 EcuCore.warm_up = warm_up_then_count
@@ -234,10 +228,59 @@ def test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up(scenario):
     assert found["samples"] >= 10 and found["loads"] == []
 
 
+FALLBACKS_AFTER_WARM_UP = """
+import json, sys
+from harness.nodes.ecu import EcuCore
+from kernel_cache import on_first_calls
+from test_ecu_schedule import _fed
+
+loads, warm_up, FAILING = [], EcuCore.warm_up, {0, 1, 2, 6}  # the live samples whose QP has no solution
+
+
+def warm_up_then_fail(core):
+    warm_up(core)
+    controller, sample = core.controller, [0]
+    condense, qp = controller._condense, controller._arrays
+
+    def fail():  # the QP condensed last made empty: its first box row's upper bound below its lower
+        qp["upper"][0] = qp["lower"][0] - 1.0
+
+    def condensed(*args):  # the next sample's QP (one Gauss-Newton iteration a sample)
+        status = condense(*args)
+        sample[0] += 1
+        if sample[0] in FAILING:
+            fail()
+        return status
+
+    controller._condense = condensed
+    fail()  # sample 0's, condensed by the warm-up around the start
+    assert on_first_calls(lambda kernel: loads.append(kernel.py_func.__qualname__))
+
+
+EcuCore.warm_up = warm_up_then_fail
+core = _fed({}, t_end=0.3, scenario=sys.argv[1])[0]
+print(json.dumps({"failing": sorted(FAILING), "statuses": [row["status"] for row in core.trace.samples],
+                  "loads": loads}))
+"""
+
+
+@pytest.mark.parametrize("scenario", ["table4_mpc", "curve_r80_26"])
+def test_a_live_sample_whose_qp_fails_loads_no_kernel_once_the_ecu_warmed_up(scenario):
+    """A first QP failure (the FALLBACK decision: the last plan's next command) takes a path the
+    warm-up's two solved samples do not, at the first live sample (no plan yet: the command held,
+    rolled out) and later (the plan shifted on, in the feedback kernels), once or in a row, on a
+    road with boxes (the no-passage brake's check) and without: it loads no kernel, in a process
+    of its own with numba's dispatchers (as test_a_live_sample_loads_no_kernel_once_the_ecu_warmed_up)."""
+    pytest.importorskip("numba")
+    found = _in_a_process_of_its_own(FALLBACKS_AFTER_WARM_UP, scenario)
+    assert [k for k, status in enumerate(found["statuses"]) if status == "fallback"] == found["failing"]
+    assert len(found["statuses"]) >= 10 and found["loads"] == []
+
+
 LOADS_IN_A_WHOLE_RUN = """
 import json, sys
-import numba.core.dispatcher
 from harness.nodes.ecu import EcuCore
+from kernel_cache import on_first_calls
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
 from lkfmu.trace import Trace
@@ -246,14 +289,12 @@ from test_ecu_schedule import _Wire
 scenario = resolve_scenario(sys.argv[1])
 core = EcuCore(scenario, _Wire(), Trace(scenario), realtime=False)
 core.warm_up()
-dispatcher, loads, inside = numba.core.dispatcher.Dispatcher, [], []
-compile_for_args = dispatcher._compile_for_args
+loads, inside = [], []
 
 
-def counted(self, *args, **kwargs):
+def noted(kernel):
     if inside:
-        loads.append(self.py_func.__qualname__)
-    return compile_for_args(self, *args, **kwargs)
+        loads.append(kernel.py_func.__qualname__)
 
 
 def timed(method):
@@ -267,7 +308,8 @@ def timed(method):
 
 
 kind = type(core.controller)
-kind.step, kind.prepare, dispatcher._compile_for_args = timed(kind.step), timed(kind.prepare), counted
+kind.step, kind.prepare = timed(kind.step), timed(kind.prepare)
+assert on_first_calls(noted)
 result = run_closed_loop(scenario)  # the same controller class, driven through the whole scenario
 print(json.dumps({"statuses": sorted({row["status"] for row in result.trace.samples}), "loads": loads}))
 """

@@ -15,6 +15,7 @@ the kill fell in that write), events.log no event past them.
 import csv
 import io
 import itertools
+import math
 import operator
 import os
 import re
@@ -120,8 +121,13 @@ def _repr_lines(rows: np.ndarray) -> str:
 
 def csv_text(cells: list[list]) -> str:
     """The CSV lines of rows of cells (floats, integers, booleans as 0/1, plain words), byte for
-    byte csv.writer's, formatted as `csv_lines` does; rows holding anything else go through
+    byte csv.writer's, formatted as `csv_lines` does (column by column where each column holds
+    one kind, as a run's sample rows do: `_columns_text`); rows holding anything else go through
     csv.writer itself. The lists are changed."""
+    if COMPILED and cells:
+        text = _columns_text(cells)
+        if text is not None:
+            return text
     for row in cells:
         for j, value in enumerate(row):
             kind = type(value)
@@ -135,6 +141,45 @@ def csv_text(cells: list[list]) -> str:
                 csv.writer(text).writerows([int(v) if type(v) is bool else v for v in row] for row in cells)
                 return text.getvalue()
     return _joined(cells)
+
+
+_INTEGER_KINDS = ({int}, {bool}, {int, bool})
+_EXACT = 10**15  # integers below this are exact doubles that orjson writes without an exponent
+
+
+def _columns_text(cells: list[list]) -> str | None:
+    """`csv_text` of rows of equal length whose every column holds floats only, integers (or
+    booleans) below `_EXACT` only or plain words only: the numbers as one float array through
+    `csv_layout`, the words (and nan, inf) put in at orjson's nulls; None for other rows."""
+    columns = list(zip(*cells))
+    if not columns or set(map(len, cells)) != {len(columns)}:
+        return None
+    integers, words = np.zeros(len(columns), dtype=bool), set()
+    for j, column in enumerate(columns):
+        kinds = set(map(type, column))
+        if kinds in _INTEGER_KINDS:
+            if not (-_EXACT < min(column) and max(column) < _EXACT):
+                return None
+            integers[j] = True
+        elif kinds == {str}:
+            if not all(map(_BARE.match, column)):
+                return None
+            words.add(j)
+        elif kinds != {float}:
+            return None
+    numbers = [j for j in range(len(columns)) if j not in words]
+    values = np.full((len(cells), len(columns)), math.nan)
+    values[:, numbers] = np.array([columns[j] for j in numbers], dtype=float).T
+    text = csv_layout(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), integers)
+    finite = np.isfinite(values)
+    if finite.all():
+        return text
+    if len(words) == 1 and finite[:, numbers].all():  # a run's sample rows: the status, nothing else
+        texts = columns[words.pop()]
+    else:
+        texts = [cells[i][j] if j in words else repr(cells[i][j]) for i, j in zip(*(a.tolist() for a in np.nonzero(~finite)))]
+    parts = text.split("null")  # row by row, as the nulls come
+    return "".join(itertools.chain.from_iterable(zip(parts, texts))) + parts[-1]
 
 
 def _joined(cells: list[list]) -> str:

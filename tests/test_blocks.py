@@ -9,7 +9,7 @@ import numpy as np
 import orjson
 import pytest
 
-from harness.rundir import _repr_lines, csv_lines
+from harness.rundir import _repr_lines, csv_lines, csv_text
 from lkfmu.errors import ModelDomainError
 from lkfmu.geometry import footprint_corners, vehicle_footprint
 from lkfmu.reprtext import csv_layout
@@ -135,6 +135,27 @@ def test_csv_layout_writes_repr_s_text_of_every_kind_of_double():
     rows = values[:len(values) // columns * columns].reshape(-1, columns)
     text = csv_layout(orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY), np.zeros(columns, dtype=bool))
     assert text == "".join(",".join(map(repr, row)) + "\r\n" for row in rows.tolist())
+
+
+def test_sample_blocks_column_by_column_are_csv_writer_s_lines():
+    """Blocks of cells whose columns hold one kind each (floats of every magnitude with nan and
+    inf, integers near the end of the exact range and beyond, booleans, words) and blocks that
+    mix kinds in a column: `csv_text` writes csv.writer's lines of each."""
+    rng = np.random.default_rng(11)
+    for k in range(400):
+        n = int(rng.integers(8, 30))  # `_special_values` puts its 8 edges first
+        floats = _special_values(rng, n).tolist()
+        integers = rng.integers(-10**6, 10**6, n).tolist()
+        if k % 4 == 0:  # about the largest integers the float array holds exactly, and beyond
+            integers[0] = int(rng.choice([10**15 - 1, -(10**15) + 1, 10**15, 2**53 + 1, 10**17]))
+        flags = (rng.random(n) < 0.5).tolist()
+        words = rng.choice(["converged", "max_iterations", "a.b-c_1"], n).tolist()
+        cells = [list(row) for row in zip(floats, integers, words, flags, rng.random(n).tolist())]
+        if k % 5 == 0:  # a column of floats and integers, one of words and a number
+            cells[-1][0 if k % 10 else 2] = int(rng.integers(0, 9))
+        expected = io.StringIO()
+        csv.writer(expected).writerows([[int(v) if isinstance(v, bool) else v for v in row] for row in cells])
+        assert csv_text([list(row) for row in cells]) == expected.getvalue()
 
 
 def test_run_files_written_in_blocks_hold_csv_writer_s_lines_of_every_row(tmp_path, monkeypatch):

@@ -393,18 +393,24 @@ class _Kernel:
     def __call__(self, *args, **kwargs):
         if kwargs or not (self._compiled or _COLLECTING):  # none compiled ahead: numba's, which checks the types
             return self.dispatcher(*args, **kwargs)
-        plan = self._plans.get(tuple(map(type, args)))
+        return self._target(self._plans, args, args)(*args)
+
+    def _target(self, plans: dict, args: tuple, whole: tuple):
+        """The target of a call whose arguments are `whole`, found by the plan (in `plans`) of
+        `args`, the part of them whose types a call site does not fix (`bind`)."""
+        classes = tuple(map(type, args))
+        plan = plans.get(classes)
         if plan is None:
-            plan = self._plans[tuple(map(type, args))] = _Plan(tuple(map(type, args)))
+            plan = plans[classes] = _Plan(classes)
         if plan.ints is not None and False in plan.ints(args):
-            return self._resolve(args)(*args)
+            return self._resolve(whole)
         key = (plan.arrays and plan.arrays(args), plan.tuples and plan.tuples(args))
         target = plan.targets.get(key)
         if target is None:
-            target = self._resolve(args)
+            target = self._resolve(whole)
             if not (key[1] and None in key[1]):
                 plan.targets[key] = target
-        return target(*args)
+        return target
 
     def _resolve(self, args: tuple):
         """The target of arguments by their numba type key: the module's function or numba's."""
@@ -426,6 +432,31 @@ class _Kernel:
 
     def __reduce__(self):
         return self.__qualname__  # pickled by reference, like a function
+
+
+class _Bound:
+    """A kernel with its first arguments fixed (`bind`): a call finds its target by the other
+    arguments' types (`_Kernel._target`), those of the fixed ones being known from the first."""
+
+    __slots__ = ("kernel", "first", "plans")
+
+    def __init__(self, kernel: _Kernel, first: tuple):
+        self.kernel, self.first, self.plans = kernel, first, {}
+
+    def __call__(self, *rest):
+        kernel, whole = self.kernel, self.first + rest
+        if not (kernel._compiled or _COLLECTING):
+            return kernel.dispatcher(*whole)
+        return kernel._target(self.plans, rest, whole)(*whole)
+
+
+def bind(function, *first):
+    """`function` (a kernel) with its first arguments fixed, as `functools.partial`, for a call
+    site that passes the same objects there at every call (a road's arrays, a vehicle's
+    parameters): kernels compiled ahead of time check only the other arguments' types at each
+    call. The fixed arguments must keep their types for the life of the binding: an array its
+    dtype, shape and flags (change its values only)."""
+    return _Bound(function, first) if isinstance(function, _Kernel) else functools.partial(function, *first)
 
 
 def kernel(function):

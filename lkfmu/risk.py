@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lkfmu._jit import kernel
+from lkfmu._jit import bind, kernel
 from lkfmu.geometry import corner_contact_time, corner_distance, footprint_corners
 from lkfmu.params import VehicleParams
 from lkfmu.road import LineArrays, Road, project_point
@@ -48,6 +48,7 @@ class RiskMonitor:
         self._obstacle_corners = np.array([obstacle.box.corners() for obstacle in road.obstacles]).reshape(-1, 4, 2)
         self.box_clearances = np.full(len(road.obstacles), math.inf)  # m, the least to each box so far
         self._u = None
+        self._figures = None  # figures_of bound to `fixed_arguments`, at the first assessment
 
     def reset(self) -> None:
         """Search the closest point afresh at the next state (after a jump in state)."""
@@ -63,16 +64,23 @@ class RiskMonitor:
     def assess_many(self, states: np.ndarray, out: np.ndarray) -> None:
         """`assess` of successive states (n, 6) in one compiled call, into the rows of `out`
         (n, FIGURES; the warnings 0 or 1)."""
-        self.advance(figures_of(*self.figures_arguments(states), out))
+        if self._figures is None:
+            self._figures = bind(figures_of, *self.fixed_arguments())
+        self.advance(self._figures(*self.state_arguments(states), out))
 
-    def figures_arguments(self, states: np.ndarray) -> tuple:
-        """`figures_of`'s arguments but `out` for successive states (n, 6), for a kernel that
-        assesses them in its own compiled call; `advance` takes the u it returns."""
-        centre = self.road.centre
+    def fixed_arguments(self) -> tuple:
+        """`figures_of`'s first arguments: the road's and the warnings', the same objects for the
+        monitor's life (for `lkfmu._jit.bind`)."""
+        return (*self.road.centre.arrays, self.road.lane_width / 2, self._obstacle_corners, self.box_clearances,
+                self.tlc_warning, self.ttc_warning)
+
+    def state_arguments(self, states: np.ndarray) -> tuple:
+        """`figures_of`'s arguments after `fixed_arguments` but `out`, for successive states (n,
+        6): for a kernel that assesses them in its own compiled call; `advance` takes the u it
+        returns."""
         if self._u is None:
-            self._u = centre.nearest_sample(float(states[0, 0]), float(states[0, 1]))
-        return (*centre.arrays, self.road.lane_width / 2, states, self._u, footprint_corners(states, self.vehicle),
-                self._obstacle_corners, self.box_clearances, self.tlc_warning, self.ttc_warning)
+            self._u = self.road.centre.nearest_sample(float(states[0, 0]), float(states[0, 1]))
+        return states, self._u, footprint_corners(states, self.vehicle)
 
     def advance(self, u: float) -> None:
         """The closest point of the last state assessed, where the next search starts."""
@@ -80,7 +88,7 @@ class RiskMonitor:
 
 
 @kernel
-def figures_of(breaks, cx, cy, half, states, u, corners, obstacles, least, tlc_warning, ttc_warning, out):
+def figures_of(breaks, cx, cy, half, obstacles, least, tlc_warning, ttc_warning, states, u, corners, out):
     """`_figures` and the warnings of each state's row (x, y, psi, vx, vy, ...) and footprint
     corners (n, 4, 2), the closest point searched from the previous one's: rows of `out` (n,
     FIGURES), the last u returned. The line comes as its three arrays (a NamedTuple argument

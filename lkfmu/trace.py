@@ -16,7 +16,7 @@ import numpy as np
 
 from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
-from lkfmu._jit import kernel
+from lkfmu._jit import bind, kernel
 from lkfmu.risk import FIGURES, RiskMonitor, figures_of
 from lkfmu.road import LineArrays, project_point
 from lkfmu.scenario import Scenario
@@ -77,18 +77,19 @@ class Trace:
         self._step_blocks: list[np.ndarray] = []  # rows not yet in the tables and sinks
         self._sample_rows: list[dict] = []
         self._recorded = 0  # step rows recorded, waiting ones included
-        self._risk = RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
-                                 scenario.ttc_warning)
-        self._u = None
         self._values = params_vector(scenario.vehicle)
         self._was = np.zeros(4, dtype=bool)  # lane departure, collision, front and rear slip at the last row
+        self.use_road(scenario.road)
 
     def use_road(self, road) -> None:
         """Measure the rows from now on against `road` (an ECU that rebuilds its road from the
         camera's lane set, lkfmu.lane_road); the box clearances start again with its boxes."""
-        self.scenario = replace(self.scenario, road=road)
+        if road is not self.scenario.road:
+            self.scenario = replace(self.scenario, road=road)
         self._risk = RiskMonitor(road, self.scenario.vehicle, self.scenario.tlc_warning, self.scenario.ttc_warning)
         self._u = None
+        self._rows = bind(_rows_of, *self._risk.fixed_arguments(), *road.ideal_line.arrays, self._values,
+                          self.scenario.controller.cost.slip_limit, self._was)  # the same objects at every call
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""
@@ -110,9 +111,8 @@ class Trace:
         if self._u is None:
             self._u = line.nearest_sample(float(states[0, 0]), float(states[0, 1]))
         begins = np.empty((len(rows), len(self._was)), dtype=bool)
-        risk_u, self._u, began = _rows_of(*self._risk.figures_arguments(states), *line.arrays, times, float(sample),
-                                          self._u, float(delta), float(beta), self._values,
-                                          self.scenario.controller.cost.slip_limit, self._was, rows, begins)
+        risk_u, self._u, began = self._rows(*self._risk.state_arguments(states), times, float(sample), self._u,
+                                            float(delta), float(beta), rows, begins)
         self._risk.advance(risk_u)
         rows[:, _SPEED] = list(map(math.hypot, states[:, 3].tolist(), states[:, 4].tolist()))
         self._recorded += len(rows)
@@ -212,19 +212,20 @@ class Trace:
 
 
 @kernel
-def _rows_of(breaks, cx, cy, half, states, risk_u, corners, obstacles, least, tlc_warning, ttc_warning,
-             line_breaks, line_cx, line_cy, times, sample, u, delta, beta, values, limit, was, rows, begins):
-    """Per state (n, 6), its row of `rows`: the risk figures (`RiskMonitor.figures_arguments`'
-    first eleven arguments, `figures_of`); the time, sample, state and command, the slip angles
-    (eqs. 8-9; zero at rest), the lateral deviation from the ideal line and the course's angle
-    to the line's heading (wrapped to [-pi, pi] as `math.remainder` does), its closest point
-    searched from the previous one's; and where lane departure, collision, front and rear slip
-    beyond `limit` begin (`begins` (n, 4), against `was` (4,), updated). Returns the risk's last
-    u, the line's last u and whether any began. The lines' arrays and the vehicle's
-    `params_vector` come as arrays (numba converts a NamedTuple argument at every call, a few
-    microseconds)."""
-    risk_u = figures_of(breaks, cx, cy, half, states, risk_u, corners, obstacles, least, tlc_warning, ttc_warning,
-                         rows[:, _RISK_START:_RISK_END])
+def _rows_of(breaks, cx, cy, half, obstacles, least, tlc_warning, ttc_warning, line_breaks, line_cx, line_cy, values,
+             limit, was, states, risk_u, corners, times, sample, u, delta, beta, rows, begins):
+    """Per state (n, 6), its row of `rows`: the risk figures (`figures_of` of
+    `RiskMonitor.fixed_arguments` and `state_arguments`, the first eight arguments and states,
+    risk_u, corners); the time, sample, state and command, the slip angles (eqs. 8-9; zero at
+    rest), the lateral deviation from the ideal line and the course's angle to the line's
+    heading (wrapped to [-pi, pi] as `math.remainder` does), its closest point searched from the
+    previous one's; and where lane departure, collision, front and rear slip beyond `limit`
+    begin (`begins` (n, 4), against `was` (4,), updated). Returns the risk's last u, the line's
+    last u and whether any began. The lines' arrays and the vehicle's `params_vector` come as
+    arrays (numba converts a NamedTuple argument at every call, a few microseconds); the
+    arguments up to `was` are a trace's own for its road (`Trace.use_road` binds them)."""
+    risk_u = figures_of(breaks, cx, cy, half, obstacles, least, tlc_warning, ttc_warning, states, risk_u, corners,
+                        rows[:, _RISK_START:_RISK_END])
     line, p = LineArrays(line_breaks, line_cx, line_cy), params_of(values)
     began = False
     for i in range(states.shape[0]):

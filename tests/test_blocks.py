@@ -10,9 +10,11 @@ import orjson
 import pytest
 
 from harness.rundir import _repr_lines, csv_lines, csv_text
+from lkfmu._jit import bind
 from lkfmu.errors import ModelDomainError
 from lkfmu.geometry import footprint_corners, vehicle_footprint
 from lkfmu.reprtext import csv_layout
+from lkfmu.risk import FIGURES, RiskMonitor, figures_of
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
 from lkfmu.trace import STEP_COLUMNS, Trace, _remainder
@@ -75,6 +77,25 @@ def test_a_trace_s_blocks_record_what_its_single_steps_record():
     assert recorded == [single.column(name).tobytes() for name in STEP_COLUMNS]
     assert blocks.events == single.events and blocks.box_clearances == single.box_clearances
     assert any("collision" in text or "lane departure" in text or "slip" in text for _, _, text in blocks.events)
+
+
+def test_a_bound_kernel_gives_what_the_kernel_called_with_all_its_arguments_gives():
+    """`bind`: figures_of with a monitor's fixed arguments bound (the road's arrays, the box
+    clearances it lowers in place), on table4's states in blocks, gives the rows and least
+    clearances of figures_of called with all its arguments each time."""
+    scenario = resolve_scenario("table4")
+    states = np.column_stack([run_closed_loop(scenario).trace.column(name) for name in ("X", "Y", "psi", "vx", "vy", "r")])
+    bound_monitor, whole_monitor = (RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
+                                                scenario.ttc_warning) for _ in range(2))
+    bound = bind(figures_of, *bound_monitor.fixed_arguments())
+    for block in np.array_split(states, 37):
+        by_bound, by_whole = np.empty((len(block), len(FIGURES))), np.empty((len(block), len(FIGURES)))
+        bound_monitor.advance(bound(*bound_monitor.state_arguments(block), by_bound))
+        whole_monitor.advance(figures_of(*whole_monitor.fixed_arguments(), *whole_monitor.state_arguments(block),
+                                         by_whole))
+        assert by_bound.tobytes() == by_whole.tobytes()
+    assert bound_monitor.box_clearances.tolist() == whole_monitor.box_clearances.tolist()
+    assert min(bound_monitor.box_clearances) < 5.0  # the obstacle was passed
 
 
 def _special_values(rng, n):

@@ -190,6 +190,9 @@ def _joined(cells: list[list]) -> str:
 
 _SAMPLE_CELLS = operator.itemgetter(*SAMPLE_COLUMNS)
 WRITE_INTERVAL = 0.1  # s of wall time: the longest the rows wait before they are written
+TEXT_ROWS = 128  # step rows a text is made of: its buffers (60-90 KB) stay below glibc's mmap threshold (128 KiB)
+# and are reused from the heap; those of 2,000 rows (1-3 MB) are mapped afresh each time, a page fault every 4 KiB
+# (about 600, 3 ms of system time here), more than the 16 calls cost
 
 
 class RunFiles:
@@ -242,11 +245,14 @@ class RunFiles:
         _write(self._events, f"{time:10.6f} {level.upper():5s} {text}\n")
 
     def flush(self) -> None:
-        """Write the rows kept (whole lines, one write a file)."""
-        if self._step_blocks:  # the rows are let go once their text is made (a signal may come in between)
-            blocks = self._step_blocks
-            text = csv_lines(blocks[0] if len(blocks) == 1 else np.concatenate(blocks))
-            self._step_blocks = []
+        """Write the rows kept (whole lines; the step rows a text of `TEXT_ROWS` rows at a time)."""
+        while self._step_blocks:  # rows are let go once their text is made (a signal may come in between)
+            block = self._step_blocks[0]
+            text = csv_lines(block[:TEXT_ROWS])
+            if len(block) > TEXT_ROWS:
+                self._step_blocks[0] = block[TEXT_ROWS:]
+            else:
+                del self._step_blocks[0]
             _write(self._steps, text)
         if self._sample_rows:
             text = csv_text(self._sample_rows)

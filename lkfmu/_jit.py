@@ -434,29 +434,49 @@ class _Kernel:
         return self.__qualname__  # pickled by reference, like a function
 
 
+class _Free:
+    """The place of an argument a bound kernel takes at each call (`bind`)."""
+
+    def __repr__(self):
+        return "FREE"
+
+
+FREE = _Free()
+
+
 class _Bound:
-    """A kernel with its first arguments fixed (`bind`): a call finds its target by the other
+    """A kernel with some arguments fixed (`bind`): a call finds its target by the other
     arguments' types (`_Kernel._target`), those of the fixed ones being known from the first."""
 
-    __slots__ = ("kernel", "first", "plans")
+    __slots__ = ("kernel", "template", "free", "first", "plans")
 
-    def __init__(self, kernel: _Kernel, first: tuple):
-        self.kernel, self.first, self.plans = kernel, first, {}
+    def __init__(self, kernel, arguments: tuple):
+        self.kernel, self.template, self.plans = kernel, list(arguments), {}
+        self.free = [i for i, argument in enumerate(arguments) if argument is FREE]
+        tail = self.free == list(range(len(arguments) - len(self.free), len(arguments)))
+        self.first = arguments[:len(arguments) - len(self.free)] if tail else None  # all the fixed ones first
 
-    def __call__(self, *rest):
-        kernel, whole = self.kernel, self.first + rest
-        if not (kernel._compiled or _COLLECTING):
-            return kernel.dispatcher(*whole)
-        return kernel._target(self.plans, rest, whole)(*whole)
+    def __call__(self, *free):
+        if self.first is not None:
+            whole = self.first + free
+        else:
+            whole = self.template.copy()
+            for i, value in zip(self.free, free):
+                whole[i] = value
+        kernel = self.kernel
+        if not isinstance(kernel, _Kernel) or not (kernel._compiled or _COLLECTING):
+            return (kernel if not isinstance(kernel, _Kernel) else kernel.dispatcher)(*whole)
+        return kernel._target(self.plans, free, whole)(*whole)
 
 
-def bind(function, *first):
-    """`function` (a kernel) with its first arguments fixed, as `functools.partial`, for a call
-    site that passes the same objects there at every call (a road's arrays, a vehicle's
-    parameters): kernels compiled ahead of time check only the other arguments' types at each
+def bind(function, *arguments):
+    """`function` (a kernel) with its arguments fixed but those given as `FREE`, which a call
+    passes in their order (as `functools.partial`, also where they are not the last), for a
+    call site that passes the same objects there at every call (a road's arrays, a vehicle's
+    parameters): kernels compiled ahead of time check only the free arguments' types at each
     call. The fixed arguments must keep their types for the life of the binding: an array its
     dtype, shape and flags (change its values only)."""
-    return _Bound(function, first) if isinstance(function, _Kernel) else functools.partial(function, *first)
+    return _Bound(function, arguments)
 
 
 def kernel(function):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lkfmu._jit import bind, kernel
+from lkfmu._jit import FREE, bind, kernel
 from lkfmu.geometry import corner_contact_time, corner_distance, footprint_corners
 from lkfmu.params import VehicleParams
 from lkfmu.road import LineArrays, Road, project_point
@@ -65,7 +65,7 @@ class RiskMonitor:
         """`assess` of successive states (n, 6) in one compiled call, into the rows of `out`
         (n, FIGURES; the warnings 0 or 1)."""
         if self._figures is None:
-            self._figures = bind(figures_of, *self.fixed_arguments())
+            self._figures = bind(figures_of, *self.fixed_arguments(), FREE, FREE, FREE, FREE)
         self.advance(self._figures(*self.state_arguments(states), out))
 
     def fixed_arguments(self) -> tuple:

@@ -16,7 +16,7 @@ import numpy as np
 
 from lkfmu.columns import BOOL, INT, STR, ColumnTable
 from lkfmu.control import Decision
-from lkfmu._jit import bind, kernel
+from lkfmu._jit import FREE, bind, kernel
 from lkfmu.risk import FIGURES, RiskMonitor, figures_of
 from lkfmu.road import LineArrays, project_point
 from lkfmu.scenario import Scenario
@@ -89,7 +89,7 @@ class Trace:
         self._risk = RiskMonitor(road, self.scenario.vehicle, self.scenario.tlc_warning, self.scenario.ttc_warning)
         self._u = None
         self._rows = bind(_rows_of, *self._risk.fixed_arguments(), *road.ideal_line.arrays, self._values,
-                          self.scenario.controller.cost.slip_limit, self._was)  # the same objects at every call
+                          self.scenario.controller.cost.slip_limit, self._was, *[FREE] * 10)  # the same objects
 
     def record_step(self, time: float, sample: int, state, delta: float, beta: float) -> dict:
         """Derive and record the step row of a plant state under the applied command."""

@@ -10,7 +10,7 @@ import orjson
 import pytest
 
 from harness.rundir import _repr_lines, csv_lines, csv_text
-from lkfmu._jit import bind
+from lkfmu._jit import FREE, bind
 from lkfmu.errors import ModelDomainError
 from lkfmu.geometry import footprint_corners, vehicle_footprint
 from lkfmu.reprtext import csv_layout
@@ -87,7 +87,7 @@ def test_a_bound_kernel_gives_what_the_kernel_called_with_all_its_arguments_give
     states = np.column_stack([run_closed_loop(scenario).trace.column(name) for name in ("X", "Y", "psi", "vx", "vy", "r")])
     bound_monitor, whole_monitor = (RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
                                                 scenario.ttc_warning) for _ in range(2))
-    bound = bind(figures_of, *bound_monitor.fixed_arguments())
+    bound = bind(figures_of, *bound_monitor.fixed_arguments(), FREE, FREE, FREE, FREE)
     for block in np.array_split(states, 37):
         by_bound, by_whole = np.empty((len(block), len(FIGURES))), np.empty((len(block), len(FIGURES)))
         bound_monitor.advance(bound(*bound_monitor.state_arguments(block), by_bound))

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lkfmu._jit import kernel
+from lkfmu._jit import FREE, bind, kernel
 from lkfmu.control.base import (CONVERGED, MAX_ITERATIONS, NO_FEASIBLE_POINT, STALLED, STATUS_NAMES,
                                 Decision, check_state)
 from lkfmu.cost import N_RESIDUALS, CostParams, residuals, split_components
@@ -234,6 +234,9 @@ class LaneKeepingController:
         self._lo = config.lower
         self._span = config.upper - config.lower
         self._n_sub = config.predict_substeps
+        fixed = (self._lo, self._span, line.arrays, FREE, config.vehicle, config.cost, self._n_sub)  # u0 free
+        self._solve_lm = bind(solve_lm, FREE, FREE, *fixed, config.max_iterations, config.tolerance)
+        self._evaluate = bind(_evaluate, FREE, FREE, *fixed, FREE, FREE)
         self.reset()
 
     def reset(self) -> None:
@@ -258,16 +261,13 @@ class LaneKeepingController:
         state = check_state(state)
         started = time.perf_counter()
         u, _, _ = self.line.project(state[X], state[Y], self._u)
-        args = (state, self._lo, self._span, self.line.arrays, u, self.config.vehicle,
-                self.config.cost, self._n_sub)
         if self.config.solver == "lm":
-            z, _, iterations, evaluations, status = solve_lm(
-                state, self._z, *args[1:], self.config.max_iterations, self.config.tolerance)
+            z, _, iterations, evaluations, status = self._solve_lm(state, self._z, u)
         else:
-            z, iterations, evaluations, status = self._solve_lbfgsb(args)
+            z, iterations, evaluations, status = self._solve_lbfgsb(state, u)
         end_state = np.empty(6)
         r = np.empty(N_RESIDUALS)
-        _, feasible = _evaluate(z, *args, end_state, r)
+        _, feasible = self._evaluate(z, state, u, end_state, r)
         wall_time = time.perf_counter() - started
         self._z, self._u = z, u
         delta, beta, dt = (self._lo + z * self._span).tolist()
@@ -279,13 +279,13 @@ class LaneKeepingController:
                         evaluations=int(evaluations), status=STATUS_NAMES[status],
                         wall_time=wall_time)
 
-    def _solve_lbfgsb(self, args):
+    def _solve_lbfgsb(self, state, u):
         minimize = import_needed("scipy.optimize", LBFGSB_NEEDS).minimize
         end_state = np.empty(6)
         r = np.empty(N_RESIDUALS)
 
         def cost(z):
-            return _evaluate(np.asarray(z, dtype=float), *args, end_state, r)[0]
+            return self._evaluate(np.asarray(z, dtype=float), state, u, end_state, r)[0]
 
         result = minimize(cost, self._z, method="L-BFGS-B", bounds=[(0.0, 1.0)] * 3,
                           options={"maxiter": self.config.max_iterations, "ftol": self.config.tolerance})

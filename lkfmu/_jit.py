@@ -393,6 +393,11 @@ class _Kernel:
     def __call__(self, *args, **kwargs):
         if kwargs or not (self._compiled or _COLLECTING):  # none compiled ahead: numba's, which checks the types
             return self.dispatcher(*args, **kwargs)
+        plan = self._plans.get(tuple(map(type, args)))
+        if plan is not None and (plan.ints is None or False not in plan.ints(args)):
+            target = plan.targets.get((plan.arrays and plan.arrays(args), plan.tuples and plan.tuples(args)))
+            if target is not None:  # types seen before: found here, without another call's frame
+                return target(*args)
         return self._target(self._plans, args, args)(*args)
 
     def _target(self, plans: dict, args: tuple, whole: tuple):

@@ -15,6 +15,7 @@ the kill fell in that write), events.log no event past them.
 import csv
 import io
 import itertools
+import math
 import operator
 import os
 import re
@@ -120,8 +121,13 @@ def _repr_lines(rows: np.ndarray) -> str:
 
 def csv_text(cells: list[list]) -> str:
     """The CSV lines of rows of cells (floats, integers, booleans as 0/1, plain words), byte for
-    byte csv.writer's, formatted as `csv_lines` does; rows holding anything else go through
+    byte csv.writer's, formatted as `csv_lines` does (column by column where each column holds
+    one kind, as a run's sample rows do: `_columns_text`); rows holding anything else go through
     csv.writer itself. The lists are changed."""
+    if COMPILED and cells:
+        text = _columns_text(cells)
+        if text is not None:
+            return text
     for row in cells:
         for j, value in enumerate(row):
             kind = type(value)
@@ -137,6 +143,45 @@ def csv_text(cells: list[list]) -> str:
     return _joined(cells)
 
 
+_INTEGER_KINDS = ({int}, {bool}, {int, bool})
+_EXACT = 10**15  # integers below this are exact doubles that orjson writes without an exponent
+
+
+def _columns_text(cells: list[list]) -> str | None:
+    """`csv_text` of rows of equal length whose every column holds floats only, integers (or
+    booleans) below `_EXACT` only or plain words only: the numbers as one float array through
+    `csv_layout`, the words (and nan, inf) put in at orjson's nulls; None for other rows."""
+    columns = list(zip(*cells))
+    if not columns or set(map(len, cells)) != {len(columns)}:
+        return None
+    integers, words = np.zeros(len(columns), dtype=bool), set()
+    for j, column in enumerate(columns):
+        kinds = set(map(type, column))
+        if kinds in _INTEGER_KINDS:
+            if not (-_EXACT < min(column) and max(column) < _EXACT):
+                return None
+            integers[j] = True
+        elif kinds == {str}:
+            if not all(map(_BARE.match, column)):
+                return None
+            words.add(j)
+        elif kinds != {float}:
+            return None
+    numbers = [j for j in range(len(columns)) if j not in words]
+    values = np.full((len(cells), len(columns)), math.nan)
+    values[:, numbers] = np.array([columns[j] for j in numbers], dtype=float).T
+    text = csv_layout(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), integers)
+    finite = np.isfinite(values)
+    if finite.all():
+        return text
+    if len(words) == 1 and finite[:, numbers].all():  # a run's sample rows: the status, nothing else
+        texts = columns[words.pop()]
+    else:
+        texts = [cells[i][j] if j in words else repr(cells[i][j]) for i, j in zip(*(a.tolist() for a in np.nonzero(~finite)))]
+    parts = text.split("null")  # row by row, as the nulls come
+    return "".join(itertools.chain.from_iterable(zip(parts, texts))) + parts[-1]
+
+
 def _joined(cells: list[list]) -> str:
     """Rows of floats, integers and strings (words, the floats spelled by repr) as CSV lines."""
     text = orjson.dumps(cells).decode()  # [[...],[...]], the strings quoted
@@ -145,6 +190,9 @@ def _joined(cells: list[list]) -> str:
 
 _SAMPLE_CELLS = operator.itemgetter(*SAMPLE_COLUMNS)
 WRITE_INTERVAL = 0.1  # s of wall time: the longest the rows wait before they are written
+TEXT_ROWS = 128  # step rows a text is made of: its buffers (60-90 KB) stay below glibc's mmap threshold (128 KiB)
+# and are reused from the heap; those of 2,000 rows (1-3 MB) are mapped afresh each time, a page fault every 4 KiB
+# (about 600, 3 ms of system time here), more than the 16 calls cost
 
 
 class RunFiles:
@@ -197,11 +245,14 @@ class RunFiles:
         _write(self._events, f"{time:10.6f} {level.upper():5s} {text}\n")
 
     def flush(self) -> None:
-        """Write the rows kept (whole lines, one write a file)."""
-        if self._step_blocks:  # the rows are let go once their text is made (a signal may come in between)
-            blocks = self._step_blocks
-            text = csv_lines(blocks[0] if len(blocks) == 1 else np.concatenate(blocks))
-            self._step_blocks = []
+        """Write the rows kept (whole lines; the step rows a text of `TEXT_ROWS` rows at a time)."""
+        while self._step_blocks:  # rows are let go once their text is made (a signal may come in between)
+            block = self._step_blocks[0]
+            text = csv_lines(block[:TEXT_ROWS])
+            if len(block) > TEXT_ROWS:
+                self._step_blocks[0] = block[TEXT_ROWS:]
+            else:
+                del self._step_blocks[0]
             _write(self._steps, text)
         if self._sample_rows:
             text = csv_text(self._sample_rows)

@@ -394,17 +394,28 @@ class _Kernel:
         if kwargs or not (self._compiled or _COLLECTING):  # none compiled ahead: numba's, which checks the types
             return self.dispatcher(*args, **kwargs)
         plan = self._plans.get(tuple(map(type, args)))
+        if plan is not None and (plan.ints is None or False not in plan.ints(args)):
+            target = plan.targets.get((plan.arrays and plan.arrays(args), plan.tuples and plan.tuples(args)))
+            if target is not None:  # types seen before: found here, without another call's frame
+                return target(*args)
+        return self._target(self._plans, args, args)(*args)
+
+    def _target(self, plans: dict, args: tuple, whole: tuple):
+        """The target of a call whose arguments are `whole`, found by the plan (in `plans`) of
+        `args`, the part of them whose types a call site does not fix (`bind`)."""
+        classes = tuple(map(type, args))
+        plan = plans.get(classes)
         if plan is None:
-            plan = self._plans[tuple(map(type, args))] = _Plan(tuple(map(type, args)))
+            plan = plans[classes] = _Plan(classes)
         if plan.ints is not None and False in plan.ints(args):
-            return self._resolve(args)(*args)
+            return self._resolve(whole)
         key = (plan.arrays and plan.arrays(args), plan.tuples and plan.tuples(args))
         target = plan.targets.get(key)
         if target is None:
-            target = self._resolve(args)
+            target = self._resolve(whole)
             if not (key[1] and None in key[1]):
                 plan.targets[key] = target
-        return target(*args)
+        return target
 
     def _resolve(self, args: tuple):
         """The target of arguments by their numba type key: the module's function or numba's."""
@@ -426,6 +437,51 @@ class _Kernel:
 
     def __reduce__(self):
         return self.__qualname__  # pickled by reference, like a function
+
+
+class _Free:
+    """The place of an argument a bound kernel takes at each call (`bind`)."""
+
+    def __repr__(self):
+        return "FREE"
+
+
+FREE = _Free()
+
+
+class _Bound:
+    """A kernel with some arguments fixed (`bind`): a call finds its target by the other
+    arguments' types (`_Kernel._target`), those of the fixed ones being known from the first."""
+
+    __slots__ = ("kernel", "template", "free", "first", "plans")
+
+    def __init__(self, kernel, arguments: tuple):
+        self.kernel, self.template, self.plans = kernel, list(arguments), {}
+        self.free = [i for i, argument in enumerate(arguments) if argument is FREE]
+        tail = self.free == list(range(len(arguments) - len(self.free), len(arguments)))
+        self.first = arguments[:len(arguments) - len(self.free)] if tail else None  # all the fixed ones first
+
+    def __call__(self, *free):
+        if self.first is not None:
+            whole = self.first + free
+        else:
+            whole = self.template.copy()
+            for i, value in zip(self.free, free):
+                whole[i] = value
+        kernel = self.kernel
+        if not isinstance(kernel, _Kernel) or not (kernel._compiled or _COLLECTING):
+            return (kernel if not isinstance(kernel, _Kernel) else kernel.dispatcher)(*whole)
+        return kernel._target(self.plans, free, whole)(*whole)
+
+
+def bind(function, *arguments):
+    """`function` (a kernel) with its arguments fixed but those given as `FREE`, which a call
+    passes in their order (as `functools.partial`, also where they are not the last), for a
+    call site that passes the same objects there at every call (a road's arrays, a vehicle's
+    parameters): kernels compiled ahead of time check only the free arguments' types at each
+    call. The fixed arguments must keep their types for the life of the binding: an array its
+    dtype, shape and flags (change its values only)."""
+    return _Bound(function, arguments)
 
 
 def kernel(function):

@@ -9,10 +9,12 @@ import numpy as np
 import orjson
 import pytest
 
-from harness.rundir import _repr_lines, csv_lines
+from harness.rundir import _repr_lines, csv_lines, csv_text
+from lkfmu._jit import FREE, bind
 from lkfmu.errors import ModelDomainError
 from lkfmu.geometry import footprint_corners, vehicle_footprint
 from lkfmu.reprtext import csv_layout
+from lkfmu.risk import FIGURES, RiskMonitor, figures_of
 from lkfmu.scenario import resolve_scenario
 from lkfmu.simulation import run_closed_loop
 from lkfmu.trace import STEP_COLUMNS, Trace, _remainder
@@ -77,6 +79,25 @@ def test_a_trace_s_blocks_record_what_its_single_steps_record():
     assert any("collision" in text or "lane departure" in text or "slip" in text for _, _, text in blocks.events)
 
 
+def test_a_bound_kernel_gives_what_the_kernel_called_with_all_its_arguments_gives():
+    """`bind`: figures_of with a monitor's fixed arguments bound (the road's arrays, the box
+    clearances it lowers in place), on table4's states in blocks, gives the rows and least
+    clearances of figures_of called with all its arguments each time."""
+    scenario = resolve_scenario("table4")
+    states = np.column_stack([run_closed_loop(scenario).trace.column(name) for name in ("X", "Y", "psi", "vx", "vy", "r")])
+    bound_monitor, whole_monitor = (RiskMonitor(scenario.road, scenario.vehicle, scenario.tlc_warning,
+                                                scenario.ttc_warning) for _ in range(2))
+    bound = bind(figures_of, *bound_monitor.fixed_arguments(), FREE, FREE, FREE, FREE)
+    for block in np.array_split(states, 37):
+        by_bound, by_whole = np.empty((len(block), len(FIGURES))), np.empty((len(block), len(FIGURES)))
+        bound_monitor.advance(bound(*bound_monitor.state_arguments(block), by_bound))
+        whole_monitor.advance(figures_of(*whole_monitor.fixed_arguments(), *whole_monitor.state_arguments(block),
+                                         by_whole))
+        assert by_bound.tobytes() == by_whole.tobytes()
+    assert bound_monitor.box_clearances.tolist() == whole_monitor.box_clearances.tolist()
+    assert min(bound_monitor.box_clearances) < 5.0  # the obstacle was passed
+
+
 def _special_values(rng, n):
     values = rng.normal(0, 1, n) * 10.0 ** rng.integers(-8, 18, n)
     values[rng.random(n) < 0.05] = 0.0
@@ -135,6 +156,27 @@ def test_csv_layout_writes_repr_s_text_of_every_kind_of_double():
     rows = values[:len(values) // columns * columns].reshape(-1, columns)
     text = csv_layout(orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY), np.zeros(columns, dtype=bool))
     assert text == "".join(",".join(map(repr, row)) + "\r\n" for row in rows.tolist())
+
+
+def test_sample_blocks_column_by_column_are_csv_writer_s_lines():
+    """Blocks of cells whose columns hold one kind each (floats of every magnitude with nan and
+    inf, integers near the end of the exact range and beyond, booleans, words) and blocks that
+    mix kinds in a column: `csv_text` writes csv.writer's lines of each."""
+    rng = np.random.default_rng(11)
+    for k in range(400):
+        n = int(rng.integers(8, 30))  # `_special_values` puts its 8 edges first
+        floats = _special_values(rng, n).tolist()
+        integers = rng.integers(-10**6, 10**6, n).tolist()
+        if k % 4 == 0:  # about the largest integers the float array holds exactly, and beyond
+            integers[0] = int(rng.choice([10**15 - 1, -(10**15) + 1, 10**15, 2**53 + 1, 10**17]))
+        flags = (rng.random(n) < 0.5).tolist()
+        words = rng.choice(["converged", "max_iterations", "a.b-c_1"], n).tolist()
+        cells = [list(row) for row in zip(floats, integers, words, flags, rng.random(n).tolist())]
+        if k % 5 == 0:  # a column of floats and integers, one of words and a number
+            cells[-1][0 if k % 10 else 2] = int(rng.integers(0, 9))
+        expected = io.StringIO()
+        csv.writer(expected).writerows([[int(v) if isinstance(v, bool) else v for v in row] for row in cells])
+        assert csv_text([list(row) for row in cells]) == expected.getvalue()
 
 
 def test_run_files_written_in_blocks_hold_csv_writer_s_lines_of_every_row(tmp_path, monkeypatch):

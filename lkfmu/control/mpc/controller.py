@@ -188,12 +188,11 @@ class MpcController:
         self._command, self._complete_kernel, self._condense_kernel, self._shift_kernel = (command_in, complete_in,
                                                                                           condense, shift_plan)
         self._shift_args = shift.inside, shift.node, shift.span, shift.offset, shift.inputs
-        speeds = self._speed_profile.u, self._speed_profile.speed, self._stop.per_beta
         fixed = arr["feedback_in"]
         fixed[[IN_LANE, IN_OBSTACLES, IN_DENSE, IN_STEPS, IN_LENGTH, IN_PER_BETA]] = (
             self._lane_bound, obstacles.any, reference, MAX_QP_STEPS, self.lengths[0], self._stop.per_beta)
-        self._complete_fixed = (self._centre, config.vehicle, *self._shift_args, self._buffer, config.period,
-                                config.predict_step, self.lengths, *speeds)
+        self._complete_fixed = (config.vehicle, *self._shift_args, self._buffer, config.period, config.predict_step,
+                                self.lengths)
         self._pending = None  # a sample whose command is out and its Decision not whole yet: `_complete`
         self.reset()
 

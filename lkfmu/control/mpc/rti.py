@@ -337,10 +337,10 @@ def command_in(state, buf):
 
 
 @kernel
-def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, centre, p, inside, node, span, offset, inputs,
-                buf, period, predict_step, lengths, stations, speeds, per_beta, new_xs, new_us, command, predicted,
-                predicted_global):
-    """The feedback phase after `command_in` (its `status`), over the same buffer: the new plan
+def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, p, inside, node, span, offset, inputs, buf,
+                period, predict_step, lengths, new_xs, new_us, command, predicted, predicted_global):
+    """The feedback phase after `command_in` (its `status`), over the same buffer (the centre
+    line, the speed table and the deceleration per unit of braking its copies, as there): the new plan
     into (new_xs, new_us), the QP's step (`step_plan`, the residuals moved to the measurement
     first: `move_residuals`) with its cost, or (FALLBACK) the last plan (plan_xs, plan_us)
     shifted by one period from x0 (`shift_plan`); and with `with_finish` (no brake to decide)
@@ -349,7 +349,7 @@ def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, centre, p
     with `with_finish`) and the cost (position, orientation, speed, slip, total; not written
     when falling back)."""
     (_, _, _, _, _, _, _, _, _, _, _, _, _, r0, rj, r_dx0, _, _, gm, cm, phi, _, _, _, z, dx0, cost, node_speeds, x0,
-     geometry, limits, weights, command_bounds, slew, _, _, _, _, _, _, _) = _views(buf)
+     geometry, limits, weights, command_bounds, slew, fin, breaks, cx, cy, stations, speeds, _) = _views(buf)
     if status == FALLBACK:
         shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
     else:
@@ -359,6 +359,7 @@ def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, centre, p
     alpha_front = alpha_rear = 0.0
     if with_finish:
         alpha_front, alpha_rear = finish(x0, new_xs, new_us, u_prev, command_bounds, slew, period, predict_step,
-                                         lengths, stations, speeds, per_beta, False, 0.0, status != FALLBACK, centre,
-                                         p, node_speeds, command, predicted, predicted_global)
+                                         lengths, stations, speeds, fin[IN_PER_BETA], False, 0.0, status != FALLBACK,
+                                         LineArrays(breaks, cx, cy), p, node_speeds, command, predicted,
+                                         predicted_global)
     return alpha_front, alpha_rear, command[0], command[1], cost[0], cost[1], cost[2], cost[3], cost[4]

@@ -341,8 +341,13 @@ def frenet_to_global(x, line):
 @kernel
 def global_to_frenet(state, line, u_guess):
     """The Frenet state of a global state, projecting its position on the centre line."""
+    return global_to_frenet_into(state, line, u_guess, np.empty(6))
+
+
+@kernel
+def global_to_frenet_into(state, line, u_guess, out):
+    """`global_to_frenet` into out (6,) (the feedback allocates nothing); returns out."""
     u, offset, tx, ty = project_point(line, state[0], state[1], u_guess)
-    out = np.empty(6)
     out[U] = u
     out[EY] = offset
     out[EPSI] = wrap_angle(state[2] - math.atan2(ty, tx))

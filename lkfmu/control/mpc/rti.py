@@ -21,7 +21,7 @@ import numpy as np
 from lkfmu._jit import kernel
 from lkfmu.control.base import CONVERGED, FALLBACK, MAX_ITERATIONS, MIN_SPEED
 from lkfmu.control.mpc.dense_qp import factor
-from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, U, VX, VY, global_to_frenet, held_rollout,
+from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, U, VX, VY, global_to_frenet_into, held_rollout,
                                      ideal_errors_along, linearise_plan)
 from lkfmu.control.mpc.obstacles import node_sides
 from lkfmu.control.mpc.qp import (N_SLACKS, build_qp, feedback_qp, feedback_rows, lane_bounds, move_residuals,
@@ -31,10 +31,10 @@ from lkfmu.road import LineArrays
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction, _traction_cap
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
-WORKSPACE = ("ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "h", "g", "c", "rhs", "lower", "upper",
-             "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi", "linv", "work", "lam", "z", "dx0", "cost",
-             "node_speeds", "x0", "geometry", "limits", "weights", "command_bounds", "slew", "feedback_in", "breaks",
-             "cx", "cy", "stations", "speeds")  # `workspace`'s
+WORKSPACE = ("h", "g", "c", "rhs", "lower", "upper", "c_dx0", "g_dx0", "linv", "work", "lam", "z", "dx0", "x0",
+             "geometry", "limits", "command_bounds", "slew", "feedback_in", "breaks", "cx", "cy", "stations", "speeds",
+             "ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "r0", "rj", "r_dx0", "gm", "cm", "phi",
+             "cost", "node_speeds", "weights")  # `workspace`'s; `command_in`'s first (`_command_views`)
 HEADER = 4  # `workspace`'s first entries: its sizes (intervals, rows, the centre line's breaks, the speed table's)
 # `feedback_in`, what `command_in` reads besides the measurement: per sample (`condense` writes them) the
 # projection's guess, whether the QP is finite, the plan's first node and input, the held command; fixed
@@ -69,31 +69,12 @@ def _take(buf, start, size):
 
 
 @kernel
-def workspace(buf, n_int, m, n_breaks, n_stations):
-    """The real-time iteration's float arrays (WORKSPACE, for n_int intervals, m rows, a centre
-    line of n_breaks breaks and a speed table of n_stations) as views of one buffer, in a row
-    after its HEADER, and the length they take. The buffer and the measurement are all
-    `command_in` takes (each argument is an object to look up and unbox), and its pages are
-    neighbours; from a short buffer (empty) the arrays are new ones and the length is the size
-    to allocate. The controller fills the header and the fixed ones (geometry, limits, weights,
-    command bounds, slew, feedback_in's fixed part, the centre line and the speed table)."""
+def _command_part(buf, n_int, m, n_breaks, n_stations):
+    """`workspace`'s first arrays, those `command_in` reads (making a view costs, cold, 0.3 us),
+    and where the others start."""
     n_u = 2 * n_int
     n = n_u + N_SLACKS
     o = HEADER
-    ends = _take(buf, o, n_int * 6).reshape((n_int, 6))
-    o += n_int * 6
-    a = _take(buf, o, n_int * 36).reshape((n_int, 6, 6))
-    o += n_int * 36
-    b = _take(buf, o, n_int * 12).reshape((n_int, 6, 2))
-    o += n_int * 12
-    errors = _take(buf, o, (n_int + 1) * 2).reshape((n_int + 1, 2))
-    o += (n_int + 1) * 2
-    error_jac = _take(buf, o, (n_int + 1) * 6).reshape((n_int + 1, 2, 3))
-    o += (n_int + 1) * 6
-    bounds = _take(buf, o, n_int + 1)
-    o += n_int + 1
-    speed_ref = _take(buf, o, n_int + 1)
-    o += n_int + 1
     h = _take(buf, o, n * n).reshape((n, n))
     o += n * n
     g = _take(buf, o, n)
@@ -106,22 +87,10 @@ def workspace(buf, n_int, m, n_breaks, n_stations):
     o += n
     upper = _take(buf, o, n)
     o += n
-    r0 = _take(buf, o, 5 * n_int)
-    o += 5 * n_int
-    rj = _take(buf, o, 5 * n_int * n_u).reshape((5 * n_int, n_u))
-    o += 5 * n_int * n_u
-    r_dx0 = _take(buf, o, 5 * n_int * 6).reshape((5 * n_int, 6))
-    o += 5 * n_int * 6
     c_dx0 = _take(buf, o, m * 6).reshape((m, 6))
     o += m * 6
     g_dx0 = _take(buf, o, n_u * 6).reshape((n_u, 6))
     o += n_u * 6
-    gm = _take(buf, o, (n_int + 1) * 6 * n_u).reshape((n_int + 1, 6, n_u))
-    o += (n_int + 1) * 6 * n_u
-    cm = _take(buf, o, (n_int + 1) * 6).reshape((n_int + 1, 6))
-    o += (n_int + 1) * 6
-    phi = _take(buf, o, (n_int + 1) * 36).reshape((n_int + 1, 6, 6))
-    o += (n_int + 1) * 36
     linv = _take(buf, o, n * n).reshape((n, n))
     o += n * n
     work = _take(buf, o, (2 * n + 4) * n).reshape((2 * n + 4, n))
@@ -132,18 +101,12 @@ def workspace(buf, n_int, m, n_breaks, n_stations):
     o += n
     dx0 = _take(buf, o, 6)
     o += 6
-    cost = _take(buf, o, 5)
-    o += 5
-    node_speeds = _take(buf, o, n_int + 1)
-    o += n_int + 1
     x0 = _take(buf, o, 6)
     o += 6
     geometry = _take(buf, o, 7)
     o += 7
     limits = _take(buf, o, 7)
     o += 7
-    weights = _take(buf, o, 9)
-    o += 9
     command_bounds = _take(buf, o, 4).reshape((2, 2))
     o += 4
     slew = _take(buf, o, 2)
@@ -160,15 +123,70 @@ def workspace(buf, n_int, m, n_breaks, n_stations):
     o += n_stations
     speeds = _take(buf, o, n_stations)
     o += n_stations
-    return (ends, a, b, errors, error_jac, bounds, speed_ref, h, g, c, rhs, lower, upper, r0, rj, r_dx0, c_dx0, g_dx0,
-            gm, cm, phi, linv, work, lam, z, dx0, cost, node_speeds, x0, geometry, limits, weights, command_bounds,
+    return (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds,
             slew, feedback_in, breaks, cx, cy, stations, speeds, o)
+
+
+@kernel
+def workspace(buf, n_int, m, n_breaks, n_stations):
+    """The real-time iteration's float arrays (WORKSPACE, for n_int intervals, m rows, a centre
+    line of n_breaks breaks and a speed table of n_stations) as views of one buffer, in a row
+    after its HEADER, `command_in`'s first (`_command_part`), and the length they take. The
+    buffer and the measurement are all `command_in` takes (each argument is an object to look
+    up and unbox), and its pages are neighbours; from a short buffer (empty) the arrays are new
+    ones and the length is the size to allocate. The controller fills the header and the fixed
+    ones (geometry, limits, weights, command bounds, slew, feedback_in's fixed part, the centre
+    line and the speed table)."""
+    (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds, slew,
+     feedback_in, breaks, cx, cy, stations, speeds, o) = _command_part(buf, n_int, m, n_breaks, n_stations)
+    n_u = 2 * n_int
+    ends = _take(buf, o, n_int * 6).reshape((n_int, 6))
+    o += n_int * 6
+    a = _take(buf, o, n_int * 36).reshape((n_int, 6, 6))
+    o += n_int * 36
+    b = _take(buf, o, n_int * 12).reshape((n_int, 6, 2))
+    o += n_int * 12
+    errors = _take(buf, o, (n_int + 1) * 2).reshape((n_int + 1, 2))
+    o += (n_int + 1) * 2
+    error_jac = _take(buf, o, (n_int + 1) * 6).reshape((n_int + 1, 2, 3))
+    o += (n_int + 1) * 6
+    bounds = _take(buf, o, n_int + 1)
+    o += n_int + 1
+    speed_ref = _take(buf, o, n_int + 1)
+    o += n_int + 1
+    r0 = _take(buf, o, 5 * n_int)
+    o += 5 * n_int
+    rj = _take(buf, o, 5 * n_int * n_u).reshape((5 * n_int, n_u))
+    o += 5 * n_int * n_u
+    r_dx0 = _take(buf, o, 5 * n_int * 6).reshape((5 * n_int, 6))
+    o += 5 * n_int * 6
+    gm = _take(buf, o, (n_int + 1) * 6 * n_u).reshape((n_int + 1, 6, n_u))
+    o += (n_int + 1) * 6 * n_u
+    cm = _take(buf, o, (n_int + 1) * 6).reshape((n_int + 1, 6))
+    o += (n_int + 1) * 6
+    phi = _take(buf, o, (n_int + 1) * 36).reshape((n_int + 1, 6, 6))
+    o += (n_int + 1) * 36
+    cost = _take(buf, o, 5)
+    o += 5
+    node_speeds = _take(buf, o, n_int + 1)
+    o += n_int + 1
+    weights = _take(buf, o, 9)
+    o += 9
+    return (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds,
+            slew, feedback_in, breaks, cx, cy, stations, speeds, ends, a, b, errors, error_jac, bounds, speed_ref, r0, rj,
+            r_dx0, gm, cm, phi, cost, node_speeds, weights, o)
 
 
 @kernel
 def _views(buf):
     """`workspace`'s arrays of a buffer whose header holds its sizes."""
     return workspace(buf, int(buf[0]), int(buf[1]), int(buf[2]), int(buf[3]))
+
+
+@kernel
+def _command_views(buf):
+    """`_command_part`'s arrays of a buffer whose header holds its sizes."""
+    return _command_part(buf, int(buf[0]), int(buf[1]), int(buf[2]), int(buf[3]))
 
 
 @kernel
@@ -311,11 +329,11 @@ def command_in(state, buf):
     (status, active-set steps, delta, beta, the measurement's centre-line parameter and
     speed); the status NOT_STEERABLE (nothing done), FALLBACK (no QP or it failed:
     `complete_in` decides the command), CONVERGED or MAX_ITERATIONS."""
-    (_, _, _, _, _, _, _, h, g, c, rhs, lower, upper, _, _, _, c_dx0, g_dx0, _, _, _, linv, work, lam, z, dx0, _, _, x0,
-     geometry, limits, _, command_bounds, slew, fin, breaks, cx, cy, stations, speeds, _) = _views(buf)
+    (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds, slew, fin,
+     breaks, cx, cy, stations, speeds, _) = _command_views(buf)
     if not steerable(state):
         return NOT_STEERABLE, 0, 0.0, 0.0, 0.0, 0.0
-    x0[:] = global_to_frenet(state, LineArrays(breaks, cx, cy), fin[IN_GUESS])
+    global_to_frenet_into(state, LineArrays(breaks, cx, cy), fin[IN_GUESS], x0)
     if fin[IN_FINITE] == 0.0:
         return FALLBACK, 0, 0.0, 0.0, x0[U], x0[VX]
     feedback_rows(x0, fin[IN_NODE:IN_NODE + 6], geometry, fin[IN_LANE], fin[IN_OBSTACLES] != 0.0, c_dx0, g_dx0, g,
@@ -348,8 +366,8 @@ def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, p, inside
     command, predicted and predicted_global. Returns the slip angles and the command (both
     with `with_finish`) and the cost (position, orientation, speed, slip, total; not written
     when falling back)."""
-    (_, _, _, _, _, _, _, _, _, _, _, _, _, r0, rj, r_dx0, _, _, gm, cm, phi, _, _, _, z, dx0, cost, node_speeds, x0,
-     geometry, limits, weights, command_bounds, slew, fin, breaks, cx, cy, stations, speeds, _) = _views(buf)
+    (_, _, _, _, _, _, _, _, _, _, _, z, dx0, x0, geometry, limits, command_bounds, slew, fin, breaks, cx, cy, stations,
+     speeds, _, _, _, _, _, _, _, r0, rj, r_dx0, gm, cm, phi, cost, node_speeds, weights, _) = _views(buf)
     if status == FALLBACK:
         shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
     else:

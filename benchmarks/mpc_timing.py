@@ -19,7 +19,8 @@ projected, the QP moved to it and solved, the command, then the step taken and `
 other: Python between the kernels, the no-passage check, the Decision). Then every scenario
 with 18 ms asleep before each sample and `prepare()` called after it, as the ECU's loop does:
 the feedback phase alone after idle, up to the Decision `step` returns (whose cost, slip
-angles and predicted state the controller computes after the command, in `prepare()`). Then
+angles and predicted state the controller computes after the command, in `prepare()`); the
+MPC's and the baseline's each in a child process of its own, the same loop. Then
 the QPs of the 20 m/s run solved again by both and by proxsuite (dense ProxQP) and OSQP where
 installed; last, what small pieces of work and the feedback kernel cost hot and
 after 18 ms on the core (`cold_costs`). The first run of each scenario and path is a warm-up
@@ -33,8 +34,11 @@ import subprocess
 import sys
 import time
 
+from pathlib import Path
+
 import numpy as np
 
+import lkfmu
 import lkfmu.simulation as simulation
 from lkfmu._jit import kernel
 from lkfmu.control.mpc import MpcController
@@ -43,6 +47,7 @@ from lkfmu.scenario import resolve_scenario, shipped_scenarios
 from lkfmu.vehicle import at_rest, simulate_hold
 
 PATHS = (("reference", True), ("MPC", False))
+TREE = Path(lkfmu.__file__).resolve().parents[1]  # the checkout this script's lkfmu is imported from
 
 
 def mpc_scenarios():
@@ -312,7 +317,9 @@ def main():
 def idle_after(names, baseline: str | None, core: int, idle: float = 0.018) -> None:
     """Each scenario with `idle` s asleep before each sample, as in the ECU's 20 ms loop (a
     sample that starts on a cold core, caches and predictors, takes longer), and `prepare()`
-    called after each sample as the ECU does: the feedback phase's wall time, every path."""
+    called after each sample as the ECU does: the feedback phase's wall time, every path; the
+    MPC's, as the baseline's, in a child process of its own (`baseline_run` of this checkout),
+    where the same code took 10-15 % less than in this process."""
     labels = (["baseline"] if baseline else []) + [label for label, _ in PATHS]
     print(f"\nafter {idle * 1e3:g} ms idle, prepared: wall time per sample [ms]; target: feedback median 0.1 ms")
     print(f"{'':20s}" + "".join(f"{label + ' feedback':^18s}" for label in labels) + f"{'MPC prepare()':^18s}")
@@ -326,11 +333,13 @@ def idle_after(names, baseline: str | None, core: int, idle: float = 0.018) -> N
             every["baseline"].append(ms)
             row += f"{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
         for label, reference in PATHS:
-            preparations = []
-            ms = run(scenario, idle, preparations, reference)[0] * 1e3
+            if reference:
+                ms = run(scenario, idle, [], reference)[0] * 1e3
+            else:  # in a child process, as the baseline's: in this one (bigger, other controllers run) 10-15 % slower
+                result = baseline_run(str(TREE), name, core, 1, idle)[0]
+                ms, prepared = result["wall"] * 1e3, result["prepared"] * 1e3
             every[label].append(ms)
             row += f"{np.median(ms):9.3f}{np.percentile(ms, 99):9.3f}"
-        prepared = np.array(preparations) * 1e3
         print(f"{name:20s}{row}{np.median(prepared):9.3f}{np.percentile(prepared, 99):9.3f}")
     print(f"{'all':20s}" + "".join(f"{np.median(np.concatenate(every[label])):9.3f}"
                                    f"{np.percentile(np.concatenate(every[label]), 99):9.3f}" for label in labels))

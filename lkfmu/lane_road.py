@@ -30,6 +30,11 @@ becomes an `Obstacle` with the detour that overlaps it (epsilon 0 without one); 
 a box is not followed (the scenario format has none). The ideal line (`ideal_from_lane`) is the
 centre line shifted along its normal by the detours, on the centre line's stations; without a
 detour (boxes alone: a blocked lane) the centre line itself.
+
+A lane set that describes no road is refused (`LaneSetRejected`, its reason one of REJECTIONS) and
+the map stays as it was: no lane width; a detour whose end is before its start or at it, or
+whose amplitude exceeds half its length (eq. 15); a box beyond the centre of the line's bend
+(its middle's offset kappa * offset >= 1: no arc beside the line there).
 """
 
 import math
@@ -37,12 +42,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lkfmu.errors import LkfmuError
 from lkfmu.road import Box, CentreLine, LineArrays, Obstacle, Road, curvature, line_values
 
 BEHIND = 20.0  # m of centre line behind the closest point
 AHEAD = 120.0  # m ahead: the MPC's horizon (about 1.5 s) at up to 80 m/s; Algorithm 1's samples a few metres
 SEGMENT = 1.0  # m: the length of a Hermite piece
 MERGE = 0.25  # m: an earlier lane set's curvature this close to a newer one's is dropped
+REJECTIONS = ("no_lane_width", "detour_end_before_start", "detour_zero_length", "detour_too_steep",
+              "box_beyond_bend_centre")  # why a lane set gives no road (`LaneSetRejected.reason`)
+
+
+class LaneSetRejected(LkfmuError):
+    """A lane set that describes no road: `reason` (one of REJECTIONS) and the words why."""
+
+    def __init__(self, reason: str, words: str):
+        super().__init__(words)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -66,6 +82,21 @@ class LaneSet:
             known[self.preview_distance] = self.curvature_preview
         distances = np.array(sorted(known))
         return distances, np.array([known[d] for d in distances])
+
+    def check(self) -> None:
+        """Raise LaneSetRejected where the signals alone describe no road (the box's bend is
+        checked on the rebuilt line, `LaneMap`)."""
+        if self.lane_width <= 0:
+            raise LaneSetRejected("no_lane_width", f"lane width {self.lane_width:g} m")
+        if self.detour is not None:
+            begin, end, epsilon, _ = self.detour
+            if end < begin:
+                raise LaneSetRejected("detour_end_before_start", f"detour from {begin:g} m to {end:g} m ahead")
+            if end == begin:
+                raise LaneSetRejected("detour_zero_length", f"detour from {begin:g} m to {end:g} m ahead")
+            if abs(epsilon) > (end - begin) / 2:
+                raise LaneSetRejected("detour_too_steep", f"detour amplitude {epsilon:g} m over half its length "
+                                      f"{(end - begin) / 2:g} m (eq. 15)")
 
 
 def lane_heading(s, theta0: float, distances: np.ndarray, kappa: np.ndarray) -> np.ndarray:
@@ -161,7 +192,17 @@ class LaneMap:
         self.curvatures = np.empty((0, 2))  # (station, curvature) of the lane sets so far, ascending
 
     def update(self, lane: LaneSet, pose) -> Road:
-        """The road of a lane set, placed by the pose (X, Y, psi) of its instant."""
+        """The road of a lane set, placed by the pose (X, Y, psi) of its instant; LaneSetRejected
+        (the map as it was) for a lane set that describes no road."""
+        lane.check()
+        kept = dict(vars(self))  # every attribute is replaced, never changed in place
+        try:
+            return self._update(lane, pose)
+        except LaneSetRejected:
+            vars(self).update(kept)
+            raise
+
+    def _update(self, lane: LaneSet, pose) -> Road:
         px, py, psi = (float(v) for v in pose)
         theta0 = psi - lane.heading_error
         fx, fy = px + lane.offset * math.sin(theta0), py - lane.offset * math.cos(theta0)
@@ -206,7 +247,11 @@ class LaneMap:
         x, y = centre.position(middle)[0]
         heading = centre.heading(middle)
         offset = (left + right) / 2
-        length = along * (1 - curvature(centre, middle) * offset)  # the arc beside the line, at the box
+        bend = curvature(centre, middle) * offset
+        if bend >= 1:
+            raise LaneSetRejected("box_beyond_bend_centre", f"box {offset:g} m beside a line of radius "
+                                  f"{offset / bend:g} m there")
+        length = along * (1 - bend)  # the arc beside the line, at the box
         new = Box(x - math.sin(heading) * offset, y + math.cos(heading) * offset, length, left - right, heading)
 
         def apart(kept: Box) -> bool:

@@ -10,6 +10,8 @@ set whose bus time is nearest its arrival (it must complete within half a feedba
 that set's bus time: the eleven frames take about 3 ms at 500 kbit/s), and the road is rebuilt (`LaneMap.update`) once that set
 is in, placed by its pose. A lane set completed before bus time started is dropped (its instant
 is unknown), and so is one whose feedback set never came (it is looked for HISTORY sets long).
+A lane set that describes no road (lkfmu/lane_road.py REJECTIONS) is counted under its reason
+with an event, and the ECU goes on with the road it has (or waits for a first one).
 """
 
 import math
@@ -17,7 +19,7 @@ import math
 from harness.can.camera import LANE_SET, lane_set
 from harness.can.codec import COUNTER_MODULUS
 from harness.can.feedback import FEEDBACK_TIMEOUT_CYCLES, FeedbackInput
-from lkfmu.lane_road import LaneMap
+from lkfmu.lane_road import REJECTIONS, LaneMap, LaneSetRejected
 from lkfmu.vehicle import PSI, X, Y
 
 
@@ -40,6 +42,7 @@ class LaneInput:
         self.instant = -math.inf
         self.sets_used = 0
         self.sets_dropped = 0  # complete, but no feedback set of their instant
+        self.sets_rejected = dict.fromkeys(REJECTIONS, 0)  # complete and matched, but no road
 
     def takes(self, frame) -> bool:
         """Whether a frame is one of the lane set's (by ID; the input checks the rest)."""
@@ -70,9 +73,16 @@ class LaneInput:
         for index, signals in self.complete:
             if index in by_index:
                 state = by_index[index].state
+                try:
+                    road = self.map.update(lane_set(signals), (state[X], state[Y], state[PSI]))
+                except LaneSetRejected as rejected:
+                    self.sets_rejected[rejected.reason] += 1
+                    self.events(index * self.cycle, "warn", f"ecu: lane set rejected ({rejected.reason}: {rejected}); "
+                                f"{'no road yet' if self.road is None else 'steering on the road it has'}")
+                    continue
                 if self.road is None:
                     self.events(index * self.cycle, "info", "ecu: first lane set; the road is rebuilt from the bus")
-                self.road = self.map.update(lane_set(signals), (state[X], state[Y], state[PSI]))
+                self.road = road
                 self.instant = index * self.cycle
                 self.sets_used += 1
                 changed = True
@@ -93,5 +103,5 @@ class LaneInput:
     def report(self) -> dict:
         report = self.input.report
         return {"lane_accepted": report.accepted, "lane_lost": report.lost_frames,
-                "lane_rejected": dict(report.rejected), "lane_sets_used": self.sets_used,
+                "lane_rejected": {**report.rejected, **self.sets_rejected}, "lane_sets_used": self.sets_used,
                 "lane_sets_dropped": self.sets_dropped}

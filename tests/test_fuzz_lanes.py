@@ -8,6 +8,7 @@ ECU before it was rejected. A fixed budget: derandomized, a set number of exampl
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,7 +84,7 @@ def _feed(lanes: LaneInput, signals: dict, counter: int, index: int, state) -> b
 
 @pytest.mark.parametrize("kind", sorted(SCENARIOS))
 @BUDGET
-@given(sets=st.lists(LANE_SIGNALS, min_size=1, max_size=3), moves=st.lists(st.sampled_from([0.0, 0.5, 5.0]),
+@given(sets=st.lists(LANE_SIGNALS, min_size=1, max_size=3), moves=st.lists(st.sampled_from([0.0, 0.5, 5.0, 25.0]),
                                                                            min_size=3, max_size=3))
 def test_a_lane_set_the_dbc_allows_gives_a_road_or_a_named_rejection(kind, sets, moves):
     """Each lane set either gives a road, through the foot point LateralOffset to the car's
@@ -162,3 +163,25 @@ def test_a_lane_set_that_describes_no_road_is_rejected_and_the_map_stays(lane, r
     road, expected = hostile.update(after, (2.0, 0.0, 0.0)), plain.update(after, (2.0, 0.0, 0.0))
     assert hostile.station == plain.station and np.array_equal(road.centre.arrays.breaks, expected.centre.arrays.breaks)
     assert road.obstacles == expected.obstacles
+
+
+def test_the_mpcs_stop_carries_over_to_a_road_that_forgot_a_box_passed():
+    """The MPC braking to a stop before a box that blocks the lane (mpc_blocked_lane's settings),
+    a small box passed 20 m before it: once the lane set's road forgets the passed box (BEHIND
+    metres behind), its warm start named the box by an index the new road had not (IndexError in
+    the brake before); it brakes on for the blocking box."""
+    scenario = resolve_scenario(str(Path(__file__).parent / "data" / "mpc_blocked_lane.toml"))
+    lanes = LaneMap()
+    lanes.update(replace(STRAIGHT, offset=0.0, heading_error=0.0, box=(2.0, 1.75, 1.2, 1.0)), (0.0, 0.0, 0.0))
+    controller = None
+    for x, speed in ((10.0, 12.0), (15.5, 12.0), (23.5, 6.0)):
+        blocking = (30.0 - x, 5.0, -5.0, 2.0) if x < 23 else None  # reported until the car is within 7 m
+        road = lanes.update(replace(STRAIGHT, offset=0.0, heading_error=0.0, box=blocking), (x, 0.0, 0.0))
+        memory = controller.warm_start() if controller is not None else None
+        controller = make_controller(replace(scenario, road=road))
+        if memory is not None:
+            controller.restore_warm_start(memory)
+        decision = controller.step(np.array([x, 0.0, 0.0, speed, 0.0, 0.0]))
+        if x > 15:
+            assert decision.status == "braking_to_stop" and decision.beta < 0
+    assert [o.box.x for o in road.obstacles] == [pytest.approx(31.0)]  # the passed box forgotten

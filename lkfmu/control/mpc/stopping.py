@@ -49,15 +49,21 @@ class NoPassageBrake:
         self.contacts = (None, 0)  # the box the plan runs into, and in how many samples in a row
 
     def memory(self) -> list:
-        """The supervisor's state as plain data (the controller's warm start)."""
-        return [self.active, *self.contacts]
+        """The supervisor's state as plain data (the controller's warm start): the boxes by their
+        centre's parameter, not their index, so that it carries over to a road whose boxes are
+        others (a road rebuilt from the bus forgets the boxes passed, lkfmu/lane_road.py)."""
+        where = lambda index: None if index is None else self.rooms[index].u  # noqa: E731
+        return [where(self.active), where(self.contacts[0]), self.contacts[1]]
 
     def restore(self, memory) -> None:
-        """Resume from `memory()`'s data (None: a state saved before the supervisor, reset)."""
+        """Resume from `memory()`'s data (None: a state saved before the supervisor, reset): each
+        box the box of this road whose length holds its centre's parameter, or none."""
         if memory is None:
             self.reset()
-        else:
-            self.active, self.contacts = memory[0], (memory[1], memory[2])
+            return
+        which = lambda u: None if u is None else next(  # noqa: E731
+            (i for i, room in enumerate(self.rooms) if abs(room.u - u) * room.g <= room.half_length), None)
+        self.active, self.contacts = which(memory[0]), (which(memory[1]), memory[2])
 
     def _distance(self, u: float, index: int) -> float:
         """Metres left to stop in at centre-line parameter u: to the box's near face, less the margin."""

@@ -80,6 +80,19 @@ carries over; boxes and detours are kept while they lie on the rebuilt stretch (
 still; ObstacleAhead reports only the nearest not yet passed, and a detour may go on past its
 box). A detour with no box beside it is not followed (the scenario format has none).
 
+**What it refuses.** A lane set whose signals are all within their ranges may still describe no
+road; the ECU then rejects it whole, counts it under its reason in evaluation.json's
+`lane_rejected` (beside the frame reasons), logs an event `lane set rejected (reason: why)`, and
+goes on with the road it has (before its first road it waits, as without a lane set; the lane
+frames were valid, so the request is not dropped for it):
+`no_lane_width` (LaneWidth 0); `detour_end_before_start` (DetourShape smooth or rough and
+DetourEnd < DetourStart); `detour_zero_length` (DetourEnd = DetourStart); `detour_too_steep`
+(|DetourAmplitude| over half of DetourEnd - DetourStart: eq. 15's bound); `box_beyond_bend_centre`
+(the box's middle, (ObstacleLeft + ObstacleRight) / 2 beside the line, at or beyond the centre of
+the line's bend there: kappa times that offset >= 1, with kappa the rebuilt line's curvature at
+the box's middle). A box with ObstacleLength 0 or ObstacleLeft <= ObstacleRight is no box, and
+DetourShape 3 no detour; neither is a rejection.
+
 **Its schedule and rules.** The first sample waits for the first lane set (EcuState
 waiting_for_feedback, no commands, the actuator stays unarmed; no lane set within
 `--feedback-wait` seconds ends the ECU with that error, none by the scenario's end with an

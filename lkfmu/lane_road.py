@@ -28,8 +28,8 @@ on the rebuilt stretch (a box stands still; ObstacleAhead reports only the neare
 a detour may go on past its box): a box in the odometry frame, a detour in stations. Each box
 becomes an `Obstacle` with the detour that overlaps it (epsilon 0 without one); a detour without
 a box is not followed (the scenario format has none). The ideal line (`ideal_from_lane`) is the
-centre line shifted along its normal by the detours, on the centre line's stations; without a
-detour (boxes alone: a blocked lane) the centre line itself.
+centre line shifted along its normal by the detours (one round two boxes counted once), on the
+centre line's stations; without a detour (boxes alone: a blocked lane) the centre line itself.
 
 A lane set that describes no road is refused (`LaneSetRejected`, its reason one of REJECTIONS) and
 the map stays as it was: no lane width; a detour whose end is before its start or at it, or
@@ -220,7 +220,7 @@ class LaneMap:
             x0, xe = self.station + begin, self.station + end
             self.detours = [d for d in self.detours if d[1] < x0 or d[0] > xe] + [(x0, xe, epsilon, shape)]
         obstacles = tuple(self._obstacles(centre))
-        detoured = [o for o in obstacles if o.epsilon != 0]
+        detoured = list({(o.x0, o.xe): o for o in obstacles if o.epsilon != 0}.values())  # round two boxes: once
         self.road = Road(centre, lane.lane_width, obstacles, ideal_from_lane(centre, detoured) if detoured else centre)
         return self.road
 

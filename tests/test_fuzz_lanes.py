@@ -110,8 +110,8 @@ def test_a_lane_set_the_dbc_allows_gives_a_road_or_a_named_rejection(kind, sets,
             road, station = lanes.road, lanes.map.station
             theta = state[2] - lane.heading_error
             foot = road.centre.position(station)[0]
-            assert np.allclose(foot, (state[0] + lane.offset * math.sin(theta), state[1] - lane.offset * math.cos(theta)),
-                               atol=1e-9)
+            expected_foot = (state[0] + lane.offset * math.sin(theta), state[1] - lane.offset * math.cos(theta))
+            assert np.allclose(foot, expected_foot, atol=1e-9)
             assert math.remainder(road.centre.heading(station) - theta, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
             assert road.lane_width == lane.lane_width
         else:
@@ -185,3 +185,17 @@ def test_the_mpcs_stop_carries_over_to_a_road_that_forgot_a_box_passed():
         if x > 15:
             assert decision.status == "braking_to_stop" and decision.beta < 0
     assert [o.box.x for o in road.obstacles] == [pytest.approx(31.0)]  # the passed box forgotten
+
+
+def test_a_detour_round_two_boxes_shifts_the_ideal_line_once():
+    """One detour (20 m, epsilon 1 m) round two boxes: the camera reports the first, then, once
+    the car is past it, the second with the same detour. The ideal line is epsilon beside the
+    centre line half way (eq. 15), not 2 epsilon (each box's obstacle adding the detour, before)."""
+    lanes = LaneMap()
+    lanes.update(replace(STRAIGHT, offset=0.0, heading_error=0.0, box=(10.0, 0.0, -1.0, 2.0),
+                         detour=(5.0, 25.0, 1.0, "smooth")), (0.0, 0.0, 0.0))
+    road = lanes.update(replace(STRAIGHT, offset=0.0, heading_error=0.0, box=(3.0, 0.0, -1.0, 2.0),
+                                detour=(-8.0, 12.0, 1.0, "smooth")), (13.0, 0.0, 0.0))
+    assert len(road.obstacles) == 2 and all(o.epsilon == 1.0 for o in road.obstacles)
+    for u, expected in ((5.0, 0.0), (15.0, 1.0), (25.0, 0.0)):
+        assert road.centre.project(*road.ideal_line.position(u)[0], u)[1] == pytest.approx(expected, abs=1e-9)

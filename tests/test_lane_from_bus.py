@@ -355,3 +355,29 @@ wait $E; echo $? > {tmp_path}/ecu.status
     plant = json.loads((tmp_path / "plant" / "evaluation.json").read_text())
     reference = run_closed_loop(with_overrides(resolve_scenario("table4"), stop_time=STOP))
     check_close(plant, reference, lag=ecu["command_lateness_ms"]["max"] / 1e3 + STEP)
+
+
+def test_a_lane_set_that_describes_no_road_is_rejected_and_the_ecu_steers_on():
+    """From 0.5 s to 0.7 s the camera's lane sets say LaneWidth 0 (within the DBC's range, E2E
+    valid): the ECU rejects each under no_lane_width with an event, keeps requesting on the road
+    it has, and takes the lane sets after them again; the run ends as the scenario's does."""
+    scenario = with_overrides(resolve_scenario("straight_6"), stop_time=1.2)
+    spoilt = set()
+
+    def spoil(name, frame, t):
+        if name != "LanePreview" or not 0.5 <= t < 0.7:
+            return frame
+        decoded = CODEC.decode(frame)
+        signals = {k: v for k, v in decoded.signals.items() if k not in ("Checksum", "Counter")}
+        spoilt.add(t)
+        return CODEC.encode(name, {**signals, "LaneWidth": 0.0}, decoded.counter)
+
+    result, core = pair_run(scenario, lane_from="bus", spoil=spoil)
+    report = core.report()
+    assert len(spoilt) == 4 and report["lane_rejected"]["no_lane_width"] == len(spoilt)
+    assert not any(report["request_drops"].values()) and core.requesting and core.finished
+    assert report["lane_sets_used"] >= round(1.2 / 0.05) - 1 - len(spoilt)
+    texts = [text for _, _, text in core.trace.events if "lane set rejected (no_lane_width" in text]
+    assert len(texts) == len(spoilt) and all("steering on the road it has" in text for text in texts)
+    reference, _ = pair_run(scenario, lane_from="bus")
+    check_close(evaluate(result), reference, lag=STEP)

@@ -34,7 +34,9 @@ centre line's stations; without a detour (boxes alone: a blocked lane) the centr
 A lane set that describes no road is refused (`LaneSetRejected`, its reason one of REJECTIONS) and
 the map stays as it was: no lane width; a detour whose end is before its start or at it, or
 whose amplitude exceeds half its length (eq. 15); a box beyond the centre of the line's bend
-(its middle's offset kappa * offset >= 1: no arc beside the line there).
+(its middle's offset kappa * offset >= 1: no arc beside the line there). A box whose near end is
+beyond the rebuilt stretch (AHEAD) is left until it is on it, and of a longer one only its part on
+the stretch is kept (beyond, the line is not known).
 """
 
 import math
@@ -238,11 +240,13 @@ class LaneMap:
         return self.curvatures[:, 0], self.curvatures[:, 1]
 
     def _keep_box(self, centre: CentreLine, box) -> None:
-        """The reported box, replacing any kept one it overlaps along the line; alongside
-        (distance 0: its near end not told), a kept one stays; an empty one is none."""
+        """The reported box (its part on the rebuilt stretch), replacing any kept one it overlaps
+        along the line; alongside (distance 0: its near end not told), a kept one stays; an empty
+        one, or one beyond the stretch, is none."""
         distance, left, right, along = box
-        if not (along > 0 and left > right):  # nothing left ahead (at its far end), or no box
-            return
+        if not (along > 0 and left > right) or distance >= AHEAD:  # nothing left ahead, no box, or not yet on
+            return  # the rebuilt stretch (a later lane set reports it again)
+        along = min(along, AHEAD - distance)  # the part on the stretch: beyond, the line is not known
         middle = self.station + distance + along / 2
         x, y = centre.position(middle)[0]
         heading = centre.heading(middle)

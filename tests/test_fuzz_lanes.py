@@ -22,7 +22,7 @@ from harness.nodes.ecu import FeedbackSet
 from harness.nodes.lane import LaneInput
 from lkfmu.control import make_controller
 from lkfmu.errors import ModelDomainError
-from lkfmu.lane_road import REJECTIONS, LaneMap, LaneSet, LaneSetRejected
+from lkfmu.lane_road import AHEAD, REJECTIONS, LaneMap, LaneSet, LaneSetRejected
 from lkfmu.scenario import resolve_scenario
 
 CODEC = FrameCodec()
@@ -199,3 +199,22 @@ def test_a_detour_round_two_boxes_shifts_the_ideal_line_once():
     assert len(road.obstacles) == 2 and all(o.epsilon == 1.0 for o in road.obstacles)
     for u, expected in ((5.0, 0.0), (15.0, 1.0), (25.0, 0.0)):
         assert road.centre.project(*road.ideal_line.position(u)[0], u)[1] == pytest.approx(expected, abs=1e-9)
+
+
+def test_a_box_beyond_the_rebuilt_stretch_waits_for_it():
+    """On a bend of radius 50 m, a box reported 300 m ahead (ObstacleDistance goes to 655 m, the
+    rebuilt line to AHEAD): before, it was placed where the last Hermite piece extrapolated to
+    (200 m off the circle) and projected 5 m behind the car; it is left until the stretch
+    reaches it. A box 10 m ahead and 600 m long is kept as its part on the stretch, on the
+    circle: its middle at arc 65 m, (R sin(s/R), R (1 - cos(s/R)))."""
+    radius = 50.0
+    bend = LaneSet(0.0, 0.0, 1 / radius, 1 / radius, 20.0, 3.5,
+                   profile=tuple((d, 1 / radius) for d in (5.0, 10.0, 15.0, 30.0, 40.0, 60.0)))
+    road = LaneMap().update(replace(bend, box=(300.0, 0.5, -0.5, 2.0)), (0.0, 0.0, 0.0))
+    assert road.obstacles == ()
+    road = LaneMap().update(replace(bend, box=(10.0, 0.5, -0.5, 600.0)), (0.0, 0.0, 0.0))
+    (obstacle,) = road.obstacles
+    assert (obstacle.x0, obstacle.xe) == (pytest.approx(10.0, abs=1e-6), pytest.approx(AHEAD, abs=1e-6))
+    s = 0.5 * (10.0 + AHEAD)
+    assert (obstacle.box.x, obstacle.box.y) == (pytest.approx(radius * math.sin(s / radius), abs=1e-3),
+                                                pytest.approx(radius * (1 - math.cos(s / radius)), abs=1e-3))

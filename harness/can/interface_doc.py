@@ -91,7 +91,9 @@ DetourEnd < DetourStart); `detour_zero_length` (DetourEnd = DetourStart); `detou
 (the box's middle, (ObstacleLeft + ObstacleRight) / 2 beside the line, at or beyond the centre of
 the line's bend there: kappa times that offset >= 1, with kappa the rebuilt line's curvature at
 the box's middle). A box with ObstacleLength 0 or ObstacleLeft <= ObstacleRight is no box, and
-DetourShape 3 no detour; neither is a rejection.
+DetourShape 3 no detour; neither is a rejection. Nor is a box whose near end is 120 m ahead or
+more (beyond the rebuilt line: it is taken once a lane set reports it on the line), and of a
+longer box the ECU keeps the part up to 120 m ahead.
 
 **Its schedule and rules.** The first sample waits for the first lane set (EcuState
 waiting_for_feedback, no commands, the actuator stays unarmed; no lane set within

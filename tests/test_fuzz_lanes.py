@@ -3,8 +3,10 @@ gives the ECU's lane input (harness/nodes/lane.py) a road the controllers steer 
 rejected under a reason of lkfmu/lane_road.py REJECTIONS, counted with an event, and the road it
 had stays. Random raw values over each signal's whole range (its ends, 0 and the "none" values
 weighted), sequences of lane sets with the car moving on, then Algorithm 1 (table4) and the MPC
-(table4_mpc) made on the road and stepped; and one regression test per lane set that crashed the
-ECU before it was rejected. A fixed budget: derandomized, a set number of examples."""
+(table4_mpc) made on the road and stepped. Then a regression test per finding: each lane set
+that raised out of the lane map before it was rejected; the MPC's stop carried to a road that
+forgot a box; a detour round two boxes; a box beyond the rebuilt line. A fixed budget:
+derandomized, a set number of examples."""
 
 import math
 from dataclasses import replace

@@ -52,18 +52,25 @@ class NoPassageBrake:
         """The supervisor's state as plain data (the controller's warm start): the boxes by their
         centre's parameter, not their index, so that it carries over to a road whose boxes are
         others (a road rebuilt from the bus forgets the boxes passed, lkfmu/lane_road.py)."""
-        where = lambda index: None if index is None else self.rooms[index].u  # noqa: E731
-        return [where(self.active), where(self.contacts[0]), self.contacts[1]]
+        return [self._station(self.active), self._station(self.contacts[0]), self.contacts[1]]
 
     def restore(self, memory) -> None:
         """Resume from `memory()`'s data (None: a state saved before the supervisor, reset): each
         box the box of this road whose length holds its centre's parameter, or none."""
         if memory is None:
             self.reset()
-            return
-        which = lambda u: None if u is None else next(  # noqa: E731
-            (i for i, room in enumerate(self.rooms) if abs(room.u - u) * room.g <= room.half_length), None)
-        self.active, self.contacts = which(memory[0]), (which(memory[1]), memory[2])
+        else:
+            self.active, self.contacts = self._box_at(memory[0]), (self._box_at(memory[1]), memory[2])
+
+    def _station(self, index: int | None) -> float | None:
+        """The centre-line parameter of a box's centre (None: no box)."""
+        return None if index is None else self.rooms[index].u
+
+    def _box_at(self, u: float | None) -> int | None:
+        """The index of the box whose length holds centre-line parameter u, or None."""
+        if u is None:
+            return None
+        return next((i for i, room in enumerate(self.rooms) if abs(room.u - u) * room.g <= room.half_length), None)
 
     def _distance(self, u: float, index: int) -> float:
         """Metres left to stop in at centre-line parameter u: to the box's near face, less the margin."""

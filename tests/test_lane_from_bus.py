@@ -357,22 +357,26 @@ wait $E; echo $? > {tmp_path}/ecu.status
     check_close(plant, reference, lag=ecu["command_lateness_ms"]["max"] / 1e3 + STEP)
 
 
-def test_a_lane_set_that_describes_no_road_is_rejected_and_the_ecu_steers_on():
-    """From 0.5 s to 0.7 s the camera's lane sets say LaneWidth 0 (within the DBC's range, E2E
-    valid): the ECU rejects each under no_lane_width with an event, keeps requesting on the road
-    it has, and takes the lane sets after them again; the run ends as the scenario's does."""
-    scenario = with_overrides(resolve_scenario("straight_6"), stop_time=1.2)
-    spoilt = set()
-
+def _no_lane_width(start: float, end: float, spoilt: set):
+    """A `pair_run` spoil: the lane sets from `start` to `end` s say LaneWidth 0 (within the
+    DBC's range, E2E valid); their instants noted in `spoilt`."""
     def spoil(name, frame, t):
-        if name != "LanePreview" or not 0.5 <= t < 0.7:
+        if name != "LanePreview" or not start <= t < end:
             return frame
         decoded = CODEC.decode(frame)
         signals = {k: v for k, v in decoded.signals.items() if k not in ("Checksum", "Counter")}
         spoilt.add(t)
         return CODEC.encode(name, {**signals, "LaneWidth": 0.0}, decoded.counter)
+    return spoil
 
-    result, core = pair_run(scenario, lane_from="bus", spoil=spoil)
+
+def test_a_lane_set_that_describes_no_road_is_rejected_and_the_ecu_steers_on():
+    """From 0.5 s to 0.7 s the camera's lane sets say LaneWidth 0: the ECU rejects each under
+    no_lane_width with an event, keeps requesting on the road it has, and takes the lane sets
+    after them again; the run ends as the scenario's does."""
+    scenario = with_overrides(resolve_scenario("straight_6"), stop_time=1.2)
+    spoilt = set()
+    result, core = pair_run(scenario, lane_from="bus", spoil=_no_lane_width(0.5, 0.7, spoilt))
     report = core.report()
     assert len(spoilt) == 4 and report["lane_rejected"]["no_lane_width"] == len(spoilt)
     assert not any(report["request_drops"].values()) and core.requesting and core.finished
@@ -381,3 +385,19 @@ def test_a_lane_set_that_describes_no_road_is_rejected_and_the_ecu_steers_on():
     assert len(texts) == len(spoilt) and all("steering on the road it has" in text for text in texts)
     reference, _ = pair_run(scenario, lane_from="bus")
     check_close(evaluate(result), reference, lag=STEP)
+
+
+def test_with_no_lane_set_that_gives_a_road_for_a_lane_frames_timeout_the_ecu_drops_its_request():
+    """From 0.5 s on every lane set says LaneWidth 0: each is rejected, and once no lane set has
+    given a road for 10 of the camera's 50 ms cycles (the frames' own timeout) the ECU drops its
+    request (stale_feedback) and never requests on its old road again."""
+    scenario = with_overrides(resolve_scenario("straight_6"), stop_time=1.5)
+    spoilt = set()
+    _, core = pair_run(scenario, lane_from="bus", spoil=_no_lane_width(0.5, math.inf, spoilt))
+    assert core.drops["stale_feedback"] == 1 and not core.requesting
+    assert core.report()["lane_rejected"]["no_lane_width"] == len(spoilt) >= 15
+    dropped = [t for t, _, text in core.trace.events if "request dropped (stale_feedback)" in text]
+    assert len(dropped) == 1 and "no lane set that gives a road" in next(
+        text for _, _, text in core.trace.events if "request dropped" in text)
+    assert min(spoilt) == pytest.approx(0.5)  # the last lane set that gave a road: 0.45 s
+    assert 0.45 + 10 * 0.05 < dropped[0] <= 0.45 + 10 * 0.05 + 0.05 + 0.02

@@ -83,8 +83,9 @@ box). A detour with no box beside it is not followed (the scenario format has no
 **What it refuses.** A lane set whose signals are all within their ranges may still describe no
 road; the ECU then rejects it whole, counts it under its reason in evaluation.json's
 `lane_rejected` (beside the frame reasons), logs an event `lane set rejected (reason: why)`, and
-goes on with the road it has (before its first road it waits, as without a lane set; the lane
-frames were valid, so the request is not dropped for it):
+goes on with the road it has (before its first road it waits, as without a lane set), for as
+long as the lane frames' timeout (500 ms, 10 cycles): with no lane set that gave a road for that
+long, it drops its request (stale_feedback, as when the frames stop) until one does. The reasons:
 `no_lane_width` (LaneWidth 0); `detour_end_before_start` (DetourShape smooth or rough and
 DetourEnd < DetourStart); `detour_zero_length` (DetourEnd = DetourStart); `detour_too_steep`
 (|DetourAmplitude| over half of DetourEnd - DetourStart: eq. 15's bound); `box_beyond_bend_centre`

@@ -11,7 +11,9 @@ that set's bus time: the eleven frames take about 3 ms at 500 kbit/s), and the r
 is in, placed by its pose. A lane set completed before bus time started is dropped (its instant
 is unknown), and so is one whose feedback set never came (it is looked for HISTORY sets long).
 A lane set that describes no road (lkfmu/lane_road.py REJECTIONS) is counted under its reason
-with an event, and the ECU goes on with the road it has (or waits for a first one).
+with an event, and the ECU goes on with the road it has (or waits for a first one), for as long as
+a lane frame's timeout: with no road from a lane set for that long, it drops its request
+(stale_feedback), as it does when the frames stop.
 """
 
 import math
@@ -98,7 +100,13 @@ class LaneInput:
         return self.road is not None and when < self.instant + self.lane_cycle - 1e-9
 
     def problem(self, tau: float, recovering: bool):
-        return self.input.problem(tau, self.timeout, recovering)
+        """Why the lane input is not valid at bus time tau (`FeedbackInput.problem`), or None; also
+        stale where its frames come valid but no lane set gave a road for as long as the frames'
+        timeout (each rejected, or without its feedback set): the road it has is then too old."""
+        problem = self.input.problem(tau, self.timeout, recovering)
+        if problem is None and self.road is not None and tau - self.instant > self.timeout:
+            return "stale_feedback", f"no lane set that gives a road for {FEEDBACK_TIMEOUT_CYCLES} cycles"
+        return problem
 
     def report(self) -> dict:
         report = self.input.report

@@ -17,15 +17,16 @@ from test_lane_from_bus import STEP, pair_run  # noqa: E402
 from test_nodes import check_close  # noqa: E402
 
 from lkfmu.evaluation import evaluate  # noqa: E402
+from lkfmu.errors import LkfmuError  # noqa: E402
 from lkfmu.scenario import SHIPPED_DIR, resolve_scenario  # noqa: E402
 
 KEYS = ("rms_lateral_deviation", "max_lateral_deviation", "max_heading_error", "min_obstacle_clearance", "final_speed")
 
 
-def main(names) -> None:
+def main(scenarios: dict) -> None:
+    """The table for scenarios {name: Scenario}."""
     print(f"{'scenario':22s} {'kind':5s} " + " ".join(f"{k[:18]:>18s}" for k in KEYS) + "  within")
-    for name in names:
-        scenario = resolve_scenario(name)
+    for name, scenario in scenarios.items():
         reference, _ = pair_run(scenario)
         result, _ = pair_run(scenario, lane_from="bus")
         file_metrics, bus = evaluate(reference), evaluate(result)
@@ -43,4 +44,9 @@ def main(names) -> None:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scenarios", nargs="*", help="shipped names or files (default: every shipped scenario)")
-    main(parser.parse_args().scenarios or sorted(p.stem for p in SHIPPED_DIR.glob("*.toml")))
+    names = parser.parse_args().scenarios or sorted(p.stem for p in SHIPPED_DIR.glob("*.toml"))
+    try:
+        scenarios = {name: resolve_scenario(name) for name in names}
+    except LkfmuError as error:  # a name that is no scenario, a file that is none
+        parser.error(str(error))
+    main(scenarios)

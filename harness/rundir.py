@@ -174,10 +174,7 @@ def _columns_text(cells: list[list]) -> str | None:
     finite = np.isfinite(values)
     if finite.all():
         return text
-    if len(words) == 1 and finite[:, numbers].all():  # a run's sample rows: the status, nothing else
-        texts = columns[words.pop()]
-    else:
-        texts = [cells[i][j] if j in words else repr(cells[i][j]) for i, j in zip(*(a.tolist() for a in np.nonzero(~finite)))]
+    texts = [cells[i][j] if j in words else repr(cells[i][j]) for i, j in zip(*(a.tolist() for a in np.nonzero(~finite)))]
     parts = text.split("null")  # row by row, as the nulls come
     return "".join(itertools.chain.from_iterable(zip(parts, texts))) + parts[-1]
 

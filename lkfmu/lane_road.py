@@ -189,15 +189,16 @@ class LaneMap:
     def __init__(self):
         self.road: Road | None = None
         self.station = 0.0  # the closest point's station at the last lane set
-        self.boxes: list[Box] = []  # in the odometry frame
-        self.detours: list[tuple[float, float, float, str]] = []  # (x0, xe, epsilon, shape) in stations
-        self.curvatures = np.empty((0, 2))  # (station, curvature) of the lane sets so far, ascending
+        # immutable (tuples, a read-only array), so that `update` can restore them after a rejection
+        self.boxes: tuple[Box, ...] = ()  # in the odometry frame
+        self.detours: tuple[tuple[float, float, float, str], ...] = ()  # (x0, xe, epsilon, shape) in stations
+        self.curvatures = _frozen(np.empty((0, 2)))  # (station, curvature) of the lane sets so far, ascending
 
     def update(self, lane: LaneSet, pose) -> Road:
         """The road of a lane set, placed by the pose (X, Y, psi) of its instant; LaneSetRejected
         (the map as it was) for a lane set that describes no road."""
         lane.check()
-        kept = dict(vars(self))  # every attribute is replaced, never changed in place
+        kept = dict(vars(self))  # every attribute immutable: replaced, never changed in place
         try:
             return self._update(lane, pose)
         except LaneSetRejected:
@@ -213,14 +214,14 @@ class LaneMap:
         start = self.station - BEHIND
         distances, kappa = self._profile(lane)
         centre = centre_from_lane(fx, fy, theta0, distances - self.station, kappa, self.station)
-        self.boxes = [b for b in self.boxes if centre.project(b.x, b.y, self.station)[0] + b.length / 2 >= start]
-        self.detours = [d for d in self.detours if d[1] >= start]
+        self.boxes = tuple(b for b in self.boxes if centre.project(b.x, b.y, self.station)[0] + b.length / 2 >= start)
+        self.detours = tuple(d for d in self.detours if d[1] >= start)
         if lane.box is not None:
             self._keep_box(centre, lane.box)
         if lane.detour is not None:
             begin, end, epsilon, shape = lane.detour
             x0, xe = self.station + begin, self.station + end
-            self.detours = [d for d in self.detours if d[1] < x0 or d[0] > xe] + [(x0, xe, epsilon, shape)]
+            self.detours = (*(d for d in self.detours if d[1] < x0 or d[0] > xe), (x0, xe, epsilon, shape))
         obstacles = tuple(self._obstacles(centre))
         detoured = list({(o.x0, o.xe): o for o in obstacles if o.epsilon != 0}.values())  # round two boxes: once
         self.road = Road(centre, lane.lane_width, obstacles, ideal_from_lane(centre, detoured) if detoured else centre)
@@ -236,7 +237,7 @@ class LaneMap:
         if len(old):
             old = old[np.abs(old[:, 0, None] - new[None, :, 0]).min(axis=1) > MERGE]
         merged = np.vstack([old, new])
-        self.curvatures = merged[np.argsort(merged[:, 0], kind="stable")]
+        self.curvatures = _frozen(merged[np.argsort(merged[:, 0], kind="stable")])
         return self.curvatures[:, 0], self.curvatures[:, 1]
 
     def _keep_box(self, centre: CentreLine, box) -> None:
@@ -262,9 +263,9 @@ class LaneMap:
             u = centre.project(kept.x, kept.y, middle)[0]
             return abs(u - middle) > (kept.length + along) / 2
 
-        others = [b for b in self.boxes if apart(b)]
+        others = tuple(b for b in self.boxes if apart(b))
         if distance > 0 or len(others) == len(self.boxes):
-            self.boxes = others + [new]
+            self.boxes = (*others, new)
 
     def _obstacles(self, centre: CentreLine):
         """Each kept box with the detour that overlaps it along the line."""
@@ -276,3 +277,9 @@ class LaneMap:
                 yield Obstacle(near, far, 0.0, box)
             else:
                 yield Obstacle(detour[0], detour[1], detour[2], box, detour[3])
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    """`array`, made read-only."""
+    array.flags.writeable = False
+    return array

@@ -167,6 +167,19 @@ def test_a_lane_set_that_describes_no_road_is_rejected_and_the_map_stays(lane, r
     assert road.obstacles == expected.obstacles
 
 
+def test_the_maps_state_cannot_change_in_place():
+    """The rejection's rollback restores the map's attributes as they were before the lane set;
+    that holds only while none is changed in place: each is a tuple or a read-only array."""
+    lanes = LaneMap()
+    lanes.update(replace(STRAIGHT, box=(8.0, 0.5, -0.5, 2.0), detour=(6.0, 12.0, 0.4, "smooth")), (0.0, 0.0, 0.0))
+    assert len(lanes.boxes) == 1 and len(lanes.detours) == 1 and len(lanes.curvatures)
+    with pytest.raises(ValueError, match="read-only"):
+        lanes.curvatures[0, 1] = 1.0
+    for kept in (lanes.boxes, lanes.detours):
+        with pytest.raises(AttributeError):
+            kept.append(None)
+
+
 def test_the_mpcs_stop_carries_over_to_a_road_that_forgot_a_box_passed():
     """The MPC braking to a stop before a box that blocks the lane (mpc_blocked_lane's settings),
     a small box passed 20 m before it: once the lane set's road forgets the passed box (BEHIND

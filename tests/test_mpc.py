@@ -12,7 +12,8 @@ from lkfmu.control import make_controller
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.frenet import (frenet_to_global, global_to_frenet, ideal_errors, ideal_errors_jacobian,
                                       linearise_intervals, rk4_steps, rollout)
-from lkfmu.control.mpc.qp import INFINITE, feedback_qp
+from lkfmu.control.mpc import rti
+from lkfmu.control.mpc.qp import INFINITE, feedback_qp, feedback_rows, predicted_solution, solve_condensed
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.errors import ModelDomainError, ScenarioError
 from lkfmu.params import GRAVITY
@@ -252,6 +253,44 @@ def test_the_feedback_moves_the_prepared_qp_to_the_measurement_to_second_order(t
     assert 5 < unmoved[1e-3] / unmoved[1e-4] < 20  # first order
     assert 30 < moved[1e-3] / moved[1e-4] < 300  # second order
     assert moved[1e-3] < 0.05 * unmoved[1e-3]
+
+
+@pytest.mark.parametrize("name", ["curve_r80_26", "table4_mpc"])
+def test_the_feedback_takes_the_prepared_solution_where_it_is_the_qps(name):
+    """The preparation solves its QP at the predicted state (`qp.predict_solution`); the
+    feedback moves that solution with the measurement and takes it where it is the moved QP's
+    (`qp.predicted_solution`): then it is the minimiser the active-set solve finds from
+    scratch (on a copy of the sample's arrays), to 1e-9, with its steps. In a bend at the grip
+    limit (slip rows active) and beside boxes (obstacle and lane rows), nearly every sample."""
+    scenario = resolve_scenario(name)
+    controller = MpcController.from_scenario(scenario)
+    state, taken, samples = scenario.initial_state.copy(), 0, 0
+    for _ in range(80):
+        controller.prepare()
+        arrays = {key: value.copy() for key, value in controller._arrays.items()}
+        fin = arrays["feedback_in"]
+        prepared = controller._prepared is not None and controller._prepared.decision is not None  # `command_in`'s
+        decision = controller.step(state)
+        samples += 1
+        if not prepared or fin[rti.IN_ACTIVE] < 0:
+            state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
+            continue
+        x0 = controller._arrays["x0"]
+        shifts = feedback_rows(x0, fin[rti.IN_NODE:rti.IN_NODE + 6].copy(), arrays["geometry"], fin[rti.IN_LANE],
+                               fin[rti.IN_OBSTACLES] != 0.0, arrays["c_dx0"], arrays["g_dx0"], arrays["g"],
+                               arrays["rhs"], arrays["dx0"])
+        qp_data = [arrays[key] for key in ("c", "rhs", "lower", "upper")]
+        z = np.empty_like(arrays["z"])
+        if predicted_solution(int(fin[rti.IN_ACTIVE]), arrays["dx0"], np.array(shifts), arrays["sens_x"],
+                              arrays["sens_u"], *qp_data, z, np.empty_like(arrays["lam"])):
+            taken += 1
+            solved, steps = solve_condensed(False, arrays["h"], arrays["linv"], arrays["g"], *qp_data, 2000,
+                                            arrays["work"], arrays["lam"], arrays["z"])
+            assert solved and np.max(np.abs(controller._arrays["z"] - arrays["z"])) <= 1e-9
+            assert np.array_equal(controller._arrays["z"], z) and decision.evaluations == fin[rti.IN_PREDICTED_STEPS]
+            assert steps == decision.evaluations  # here the same active set, added in the same order
+        state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
+    assert taken >= 0.9 * samples
 
 
 def test_the_condensed_states_follow_the_linearised_shooting_recursion(table4, rng):

@@ -4,7 +4,8 @@ its prepared form (H factorised ahead, bounds as bounds) against the reference f
 import numpy as np
 import pytest
 
-from lkfmu.control.mpc.dense_qp import INFEASIBLE, NOT_POSITIVE_DEFINITE, SOLVED, factor, inequality_rows, solve_qp
+from lkfmu.control.mpc.dense_qp import (INFEASIBLE, NOT_POSITIVE_DEFINITE, SOLVED, active_set_sensitivity, dual_active_set,
+                                        factor, inequality_rows, satisfied, solve_qp)
 from lkfmu.control.mpc.qp import INFINITE, PreparedQpSolver, QpSolver
 
 
@@ -124,3 +125,73 @@ def test_the_solve_reads_no_scratch_it_has_not_written(rng):
         assert np.array_equal(z0, z1) and np.array_equal(lam0, lam1) and steps0 == steps1
         steps_seen.append(steps0)
     assert max(steps_seen) >= 3
+
+
+def _normals(active, c, n):
+    """The active constraints' normals (columns) in `dual_active_set`'s form N' x >= b."""
+    m = c.shape[0]
+    columns = []
+    for index in active:
+        column = np.zeros(n)
+        if index < m:
+            column[:] = -c[index]
+        else:
+            column[(index - m) // 2] = 1.0 if (index - m) % 2 == 0 else -1.0
+        columns.append(column)
+    return np.array(columns).T.reshape(n, len(active))
+
+
+def test_the_solution_moves_with_its_data_while_its_active_set_stays(rng):
+    """`active_set_sensitivity` on the factors a solve leaves: where the gradient and the rows'
+    bounds move with parameters p and the solution moved by its Jacobian keeps its multipliers
+    non-negative and meets every constraint (`satisfied`, what the MPC's feedback checks), it
+    is the moved QP's minimiser: the KKT conditions hold and the reference solver (every bound a
+    dense row, H factorised anew) finds it; where the moves change the active set, the check
+    says so. QPs with active rows, active bounds, both and none."""
+    kept, refused, kinds = 0, 0, set()
+    for trial in range(80):
+        n, m = int(rng.integers(2, 45)), int(rng.integers(1, 150))
+        h, g, c, b, lower, upper = _mpc_like_qp(rng, n, m)
+        if trial % 5 == 0:  # the unconstrained minimum inside: nothing active
+            free = -np.linalg.solve(h, g)
+            b, lower, upper = np.maximum(b, c @ free + 1.0), np.minimum(lower, free - 1.0), np.maximum(upper, free + 1.0)
+        linv, work, lam, z = np.empty((n, n)), np.empty((2 * n + 4, n)), np.empty(m + 2 * n), np.empty(n)
+        assert factor(h, linv)
+        work[:n] = linv
+        status, _, q = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, 10_000, work, z, lam, False)
+        assert status == SOLVED
+        active = work[n, :q].astype(int)
+        u = work[n + 3, :q].copy()
+        parameters = 3
+        g_jac, b_rows = rng.standard_normal((n, parameters)), rng.standard_normal((m, parameters))
+        b_rows[b >= INFINITE / 2] = 0.0
+        b_jac = np.array([-b_rows[i] if i < m else np.zeros(parameters) for i in active]).reshape(q, parameters)
+        x_jac, u_jac = np.empty((parameters, n)), np.empty((parameters, n))
+        active_set_sensitivity(work, q, b_jac, g_jac, x_jac, u_jac)
+        for scale in (1e-7, 1e-3, 1.0):
+            step = scale * rng.standard_normal(parameters)
+            moved_g, moved_b = g + g_jac @ step, b + b_rows @ step
+            x, multipliers = z + step @ x_jac, u + step @ u_jac[:, :q]
+            if np.all(multipliers >= 0.0) and satisfied(c, moved_b, lower, upper, INFINITE / 2, x, np.empty(m)):
+                kept += 1
+                kinds.add((bool(np.any(active < m)), bool(np.any(active >= m))))  # rows, bounds active
+                assert np.max(np.abs(h @ x + moved_g - _normals(active, c, n) @ multipliers)) <= 1e-8 * (
+                    1 + np.max(np.abs(moved_g)))  # stationarity on the active set; feasibility checked above
+                reference, solved, _ = QpSolver().solve(h, moved_g, c, moved_b, lower, upper)
+                assert solved and np.max(np.abs(x - reference)) <= 1e-8 * (1 + np.max(np.abs(x)))
+            else:
+                refused += 1
+    assert kept >= 40 and refused >= 20 and kinds == {(False, False), (True, False), (False, True), (True, True)}
+
+
+def test_satisfied_is_the_solvers_stopping_test():
+    """A point meets the constraints to 1e-10 (`dual_active_set`'s tolerance), rows left out at
+    INFINITE / 2 and beyond not read, bounds on both sides."""
+    c = np.asfortranarray([[1.0, 1.0], [1.0, -1.0]])
+    lower, upper = np.array([-1.0, -INFINITE]), np.array([1.0, INFINITE])
+    slack = np.empty(2)
+    assert satisfied(c, np.array([1.0, INFINITE]), lower, upper, INFINITE / 2, np.array([0.5, 0.5 + 5e-11]), slack)
+    assert slack[0] == pytest.approx(-5e-11, abs=1e-15)
+    assert not satisfied(c, np.array([1.0, INFINITE]), lower, upper, INFINITE / 2, np.array([0.5, 0.5 + 2e-10]), slack)
+    assert not satisfied(c, np.array([10.0, 10.0]), lower, upper, INFINITE / 2, np.array([-1.0 - 2e-10, 0.0]), slack)
+    assert not satisfied(c, np.array([10.0, 0.0]), lower, upper, INFINITE / 2, np.array([0.0, -1.0]), slack)

@@ -3,13 +3,15 @@
 Each sample (every `period`) is a real-time iteration in two phases (Diehl, Bock, Schloeder
 2005). The preparation (`prepare`, between samples) shifts the last plan by one period (the
 warm start), starts it at the state the held command predicts, linearises the shooting
-intervals around it, condenses the QP and factorises its Hessian. The feedback (`step`) maps
-the measured state onto the centre line, moves the QP to it (`feedback_qp`: affine in the
-difference) and solves it; the first interval's command is held for the period. A QP that fails (not solved, non-finite
-data) or a plan that leaves the model's domain keeps the shifted plan: its first command is
-sent, status "fallback". Deterministic: no wall-clock limits inside, and the same commands
-whether `prepare` was called between samples or `step` prepared for itself. Each phase is one
-compiled kernel (`rti`) over arrays allocated once per controller.
+intervals around it, condenses the QP, factorises its Hessian and solves it there. The
+feedback (`step`) maps the measured state onto the centre line, moves the QP to it
+(`feedback_qp`: affine in the difference) and solves it (the prepared solution moved with it
+while its active set stays, `qp.predicted_solution`); the first interval's command is held for
+the period. A QP that fails (not solved, non-finite data) or a plan that leaves the model's
+domain keeps the shifted plan: its first command is sent, status "fallback". Deterministic:
+no wall-clock limits inside, and the same commands whether `prepare` was called between samples
+or `step` prepared for itself. Each phase is one compiled kernel (`rti`) over arrays allocated
+once per controller.
 """
 
 import math
@@ -183,7 +185,7 @@ class MpcController:
             self._speed_profile.speed, self._rate_pairs, obstacles.any, self._stop.per_beta, not reference,
             *(arr[key] for key in ("ends", "a", "b", "errors", "error_jac", "sides", "bounds", "speed_ref", "h", "g", "c",
                                    "rhs", "lower", "upper", "r0", "rj", "r_dx0", "c_dx0", "g_dx0", "gm", "cm", "phi",
-                                   "linv", "work")))
+                                   "linv", "work", "lam", "z", "sens_x", "sens_u")))
         self._one_call = config.max_iterations == 1  # the feedback in two kernels (`rti.command_in`, `complete_in`)
         self._command, self._complete_kernel, self._condense_kernel, self._shift_kernel = (command_in, complete_in,
                                                                                           condense, shift_plan)
@@ -443,9 +445,10 @@ class MpcController:
         new_xs, new_us = np.empty_like(condensed.xs), np.empty_like(condensed.us)
         solved, qp_iterations, largest = feedback(
             x0, condensed.xs, condensed.us, self._geometry, self._lane_bound, self._obstacles.any, self._limits,
-            self._weights[7:], self.reference, MAX_QP_STEPS, arr["rj"], arr["r0"], arr["r_dx0"], arr["c_dx0"],
-            arr["g_dx0"], arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"],
-            arr["phi"], arr["linv"], arr["work"], arr["lam"], arr["z"], arr["dx0"], new_xs, new_us, arr["cost"])
+            self._weights[7:], arr["feedback_in"], arr["rj"], arr["r0"], arr["r_dx0"], arr["c_dx0"], arr["g_dx0"],
+            arr["h"], arr["g"], arr["c"], arr["rhs"], arr["lower"], arr["upper"], arr["gm"], arr["cm"], arr["phi"],
+            arr["linv"], arr["work"], arr["lam"], arr["z"], arr["sens_x"], arr["sens_u"], arr["dx0"], new_xs, new_us,
+            arr["cost"])
         self.profile["feedback"] += time.perf_counter() - started
         if not solved:
             return None

@@ -179,7 +179,10 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
     order). `work` is scratch (2n + 4, n): J', four vectors, R (no allocation in the solve);
     x receives the solution, lam (m + 2n) the multipliers (the rows' slacks while it runs).
     `start` False: J' = L^-1 is in work[:n] already (`rti.condense` put it there in the
-    preparation; the solve changes it, so once per factorisation). Returns (status, steps)."""
+    preparation; the solve changes it, so once per factorisation). Returns (status, steps, q):
+    solved, the active set's factors stay in work (J' = [J1 J2]', J1 its first q rows; R
+    (q x q), its columns in the order of the constraints' indices, which work[n, :q] receives;
+    their multipliers in work[n + 3, :q]) for `active_set_sensitivity`."""
     m, n = c.shape
     jt = work[:n]  # J' (J = L^-T), updated with the active set
     d, z, r, u = work[n], work[n + 1], work[n + 2], work[n + 3]
@@ -226,7 +229,8 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             lam[:] = 0.0
             for k in range(q):
                 lam[active[k]] = u[k]
-            return SOLVED, steps
+                d[k] = active[k]
+            return SOLVED, steps, q
         column = (p - m) // 2 if p >= m else -1
         sign = 1.0 if (p - m) % 2 == 0 else -1.0  # a bound's normal: +e_j (lower), -e_j (upper)
         u_plus = 0.0
@@ -234,7 +238,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             steps += 1
             if steps > max_steps:
                 lam[:] = 0.0
-                return ITERATION_LIMIT, steps
+                return ITERATION_LIMIT, steps, q
             for j in range(n):  # d = J' n_p
                 if column >= 0:
                     d[j] = sign * jt[j, column]
@@ -269,7 +273,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             t = min(t1, t2)
             if t == math.inf:
                 lam[:] = 0.0
-                return INFEASIBLE, steps
+                return INFEASIBLE, steps, q
             if t2 < math.inf:
                 for i in range(n):
                     x[i] += t * z[i]
@@ -279,7 +283,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
             if t2 <= t1:  # full step: p joins the active set
                 if not _add_constraint(jt, rm, d, q):
                     lam[:] = 0.0
-                    return INFEASIBLE, steps
+                    return INFEASIBLE, steps, q
                 active[q] = p
                 u[q] = u_plus
                 is_active[p] = True
@@ -287,6 +291,73 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
                 break
             is_active[active[drop]] = False  # partial step: drop the blocking constraint
             q = _drop_constraint(jt, rm, active, u, q, drop)
+
+
+@kernel
+def active_set_sensitivity(work, q, b_jac, g_jac, x_jac, u_jac):
+    """How the solution of the QP `dual_active_set` solved (its factors in work, q active) moves
+    with parameters p while its active set stays: where its data move as db_A/dp = b_jac (q x P,
+    the active constraints' in R's order) and dg/dp = g_jac (zero beyond its rows and columns),
+    the solution of the equality-constrained QP on that set (x = J1 R^-T b_A - J2 J2' g,
+    multipliers u = R^-1 (R^-T b_A + J1' g)) moves per unit of p_k by x_jac[k] (P x n) and its
+    multipliers by u_jac[k, :q]. Vector operations over contiguous rows (J' is work's first n)."""
+    n = work.shape[1]
+    jt, rm = work[:n], work[n + 4:]
+    parameters = b_jac.shape[1]
+    n_g, p_g = g_jac.shape
+    columns = np.empty((n_g, n))  # J's first n_g rows: J' G as a sum of them
+    for j in range(n):
+        for i in range(n_g):
+            columns[i, j] = jt[j, i]
+    w = np.zeros((parameters, n))  # (J' dg/dp)'
+    for i in range(n_g):
+        for k in range(p_g):
+            gik = g_jac[i, k]
+            if gik != 0.0:
+                for j in range(n):
+                    w[k, j] += gik * columns[i, j]
+    v = np.empty((parameters, q))  # (R^-T db_A/dp)': R' v = b_jac, forward
+    for k in range(parameters):
+        for a in range(q):
+            acc = b_jac[a, k]
+            for j in range(a):
+                acc -= rm[j, a] * v[k, j]
+            v[k, a] = acc / rm[a, a]
+    x_jac[:] = 0.0  # J1 v - J2 (J2' dg/dp), a row of J' at a time
+    for j in range(n):
+        for k in range(parameters):
+            weight = v[k, j] if j < q else -w[k, j]
+            if weight != 0.0:
+                for i in range(n):
+                    x_jac[k, i] += weight * jt[j, i]
+    for k in range(parameters):  # R du/dp = v + J1' dg/dp, back
+        for a in range(q - 1, -1, -1):
+            acc = v[k, a] + w[k, a]
+            for j in range(a + 1, q):
+                acc -= rm[a, j] * u_jac[k, j]
+            u_jac[k, a] = acc / rm[a, a]
+
+
+@kernel
+def satisfied(c, b, lower, upper, infinite, x, slack):
+    """x meets C x <= b and lower <= x <= upper (bounds at or beyond `infinite` left out) to
+    `dual_active_set`'s tolerance (no constraint violated beyond _VIOLATION, where it stops);
+    slack (m) receives b - C x, computed as there."""
+    m, n = c.shape
+    for i in range(m):
+        slack[i] = b[i]
+    for j in range(n):
+        xj = x[j]
+        for i in range(m):
+            slack[i] -= c[i, j] * xj
+    for i in range(m):
+        if b[i] < infinite and slack[i] < -_VIOLATION:
+            return False
+    for j in range(n):
+        if (lower[j] > -infinite and x[j] - lower[j] < -_VIOLATION) or (
+                upper[j] < infinite and upper[j] - x[j] < -_VIOLATION):
+            return False
+    return True
 
 
 @kernel
@@ -299,5 +370,6 @@ def solve_qp(h, g, nm, b, max_steps):
         return x, np.zeros(m), NOT_POSITIVE_DEFINITE, 0
     lam = np.zeros(m + 2 * n)
     box = np.full(n, math.inf)
-    status, steps = dual_active_set(linv, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((2 * n + 4, n)), x, lam)
+    status, steps, _ = dual_active_set(linv, g, -nm, -b, -box, box, math.inf, max_steps, np.empty((2 * n + 4, n)), x,
+                                       lam)
     return x, lam[:m], status, steps

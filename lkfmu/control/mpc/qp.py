@@ -30,7 +30,8 @@ import math
 import numpy as np
 
 from lkfmu._jit import kernel
-from lkfmu.control.mpc.dense_qp import SOLVED, dual_active_set, factor, inequality_rows, solve_qp
+from lkfmu.control.mpc.dense_qp import (SOLVED, active_set_sensitivity, dual_active_set, factor, inequality_rows,
+                                        satisfied, solve_qp)
 from lkfmu.control.mpc.frenet import EPSI, EY, R, VX, VY, wrap_angle
 
 N_SLACKS = 3
@@ -337,17 +338,20 @@ def lane_bounds(x, geometry, lane_bound):
 @kernel
 def feedback_qp(x0, first_node, geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g_out, b_out, dx0):
     """The QP `build_qp` condensed at dx_0 = 0 around a plan starting at first_node, moved to
-    the measurement x0 (the real-time iteration's feedback): `feedback_rows`, then the
-    residuals r0 in place (`move_residuals`)."""
-    feedback_rows(x0, first_node, geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g_out, b_out, dx0)
+    the measurement x0 (the real-time iteration's feedback): `feedback_rows` (its lane shifts
+    returned), then the residuals r0 in place (`move_residuals`)."""
+    shifts = feedback_rows(x0, first_node, geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g_out, b_out, dx0)
     move_residuals(r0, r_dx0, dx0)
+    return shifts
 
 
 @kernel
 def feedback_rows(x0, first_node, geometry, lane_bound, with_obstacles, c_dx0, g_dx0, g_out, b_out, dx0):
     """What the solve needs of `feedback_qp`: dx0 receives x0 - first_node (the heading
     difference wrapped); the gradient (by its Jacobian in dx_0, g_dx0: `build_qp`) and the rows'
-    bounds b_out moved in place, the lane rows to the measurement's `lane_bounds`."""
+    bounds b_out moved in place, the lane rows to the measurement's `lane_bounds`. Returns how
+    far the lane rows' bounds moved (left, right): with dx0, the parameters the prepared
+    solution moves with (`predict_solution`)."""
     for i in range(6):
         dx0[i] = x0[i] - first_node[i]
     dx0[EPSI] = wrap_angle(dx0[EPSI])
@@ -364,9 +368,11 @@ def feedback_rows(x0, first_node, geometry, lane_bound, with_obstacles, c_dx0, g
             b_out[row] -= acc
     left, right = lane_bounds(x0, geometry, lane_bound)
     per_node = SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)
+    left, right = left - geometry[5], right - geometry[6]
     for k in range(g_dx0.shape[0] // 2):
-        b_out[k * per_node + SLIP_ROWS] += left - geometry[5]
-        b_out[k * per_node + SLIP_ROWS + 1] += right - geometry[6]
+        b_out[k * per_node + SLIP_ROWS] += left
+        b_out[k * per_node + SLIP_ROWS + 1] += right
+    return left, right
 
 
 @kernel
@@ -430,8 +436,63 @@ def solve_condensed(dense, h, linv, g, c, b, lower, upper, max_steps, work, lam,
         solution, _, status, steps = solve_qp(h, g, nm, nb, max_steps)
         z[:] = solution
     else:
-        status, steps = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam, start)
+        status, steps, _ = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam, start)
     return status == SOLVED and _finite(z), steps
+
+
+N_PARAMETERS = 8  # what the feedback moves the QP by: dx_0 (6), the lane rows' shifts (left, right)
+
+
+@kernel
+def predict_solution(linv, g, c, b, lower, upper, c_dx0, g_dx0, with_obstacles, max_steps, work, lam, z, sens_x,
+                     sens_u):
+    """The preparation's solve of its QP (at the predicted state, dx_0 = 0; J' = L^-1 in work,
+    as `rti.condense` leaves it, and again on return) and how its solution moves with the
+    feedback's parameters while its active set stays (`dense_qp.active_set_sensitivity`: the
+    gradient by g_dx0, the rows' bounds by c_dx0 and the lane rows' by their shifts, as
+    `feedback_rows` moves them): sens_x (1 + N_PARAMETERS, n) receives the solution, then its
+    derivatives, a row each; sens_u the same of the active constraints' multipliers (first
+    columns). Returns (the number of active constraints, -1 where the QP is not solved, and
+    the active-set steps)."""
+    n, m, n_u = linv.shape[0], c.shape[0], g_dx0.shape[0]
+    status, steps, q = dual_active_set(linv, g, c, b, lower, upper, INFINITE / 2, max_steps, work, z, lam, False)
+    found = -1
+    if status == SOLVED and _finite(z):
+        b_jac = np.zeros((q, N_PARAMETERS))  # of N_A' x >= b_A: a row C_i z <= b_i is -C_i z >= -b_i
+        per_node = SLIP_ROWS + LANE_ROWS + (1 if with_obstacles else 0)
+        for k in range(q):
+            row = int(work[n, k])
+            if row < m:
+                b_jac[k, :6] = c_dx0[row]
+                lane = row % per_node - SLIP_ROWS  # 0: the left edge's row, 1: the right's
+                if row < per_node * (n_u // 2) and (lane == 0 or lane == 1):
+                    b_jac[k, 6 + lane] = -1.0
+            sens_u[0, k] = work[n + 3, k]
+        active_set_sensitivity(work, q, b_jac, g_dx0, sens_x[1:], sens_u[1:])
+        sens_x[0] = z
+        found = q
+    work[:n] = linv
+    return found, steps
+
+
+@kernel
+def predicted_solution(active, dx0, shifts, sens_x, sens_u, c, b, lower, upper, z, slack):
+    """The solution `predict_solution` prepared, moved to the feedback's parameters (dx0 and the
+    lane rows' shifts) into z, where it is the QP's (after `feedback_rows`: b the rows' moved
+    bounds): the active constraints' multipliers non-negative and every constraint met to the
+    solver's tolerance (`dense_qp.satisfied`, slack its scratch). Returns whether it is."""
+    z[:] = sens_x[0]
+    for k in range(N_PARAMETERS):
+        step = dx0[k] if k < 6 else shifts[k - 6]
+        for i in range(z.shape[0]):
+            z[i] += sens_x[1 + k, i] * step
+    for a in range(active):
+        multiplier = sens_u[0, a]
+        for k in range(N_PARAMETERS):
+            multiplier += sens_u[1 + k, a] * (dx0[k] if k < 6 else shifts[k - 6])
+        if multiplier < 0.0:
+            return False
+    return _finite(z) and satisfied(c, b, lower, upper, INFINITE / 2, z, slack)
 
 
 class QpSolver:

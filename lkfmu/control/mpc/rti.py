@@ -2,10 +2,12 @@
 
 `MpcController` calls, per sample: `shift_plan` and `condense` (the preparation: the plan
 moved on by one period, linearised, the errors to the ideal line, the obstacle sides and the
-speed reference at its nodes, the condensed QP and the factor of its Hessian), then the
-feedback phase in two calls over the one buffer of `workspace`: `command_in` (the measurement
-checked and projected on the centre line, the QP moved to it and solved, the command it gives:
-what the next period's command needs, nothing else), and, once the command is out,
+speed reference at its nodes, the condensed QP and the factor of its Hessian, the QP solved at
+the predicted state with how its solution moves with the measurement), then the feedback phase
+in two calls over the one buffer of `workspace`: `command_in` (the measurement checked and
+projected on the centre line, the QP moved to it and solved: the prepared solution moved with
+it where that is the moved QP's, which it checks, else the active-set solve; the command it
+gives: what the next period's command needs, nothing else), and, once the command is out,
 `complete_in` (the QP's step taken, `step_plan`, or the shifted plan where it failed; on a road
 without boxes `finish`: the traction cut of `stopping`, the command clipped into its bounds and
 slew limits, the state it leads to). On a road with boxes Python decides the no-passage brake
@@ -24,24 +26,26 @@ from lkfmu.control.mpc.dense_qp import factor
 from lkfmu.control.mpc.frenet import (OK, OUT_OF_DOMAIN, R, U, VX, VY, global_to_frenet_into, held_rollout,
                                      ideal_errors_along, linearise_plan)
 from lkfmu.control.mpc.obstacles import node_sides
-from lkfmu.control.mpc.qp import (N_SLACKS, build_qp, feedback_qp, feedback_rows, lane_bounds, move_residuals,
-                                 solve_condensed, step_plan)
+from lkfmu.control.mpc.qp import (N_PARAMETERS, N_SLACKS, build_qp, feedback_qp, feedback_rows, lane_bounds,
+                                 move_residuals, predict_solution, predicted_solution, solve_condensed, step_plan)
 from lkfmu.control.mpc.speed_profile import speeds_at
 from lkfmu.road import LineArrays
 from lkfmu.control.mpc.stopping import _braking_box, _cut_traction, _traction_cap
 from lkfmu.vehicle import STATE_BOUNDS, slip_angles
 
-WORKSPACE = ("h", "g", "c", "rhs", "lower", "upper", "c_dx0", "g_dx0", "linv", "work", "lam", "z", "dx0", "x0",
+WORKSPACE = ("h", "g", "c", "rhs", "lower", "upper", "c_dx0", "g_dx0", "linv", "work", "lam", "z", "sens_x",
+             "sens_u", "dx0", "x0",
              "geometry", "limits", "command_bounds", "slew", "feedback_in", "breaks", "cx", "cy", "stations", "speeds",
              "ends", "a", "b", "errors", "error_jac", "bounds", "speed_ref", "r0", "rj", "r_dx0", "gm", "cm", "phi",
              "cost", "node_speeds", "weights")  # `workspace`'s; `command_in`'s first (`_command_views`)
 HEADER = 4  # `workspace`'s first entries: its sizes (intervals, rows, the centre line's breaks, the speed table's)
 # `feedback_in`, what `command_in` reads besides the measurement: per sample (`condense` writes them) the
-# projection's guess, whether the QP is finite, the plan's first node and input, the held command; fixed
-# (the controller's) the lane bound, whether the road has boxes, the reference solver, the QP's step limit,
-# the first interval's length and the deceleration per unit of braking
-(IN_GUESS, IN_FINITE, IN_NODE, IN_INPUT, IN_HELD, IN_LANE, IN_OBSTACLES, IN_DENSE, IN_STEPS, IN_LENGTH,
- IN_PER_BETA, FEEDBACK_IN) = (0, 1, 2, 8, 10, 12, 13, 14, 15, 16, 17, 18)
+# projection's guess, whether the QP is finite, the plan's first node and input, the held command, the
+# active constraints of the QP's solution at the predicted state and its active-set steps
+# (`qp.predict_solution`; -1: none); fixed (the controller's) the lane bound, whether the road has boxes, the
+# reference solver, the QP's step limit, the first interval's length and the deceleration per unit of braking
+(IN_GUESS, IN_FINITE, IN_NODE, IN_INPUT, IN_HELD, IN_ACTIVE, IN_PREDICTED_STEPS, IN_LANE, IN_OBSTACLES, IN_DENSE,
+ IN_STEPS, IN_LENGTH, IN_PER_BETA, FEEDBACK_IN) = (0, 1, 2, 8, 10, 12, 13, 14, 15, 16, 17, 18, 19, 20)
 NO_QP = 2  # `condense`: the plan is in the model's domain but its QP's data are not finite (or H not definite)
 NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
@@ -99,6 +103,10 @@ def _command_part(buf, n_int, m, n_breaks, n_stations):
     o += m + 2 * n
     z = _take(buf, o, n)
     o += n
+    sens_x = _take(buf, o, n * (N_PARAMETERS + 1)).reshape((N_PARAMETERS + 1, n))
+    o += n * (N_PARAMETERS + 1)
+    sens_u = _take(buf, o, n * (N_PARAMETERS + 1)).reshape((N_PARAMETERS + 1, n))
+    o += n * (N_PARAMETERS + 1)
     dx0 = _take(buf, o, 6)
     o += 6
     x0 = _take(buf, o, 6)
@@ -123,8 +131,8 @@ def _command_part(buf, n_int, m, n_breaks, n_stations):
     o += n_stations
     speeds = _take(buf, o, n_stations)
     o += n_stations
-    return (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds,
-            slew, feedback_in, breaks, cx, cy, stations, speeds, o)
+    return (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, sens_x, sens_u, dx0, x0, geometry, limits,
+            command_bounds, slew, feedback_in, breaks, cx, cy, stations, speeds, o)
 
 
 @kernel
@@ -137,8 +145,9 @@ def workspace(buf, n_int, m, n_breaks, n_stations):
     ones and the length is the size to allocate. The controller fills the header and the fixed
     ones (geometry, limits, weights, command bounds, slew, feedback_in's fixed part, the centre
     line and the speed table)."""
-    (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds, slew,
-     feedback_in, breaks, cx, cy, stations, speeds, o) = _command_part(buf, n_int, m, n_breaks, n_stations)
+    (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, sens_x, sens_u, dx0, x0, geometry, limits,
+     command_bounds, slew, feedback_in, breaks, cx, cy, stations, speeds, o) = _command_part(buf, n_int, m, n_breaks,
+                                                                                             n_stations)
     n_u = 2 * n_int
     ends = _take(buf, o, n_int * 6).reshape((n_int, 6))
     o += n_int * 6
@@ -172,9 +181,9 @@ def workspace(buf, n_int, m, n_breaks, n_stations):
     o += n_int + 1
     weights = _take(buf, o, 9)
     o += 9
-    return (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds,
-            slew, feedback_in, breaks, cx, cy, stations, speeds, ends, a, b, errors, error_jac, bounds, speed_ref, r0, rj,
-            r_dx0, gm, cm, phi, cost, node_speeds, weights, o)
+    return (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, sens_x, sens_u, dx0, x0, geometry, limits,
+            command_bounds, slew, feedback_in, breaks, cx, cy, stations, speeds, ends, a, b, errors, error_jac, bounds,
+            speed_ref, r0, rj, r_dx0, gm, cm, phi, cost, node_speeds, weights, o)
 
 
 @kernel
@@ -230,17 +239,21 @@ def shift_plan(xs, us, x0, inside, node, span, offset, inputs, new_xs, new_us):
 def condense(xs, us, ideal_u, u_prev, held, held_beta, u_guess, feedback_in, lengths, taus, predict_step, centre, ideal, p, weights, limits,
              geometry, lane_bound, box_table, box_reach, stations, speeds, rate_pairs, with_obstacles, per_beta,
              factorise, ends, a, b, errors, error_jac, sides, bounds, speed_ref, h, g, c, rhs, lower,
-             upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv, work):
+             upper, r0, rj, r_dx0, c_dx0, g_dx0, gm, cm, phi, linv, work, lam, z, sens_x, sens_u):
     """The preparation around the plan (xs, us): the QP of one Gauss-Newton iteration condensed
     into the arrays (`build_qp`), the braking steps' box (`NoPassageBrake.bound`: `held` with
     `held_beta` while braking to a stop) and, with `factorise`, L^-1 of its H into linv and
-    into work (J' as the feedback's solve starts, `dual_active_set`, off the command's path).
-    ideal_u: the ideal line's parameters at the nodes (warm start, updated). Into feedback_in
-    what `command_in` reads of this sample: u_guess (the measurement's projection starts there),
-    whether the QP is there, the plan's first node and input, the held command u_prev. Returns
-    OK, OUT_OF_DOMAIN (the plan leaves the model's domain: nothing else done) or NO_QP."""
+    into work (J' as the feedback's solve starts, `dual_active_set`, off the command's path),
+    and the QP solved at the predicted state with how its solution moves with the measurement
+    (`qp.predict_solution`, into sens_x and sens_u; lam and z its scratch), which the feedback
+    checks before it solves. ideal_u: the ideal line's parameters at the nodes (warm start,
+    updated). Into feedback_in what `command_in` reads of this sample: u_guess (the
+    measurement's projection starts there), whether the QP is there, the plan's first node and
+    input, the held command u_prev, the predicted solution's active set. Returns OK,
+    OUT_OF_DOMAIN (the plan leaves the model's domain: nothing else done) or NO_QP."""
     feedback_in[IN_GUESS] = u_guess
     feedback_in[IN_FINITE] = 0.0
+    feedback_in[IN_ACTIVE] = -1.0
     for i in range(6):
         feedback_in[IN_NODE + i] = xs[0, i]
     for j in range(2):
@@ -260,21 +273,40 @@ def condense(xs, us, ideal_u, u_prev, held, held_beta, u_guess, feedback_in, len
         n = linv.shape[0]
         work[:n] = linv
     _braking_box(xs, us, lengths, speed_ref, per_beta, held, held_beta, lower, upper)
+    if ready and factorise:
+        feedback_in[IN_ACTIVE], feedback_in[IN_PREDICTED_STEPS] = predict_solution(
+            linv, g, c, rhs, lower, upper, c_dx0, g_dx0, with_obstacles, int(feedback_in[IN_STEPS]), work, lam, z,
+            sens_x, sens_u)
     feedback_in[IN_FINITE] = 1.0 if ready else 0.0
     return OK if ready else NO_QP
 
 
 @kernel
-def feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_weights, dense, max_steps, rj, r0,
-             r_dx0, c_dx0, g_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, dx0, new_xs, new_us,
+def _solve_moved(fin, dx0, shifts, h, linv, g, c, rhs, lower, upper, work, lam, z, sens_x, sens_u, start):
+    """The QP moved to the measurement (`feedback_rows`: by dx0 and the lane rows' shifts)
+    solved into z: the solution `condense` prepared moved with it, where it is the QP's
+    (`qp.predicted_solution`), else by the active-set method (`qp.solve_condensed`, `start` as
+    there). Returns (solved, active-set steps: the preparation's where its solution served)."""
+    active = int(fin[IN_ACTIVE])
+    if active >= 0 and predicted_solution(active, dx0, shifts, sens_x, sens_u, c, rhs, lower, upper, z, lam):
+        return True, int(fin[IN_PREDICTED_STEPS])
+    return solve_condensed(fin[IN_DENSE] != 0.0, h, linv, g, c, rhs, lower, upper, int(fin[IN_STEPS]), work, lam, z,
+                           start)
+
+
+@kernel
+def feedback(x0, xs, us, geometry, lane_bound, with_obstacles, limits, slack_weights, fin, rj, r0, r_dx0, c_dx0,
+             g_dx0, h, g, c, rhs, lower, upper, gm, cm, phi, linv, work, lam, z, sens_x, sens_u, dx0, new_xs, new_us,
              cost):
     """The QP `condense` prepared around the plan (xs, us), moved to the measurement x0
-    (`feedback_qp`) and solved by the dual active-set method: from the prepared L^-1 with the
-    bounds as bounds, or (`dense`, the reference) factorising H here with every bound a dense
-    row. On success the new plan into new_xs, new_us and its cost (`step_plan`). Returns
-    (solved, active-set steps, largest input step)."""
-    feedback_qp(x0, xs[0], geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g, rhs, dx0)
-    solved, steps = solve_condensed(dense, h, linv, g, c, rhs, lower, upper, max_steps, work, lam, z)
+    (`feedback_qp`) and solved (`_solve_moved`): the prepared solution moved with it, or the
+    dual active-set method from the prepared L^-1 with the bounds as bounds, or (the reference,
+    fin[IN_DENSE]) factorising H here with every bound a dense row. On success the new plan
+    into new_xs, new_us and its cost (`step_plan`). Returns (solved, active-set steps, largest
+    input step)."""
+    shifts = feedback_qp(x0, xs[0], geometry, lane_bound, with_obstacles, rj, r0, r_dx0, c_dx0, g_dx0, g, rhs, dx0)
+    solved, steps = _solve_moved(fin, dx0, shifts, h, linv, g, c, rhs, lower, upper, work, lam, z, sens_x, sens_u,
+                                 True)
     if not solved:
         return False, steps, 0.0
     largest = step_plan(z, dx0, xs, us, gm, cm, phi, r0, rj, limits, slack_weights, new_xs, new_us, cost)
@@ -329,17 +361,17 @@ def command_in(state, buf):
     (status, active-set steps, delta, beta, the measurement's centre-line parameter and
     speed); the status NOT_STEERABLE (nothing done), FALLBACK (no QP or it failed:
     `complete_in` decides the command), CONVERGED or MAX_ITERATIONS."""
-    (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, dx0, x0, geometry, limits, command_bounds, slew, fin,
-     breaks, cx, cy, stations, speeds, _) = _command_views(buf)
+    (h, g, c, rhs, lower, upper, c_dx0, g_dx0, linv, work, lam, z, sens_x, sens_u, dx0, x0, geometry, limits,
+     command_bounds, slew, fin, breaks, cx, cy, stations, speeds, _) = _command_views(buf)
     if not steerable(state):
         return NOT_STEERABLE, 0, 0.0, 0.0, 0.0, 0.0
     global_to_frenet_into(state, LineArrays(breaks, cx, cy), fin[IN_GUESS], x0)
     if fin[IN_FINITE] == 0.0:
         return FALLBACK, 0, 0.0, 0.0, x0[U], x0[VX]
-    feedback_rows(x0, fin[IN_NODE:IN_NODE + 6], geometry, fin[IN_LANE], fin[IN_OBSTACLES] != 0.0, c_dx0, g_dx0, g,
-                  rhs, dx0)
-    solved, steps = solve_condensed(fin[IN_DENSE] != 0.0, h, linv, g, c, rhs, lower, upper, int(fin[IN_STEPS]), work,
-                                    lam, z, False)  # J' prepared in work by `condense`
+    shifts = feedback_rows(x0, fin[IN_NODE:IN_NODE + 6], geometry, fin[IN_LANE], fin[IN_OBSTACLES] != 0.0, c_dx0,
+                           g_dx0, g, rhs, dx0)
+    solved, steps = _solve_moved(fin, dx0, shifts, h, linv, g, c, rhs, lower, upper, work, lam, z, sens_x, sens_u,
+                                 False)  # J' prepared in work by `condense`
     if not solved:
         return FALLBACK, 0, 0.0, 0.0, x0[U], x0[VX]
     largest = 0.0
@@ -366,8 +398,8 @@ def complete_in(status, with_finish, xs, us, plan_xs, plan_us, u_prev, p, inside
     command, predicted and predicted_global. Returns the slip angles and the command (both
     with `with_finish`) and the cost (position, orientation, speed, slip, total; not written
     when falling back)."""
-    (_, _, _, _, _, _, _, _, _, _, _, z, dx0, x0, geometry, limits, command_bounds, slew, fin, breaks, cx, cy, stations,
-     speeds, _, _, _, _, _, _, _, r0, rj, r_dx0, gm, cm, phi, cost, node_speeds, weights, _) = _views(buf)
+    (_, _, _, _, _, _, _, _, _, _, _, z, _, _, dx0, x0, geometry, limits, command_bounds, slew, fin, breaks, cx, cy,
+     stations, speeds, _, _, _, _, _, _, _, r0, rj, r_dx0, gm, cm, phi, cost, node_speeds, weights, _) = _views(buf)
     if status == FALLBACK:
         shift_plan(plan_xs, plan_us, x0, inside, node, span, offset, inputs, new_xs, new_us)
     else:

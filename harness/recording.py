@@ -20,7 +20,8 @@ KiB per chunk (a batch of one entity) until the file closes, the RRD footer's ma
 wait the 7-15 ms a batch takes to build and encode (the footprints' line strips most of it).
 The layout is stored when the recording closes (also after Ctrl-C and SIGTERM; a killed process
 leaves the viewer's default), framed on the region travelled, with y ranges that hold the bounds
-and the data: rerun 0.41's reader does not tell which of two stored layouts came last.
+and the data: rerun 0.41's reader does not tell which of two stored layouts came last. Its rows
+are built once a process (`_layout`) and each run's values put in.
 A closed recorder leaves nothing behind in a long-lived process (`close`). rerun is imported and
 the file opened when the step rows go past the initial state (or at the close; a paced loop's at
 once), not before the run's first step: the events until then wait in a list. Opened then and
@@ -28,6 +29,7 @@ not at the first batch, a run killed (SIGKILL) after its first steps leaves the 
 world and its events in run.rrd, as it did when the file opened before the run.
 """
 
+import functools
 import importlib.util
 import json
 import math
@@ -259,48 +261,60 @@ def _plot_range(origin: str, extents: Extents, bounds: list[Bound], entries: int
     return low, low + (high - low) / (1.0 - band)
 
 
-def blueprint(scenario: Scenario, extents: Extents | None = None):
-    """The layout stored in every recording: framed on `extents` (the run so far) or, without
-    them, on the road ahead and the bounds."""
+class _LayoutRows:
+    """What rrb's `_log_to_stream` logs, kept instead of sent: each entity's row, its components
+    (descriptor: arrow array) by (blueprint path, static), in the order logged."""
+
+    def __init__(self):
+        self.rows: dict[tuple[str, bool], dict] = {}
+
+    def log(self, path: str, entity, static: bool = False) -> None:
+        self.rows[path, static] = {batch.component_descriptor(): batch.as_arrow_array()
+                                   for batch in entity.as_component_batches()}
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The stored layout's rows as rrb builds them, and where the run's values go: the plots'
+    views by origin and the X-Y path's view (blueprint paths)."""
+
+    rows: dict
+    plots: dict
+    path_view: str
+
+
+@functools.cache
+def _layout() -> _Layout:
+    """The layout built once a process (its containers' and views' ids with it, as random as
+    rrb's), with placeholders where `layout_rows` puts a run's values: the plots' titles, legends
+    and y ranges, the path view's name and bounds. Built and logged through rrb at every close,
+    it took a run about 9 ms of CPU (table3, one core); the run's values put in, 0.5 ms."""
     import rerun.blueprint as rrb
 
-    extents = extents or Extents()
-    bounds = judged_bounds(scenario)
     trail = [rrb.VisibleTimeRange(timeline, start=rrb.TimeRangeBoundary.infinite(),
                                   end=rrb.TimeRangeBoundary.cursor_relative()) for timeline in ("sim_time", "step")]
     whole_run = rrb.TimeAxis(link="LinkToGlobal", view_range=rrb.TimeRange(
         start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()))
-    plots = []
-    for title, origin in PLOTS:
-        entries = _legend(origin, scenario, bounds)
-        y = _plot_range(origin, extents, bounds, entries)
-        off_scale = {abs(b.value) for b in bounds if b.entity.startswith(origin + "/") and y
-                     and not y[0] <= b.value <= y[1]}
-        title += "".join(f", limit ±{value:.3g} off scale" for value in sorted(off_scale))
-        plots.append(rrb.TimeSeriesView(
-            name=title, origin=origin, axis_x=whole_run,
-            plot_legend=rrb.PlotLegend(corner="RightTop" if origin in DECAYING else "LeftTop", visible=bool(entries)),
-            axis_y=rrb.ScalarAxis(range=y, zoom_lock=False) if y else None))
-    # the world is drawn under `world`, which flips Y (the viewer's 2D Y points down) and
-    # stretches it: the path view's bounds are in that frame
-    x_range, y_range, stretch = _path_frame(scenario, extents)
-    path_y = (-y_range[1] * stretch, -y_range[0] * stretch)
-    path_name = "X-Y path" + (f" (Y stretched ×{stretch})" if stretch > 1 else "")
+    plots = {origin: rrb.TimeSeriesView(
+        name=title, origin=origin, axis_x=whole_run, axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=False),
+        plot_legend=rrb.PlotLegend(corner="RightTop" if origin in DECAYING else "LeftTop", visible=True))
+        for title, origin in PLOTS}
+    path_view = rrb.Spatial2DView(name="X-Y path", origin="/", time_ranges=trail,
+                                  contents=["+ /world/**", "- /world/vehicle/footprint"],
+                                  visual_bounds=rrb.VisualBounds2D(x_range=(0.0, 1.0), y_range=(0.0, 1.0)))
     half_x, half_y = FOLLOW_SPAN[0] / 2, FOLLOW_SPAN[1] / 2
     columns = rrb.TextLogColumns(
         timeline_columns=[rrb.encodings.TimelineColumn("sim_time"), rrb.encodings.TimelineColumn("step", visible=False)],
         text_log_columns=["LogLevel", "EntityPath", "Body"])
-    return rrb.Blueprint(
+    layout = rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name=path_name, origin="/", time_ranges=trail,
-                                  contents=["+ /world/**", "- /world/vehicle/footprint"],
-                                  visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=path_y)),
+                path_view,
                 rrb.Spatial2DView(name="Following the car", origin="world/follow", contents=["+ /world/**"],
                                   visual_bounds=rrb.VisualBounds2D(x_range=(-half_x, half_x), y_range=(-half_y, half_y))),
                 row_shares=[5, 3],
             ),
-            rrb.Vertical(rrb.Grid(*plots, grid_columns=2),
+            rrb.Vertical(rrb.Grid(*plots.values(), grid_columns=2),
                          rrb.TextLogView(name="Events", origin="events", columns=columns), row_shares=[6, 1]),
             rrb.Vertical(rrb.TextDocumentView(name="Evaluation", origin="evaluation"),
                          rrb.TextDocumentView(name="Scenario", origin="scenario"), row_shares=[3, 2]),
@@ -309,10 +323,47 @@ def blueprint(scenario: Scenario, extents: Extents | None = None):
         rrb.TimePanel(timeline="sim_time", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
+    rows = _LayoutRows()
+    layout._log_to_stream(rows)
+    return _Layout(rows.rows, {origin: view.blueprint_path() for origin, view in plots.items()},
+                   path_view.blueprint_path())
 
 
-def _send_blueprint(rr, stream, layout) -> None:
-    """Store the layout in the recording, as `stream.send_blueprint(layout)` does, but
+def layout_rows(scenario: Scenario, extents: Extents | None = None) -> dict:
+    """The rows of the layout stored in every recording ((blueprint path, static): components):
+    framed on `extents` (the run so far) or, without them, on the road ahead and the bounds."""
+    import pyarrow as pa
+
+    layout, extents, bounds = _layout(), extents or Extents(), judged_bounds(scenario)
+    rows = dict(layout.rows)
+
+    def put(path: str, component: str, value) -> None:  # the value as the placeholder's arrow type
+        rows[path, False] = {descriptor: pa.array([value], array.type) if descriptor.component == component else array
+                             for descriptor, array in rows[path, False].items()}
+
+    for title, origin in PLOTS:
+        path, entries = layout.plots[origin], _legend(origin, scenario, bounds)
+        y = _plot_range(origin, extents, bounds, entries)
+        off_scale = {abs(b.value) for b in bounds if b.entity.startswith(origin + "/") and y
+                     and not y[0] <= b.value <= y[1]}
+        put(path, "ViewBlueprint:display_name",
+            title + "".join(f", limit ±{value:.3g} off scale" for value in sorted(off_scale)))
+        put(f"{path}/PlotLegend", "PlotLegend:visible", bool(entries))
+        if y:
+            put(f"{path}/ScalarAxis", "ScalarAxis:range", y)
+        else:  # no data yet: the viewer's own range
+            del rows[f"{path}/ScalarAxis", False]
+    # the world is drawn under `world`, which flips Y (the viewer's 2D Y points down) and
+    # stretches it: the path view's bounds are in that frame
+    x_range, y_range, stretch = _path_frame(scenario, extents)
+    put(layout.path_view, "ViewBlueprint:display_name", "X-Y path" + (f" (Y stretched ×{stretch})" if stretch > 1 else ""))
+    put(f"{layout.path_view}/VisualBounds2D", "VisualBounds2D:range",
+        {"x_range": x_range, "y_range": (-y_range[1] * stretch, -y_range[0] * stretch)})
+    return rows
+
+
+def _send_layout(rr, stream, rows: dict) -> None:
+    """Store the layout's rows in the recording, as `stream.send_blueprint(layout)` does, but
     releasing the blueprint's own stream afterwards: rerun's (0.41) in-memory blueprint stream
     and its storage refer to each other, so that stream and its two threads (about 1 MiB) would
     stay for the life of the process. Disconnecting it breaks the cycle."""
@@ -321,7 +372,9 @@ def _send_blueprint(rr, stream, layout) -> None:
     stream_of_layout = RecordingStream._from_native(rr.bindings.new_blueprint(
         application_id=APPLICATION_ID, make_default=False, make_thread_default=False, default_enabled=True))
     stream_of_layout.set_time("blueprint", sequence=0)
-    layout._log_to_stream(stream_of_layout)
+    native = stream_of_layout.to_native()
+    for (path, static), components in rows.items():
+        rr.bindings.log_arrow_msg(path, components=components, static_=static, recording=native)
     memory = stream_of_layout.memory_recording()
     rr.bindings.send_blueprint(memory.storage, True, True, recording=stream.to_native())
     stream_of_layout.disconnect()
@@ -717,7 +770,7 @@ class RerunRecorder:
                 try:
                     stretch = _path_frame(self.scenario, self.extents)[2]
                     self._send([self._world_transform(stretch)])
-                    _send_blueprint(self.rr, self.stream, blueprint(self.scenario, self.extents))
+                    _send_layout(self.rr, self.stream, layout_rows(self.scenario, self.extents))
                 finally:
                     self.stream.disconnect()
                     self.stream = None

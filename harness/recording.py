@@ -362,6 +362,29 @@ def layout_rows(scenario: Scenario, extents: Extents | None = None) -> dict:
     return rows
 
 
+@functools.lru_cache(maxsize=16)
+def _style_chunks(series: tuple, bounds: tuple) -> tuple:
+    """Each series' style and each bound's ((entity, Series) and Bound pairs): static chunks built
+    once a process for each set, which runs of a scenario and most of a sweep's share (about 3 ms
+    of a run's CPU built each time); two batches of SeriesLines, a row of them to each entity."""
+    import rerun as rr
+
+    def rows(entities: list[str], columns) -> list:  # row k of the columns to entities[k]
+        arrays = [(column.component_descriptor(), column.as_arrow_array()) for column in columns]
+        return [rr.chunk.Chunk.from_columns(entity, [], [_Column(descriptor, array[k:k + 1])
+                                                         for descriptor, array in arrays])
+                for k, entity in enumerate(entities)]
+
+    styles = [style for _, style in series]
+    return (*rows([entity for entity, _ in series], rr.SeriesLines.columns(
+                names=[style.name for style in styles], colors=[style.colour for style in styles],
+                widths=[1.25 if style.held else 2.0 for style in styles],
+                interpolation_mode=["StepAfter" if style.held else "Linear" for style in styles])),
+            *rows([bound.entity for bound in bounds], rr.SeriesLines.columns(
+                names=[bound.name for bound in bounds], colors=[bound.colour for bound in bounds],
+                widths=[1.0] * len(bounds))))
+
+
 def _send_layout(rr, stream, rows: dict) -> None:
     """Store the layout's rows in the recording, as `stream.send_blueprint(layout)` does, but
     releasing the blueprint's own stream afterwards: rerun's (0.41) in-memory blueprint stream
@@ -540,7 +563,8 @@ class RerunRecorder:
             self.closed = True  # nothing to close: no file
             raise LkfmuError(f"{self.path}: cannot write the recording: {error}") from None
         self.stream = stream
-        self._send([*self._static_world(self.scenario), *self._static_styles(),
+        styles = _style_chunks(tuple(recorded_series(self.scenario).items()), tuple(self.bounds))
+        self._send([*self._static_world(self.scenario), *styles,
                     self._static("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
                                                              media_type="text/markdown"))])
         for event in self._early_events:
@@ -594,26 +618,6 @@ class RerunRecorder:
                                                          labels=[f"gate {k + 1}" for k in range(len(gates))])),
             ]
         return chunks
-
-    def _static_styles(self) -> list:
-        """Each series' style and each bound's: two batches of SeriesLines built at once, a row of
-        them to each entity."""
-        rr, series = self.rr, recorded_series(self.scenario)
-        held = [style.held for style in series.values()]
-        return [*self._static_rows(list(series), rr.SeriesLines.columns(
-                    names=[style.name for style in series.values()], colors=[style.colour for style in series.values()],
-                    widths=[1.25 if h else 2.0 for h in held],
-                    interpolation_mode=["StepAfter" if h else "Linear" for h in held])),
-                *self._static_rows([bound.entity for bound in self.bounds], rr.SeriesLines.columns(
-                    names=[bound.name for bound in self.bounds], colors=[bound.colour for bound in self.bounds],
-                    widths=[1.0] * len(self.bounds)))]
-
-    def _static_rows(self, entities: list[str], columns) -> list:
-        """Static chunks: row k of `columns` (an archetype's `columns`, a row an entity) to entities[k]."""
-        arrays = [(column.component_descriptor(), column.as_arrow_array()) for column in columns]
-        return [self.rr.chunk.Chunk.from_columns(entity, [], [_Column(descriptor, array[k:k + 1])
-                                                              for descriptor, array in arrays])
-                for k, entity in enumerate(entities)]
 
     def _static(self, entity: str, archetype):
         """The chunk of `log(entity, archetype, static=True)`'s row: sent with others at once, without

@@ -385,6 +385,81 @@ def _style_chunks(series: tuple, bounds: tuple) -> tuple:
                 widths=[1.0] * len(bounds))))
 
 
+def _static(rr, entity: str, archetype):
+    """The chunk of `log(entity, archetype, static=True)`'s row: sent with others at once, without
+    the batcher, which costs a static row several times what its chunk costs."""
+    return rr.chunk.Chunk.from_columns(entity, [], [
+        rr.ComponentColumn(batch.component_descriptor(), batch, lengths=[len(batch.as_arrow_array())])
+        for batch in archetype.as_component_batches()])
+
+
+class _Drawn(NamedTuple):
+    """What the world draws of a scenario: the road's lines (centre, ideal line, lane edges),
+    the obstacles' names and closed outlines, the gates; equal to another with the same values."""
+
+    lines: tuple
+    names: tuple
+    boxes: tuple
+    gates: tuple
+
+    def _key(self) -> tuple:
+        arrays = (*self.lines, *self.boxes)
+        return self.names, self.gates, tuple(a.shape for a in arrays), b"".join(a.tobytes() for a in arrays)
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return self._key() == other._key()
+
+
+@functools.lru_cache(maxsize=16)
+def _world_chunks(drawn: _Drawn) -> tuple:
+    """The world's static chunks but its transform: the vehicle's styles, the road, the obstacles
+    with their labels, the gates with their cones; built once a process for each world drawn
+    (runs of a scenario and a sweep's on one road share them), which took a run 4-6 ms of CPU."""
+    import rerun as rr
+
+    static, points = functools.partial(_static, rr), rr.Radius.ui_points
+    centre, ideal, left, right = drawn.lines
+    chunks = [
+        static("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
+                                                                     draw_order=40)),
+        static("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
+                                                                      draw_order=35)),
+        static("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50)),
+        static("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75), draw_order=10)),
+        static("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
+                                                          draw_order=20)),
+        static("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0), draw_order=30)),
+    ]
+    if drawn.boxes:
+        chunks.append(static("world/obstacles", rr.LineStrips2D(list(drawn.boxes), colors=OBSTACLE_COLOUR,
+                                                                radii=points(1.5), draw_order=25)))
+        # labels beside the boxes, not over the path: 1 m beyond the box's side away from the centre line
+        anchors = []
+        for box in drawn.boxes:
+            x, y = box[:-1].mean(axis=0)
+            outward = y >= centre[np.argmin(np.abs(centre[:, 0] - x)), 1]
+            anchors.append([x, box[:, 1].max() + 1.0 if outward else box[:, 1].min() - 1.0])
+        chunks.append(static("world/obstacles/labels", rr.Points2D(
+            anchors, radii=points(0.1), colors=OBSTACLE_COLOUR, labels=list(drawn.names), show_labels=True)))
+    gates = drawn.gates
+    if gates:
+        lines = [[[g.x_start, g.y + side * g.width / 2], [g.x_end, g.y + side * g.width / 2]]
+                 for g in gates for side in (-1, 1)]
+        cones = [point for line in lines for point in _cones(*line)]
+        chunks += [
+            static("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0),
+                                                             draw_order=26)),
+            static("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27)),
+            static("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
+                                                     radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
+                                                     labels=[f"gate {k + 1}" for k in range(len(gates))])),
+        ]
+    return tuple(chunks)
+
+
 def _send_layout(rr, stream, rows: dict) -> None:
     """Store the layout's rows in the recording, as `stream.send_blueprint(layout)` does, but
     releasing the blueprint's own stream afterwards: rerun's (0.41) in-memory blueprint stream
@@ -565,66 +640,19 @@ class RerunRecorder:
         self.stream = stream
         styles = _style_chunks(tuple(recorded_series(self.scenario).items()), tuple(self.bounds))
         self._send([*self._static_world(self.scenario), *styles,
-                    self._static("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
+                    _static(rr, "scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
                                                              media_type="text/markdown"))])
         for event in self._early_events:
             self._log_event(*event)
         self._early_events.clear()
 
     def _static_world(self, scenario: Scenario) -> list:
-        rr, road = self.rr, scenario.road
+        road = scenario.road
         _, centre = road.centre.sample(0.25)
         _, ideal = road.ideal_line.sample(0.25)
-        left, right = road.lane_edges(0.25)
-        static, points = self._static, rr.Radius.ui_points
-        chunks = [
-            self._world_transform(1),
-            static("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
-                                                                         draw_order=40)),
-            static("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
-                                                                          draw_order=35)),
-            static("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50)),
-            static("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75),
-                                                        draw_order=10)),
-            static("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
-                                                              draw_order=20)),
-            static("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0),
-                                                            draw_order=30)),
-        ]
-        if road.obstacles:
-            boxes = [_closed(o.box.corners()) for o in road.obstacles]
-            chunks.append(static("world/obstacles", rr.LineStrips2D(boxes, colors=OBSTACLE_COLOUR, radii=points(1.5),
-                                                                    draw_order=25)))
-            # labels beside the boxes, not over the path: 1 m beyond the box's side away from the centre line
-            anchors = []
-            for box in boxes:
-                x, y = box[:-1].mean(axis=0)
-                outward = y >= centre[np.argmin(np.abs(centre[:, 0] - x)), 1]
-                anchors.append([x, box[:, 1].max() + 1.0 if outward else box[:, 1].min() - 1.0])
-            chunks.append(static("world/obstacles/labels", rr.Points2D(
-                anchors, radii=points(0.1), colors=OBSTACLE_COLOUR, labels=[o.name for o in road.obstacles],
-                show_labels=True)))
-        gates = _gates(scenario)
-        if gates:
-            lines = [[[g.x_start, g.y + side * g.width / 2], [g.x_end, g.y + side * g.width / 2]]
-                     for g in gates for side in (-1, 1)]
-            cones = [point for line in lines for point in _cones(*line)]
-            chunks += [
-                static("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0),
-                                                                 draw_order=26)),
-                static("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27)),
-                static("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
-                                                         radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
-                                                         labels=[f"gate {k + 1}" for k in range(len(gates))])),
-            ]
-        return chunks
-
-    def _static(self, entity: str, archetype):
-        """The chunk of `log(entity, archetype, static=True)`'s row: sent with others at once, without
-        the batcher, which costs a static row several times what its chunk costs."""
-        return self.rr.chunk.Chunk.from_columns(entity, [], [
-            self.rr.ComponentColumn(batch.component_descriptor(), batch, lengths=[len(batch.as_arrow_array())])
-            for batch in archetype.as_component_batches()])
+        return [self._world_transform(1), *_world_chunks(_Drawn(
+            (centre, ideal, *road.lane_edges(0.25)), tuple(o.name for o in road.obstacles),
+            tuple(_closed(o.box.corners()) for o in road.obstacles), tuple(_gates(scenario))))]
 
     def add_steps(self, rows: np.ndarray) -> None:
         if self.stream is None and self.step_rows.count + len(rows) > 1:
@@ -756,7 +784,7 @@ class RerunRecorder:
         """Store the evaluation and close the file."""
         self.flush()
         self._open()
-        self._send([self._static("evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
+        self._send([_static(self.rr, "evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
                                                                      media_type="text/markdown"))])
         self.close()
 
@@ -783,7 +811,7 @@ class RerunRecorder:
                     self.rr.bindings.flush_and_cleanup_orphaned_recordings()
 
     def _world_transform(self, stretch: int):
-        return self._static("world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]))
+        return _static(self.rr, "world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]))
 
 
 def _cones(start, end, spacing: float = 5.0) -> list:

@@ -356,16 +356,17 @@ def test_recordings_in_one_process_each_carry_the_layout_and_leave_no_threads(ru
 
 def test_a_run_recorded_after_another_stores_what_a_process_of_its_own_stores(run, tmp_path):
     """The layout's rows are built once a process (each run's titles, legends, ranges and bounds
-    put in) and the series' styles once for each set of series and bounds: a run without
-    obstacles recorded after table4's (with them) in this process stores the layout and styles
-    that a process of its own stores for it."""
+    put in), the series' styles once for each set of series and bounds, the world once for each
+    road: a run on another road, without obstacles, recorded after table4's in this process
+    stores the layout, styles and world that a process of its own stores for it."""
     def views(path):  # view name -> fields, and the panels; the containers' ids differ by process
         return {name: fields for name, fields in stored_layout(path).items()
                 if not name.startswith(("/container/", "/viewport"))}
 
-    def styles(path):  # entity -> its series' name, colour, width, interpolation
-        return {entity: {name: values for name, values in columns.items() if name.startswith("SeriesLines:")}
-                for entity, columns in read_rrd(path)["entities"].items() if "SeriesLines:names" in columns}
+    def statics(path):  # the series' styles and the world's road and obstacles, by entity, RowIds aside
+        return {entity: {name: values for name, values in columns.items() if name != "row_id"}
+                for entity, columns in read_rrd(path)["entities"].items()
+                if "SeriesLines:names" in columns or entity.startswith(("/world/road/", "/world/obstacles"))}
 
     assert main(["simulate", "straight_3", "--out", str(tmp_path / "after"), "--quiet"]) == 0
     subprocess.run([sys.executable, "-m", "harness.cli", "simulate", "straight_3", "--out", str(tmp_path / "alone"),
@@ -374,9 +375,10 @@ def test_a_run_recorded_after_another_stores_what_a_process_of_its_own_stores(ru
     assert views(after) == views(alone)
     assert view(views(after), "X-Y path")["VisualBounds2D:range"] != view(views(run[0] / "run.rrd"), "X-Y path")[
         "VisualBounds2D:range"]
-    assert styles(after) == styles(alone)
-    obstacles = {"/signals/risk_time/time_to_collision", "/signals/risk_distance/contact"}
-    assert obstacles <= set(styles(run[0] / "run.rrd")) and not obstacles & set(styles(after))
+    assert statics(after) == statics(alone)
+    obstacles = {"/signals/risk_time/time_to_collision", "/signals/risk_distance/contact", "/world/obstacles"}
+    assert obstacles <= set(statics(run[0] / "run.rrd")) and not obstacles & set(statics(after))
+    assert statics(after)["/world/road/centre"] != statics(run[0] / "run.rrd")["/world/road/centre"]
 
 
 def _like(image: np.ndarray, colour, tolerance: float) -> np.ndarray:

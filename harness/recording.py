@@ -13,7 +13,8 @@ row) when a batch has gathered and when the recording closes, which also happens
 and SIGTERM; a batch's chunks go out in one `send_chunks` call. The static rows (the world, the
 styles, the texts) are chunks of their own too, sent together, not logged through rerun's
 batcher, which costs a static row (0.41, at the file's close) several times what its chunk
-costs. Batches are large because rerun's file encoder (0.41) keeps an index entry of one to two
+costs; the world's and the styles' are built once a process for each road and set of series
+and bounds (`_world_chunks`, `_style_chunks`). Batches are large because rerun's file encoder (0.41) keeps an index entry of one to two
 KiB per chunk (a batch of one entity) until the file closes, the RRD footer's manifest: a
 10-minute run at 1 ms in 512-row batches grew by 30 MiB. A paced loop (a bus node, `run
 --realtime`) sends smaller ones, from a thread of its own (`_Sender`), so that the loop does not

@@ -13,14 +13,16 @@ row) when a batch has gathered and when the recording closes, which also happens
 and SIGTERM; a batch's chunks go out in one `send_chunks` call. The static rows (the world, the
 styles, the texts) are chunks of their own too, sent together, not logged through rerun's
 batcher, which costs a static row (0.41, at the file's close) several times what its chunk
-costs. Batches are large because rerun's file encoder (0.41) keeps an index entry of one to two
+costs; the world's and the styles' are built once a process for each road and set of series
+and bounds (`_world_chunks`, `_style_chunks`). Batches are large because rerun's file encoder (0.41) keeps an index entry of one to two
 KiB per chunk (a batch of one entity) until the file closes, the RRD footer's manifest: a
 10-minute run at 1 ms in 512-row batches grew by 30 MiB. A paced loop (a bus node, `run
 --realtime`) sends smaller ones, from a thread of its own (`_Sender`), so that the loop does not
 wait the 7-15 ms a batch takes to build and encode (the footprints' line strips most of it).
 The layout is stored when the recording closes (also after Ctrl-C and SIGTERM; a killed process
 leaves the viewer's default), framed on the region travelled, with y ranges that hold the bounds
-and the data: rerun 0.41's reader does not tell which of two stored layouts came last.
+and the data: rerun 0.41's reader does not tell which of two stored layouts came last. Its rows
+are built once a process (`_layout`) and each run's values put in.
 A closed recorder leaves nothing behind in a long-lived process (`close`). rerun is imported and
 the file opened when the step rows go past the initial state (or at the close; a paced loop's at
 once), not before the run's first step: the events until then wait in a list. Opened then and
@@ -28,6 +30,7 @@ not at the first batch, a run killed (SIGKILL) after its first steps leaves the 
 world and its events in run.rrd, as it did when the file opened before the run.
 """
 
+import functools
 import importlib.util
 import json
 import math
@@ -259,48 +262,60 @@ def _plot_range(origin: str, extents: Extents, bounds: list[Bound], entries: int
     return low, low + (high - low) / (1.0 - band)
 
 
-def blueprint(scenario: Scenario, extents: Extents | None = None):
-    """The layout stored in every recording: framed on `extents` (the run so far) or, without
-    them, on the road ahead and the bounds."""
+class _LayoutRows:
+    """What rrb's `_log_to_stream` logs, kept instead of sent: each entity's row, its components
+    (descriptor: arrow array) by (blueprint path, static), in the order logged."""
+
+    def __init__(self):
+        self.rows: dict[tuple[str, bool], dict] = {}
+
+    def log(self, path: str, entity, static: bool = False) -> None:
+        self.rows[path, static] = {batch.component_descriptor(): batch.as_arrow_array()
+                                   for batch in entity.as_component_batches()}
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The stored layout's rows as rrb builds them, and where the run's values go: the plots'
+    views by origin and the X-Y path's view (blueprint paths)."""
+
+    rows: dict
+    plots: dict
+    path_view: str
+
+
+@functools.cache
+def _layout() -> _Layout:
+    """The layout built once a process (its containers' and views' ids with it, as random as
+    rrb's), with placeholders where `layout_rows` puts a run's values: the plots' titles, legends
+    and y ranges, the path view's name and bounds. Built and logged through rrb at every close,
+    it took a run about 9 ms of CPU (table3, one core); the run's values put in, 0.5 ms."""
     import rerun.blueprint as rrb
 
-    extents = extents or Extents()
-    bounds = judged_bounds(scenario)
     trail = [rrb.VisibleTimeRange(timeline, start=rrb.TimeRangeBoundary.infinite(),
                                   end=rrb.TimeRangeBoundary.cursor_relative()) for timeline in ("sim_time", "step")]
     whole_run = rrb.TimeAxis(link="LinkToGlobal", view_range=rrb.TimeRange(
         start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()))
-    plots = []
-    for title, origin in PLOTS:
-        entries = _legend(origin, scenario, bounds)
-        y = _plot_range(origin, extents, bounds, entries)
-        off_scale = {abs(b.value) for b in bounds if b.entity.startswith(origin + "/") and y
-                     and not y[0] <= b.value <= y[1]}
-        title += "".join(f", limit ±{value:.3g} off scale" for value in sorted(off_scale))
-        plots.append(rrb.TimeSeriesView(
-            name=title, origin=origin, axis_x=whole_run,
-            plot_legend=rrb.PlotLegend(corner="RightTop" if origin in DECAYING else "LeftTop", visible=bool(entries)),
-            axis_y=rrb.ScalarAxis(range=y, zoom_lock=False) if y else None))
-    # the world is drawn under `world`, which flips Y (the viewer's 2D Y points down) and
-    # stretches it: the path view's bounds are in that frame
-    x_range, y_range, stretch = _path_frame(scenario, extents)
-    path_y = (-y_range[1] * stretch, -y_range[0] * stretch)
-    path_name = "X-Y path" + (f" (Y stretched ×{stretch})" if stretch > 1 else "")
+    plots = {origin: rrb.TimeSeriesView(
+        name=title, origin=origin, axis_x=whole_run, axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=False),
+        plot_legend=rrb.PlotLegend(corner="RightTop" if origin in DECAYING else "LeftTop", visible=True))
+        for title, origin in PLOTS}
+    path_view = rrb.Spatial2DView(name="X-Y path", origin="/", time_ranges=trail,
+                                  contents=["+ /world/**", "- /world/vehicle/footprint"],
+                                  visual_bounds=rrb.VisualBounds2D(x_range=(0.0, 1.0), y_range=(0.0, 1.0)))
     half_x, half_y = FOLLOW_SPAN[0] / 2, FOLLOW_SPAN[1] / 2
     columns = rrb.TextLogColumns(
         timeline_columns=[rrb.encodings.TimelineColumn("sim_time"), rrb.encodings.TimelineColumn("step", visible=False)],
         text_log_columns=["LogLevel", "EntityPath", "Body"])
-    return rrb.Blueprint(
+    layout = rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name=path_name, origin="/", time_ranges=trail,
-                                  contents=["+ /world/**", "- /world/vehicle/footprint"],
-                                  visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=path_y)),
+                path_view,
                 rrb.Spatial2DView(name="Following the car", origin="world/follow", contents=["+ /world/**"],
                                   visual_bounds=rrb.VisualBounds2D(x_range=(-half_x, half_x), y_range=(-half_y, half_y))),
                 row_shares=[5, 3],
             ),
-            rrb.Vertical(rrb.Grid(*plots, grid_columns=2),
+            rrb.Vertical(rrb.Grid(*plots.values(), grid_columns=2),
                          rrb.TextLogView(name="Events", origin="events", columns=columns), row_shares=[6, 1]),
             rrb.Vertical(rrb.TextDocumentView(name="Evaluation", origin="evaluation"),
                          rrb.TextDocumentView(name="Scenario", origin="scenario"), row_shares=[3, 2]),
@@ -309,10 +324,145 @@ def blueprint(scenario: Scenario, extents: Extents | None = None):
         rrb.TimePanel(timeline="sim_time", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
+    rows = _LayoutRows()
+    layout._log_to_stream(rows)
+    return _Layout(rows.rows, {origin: view.blueprint_path() for origin, view in plots.items()},
+                   path_view.blueprint_path())
 
 
-def _send_blueprint(rr, stream, layout) -> None:
-    """Store the layout in the recording, as `stream.send_blueprint(layout)` does, but
+def layout_rows(scenario: Scenario, extents: Extents | None = None) -> dict:
+    """The rows of the layout stored in every recording ((blueprint path, static): components):
+    framed on `extents` (the run so far) or, without them, on the road ahead and the bounds."""
+    import pyarrow as pa
+
+    layout, extents, bounds = _layout(), extents or Extents(), judged_bounds(scenario)
+    rows = dict(layout.rows)
+
+    def put(path: str, component: str, value) -> None:  # the value as the placeholder's arrow type
+        rows[path, False] = {descriptor: pa.array([value], array.type) if descriptor.component == component else array
+                             for descriptor, array in rows[path, False].items()}
+
+    for title, origin in PLOTS:
+        path, entries = layout.plots[origin], _legend(origin, scenario, bounds)
+        y = _plot_range(origin, extents, bounds, entries)
+        off_scale = {abs(b.value) for b in bounds if b.entity.startswith(origin + "/") and y
+                     and not y[0] <= b.value <= y[1]}
+        put(path, "ViewBlueprint:display_name",
+            title + "".join(f", limit ±{value:.3g} off scale" for value in sorted(off_scale)))
+        put(f"{path}/PlotLegend", "PlotLegend:visible", bool(entries))
+        if y:
+            put(f"{path}/ScalarAxis", "ScalarAxis:range", y)
+        else:  # no data yet: the viewer's own range
+            del rows[f"{path}/ScalarAxis", False]
+    # the world is drawn under `world`, which flips Y (the viewer's 2D Y points down) and
+    # stretches it: the path view's bounds are in that frame
+    x_range, y_range, stretch = _path_frame(scenario, extents)
+    put(layout.path_view, "ViewBlueprint:display_name", "X-Y path" + (f" (Y stretched ×{stretch})" if stretch > 1 else ""))
+    put(f"{layout.path_view}/VisualBounds2D", "VisualBounds2D:range",
+        {"x_range": x_range, "y_range": (-y_range[1] * stretch, -y_range[0] * stretch)})
+    return rows
+
+
+@functools.lru_cache(maxsize=16)
+def _style_chunks(series: tuple, bounds: tuple) -> tuple:
+    """Each series' style and each bound's ((entity, Series) and Bound pairs): static chunks built
+    once a process for each set, which runs of a scenario and most of a sweep's share (about 3 ms
+    of a run's CPU built each time); two batches of SeriesLines, a row of them to each entity."""
+    import rerun as rr
+
+    def rows(entities: list[str], columns) -> list:  # row k of the columns to entities[k]
+        arrays = [(column.component_descriptor(), column.as_arrow_array()) for column in columns]
+        return [rr.chunk.Chunk.from_columns(entity, [], [_Column(descriptor, array[k:k + 1])
+                                                         for descriptor, array in arrays])
+                for k, entity in enumerate(entities)]
+
+    styles = [style for _, style in series]
+    return (*rows([entity for entity, _ in series], rr.SeriesLines.columns(
+                names=[style.name for style in styles], colors=[style.colour for style in styles],
+                widths=[1.25 if style.held else 2.0 for style in styles],
+                interpolation_mode=["StepAfter" if style.held else "Linear" for style in styles])),
+            *rows([bound.entity for bound in bounds], rr.SeriesLines.columns(
+                names=[bound.name for bound in bounds], colors=[bound.colour for bound in bounds],
+                widths=[1.0] * len(bounds))))
+
+
+def _static(rr, entity: str, archetype):
+    """The chunk of `log(entity, archetype, static=True)`'s row: sent with others at once, without
+    the batcher, which costs a static row several times what its chunk costs."""
+    return rr.chunk.Chunk.from_columns(entity, [], [
+        rr.ComponentColumn(batch.component_descriptor(), batch, lengths=[len(batch.as_arrow_array())])
+        for batch in archetype.as_component_batches()])
+
+
+class _Drawn(NamedTuple):
+    """What the world draws of a scenario: the road's lines (centre, ideal line, lane edges),
+    the obstacles' names and closed outlines, the gates; equal to another with the same values."""
+
+    lines: tuple
+    names: tuple
+    boxes: tuple
+    gates: tuple
+
+    def _key(self) -> tuple:
+        arrays = (*self.lines, *self.boxes)
+        return self.names, self.gates, tuple(a.shape for a in arrays), b"".join(a.tobytes() for a in arrays)
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return self._key() == other._key()
+
+
+@functools.lru_cache(maxsize=16)
+def _world_chunks(drawn: _Drawn) -> tuple:
+    """The world's static chunks but its transform: the vehicle's styles, the road, the obstacles
+    with their labels, the gates with their cones; built once a process for each world drawn
+    (runs of a scenario and a sweep's on one road share them), which took a run 4-6 ms of CPU."""
+    import rerun as rr
+
+    static, points = functools.partial(_static, rr), rr.Radius.ui_points
+    centre, ideal, left, right = drawn.lines
+    chunks = [
+        static("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
+                                                                     draw_order=40)),
+        static("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
+                                                                      draw_order=35)),
+        static("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50)),
+        static("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75), draw_order=10)),
+        static("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
+                                                          draw_order=20)),
+        static("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0), draw_order=30)),
+    ]
+    if drawn.boxes:
+        chunks.append(static("world/obstacles", rr.LineStrips2D(list(drawn.boxes), colors=OBSTACLE_COLOUR,
+                                                                radii=points(1.5), draw_order=25)))
+        # labels beside the boxes, not over the path: 1 m beyond the box's side away from the centre line
+        anchors = []
+        for box in drawn.boxes:
+            x, y = box[:-1].mean(axis=0)
+            outward = y >= centre[np.argmin(np.abs(centre[:, 0] - x)), 1]
+            anchors.append([x, box[:, 1].max() + 1.0 if outward else box[:, 1].min() - 1.0])
+        chunks.append(static("world/obstacles/labels", rr.Points2D(
+            anchors, radii=points(0.1), colors=OBSTACLE_COLOUR, labels=list(drawn.names), show_labels=True)))
+    gates = drawn.gates
+    if gates:
+        lines = [[[g.x_start, g.y + side * g.width / 2], [g.x_end, g.y + side * g.width / 2]]
+                 for g in gates for side in (-1, 1)]
+        cones = [point for line in lines for point in _cones(*line)]
+        chunks += [
+            static("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0),
+                                                             draw_order=26)),
+            static("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27)),
+            static("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
+                                                     radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
+                                                     labels=[f"gate {k + 1}" for k in range(len(gates))])),
+        ]
+    return tuple(chunks)
+
+
+def _send_layout(rr, stream, rows: dict) -> None:
+    """Store the layout's rows in the recording, as `stream.send_blueprint(layout)` does, but
     releasing the blueprint's own stream afterwards: rerun's (0.41) in-memory blueprint stream
     and its storage refer to each other, so that stream and its two threads (about 1 MiB) would
     stay for the life of the process. Disconnecting it breaks the cycle."""
@@ -321,7 +471,9 @@ def _send_blueprint(rr, stream, layout) -> None:
     stream_of_layout = RecordingStream._from_native(rr.bindings.new_blueprint(
         application_id=APPLICATION_ID, make_default=False, make_thread_default=False, default_enabled=True))
     stream_of_layout.set_time("blueprint", sequence=0)
-    layout._log_to_stream(stream_of_layout)
+    native = stream_of_layout.to_native()
+    for (path, static), components in rows.items():
+        rr.bindings.log_arrow_msg(path, components=components, static_=static, recording=native)
     memory = stream_of_layout.memory_recording()
     rr.bindings.send_blueprint(memory.storage, True, True, recording=stream.to_native())
     stream_of_layout.disconnect()
@@ -487,87 +639,21 @@ class RerunRecorder:
             self.closed = True  # nothing to close: no file
             raise LkfmuError(f"{self.path}: cannot write the recording: {error}") from None
         self.stream = stream
-        self._send([*self._static_world(self.scenario), *self._static_styles(),
-                    self._static("scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
+        styles = _style_chunks(tuple(recorded_series(self.scenario).items()), tuple(self.bounds))
+        self._send([*self._static_world(self.scenario), *styles,
+                    _static(rr, "scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
                                                              media_type="text/markdown"))])
         for event in self._early_events:
             self._log_event(*event)
         self._early_events.clear()
 
     def _static_world(self, scenario: Scenario) -> list:
-        rr, road = self.rr, scenario.road
+        road = scenario.road
         _, centre = road.centre.sample(0.25)
         _, ideal = road.ideal_line.sample(0.25)
-        left, right = road.lane_edges(0.25)
-        static, points = self._static, rr.Radius.ui_points
-        chunks = [
-            self._world_transform(1),
-            static("world/vehicle/footprint", rr.LineStrips2D.from_fields(colors=VEHICLE_COLOUR, radii=points(1.5),
-                                                                         draw_order=40)),
-            static("world/vehicle/footprints", rr.LineStrips2D.from_fields(colors=HISTORY_COLOUR, radii=points(0.75),
-                                                                          draw_order=35)),
-            static("world/vehicle/cog", rr.Points2D.from_fields(colors=TRAIL_COLOUR, radii=points(1.5), draw_order=50)),
-            static("world/road/centre", rr.LineStrips2D([centre], colors=CENTRE_COLOUR, radii=points(0.75),
-                                                        draw_order=10)),
-            static("world/road/lane_margins", rr.LineStrips2D([left, right], colors=MARGIN_COLOUR, radii=points(1.25),
-                                                              draw_order=20)),
-            static("world/road/ideal_line", rr.LineStrips2D([ideal], colors=IDEAL_COLOUR, radii=points(1.0),
-                                                            draw_order=30)),
-        ]
-        if road.obstacles:
-            boxes = [_closed(o.box.corners()) for o in road.obstacles]
-            chunks.append(static("world/obstacles", rr.LineStrips2D(boxes, colors=OBSTACLE_COLOUR, radii=points(1.5),
-                                                                    draw_order=25)))
-            # labels beside the boxes, not over the path: 1 m beyond the box's side away from the centre line
-            anchors = []
-            for box in boxes:
-                x, y = box[:-1].mean(axis=0)
-                outward = y >= centre[np.argmin(np.abs(centre[:, 0] - x)), 1]
-                anchors.append([x, box[:, 1].max() + 1.0 if outward else box[:, 1].min() - 1.0])
-            chunks.append(static("world/obstacles/labels", rr.Points2D(
-                anchors, radii=points(0.1), colors=OBSTACLE_COLOUR, labels=[o.name for o in road.obstacles],
-                show_labels=True)))
-        gates = _gates(scenario)
-        if gates:
-            lines = [[[g.x_start, g.y + side * g.width / 2], [g.x_end, g.y + side * g.width / 2]]
-                     for g in gates for side in (-1, 1)]
-            cones = [point for line in lines for point in _cones(*line)]
-            chunks += [
-                static("world/gates/cone_lines", rr.LineStrips2D(lines, colors=GATE_COLOUR, radii=points(1.0),
-                                                                 draw_order=26)),
-                static("world/gates/cones", rr.Points2D(cones, colors=GATE_COLOUR, radii=points(3.0), draw_order=27)),
-                static("world/gates/labels", rr.Points2D([[g.x_start, g.y + g.width / 2 + 1.0] for g in gates],
-                                                         radii=points(0.1), colors=GATE_COLOUR, show_labels=True,
-                                                         labels=[f"gate {k + 1}" for k in range(len(gates))])),
-            ]
-        return chunks
-
-    def _static_styles(self) -> list:
-        """Each series' style and each bound's: two batches of SeriesLines built at once, a row of
-        them to each entity."""
-        rr, series = self.rr, recorded_series(self.scenario)
-        held = [style.held for style in series.values()]
-        return [*self._static_rows(list(series), rr.SeriesLines.columns(
-                    names=[style.name for style in series.values()], colors=[style.colour for style in series.values()],
-                    widths=[1.25 if h else 2.0 for h in held],
-                    interpolation_mode=["StepAfter" if h else "Linear" for h in held])),
-                *self._static_rows([bound.entity for bound in self.bounds], rr.SeriesLines.columns(
-                    names=[bound.name for bound in self.bounds], colors=[bound.colour for bound in self.bounds],
-                    widths=[1.0] * len(self.bounds)))]
-
-    def _static_rows(self, entities: list[str], columns) -> list:
-        """Static chunks: row k of `columns` (an archetype's `columns`, a row an entity) to entities[k]."""
-        arrays = [(column.component_descriptor(), column.as_arrow_array()) for column in columns]
-        return [self.rr.chunk.Chunk.from_columns(entity, [], [_Column(descriptor, array[k:k + 1])
-                                                              for descriptor, array in arrays])
-                for k, entity in enumerate(entities)]
-
-    def _static(self, entity: str, archetype):
-        """The chunk of `log(entity, archetype, static=True)`'s row: sent with others at once, without
-        the batcher, which costs a static row several times what its chunk costs."""
-        return self.rr.chunk.Chunk.from_columns(entity, [], [
-            self.rr.ComponentColumn(batch.component_descriptor(), batch, lengths=[len(batch.as_arrow_array())])
-            for batch in archetype.as_component_batches()])
+        return [self._world_transform(1), *_world_chunks(_Drawn(
+            (centre, ideal, *road.lane_edges(0.25)), tuple(o.name for o in road.obstacles),
+            tuple(_closed(o.box.corners()) for o in road.obstacles), tuple(_gates(scenario))))]
 
     def add_steps(self, rows: np.ndarray) -> None:
         if self.stream is None and self.step_rows.count + len(rows) > 1:
@@ -699,7 +785,7 @@ class RerunRecorder:
         """Store the evaluation and close the file."""
         self.flush()
         self._open()
-        self._send([self._static("evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
+        self._send([_static(self.rr, "evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
                                                                      media_type="text/markdown"))])
         self.close()
 
@@ -717,7 +803,7 @@ class RerunRecorder:
                 try:
                     stretch = _path_frame(self.scenario, self.extents)[2]
                     self._send([self._world_transform(stretch)])
-                    _send_blueprint(self.rr, self.stream, blueprint(self.scenario, self.extents))
+                    _send_layout(self.rr, self.stream, layout_rows(self.scenario, self.extents))
                 finally:
                     self.stream.disconnect()
                     self.stream = None
@@ -726,7 +812,7 @@ class RerunRecorder:
                     self.rr.bindings.flush_and_cleanup_orphaned_recordings()
 
     def _world_transform(self, stretch: int):
-        return self._static("world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]))
+        return _static(self.rr, "world", self.rr.Transform3D(scale=[1.0, -float(stretch), 1.0]))
 
 
 def _cones(start, end, spacing: float = 5.0) -> list:

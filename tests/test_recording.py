@@ -354,6 +354,33 @@ def test_recordings_in_one_process_each_carry_the_layout_and_leave_no_threads(ru
     assert kinds(stored_layout(tmp_path / "2.rrd")) == kinds(stored_layout(run[0] / "run.rrd"))
 
 
+def test_a_run_recorded_after_another_stores_what_a_process_of_its_own_stores(run, tmp_path):
+    """The layout's rows are built once a process (each run's titles, legends, ranges and bounds
+    put in), the series' styles once for each set of series and bounds, the world once for each
+    road: a run on another road, without obstacles, recorded after table4's in this process
+    stores the layout, styles and world that a process of its own stores for it."""
+    def views(path):  # view name -> fields, and the panels; the containers' ids differ by process
+        return {name: fields for name, fields in stored_layout(path).items()
+                if not name.startswith(("/container/", "/viewport"))}
+
+    def statics(path):  # the series' styles and the world's road and obstacles, by entity, RowIds aside
+        return {entity: {name: values for name, values in columns.items() if name != "row_id"}
+                for entity, columns in read_rrd(path)["entities"].items()
+                if "SeriesLines:names" in columns or entity.startswith(("/world/road/", "/world/obstacles"))}
+
+    assert main(["simulate", "straight_3", "--out", str(tmp_path / "after"), "--quiet"]) == 0
+    subprocess.run([sys.executable, "-m", "harness.cli", "simulate", "straight_3", "--out", str(tmp_path / "alone"),
+                    "--quiet"], check=True, capture_output=True)
+    after, alone = tmp_path / "after" / "run.rrd", tmp_path / "alone" / "run.rrd"
+    assert views(after) == views(alone)
+    assert view(views(after), "X-Y path")["VisualBounds2D:range"] != view(views(run[0] / "run.rrd"), "X-Y path")[
+        "VisualBounds2D:range"]
+    assert statics(after) == statics(alone)
+    obstacles = {"/signals/risk_time/time_to_collision", "/signals/risk_distance/contact", "/world/obstacles"}
+    assert obstacles <= set(statics(run[0] / "run.rrd")) and not obstacles & set(statics(after))
+    assert statics(after)["/world/road/centre"] != statics(run[0] / "run.rrd")["/world/road/centre"]
+
+
 def _like(image: np.ndarray, colour, tolerance: float) -> np.ndarray:
     """Pixels of about the colour's hue (shading darkens it): RGB (H, W, 3) in 0-255."""
     colour = np.array(colour[:3], float)

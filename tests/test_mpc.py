@@ -293,6 +293,41 @@ def test_the_feedback_takes_the_prepared_solution_where_it_is_the_qps(name):
     assert taken >= 0.9 * samples
 
 
+def test_where_the_prepared_solution_is_refused_the_feedback_solves_as_from_scratch():
+    """A measurement kicked away from the predicted state (lateral speed and yaw rate, as a gust
+    or a bump gives) moves the QP so far that the prepared active set no longer holds: the
+    feedback refuses the prepared solution (`qp.predicted_solution`, on a copy) and solves by
+    the active-set method after the refused check wrote into its scratch (z, the slacks); its
+    solution is the from-scratch solve's on a copy of the sample's arrays, to the bit."""
+    scenario = resolve_scenario("curve_r80_26")
+    controller = MpcController.from_scenario(scenario)
+    state, refused = scenario.initial_state.copy(), 0
+    for sample in range(60):
+        controller.prepare()
+        arrays = {key: value.copy() for key, value in controller._arrays.items()}
+        fin = arrays["feedback_in"]
+        measured = state.copy()
+        if sample >= 5 and sample % 3 == 0:
+            measured[4:6] += (1.5, 0.3) if sample % 2 else (-1.5, -0.3)  # vy [m/s], r [rad/s]
+        decision = controller.step(measured)
+        if fin[rti.IN_ACTIVE] >= 0 and decision.status != "fallback":
+            shifts = feedback_rows(controller._arrays["x0"], fin[rti.IN_NODE:rti.IN_NODE + 6].copy(),
+                                   arrays["geometry"], fin[rti.IN_LANE], fin[rti.IN_OBSTACLES] != 0.0, arrays["c_dx0"],
+                                   arrays["g_dx0"], arrays["g"], arrays["rhs"], arrays["dx0"])
+            qp_data = [arrays[key] for key in ("c", "rhs", "lower", "upper")]
+            if not predicted_solution(int(fin[rti.IN_ACTIVE]), arrays["dx0"], np.array(shifts), arrays["sens_x"],
+                                      arrays["sens_u"], *qp_data, np.empty_like(arrays["z"]),
+                                      np.empty_like(arrays["lam"])):
+                refused += 1
+                solved, steps = solve_condensed(False, arrays["h"], arrays["linv"], arrays["g"], *qp_data,
+                                                int(fin[rti.IN_STEPS]), arrays["work"], arrays["lam"], arrays["z"],
+                                                False)
+                assert solved and np.array_equal(controller._arrays["z"], arrays["z"])
+                assert steps == decision.evaluations
+        state = simulate_hold(state, decision.delta, decision.beta, decision.dt, scenario.vehicle)
+    assert refused >= 5
+
+
 def test_the_condensed_states_follow_the_linearised_shooting_recursion(table4, rng):
     """build_qp's G, Phi and c (dx_k = G_k du + Phi_k dx_0 + c_k) against the recursion they
     condense, dx_k+1 = A_k dx_k + B_k du_k + F(x_k, u_k) - x_k+1, run with numpy."""

@@ -642,7 +642,7 @@ class RerunRecorder:
         styles = _style_chunks(tuple(recorded_series(self.scenario).items()), tuple(self.bounds))
         self._send([*self._static_world(self.scenario), *styles,
                     _static(rr, "scenario", rr.TextDocument(f"```toml\n{self.scenario_text}\n```",
-                                                             media_type="text/markdown"))])
+                                                            media_type="text/markdown"))])
         for event in self._early_events:
             self._log_event(*event)
         self._early_events.clear()
@@ -786,7 +786,7 @@ class RerunRecorder:
         self.flush()
         self._open()
         self._send([_static(self.rr, "evaluation", self.rr.TextDocument(evaluation_markdown(evaluation),
-                                                                     media_type="text/markdown"))])
+                                                                        media_type="text/markdown"))])
         self.close()
 
     def close(self) -> None:

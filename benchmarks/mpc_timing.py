@@ -39,7 +39,7 @@ import numpy as np
 
 import lkfmu
 import lkfmu.simulation as simulation
-from lkfmu._jit import kernel
+from lkfmu._jit import entry_point, kernel
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.qp import INFINITE, PreparedQpSolver, QpSolver
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
@@ -179,10 +179,10 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
     def restore():
         for key, value in saved.items():
             controller._arrays[key][:] = value
-    entry = rti.compiled(rti.steerable, (state,))
+    entry = entry_point(rti.steerable, (state,))
     _arithmetic(10)
-    arithmetic = rti.compiled(_arithmetic, (10,))
-    kernel = rti.compiled(rti.command_in, args)
+    arithmetic = entry_point(_arithmetic, (10,))
+    kernel = entry_point(rti.command_in, args)
     pieces = {"a Python function call": lambda: _nothing(state),
               "np.empty(6)": lambda: np.empty(6),
               "a kernel (1 argument), numba's dispatcher": lambda: rti.steerable(state),

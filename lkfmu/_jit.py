@@ -206,18 +206,23 @@ def _dispatcher(function):
 
 
 def _cpu() -> bytes:
-    """What the compiled code depends on of the machine: its CPU's model and features as the
-    kernel reads them (/proc/cpuinfo: a guest's emulated CPU has other flags), numba's CPU
-    settings, Python's ABI and numpy's version."""
-    try:
-        with open("/proc/cpuinfo", "rb") as handle:
-            lines = [line for line in handle.read().split(b"\n\n")[0].splitlines()
-                     if line.startswith((b"model name", b"flags", b"Features", b"CPU part"))]
-    except OSError:  # pragma: no cover - not Linux
-        lines = [platform.processor().encode()]
+    """What the compiled code depends on of the machine: the CPU it is compiled for, named by
+    `NUMBA_CPU_NAME` (pycc then takes that model's features, whatever this machine's: a module
+    built for "generic" on one host serves another, as a virtual machine's guest), else this
+    machine's CPU model and features as the kernel reads them (/proc/cpuinfo: a guest's emulated
+    CPU has other flags); Python's ABI and numpy's version."""
+    name = os.environ.get("NUMBA_CPU_NAME", "")
+    if name and name != "host":
+        lines = [name.encode()]
+    else:
+        try:
+            with open("/proc/cpuinfo", "rb") as handle:
+                lines = [line for line in handle.read().split(b"\n\n")[0].splitlines()
+                         if line.startswith((b"model name", b"flags", b"Features", b"CPU part"))]
+        except OSError:  # pragma: no cover - not Linux
+            lines = [platform.processor().encode()]
     return b"\n".join([*lines, platform.machine().encode(), sys.implementation.cache_tag.encode(),
-                       numpy.__version__.encode(), os.environ.get("NUMBA_CPU_NAME", "").encode(),
-                       os.environ.get("NUMBA_CPU_FEATURES", "").encode()])
+                       numpy.__version__.encode()])
 
 
 def aot_folder() -> Path | None:
@@ -482,6 +487,24 @@ def bind(function, *arguments):
     call. The fixed arguments must keep their types for the life of the binding: an array its
     dtype, shape and flags (change its values only)."""
     return _Bound(function, arguments)
+
+
+def entry_point(function, args):
+    """What runs the kernel `function` on arguments of the types of `args` with the least
+    dispatch, for a call site that passes arguments of those types ever after: the function of
+    the module compiled ahead of time for them; else numba's compiled entry point, once a call
+    with them has compiled or loaded it (numba's dispatch types every argument anew at each call:
+    about 25 us of the MPC's feedback phase after an idle period); else `function` itself
+    (without numba, or for types not compiled yet)."""
+    if isinstance(function, _Kernel):
+        target = function._resolve(args)
+        if target is not function._numba_dispatcher:  # the module's
+            return target
+    overloads = getattr(function, "overloads", None)
+    if overloads is None:
+        return function
+    found = overloads.get(tuple(function.typeof_pyval(value) for value in args))
+    return function if found is None else found.entry_point
 
 
 def kernel(function):

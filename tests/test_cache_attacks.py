@@ -53,6 +53,42 @@ def _file(path: Path, days: float = 0.0, text: str = "x") -> Path:
     return _aged(path, days)
 
 
+def test_kernels_compiled_for_a_named_cpu_are_found_on_a_machine_with_another(tmp_path, monkeypatch):
+    """With NUMBA_CPU_NAME naming the CPU (as the vcan guest's kernels are compiled on the host:
+    tests/kernel_cache.py), the module compiled ahead of time is that CPU's whatever the
+    machine's (pycc takes the model's features), so a machine whose /proc/cpuinfo says other
+    flags (qemu's emulated CPU) looks for it in the same folder; compiled for the host's CPU,
+    each machine has its own."""
+    import builtins
+
+    from lkfmu._jit import aot_folder
+
+    real_open = builtins.open
+
+    def on_a_machine_with(flags: str):
+        def opened(path, *args, **kwargs):
+            if path == "/proc/cpuinfo":
+                path = tmp_path / flags.replace(" ", "_")
+                path.write_text(f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: {flags}\n\nprocessor\t: 1\n")
+            return real_open(path, *args, **kwargs)
+        return opened
+
+    monkeypatch.setenv("LKFMU_CACHE_DIR", str(tmp_path / "cache"))
+    folders = {}
+    for name in ("", "host", "generic", "znver3"):
+        for flags in ("fpu sse2 avx2", "fpu sse2"):
+            monkeypatch.setattr(builtins, "open", on_a_machine_with(flags))
+            monkeypatch.setenv("NUMBA_CPU_NAME", name) if name else monkeypatch.delenv("NUMBA_CPU_NAME", raising=False)
+            folders[name, flags] = aot_folder()
+    monkeypatch.setattr(builtins, "open", real_open)
+    assert folders["generic", "fpu sse2 avx2"] == folders["generic", "fpu sse2"]
+    assert folders["znver3", "fpu sse2 avx2"] == folders["znver3", "fpu sse2"] != folders["generic", "fpu sse2"]
+    for name in ("", "host"):  # this machine's CPU
+        assert folders[name, "fpu sse2 avx2"] != folders[name, "fpu sse2"]
+        assert folders[name, "fpu sse2"] not in (folders["generic", "fpu sse2"], folders["znver3", "fpu sse2"])
+    assert folders["", "fpu sse2"] == folders["host", "fpu sse2"]
+
+
 def test_lkfmu_build_removes_what_no_process_can_use_and_keeps_the_rest(tmp_path, monkeypatch, capsys):
     """`lkfmu build` (compile_kernels, here with LKFMU_AOT=0 so that it compiles nothing)
     removes other sources' kernel folders not used for STALE_DAYS (modules compiled ahead of

@@ -256,6 +256,38 @@ def test_kernels_compiled_ahead_of_time_compute_what_numba_does_and_hand_other_t
     assert numba == {"values": EXPECTED, "compiled_ahead": False, "numba": True}
 
 
+ENTRY_POINTS = """
+import json, sys
+sys.path.insert(0, ".")
+import kernels_here as k
+from lkfmu._jit import entry_point
+k.scaled(3.0)  # the call sites' first call, before they ask
+ahead = entry_point(k.scaled, (3.0,))
+values, numba_after_ahead = [ahead(3.0), ahead(-1.0)], "numba" in sys.modules
+k.scaled(3)  # other types: numba compiles them
+other = entry_point(k.scaled, (3,))
+values.append(other(3))
+print(json.dumps({"values": values, "numba_after_ahead": numba_after_ahead, "direct": [ahead is not k.scaled,
+                  other is not k.scaled], "kernel": type(k.scaled).__name__}))
+"""
+
+
+def test_a_kernels_entry_point_is_the_modules_function_and_leaves_numba_out(aot_build, tmp_path):
+    """`entry_point` (through which the MPC calls its phases' kernels once their argument types
+    are known) gives, for types compiled ahead of time, the module's function: numba's results,
+    numba not imported (it asked numba's dispatcher for its overloads, which imported numba in
+    every MPC run); for other types numba's compiled entry point once numba compiled them; with
+    LKFMU_AOT=0, numba's, as before."""
+    (tmp_path / "kernels_here.py").write_text(KERNELS)
+    env = {"LKFMU_CACHE_DIR": str(aot_build["cache"]), "PYTHONPATH": f"{ROOT}:{tmp_path}"}
+    ahead = _python(ENTRY_POINTS, tmp_path, **env)
+    assert ahead == {"values": [8.5, -1.5, 8.5], "numba_after_ahead": False, "direct": [True, True],
+                     "kernel": "_Kernel"}
+    numba = _python(ENTRY_POINTS, tmp_path, LKFMU_AOT="0", **env)
+    assert numba == {"values": [8.5, -1.5, 8.5], "numba_after_ahead": True, "direct": [True, True],
+                     "kernel": "CPUDispatcher"}
+
+
 def test_a_damaged_module_is_set_aside_with_a_message_and_an_unwritable_cache_builds_none(aot_build, tmp_path):
     """A module compiled ahead of time that does not load (in a copy of the session's cache) is
     reported in one line, removed (so that the next build makes it anew) and numba serves;

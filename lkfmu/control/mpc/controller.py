@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from lkfmu._jit import entry_point
 from lkfmu.control.base import (BRAKING_TO_STOP, COST_COMPONENTS, CONVERGED, FALLBACK, MAX_ITERATIONS, STATUS_NAMES,
                                 Decision, check_state)
 from lkfmu.control.mpc.config import MpcConfig
@@ -27,7 +28,7 @@ from lkfmu.control.mpc.frenet import EPSI, N_INPUTS, N_STATES, OK, OUT_OF_DOMAIN
 from lkfmu.control.mpc.obstacles import ObstacleSides
 from lkfmu.control.mpc.qp import N_SLACKS, row_counts
 from lkfmu.control.mpc.rti import (HEADER, IN_DENSE, IN_LENGTH, IN_LANE, IN_OBSTACLES, IN_PER_BETA, IN_STEPS,
-                                   NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, command_in, compiled, complete_in,
+                                   NOT_STEERABLE, STEP_TOLERANCE, WORKSPACE, command_in, complete_in,
                                    condense, feedback, finish, shift_plan, shift_states, steerable, workspace)
 from lkfmu.control.mpc.speed_profile import SpeedProfile
 from lkfmu.control.mpc.stopping import NoPassageBrake
@@ -284,7 +285,7 @@ class MpcController:
             status, steps, delta, beta, line_u, speed = self._command(state, self._buffer)
             commanded = time.perf_counter()
             if self._command is command_in:  # from now on without the dispatch: the arguments' types stay
-                self._command = compiled(command_in, (state, self._buffer))
+                self._command = entry_point(command_in, (state, self._buffer))
             if status in _SOLVED and (not self._stop.rooms or self._stop.clear(line_u, speed)):
                 # the command is out (no brake to decide); the rest in `_complete`
                 decision = condensed.decision
@@ -368,7 +369,7 @@ class MpcController:
         result = self._complete_kernel(*args)
         self.profile["feedback"] += time.perf_counter() - started
         if self._complete_kernel is complete_in:  # from now on without the dispatch: the arguments' types stay
-            self._complete_kernel = compiled(complete_in, args)
+            self._complete_kernel = entry_point(complete_in, args)
         return result
 
     def _complete(self) -> None:
@@ -396,7 +397,7 @@ class MpcController:
         args = (self._xs, self._us, x0, *self._shift_args, xs, us)
         self._shift_kernel(*args)
         if self._shift_kernel is shift_plan:  # from now on without numba's dispatch: the arguments' types stay
-            self._shift_kernel = compiled(shift_plan, args)
+            self._shift_kernel = entry_point(shift_plan, args)
         return xs, us
 
     def _rolled_out(self, x0, us):
@@ -432,7 +433,7 @@ class MpcController:
             return condense(*args, *self._condense_args)  # the entry point below takes these only
         status = self._condense_kernel(*args, *self._condense_args)
         if self._condense_kernel is condense:  # from now on without numba's dispatch: the arguments' types stay
-            self._condense_kernel = compiled(condense, args + self._condense_args)
+            self._condense_kernel = entry_point(condense, args + self._condense_args)
         return status
 
     def _solved(self, condensed: _Condensed, x0):

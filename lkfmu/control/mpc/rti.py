@@ -51,19 +51,6 @@ NOT_STEERABLE = -1  # `sample`: the measurement fails `steerable` (nothing done)
 STEP_TOLERANCE = 1e-4  # largest input step [rad, -] of an iteration counted as converged
 
 
-def compiled(function, args):
-    """The compiled entry point of the kernel `function` for the types of `args` (once a call
-    with them has compiled or loaded it): a call skips numba's dispatch, which types every
-    argument anew at each call (about 25 us of the feedback phase's 0.1-0.2 ms after an idle
-    period). The caller passes arguments of the same types ever after. Without numba, or for
-    types it has not compiled, `function` itself."""
-    overloads = getattr(function, "overloads", None)
-    if overloads is None:
-        return function
-    found = overloads.get(tuple(function.typeof_pyval(value) for value in args))
-    return function if found is None else found.entry_point
-
-
 @kernel
 def _take(buf, start, size):
     """buf[start:start + size], or a new array where buf is too short (`workspace`'s sizing)."""

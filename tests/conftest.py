@@ -135,6 +135,31 @@ def _vcan_started(request, tmp_path_factory):
     _stop(*started[0])
 
 
+YIELD_NICENESS = 5  # the tests beside the guest's path: where they share a core with it, it gets 3/4 (CFS)
+_yielded = []  # in this process: whether it yields (set once)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    """A process that runs tests not on vcan0 while the session boots the guest yields the CPU to
+    the guest's path (nice YIELD_NICENESS, from its first such test on, for itself and the
+    processes it starts): the kernels' build on the host, then qemu's emulation, the session's
+    longest path (at equal priority 9 of its 10 minutes on 2 cores), where the other tests have
+    time to spare. After the test's fixtures: with -n 0 the guest starts in the first test's
+    setup (`_vcan_started`), at the priority it had."""
+    yield
+    if not _yielded:
+        if "vcan_guest" in item.fixturenames:
+            return
+        boots = not native_vcan() and any("vcan_guest" in getattr(other, "fixturenames", ())
+                                          for other in item.session.items)
+        if boots:
+            import os
+
+            os.nice(YIELD_NICENESS)
+        _yielded.append(boots)
+
+
 def _stop(*processes) -> None:
     for process in processes:
         if process.poll() is None:
@@ -171,14 +196,14 @@ def _start_vcan(out: Path):
 
     A Python process's imports cost a minute or more in the guest, so the parts' processes are
     forked by one Python that imported them once (tests/forkserver.py: same command lines, files,
-    environment, signals and exit statuses). numba would compile for minutes there: the host
-    compiles the kernels for a generic CPU while the guest boots (tests/kernel_cache.py, into
-    out/kernels), having built the FMUs first, and the fork server loads them from that cache
-    before it forks anything (so the guest boots while the FMUs are built: its parts need them
-    only then). The repository's modules are compiled to bytecode before: where
-    PYTHONDONTWRITEBYTECODE is set (as on this project's machines) the guest would compile them
-    from source, 20-100 times slower than the host (where compiling them is a quarter of their
-    import time)."""
+    environment, signals and exit statuses). numba would compile for minutes there, and its
+    import and cache cost a minute: the host compiles the kernels ahead of time for a generic CPU
+    while the guest boots (tests/kernel_cache.py, into out/kernels), having built the FMUs first,
+    and the fork server, having imported the other modules, waits for them before it imports
+    lkfmu (so the guest boots while the FMUs are built: its parts need them only then). The
+    repository's modules are compiled to bytecode before: where PYTHONDONTWRITEBYTECODE is set
+    (as on this project's machines) the guest would compile them from source, 20-100 times
+    slower than the host (where compiling them is a quarter of their import time)."""
     import compileall
     import os
     import subprocess
@@ -203,15 +228,15 @@ def _start_vcan(out: Path):
         kernels = require_files("/boot/vmlinuz-*", "the guest's kernel (apt linux-image-amd64)")
         cache = out / "kernels"
         cache.mkdir()
-        env = {**kernel_cache.ENV, "LKFMU_CACHE_DIR": str(cache)}
+        guest_env = {**kernel_cache.ENV, "LKFMU_CACHE_DIR": str(cache)}  # the kernels the host builds for it
         path = os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])  # the guest's copy
         with open(out / "kernels.out", "w") as log:
             build.append(subprocess.Popen([sys.executable, str(REPO / "tests" / "kernel_cache.py"), "build", str(cache),
-                                           str(fmus)], env={**os.environ, **env, "PYTHONPATH": path}, cwd=out,
-                                          stdout=log, stderr=subprocess.STDOUT))
+                                           str(fmus)], env={**os.environ, **kernel_cache.ENV, "PYTHONPATH": path},
+                                          cwd=out, stdout=log, stderr=subprocess.STDOUT))
         python = str(out / "python")
         lines += ["modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0",
-                  *(f"export {name}={value}" for name, value in env.items()),
+                  *(f"export {name}={value}" for name, value in guest_env.items()),
                   "SOCKETS=$(mktemp -d -p /run 2>/dev/null || mktemp -d)",
                   f"(cd {REPO} && exec {sys.executable} {REPO}/tests/forkserver.py serve $SOCKETS/python.sock "
                   f"{python} --kernels {cache} {' '.join(GUEST_PRELOADED)}) > {out}/forkserver.out 2>&1 &",

@@ -35,23 +35,32 @@ def write_wrapper(path: str, socket_path: str) -> None:
 
 
 def serve(socket_path: str, wrapper: str, modules: list[str], kernels: str | None = None) -> None:
-    """Import `modules` (and, with `kernels`, load the numba kernels the host compiled into that
-    folder: tests/kernel_cache.py), then serve requests until killed (a forked child returns from
-    here to run its module and exit)."""
+    """Import `modules` (with `kernels`, lkfmu's and the harness's once the kernels the host
+    compiles into that folder are there: tests/kernel_cache.py), then serve requests until killed
+    (a forked child returns from here to run its module and exit)."""
     import importlib
     import importlib.util
     import time
 
+    def ours(name: str) -> bool:
+        return name.split(".")[0] in ("lkfmu", "harness")
+
     start = time.perf_counter()
-    for name in modules:
+    for name in (name for name in modules if not ours(name)):
         importlib.import_module(name)
-    print(f"forkserver: imported in {time.perf_counter() - start:.1f} s", flush=True)
-    if kernels:
+    print(f"forkserver: imported the others' modules in {time.perf_counter() - start:.1f} s", flush=True)
+    if kernels:  # before lkfmu: its kernels take the module compiled ahead of time as they are defined
         spec = importlib.util.spec_from_file_location("kernel_cache", os.path.join(os.path.dirname(__file__),
                                                                                    "kernel_cache.py"))
         kernel_cache = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(kernel_cache)
-        print("forkserver:", kernel_cache.load(Path(kernels)), flush=True)
+        start = time.perf_counter()
+        said = kernel_cache.wait(Path(kernels))
+        print(f"forkserver: {said}, waited {time.perf_counter() - start:.1f} s for them", flush=True)
+    start = time.perf_counter()
+    for name in filter(ours, modules):
+        importlib.import_module(name)
+    print(f"forkserver: imported lkfmu's in {time.perf_counter() - start:.1f} s", flush=True)
     gc.collect()
     gc.freeze()  # the children's collector leaves the imported objects alone: their pages stay shared
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)

@@ -1,23 +1,23 @@
-"""The numba kernels for the vcan guest: compiled on the host, loaded from the cache in the guest.
+"""The numba kernels for the vcan guest: compiled ahead of time on the host, called in the guest
+without numba.
 
-Under emulation (qemu without KVM) numba compiles for minutes, and the kernels as plain Python
-make the MPC ECU's samples take seconds. So the host compiles them (`build`, after it built the
-FMI 2.0 FMUs the guest's parts run: the guest boots meanwhile), in a process of its own with
-`NUMBA_CPU_NAME=generic` (the guest's CPU is qemu's, not the host's: numba keys a cached kernel
-by the CPU name and features, which `ENV` fixes for both), into `$LKFMU_CACHE_DIR`
-(lkfmu/_jit.py), by running what the guest runs: Algorithm 1 and the MPC in
-process, the FMUs co-simulated, the ECU's core fed frames; then, in a new process that runs the
-same with the kernels loaded from the cache, it lists those called from Python (not only as
-another kernel's callee, whose code the caller's carries) with their signatures. The guest's
-fork server (tests/forkserver.py) loads those once (`load`), so that its forked children have
-them, and from then on any compilation in it or a child fails at once, naming the kernel: under
-emulation it would take minutes, and it means the host's build missed it. A kernel not listed
-loads from the cache where a child calls it.
+Under emulation (qemu without KVM) numba compiles for minutes, its import alone takes 15-40 s and
+loading its cached kernels 15-50 s, and the kernels as plain Python make the MPC ECU's samples
+take seconds. So the host compiles them as `lkfmu build` does (lkfmu/_aot.py: a run notes the
+kernels it calls from Python with their argument types, pycc compiles those into one extension
+module), while the guest boots: `build` builds the FMI 2.0 FMUs the guest's parts run, then
+compiles what they run (Algorithm 1 and the MPC in process, the FMUs co-simulated, the ECU's core
+fed frames) with `NUMBA_CPU_NAME=generic` (the guest's CPU is qemu's, not the host's: a named CPU
+keys the module alike on both, lkfmu/_jit.py) into the user's cache, once for these sources, and
+copies the module into the guest's cache folder. The guest's fork server (tests/forkserver.py)
+waits for it (`wait`) before it imports lkfmu, whose kernels then call it; from then on numba,
+should a process in the guest import it, refuses to compile (`_refusing`): a kernel called with
+types the host's run did not note fails at once, naming itself, where under emulation it would
+compile for minutes.
 
     python tests/kernel_cache.py build CACHE_DIR FMU_DIR   # on the host, with ENV set: builds the FMUs there
 """
 
-import importlib
 import os
 import pickle
 import sys
@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 ENV = {"NUMBA_CPU_NAME": "generic", "NUMBA_CPU_FEATURES": ""}  # baseline x86-64, on host and guest alike
-SIGNATURES = "signatures.pickle"  # {(module, kernel name): [signature, ...]} of those called from Python
 BUILT, FAILED = "built", "failed"  # the files that mark a finished build, a failed one (the guest waits)
 
 
@@ -37,21 +36,14 @@ def _refusing(cache: Path):
     class Refusal(event.Listener):
         def on_start(self, event):
             name = ".".join(_name(event.data["dispatcher"]))
-            raise RuntimeError(f"{name}{tuple(event.data['args'])} is not in the kernel cache {cache}: numba would "
-                               "compile it for minutes under emulation (tests/kernel_cache.py builds the cache)")
+            raise RuntimeError(f"{name}{tuple(event.data['args'])} is not among the kernels compiled in {cache}: "
+                               "numba would compile it for minutes under emulation (tests/kernel_cache.py's run "
+                               "on the host did not call it so)")
 
         def on_end(self, event):
             pass
 
     return Refusal()
-
-
-def _kernels() -> list:
-    """Every numba kernel of the lkfmu modules imported."""
-    from numba.core.registry import CPUDispatcher
-
-    return [value for name, module in list(sys.modules.items()) if name == "lkfmu" or name.startswith("lkfmu.")
-            for value in vars(module).values() if isinstance(value, CPUDispatcher)]
 
 
 def _name(dispatcher) -> tuple[str, str]:
@@ -77,29 +69,45 @@ def _run_parts(fmus: Path, runs: Path) -> None:
         replay(with_overrides(resolve_scenario(scenario), stop_time=0.3), can.LogReader(str(out / "frames.log")))
 
 
-def build(cache: Path, fmus: Path) -> None:
-    """Build the FMI 2.0 FMUs into `fmus`, compile into `cache` every kernel the guest's parts use
-    (see the module's doc), then list those called from Python, with their signatures, in
-    `cache`/SIGNATURES (`listing`)."""
-    import subprocess
+def build(cache: Path, fmus: Path) -> str:
+    """Build the FMI 2.0 FMUs into `fmus`, compile ahead of time every kernel the guest's parts
+    call from Python (with ENV, into the user's cache, where a later session finds them), and
+    copy the module into the cache folder `cache` of the guest's (see the module's doc); what
+    lkfmu/_aot.py said."""
+    import shutil
 
+    from lkfmu._aot import build as compile_ahead
+    from lkfmu._jit import AOT_INDEX, aot_folder
     from lkfmu.fmu.build import build_fmus
 
     build_fmus(fmus, force=True)
-    _run_parts(fmus, cache / "runs" / "compiled")
-    subprocess.run([sys.executable, __file__, "list", str(cache), str(fmus)], check=True)
+    said = compile_ahead([[sys.executable, __file__, "parts", str(fmus), str(cache / "runs")]])
+    folder = aot_folder()
+    if folder is None or not (folder / AOT_INDEX).is_file():
+        raise RuntimeError(f"no kernels compiled ahead of time in {folder}: {said}")
+    shutil.copytree(folder, cache / "aot" / folder.name)  # the name: the sources', numba's and the CPU's key
     (cache / BUILT).touch()
+    return said or f"compiled before, in {folder}"
 
 
-def listing(cache: Path, fmus: Path) -> None:
-    """The parts again, with the kernels `build` compiled: in a new process every kernel called
-    from Python comes through numba's first-call path as it loads from the cache (compiled in
-    one, a kernel that another one's compilation had compiled as its callee would not)."""
-    called = set()
-    noting = on_first_calls(called.add)
-    _run_parts(fmus, cache / "runs" / "listed")
-    listed = called if noting else _kernels()  # where numba moved it: all
-    (cache / SIGNATURES).write_bytes(pickle.dumps({_name(d): list(d.signatures) for d in listed}))
+def wait(cache: Path) -> str:
+    """Wait for the host's `build` into `cache`, then make any numba compilation in this process
+    and the ones it forks fail at once (`_NoCompilation`). Call it before lkfmu is imported (its
+    kernels take the module compiled ahead of time as they are defined). A line saying what
+    the module holds."""
+    while not (cache / BUILT).exists():  # the host builds while the guest boots
+        if (cache / FAILED).exists():
+            raise RuntimeError(f"the host's kernel build failed: {(cache / FAILED).read_text()[-2000:]}")
+        time.sleep(0.5)
+    from lkfmu._jit import AOT_INDEX, aot_folder
+
+    index = aot_folder() / AOT_INDEX
+    if not index.is_file():  # the guest computes another folder than the host did
+        built = ", ".join(str(path.parent) for path in cache.glob(f"aot/*/{AOT_INDEX}"))
+        raise RuntimeError(f"the host compiled the kernels into {built}; the guest looks for them in {index.parent}")
+    sys.meta_path.insert(0, _NoCompilation(cache))
+    kernels = pickle.loads(index.read_bytes())
+    return f"{sum(map(len, kernels.values()))} signatures of {len(kernels)} kernels compiled ahead of time"
 
 
 def on_first_calls(noted) -> bool:
@@ -121,37 +129,44 @@ def on_first_calls(noted) -> bool:
     return True
 
 
-def load(cache: Path) -> str:
-    """Load the kernels the host built into `cache` that are called from Python, and make any
-    compilation in this process and the ones it forks fail at once (see the module's doc; the
-    kernels not loaded here load from the cache where called). Returns a line saying how many
-    were loaded and how long it took."""
-    from numba.core import event
+class _NoCompilation:
+    """A finder that, where numba is imported, registers `_refusing` once numba's package ran."""
 
-    while not (cache / BUILT).exists():  # the host builds while the guest boots
-        if (cache / FAILED).exists():
-            raise RuntimeError(f"the host's kernel build failed: {(cache / FAILED).read_text()[-2000:]}")
-        time.sleep(0.5)
-    event.register("numba:compile", _refusing(cache))
-    start = time.perf_counter()
-    signatures = pickle.loads((cache / SIGNATURES).read_bytes())
-    for (module, name), sigs in signatures.items():
-        dispatcher = getattr(importlib.import_module(module), name)
-        for sig in sigs:
-            dispatcher.compile(sig)
-    count, took = sum(map(len, signatures.values())), time.perf_counter() - start
-    return f"{count} signatures of {len(signatures)} kernels loaded from the cache in {took:.1f} s"
+    def __init__(self, cache: Path):
+        self.cache = cache
+
+    def find_spec(self, name, path=None, target=None):
+        if name != "numba":
+            return None
+        for finder in sys.meta_path:
+            spec = finder.find_spec(name, path, target) if finder is not self else None
+            if spec is not None:
+                break
+        else:
+            return None
+        imported, cache, finder = spec.loader.exec_module, self.cache, self
+
+        def exec_module(module):
+            imported(module)
+            from numba.core import event
+
+            event.register("numba:compile", _refusing(cache))
+            if finder in sys.meta_path:
+                sys.meta_path.remove(finder)
+
+        spec.loader.exec_module = exec_module
+        return spec
 
 
 if __name__ == "__main__":
-    assert sys.argv[1] in ("build", "list") and all(os.environ.get(k) == v for k, v in ENV.items()), "see the doc"
-    if sys.argv[1] == "list":
-        listing(Path(sys.argv[2]), Path(sys.argv[3]))
+    assert sys.argv[1] in ("build", "parts") and all(os.environ.get(k) == v for k, v in ENV.items()), __doc__
+    if sys.argv[1] == "parts":
+        _run_parts(Path(sys.argv[2]), Path(sys.argv[3]))
         sys.exit()
     try:
         started = time.perf_counter()
-        build(Path(sys.argv[2]), Path(sys.argv[3]))
-        print(f"kernel_cache: built in {time.perf_counter() - started:.1f} s")
+        said = build(Path(sys.argv[2]), Path(sys.argv[3]))
+        print(f"kernel_cache: built in {time.perf_counter() - started:.1f} s ({said})")
     except BaseException:
         import traceback
 

@@ -169,15 +169,28 @@ def _row_slack(c, b, x, p):
 
 
 @kernel
+def _slacks(c, b, x, slack):
+    """slack (m) receives b - C x, how far each row is met (negative: violated): b, then less
+    C x column by column (fastest with C in Fortran order)."""
+    m, n = c.shape
+    for i in range(m):
+        slack[i] = b[i]
+    for j in range(n):
+        xj = x[j]
+        for i in range(m):
+            slack[i] -= c[i, j] * xj
+
+
+@kernel
 def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, lam, start=True):
     """Solve min 1/2 x'Hx + g'x s.t. C x <= b, lower <= x <= upper, given L^-1 of H = L L'
     (`factor`), leaving out bounds at or beyond `infinite`.
 
     Constraint i is row i of C (i < m) or bound m + 2j (lower) / m + 2j + 1 (upper) of x_j, the
     order of `inequality_rows`; a bound's normal is a unit vector, so it costs O(1) where a row
-    costs O(n). The rows' slacks are computed column by column (fastest with C in Fortran
-    order). `work` is scratch (2n + 4, n): J', four vectors, R (no allocation in the solve);
-    x receives the solution, lam (m + 2n) the multipliers (the rows' slacks while it runs).
+    costs O(n); the rows' slacks column by column (`_slacks`). `work` is scratch (2n + 4, n):
+    J', four vectors, R (no allocation in the solve); x receives the solution, lam (m + 2n)
+    the multipliers (the rows' slacks while it runs).
     `start` False: J' = L^-1 is in work[:n] already (`rti.condense` put it there in the
     preparation; the solve changes it, so once per factorisation). Returns (status, steps, q):
     solved, the active set's factors stay in work (J' = [J1 J2]', J1 its first q rows; R
@@ -209,12 +222,7 @@ def dual_active_set(linv, g, c, b, lower, upper, infinite, max_steps, work, x, l
     q = 0
     steps = 0
     while True:
-        for i in range(m):  # the most violated constraint
-            slack[i] = b[i]
-        for j in range(n):
-            xj = x[j]
-            for i in range(m):
-                slack[i] -= c[i, j] * xj
+        _slacks(c, b, x, slack)  # the most violated constraint
         p, worst = -1, -_VIOLATION
         for i in range(m):
             if not is_active[i] and slack[i] < worst:
@@ -342,14 +350,9 @@ def active_set_sensitivity(work, q, b_jac, g_jac, x_jac, u_jac):
 def satisfied(c, b, lower, upper, infinite, x, slack):
     """x meets C x <= b and lower <= x <= upper (bounds at or beyond `infinite` left out) to
     `dual_active_set`'s tolerance (no constraint violated beyond _VIOLATION, where it stops);
-    slack (m) receives b - C x, computed as there."""
+    slack (m) receives b - C x, computed as there (`_slacks`)."""
     m, n = c.shape
-    for i in range(m):
-        slack[i] = b[i]
-    for j in range(n):
-        xj = x[j]
-        for i in range(m):
-            slack[i] -= c[i, j] * xj
+    _slacks(c, b, x, slack)
     for i in range(m):
         if b[i] < infinite and slack[i] < -_VIOLATION:
             return False

@@ -481,15 +481,16 @@ def predicted_solution(active, dx0, shifts, sens_x, sens_u, c, b, lower, upper, 
     lane rows' shifts) into z, where it is the QP's (after `feedback_rows`: b the rows' moved
     bounds): the active constraints' multipliers non-negative and every constraint met to the
     solver's tolerance (`dense_qp.satisfied`, slack its scratch). Returns whether it is."""
+    parameters = (dx0[0], dx0[1], dx0[2], dx0[3], dx0[4], dx0[5], shifts[0], shifts[1])  # N_PARAMETERS, in order
     z[:] = sens_x[0]
     for k in range(N_PARAMETERS):
-        step = dx0[k] if k < 6 else shifts[k - 6]
+        step = parameters[k]
         for i in range(z.shape[0]):
             z[i] += sens_x[1 + k, i] * step
     for a in range(active):
         multiplier = sens_u[0, a]
         for k in range(N_PARAMETERS):
-            multiplier += sens_u[1 + k, a] * (dx0[k] if k < 6 else shifts[k - 6])
+            multiplier += sens_u[1 + k, a] * parameters[k]
         if multiplier < 0.0:
             return False
     return _finite(z) and satisfied(c, b, lower, upper, INFINITE / 2, z, slack)

@@ -45,12 +45,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from lkfmu.errors import LkfmuError
-from lkfmu.road import Box, CentreLine, LineArrays, Obstacle, Road, curvature, line_values
+from lkfmu.road import (Box, CentreLine, LineArrays, Obstacle, Road, curvature, detour_knots, line_values,
+                        spaced_knots)
 
 BEHIND = 20.0  # m of centre line behind the closest point
 AHEAD = 120.0  # m ahead: the MPC's horizon (about 1.5 s) at up to 80 m/s; Algorithm 1's samples a few metres
 SEGMENT = 1.0  # m: the length of a Hermite piece
 MERGE = 0.25  # m: an earlier lane set's curvature this close to a newer one's is dropped
+BREAK_GAP = 1e-6  # m of station: the least distance between the ideal line's breaks (`ideal_from_lane`)
 REJECTIONS = ("no_lane_width", "detour_end_before_start", "detour_zero_length", "detour_too_steep",
               "box_beyond_bend_centre")  # why a lane set gives no road (`LaneSetRejected.reason`)
 
@@ -165,9 +167,8 @@ def ideal_from_lane(centre: CentreLine, obstacles) -> CentreLine:
     P' = c' + d' n - d kappa |c'| t, as Hermite pieces between the centre's breaks and the
     detours' start, middle and end (where a rough one kinks: its derivatives one-sided)."""
     breaks = centre.arrays.breaks
-    marks = [x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)]
-    breaks = np.union1d(breaks, [m for m in marks if breaks[0] < m < breaks[-1]])
-    breaks = breaks[np.concatenate([[True], np.diff(breaks) > 1e-6])]
+    marks = [m for m in detour_knots(obstacles) if breaks[0] < m < breaks[-1]]
+    breaks = spaced_knots(np.union1d(breaks, marks), BREAK_GAP)
 
     def at(u, side):
         point, d1, d2 = line_values(centre.arrays, u)

@@ -357,13 +357,24 @@ def _with_graph_detours(line: CentreLine, obstacles) -> CentreLine:
     return CentreLine(LineArrays(breaks, cx, np.array(cy)), is_graph=True)
 
 
+def detour_knots(obstacles) -> list[float]:
+    """Each obstacle's detour start, middle and end: where its pieces meet (a rough one kinks)."""
+    return [x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)]
+
+
+def spaced_knots(knots: np.ndarray, gap: float) -> np.ndarray:
+    """Ascending knots less each closer than `gap` (in the spline's parameter) to the one
+    before it, as a spline's knots must not coincide."""
+    return knots[np.concatenate([[True], np.diff(knots) >= gap])]
+
+
 def _with_normal_detours(line: CentreLine, obstacles) -> CentreLine:
     """A waypoint track shifted along its normal by the detours, re-splined densely: at 0.2 m
-    and at each detour's start, middle and end, a sample within KNOT_GAP of one of those (or of
-    an earlier one) left out, as the waypoints of a spline must not coincide."""
+    and at each detour's start, middle and end (`detour_knots`), a sample within KNOT_GAP of one
+    of those (or of an earlier one, `spaced_knots`) left out, as the waypoints of a spline must
+    not coincide."""
     u, _ = line.sample(0.2)
-    knots = np.unique([x for o in obstacles for x in (o.x0, 0.5 * (o.x0 + o.xe), o.xe)])
-    knots = knots[np.concatenate([[True], np.diff(knots) >= KNOT_GAP])]
+    knots = spaced_knots(np.unique(detour_knots(obstacles)), KNOT_GAP)
     u = np.union1d(u[np.abs(u[:, None] - knots).min(axis=1) >= KNOT_GAP], knots)
     points = line.position(u)
     headings = np.array([line.heading(v) for v in u])

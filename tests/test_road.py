@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from lkfmu.errors import RoadError
-from lkfmu.road import (Box, Obstacle, Road, inclined_line, parabolic_line, read_track_csv,
-                        straight_line, waypoint_line)
+from lkfmu.road import (Box, Obstacle, Road, detour_knots, inclined_line, parabolic_line, read_track_csv,
+                        spaced_knots, straight_line, waypoint_line)
 
 BOX = Box(10.0, -1.5, 2.0, 0.5)
 
@@ -110,6 +110,17 @@ def test_a_detour_whose_knots_fall_on_the_tracks_samples_follows_the_normal(x0, 
     for x in (10.0, x0, 0.5 * (x0 + xe), 41.0, xe, 70.0):
         expected = obstacle.detour(np.array([x]))[0]
         assert ideal.project(x, expected)[1] == pytest.approx(0.0, abs=1e-6), x
+
+
+def test_knots_closer_than_the_gap_to_the_one_before_are_left_out():
+    """`spaced_knots` compares each knot with the one before it, kept or not: a run of knots each
+    closer than the gap to its neighbour keeps only its first; a knot the gap or more on stays.
+    `detour_knots` gives each detour's start, middle and end in the obstacles' order."""
+    knots = np.array([0.0, 0.5e-3, 1.0e-3, 1.3e-3, 2.5e-3, 5.0])
+    assert spaced_knots(knots, 1e-3).tolist() == [0.0, 2.5e-3, 5.0]
+    assert spaced_knots(knots, 0.4e-3).tolist() == [0.0, 0.5e-3, 1.0e-3, 2.5e-3, 5.0]
+    assert detour_knots([Obstacle(38.0, 42.0, 0.5, BOX), Obstacle(10.0, 11.0, 0.0, BOX)]) == [38.0, 40.0, 42.0, 10.0,
+                                                                                                10.5, 11.0]
 
 
 def test_track_input_errors_name_the_problem(tmp_path):

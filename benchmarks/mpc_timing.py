@@ -39,7 +39,7 @@ import numpy as np
 
 import lkfmu
 import lkfmu.simulation as simulation
-from lkfmu._jit import entry_point, kernel
+from lkfmu._jit import kernel
 from lkfmu.control.mpc import MpcController
 from lkfmu.control.mpc.qp import INFINITE, PreparedQpSolver, QpSolver
 from lkfmu.scenario import resolve_scenario, shipped_scenarios
@@ -161,6 +161,7 @@ def cold_costs(name: str = "straight_highway_20", wait: float = 0.018, repeat: i
     prepared sample, alone and with
     the controller's arrays read just before. Where pieces cost the same hot and cold the clock
     is not it; where they cost more, what they touch (code, data) has left the caches."""
+    from lkfmu._jit import entry_point  # here: a --baseline checkout's worker imports this script with its own lkfmu
     from lkfmu.control.mpc import rti
 
     scenario = resolve_scenario(name)

@@ -107,17 +107,22 @@ def native_vcan() -> bool:
         return False
 
 
+def on_vcan(item) -> bool:
+    """Whether the test `item` runs on vcan0 (asks for `vcan_guest`)."""
+    return "vcan_guest" in getattr(item, "fixturenames", ())
+
+
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (pyproject's addopts): a test module a group (its module fixtures run
     once), the tests on vcan0 one group, first: their worker boots the guest at once and waits
     for it while the others run the rest. Without workers (-n 0): the tests on vcan0 last, the
     guest started with the session (_vcan_started) so that it runs beside the others."""
-    on_vcan = [item for item in items if "vcan_guest" in getattr(item, "fixturenames", ())]
-    rest = [item for item in items if item not in on_vcan]
+    vcan = [item for item in items if on_vcan(item)]
+    rest = [item for item in items if item not in vcan]
     for item in items:
-        item.add_marker(pytest.mark.xdist_group("vcan" if item in on_vcan else item.nodeid.split("::")[0]))
-    items[:] = on_vcan + rest if hasattr(config, "workerinput") else rest + on_vcan
+        item.add_marker(pytest.mark.xdist_group("vcan" if item in vcan else item.nodeid.split("::")[0]))
+    items[:] = vcan + rest if hasattr(config, "workerinput") else rest + vcan
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -126,8 +131,7 @@ def _vcan_started(request, tmp_path_factory):
     a pytest-xdist worker: when its first test on vcan0 asks, see pytest_collection_modifyitems),
     so that the guest's minutes pass while the other tests run; stopped at the session's end if
     still running."""
-    if hasattr(request.config, "workerinput") or not any(
-            "vcan_guest" in getattr(item, "fixturenames", ()) for item in request.session.items):
+    if hasattr(request.config, "workerinput") or not any(map(on_vcan, request.session.items)):
         yield None
         return
     started = _start_vcan(tmp_path_factory.mktemp("vcan"))
@@ -149,10 +153,9 @@ def pytest_runtest_setup(item):
     setup (`_vcan_started`), at the priority it had."""
     yield
     if not _yielded:
-        if "vcan_guest" in item.fixturenames:
+        if on_vcan(item):
             return
-        boots = not native_vcan() and any("vcan_guest" in getattr(other, "fixturenames", ())
-                                          for other in item.session.items)
+        boots = not native_vcan() and any(map(on_vcan, item.session.items))
         if boots:
             import os
 

@@ -43,6 +43,9 @@ _LKFMU_IMPORT = re.compile(r"^from lkfmu\.([\w.]+) import", re.MULTILINE)
 _USES_KERNEL = "from lkfmu._jit import kernel"
 AOT_MODULE, AOT_INDEX = "lkfmu_kernels", "kernels.pickle"  # the extension module, {kernel: [(key, export)]}
 COLLECT = "LKFMU_AOT_COLLECT"  # lkfmu/_aot.py's: the file where a run notes the kernels it calls from Python
+# the scenarios whose runs `lkfmu build` notes the kernels of (harness/cli/build.py): Algorithm
+# 1's and the NMPC's. In the module's key, so that a module noted from other runs is built anew.
+AOT_SCENARIOS = ("table4", "table4_mpc")
 _COLLECTING = bool(os.environ.get(COLLECT))
 
 
@@ -226,12 +229,13 @@ def _cpu() -> bytes:
 
 
 def aot_folder() -> Path | None:
-    """The folder of the kernels compiled ahead of time for these sources, this numba and this
-    machine (None where there is no cache folder)."""
+    """The folder of the kernels compiled ahead of time for these sources, this numba, the runs
+    `lkfmu build` notes and this machine (None where there is no cache folder)."""
     root = cache_root()
     if root is None:
         return None
-    return root / "aot" / hashlib.sha256(kernel_sources_key().encode() + b"\0" + _cpu()).hexdigest()[:16]
+    key = kernel_sources_key().encode() + b"\0" + " ".join(AOT_SCENARIOS).encode() + b"\0" + _cpu()
+    return root / "aot" / hashlib.sha256(key).hexdigest()[:16]
 
 
 def _refused(folder: Path, error: Exception) -> None:

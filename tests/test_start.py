@@ -180,8 +180,9 @@ def test_a_run_with_the_kernels_compiled_ahead_of_time_starts_without_numba_and_
     """With the run's kernels compiled ahead of time (harness/cli/build.py compile_kernels, as
     `lkfmu build` does; in the session's cache, once for these sources), `lkfmu run` reaches its
     first doStep without importing numba, and its timeseries, events and frames are the same
-    bytes as with numba (LKFMU_AOT=0), on a scenario of its own (table3), longer than the short
-    run the kernels were found by."""
+    bytes as with numba (LKFMU_AOT=0), on scenarios of their own, one for each controller
+    (table3: Algorithm 1, iso3888_15: the NMPC on another road at another speed), longer than
+    the short runs the kernels were found by."""
     from harness.cli.build import compile_kernels
     from lkfmu._jit import AOT_INDEX, aot_folder
 
@@ -189,15 +190,23 @@ def test_a_run_with_the_kernels_compiled_ahead_of_time_starts_without_numba_and_
     compile_kernels(fmu_dir)
     assert (aot_folder() / AOT_INDEX).is_file()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    run = ["run", "table3", "--quiet", "--no-recording", "--fmu-dir", str(fmu_dir), "--stop-time", "1.0"]
-    loaded = _first_step_modules(run, tmp_path / "first", tmp_path, env)
+    for scenario in ("table3", "iso3888_15"):
+        _same_files_without_numba(scenario, fmu_dir, tmp_path / scenario, env)
+
+
+def _same_files_without_numba(scenario: str, fmu_dir: Path, out: Path, env: dict) -> None:
+    """`lkfmu run SCENARIO` reaches its first doStep without numba, and its files are the bytes
+    of the same run on numba's kernels."""
+    out.mkdir()
+    run = ["run", scenario, "--quiet", "--no-recording", "--fmu-dir", str(fmu_dir), "--stop-time", "1.0"]
+    loaded = _first_step_modules(run, out / "first", out, env)
     assert "fmpy" in loaded and not any(name == "numba" or name.startswith("numba.") for name in loaded)
     for label, extra in (("aot", {}), ("numba", {"LKFMU_AOT": "0"})):
-        done = subprocess.run([sys.executable, "-m", "harness.cli", *run, "--out", str(tmp_path / label)],
-                              cwd=tmp_path, env={**env, **extra}, capture_output=True, text=True, timeout=900)
+        done = subprocess.run([sys.executable, "-m", "harness.cli", *run, "--out", str(out / label)],
+                              cwd=out, env={**env, **extra}, capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, done.stderr
     for name in ("timeseries.csv", "events.log", "frames.log", "samples.csv"):
-        aot, numba = (tmp_path / label / name for label in ("aot", "numba"))
+        aot, numba = (out / label / name for label in ("aot", "numba"))
         if name == "samples.csv":  # but for the solve-time column
             aot, numba = ([line.rsplit(",", 1)[0] for line in path.read_text().splitlines()] for path in (aot, numba))
             assert aot == numba and len(aot) > 10

@@ -32,15 +32,18 @@ def cmd_build(args) -> int:
 
 def compile_kernels(fmu_dir: Path) -> None:
     """Compile the kernels a run calls ahead of time (lkfmu/_aot.py), found by a short run of
-    the FMUs in `fmu_dir` and an in-process one, once for these sources and this machine: later
-    runs start without numba. Then what other sources' versions and killed builds left in the
-    cache is removed (lkfmu/_aot.py `prune`)."""
+    the FMUs in `fmu_dir` on each of `AOT_SCENARIOS` (Algorithm 1's and the NMPC's) and an
+    in-process run of the first, once for these sources and this machine: later runs of either
+    controller start without numba (every shipped scenario calls the same kernels with the
+    same types). Then what other sources' versions and killed builds left in the cache is
+    removed (lkfmu/_aot.py `prune`)."""
     from lkfmu._aot import build, prune
+    from lkfmu._jit import AOT_SCENARIOS
 
     cli = [sys.executable, "-m", "harness.cli"]
-    line = build([[*cli, "run", DEFAULT_SCENARIO, "--stop-time", "0.3", "--quiet", "--no-recording",
-                   "--fmu-dir", str(fmu_dir.resolve()), "--out", "run"],
-                  [*cli, "simulate", DEFAULT_SCENARIO, "--quiet", "--no-recording", "--out", "simulate"]])
+    short = ["--stop-time", "0.3", "--quiet", "--no-recording", "--fmu-dir", str(fmu_dir.resolve())]
+    line = build([*([*cli, "run", name, *short, "--out", f"run-{name}"] for name in AOT_SCENARIOS),
+                  [*cli, "simulate", AOT_SCENARIOS[0], "--quiet", "--no-recording", "--out", "simulate"]])
     for line in (line, prune()):
         if line:
             print(line, file=sys.stderr)

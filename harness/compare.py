@@ -81,12 +81,12 @@ def comparison_row(evaluation: dict) -> dict:
     if judged is None:
         row["failed"] = evaluation["status"]
         return row
-    gates = next((c["value"] for c in judged["checks"] if c["check"] == "gates"), None)
+    margins = [-v for c in judged["checks"] if c["check"] == "gates" for v in c["value"] if v is not None]
     row.update(failed=" ".join(c["check"] for c in judged["checks"] if not c["success"]),
                rms_deviation=judged["rms_deviation"], max_deviation=judged["max_deviation"],
                lane_exceedance=judged["max_lane_exceedance"],
                box_clearance=min(judged["box_clearances"]) if judged["box_clearances"] else None,
-               gate_margin=-max(v for v in gates if v is not None) if gates else None,
+               gate_margin=min(margins) if margins else None,  # of the gates the footprint entered
                final_speed=metrics["final_speed"],
                median_ms=metrics["controller_time_ms"]["median"], p99_ms=metrics["controller_time_ms"]["p99"])
     return row

@@ -8,8 +8,8 @@ The paper's table has five rows, each "Success" or not:
   Table 2: 2/pi rad by default).
 Its own flag is `paper_table_success`. The engineering verdict (`success`) judges what a test
 engineer would: the run completed, the scenario's pass criterion (`evaluation.criterion`: the
-footprint within the lane, inside the ISO 3888-1 gates, or at most 0.3 m beyond the marking for
-Euro NCAP LSS), every obstacle box clear of the footprint, the commands within their bounds, and
+footprint within the lane, driven through every ISO 3888-1 gate inside its cone lines, or at
+most 0.3 m beyond the marking for Euro NCAP LSS), every obstacle box clear of the footprint, the commands within their bounds, and
 the thresholds the scenario states (deviation, settling, comfort). Beside it: the deviation, the
 largest lane exceedance, the clearance to each box, comfort figures and whether physics allows the
 path at all (`lkfmu.protocols.feasibility`), which a run cannot beat.
@@ -89,6 +89,21 @@ def gate_exceedance(corners: np.ndarray, gate) -> float:
     return float(max(np.nanmax(ys) - gate.high, gate.low - np.nanmin(ys)))
 
 
+def gate_shortfall(corners: np.ndarray, gate) -> str | None:
+    """How the footprint (corners (n, 4, 2)) fell short of driving through the gate, or None
+    where it did: it was between the gate's X at a step, and wholly beyond the gate's end (its
+    rear past x_end) then or later, so that every part of it was judged."""
+    rear, front = corners[..., 0].min(axis=1), corners[..., 0].max(axis=1)
+    between = (front >= gate.x_start) & (rear <= gate.x_end)
+    if not between.any():
+        if front.max() < gate.x_start:
+            return f"not reached, its entry at X = {gate.x_start:.3f} m"
+        return f"never entered, between X = {gate.x_start:.3f} and {gate.x_end:.3f} m"
+    if not np.any(rear[np.argmax(between):] >= gate.x_end):
+        return f"not passed, its end at X = {gate.x_end:.3f} m"
+    return None
+
+
 def lateral_acceleration(steps: dict) -> np.ndarray:
     """a_y = vy' + vx r in the body frame [m/s^2] (vy' by central differences)."""
     return np.gradient(steps["vy"], steps["time"]) + steps["vx"] * steps["r"]
@@ -163,8 +178,16 @@ def verdict(scenario, status: str, steps: dict, samples: dict, clearances: list[
                      status == COMPLETED or stopped)]
     if criterion == "iso3888":
         corners = footprint_corners(steps, scenario.vehicle)
-        worst = [gate_exceedance(corners, gate) for gate in scenario_gates(scenario)]
-        checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0, max(worst) <= 0))
+        gates = scenario_gates(scenario)
+        worst = [gate_exceedance(corners, gate) for gate in gates]
+        shortfalls = [f"gate {number} {reason}" for number, gate in enumerate(gates, 1)
+                      if (reason := gate_shortfall(corners, gate))]
+        checks.append(_check("gates", [_finite_or_none(w) for w in worst], 0.0,
+                             max(worst) <= 0 and not shortfalls))
+        if shortfalls:
+            last = corners[-1, :, 0]
+            checks[-1]["note"] = (f"{'; '.join(shortfalls)}; the run ended with the footprint between "
+                                  f"X = {last.min():.3f} and {last.max():.3f} m")
     else:
         checks.append(lane_check(steps["lane_clearance"], lane_allowance(settings)))
     if clearances:

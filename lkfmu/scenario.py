@@ -37,6 +37,7 @@ NAME_PATTERN = (r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}",  # a scenario name: also it
                 "letters, digits, '_', '.' and '-', at most 64 characters, not starting with '.' or '-'")
 MAX_FILE_BYTES = 1 << 20  # a scenario file; tracks: lkfmu.road.MAX_TRACK_BYTES
 MAX_OBSTACLES = 64
+MAX_GATES = 64  # evaluation.gates: each is judged against every step of the run
 # Bounds on a run's work, so that its cost is bounded (checked in `_check_work`):
 MIN_DT_MAX = 1e-3  # s: the longest sample t_end / n_divisions may not be shorter
 MAX_SAMPLES = 1_000_000  # samples at the shortest dt: n_divisions / dt_min_fraction
@@ -216,9 +217,10 @@ SCHEMA = {
                                "commands within bounds"),
         "lane_tolerance": _number(0, 10, default=0.0,
                                   doc="criterion lane: footprint allowed beyond the lane edge [m]"),
-        "gates": Field(list, default=OPTIONAL,
+        "gates": Field(list, high=MAX_GATES, default=OPTIONAL,
                        doc="criterion iso3888: gates [x_start, x_end, y, width] in ground coordinates "
-                           "[m]; default: ISO 3888-1's for the vehicle width w_t, from gate_start"),
+                           "[m], at least one, each driven through; default: ISO 3888-1's for the "
+                           "vehicle width w_t, from gate_start"),
         "gate_start": _number(-1e5, 1e5, default=0.0, doc="criterion iso3888: X of gate 1's entry [m]"),
         "max_deviation": _number(0, 100, default=OPTIONAL, doc="largest deviation from the ideal line [m]"),
         "settling_time": _number(0, 3600, default=OPTIONAL,
@@ -425,6 +427,17 @@ def _check_friction(where: str, plant: dict) -> None:
         raise ScenarioError(f"{where}: plant.patch: end {plant['patch'][1]} must be above start {plant['patch'][0]}")
 
 
+def _check_gates(where: str, evaluation: dict) -> None:
+    """The scenario's own gates, if it gives any: at least one, each [x_start, x_end, y, width]
+    (lkfmu.protocols.check_gates); an empty list would leave the verdict nothing to judge."""
+    if "gates" not in evaluation:
+        return
+    if not evaluation["gates"]:
+        raise ScenarioError(f"{where}: evaluation.gates: needs at least one gate [x_start, x_end, y, width] (m), "
+                            "got []; leave the key out for ISO 3888-1's gates from gate_start")
+    check_gates(where, evaluation["gates"])
+
+
 def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None = None) -> Scenario:
     """Validate a scenario given as data (a parsed TOML file); `base` resolves track paths."""
     data = _validate_table(where, "", SCHEMA, raw)
@@ -440,8 +453,7 @@ def scenario_from_data(raw: dict, where: str = "<scenario>", base: Path | None =
             raise ScenarioError(f"{where}: controller.{path}: lower bound must be below upper, got {[lo, hi]}")
     _check_work(where, ctl, data["simulation"])
 
-    if "gates" in data["evaluation"]:
-        check_gates(where, data["evaluation"]["gates"])
+    _check_gates(where, data["evaluation"])
     vehicle_table = data["vehicle"]
     params = PARAMETER_SETS[vehicle_table["parameters"]]()._asdict()
     params.update({k: v for k, v in vehicle_table.items() if k != "parameters"})

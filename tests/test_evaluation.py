@@ -10,8 +10,8 @@ from lkfmu.evaluation import evaluate, footprint_corners, format_evaluation, gat
 from lkfmu.geometry import vehicle_footprint
 from lkfmu.params import static_parameters
 from lkfmu.protocols import Gate, feasibility, iso3888_gates
-from lkfmu.scenario import parse_scenario
-from lkfmu.simulation import COMPLETED, DOMAIN_ERROR, RunResult
+from lkfmu.scenario import parse_scenario, resolve_scenario
+from lkfmu.simulation import COMPLETED, DOMAIN_ERROR, RunResult, run_closed_loop
 from lkfmu.trace import Trace
 
 P = static_parameters()
@@ -85,17 +85,68 @@ def test_the_lane_criterion_takes_its_tolerance():
     assert evaluate(_run(_scenario("lane_tolerance = 0.06"), states))["success"] is True
 
 
+def _gates(gates) -> str:
+    return 'criterion = "iso3888"\ngates = [' + ", ".join(f"[{', '.join(map(str, g))}]" for g in gates) + "]"
+
+
 def test_a_touched_gate_fails_iso3888():
     gate1 = iso3888_gates(P.wt)[0]
-    inside = _straight(gate1.high - HALF_WIDTH - 0.01, x0=-5.0)
-    touching = _straight(gate1.high - HALF_WIDTH + 0.02, x0=-5.0)
-    scenario = _scenario('criterion = "iso3888"', 'type = "straight"\nlane_width = 4.0')
+    inside = _straight(gate1.high - HALF_WIDTH - 0.01, n=60, x0=-5.0)  # the rear 16.13 m: past gate 1's end
+    touching = _straight(gate1.high - HALF_WIDTH + 0.02, n=60, x0=-5.0)
+    scenario = _scenario(_gates([gate1]), 'type = "straight"\nlane_width = 4.0')
     ok, bad = evaluate(_run(scenario, inside)), evaluate(_run(scenario, touching))
-    assert _check(ok, "gates")["value"][0] == pytest.approx(-0.01, abs=1e-9) and ok["success"]
-    assert _check(bad, "gates")["value"][0] == pytest.approx(0.02, abs=1e-9)
+    assert _check(ok, "gates")["value"] == [pytest.approx(-0.01, abs=1e-9)] and ok["success"]
+    assert "note" not in _check(ok, "gates")
+    assert _check(bad, "gates")["value"] == [pytest.approx(0.02, abs=1e-9)]
     assert not bad["success"] and _check(bad, "gates")["success"] is False
-    # gates 2 and 3 are never reached by this 15.6 m run (from X = -5 m): not judged
-    assert _check(ok, "gates")["value"][1:] == [None, None]
+
+
+def test_a_run_cut_short_fails_the_gates_it_did_not_drive_through():
+    """15.6 m from X = -5 m, inside gate 1's cone lines: the CoG ends at 10.6 m, the footprint
+    (2.47 m behind it, 2.33 m ahead) between 8.13 and 12.93 m, still in gate 1 (0-15 m) and short
+    of gates 2 (from 45 m) and 3 (from 95 m): none of them driven through, each named."""
+    scenario = _scenario('criterion = "iso3888"', 'type = "straight"\nlane_width = 4.0')
+    evaluation = evaluate(_run(scenario, _straight(iso3888_gates(P.wt)[0].y, x0=-5.0)))
+    gates = _check(evaluation, "gates")
+    assert gates["value"][1:] == [None, None] and gates["value"][0] < 0  # within gate 1's lines so far
+    assert gates["success"] is False and evaluation["success"] is False
+    assert gates["note"] == ("gate 1 not passed, its end at X = 15.000 m; gate 2 not reached, its entry at X = "
+                             "45.000 m; gate 3 not reached, its entry at X = 95.000 m; the run ended with the "
+                             "footprint between X = 8.130 and 12.930 m")
+    assert "Failure (gate 1 not passed" in format_evaluation(evaluation)
+
+
+def test_a_gate_beyond_the_runs_reach_fails():
+    scenario = _scenario(_gates([[0.0, 10.0, 0.0, 3.0], [500.0, 510.0, 0.0, 3.0]]), 'type = "straight"\nlength = 600.0')
+    evaluation = evaluate(_run(scenario, _straight(0.0)))
+    gates = _check(evaluation, "gates")
+    assert gates["value"] == [pytest.approx(-0.685, abs=1e-9), None] and evaluation["success"] is False
+    assert gates["note"] == ("gate 2 not reached, its entry at X = 500.000 m; the run ended with the footprint "
+                             "between X = 13.130 and 17.930 m")
+
+
+@pytest.mark.parametrize("rear, passes", [(10.01, True), (9.99, False)])
+def test_a_gate_is_driven_through_once_the_footprints_rear_is_past_its_end(rear, passes):
+    """Gate 0-10 m: the run ends with the rear 2.47 m behind the CoG just past 10 m, or just short."""
+    scenario = _scenario(_gates([[0.0, 10.0, 0.0, 3.0]]), 'type = "straight"\nlength = 600.0')
+    evaluation = evaluate(_run(scenario, _straight(0.0, x0=rear + 2.47 - 15.6)))
+    assert _check(evaluation, "gates")["success"] is passes and evaluation["success"] is passes
+    assert ("note" in _check(evaluation, "gates")) is not passes
+
+
+def test_a_gate_behind_the_start_was_never_entered():
+    scenario = _scenario(_gates([[-50.0, -40.0, 0.0, 3.0]]), 'type = "straight"\nlength = 600.0')
+    gates = _check(evaluate(_run(scenario, _straight(0.0))), "gates")
+    assert gates["success"] is False and gates["value"] == [None]
+    assert gates["note"].startswith("gate 1 never entered, between X = -50.000 and -40.000 m; the run ended")
+
+
+@pytest.mark.parametrize("name", ["iso3888_10", "iso3888_15", "iso3888_20"])
+def test_the_shipped_iso3888_runs_drive_through_every_gate(name):
+    evaluation = evaluate(run_closed_loop(resolve_scenario(name)))
+    gates = _check(evaluation, "gates")
+    assert evaluation["success"] and gates["success"] and "note" not in gates
+    assert len(gates["value"]) == 3 and all(-0.12 < v < -0.07 for v in gates["value"])
 
 
 def test_explicit_gates_are_read_from_the_scenario():

@@ -7,6 +7,7 @@ import pytest
 
 from csvfiles import read_rows
 from harness.cli import main
+from lkfmu.scenario import resolve_scenario_path
 
 from test_recording import stored_evaluation
 
@@ -49,3 +50,22 @@ def test_compare_prints_json_and_rejects_an_unknown_kind(tmp_path, capsys):
     assert len(rows) == 1 and rows[0]["kind"] == "paper" and rows[0]["verdict"] == "pass"
     assert main(["compare", "straight_3", "--kinds", "paper,pid"]) == 2
     assert "unknown kind 'pid'" in capsys.readouterr().err
+
+
+def _straight_3_with_gates(tmp_path, gates: str):
+    text = resolve_scenario_path("straight_3").read_text()
+    path = tmp_path / "gated.toml"
+    path.write_text(text[:text.index("[evaluation]")] + f'[evaluation]\ncriterion = "iso3888"\ngates = {gates}\n')
+    return path
+
+
+def test_compare_fails_a_gate_never_reached_and_refuses_no_gates(tmp_path, capsys):
+    """straight_3 (3 m/s for 3 s from X = 0.01 m) never reaches a gate at 500 m: the row fails on
+    the gates, with no margin (no gate entered); `gates = []` is refused before any run."""
+    far = _straight_3_with_gates(tmp_path, "[[500.0, 510.0, 0.0, 3.0]]")
+    assert main(["compare", str(far), "--kinds", "paper", "--json", "--quiet"]) == 0
+    [row] = json.loads(capsys.readouterr().out)
+    assert (row["verdict"], row["failed"], row["gate_margin"]) == ("FAIL", "gates", None)
+    assert main(["compare", str(_straight_3_with_gates(tmp_path, "[]")), "--kinds", "paper", "--quiet"]) == 2
+    error = capsys.readouterr().err
+    assert "evaluation.gates: needs at least one gate" in error and len(error.strip().splitlines()) == 1

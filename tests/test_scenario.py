@@ -95,6 +95,9 @@ def _error(text, tmp_path, name="s.toml"):
     (lambda t: t + "[vehicle]\nparameters = \"sporty\"\n", ["vehicle.parameters", "paper", "static"]),
     (lambda t: t + "[vehicle]\nmu = 2.0\n", ["vehicle.mu", "[0.05, 1]"]),
     (lambda t: t + "= broken", ["not valid TOML"]),
+    (lambda t: t + "[evaluation]\ncriterion = \"iso3888\"\ngates = []\n", ["evaluation.gates", "at least one gate"]),
+    (lambda t: t + "[evaluation]\ngates = [" + ", ".join(["[0.0, 1.0, 0.0, 2.0]"] * 65) + "]\n",
+     ["evaluation.gates", "65 items", "at most 64"]),
 ])
 def test_every_validation_error_names_the_file_and_field(tmp_path, edit, words):
     message = _error(edit(MINIMAL), tmp_path)

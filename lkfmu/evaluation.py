@@ -9,10 +9,11 @@ The paper's table has five rows, each "Success" or not:
 Its own flag is `paper_table_success`. The engineering verdict (`success`) judges what a test
 engineer would: the run completed, the scenario's pass criterion (`evaluation.criterion`: the
 footprint within the lane, driven through every ISO 3888-1 gate inside its cone lines, or at
-most 0.3 m beyond the marking for Euro NCAP LSS), every obstacle box clear of the footprint, the commands within their bounds, and
-the thresholds the scenario states (deviation, settling, comfort). Beside it: the deviation, the
-largest lane exceedance, the clearance to each box, comfort figures and whether physics allows the
-path at all (`lkfmu.protocols.feasibility`), which a run cannot beat.
+most 0.3 m beyond the marking for Euro NCAP LSS), every obstacle box clear of the footprint, the
+commands within their bounds, and the thresholds the scenario states (deviation, settling,
+comfort). Beside it: the deviation, the largest lane exceedance, the clearance to each box,
+comfort figures and whether physics allows the path at all (`lkfmu.protocols.feasibility`),
+which a run cannot beat.
 """
 
 import json

@@ -34,7 +34,7 @@ from fmpy.fmi1 import FMICallException
 
 from harness.can.loop import CanLoop, CanOptions
 from harness.can.network import CanError
-from harness.fmu_unit import FmuUnit, HarnessError
+from harness.fmu_unit import FmuCallError, FmuUnit, HarnessError
 from lkfmu import interrupt
 from lkfmu.control import STATUS_NAMES, Decision
 from lkfmu.errors import ScenarioError
@@ -318,6 +318,14 @@ def _record(trace: Trace, vehicle: FmuUnit, times, states, sample: int, delta: f
     raise VehicleAtRest(float(times[stop[0]]))
 
 
+def _reached(trace: Trace) -> float:
+    """The time of the last step row recorded (0 before any): where a run cut short by a signal,
+    the bus or an FMU's error ended, within a sample as well (the bus loop checks for a signal
+    at each of its steps, Ctrl-C falls anywhere, a failed doStep of many steps gives those it took)."""
+    steps = trace.steps
+    return steps[-1]["time"] if len(steps) else 0.0
+
+
 def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress, bus):
     """The stepping loop; returns (status, message)."""
     t = 0.0
@@ -391,19 +399,19 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
         status, message, t = FMU_ERROR, str(error), error.time
         trace.event(t, "error", message)
     except KeyboardInterrupt as signal:
+        t = _reached(trace)
         status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)
     except CanError as error:
-        status, message = CAN_ERROR, str(error)
+        status, message, t = CAN_ERROR, str(error), _reached(trace)
         trace.event(t, "error", message)
-    except FMICallException as error:  # the FMU logged why
+    except FmuCallError as error:  # the FMU logged why
+        t = _reached(trace)
         if interrupt.pending():  # a signal that reached FMU code (pythonfmu makes it an error)
             status, message = INTERRUPTED, interrupted_message(KeyboardInterrupt(interrupt.pending()), t)
             trace.event(t, "warn", message)
         else:
-            failed = next((u for u in (vehicle, controller)
-                           if any(level in ("error", "fatal") for level, _ in u.messages)), vehicle)
-            status, message = FMU_ERROR, f"{failed.name} FMU: {failed.last_error()} ({error})"
+            status, message = FMU_ERROR, f"{error.unit.name} FMU: {error.unit.last_error()} ({error})"
             trace.event(t, "error", message)
     trace.event(t, "info", f"scenario {scenario.name} ended: {status}")
     return status, message

@@ -7,10 +7,12 @@ into a cache folder keyed by their content. A foreign FMU's own names can stand 
 """
 
 import hashlib
+import itertools
 import os
 import re
 import shutil
 import tempfile
+import weakref
 from ctypes import byref, c_bool, c_char_p, c_double, c_int, c_int32, c_uint
 from pathlib import Path
 
@@ -37,6 +39,35 @@ TYPED_CALLS = {2: {"Real": ("Real", c_double), "Integer": ("Integer", c_int), "B
 
 class HarnessError(LkfmuError):
     """The co-simulation cannot be set up or an FMU call failed; the message says which."""
+
+
+class FmuCallError(FMICallException):
+    """An FMI call of `unit` returned a status worse than warning (`unit.last_error()` says why)."""
+
+    def __init__(self, unit: "FmuUnit", function: str, status: int):
+        super().__init__(function=function, status=status)
+        self.unit = unit
+
+
+_FMI2_UNITS: "weakref.WeakValueDictionary[int, FmuUnit]" = weakref.WeakValueDictionary()  # by componentEnvironment
+_ENVIRONMENTS = itertools.count(1)  # the componentEnvironment of each FMI 2 unit: its key in _FMI2_UNITS
+
+
+def _route_fmi2_message(environment, instance, status, category, message) -> None:
+    """The fmi2CallbackLogger of every FMI 2 unit. fmpy's logger proxy (a C function that formats
+    the message's printf arguments) holds one logger for the whole process, the one given to
+    it last, so each message is routed here to the unit of its componentEnvironment, or, from an
+    FMU that does not pass that on, to the one open unit of its instanceName (else dropped)."""
+    unit = _FMI2_UNITS.get(environment)
+    if unit is None:
+        name = (instance or b"").decode(errors="replace")
+        named = [u for u in list(_FMI2_UNITS.values()) if u.name == name]
+        unit = named[0] if len(named) == 1 else None
+    if unit is not None:
+        unit._log(environment, status, category, message)
+
+
+_FMI2_LOGGER = fmi2CallbackLoggerTYPE(_route_fmi2_message)
 
 
 def _uri_safe(path: Path) -> bool:
@@ -171,21 +202,17 @@ class FmuUnit:
         if self.fmi3:
             self.fmu = FMU3PrototypedSlave(**arguments)
         else:
-            self._logger = fmi2CallbackLoggerTYPE(self._log)
+            self._environment = next(_ENVIRONMENTS)
             self._callbacks = fmi2CallbackFunctions()
-            self._callbacks.logger = self._logger
             self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
             self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-            addLoggerProxy(byref(self._callbacks))
+            self._callbacks.componentEnvironment = self._environment
             self.fmu = FMU2PrototypedSlave(**arguments)
         self.instantiated = False
 
-    def _log(self, environment, instance, status, category, message):
-        """fmi2CallbackLogger (fmpy's proxy formats the message)."""
-        self._log3(environment, status, category, message)
-
-    def _log3(self, environment, status, category, message):
-        """fmi3LogMessageCallback."""
+    def _log(self, environment, status, category, message):
+        """fmi3LogMessageCallback (fmpy makes one for each instance), and where
+        `_route_fmi2_message` hands this unit's FMI 2 messages."""
         self.messages.append((STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
                               (message or b"").decode(errors="replace")))
 
@@ -245,26 +272,33 @@ class FmuUnit:
     def instantiate(self) -> None:
         self._calls.clear()
         if self.fmi3:
-            self.fmu.instantiate(loggingOn=True, logMessage=self._log3)
+            self.fmu.instantiate(loggingOn=True, logMessage=self._log)
         else:
+            _FMI2_UNITS[self._environment] = self
+            self._callbacks.logger = _FMI2_LOGGER
+            addLoggerProxy(byref(self._callbacks))  # the proxy's logger is ours again, whoever set it since
             self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
         self.instantiated = True
 
     def set(self, values: dict) -> None:
-        """Set variables of any type by the master's names (each converted to the FMU's unit)."""
-        for name, value in values.items():
-            variable = self.variables[self.their(name)]
-            vr = [variable.valueReference]
-            if variable.type in ("Real", "Float64"):
-                a, b = self.scale(name)
-                value = float(value) if (a, b) == (1.0, 0.0) else (float(value) - b) / a
-                (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [value])
-            elif variable.type in ("Integer", "Enumeration", "Int32"):
-                (self.fmu.setInt32 if self.fmi3 else self.fmu.setInteger)(vr, [int(value)])
-            elif variable.type == "Boolean":
-                self.fmu.setBoolean(vr, [bool(value)])
-            else:
-                self.fmu.setString(vr, [str(value)])
+        """Set variables of any type by the master's names (each converted to the FMU's unit;
+        FmuCallError on a status worse than warning)."""
+        try:
+            for name, value in values.items():
+                variable = self.variables[self.their(name)]
+                vr = [variable.valueReference]
+                if variable.type in ("Real", "Float64"):
+                    a, b = self.scale(name)
+                    value = float(value) if (a, b) == (1.0, 0.0) else (float(value) - b) / a
+                    (self.fmu.setFloat64 if self.fmi3 else self.fmu.setReal)(vr, [value])
+                elif variable.type in ("Integer", "Enumeration", "Int32"):
+                    (self.fmu.setInt32 if self.fmi3 else self.fmu.setInteger)(vr, [int(value)])
+                elif variable.type == "Boolean":
+                    self.fmu.setBoolean(vr, [bool(value)])
+                else:
+                    self.fmu.setString(vr, [str(value)])
+        except FMICallException as error:  # fmpy's, which knows no unit
+            raise FmuCallError(self, error.function, error.status) from error
 
     def _references(self, names) -> list:
         """The value references of the master's `names`, and (index, a, b) of each to convert."""
@@ -293,7 +327,7 @@ class FmuUnit:
         function, arguments, values, name, conversions = self._call("Get", kind, names)
         status = function(*arguments)
         if status > WARNING:
-            raise FMICallException(function=name, status=status)
+            raise FmuCallError(self, name, status)
         values = values[:]
         for k, a, b in conversions:  # none where the units agree: the values pass as they are
             values[k] = a * values[k] + b
@@ -320,10 +354,10 @@ class FmuUnit:
             array[k] = (array[k] - b) / a
         status = function(*arguments)
         if status > WARNING:
-            raise FMICallException(function=name, status=status)
+            raise FmuCallError(self, name, status)
 
     def do_step(self, time: float, step: float) -> None:
-        """doStep from `time` over `step` (FMICallException on a status worse than warning); FMI
+        """doStep from `time` over `step` (FmuCallError on a status worse than warning); FMI
         3.0's event, termination and early-return flags are not read (the harness's FMUs and
         the master do not use them)."""
         if ("doStep",) not in self._calls:
@@ -334,7 +368,7 @@ class FmuUnit:
         function, component, flags, name = self._calls[("doStep",)]
         status = function(component, time, step, *flags)
         if status > WARNING:
-            raise FMICallException(function=name, status=status)
+            raise FmuCallError(self, name, status)
 
     def last_error(self) -> str:
         """Why the FMU failed: its last error-level message (the model's own words), else its
@@ -360,3 +394,5 @@ class FmuUnit:
                 pass
             self.fmu.freeInstance()
         self.instantiated = False
+        if not self.fmi3:
+            _FMI2_UNITS.pop(self._environment, None)

@@ -318,14 +318,6 @@ def _record(trace: Trace, vehicle: FmuUnit, times, states, sample: int, delta: f
     raise VehicleAtRest(float(times[stop[0]]))
 
 
-def _reached(trace: Trace) -> float:
-    """The time of the last step row recorded (0 before any): where a run cut short by a signal,
-    the bus or an FMU's error ended, within a sample as well (the bus loop checks for a signal
-    at each of its steps, Ctrl-C falls anywhere, a failed doStep of many steps gives those it took)."""
-    steps = trace.steps
-    return steps[-1]["time"] if len(steps) else 0.0
-
-
 def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trace, progress, bus):
     """The stepping loop; returns (status, message)."""
     t = 0.0
@@ -399,14 +391,14 @@ def _step(scenario: Scenario, controller: FmuUnit, vehicle: FmuUnit, trace: Trac
         status, message, t = FMU_ERROR, str(error), error.time
         trace.event(t, "error", message)
     except KeyboardInterrupt as signal:
-        t = _reached(trace)
+        t = trace.reached()
         status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)
     except CanError as error:
-        status, message, t = CAN_ERROR, str(error), _reached(trace)
+        status, message, t = CAN_ERROR, str(error), trace.reached()
         trace.event(t, "error", message)
     except FmuCallError as error:  # the FMU logged why
-        t = _reached(trace)
+        t = trace.reached()
         if interrupt.pending():  # a signal that reached FMU code (pythonfmu makes it an error)
             status, message = INTERRUPTED, interrupted_message(KeyboardInterrupt(interrupt.pending()), t)
             trace.event(t, "warn", message)

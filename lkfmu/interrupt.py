@@ -35,6 +35,7 @@ def deferred_signals(restore: bool = True):
     try:
         yield
     finally:
+        _pending = None  # acted on or not, it was this run's: the next one starts without it
         for number, handler in previous.items():
             signal.signal(number, handler if restore else signal.SIG_IGN)
 

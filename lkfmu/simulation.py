@@ -97,6 +97,7 @@ def run_closed_loop(scenario: Scenario, sinks=(), progress=None) -> RunResult:
         status, message = DOMAIN_ERROR, str(error)
         trace.event(t, "error", message)
     except KeyboardInterrupt as signal:
+        t = trace.reached()
         status, message = INTERRUPTED, interrupted_message(signal, t)
         trace.event(t, "warn", message)
     finally:

@@ -193,6 +193,14 @@ class Trace:
                 self.event(time, "warn", f"constraint: {axle} slip angle {row[_COLUMN['alpha_' + axle]]:.4f} rad "
                                          f"beyond the penalty limit {limit:.4f} rad")
 
+    def reached(self) -> float:
+        """The time of the last step row recorded (0 before any): where a run cut short by a
+        signal, the bus or an FMU's error ended, within a sample as well (Ctrl-C falls anywhere,
+        the co-simulation's bus loop checks for a signal at each of its steps, a failed doStep of
+        many steps gives those it took)."""
+        steps = self.steps
+        return steps[-1]["time"] if len(steps) else 0.0
+
     @property
     def box_clearances(self) -> list[float]:
         """The least clearance [m] from the footprint to each obstacle box over the steps (< 0: overlap)."""

@@ -1,5 +1,6 @@
 """How a co-simulation's early end is reported: the FMU whose call failed, with its own
-messages, and the time a run cut short (a signal, an FMU's error) reached."""
+messages, and the time a run cut short (a signal, an FMU's error) reached; an in-process run
+cut short reports that time too, and a signal noted in one run is not left for the next."""
 
 import itertools
 import os
@@ -14,7 +15,7 @@ from harness.cosim import FMU_ERROR, CosimOptions, cosimulate
 from harness.fmu_unit import FmuCallError, FmuUnit
 from lkfmu import interrupt
 from lkfmu.scenario import load_scenario, resolve_scenario
-from lkfmu.simulation import INTERRUPTED
+from lkfmu.simulation import INTERRUPTED, run_closed_loop
 
 CHANNELS = itertools.count()  # a virtual bus of each test's own
 
@@ -122,14 +123,13 @@ def _ctrl_c() -> None:  # Ctrl-C without lkfmu's handler: KeyboardInterrupt wher
 
 
 @pytest.mark.parametrize("act, bus", [(_sigint, True), (_ctrl_c, False)], ids=["signal_over_bus", "ctrl_c"])
-def test_an_interrupted_run_reports_the_last_time_it_recorded(fmi2_fmus, tmp_path, monkeypatch, act, bus):
+def test_an_interrupted_run_reports_the_last_time_it_recorded(fmi2_fmus, tmp_path, act, bus):
     """The bus loop checks for a signal at each of its steps, within a sample, and Ctrl-C falls
     anywhere: the message said the sample's start while the rows went on."""
     can = CanOptions(bus=f"virtual:cosim-ends-{os.getpid()}-{next(CHANNELS)}") if bus else None
     options = CosimOptions(controller_fmu=fmi2_fmus["LaneKeepingController"],
                            vehicle_fmu=fmi2_fmus["VehicleDynamics"], cache=tmp_path / "cache",
                            stop_time=30.0, can=can, log_directory=tmp_path if bus else None)
-    monkeypatch.setattr(interrupt, "_pending", None)  # None again after: deferred_signals leaves it noted
     with interrupt.deferred_signals():
         result = cosimulate(resolve_scenario("straight_3"), options, sinks=[_SignalAfter(1.0, act)])
     assert result.status == INTERRUPTED
@@ -141,3 +141,24 @@ def test_an_interrupted_run_reports_the_last_time_it_recorded(fmi2_fmus, tmp_pat
     assert result.trace.events[-1][0] == last  # "ended: interrupted"
     samples = result.trace.column("time", "samples")
     assert last not in samples  # within a sample: its start is not the time reached
+
+
+def test_an_in_process_run_cut_by_ctrl_c_reports_the_last_time_it_recorded():
+    """Ctrl-C raised while the rows of a sample go to the sinks: the message said the sample's start."""
+    result = run_closed_loop(resolve_scenario("straight_3"), sinks=[_SignalAfter(1.0, _ctrl_c)])
+    assert result.status == INTERRUPTED
+    last = float(result.trace.column("time")[-1])
+    assert 1.0 < last < 3.0 and last not in result.trace.column("time", "samples")
+    assert result.message == f"interrupted by SIGINT at t = {last:.3f} s"
+    assert result.trace.events[-1][0] == last
+
+
+def test_a_signal_noted_in_one_run_is_not_left_for_the_next():
+    """A signal acted on (or noted too late) within `deferred_signals` is dropped on leaving it:
+    it stayed noted, and the next run in the process was interrupted at its first check."""
+    with interrupt.deferred_signals():
+        result = run_closed_loop(resolve_scenario("straight_3"), sinks=[_SignalAfter(1.0, _sigint)])
+    assert result.status == INTERRUPTED and interrupt.pending() is None
+    with interrupt.deferred_signals():
+        again = run_closed_loop(resolve_scenario("straight_3"))
+    assert again.status == "completed"

@@ -20,6 +20,7 @@ tree's do not); --recording has both nodes write run.rrd, as `run --nodes` does 
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -73,6 +74,7 @@ def one_run(tree: Path, scenario: str, scale: float, folder: Path, args) -> dict
     (hook / "sitecustomize.py").write_text(RECORDER)
     source = str(tree / scenario) if (tree / scenario).is_file() else scenario
     out = folder / "run"
+    shutil.rmtree(out, ignore_errors=True)  # a --keep folder given again holds the run before
     env = {**os.environ, "PYTHONPATH": f"{hook}{os.pathsep}{tree}", "LKFMU_NODE_TIMES": str(folder)}
     nice = ["nice", "-n", str(args.nice)] if args.nice else []
     done = subprocess.run([*nice, sys.executable, "-m", "harness.cli", "run", source, "--nodes", "--can", BUS, "--out",
@@ -119,7 +121,8 @@ def inside(args) -> None:
                     maxima = {}
                     for run in range(args.runs):
                         for label, tree in trees.items():
-                            result = one_run(tree, scenario, scale, Path(folder) / label / f"{scale}-{run}", args)
+                            result = one_run(tree, scenario, scale,
+                                             Path(folder) / label / f"{Path(scenario).stem}-{scale}-{run}", args)
                             maxima.setdefault(label, []).append(result["max"])
                             print(row(label, result), flush=True)
                     if args.runs > 1:

@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -29,6 +30,8 @@ _ID = re.compile(r"(container|view)/[0-9a-f-]{36}")
 
 
 def simulate(tree: Path, scenario: str, out: Path) -> Path:
+    """`lkfmu simulate` of `tree` into `out`, made anew (a --folder given again holds the runs before)."""
+    shutil.rmtree(out, ignore_errors=True)
     env = {**os.environ, "PYTHONPATH": str(tree)}
     subprocess.run([sys.executable, "-m", "harness.cli", "simulate", scenario, "--out", str(out), "--quiet"],
                    env=env, check=True, capture_output=True, cwd=out.parent)

@@ -1,6 +1,7 @@
 """A run directory: the files every run leaves, written as the run goes.
 
-- `scenario.toml`: the scenario file the run used;
+- `scenario.toml`: the scenario file the run used (`scenario_text`: with the values the run
+  overrode, so that running it again gives the same rows), and its track CSV (`copy_track`);
 - `timeseries.csv`: one row per plant step (state, command, slip, deviation, risk);
 - `samples.csv`: one row per controller sample (command, dt, cost components, solver figures);
 - `events.log`: start, end, violations and faults, one line each;
@@ -10,8 +11,12 @@ The rows are written in blocks of whole lines, at most `WRITE_INTERVAL` of wall 
 before each event line and when the files close (also after Ctrl-C and SIGTERM): a run cut
 short leaves readable files, a killed one its rows up to the last block (its last line cut if
 the kill fell in that write), events.log no event past them.
+
+A run goes into a folder of its own: one that holds a run already (`used_run_file`) is refused
+before anything is done, so that no folder mixes two runs' files.
 """
 
+import copy
 import csv
 import io
 import itertools
@@ -28,11 +33,14 @@ import orjson
 
 from lkfmu.errors import LkfmuError
 from lkfmu.reprtext import COMPILED, csv_layout
-from lkfmu.scenario import NAME_PATTERN
+from lkfmu.scenario import NAME_PATTERN, scenario_from_data, scenario_tables
 from lkfmu.trace import SAMPLE_COLUMNS, STEP_COLUMNS
 
 
 DEFAULT_ROOT = Path("runs")  # where runs and sweeps go when no --out names a folder
+RUN_FILES = ("scenario.toml", "timeseries.csv", "samples.csv", "events.log", "evaluation.json", "geometry.json",
+             "run.rrd", "frames.log", "frames.asc")  # what runs write into their directory
+NODE_FOLDERS = ("ecu", "plant")  # `lkfmu run --nodes`: the nodes' run directories inside its own
 
 
 class RunFilesError(LkfmuError):
@@ -61,11 +69,34 @@ def new_run_directory(root: Path, name: str) -> Path:
     raise FileExistsError(f"cannot create a new run directory under {root}")
 
 
+def used_run_file(directory: Path) -> Path | None:
+    """The first run file (`RUN_FILES`, a regular file) in `directory` or in its `NODE_FOLDERS`:
+    what shows that the folder holds a run already; None if there is none."""
+    for folder in (directory, *(directory / node for node in NODE_FOLDERS)):
+        for name in RUN_FILES:
+            try:
+                if (folder / name).is_file():
+                    return folder / name
+            except OSError:  # not to be looked into: writing there says why
+                continue
+    return None
+
+
+def refuse_used_out(out) -> None:
+    """LkfmuError when the folder `out` (a --out) holds a run already: a second run would mix
+    its files with the first's (an empty or new folder, or none given, is fine)."""
+    found = used_run_file(Path(out)) if out else None
+    if found:
+        raise LkfmuError(f"{out}: holds a run already ({found.relative_to(out)}); use a new --out")
+
+
 def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool]:
-    """The run directory, made here: `out`, or a new one NAME-... under `root` when `out` is
-    empty; and whether it is new (else `out` named an existing folder)."""
+    """The run directory, made here: `out` (refused if it holds a run already), or a new one
+    NAME-... under `root` when `out` is empty; and whether it is new (else `out` named an
+    existing folder)."""
     if not out:
         return new_run_directory(root, name), True
+    refuse_used_out(out)
     directory = Path(out)
     created = not directory.exists()
     try:
@@ -73,6 +104,74 @@ def run_directory(out, name: str, root: Path = DEFAULT_ROOT) -> tuple[Path, bool
     except OSError as error:
         raise run_files_error(directory, error) from error
     return directory, created
+
+
+def scenario_text(scenario) -> str:
+    """The text of `scenario.toml`: the source file's text (its comments kept) where the
+    scenario is the file's; else, where the run overrode values (`lkfmu run --stop-time`,
+    `--step`: harness.cosim.with_overrides) or the file names its track above its folder, the
+    file's tables with the run's values (the track by its whole path), a comment at the top
+    naming them; a scenario without a file: its data. A track below the file's folder is
+    copied beside it (`copy_track`)."""
+    import tomli_w
+
+    source = Path(scenario.source)
+    if not source.is_file():
+        return tomli_w.dumps(scenario.data)
+    text = source.read_text()
+    tables = scenario_tables(text, scenario.source)
+    as_filed = scenario_from_data(copy.deepcopy(tables), scenario.source, source.parent).data
+    overridden = list(_differences(as_filed, scenario.data))
+    track = _track(scenario)
+    if track and not track[1]:  # not to be copied beside scenario.toml: named by its whole path
+        overridden.append((("road", "track"), str(track[0])))
+    if not overridden:
+        return text
+    for keys, value in overridden:
+        table = tables
+        for key in keys[:-1]:
+            table = table.setdefault(key, {})
+        table[keys[-1]] = value
+    names = ", ".join(".".join(keys) for keys, _ in overridden)
+    head = f"# {scenario.source!r} as this run used it: {names} set to the run's (the file's comments left out)"
+    return f"{head}\n{tomli_w.dumps(tables, multiline_strings=True)}"  # the name by repr: no control character
+
+
+def _track(scenario) -> tuple[Path, Path | None] | None:
+    """A track road's CSV as the scenario file names it relative to its folder: the file, and
+    that name where a copy can take it in a run directory (inside, as tracks/NAME.csv is; None
+    for one above the folder or named as a run file); None for other roads and a track named by
+    its whole path."""
+    name = Path(scenario.data["road"]["track"] or "")
+    if scenario.data["road"]["type"] != "track" or name.is_absolute() or not Path(scenario.source).is_file():
+        return None
+    inside = ".." not in name.parts and name.parts[0] not in RUN_FILES + NODE_FOLDERS
+    return (Path(scenario.source).parent / name).resolve(), name if inside else None
+
+
+def copy_track(directory: Path, scenario) -> None:
+    """The track CSV the scenario file names relative to its folder, copied to the same name in
+    the run directory: its scenario.toml then runs from there as the source did."""
+    import shutil
+
+    track = _track(scenario)
+    if track and track[1]:
+        target = directory / track[1]
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(track[0], target)
+        except OSError as error:
+            raise run_files_error(target, error) from error
+
+
+def _differences(before: dict, after: dict, keys: tuple = ()):
+    """(keys, value) of every value of `after` that `before` lacks or holds otherwise, tables
+    compared key by key (lists whole)."""
+    for key, value in after.items():
+        if isinstance(value, dict) and isinstance(before.get(key), dict):
+            yield from _differences(before[key], value, (*keys, key))
+        elif key not in before or before[key] != value:
+            yield (*keys, key), value
 
 
 _INTEGERS = [STEP_COLUMNS.index(name) for name in ("sample", "lane_departure_warning", "collision_warning")]

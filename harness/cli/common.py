@@ -64,11 +64,6 @@ def add_output_options(sub) -> None:
     sub.add_argument("--quiet", action="store_true", help="print only the run directory")
 
 
-def _scenario_text(scenario) -> str:
-    path = Path(scenario.source)
-    return path.read_text() if path.is_file() else ""
-
-
 def _progress(enabled: bool):
     """A progress bar that appears only on runs longer than a second or so."""
     if not enabled:
@@ -105,20 +100,21 @@ def execute(scenario, args, start) -> int:
     import shutil
 
     from harness.recording import BATCH_ROWS, REALTIME_BATCH_ROWS, RerunRecorder
-    from harness.rundir import RunFiles, run_directory, run_files_error, write_geometry
+    from harness.rundir import RunFiles, copy_track, run_directory, run_files_error, scenario_text, write_geometry
     from lkfmu.evaluation import evaluate, format_evaluation, write_evaluation
     from lkfmu.simulation import COMPLETED, INTERRUPTED, STOPPED
 
     if interrupt.pending():
         raise KeyboardInterrupt(interrupt.pending())  # before the run: nothing written
+    text = scenario_text(scenario)
     directory, created = run_directory(args.out, scenario.name)
-    text = _scenario_text(scenario)
     sinks, files = [], None
     progress, close_progress = _progress(not args.quiet)
     try:
         files = RunFiles(directory, text)
         sinks.append(files)
         write_geometry(directory / "geometry.json", scenario)
+        copy_track(directory, scenario)
         paced = getattr(args, "paced", False) or getattr(args, "realtime", False)  # a bus node or --realtime
         batch = REALTIME_BATCH_ROWS if paced else BATCH_ROWS
         recorder = None if args.no_recording else RerunRecorder(directory / "run.rrd", scenario, text, batch, paced)

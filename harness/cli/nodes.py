@@ -64,8 +64,10 @@ def cmd_node(args, node: str) -> int:
     input leaves none behind and a signal leaves complete files)."""
     from harness.can.secoc import load_key
     from harness.cosim import with_overrides
+    from harness.rundir import refuse_used_out
     from lkfmu.scenario import resolve_scenario
 
+    refuse_used_out(args.out)  # before the FMU is built
     scenario = with_overrides(resolve_scenario(args.scenario), stop_time=args.stop_time)
     secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     if node == "ecu":

@@ -44,6 +44,9 @@ def register(commands) -> None:
 
 
 def cmd_run(args) -> int:
+    from harness.rundir import refuse_used_out
+
+    refuse_used_out(args.out)  # before the FMUs are built
     if args.nodes:  # ecu and plant as two processes (harness/nodes/launcher.py)
         from harness.nodes.launcher import run_nodes
 

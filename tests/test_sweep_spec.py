@@ -89,6 +89,15 @@ def test_grid_uniform_samples_and_list_items_and_linked_fields():
     ('[fixed]\n"initial.vx" = 5.0\n[vary]\n"initial.vx" = [1.0]\n', "initial.vx: set twice"),
     ('[vary]\n"initial.vx" = [1.0]\n[linked]\n"controller.vmax" = "initial.vy"\n', "linked.controller.vmax"),
     ('design = "latin"\n[vary]\n"initial.vx" = [1.0]\n', "design: 'latin' is not one of"),
+    # numpy's seeds are >= 0 (a negative one raised numpy's ValueError), its spans finite (OverflowError)
+    ('design = "random"\nsamples = 2\nseed = -1\n[vary]\n"initial.vx" = [8.0, 10.0]\n',
+     "seed: expected an integer >= 0, got -1"),
+    ('seed = -1\n[vary]\n"initial.vx" = { uniform = [8.0, 10.0], samples = 2 }\n', "seed: expected an integer >= 0"),
+    ('[vary]\n"initial.vx" = { uniform = [8.0, 10.0], samples = 2, seed = -5 }\n',
+     "vary.initial.vx.seed: expected an integer >= 0, got -5"),
+    ('[vary]\n"initial.vx" = { uniform = [-1e308, 1e308], samples = 2 }\n', "vary.initial.vx.uniform: expected"),
+    ('[vary]\n"initial.vx" = { start = -1e308, stop = 1e308, step = 1.0 }\n', "vary.initial.vx: more than 100000"),
+    ('[vary]\n"initial.vx" = { start = 0.0, stop = 1.0, step = 1e-300 }\n', "vary.initial.vx: more than 100000"),
 ])
 def test_bad_specs_name_the_field(body, names):
     with pytest.raises(SpecError) as raised:

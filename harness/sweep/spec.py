@@ -167,18 +167,17 @@ def _field_values(where: str, spec, design: str, default_seed: int):
         if unknown:
             raise SpecError(f"{where}.{unknown[0]}: unknown key (allowed: {', '.join(sorted(UNIFORM_KEYS))})")
         if not (isinstance(bounds, list) and len(bounds) == 2 and all(_is_number(b) for b in bounds)
-                and bounds[0] < bounds[1]):
-            raise SpecError(f"{where}.uniform: expected [low, high] with low < high, got {bounds!r}")
+                and bounds[0] < bounds[1] and math.isfinite(bounds[1] - bounds[0])):
+            raise SpecError(f"{where}.uniform: expected [low, high] with low < high (and high - low a finite "
+                            f"number), got {bounds!r}")
         if design == "random":
             if "samples" in spec:
                 raise SpecError(f"{where}.samples: in a random design the SPEC's `samples` counts the cases")
             return ("uniform", float(bounds[0]), float(bounds[1]))
-        samples, seed = spec.get("samples"), spec.get("seed", default_seed)
+        samples, seed = spec.get("samples"), _integer(f"{where}.seed", spec.get("seed", default_seed), 0)
         if not (isinstance(samples, int) and not isinstance(samples, bool) and 1 <= samples <= MAX_CASES):
             raise SpecError(f"{where}.samples: a grid design needs the number of random samples "
                             f"(1..{MAX_CASES}), got {samples!r}")
-        if not (isinstance(seed, int) and not isinstance(seed, bool)):
-            raise SpecError(f"{where}.seed: expected an integer, got {seed!r}")
         return [float(v) for v in np.random.default_rng(seed).uniform(bounds[0], bounds[1], samples)]
     if set(spec) != RANGE_KEYS:
         raise SpecError(f"{where}: a range needs exactly start, stop and step, got {sorted(spec)}")
@@ -187,9 +186,10 @@ def _field_values(where: str, spec, design: str, default_seed: int):
         raise SpecError(f"{where}: start, stop and step must be numbers, got {spec!r}")
     if not (step > 0 and stop >= start):
         raise SpecError(f"{where}: expected step > 0 and stop >= start, got {spec!r}")
-    count = math.floor((stop - start) / step + 1e-9) + 1
+    ratio = (stop - start) / step  # inf where the span overflows or the step is tiny
+    count = math.floor(ratio + 1e-9) + 1 if ratio <= MAX_CASES else math.inf
     if count > MAX_CASES:
-        raise SpecError(f"{where}: {count} values, more than {MAX_CASES}")
+        raise SpecError(f"{where}: more than {MAX_CASES} values, got {spec!r}")
     if all(isinstance(v, int) for v in (start, stop, step)):
         return [start + i * step for i in range(count)]
     return [_clean(start + i * step) for i in range(count)]
@@ -248,7 +248,7 @@ def parse_spec(text: str, where: str, base: Path | None = None) -> Sweep:
     design = raw.get("design", "grid")
     if design not in DESIGNS:
         raise SpecError(f"{where}: design: {design!r} is not one of {list(DESIGNS)}")
-    seed = _integer(f"{where}: seed", raw.get("seed", 0), -2**63)
+    seed = _integer(f"{where}: seed", raw.get("seed", 0), 0)  # numpy's seeds are >= 0
     samples = None
     if design == "random":
         samples = _integer(f"{where}: samples", raw.get("samples"), 1)

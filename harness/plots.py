@@ -5,42 +5,121 @@ error and deviation), commands.png (steering angle and braking ratio), slip.png 
 slip angles with the penalty limit), sample_length.png (the dt of each sample).
 `plot_comparison` overlays several runs of one scenario (e.g. both controller kinds): the path
 and the commands.
+
+A run killed mid-write leaves the last line of its CSV files cut (harness/rundir.py): that line
+is left out, with a note, and the run is plotted up to it, which is what its reader came for.
+Any other damage (a line of the wrong cells, a cell that is no number, geometry.json not a
+run's) is an error naming the file and the line.
 """
 
 import csv
+import io
 import json
+import math
+import re
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from lkfmu.errors import LkfmuError
+from lkfmu.columns import STR
+from lkfmu.errors import LkfmuError, clip
+from lkfmu.trace import SAMPLE_KINDS, STEP_KINDS
+
+TEXT_COLUMNS = {name for name, kind in {**STEP_KINDS, **SAMPLE_KINDS}.items() if kind is STR}  # the rest: numbers
+NUMBER_PREFIX = re.compile(r"[-+]?(\d*\.?\d*([eE][-+]?\d*)?|i(nf?)?|n(an?)?)")  # what a cut number may end with
+GEOMETRY_KEYS = ("centre", "ideal_line", "lane_margins", "obstacles", "delta_bounds", "slip_penalty_limit")
+
+
+def _number(cell: str) -> float:
+    return float(cell) if cell else math.nan
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        _number(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def _cut_row(cells: list[str], header: list[str]) -> bool:
+    """Whether `cells` can be the start of a row cut mid-write: no more cells than the header,
+    each but the last a value of its column, the last the start of one."""
+    if len(cells) > len(header):
+        return False
+    if not all(name in TEXT_COLUMNS or _is_number(cell) for name, cell in zip(header, cells[:-1])):
+        return False
+    return header[len(cells) - 1] in TEXT_COLUMNS or bool(NUMBER_PREFIX.fullmatch(cells[-1]))
 
 
 def _columns(path: Path) -> dict[str, np.ndarray]:
+    """A run's CSV file as arrays by column: numbers (an empty cell nan), TEXT_COLUMNS as text.
+    A last line without its line end that a write cut short is left out, and said so."""
     try:
-        with open(path, newline="") as handle:
-            rows = list(csv.DictReader(handle))
+        text = path.read_bytes().decode("utf-8", errors="replace")
     except OSError as error:
         raise LkfmuError(f"{path}: cannot read: {error.strerror}") from error
-    if not rows:
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        records = [(reader.line_num, cells) for cells in reader]
+    except csv.Error as error:
+        raise LkfmuError(f"{path}: line {reader.line_num + 1}: {error}") from error
+    header, body = (records[0][1], records[1:]) if records else ([], [])
+    if body and not text.endswith("\n") and _cut_row(body[-1][1], header):
+        line, _ = body.pop()
+        print(f"lkfmu: {path}: line {line}, the last, is cut (the run was stopped mid-write): left out, "
+              f"{len(body)} rows plotted", file=sys.stderr)
+    if not body:
         raise LkfmuError(f"{path}: no rows: nothing to plot")
+    for line, cells in body:
+        if len(cells) != len(header):
+            raise LkfmuError(f"{path}: line {line}: not a row of the header's {len(header)} cells: "
+                             f"{clip(repr(','.join(cells)), 60)}")
     out = {}
-    for key in rows[0]:
+    for k, name in enumerate(header):
+        column = [cells[k] for _, cells in body]
+        if name in TEXT_COLUMNS:
+            out[name] = np.array(column)
+            continue
         try:
-            out[key] = np.array([float(row[key]) for row in rows])
+            out[name] = np.array([_number(cell) for cell in column])
         except ValueError:
-            out[key] = np.array([row[key] for row in rows])
+            line, cell = next((line, cells[k]) for line, cells in body if not _is_number(cells[k]))
+            raise LkfmuError(f"{path}: line {line}: {name} is not a number: {clip(repr(cell), 60)}") from None
     return out
+
+
+def _geometry(path: Path) -> dict:
+    """A run's geometry.json (written by harness.rundir.write_geometry)."""
+    try:
+        geometry = json.loads(path.read_bytes())
+    except OSError as error:
+        raise LkfmuError(f"{path}: cannot read: {error.strerror}") from error
+    except ValueError as error:  # not JSON, or not UTF-8
+        raise LkfmuError(f"{path}: not valid JSON ({error})") from error
+    missing = [key for key in GEOMETRY_KEYS if key not in geometry] if isinstance(geometry, dict) else GEOMETRY_KEYS
+    if missing:
+        raise LkfmuError(f"{path}: not a run's geometry (no {', '.join(missing)})")
+    return geometry
 
 
 def _run_files(run_dir: Path) -> tuple[dict, dict, dict]:
     """The step and sample columns and the geometry of a run directory."""
     run_dir = Path(run_dir)
+    return _columns(run_dir / "timeseries.csv"), _columns(run_dir / "samples.csv"), _geometry(run_dir / "geometry.json")
+
+
+def save_png(figure, path: Path) -> None:
+    """Save and close a matplotlib figure; an OSError as an LkfmuError naming the file."""
+    import matplotlib.pyplot as plt
+
     try:
-        geometry = json.loads((run_dir / "geometry.json").read_text())
+        figure.savefig(path, dpi=110)
     except OSError as error:
-        raise LkfmuError(f"{run_dir / 'geometry.json'}: cannot read: {error.strerror}") from error
-    return _columns(run_dir / "timeseries.csv"), _columns(run_dir / "samples.csv"), geometry
+        raise LkfmuError(f"{path}: cannot write the figure ({error.strerror or error})") from error
+    finally:
+        plt.close(figure)
 
 
 def _figure_writer(folder: Path, written: list, prefix: str = ""):
@@ -59,8 +138,7 @@ def _figure_writer(folder: Path, written: list, prefix: str = ""):
                 ax.legend(loc="best", fontsize=8)
         fig.tight_layout()
         path = Path(folder) / f"{prefix}{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        save_png(fig, path)
         written.append(path)
 
     return figure

@@ -257,3 +257,49 @@ def test_fault_combinations_end_with_a_run_and_true_words(faults, state_over_can
     code, error = _cli(argv + (["--state-over-can"] if state_over_can else []), capsys)
     assert code in (0, 1), error
     _check_run_directory(out)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A whole run directory of straight_3 (no recording) to damage copies of."""
+    out = tmp_path_factory.mktemp("plot") / "run"
+    assert main(["simulate", "straight_3", "--out", str(out), "--quiet", "--no-recording"]) == 0
+    return out
+
+
+def _damaged(run_dir, tmp_path, name, change):
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    path = copy / name
+    change(path)
+    return copy
+
+
+@pytest.mark.parametrize("name, change, words", [
+    ("timeseries.csv", lambda p: p.write_text(p.read_text() + "garbage,line\n"), "timeseries.csv: line 3003: not a row"),
+    ("timeseries.csv", lambda p: p.write_text(p.read_text() + "garbage"), "timeseries.csv: line 3003: not a row"),
+    ("samples.csv", lambda p: p.write_bytes(p.read_bytes() + b"\xff\x00 bytes\n"), "samples.csv: line 77: not a row"),
+    ("timeseries.csv", lambda p: p.write_text(p.read_text().replace("\n0.0,", "\nzero,", 1)),
+     "timeseries.csv: line 2: time is not a number: 'zero'"),
+    ("timeseries.csv", lambda p: p.write_text(p.read_text()[:40]), "timeseries.csv: no rows"),
+    ("geometry.json", lambda p: p.write_text(p.read_text()[:100]), "geometry.json: not valid JSON"),
+    ("geometry.json", lambda p: p.write_text("[1, 2]"), "geometry.json: not a run's geometry (no centre,"),
+    ("path.png", lambda p: p.mkdir(), "path.png: cannot write the figure (Is a directory)"),
+])
+def test_plot_of_a_damaged_run_is_a_one_line_error_naming_the_file_and_line(run_dir, tmp_path, capsys, name, change,
+                                                                            words):
+    """A garbage line raised TypeError from float(None), a torn geometry.json JSONDecodeError."""
+    code, error = _cli(["plot", str(_damaged(run_dir, tmp_path, name, change))], capsys)
+    assert code == 2 and len(error.strip().splitlines()) == 1 and words in error, error
+
+
+@pytest.mark.parametrize("name, rows", [("timeseries.csv", 3000), ("samples.csv", 74)])
+def test_plot_of_a_run_killed_mid_write_leaves_its_cut_last_line_out_and_says_so(run_dir, tmp_path, capsys, name,
+                                                                                 rows):
+    """A killed run's last line may be cut mid-number (harness/rundir.py): its reader wants the
+    run up to there, so the whole rows are plotted and the cut line is named on standard error."""
+    copy = _damaged(run_dir, tmp_path, name, lambda p: p.write_bytes(p.read_bytes()[:-12]))
+    code, error = _cli(["plot", str(copy)], capsys)
+    assert code == 0, error
+    assert f"{name}: line {rows + 2}, the last, is cut" in error and f"{rows} rows plotted" in error
+    assert (copy / "path.png").stat().st_size > 0 and (copy / "sample_length.png").stat().st_size > 0

@@ -5,6 +5,8 @@ import socket
 import threading
 import time
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from harness.cli import main
@@ -129,3 +131,20 @@ def test_the_cli_gives_up_on_a_refused_scheduler_after_its_bound_and_leaves_no_f
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and "within 2 s" in error
     assert not list(tmp_path.glob("runs/sweep-*"))
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda folder: (folder / "results.parquet").write_bytes(b"garbage\n"), "results.parquet: not a readable Parquet"),
+    (lambda folder: (folder / "results.parquet").write_bytes((folder / "results.parquet").read_bytes()[:300]),
+     "results.parquet: not a readable Parquet"),
+    (lambda folder: pq.write_table(pa.table({"a": [1]}), folder / "results.parquet"), "not a sweep's results"),
+    (lambda folder: (folder / "results.parquet").unlink(), "no such results file"),
+    (lambda folder: (folder / "map-initial.vx-none.png").mkdir(), "map-initial.vx-none.png: cannot write the figure"),
+])
+def test_sweep_plot_of_a_damaged_folder_is_a_one_line_error_naming_the_file(tmp_path, capsys, damage, words):
+    """A file that is not Parquet raised pyarrow's ArrowInvalid."""
+    _journal(tmp_path)
+    damage(tmp_path)
+    assert main(["sweep-plot", str(tmp_path)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and words in error and "Traceback" not in error, error

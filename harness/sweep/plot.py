@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lkfmu.errors import LkfmuError
+from harness.plots import save_png
 from harness.sweep.results import read_results
 
 MAX_LEVELS, BINS = 12, 8
@@ -104,6 +105,5 @@ def plot_sweep(results, x: str | None = None, y: str | None = None, panel: str |
     figure.suptitle(f"sweep {meta['name']}: {table.num_rows} cases", fontsize=11)
     folder = Path(results) if Path(results).is_dir() else Path(results).parent
     path = folder / f"map-{x}-{y or 'none'}{f'-by-{panel}' if panel else ''}.png"
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    save_png(figure, path)
     return [path]

@@ -19,7 +19,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from lkfmu.errors import LkfmuError
+from lkfmu.errors import LkfmuError, clip
 
 CSV_NAME, PARQUET_NAME = "results.csv", "results.parquet"
 METADATA_KEY = b"lkfmu.sweep"
@@ -218,13 +218,24 @@ def read_results(path) -> tuple[pa.Table, dict]:
         path = path / PARQUET_NAME
     if not path.is_file():
         raise LkfmuError(f"{path}: no such results file (give a sweep folder or its {PARQUET_NAME})")
-    if path.suffix == ".csv":
-        parquet = path.with_name(PARQUET_NAME)
-        schema = pq.read_schema(parquet)
-        table = pa.Table.from_pylist(read_journal(path, schema), schema=schema)
-    else:
-        table = pq.read_table(path)
-    metadata = table.schema.metadata or {}
-    if METADATA_KEY not in metadata:
-        raise LkfmuError(f"{path}: not a sweep's results (no {METADATA_KEY.decode()} metadata)")
-    return table, json.loads(metadata[METADATA_KEY])
+    parquet = path.with_name(PARQUET_NAME) if path.suffix == ".csv" else path
+    try:
+        if parquet is path:
+            table = pq.read_table(path)
+        else:
+            schema = pq.read_schema(parquet)
+            table = pa.Table.from_pylist(read_journal(path, schema), schema=schema)
+    except (pa.ArrowException, OSError) as error:  # not Parquet, or cut short
+        raise LkfmuError(f"{parquet}: not a readable Parquet file ({clip(' '.join(str(error).split()))})") from error
+    try:
+        meta = json.loads((table.schema.metadata or {})[METADATA_KEY])
+    except (KeyError, ValueError):
+        meta = None
+    if not (isinstance(meta, dict) and isinstance(meta.get("name"), str) and isinstance(meta.get("fields"), list)
+            and meta["fields"] and all(isinstance(field, str) for field in meta["fields"])):
+        raise LkfmuError(f"{path}: not a sweep's results (no {METADATA_KEY.decode()} metadata naming the sweep "
+                         "and its fields)")
+    missing = [name for name in (*meta["fields"], "success", "min_clearance") if name not in table.column_names]
+    if missing:
+        raise LkfmuError(f"{path}: a sweep's results without the column {', '.join(missing)}")
+    return table, meta

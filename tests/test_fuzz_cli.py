@@ -259,6 +259,23 @@ def test_fault_combinations_end_with_a_run_and_true_words(faults, state_over_can
     _check_run_directory(out)
 
 
+@pytest.mark.parametrize("text, message", [
+    ("drop:foo=1", "fault 'drop:foo=1': unknown key 'foo' (rate, start, end, at, message, delay, seed)"),
+    ("drop:seed=abc", "fault 'drop:seed=abc': seed must be an integer, got 'abc'"),
+    ("drop:rate=x", "fault 'drop:rate=x': rate must be a number, got 'x'"),
+    ("drop:start=0.5,end=0.2", "fault 'drop:start=0.5,end=0.2': end must be after start (the window [start, end]), "
+                               "got start 0.5, end 0.2: it would never fire"),
+    ("drop:end=0", "end must be after start"),
+    ("spoof:at=2,end=1", "fault 'spoof:at=2,end=1': at must be at or before end, got at 2, end 1"),
+])
+def test_a_bad_fault_is_told_once_in_plain_words(text, message):
+    """An unknown key read "foo must be fault 'drop:foo=1': unknown key ...", a bad seed "seed must
+    be invalid literal for int() ..."."""
+    with pytest.raises(LkfmuError) as raised:
+        parse_fault(text, FrameCodec())
+    assert message in str(raised.value) and str(raised.value).count("fault '") == 1
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     """A whole run directory of straight_3 (no recording) to damage copies of."""

@@ -2,8 +2,8 @@
 
 A fault is given as `KIND[:key=value,...]`, e.g. `drop:rate=0.2,start=0.5,end=1.0` or
 `spoof:at=0.8`. Keys: `rate` (probability per matching frame, default 1), `start`/`end`
-(simulation time window [s], default the whole run), `at` (only the first matching frame at or
-after this time), `message` (a DBC message name or `commands`, the default: both commands),
+(simulation time window [s], end after start, default the whole run), `at` (only the first
+matching frame at or after this time, no later than end), `message` (a DBC message name or `commands`, the default: both commands),
 `delay` [s] (for delay, default 0.02), `seed` (default 0). Effects:
 - drop: the frame never reaches the bus;
 - delay: it reaches the bus `delay` seconds later, from the node that sent it;
@@ -28,6 +28,7 @@ from harness.can.secoc import secured_layouts
 from lkfmu.errors import LkfmuError
 
 KINDS = ("drop", "delay", "corrupt", "replay", "spoof", "forge")
+KEYS = ("rate", "start", "end", "at", "message", "delay", "seed")
 COMMANDS = ("SteeringCommand", "BrakeCommand")
 SPOOF_VALUES = {"SteeringCommand": {"SteeringAngle": 0.06, "SteerRequest": 1},
                 "BrakeCommand": {"BrakingRatio": 0.99, "BrakeRequest": 1}}
@@ -71,34 +72,45 @@ def parse_fault(text: str, codec: FrameCodec) -> Fault:
         key, sep, value = item.partition("=")
         if not sep:
             raise FaultSpecError(f"fault {text!r}: expected key=value, got {item!r}")
-        try:
-            if key in ("rate", "start", "end", "at", "delay"):
-                number = float(value)
-                if math.isnan(number) or (math.isinf(number) and key != "end"):
-                    raise ValueError("a finite number")
-                if key == "rate" and not 0 <= number <= 1:
-                    raise ValueError("a probability in [0, 1]")
-                if key != "rate" and number < 0:
-                    raise ValueError("a time >= 0")
-                setattr(fault, key, number)
-            elif key == "seed":
-                fault.seed = int(value)
-                fault.rng = random.Random(fault.seed)
-            elif key == "message":
-                names = COMMANDS if value == "commands" else (value,)
-                for name in names:
+        if key not in KEYS:
+            raise FaultSpecError(f"fault {text!r}: unknown key {key!r} ({', '.join(KEYS)})")
+        if key == "message":
+            names = COMMANDS if value == "commands" else (value,)
+            for name in names:
+                try:
                     codec.message(name)
-                fault.messages = names
-            else:
-                raise FaultSpecError(f"fault {text!r}: unknown key {key!r} "
-                                     "(rate, start, end, at, message, delay, seed)")
-        except KeyError:
-            raise FaultSpecError(f"fault {text!r}: no message {value!r} in the DBC") from None
-        except ValueError as error:
-            raise FaultSpecError(f"fault {text!r}: {key} must be {error}, got {value!r}") from None
+                except KeyError:
+                    raise FaultSpecError(f"fault {text!r}: no message {value!r} in the DBC") from None
+            fault.messages = names
+        elif key == "seed":
+            fault.seed = _value(text, key, value, int, "an integer")
+            fault.rng = random.Random(fault.seed)
+        else:
+            number = _value(text, key, value, float, "a number")
+            if math.isnan(number) or (math.isinf(number) and key != "end"):
+                raise FaultSpecError(f"fault {text!r}: {key} must be a finite number, got {value!r}")
+            if key == "rate" and not 0 <= number <= 1:
+                raise FaultSpecError(f"fault {text!r}: rate must be a probability in [0, 1], got {value!r}")
+            if key != "rate" and number < 0:
+                raise FaultSpecError(f"fault {text!r}: {key} must be a time >= 0, got {value!r}")
+            setattr(fault, key, number)
+    if fault.end <= fault.start:
+        raise FaultSpecError(f"fault {text!r}: end must be after start (the window [start, end]), got start "
+                             f"{fault.start:g}, end {fault.end:g}: it would never fire")
+    if fault.at is not None and fault.at > fault.end:
+        raise FaultSpecError(f"fault {text!r}: at must be at or before end, got at {fault.at:g}, end {fault.end:g}: "
+                             "it would never fire")
     if fault.kind in ("spoof", "forge") and not set(fault.messages) <= set(COMMANDS):
         raise FaultSpecError(f"fault {text!r}: {fault.kind} forges command frames only")
     return fault
+
+
+def _value(text: str, key: str, value: str, kind, what: str):
+    """`value` as `kind`, or FaultSpecError saying that `key` must be `what`."""
+    try:
+        return kind(value)
+    except ValueError:
+        raise FaultSpecError(f"fault {text!r}: {key} must be {what}, got {value!r}") from None
 
 
 class FaultInjector:

@@ -259,6 +259,81 @@ def test_fault_combinations_end_with_a_run_and_true_words(faults, state_over_can
     _check_run_directory(out)
 
 
+SMALL_SPEC = 'name = "s"\nscenario = "straight_3"\n[vary]\n"initial.vx" = [2.0, 3.0]\n'
+
+
+@pytest.mark.parametrize("argv, option, culprit", [
+    (["build", "--out", "{file}"], "--out", "{file}"),
+    (["build", "--out", "{file}/fmu"], "--out", "{file}"),
+    (["run", "straight_3", "--fmu-dir", "{file}", "--out", "{tmp}/run"], "--fmu-dir", "{file}"),
+    (["run", "straight_3", "--out", "{file}", "--fmu-dir", "{tmp}/fmu"], "--out", "{file}"),
+    (["run", "straight_3", "--nodes", "--can", "socketcan:vcan9", "--out", "{file}/run"], "--out", "{file}"),
+    (["simulate", "straight_3", "--out", "{file}"], "--out", "{file}"),
+    (["ecu", "straight_3", "--can", "socketcan:vcan9", "--out", "{file}"], "--out", "{file}"),
+    (["plant", "straight_3", "--can", "socketcan:vcan9", "--fmu-dir", "{file}"], "--fmu-dir", "{file}"),
+    (["dbc", "--doc", "{tmp}"], "--doc", "{tmp}"),
+    (["dbc", "--doc", "{file}/bus.md"], "--doc", "{file}"),
+    (["compare", "straight_3", "--kinds", "paper", "--output", "{file}/table.txt"], "--output", "{file}"),
+    (["compare", "straight_3", "--kinds", "paper", "--output", "{tmp}"], "--output", "{tmp}"),
+    (["compare", "straight_3", "--kinds", "paper", "--plot", "{file}"], "--plot", "{file}"),
+    (["compare", "straight_3", "--kinds", "paper", "--envelope", "--map", "{file}/map"], "--map", "{file}"),
+    (["sweep", "{spec}", "--out", "{file}"], "--out", "{file}"),
+])
+def test_an_output_path_that_cannot_be_written_stops_the_command_before_its_work(argv, option, culprit, tmp_path,
+                                                                                 capsys):
+    """Each output option of each command: a plain file where a folder must be, or a folder where
+    a file must be, raised FileExistsError, IsADirectoryError or FileNotFoundError (compare's after
+    all its runs); now one line naming the option and the path, and nothing written."""
+    file = tmp_path / "afile"
+    file.write_text("")
+    spec = tmp_path / "s.toml"
+    spec.write_text(SMALL_SPEC)
+    names = {"file": file, "tmp": tmp_path, "spec": spec}
+    code, error = _cli([a.format(**names) for a in argv], capsys)
+    assert code == 2 and len(error.strip().splitlines()) == 1, error
+    assert f"{option} " in error and str(culprit).format(**names) in error, error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "s.toml"]  # no run, no FMU built
+
+
+def test_a_table_written_to_a_new_folder_is_written(tmp_path, capsys):
+    """--output in a folder not made yet raised FileNotFoundError after the runs: the table was lost."""
+    out = tmp_path / "new" / "table.csv"
+    code, error = _cli(["compare", "straight_3", "--kinds", "paper", "--csv", "--output", str(out), "--quiet"],
+                       capsys)
+    assert code == 0, error
+    assert out.read_text().startswith("scenario,condition,kind") and "straight_3" in out.read_text()
+
+
+def test_a_scenario_that_is_not_there_stops_compare_before_any_run(tmp_path, capsys):
+    """`compare table4 straight_3 nonexist` ran both before it was refused."""
+    plots = tmp_path / "plots"
+    code, error = _cli(["compare", "table4", "straight_3", "nonexist", "--plot", str(plots), "--quiet"], capsys)
+    assert code == 2 and "'nonexist'" in error and not plots.exists(), error
+
+
+def test_the_system_files_scenario_is_checked_before_the_build(tmp_path, capsys):
+    out = tmp_path / "fmu"
+    code, error = _cli(["build", "--out", str(out), "--scenario", "nonexist"], capsys)
+    assert code == 2 and "'nonexist'" in error and not out.exists(), error
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--can", "none", "--actuator", "max_steering_rate=0.001"], "--actuator would need a bus (not --can none)"),
+    (["--can", "none", "--fault", "drop", "--realtime"], "--fault and --realtime would need a bus"),
+    (["--time-scale", "2"], "--time-scale can pace only the nodes of --nodes"),
+    (["--nodes", "--can", "socketcan:vcan9", "--plot"], "--plot cannot reach the nodes of --nodes"),
+    (["--nodes", "--can", "socketcan:vcan9", "--vehicle-map", "steering_angle=delta"], "--vehicle-map cannot reach"),
+    (["--fault", "drop:start=0.5,end=0.2"], "end must be after start"),
+])
+def test_an_option_the_run_would_ignore_is_refused_before_it(options, words, tmp_path, capsys):
+    """--actuator with --can none and --time-scale without --nodes were silently ignored; a fault
+    whose window ends before it starts was accepted and never fired."""
+    argv = ["run", "straight_3", "--fmu-dir", str(tmp_path / "fmu"), "--out", str(tmp_path / "run"), *options]
+    code, error = _cli(argv, capsys)
+    assert code == 2 and words in error, error
+    assert not list(tmp_path.iterdir())  # before the FMUs and the run directory
+
+
 @pytest.mark.parametrize("text, message", [
     ("drop:foo=1", "fault 'drop:foo=1': unknown key 'foo' (rate, start, end, at, message, delay, seed)"),
     ("drop:seed=abc", "fault 'drop:seed=abc': seed must be an integer, got 'abc'"),
@@ -274,6 +349,19 @@ def test_a_bad_fault_is_told_once_in_plain_words(text, message):
     with pytest.raises(LkfmuError) as raised:
         parse_fault(text, FrameCodec())
     assert message in str(raised.value) and str(raised.value).count("fault '") == 1
+
+
+def test_a_folder_in_the_place_of_a_frame_log_is_an_error_naming_it(tmp_path):
+    """A folder named frames.log or frames.asc in the run directory raised IsADirectoryError (and
+    left frames.log open); the run's other files say so in one line, this does the same."""
+    from harness.can.network import FrameLog
+    from harness.rundir import RunFilesError
+
+    for name in ("frames.log", "frames.asc"):
+        folder = tmp_path / name.replace(".", "_")
+        (folder / name).mkdir(parents=True)
+        with pytest.raises(RunFilesError, match=f"{folder / name}: cannot write the run's files: Is a directory"):
+            FrameLog(folder, "can0")
 
 
 @pytest.fixture(scope="module")

@@ -148,3 +148,12 @@ def test_sweep_plot_of_a_damaged_folder_is_a_one_line_error_naming_the_file(tmp_
     assert main(["sweep-plot", str(tmp_path)]) == 2
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and words in error and "Traceback" not in error, error
+
+
+@pytest.mark.parametrize("name", [CSV_NAME, "results.parquet.tmp"])
+def test_a_folder_in_the_place_of_a_results_file_is_an_error_naming_it(tmp_path, name):
+    """A folder named results.csv raised IsADirectoryError from the writer."""
+    sweep = parse_spec(HEAD + '[vary]\n"initial.vx" = [8.0]\n', "s.toml")
+    (tmp_path / name).mkdir()
+    with pytest.raises(LkfmuError, match=f"{tmp_path}/results.*: cannot write the sweep's files"):
+        ResultsWriter(tmp_path, results_schema(sweep))

@@ -106,11 +106,16 @@ def test_bad_specs_name_the_field(body, names):
     assert message.startswith("bad.toml: ") and names in message, message
 
 
-def test_a_bad_spec_fails_before_any_run(tmp_path, monkeypatch, capsys):
-    def no_cluster(options):
-        raise AssertionError("a cluster was started for a SPEC that does not validate")
+@pytest.fixture
+def no_cluster(monkeypatch):
+    """A sweep that starts a cluster fails the test: what is refused is refused before any run."""
+    def connect(options):
+        raise AssertionError("a cluster was started for a sweep that is refused")
 
-    monkeypatch.setattr(sweep_run, "connect", no_cluster)
+    monkeypatch.setattr(sweep_run, "connect", connect)
+
+
+def test_a_bad_spec_fails_before_any_run(tmp_path, no_cluster, capsys):
     bad = tmp_path / "bad.toml"
     # the last case of the grid is the bad one: no case may run before validation finds it
     bad.write_text(spec('[vary]\n"initial.vx" = [8.0, 10.0, 0.0]\n'))
@@ -119,6 +124,27 @@ def test_a_bad_spec_fails_before_any_run(tmp_path, monkeypatch, capsys):
     error = capsys.readouterr().err
     assert "bad.toml: case" in error and "initial.vx: 0.0 is out of range, expected a number in [0.1, 100]" in error
     assert not out.exists()
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--x", "bogus", "--plot"], "bogus is not a varied field of this sweep (varied: initial.vx)"),
+    (["--y", "initial.vx", "--plot"], "x, y and panel must be different fields"),
+    (["--x", "initial.vx"], "--x: choose the map's fields, give --plot too"),
+    (["--out", "{file}"], "--out {file}: is not a folder"),
+    (["--out", "{file}/sweep"], "--out {file}/sweep: {file} is not a folder"),
+])
+def test_bad_sweep_options_fail_before_any_run(tmp_path, no_cluster, capsys, options, words):
+    """--x bogus --plot ran every case before it was refused; --out a file raised FileExistsError."""
+    good = tmp_path / "good.toml"
+    good.write_text(spec('[vary]\n"initial.vx" = [8.0, 10.0]\n'))
+    file = tmp_path / "afile"
+    file.write_text("")
+    options = [option.format(file=file) for option in options]
+    out = [] if "--out" in options else ["--out", str(tmp_path / "out")]
+    assert main(["sweep", str(good), "--quiet", *out, *options]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and words.format(file=file) in error, error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "good.toml"]
 
 
 def test_shipped_specs_validate():

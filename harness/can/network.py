@@ -22,6 +22,7 @@ import can
 
 from harness.can.codec import FrameCodec
 from harness.can.faults import FaultInjector
+from harness.rundir import run_files_error
 from lkfmu.errors import LkfmuError
 
 NODES = ("controller", "actuator", "vehicle")
@@ -43,28 +44,44 @@ def parse_bus(spec: str) -> tuple[str, str]:
 
 
 class FrameLog:
-    """All frames on the bus in candump's log format and in Vector ASC."""
+    """All frames on the bus in candump's log format and in Vector ASC; a file that cannot be
+    written is a RunFilesError naming it, as the run's other files are."""
 
     def __init__(self, directory, channel: str):
-        self.writers = [can.CanutilsLogWriter(str(directory / "frames.log"), channel=channel or "can0"),
-                        can.ASCWriter(str(directory / "frames.asc"))]
+        self.writers = []
+        for name, open_writer in (("frames.log", lambda path: can.CanutilsLogWriter(path, channel=channel or "can0")),
+                                  ("frames.asc", can.ASCWriter)):
+            try:
+                self.writers.append(open_writer(str(directory / name)))
+            except OSError as error:
+                self.close()
+                raise run_files_error(directory / name, error) from error
         self.count = 0
 
     def write(self, frame: can.Message, timestamp: float, is_rx: bool = False) -> None:
         """Log a frame sent (T in candump's log, Tx in ASC) or, for a bus node, received."""
         logged = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, timestamp=timestamp,
                              is_extended_id=frame.is_extended_id, is_rx=is_rx)
-        for writer in self.writers:
-            writer.on_message_received(logged)
+        for writer in self.writers:  # each frame: `_each` written out, without its call
+            try:
+                writer.on_message_received(logged)
+            except OSError as error:
+                raise run_files_error(writer.file.name, error) from error
         self.count += 1
 
     def flush(self) -> None:
-        for writer in self.writers:
-            writer.file.flush()
+        self._each(lambda writer: writer.file.flush())
 
     def close(self) -> None:
+        self._each(lambda writer: writer.stop())
+
+    def _each(self, act) -> None:
+        """`act(writer)` on each log file; an OSError (a full disk) as the RunFilesError naming it."""
         for writer in self.writers:
-            writer.stop()
+            try:
+                act(writer)
+            except OSError as error:
+                raise run_files_error(writer.file.name, error) from error
 
 
 class CanNetwork:

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 from harness.cli.common import DEFAULT_FMU_DIR, DEFAULT_SCENARIO
+from harness.cli.paths import output_folder
 
 
 def register(commands) -> None:
@@ -19,8 +20,12 @@ def register(commands) -> None:
 def cmd_build(args) -> int:
     from lkfmu.fmu.build import build_fmus
     from lkfmu.fmu.system import write_system_files
+    from lkfmu.scenario import resolve_scenario
 
-    out = Path(args.out or (DEFAULT_FMU_DIR if args.fmi == 2 else DEFAULT_FMU_DIR.with_name("fmu3")))
+    out = output_folder(args.out or str(DEFAULT_FMU_DIR if args.fmi == 2 else DEFAULT_FMU_DIR.with_name("fmu3")),
+                        "--out")
+    if args.fmi == 2:
+        resolve_scenario(args.scenario)  # the system files' scenario checked before the build
     files = build_fmus(out, force=True, fmi=args.fmi)
     if args.fmi == 2:  # fmpy.ssp and libcosim's OSP loader take FMI 2.0 FMUs
         files |= write_system_files(out, files, args.scenario)

@@ -1,7 +1,8 @@
 """`lkfmu compare`: the controller kinds side by side on the same scenarios (harness.compare)."""
 
 import sys
-from pathlib import Path
+
+from harness.cli.paths import output_file, output_folder, writing
 
 
 def register(commands) -> None:
@@ -26,9 +27,9 @@ def register(commands) -> None:
 def cmd_compare(args) -> int:
     import json
 
-    from harness.compare import ENVELOPE, compare, format_csv, format_table, plot_envelope
+    from harness.compare import ENVELOPE, compare, format_csv, format_table, plot_envelope, scenario_as
     from lkfmu.control import CONTROLLER_KINDS
-    from lkfmu.errors import ScenarioError
+    from lkfmu.errors import LkfmuError, ScenarioError
     from lkfmu.scenario import shipped_scenarios
 
     kinds = [k for k in args.kinds.split(",") if k]
@@ -38,16 +39,29 @@ def cmd_compare(args) -> int:
                             f"(known: {', '.join(CONTROLLER_KINDS)})")
     if args.map and not args.envelope:
         raise ScenarioError("--map: draws the envelope, give --envelope too")
+    # every input and output checked before the first run
+    output = output_file(args.output, "--output") if args.output else None
+    plot_dir = output_folder(args.plot, "--plot") if args.plot else None
+    maps = {kind: output_file(f"{args.map}_{kind}.png", "--map") for kind in kinds} if args.map else {}
     names = args.scenario or list(shipped_scenarios())
+    for name in names:
+        for kind in kinds:
+            scenario_as(name, kind)
     rows = compare(names, kinds, progress=None if args.quiet else lambda row: print(
         f"{row['scenario']} ({row['kind']}, {row['condition']}): {row['verdict']}", flush=True, file=sys.stderr),
-        plot_dir=Path(args.plot) if args.plot else None, conditions=tuple(ENVELOPE) if args.envelope else ("nominal",))
-    for kind in kinds if args.map else ():
-        plot_envelope(rows, Path(f"{args.map}_{kind}.png"), kind)
+        plot_dir=plot_dir, conditions=tuple(ENVELOPE) if args.envelope else ("nominal",))
     text = {"json": lambda: json.dumps(rows, indent=2), "csv": lambda: format_csv(rows),
             "markdown": lambda: format_table(rows, markdown=True), "text": lambda: format_table(rows)}[args.format]()
-    if args.output:
-        Path(args.output).write_text(text + ("" if text.endswith("\n") else "\n"))
-    else:
+    if output is None:
         print(text)
+    else:
+        try:
+            with writing(output, "--output"):
+                output.write_text(text + ("" if text.endswith("\n") else "\n"))
+        except LkfmuError:
+            print(text)  # the table is not lost with its file
+            raise
+    for kind, path in maps.items():  # after the table: a map that cannot be drawn loses no row
+        with writing(path, "--map"):
+            plot_envelope(rows, path, kind)
     return 0

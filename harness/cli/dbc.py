@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+from harness.cli.paths import output_file, writing
+
 DEFAULT_DOC = Path("docs") / "bus.md"
 
 
@@ -15,8 +17,9 @@ def register(commands) -> None:
 def cmd_dbc(args) -> int:
     from harness.can.interface_doc import interface_document
 
-    path = Path(args.doc)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(interface_document())
+    path = output_file(args.doc, "--doc")
+    text = interface_document()
+    with writing(path, "--doc"):
+        path.write_text(text)
     print(f"wrote {path}")
     return 0

@@ -4,6 +4,7 @@ from pathlib import Path
 
 from harness.cli.common import (DEFAULT_FMU_DIR, UDP_EXAMPLE, actuator_limits, add_output_options,
                                 add_vehicle_map_option, execute, positive)
+from harness.cli.paths import check_run_folders
 
 
 def register(commands) -> None:
@@ -66,6 +67,7 @@ def cmd_node(args, node: str) -> int:
     from harness.cosim import with_overrides
     from lkfmu.scenario import resolve_scenario
 
+    check_run_folders(args)
     scenario = with_overrides(resolve_scenario(args.scenario), stop_time=args.stop_time)
     secoc_key = load_key(args.secoc_key) if args.secoc_key else None
     if node == "ecu":

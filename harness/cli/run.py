@@ -5,6 +5,7 @@ from pathlib import Path
 
 from harness.cli.common import (DEFAULT_FMU_DIR, DEFAULT_SCENARIO, UDP_EXAMPLE, actuator_limits, add_output_options,
                                 add_vehicle_map_option, execute, positive)
+from harness.cli.paths import check_run_folders
 from lkfmu.errors import LkfmuError
 
 
@@ -43,11 +44,24 @@ def register(commands) -> None:
     sub.set_defaults(func=cmd_run, records_run=True)
 
 
+def _reject(options: dict, why: str) -> None:
+    """An LkfmuError naming the options given (option: its value, or whether it is given) that
+    the run would ignore, and `why`."""
+    given = [option for option, value in options.items() if value]
+    if given:
+        raise LkfmuError(f"{' and '.join(given)} {why}")
+
+
 def cmd_run(args) -> int:
+    check_run_folders(args)
     if args.nodes:  # ecu and plant as two processes (harness/nodes/launcher.py)
         from harness.nodes.launcher import run_nodes
 
+        _reject({"--vehicle-map": args.vehicle_map, "--plot": args.plot},
+                "cannot reach the nodes of --nodes (give `lkfmu plant` the map; plot OUT/plant after the run)")
         return run_nodes(args)
+    _reject({"--time-scale": args.time_scale != 1.0},
+            "can pace only the nodes of --nodes (an in-process run keeps to the wall clock with --realtime)")
     from harness.can.codec import FrameCodec
     from harness.can.faults import parse_fault
     from harness.can.loop import CanOptions
@@ -56,9 +70,10 @@ def cmd_run(args) -> int:
     from lkfmu.fmu.build import build_fmus
     from lkfmu.scenario import resolve_scenario
 
+    if args.can == "none":
+        _reject({"--fault": args.fault, "--state-over-can": args.state_over_can, "--realtime": args.realtime,
+                 "--secoc-key": args.secoc_key, "--actuator": args.actuator}, "would need a bus (not --can none)")
     scenario = resolve_scenario(args.scenario)
-    if args.can == "none" and (args.fault or args.state_over_can or args.realtime or args.secoc_key):
-        raise LkfmuError("--fault, --state-over-can, --realtime and --secoc-key need a bus (not --can none)")
     codec = FrameCodec() if args.fault else None
     for text in args.fault:  # every input checked before the run directory exists
         parse_fault(text, codec)

@@ -1,6 +1,7 @@
 """`lkfmu simulate`: a scenario in-process, without FMUs or a bus."""
 
 from harness.cli.common import add_output_options, execute
+from harness.cli.paths import check_run_folders
 
 
 def register(commands) -> None:
@@ -15,5 +16,6 @@ def cmd_simulate(args) -> int:
     from lkfmu.scenario import resolve_scenario
     from lkfmu.simulation import run_closed_loop
 
+    check_run_folders(args)
     scenario = resolve_scenario(args.scenario)
     return execute(scenario, args, lambda sinks, progress: run_closed_loop(scenario, sinks=sinks, progress=progress))

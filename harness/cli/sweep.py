@@ -5,6 +5,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from harness.cli.common import positive, positive_int
+from harness.cli.paths import output_folder
 from lkfmu.errors import LkfmuError
 
 
@@ -39,22 +40,31 @@ def _plot_options(sub) -> None:
 
 def cmd_sweep(args) -> int:
     from harness.rundir import DEFAULT_ROOT, new_run_directory
+    from harness.sweep.plot import map_fields
     from harness.sweep.run import SweepOptions, run_sweep
     from harness.sweep.spec import load_spec
 
-    sweep = load_spec(args.spec)  # every case validated: a bad SPEC stops here, before any run
     if args.resume and not args.out:
         raise LkfmuError("--resume needs --out, the folder of the sweep to complete")
-    directory = Path(args.out) if args.out else new_run_directory(DEFAULT_ROOT, f"sweep-{sweep.name}")
+    chosen = [option for option in ("x", "y", "panel") if getattr(args, option)]
+    if chosen and not args.plot:
+        raise LkfmuError(f"{', '.join(f'--{option}' for option in chosen)}: choose the map's fields, give --plot too")
+    out = output_folder(args.out, "--out") if args.out else None
+    sweep = load_spec(args.spec)  # every case validated: a bad SPEC stops here, before any run
+    if args.plot:
+        map_fields(sweep.fields, args.x, args.y, args.panel, sweep.source)
+    directory = out or new_run_directory(DEFAULT_ROOT, f"sweep-{sweep.name}")
     options = SweepOptions(scheduler=args.scheduler, workers=args.workers, resume=args.resume,
                            keep_runs=args.keep_runs, progress=not args.quiet, timeout=args.scheduler_timeout)
     with _sigterm_as_ctrl_c():
         summary = run_sweep(sweep, directory, options)
     print(f"{sweep.name}: {summary.cases} cases, {summary.skipped} done before, {summary.done} run now, "
           f"{summary.failed} raised{', interrupted' if summary.interrupted else ''}")
-    if args.plot and not summary.interrupted:
-        _plot(directory, args)
-    print(f"sweep directory: {directory}")
+    try:
+        if args.plot and not summary.interrupted:
+            _plot(directory, args)
+    finally:  # a map that cannot be drawn still names the folder of the rows
+        print(f"sweep directory: {directory}")
     if summary.interrupted:
         return 130
     return 1 if summary.failed else 0

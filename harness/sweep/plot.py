@@ -57,6 +57,22 @@ def stability_grids(rows: list[dict], x: str, y: str | None, panel: str | None) 
     return grids
 
 
+def map_fields(fields, x: str | None, y: str | None, panel: str | None, where) -> tuple:
+    """The fields across, up and per panel of a sweep varying `fields` (the SPEC's first,
+    second and third where not given); an LkfmuError naming `where` for a field it does not
+    vary or one chosen twice."""
+    x = x or fields[0]
+    y = y or (fields[1] if len(fields) > 1 else None)
+    panel = panel or (next((f for f in fields if f not in (x, y)), None) if len(fields) > 2 else None)
+    chosen = [f for f in (x, y, panel) if f]
+    for name in chosen:
+        if name not in fields:
+            raise LkfmuError(f"{where}: {name} is not a varied field of this sweep (varied: {', '.join(fields)})")
+    if len(set(chosen)) < len(chosen):
+        raise LkfmuError(f"{where}: x, y and panel must be different fields, got {chosen}")
+    return x, y, panel
+
+
 def plot_sweep(results, x: str | None = None, y: str | None = None, panel: str | None = None) -> list[Path]:
     """Draw the map of a sweep folder (or its results.parquet) into `map-X-Y[-by-PANEL].png` there."""
     import matplotlib
@@ -65,16 +81,7 @@ def plot_sweep(results, x: str | None = None, y: str | None = None, panel: str |
     import matplotlib.pyplot as plt
 
     table, meta = read_results(results)
-    fields = meta["fields"]
-    x = x or fields[0]
-    y = y or (fields[1] if len(fields) > 1 else None)
-    panel = panel or (next((f for f in fields if f not in (x, y)), None) if len(fields) > 2 else None)
-    chosen = [f for f in (x, y, panel) if f]
-    for name in chosen:
-        if name not in fields:
-            raise LkfmuError(f"{results}: {name} is not a varied field of this sweep (varied: {', '.join(fields)})")
-    if len(set(chosen)) < len(chosen):
-        raise LkfmuError(f"{results}: x, y and panel must be different fields, got {chosen}")
+    x, y, panel = map_fields(meta["fields"], x, y, panel, results)
     if table.num_rows == 0:
         raise LkfmuError(f"{results}: no results yet")
     rows = table.to_pylist()

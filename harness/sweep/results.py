@@ -14,6 +14,7 @@ import csv
 import json
 import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pyarrow as pa
@@ -128,6 +129,16 @@ def _parse(kind: pa.DataType, text: str):
     return text
 
 
+@contextmanager
+def sweep_file(path: Path):
+    """Around the writing of a sweep's file: an OSError (a folder in its place, a full disk) as
+    an LkfmuError naming it."""
+    try:
+        yield
+    except OSError as error:
+        raise LkfmuError(f"{path}: cannot write the sweep's files ({error.strerror or error})") from error
+
+
 class ResultsWriter:
     """Appends rows to results.csv as they come, keeps results.parquet complete; one row per case."""
 
@@ -142,13 +153,14 @@ class ResultsWriter:
         self.parquet_interval = parquet_interval
         self.rows = list(rows or [])
         self.written = {row["case_id"] for row in self.rows}
-        self._handle = open(self.directory / CSV_NAME, "a" if resume else "w", newline="")
-        if resume and self._handle.tell() and not _ends_a_line(self.directory / CSV_NAME):
-            self._handle.write("\n")  # after a torn last line: the next row starts a line of its own
-        self._csv = csv.writer(self._handle)
-        if not self.rows and self._handle.tell() == 0:
-            self._csv.writerow(self.columns)
-            self._handle.flush()
+        with sweep_file(self.directory / CSV_NAME):
+            self._handle = open(self.directory / CSV_NAME, "a" if resume else "w", newline="")
+            if resume and self._handle.tell() and not _ends_a_line(self.directory / CSV_NAME):
+                self._handle.write("\n")  # after a torn last line: the next row starts a line of its own
+            self._csv = csv.writer(self._handle)
+            if not self.rows and self._handle.tell() == 0:
+                self._csv.writerow(self.columns)
+                self._handle.flush()
         self.write_parquet()
 
     def add(self, row: dict) -> bool:
@@ -157,8 +169,9 @@ class ResultsWriter:
             return False
         self.written.add(row["case_id"])
         self.rows.append(row)
-        self._csv.writerow([_cell(row.get(name)) for name in self.columns])
-        self._handle.flush()
+        with sweep_file(self.directory / CSV_NAME):
+            self._csv.writerow([_cell(row.get(name)) for name in self.columns])
+            self._handle.flush()
         if time.monotonic() - self._parquet_at >= self.parquet_interval:
             self.write_parquet()
         return True
@@ -166,8 +179,9 @@ class ResultsWriter:
     def write_parquet(self) -> None:
         table = pa.Table.from_pylist(self.rows, schema=self.schema)
         temporary = self.directory / (PARQUET_NAME + ".tmp")
-        pq.write_table(table, temporary)
-        os.replace(temporary, self.directory / PARQUET_NAME)
+        with sweep_file(self.directory / PARQUET_NAME):
+            pq.write_table(table, temporary)
+            os.replace(temporary, self.directory / PARQUET_NAME)
         self._parquet_at = time.monotonic()
 
     def close(self) -> None:

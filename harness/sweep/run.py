@@ -22,7 +22,7 @@ from pathlib import Path
 
 from lkfmu.errors import LkfmuError
 from harness.sweep.results import (CSV_NAME, ResultsWriter, error_row, read_journal, results_schema,
-                                   row_from_evaluation)
+                                   row_from_evaluation, sweep_file)
 
 SPEC_COPY, SWEEP_JSON, RUNS = "sweep.toml", "sweep.json", "runs"
 
@@ -107,9 +107,10 @@ def _describe_folder(sweep, directory: Path) -> None:
     described = {"name": sweep.name, "spec": sweep.source, "scenario": str(sweep.scenario_path),
                  "design": sweep.design, "fields": list(sweep.fields), "cases": len(sweep.cases),
                  "context": sweep.context}
-    directory.mkdir(parents=True, exist_ok=True)
-    (directory / SPEC_COPY).write_text(sweep.text)
-    (directory / SWEEP_JSON).write_text(json.dumps(described, indent=2) + "\n")
+    for name, text in ((SPEC_COPY, sweep.text), (SWEEP_JSON, json.dumps(described, indent=2) + "\n")):
+        with sweep_file(directory / name):
+            directory.mkdir(parents=True, exist_ok=True)
+            (directory / name).write_text(text)
 
 
 def connect(options: SweepOptions):

@@ -232,7 +232,10 @@ def build_fmus(directory, force: bool = False, fmi: int = 2, names=tuple(FMUS)) 
     if fmi not in (2, 3):
         raise FmuBuildError(f"FMI version {fmi}: only 2 and 3 are built")
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:  # a file there, or a folder that cannot be written
+        raise FmuBuildError(f"{directory}: cannot be the FMUs' folder ({error.strerror or error})") from error
     fingerprint = source_fingerprint()
     built = {}
     for name in names:

@@ -65,7 +65,7 @@ def test_an_out_folder_that_cannot_be_made_is_said_in_one_line(tmp_path):
     done = _lkfmu("simulate", "table4", "--out", str(tmp_path / "file" / "run"), "--quiet", cwd=tmp_path)
     assert done.returncode == 2
     (line,) = done.stderr.strip().splitlines()
-    assert str(tmp_path / "file" / "run") in line and "cannot write the run's files" in line
+    assert line == f"lkfmu: error: --out {tmp_path / 'file' / 'run'}: {tmp_path / 'file'} is not a folder"
 
 
 def test_rows_whose_text_was_interrupted_are_written_at_close(tmp_path, monkeypatch):

@@ -138,18 +138,24 @@ def _without_solve_time(lines: list[str]) -> list[list[str]]:
     return [row[:drop] + row[drop + 1:] for row in rows]
 
 
+def _lines_written(path: Path) -> int:
+    """The line ends in a file written as the run goes (0 before it exists)."""
+    return path.read_bytes().count(b"\n") if path.exists() else 0
+
+
 def test_a_killed_run_leaves_the_first_lines_of_the_whole_run(tmp_path):
     """The run files are written in blocks a tenth of a second of wall time apart: SIGKILL (no
-    handler, nothing closed) once the first rows are out leaves the first bytes of what the
-    whole run writes (the last line cut where a write was cut short), and no event past their
-    rows."""
+    handler, nothing closed) once the first rows of both row files are out (timeseries.csv's
+    block is written before samples.csv's: on a loaded host the kill fell between them) leaves
+    the first bytes of what the whole run writes (the last line cut where a write was cut
+    short), and no event past their rows."""
     whole = _launch(["simulate", "iso3888_10", "--no-recording"], tmp_path / "whole", None)
     _, err = whole.communicate(timeout=300)
     assert whole.returncode == 0, err
     out = tmp_path / "killed"
     process = _launch(["simulate", "iso3888_10", "--no-recording"], out, None)
     started = time.perf_counter()
-    while not (out / "timeseries.csv").exists() or (out / "timeseries.csv").read_bytes().count(b"\n") < 3:
+    while not all(_lines_written(out / name) >= 3 for name in ("timeseries.csv", "samples.csv")):
         assert process.poll() is None, process.communicate()  # the run ended before its first block
         assert time.perf_counter() - started < 120, "no rows written"
         time.sleep(0.001)

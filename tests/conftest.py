@@ -93,12 +93,15 @@ def vcan_part(name: str):
     return register
 
 
+VCAN_INTERFACES = ("vcan0", "vcan1", "vcan2")  # vcan0, and a bus each for the node pairs killed at once
+
+
 def native_vcan() -> bool:
-    """Whether this host has a usable vcan0 (else the tests boot a guest kernel with one)."""
+    """Whether this host has usable VCAN_INTERFACES (else the tests boot a guest kernel with them)."""
     import socket
     from pathlib import Path
 
-    if not Path("/sys/class/net/vcan0").exists():
+    if not all(Path(f"/sys/class/net/{name}").exists() for name in VCAN_INTERFACES):
         return False
     try:
         socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
@@ -238,7 +241,7 @@ def _start_vcan(out: Path):
                                            str(fmus)], env={**os.environ, **kernel_cache.ENV, "PYTHONPATH": path},
                                           cwd=out, stdout=log, stderr=subprocess.STDOUT))
         python = str(out / "python")
-        lines += ["modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0",
+        lines += ["modprobe vcan", *(f"ip link add dev {name} type vcan && ip link set up {name}" for name in VCAN_INTERFACES),
                   *(f"export {name}={value}" for name, value in guest_env.items()),
                   "SOCKETS=$(mktemp -d -p /run 2>/dev/null || mktemp -d)",
                   f"(cd {REPO} && exec {sys.executable} {REPO}/tests/forkserver.py serve $SOCKETS/python.sock "

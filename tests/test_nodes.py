@@ -56,34 +56,44 @@ WAIT_FOR = """wait_for() {  # until file $2 holds $1; fails at once if process $
 
 def node_script(out: Path, fmus: Path, bus: str, stop: float, scale: float, python: str = sys.executable,
                 setup: str = "", run_extra: str = "", after_run: str = "", kills: bool = True, also: str = "",
-                options: str = "", also_scale: float | None = None) -> str:
+                options: str = "", also_scale: float | None = None, kill_buses: tuple[str, str] = ()) -> str:
     """Shell commands: `run --nodes` (with `run_extra` while it runs, `after_run` once it
     ended), then, with `kills`, an ECU killed (SIGTERM) and a plant killed (SIGKILL) half way
-    through their runs; `also`: a second scenario's `run --nodes` (into out/also), at time scale
-    `also_scale` (default `scale`). `options` go to every run; a PYTHONPATH that `setup` exports
-    is kept (after the repository)."""
+    through their runs, one pair after the other on `bus`, or at once on the two `kill_buses`
+    (each pair on a bus of its own); `also`: a second scenario's `run --nodes` (into out/also),
+    at time scale `also_scale` (default `scale`). `options` go to every run; a PYTHONPATH that
+    `setup` exports is kept (after the repository)."""
     common = f"table4 --can {bus} --stop-time {stop} --time-scale {scale} --quiet {options}"
     half = stop * scale / 2
+    paced = f"table4 --stop-time {stop} --time-scale {scale} --quiet {options}"
+    ecu_bus, plant_bus = kill_buses or (bus, bus)
+    ecu_killed, plant_killed = f"kill_ecu {out}/kill_ecu {ecu_bus}", f"kill_plant {out}/kill_plant {plant_bus}"
+    pairs = f"{ecu_killed} &\nKILLED_ECU=$!\n{plant_killed}\nwait $KILLED_ECU\n" if kill_buses \
+        else f"{ecu_killed}\n{plant_killed}\n"
     kill_runs = textwrap.dedent(f"""\
-        pair() {{
+        pair() {{  # folder, bus
             mkdir -p $1
-            $L ecu {common} --out $1/ecu --feedback-wait {FEEDBACK_WAIT} > $1/ecu.out 2>&1 &  # as run --nodes
+            $L ecu {paced} --can $2 --out $1/ecu --feedback-wait {FEEDBACK_WAIT} > $1/ecu.out 2>&1 &  # as run --nodes
             ECU=$!
             wait_for listening $1/ecu.out $ECU || return
-            $L plant {common} --out $1/plant --fmu-dir {fmus} > $1/plant.out 2>&1 &
+            $L plant {paced} --can $2 --out $1/plant --fmu-dir {fmus} > $1/plant.out 2>&1 &
             PLANT=$!
             wait_for listening $1/plant.out $PLANT || return
             sleep {half}
         }}
-        pair {out}/kill_ecu
-        kill -TERM $ECU
-        wait $ECU; echo $? > {out}/kill_ecu/ecu.status
-        wait $PLANT; echo $? > {out}/kill_ecu/plant.status
-        pair {out}/kill_plant
-        kill -KILL $PLANT
-        wait $PLANT; echo $? > {out}/kill_plant/plant.status
-        wait $ECU; echo $? > {out}/kill_plant/ecu.status
-        """) if kills else ""
+        kill_ecu() {{
+            pair $1 $2
+            kill -TERM $ECU
+            wait $ECU; echo $? > $1/ecu.status
+            wait $PLANT; echo $? > $1/plant.status
+        }}
+        kill_plant() {{
+            pair $1 $2
+            kill -KILL $PLANT
+            wait $PLANT; echo $? > $1/plant.status
+            wait $ECU; echo $? > $1/ecu.status
+        }}
+        """) + pairs if kills else ""
     return f"""set -u
 {WAIT_FOR}{setup}cd {REPO}
 export PYTHONPATH={REPO}${{PYTHONPATH:+:$PYTHONPATH}}

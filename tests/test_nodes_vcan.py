@@ -13,7 +13,8 @@ plant, a replayed (stale-counter) feedback frame by the ECU, each counted; the p
 replays with canplayer (its timestamps compressed 20 times: the guest ran at TIME_SCALE); the MPC
 (mpc_table4) completes close to its in-process run at its fixed period; killing the ECU makes the
 actuator fall back within its stale time with the vehicle in the domain, killing the plant makes
-the ECU drop its request within its timeout.
+the ECU drop its request within its timeout. The two killed pairs run at once, each on a bus of
+its own (vcan1, vcan2): their paced minute is the guest's, not its CPU's.
 """
 
 import math
@@ -78,7 +79,8 @@ kill $DUMP
 """
     return node_script(out, fmus, "socketcan:vcan0", STOP_TIME, TIME_SCALE, python=python, setup=setup,
                        run_extra=_injection(out), after_run=replay, also=str(MPC),
-                       options="--no-recording")  # rerun's import is slow there
+                       options="--no-recording",  # rerun's import is slow there
+                       kill_buses=("socketcan:vcan1", "socketcan:vcan2"))  # the two killed pairs at once
 
 
 @pytest.fixture(scope="module")

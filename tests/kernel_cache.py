@@ -9,7 +9,10 @@ module), while the guest boots: `build` builds the FMI 2.0 FMUs the guest's part
 compiles what they run (Algorithm 1 and the MPC in process, the FMUs co-simulated, the ECU's core
 fed frames) with `NUMBA_CPU_NAME=generic` (the guest's CPU is qemu's, not the host's: a named CPU
 keys the module alike on both, lkfmu/_jit.py) into the user's cache, once for these sources, and
-copies the module into the guest's cache folder. The guest's fork server (tests/forkserver.py)
+copies the module into the guest's cache folder. The run that notes the kernels' argument types
+runs on the host's CPU: the types are the same, and its numba kernels are those the host's tests
+load from numba's cache (with an empty cache it compiles them for those tests, where for the
+generic CPU it compiled a set nothing else used). The guest's fork server (tests/forkserver.py)
 waits for it (`wait`) before it imports lkfmu, whose kernels then call it; from then on numba,
 should a process in the guest import it, refuses to compile (`_refusing`): a kernel called with
 types the host's run did not note fails at once, naming itself, where under emulation it would
@@ -81,7 +84,8 @@ def build(cache: Path, fmus: Path) -> str:
     from lkfmu.fmu.build import build_fmus
 
     build_fmus(fmus, force=True)
-    said = compile_ahead([[sys.executable, __file__, "parts", str(fmus), str(cache / "runs")]])
+    host = ["env", *(f"--unset={name}" for name in ENV)]  # the types noted are the CPU's as much as ENV's
+    said = compile_ahead([[*host, sys.executable, __file__, "parts", str(fmus), str(cache / "runs")]])
     folder = aot_folder()
     if folder is None or not (folder / AOT_INDEX).is_file():
         raise RuntimeError(f"no kernels compiled ahead of time in {folder}: {said}")
@@ -159,7 +163,8 @@ class _NoCompilation:
 
 
 if __name__ == "__main__":
-    assert sys.argv[1] in ("build", "parts") and all(os.environ.get(k) == v for k, v in ENV.items()), __doc__
+    assert sys.argv[1] == "parts" or sys.argv[1] == "build" and all(os.environ.get(k) == v for k, v in ENV.items()), \
+        __doc__
     if sys.argv[1] == "parts":
         _run_parts(Path(sys.argv[2]), Path(sys.argv[3]))
         sys.exit()

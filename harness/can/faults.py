@@ -3,8 +3,9 @@
 A fault is given as `KIND[:key=value,...]`, e.g. `drop:rate=0.2,start=0.5,end=1.0` or
 `spoof:at=0.8`. Keys: `rate` (probability per matching frame, default 1), `start`/`end`
 (simulation time window [s], end after start, default the whole run), `at` (only the first
-matching frame at or after this time, no later than end), `message` (a DBC message name or `commands`, the default: both commands),
-`delay` [s] (for delay, default 0.02), `seed` (default 0). Effects:
+matching frame at or after this time, no later than end), `message` (a DBC message name or
+`commands`, the default: both commands), `delay` [s] (for delay, default 0.02), `seed`
+(default 0). Effects:
 - drop: the frame never reaches the bus;
 - delay: it reaches the bus `delay` seconds later, from the node that sent it;
 - corrupt: one payload bit is flipped after the CRC was computed (bad checksum);
